@@ -1,0 +1,187 @@
+//! One column of plain data. The store dispatches on the column type once per operation, never per particle.
+
+use glam::Vec3A;
+
+use crate::attr::{AttrDef, AttrKind};
+
+/// A typed column.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Column {
+    F32(Vec<f32>),
+    Vec3(Vec<Vec3A>),
+    U32(Vec<u32>),
+    U8(Vec<u8>),
+}
+
+macro_rules! each_column {
+    ($col:expr, $v:ident => $body:expr) => {
+        match $col {
+            Column::F32($v) => $body,
+            Column::Vec3($v) => $body,
+            Column::U32($v) => $body,
+            Column::U8($v) => $body,
+        }
+    };
+}
+
+impl Column {
+    /// A column of `len` default values of `def`.
+    pub fn new(def: &AttrDef, len: usize) -> Self {
+        let mut c = Self::empty(def.kind);
+        c.extend_default(def, len);
+        c
+    }
+
+    pub fn empty(kind: AttrKind) -> Self {
+        match kind {
+            AttrKind::F32 => Column::F32(Vec::new()),
+            AttrKind::Vec3 => Column::Vec3(Vec::new()),
+            AttrKind::U32 => Column::U32(Vec::new()),
+            AttrKind::U8 => Column::U8(Vec::new()),
+        }
+    }
+
+    pub fn kind(&self) -> AttrKind {
+        match self {
+            Column::F32(_) => AttrKind::F32,
+            Column::Vec3(_) => AttrKind::Vec3,
+            Column::U32(_) => AttrKind::U32,
+            Column::U8(_) => AttrKind::U8,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        each_column!(self, v => v.len())
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Appends `n` default values of `def`.
+    pub fn extend_default(&mut self, def: &AttrDef, n: usize) {
+        let d = def.default;
+        match self {
+            Column::F32(v) => v.resize(v.len() + n, d),
+            Column::Vec3(v) => v.resize(v.len() + n, Vec3A::splat(d)),
+            Column::U32(v) => v.resize(v.len() + n, d as u32),
+            Column::U8(v) => v.resize(v.len() + n, d as u8),
+        }
+    }
+
+    /// Appends all values of `other` (same kind; checked by the store).
+    pub fn append(&mut self, other: &Column) {
+        match (self, other) {
+            (Column::F32(a), Column::F32(b)) => a.extend_from_slice(b),
+            (Column::Vec3(a), Column::Vec3(b)) => a.extend_from_slice(b),
+            (Column::U32(a), Column::U32(b)) => a.extend_from_slice(b),
+            (Column::U8(a), Column::U8(b)) => a.extend_from_slice(b),
+            (a, b) => unreachable!("column kinds differ: {:?} vs {:?}", a.kind(), b.kind()),
+        }
+    }
+
+    /// Keeps the rows whose `keep` flag is set, in their order.
+    pub fn retain_mask(&mut self, keep: &[bool]) {
+        each_column!(self, v => {
+            let mut i = 0;
+            v.retain(|_| {
+                let k = keep[i];
+                i += 1;
+                k
+            })
+        })
+    }
+
+    /// New row `i` takes old row `perm[i]` (`perm` is a permutation of `0..len`).
+    pub fn permute(&mut self, perm: &[u32]) {
+        each_column!(self, v => {
+            let old = std::mem::take(v);
+            *v = perm.iter().map(|&p| old[p as usize]).collect();
+        })
+    }
+
+    /// Removes every row.
+    pub fn clear(&mut self) {
+        each_column!(self, v => v.clear())
+    }
+
+    /// Sets every value to the default of `def` (used to zero accumulated attributes at the start of a step).
+    pub fn fill_default(&mut self, def: &AttrDef) {
+        let n = self.len();
+        self.clear();
+        self.extend_default(def, n);
+    }
+
+    /// Index and value of the first non-finite entry, for the finite check. Integer columns are always finite.
+    pub fn first_non_finite(&self) -> Option<(usize, String)> {
+        use rayon::prelude::*;
+        match self {
+            Column::F32(v) => v
+                .par_iter()
+                .position_first(|x| !x.is_finite())
+                .map(|i| (i, format!("{}", v[i]))),
+            Column::Vec3(v) => v
+                .par_iter()
+                .position_first(|x| !x.is_finite())
+                .map(|i| (i, format!("{:?}", v[i].to_array()))),
+            Column::U32(_) | Column::U8(_) => None,
+        }
+    }
+
+    pub fn as_f32(&self) -> Option<&[f32]> {
+        if let Column::F32(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_f32_mut(&mut self) -> Option<&mut [f32]> {
+        if let Column::F32(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_vec3(&self) -> Option<&[Vec3A]> {
+        if let Column::Vec3(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_vec3_mut(&mut self) -> Option<&mut [Vec3A]> {
+        if let Column::Vec3(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_u32(&self) -> Option<&[u32]> {
+        if let Column::U32(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_u32_mut(&mut self) -> Option<&mut [u32]> {
+        if let Column::U32(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_u8(&self) -> Option<&[u8]> {
+        if let Column::U8(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+    pub fn as_u8_mut(&mut self) -> Option<&mut [u8]> {
+        if let Column::U8(v) = self {
+            Some(v)
+        } else {
+            None
+        }
+    }
+}

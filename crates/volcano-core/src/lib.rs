@@ -1,0 +1,29 @@
+//! Volcano core: the particle store (structure of arrays per phase, with an attribute registry), the [`Stage`]
+//! trait with declared accesses, the stage graph built from them, initial particle blocks, and the pipeline
+//! that runs, times and checks stages. The core knows no stage.
+
+pub mod attr;
+pub mod block;
+pub mod column;
+pub mod phase;
+pub mod pipeline;
+pub mod scene;
+pub mod schedule;
+pub mod stage;
+pub mod stats;
+pub mod store;
+
+pub use attr::{AttrDef, AttrKind, attrs};
+pub use column::Column;
+pub use phase::Phase;
+pub use pipeline::{BuildError, Pipeline, PipelineSpec, RunError, StageEntry, StepRecord};
+pub use scene::SceneConfig;
+pub use stage::{
+    Access, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext,
+};
+pub use stats::SceneStats;
+pub use store::{Changes, ParticleStore, PhaseStore, StoreError};
+
+/// Re-exported so stage crates register with the same inventory and typetag versions.
+pub use inventory;
+pub use typetag;

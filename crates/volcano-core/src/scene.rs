@@ -1,0 +1,236 @@
+//! The `[scene]` section of a pipeline file: domain, resolution, kernel, gravity, time-step policy, run length,
+//! output cadence, seed and threads. All values in SI units.
+
+use serde::{Deserialize, Serialize};
+
+/// Smoothing kernel of the scene (the SPH foundation implements both in 3D).
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum KernelKind {
+    /// Monaghan's cubic spline.
+    #[default]
+    CubicSpline,
+    /// Wendland C2.
+    WendlandC2,
+}
+
+/// How the time step is chosen each step.
+#[derive(Copy, Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "policy", rename_all = "snake_case", deny_unknown_fields)]
+pub enum TimeStepPolicy {
+    /// The same dt every step.
+    Fixed { dt_s: f32 },
+    /// dt = cfl * spacing / max speed (lava and smoke), clamped to [min_dt_s, max_dt_s].
+    Cfl {
+        cfl: f32,
+        min_dt_s: f32,
+        max_dt_s: f32,
+    },
+}
+
+/// How to treat two stages that write the same attribute with no order between them but file order.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Ambiguity {
+    Ignore,
+    #[default]
+    Warn,
+    Error,
+}
+
+fn default_support_factor() -> f32 {
+    2.0
+}
+fn default_gravity() -> [f32; 3] {
+    [0.0, -9.81, 0.0]
+}
+fn default_rest_density() -> f32 {
+    1000.0
+}
+
+/// Scene parameters.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneConfig {
+    /// Lower corner of the simulation domain, m.
+    pub domain_min_m: [f32; 3],
+    /// Upper corner of the simulation domain, m.
+    pub domain_max_m: [f32; 3],
+    /// Particle spacing (diameter), m.
+    pub spacing_m: f32,
+    #[serde(default)]
+    pub kernel: KernelKind,
+    /// Kernel support radius h as a multiple of the spacing (2 = the usual 4 particle radii).
+    #[serde(default = "default_support_factor")]
+    pub support_factor: f32,
+    /// Gravity, m/s^2 (y up by convention).
+    #[serde(default = "default_gravity")]
+    pub gravity_m_s2: [f32; 3],
+    /// Rest density of the fluid, kg/m^3.
+    #[serde(default = "default_rest_density")]
+    pub rest_density_kg_m3: f32,
+    pub time_step: TimeStepPolicy,
+    /// Simulated end time, s.
+    pub end_time_s: f64,
+    /// Interval between output frames (statistics, snapshots), s.
+    pub output_every_s: f64,
+    /// Seed of every stage's random stream.
+    #[serde(default)]
+    pub seed: u64,
+    /// Worker threads; 0 = all cores.
+    #[serde(default)]
+    pub threads: usize,
+    /// Reaction to write-write ambiguities in the stage graph.
+    #[serde(default)]
+    pub ambiguity: Ambiguity,
+    /// Scan the columns every stage wrote for NaN/inf after it runs.
+    #[serde(default)]
+    pub check_finite: bool,
+}
+
+/// A scene value out of range: the `[scene]` key, its value and why.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SceneProblem {
+    pub key: &'static str,
+    pub value: String,
+    pub message: String,
+}
+
+impl SceneConfig {
+    /// Kernel support radius h, m.
+    pub fn support_m(&self) -> f32 {
+        self.spacing_m * self.support_factor
+    }
+
+    /// Volume of one particle (spacing^3), m^3.
+    pub fn particle_volume_m3(&self) -> f32 {
+        self.spacing_m.powi(3)
+    }
+
+    pub fn gravity(&self) -> glam::Vec3A {
+        glam::Vec3A::from_array(self.gravity_m_s2)
+    }
+
+    pub fn domain(&self) -> Aabb {
+        Aabb {
+            min: self.domain_min_m.into(),
+            max: self.domain_max_m.into(),
+        }
+    }
+
+    /// Every out-of-range value (empty when the scene is valid).
+    pub fn validate(&self) -> Vec<SceneProblem> {
+        let mut out = Vec::new();
+        let mut check = |ok: bool, key: &'static str, value: String, message: &str| {
+            if !ok {
+                out.push(SceneProblem {
+                    key,
+                    value,
+                    message: message.to_string(),
+                });
+            }
+        };
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        check(
+            pos(self.spacing_m.into()),
+            "spacing_m",
+            self.spacing_m.to_string(),
+            "must be a finite number > 0",
+        );
+        check(
+            self.support_factor.is_finite() && self.support_factor >= 1.0,
+            "support_factor",
+            self.support_factor.to_string(),
+            "must be a finite number >= 1",
+        );
+        check(
+            self.end_time_s.is_finite() && self.end_time_s >= 0.0,
+            "end_time_s",
+            self.end_time_s.to_string(),
+            "must be a finite number >= 0",
+        );
+        check(
+            pos(self.output_every_s),
+            "output_every_s",
+            self.output_every_s.to_string(),
+            "must be a finite number > 0",
+        );
+        check(
+            pos(self.rest_density_kg_m3.into()),
+            "rest_density_kg_m3",
+            self.rest_density_kg_m3.to_string(),
+            "must be a finite number > 0",
+        );
+        check(
+            self.gravity_m_s2.iter().all(|g| g.is_finite()),
+            "gravity_m_s2",
+            format!("{:?}", self.gravity_m_s2),
+            "must be finite",
+        );
+        let finite = self
+            .domain_min_m
+            .iter()
+            .chain(&self.domain_max_m)
+            .all(|v| v.is_finite());
+        check(
+            finite && (0..3).all(|a| self.domain_max_m[a] > self.domain_min_m[a]),
+            "domain_max_m",
+            format!(
+                "{:?} (domain_min_m = {:?})",
+                self.domain_max_m, self.domain_min_m
+            ),
+            "the domain is empty: every component of domain_max_m must exceed domain_min_m",
+        );
+        match self.time_step {
+            TimeStepPolicy::Fixed { dt_s } => check(
+                pos(dt_s.into()),
+                "time_step.dt_s",
+                dt_s.to_string(),
+                "must be a finite number > 0",
+            ),
+            TimeStepPolicy::Cfl {
+                cfl,
+                min_dt_s,
+                max_dt_s,
+            } => {
+                check(
+                    pos(cfl.into()),
+                    "time_step.cfl",
+                    cfl.to_string(),
+                    "must be a finite number > 0",
+                );
+                check(
+                    pos(min_dt_s.into()),
+                    "time_step.min_dt_s",
+                    min_dt_s.to_string(),
+                    "must be a finite number > 0",
+                );
+                check(
+                    pos(max_dt_s.into()) && max_dt_s >= min_dt_s,
+                    "time_step.max_dt_s",
+                    max_dt_s.to_string(),
+                    "must be a finite number >= min_dt_s",
+                );
+            }
+        }
+        out
+    }
+}
+
+/// Axis-aligned box.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Aabb {
+    pub min: glam::Vec3A,
+    pub max: glam::Vec3A,
+}
+
+impl Aabb {
+    pub fn contains(&self, p: glam::Vec3A) -> bool {
+        p.cmpge(self.min).all() && p.cmple(self.max).all()
+    }
+
+    /// True when the interiors of the two boxes intersect (touching faces do not count).
+    pub fn overlaps(&self, o: &Aabb) -> bool {
+        self.min.cmplt(o.max).all() && o.min.cmplt(self.max).all()
+    }
+}

@@ -1,0 +1,272 @@
+//! The [`Stage`] trait: one physical process over the shared particle store.
+//!
+//! A stage declares its accesses up front ([`Access`]): what it reads, writes and accumulates, per
+//! (phase, attribute) and per shared resource. The pipeline builds the schedule from them, allocates written
+//! columns, zeroes accumulated ones at the start of every step, times every stage and checks written columns
+//! for non-finite values. Stages are configured from TOML through typetag (`type = "snake_case_name"`).
+
+use std::any::Any;
+use std::collections::BTreeMap;
+
+use rand_pcg::Pcg64Mcg;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::attr::AttrDef;
+use crate::phase::Phase;
+use crate::scene::SceneConfig;
+use crate::store::{Changes, ParticleStore, StoreError};
+
+/// How a stage uses a target.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mode {
+    /// Reads the value.
+    Read,
+    /// Overwrites the value (allocates the column if absent).
+    Write,
+    /// Adds into the value (e.g. acceleration). Accumulating stages need no order among themselves; the
+    /// pipeline zeroes accumulated attributes at the start of every step.
+    Accumulate,
+}
+
+/// What a stage touches.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum Target {
+    /// A per-particle attribute of one phase.
+    Attr { phase: Phase, attr: AttrDef },
+    /// A shared resource by name (e.g. `"neighbors"`), stored in [`Resources`].
+    Resource(&'static str),
+}
+
+impl Target {
+    /// `lava.velocity` or `resource:neighbors`.
+    pub fn label(&self) -> String {
+        match self {
+            Target::Attr { phase, attr } => format!("{phase}.{}", attr.name),
+            Target::Resource(r) => format!("resource:{r}"),
+        }
+    }
+
+    /// Key that identifies the target regardless of its definition.
+    pub fn key(&self) -> (u8, &'static str) {
+        match self {
+            Target::Attr { phase, attr } => (*phase as u8, attr.name),
+            Target::Resource(r) => (u8::MAX, r),
+        }
+    }
+}
+
+/// One declared access.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct Access {
+    pub target: Target,
+    pub mode: Mode,
+}
+
+impl Access {
+    pub fn read(phase: Phase, attr: AttrDef) -> Self {
+        Access {
+            target: Target::Attr { phase, attr },
+            mode: Mode::Read,
+        }
+    }
+    pub fn write(phase: Phase, attr: AttrDef) -> Self {
+        Access {
+            target: Target::Attr { phase, attr },
+            mode: Mode::Write,
+        }
+    }
+    pub fn accumulate(phase: Phase, attr: AttrDef) -> Self {
+        Access {
+            target: Target::Attr { phase, attr },
+            mode: Mode::Accumulate,
+        }
+    }
+    pub fn read_resource(name: &'static str) -> Self {
+        Access {
+            target: Target::Resource(name),
+            mode: Mode::Read,
+        }
+    }
+    pub fn write_resource(name: &'static str) -> Self {
+        Access {
+            target: Target::Resource(name),
+            mode: Mode::Write,
+        }
+    }
+}
+
+/// What a stage reports for one step: solver iterations, a residual and named counters.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct StageReport {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub iterations: Option<u32>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub residual: Option<f64>,
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub counters: BTreeMap<String, f64>,
+}
+
+impl StageReport {
+    pub fn counter(mut self, name: &str, value: f64) -> Self {
+        self.counters.insert(name.to_string(), value);
+        self
+    }
+}
+
+/// Errors a stage returns. The pipeline adds the stage name and step.
+#[derive(Debug, Error)]
+pub enum StageError {
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    #[error("missing resource `{0}` (declare it as read and put a stage that writes it first)")]
+    MissingResource(&'static str),
+    #[error("{quantity} is {value}: {reason}")]
+    Unstable {
+        quantity: String,
+        value: f64,
+        reason: String,
+    },
+    #[error("{0}")]
+    Failed(String),
+}
+
+/// A problem with a stage's parameters found before the run: the key and what is wrong.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParamProblem {
+    pub key: &'static str,
+    pub value: String,
+    pub message: String,
+}
+
+/// Shared resources by name (neighbor structures and the like). Looked up once per stage and step.
+#[derive(Debug, Default)]
+pub struct Resources {
+    map: BTreeMap<&'static str, Box<dyn Any + Send + Sync>>,
+}
+
+impl Resources {
+    pub fn insert<T: Any + Send + Sync>(&mut self, name: &'static str, value: T) {
+        self.map.insert(name, Box::new(value));
+    }
+    pub fn get<T: Any>(&self, name: &'static str) -> Result<&T, StageError> {
+        self.map
+            .get(name)
+            .and_then(|b| b.downcast_ref())
+            .ok_or(StageError::MissingResource(name))
+    }
+    pub fn get_mut<T: Any>(&mut self, name: &'static str) -> Result<&mut T, StageError> {
+        self.map
+            .get_mut(name)
+            .and_then(|b| b.downcast_mut())
+            .ok_or(StageError::MissingResource(name))
+    }
+    pub fn remove<T: Any>(&mut self, name: &'static str) -> Option<T> {
+        self.map
+            .remove(name)
+            .and_then(|b| b.downcast().ok())
+            .map(|b| *b)
+    }
+    pub fn contains(&self, name: &'static str) -> bool {
+        self.map.contains_key(name)
+    }
+}
+
+/// Everything a stage sees during one step.
+#[derive(Debug)]
+pub struct StepContext<'a> {
+    pub store: &'a mut ParticleStore,
+    /// Emission and deletion queued for the step boundary.
+    pub changes: &'a mut Changes,
+    pub resources: &'a mut Resources,
+    pub scene: &'a SceneConfig,
+    /// This step's time step, s.
+    pub dt_s: f32,
+    /// Simulated time at the start of the step, s.
+    pub time_s: f64,
+    pub step: u64,
+    /// This stage's own random stream, seeded from the scene seed and the stage name (deterministic).
+    pub rng: &'a mut Pcg64Mcg,
+}
+
+/// What a stage sees once before the first step.
+#[derive(Debug)]
+pub struct SetupContext<'a> {
+    pub store: &'a mut ParticleStore,
+    pub resources: &'a mut Resources,
+    pub scene: &'a SceneConfig,
+}
+
+/// One physical process. Implementations live in `volcano-stages` (or any crate) and register with
+/// `#[typetag::serde(name = "...")]` plus an [`inventory::submit!`] of a [`StageInfo`].
+#[typetag::serde(tag = "type")]
+pub trait Stage: std::fmt::Debug + Send + Sync {
+    /// Declared accesses. Must not change after construction.
+    fn accesses(&self) -> Vec<Access>;
+
+    /// Parameter checks beyond types (ranges, consistency) before the run.
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        Vec::new()
+    }
+
+    /// Called once before the first step, after columns are allocated.
+    fn prepare(&mut self, _ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
+        Ok(())
+    }
+
+    /// Runs one step.
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError>;
+}
+
+/// Self-description of a stage type for `volcano stages`, error suggestions and the registration test.
+#[derive(Debug)]
+pub struct StageInfo {
+    /// The `type` name in pipeline files (snake_case); equals the typetag name.
+    pub type_name: &'static str,
+    /// One line: what it computes and which equation.
+    pub summary: &'static str,
+    pub params: &'static [ParamInfo],
+    /// A minimal valid `[[stage]]` table body (without the header), used in docs and tests.
+    pub example: &'static str,
+}
+
+/// One parameter of a stage type.
+#[derive(Debug)]
+pub struct ParamInfo {
+    pub name: &'static str,
+    /// SI unit, `"1"` when dimensionless, `""` for names and flags.
+    pub unit: &'static str,
+    /// Default as TOML text; `None` when the parameter is required.
+    pub default: Option<&'static str>,
+    pub doc: &'static str,
+}
+
+inventory::collect!(StageInfo);
+
+/// Every registered stage type, sorted by name.
+pub fn stage_infos() -> Vec<&'static StageInfo> {
+    let mut v: Vec<_> = inventory::iter::<StageInfo>.into_iter().collect();
+    v.sort_by_key(|i| i.type_name);
+    v
+}
+
+/// The registered stage info for a type name.
+pub fn stage_info(type_name: &str) -> Option<&'static StageInfo> {
+    inventory::iter::<StageInfo>
+        .into_iter()
+        .find(|i| i.type_name == type_name)
+}
+
+/// The registered name nearest to `name` (for "did you mean"), if any is reasonably close.
+pub fn nearest_name<'a>(
+    name: &str,
+    candidates: impl IntoIterator<Item = &'a str>,
+) -> Option<&'a str> {
+    candidates
+        .into_iter()
+        .map(|c| (strsim::damerau_levenshtein(name, c), c))
+        .filter(|(d, c)| *d <= 3.max(c.len() / 3))
+        .min()
+        .map(|(_, c)| c)
+}

@@ -1,0 +1,478 @@
+//! The MCAP run log. One file per run with:
+//! * `/volcano/steps` (JSON): per step the wall time and report of every stage;
+//! * `/volcano/stats` (JSON): per output frame the scene statistics;
+//! * `/volcano/particles/<phase>` (JSON, `foxglove.PointCloud`): particle snapshots at the output cadence with
+//!   position and every exported attribute the scene has, so Foxglove shows them in 3D;
+//! * `/volcano/events` (JSON): how the run ended (finished, error, interrupted) and warnings;
+//! * metadata `pipeline`: the pipeline file name and text, seed, threads and Volcano version.
+//!
+//! Every channel has a JSON Schema. Message log times are simulated time in ns. The file is finished (summary,
+//! footer) by [`RunLog::finish`] or on drop, so it is complete after an error, a NaN or Ctrl-C.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+use base64::Engine;
+use serde_json::json;
+use thiserror::Error;
+use volcano_core::pipeline::StepRecord;
+use volcano_core::{Column, ParticleStore, Phase, SceneStats, attrs};
+
+/// Errors of the run log.
+#[derive(Debug, Error)]
+pub enum LogError {
+    #[error("run log {path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("run log {path}: {source}")]
+    Mcap {
+        path: PathBuf,
+        source: mcap::McapError,
+    },
+    #[error("run log {path}: {message}")]
+    Format { path: PathBuf, message: String },
+}
+
+/// What the log records about the run's origin.
+#[derive(Debug, Clone)]
+pub struct RunMeta {
+    pub pipeline_file: String,
+    pub pipeline_text: String,
+    pub seed: u64,
+    pub threads: usize,
+}
+
+pub const TOPIC_STEPS: &str = "/volcano/steps";
+pub const TOPIC_STATS: &str = "/volcano/stats";
+pub const TOPIC_EVENTS: &str = "/volcano/events";
+pub const TOPIC_PARTICLES: &str = "/volcano/particles/";
+
+const STEP_SCHEMA: &str = r#"{"title":"volcano.Step","type":"object","properties":{"step":{"type":"integer"},"time_s":{"type":"number"},"dt_s":{"type":"number"},"wall_s":{"type":"number"},"inserted":{"type":"integer"},"removed":{"type":"integer"},"stages":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"wall_s":{"type":"number"},"iterations":{"type":"integer"},"residual":{"type":"number"},"counters":{"type":"object","additionalProperties":{"type":"number"}}},"required":["name","wall_s"]}}},"required":["step","time_s","dt_s","stages"]}"#;
+const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"counts":{"type":"object","additionalProperties":{"type":"integer"}},"lava_states":{"type":"object","additionalProperties":{"type":"integer"}},"max_speed_m_s":{"type":"number"},"density_error_mean":{"type":"number"},"density_error_max":{"type":"number"},"temperature_min_k":{"type":"object","additionalProperties":{"type":"number"}},"temperature_max_k":{"type":"object","additionalProperties":{"type":"number"}},"kinetic_energy_j":{"type":"number"},"potential_energy_j":{"type":"number"},"extra":{"type":"object","additionalProperties":{"type":"number"}}},"required":["time_s","step","counts"]}"#;
+const EVENT_SCHEMA: &str = r#"{"title":"volcano.Event","type":"object","properties":{"time_s":{"type":"number"},"step":{"type":"integer"},"kind":{"type":"string","enum":["started","finished","error","interrupted","warning"]},"message":{"type":"string"}},"required":["kind","message"]}"#;
+const POINTCLOUD_SCHEMA: &str = r#"{"title":"foxglove.PointCloud","description":"A collection of N-dimensional points, which may contain additional fields with information like normals, intensity, etc.","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"title":"foxglove.Pose","type":"object","properties":{"position":{"title":"foxglove.Vector3","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"title":"foxglove.Quaternion","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}},"point_stride":{"type":"integer","minimum":0},"fields":{"type":"array","items":{"title":"foxglove.PackedElementField","type":"object","properties":{"name":{"type":"string"},"offset":{"type":"integer","minimum":0},"type":{"title":"foxglove.NumericType","oneOf":[{"title":"UNKNOWN","const":0},{"title":"UINT8","const":1},{"title":"INT8","const":2},{"title":"UINT16","const":3},{"title":"INT16","const":4},{"title":"UINT32","const":5},{"title":"INT32","const":6},{"title":"FLOAT32","const":7},{"title":"FLOAT64","const":8}]}}}},"data":{"type":"string","contentEncoding":"base64"}}}"#;
+
+/// Foxglove NumericType values.
+const UINT8: u32 = 1;
+const UINT32: u32 = 5;
+const FLOAT32: u32 = 7;
+
+/// An open run log.
+pub struct RunLog {
+    path: PathBuf,
+    writer: Option<mcap::Writer<BufWriter<File>>>,
+    ch_steps: u16,
+    ch_stats: u16,
+    ch_events: u16,
+    points_schema: u16,
+    ch_points: BTreeMap<Phase, u16>,
+    seq: u32,
+}
+
+impl std::fmt::Debug for RunLog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("RunLog")
+            .field("path", &self.path)
+            .field("open", &self.writer.is_some())
+            .finish()
+    }
+}
+
+fn ns(time_s: f64) -> u64 {
+    (time_s.max(0.0) * 1e9).round() as u64
+}
+
+impl RunLog {
+    /// Creates the log file (overwriting it) and writes the metadata.
+    pub fn create(path: &Path, meta: &RunMeta) -> Result<Self, LogError> {
+        let file = File::create(path).map_err(|source| LogError::Io {
+            path: path.into(),
+            source,
+        })?;
+        let mcap_err = |source| LogError::Mcap {
+            path: path.into(),
+            source,
+        };
+        let mut w = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Lz4))
+            .profile("")
+            .library(concat!("volcano ", env!("CARGO_PKG_VERSION")))
+            .create(BufWriter::new(file))
+            .map_err(mcap_err)?;
+        let none = BTreeMap::new();
+        let s_steps = w
+            .add_schema("volcano.Step", "jsonschema", STEP_SCHEMA.as_bytes())
+            .map_err(mcap_err)?;
+        let s_stats = w
+            .add_schema("volcano.SceneStats", "jsonschema", STATS_SCHEMA.as_bytes())
+            .map_err(mcap_err)?;
+        let s_events = w
+            .add_schema("volcano.Event", "jsonschema", EVENT_SCHEMA.as_bytes())
+            .map_err(mcap_err)?;
+        let points_schema = w
+            .add_schema(
+                "foxglove.PointCloud",
+                "jsonschema",
+                POINTCLOUD_SCHEMA.as_bytes(),
+            )
+            .map_err(mcap_err)?;
+        let ch_steps = w
+            .add_channel(s_steps, TOPIC_STEPS, "json", &none)
+            .map_err(mcap_err)?;
+        let ch_stats = w
+            .add_channel(s_stats, TOPIC_STATS, "json", &none)
+            .map_err(mcap_err)?;
+        let ch_events = w
+            .add_channel(s_events, TOPIC_EVENTS, "json", &none)
+            .map_err(mcap_err)?;
+        let mut m = BTreeMap::new();
+        m.insert("pipeline_file".to_string(), meta.pipeline_file.clone());
+        m.insert("pipeline_text".to_string(), meta.pipeline_text.clone());
+        m.insert("seed".to_string(), meta.seed.to_string());
+        m.insert("threads".to_string(), meta.threads.to_string());
+        m.insert(
+            "volcano_version".to_string(),
+            env!("CARGO_PKG_VERSION").to_string(),
+        );
+        w.write_metadata(&mcap::records::Metadata {
+            name: "pipeline".into(),
+            metadata: m,
+        })
+        .map_err(mcap_err)?;
+        Ok(RunLog {
+            path: path.into(),
+            writer: Some(w),
+            ch_steps,
+            ch_stats,
+            ch_events,
+            points_schema,
+            ch_points: BTreeMap::new(),
+            seq: 0,
+        })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    fn write(&mut self, channel: u16, time_s: f64, data: &[u8]) -> Result<(), LogError> {
+        let path = self.path.clone();
+        let w = self.writer.as_mut().ok_or_else(|| LogError::Format {
+            path,
+            message: "log already finished".into(),
+        })?;
+        self.seq += 1;
+        let header = mcap::records::MessageHeader {
+            channel_id: channel,
+            sequence: self.seq,
+            log_time: ns(time_s),
+            publish_time: ns(time_s),
+        };
+        w.write_to_known_channel(&header, data)
+            .map_err(|source| LogError::Mcap {
+                path: self.path.clone(),
+                source,
+            })
+    }
+
+    fn write_json(
+        &mut self,
+        channel: u16,
+        time_s: f64,
+        value: &serde_json::Value,
+    ) -> Result<(), LogError> {
+        let bytes = serde_json::to_vec(value).map_err(|e| LogError::Format {
+            path: self.path.clone(),
+            message: e.to_string(),
+        })?;
+        self.write(channel, time_s, &bytes)
+    }
+
+    /// Per-step stage timings and reports.
+    pub fn log_step(&mut self, rec: &StepRecord) -> Result<(), LogError> {
+        let v = serde_json::to_value(rec).map_err(|e| LogError::Format {
+            path: self.path.clone(),
+            message: e.to_string(),
+        })?;
+        self.write_json(self.ch_steps, rec.time_s, &v)
+    }
+
+    /// Scene statistics of an output frame.
+    pub fn log_stats(&mut self, frame: u64, stats: &SceneStats) -> Result<(), LogError> {
+        let mut v = serde_json::to_value(stats).map_err(|e| LogError::Format {
+            path: self.path.clone(),
+            message: e.to_string(),
+        })?;
+        v["frame"] = json!(frame);
+        self.write_json(self.ch_stats, stats.time_s, &v)
+    }
+
+    /// A run event (`started`, `finished`, `error`, `interrupted`, `warning`).
+    pub fn log_event(
+        &mut self,
+        time_s: f64,
+        step: u64,
+        kind: &str,
+        message: &str,
+    ) -> Result<(), LogError> {
+        let v = json!({"time_s": time_s, "step": step, "kind": kind, "message": message});
+        self.write_json(self.ch_events, time_s, &v)
+    }
+
+    /// Particle snapshots of every non-empty phase as `foxglove.PointCloud`: position as x, y, z, the id, then
+    /// every exported attribute (vectors as `name_x`, `name_y`, `name_z`).
+    pub fn log_particles(&mut self, time_s: f64, store: &ParticleStore) -> Result<(), LogError> {
+        for phase in Phase::ALL {
+            let p = store.phase(phase);
+            let Ok(x) = p.vec3(attrs::POSITION.name) else {
+                continue;
+            };
+            if p.is_empty() {
+                continue;
+            }
+            let mut fields = vec![
+                json!({"name": "x", "offset": 0, "type": FLOAT32}),
+                json!({"name": "y", "offset": 4, "type": FLOAT32}),
+                json!({"name": "z", "offset": 8, "type": FLOAT32}),
+                json!({"name": "id", "offset": 12, "type": UINT32}),
+            ];
+            let mut stride = 16usize;
+            let mut cols: Vec<&Column> = Vec::new();
+            for (def, col) in p.columns() {
+                if !def.export || def.name == attrs::POSITION.name {
+                    continue;
+                }
+                match col {
+                    Column::F32(_) => {
+                        fields.push(json!({"name": def.name, "offset": stride, "type": FLOAT32}));
+                        stride += 4;
+                    }
+                    Column::U32(_) => {
+                        fields.push(json!({"name": def.name, "offset": stride, "type": UINT32}));
+                        stride += 4;
+                    }
+                    Column::U8(_) => {
+                        fields.push(json!({"name": def.name, "offset": stride, "type": UINT8}));
+                        stride += 1;
+                    }
+                    Column::Vec3(_) => {
+                        for (k, c) in ["x", "y", "z"].iter().enumerate() {
+                            fields.push(json!({"name": format!("{}_{c}", def.name), "offset": stride + 4 * k, "type": FLOAT32}));
+                        }
+                        stride += 12;
+                    }
+                }
+                cols.push(col);
+            }
+            let mut data = Vec::with_capacity(stride * p.len());
+            for i in 0..p.len() {
+                for c in x[i].to_array() {
+                    data.extend_from_slice(&c.to_le_bytes());
+                }
+                data.extend_from_slice(&p.ids()[i].to_le_bytes());
+                for col in &cols {
+                    match col {
+                        Column::F32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
+                        Column::U32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
+                        Column::U8(v) => data.push(v[i]),
+                        Column::Vec3(v) => {
+                            for c in v[i].to_array() {
+                                data.extend_from_slice(&c.to_le_bytes());
+                            }
+                        }
+                    }
+                }
+            }
+            let t = ns(time_s);
+            let msg = json!({
+                "timestamp": {"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000},
+                "frame_id": "world",
+                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                "point_stride": stride,
+                "fields": fields,
+                "data": base64::engine::general_purpose::STANDARD.encode(&data),
+            });
+            let ch = match self.ch_points.get(&phase) {
+                Some(&c) => c,
+                None => {
+                    let topic = format!("{TOPIC_PARTICLES}{}", phase.name());
+                    let schema = self.points_schema;
+                    let path = self.path.clone();
+                    let w = self.writer.as_mut().ok_or_else(|| LogError::Format {
+                        path,
+                        message: "log already finished".into(),
+                    })?;
+                    let c = w
+                        .add_channel(schema, &topic, "json", &BTreeMap::new())
+                        .map_err(|source| LogError::Mcap {
+                            path: self.path.clone(),
+                            source,
+                        })?;
+                    self.ch_points.insert(phase, c);
+                    c
+                }
+            };
+            self.write_json(ch, time_s, &msg)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the summary and footer and closes the file. Idempotent.
+    pub fn finish(&mut self) -> Result<(), LogError> {
+        if let Some(mut w) = self.writer.take() {
+            w.finish().map_err(|source| LogError::Mcap {
+                path: self.path.clone(),
+                source,
+            })?;
+            let mut inner = w.into_inner();
+            use std::io::Write;
+            inner.flush().map_err(|source| LogError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for RunLog {
+    fn drop(&mut self) {
+        let _ = self.finish();
+    }
+}
+
+/// A channel of a log with its message count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelInfo {
+    pub topic: String,
+    pub encoding: String,
+    pub schema: String,
+    pub messages: u64,
+}
+
+/// Per-stage time totals over a log's steps.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageTime {
+    pub name: String,
+    pub total_s: f64,
+    pub steps: u64,
+}
+
+/// What `volcano inspect` prints.
+#[derive(Debug, Clone)]
+pub struct Inspection {
+    pub channels: Vec<ChannelInfo>,
+    pub metadata: BTreeMap<String, String>,
+    pub stages: Vec<StageTime>,
+    pub steps: u64,
+    pub events: Vec<serde_json::Value>,
+}
+
+/// Every JSON message of `topic` in a log, in order.
+pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let mut out = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap {
+        path: path.into(),
+        source,
+    })? {
+        let m = m.map_err(|source| LogError::Mcap {
+            path: path.into(),
+            source,
+        })?;
+        if m.channel.topic == topic {
+            out.push(
+                serde_json::from_slice(&m.data).map_err(|e| LogError::Format {
+                    path: path.into(),
+                    message: e.to_string(),
+                })?,
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Reads a log's summary, metadata, per-stage totals and events.
+pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io {
+        path: path.into(),
+        source,
+    })?;
+    let mcap_err = |source| LogError::Mcap {
+        path: path.into(),
+        source,
+    };
+    let summary = mcap::Summary::read(&bytes)
+        .map_err(mcap_err)?
+        .ok_or_else(|| LogError::Format {
+            path: path.into(),
+            message: "no summary section: the log was not finished".into(),
+        })?;
+    let counts = summary
+        .stats
+        .as_ref()
+        .map(|s| s.channel_message_counts.clone())
+        .unwrap_or_default();
+    let mut channels: Vec<ChannelInfo> = summary
+        .channels
+        .values()
+        .map(|c| ChannelInfo {
+            topic: c.topic.clone(),
+            encoding: c.message_encoding.clone(),
+            schema: c
+                .schema
+                .as_ref()
+                .map(|s| s.name.clone())
+                .unwrap_or_default(),
+            messages: counts.get(&c.id).copied().unwrap_or(0),
+        })
+        .collect();
+    channels.sort_by(|a, b| a.topic.cmp(&b.topic));
+    let mut metadata = BTreeMap::new();
+    for idx in &summary.metadata_indexes {
+        let start = idx.offset as usize;
+        let end = start + idx.length as usize;
+        if let Some(rec) = bytes.get(start..end)
+            && rec.len() > 9
+            && let Ok(mcap::records::Record::Metadata(m)) =
+                mcap::read::parse_record(rec[0], &rec[9..])
+        {
+            metadata.extend(m.metadata);
+        }
+    }
+    let mut stages: Vec<StageTime> = Vec::new();
+    let mut steps = 0;
+    for rec in read_json(path, TOPIC_STEPS)? {
+        steps += 1;
+        for s in rec["stages"].as_array().into_iter().flatten() {
+            let name = s["name"].as_str().unwrap_or("?").to_string();
+            let t = s["wall_s"].as_f64().unwrap_or(0.0);
+            match stages.iter_mut().find(|x| x.name == name) {
+                Some(x) => {
+                    x.total_s += t;
+                    x.steps += 1;
+                }
+                None => stages.push(StageTime {
+                    name,
+                    total_s: t,
+                    steps: 1,
+                }),
+            }
+        }
+    }
+    let events = read_json(path, TOPIC_EVENTS)?;
+    Ok(Inspection {
+        channels,
+        metadata,
+        stages,
+        steps,
+        events,
+    })
+}

@@ -1,0 +1,47 @@
+//! Gravity: adds the scene's gravity to the acceleration of one phase (the body force of eq 2).
+//!
+//! Accesses: accumulates `<phase>.acceleration`.
+
+use serde::{Deserialize, Serialize};
+use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
+
+fn lava() -> Phase {
+    Phase::Lava
+}
+
+/// `type = "gravity"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Gravity {
+    /// Phase that falls (lava or smoke).
+    #[serde(default = "lava")]
+    pub phase: Phase,
+}
+
+#[typetag::serde(name = "gravity")]
+impl Stage for Gravity {
+    fn accesses(&self) -> Vec<Access> {
+        vec![Access::accumulate(self.phase, attrs::ACCELERATION)]
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        use rayon::prelude::*;
+        let g = ctx.scene.gravity();
+        let a = ctx
+            .store
+            .phase_mut(self.phase)
+            .vec3_mut(attrs::ACCELERATION.name)?;
+        a.par_iter_mut().for_each(|a| *a += g);
+        Ok(StageReport::default())
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "gravity",
+        summary: "adds the scene gravity to a phase's acceleration (body force of eq 2)",
+        params: &[ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" }],
+        example: "phase = \"lava\"",
+    }
+}

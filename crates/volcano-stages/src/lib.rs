@@ -1,0 +1,40 @@
+//! Volcano's physical processes, one [`volcano_core::Stage`] per file, each registered by its snake_case name.
+//!
+//! Stages know the core, never I/O. Link this crate by calling [`link`] (or naming it in code): a crate the
+//! binary never names is dropped by the linker and its stages silently vanish from the registry.
+
+pub mod gravity;
+pub mod symplectic_euler;
+
+/// Forces this crate (and so every stage registration in it) to be linked. Call it once from the binary.
+#[inline(never)]
+pub fn link() -> usize {
+    volcano_core::stage::stage_infos().len()
+}
+
+#[cfg(test)]
+mod tests {
+    /// Every `#[typetag::serde(name = "...")]` in this crate's sources has a StageInfo, and every StageInfo's
+    /// example deserializes into its own type.
+    #[test]
+    fn every_stage_in_the_sources_is_registered() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        let mut names = Vec::new();
+        for entry in std::fs::read_dir(dir).expect("src dir") {
+            let text = std::fs::read_to_string(entry.expect("entry").path()).expect("read");
+            for line in text.lines() {
+                if let Some(rest) = line.trim().strip_prefix("#[typetag::serde(name = \"") {
+                    names.push(rest.split('"').next().expect("name").to_string());
+                }
+            }
+        }
+        assert!(names.len() >= 2, "found stage names {names:?}");
+        for n in &names {
+            let info = volcano_core::stage::stage_info(n)
+                .unwrap_or_else(|| panic!("no StageInfo for `{n}`"));
+            let stage = volcano_core::pipeline::example_stage(info)
+                .unwrap_or_else(|| panic!("example of `{n}` does not deserialize"));
+            assert_eq!(stage.typetag_name(), *n);
+        }
+    }
+}

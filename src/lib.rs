@@ -1,0 +1,471 @@
+//! The `volcano` application: wires pipeline files (volcano-io), the core pipeline and the stages together.
+//! `volcano run` is [`run`]; the CLI in `main.rs` is a thin layer over this module.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Instant;
+
+use volcano_core::{Pipeline, RunError};
+use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSource};
+use volcano_io::run_log::{LogError, RunLog, RunMeta};
+
+/// The pipeline `volcano run` uses without a file.
+pub const DEFAULT_PIPELINE: &str = include_str!("../pipelines/ballistic.toml");
+/// The name it has in messages and logs.
+pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/ballistic.toml>";
+
+/// Links every stage crate, so all stage types are registered. Returns the number of stage types.
+pub fn link_stages() -> usize {
+    volcano_stages::link()
+}
+
+/// Where a pipeline comes from.
+#[derive(Debug, Clone)]
+pub enum PipelineInput {
+    File(PathBuf),
+    Text { name: String, text: String },
+}
+
+impl PipelineInput {
+    pub fn default_pipeline() -> Self {
+        PipelineInput::Text {
+            name: DEFAULT_PIPELINE_NAME.into(),
+            text: DEFAULT_PIPELINE.into(),
+        }
+    }
+
+    /// Output folder name: the file stem, or `default`.
+    pub fn stem(&self) -> String {
+        match self {
+            PipelineInput::File(p) => p
+                .file_stem()
+                .map_or("run".into(), |s| s.to_string_lossy().into_owned()),
+            PipelineInput::Text { .. } => "default".into(),
+        }
+    }
+
+    /// Parses the pipeline.
+    pub fn load(&self) -> Result<LoadedPipeline, PipelineFileError> {
+        link_stages();
+        match self {
+            PipelineInput::File(p) => volcano_io::load(p),
+            PipelineInput::Text { name, text } => volcano_io::parse(name, text),
+        }
+    }
+}
+
+/// Options of `volcano run`.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub out_dir: PathBuf,
+    pub threads: Option<usize>,
+    pub force: bool,
+    pub progress: bool,
+    pub check_finite: bool,
+    /// Stop after this many steps (used to smoke-test every pipeline file).
+    pub max_steps: Option<u64>,
+}
+
+/// Per-stage total time of a run.
+#[derive(Debug, Clone)]
+pub struct StageTotal {
+    pub name: String,
+    pub total_s: f64,
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct RunOutcome {
+    pub log_path: PathBuf,
+    pub steps: u64,
+    pub time_s: f64,
+    pub frames: u64,
+    pub wall_s: f64,
+    pub stages: Vec<StageTotal>,
+    pub pipeline: Pipeline,
+}
+
+/// Why `volcano run` failed. Every variant after the log was opened leaves a finished log behind.
+#[derive(Debug, thiserror::Error)]
+pub enum RunFailure {
+    #[error(transparent)]
+    Pipeline(#[from] PipelineFileError),
+    #[error("output folder {0} already holds a run (run.mcap); pass --force to overwrite it")]
+    OutputExists(PathBuf),
+    #[error("cannot create output folder {path}: {source}")]
+    OutputDir {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error(transparent)]
+    Log(#[from] LogError),
+    #[error("{source}\n  the run log up to step {step} is in {log}", log = .log_path.display())]
+    Run {
+        source: RunError,
+        step: u64,
+        log_path: PathBuf,
+    },
+    #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
+    Interrupted {
+        step: u64,
+        time_s: f64,
+        log_path: PathBuf,
+    },
+}
+
+/// Builds a pipeline from its input (for `check`, `graph` and tests).
+pub fn build(
+    input: &PipelineInput,
+    threads: Option<usize>,
+) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+    input.load()?.build(threads)
+}
+
+/// Runs a pipeline to its end time, writing `run.mcap` into the output folder.
+pub fn run(
+    input: &PipelineInput,
+    opts: &RunOptions,
+    interrupt: &AtomicBool,
+) -> Result<RunOutcome, RunFailure> {
+    let (mut pipeline, source) = build(input, opts.threads)?;
+    pipeline.check_finite |= opts.check_finite;
+    let log_path = opts.out_dir.join("run.mcap");
+    if log_path.exists() && !opts.force {
+        return Err(RunFailure::OutputExists(opts.out_dir.clone()));
+    }
+    std::fs::create_dir_all(&opts.out_dir).map_err(|source| RunFailure::OutputDir {
+        path: opts.out_dir.clone(),
+        source,
+    })?;
+    let meta = RunMeta {
+        pipeline_file: source.file.clone(),
+        pipeline_text: source.text.clone(),
+        seed: pipeline.scene().seed,
+        threads: pipeline.threads(),
+    };
+    let mut log = RunLog::create(&log_path, &meta)?;
+    for w in &pipeline.schedule().warnings {
+        log.log_event(0.0, 0, "warning", &w.0)?;
+    }
+    log.log_event(
+        0.0,
+        0,
+        "started",
+        &format!(
+            "{} particles, stages: {}",
+            pipeline.store().len(),
+            pipeline.stage_names().join(", ")
+        ),
+    )?;
+
+    let bar = progress_bar(opts.progress, pipeline.scene().end_time_s);
+    let start = Instant::now();
+    let every = pipeline.scene().output_every_s;
+    let mut frames = 0u64;
+    let mut next_output = 0.0f64;
+    let mut totals: Vec<StageTotal> = Vec::new();
+    let write_frame = |log: &mut RunLog, p: &Pipeline, frame: u64| -> Result<(), LogError> {
+        log.log_stats(frame, &p.stats())?;
+        log.log_particles(p.time_s(), p.store())
+    };
+    write_frame(&mut log, &pipeline, frames)?;
+    frames += 1;
+    next_output += every;
+    let mut steps = 0u64;
+    while !pipeline.finished() && opts.max_steps.is_none_or(|m| steps < m) {
+        if interrupt.load(Ordering::SeqCst) {
+            let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
+            write_frame(&mut log, &pipeline, frames)?;
+            log.log_event(
+                time_s,
+                step,
+                "interrupted",
+                "interrupted by the user (Ctrl-C)",
+            )?;
+            log.finish()?;
+            return Err(RunFailure::Interrupted {
+                step,
+                time_s,
+                log_path,
+            });
+        }
+        pipeline.stop_at_s = Some(next_output);
+        let rec = match pipeline.step() {
+            Ok(r) => r,
+            Err(e) => {
+                let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
+                log.log_event(time_s, step, "error", &e.to_string())?;
+                log.finish()?;
+                if let Some(b) = &bar {
+                    b.abandon();
+                }
+                return Err(RunFailure::Run {
+                    source: e,
+                    step,
+                    log_path,
+                });
+            }
+        };
+        steps += 1;
+        for s in &rec.stages {
+            match totals.iter_mut().find(|t| t.name == s.name) {
+                Some(t) => t.total_s += s.wall_s,
+                None => totals.push(StageTotal {
+                    name: s.name.clone(),
+                    total_s: s.wall_s,
+                }),
+            }
+        }
+        log.log_step(&rec)?;
+        if pipeline.time_s() >= next_output - 1e-9 * every || pipeline.finished() {
+            write_frame(&mut log, &pipeline, frames)?;
+            frames += 1;
+            while next_output <= pipeline.time_s() + 1e-9 * every {
+                next_output += every;
+            }
+        }
+        if let Some(b) = &bar {
+            let el = start.elapsed().as_secs_f64().max(1e-9);
+            b.set_position((pipeline.time_s() * 1000.0) as u64);
+            b.set_message(format!(
+                "t = {:.3} s, step {}, {} particles, {:.1} steps/s",
+                pipeline.time_s(),
+                pipeline.step_index(),
+                pipeline.store().len(),
+                steps as f64 / el
+            ));
+        }
+    }
+    if let Some(b) = &bar {
+        b.finish();
+    }
+    log.log_event(
+        pipeline.time_s(),
+        pipeline.step_index(),
+        "finished",
+        &format!("{steps} steps"),
+    )?;
+    log.finish()?;
+    Ok(RunOutcome {
+        log_path,
+        steps,
+        time_s: pipeline.time_s(),
+        frames,
+        wall_s: start.elapsed().as_secs_f64(),
+        stages: totals,
+        pipeline,
+    })
+}
+
+fn progress_bar(enabled: bool, end_time_s: f64) -> Option<indicatif::ProgressBar> {
+    if !enabled {
+        return None;
+    }
+    let b = indicatif::ProgressBar::new((end_time_s * 1000.0).ceil() as u64);
+    let style =
+        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> ");
+    b.set_style(style);
+    Some(b)
+}
+
+/// The table of time per stage printed after a run: total, share and per step.
+pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
+    let total: f64 = stages.iter().map(|s| s.total_s).sum();
+    let width = stages
+        .iter()
+        .map(|s| s.name.len())
+        .max()
+        .unwrap_or(5)
+        .max(5);
+    let mut out = format!(
+        "{:<width$}  {:>10}  {:>7}  {:>12}\n",
+        "stage", "total s", "share", "ms/step"
+    );
+    for s in stages {
+        out += &format!(
+            "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
+            s.name,
+            s.total_s,
+            if total > 0.0 {
+                100.0 * s.total_s / total
+            } else {
+                0.0
+            },
+            if steps > 0 {
+                1000.0 * s.total_s / steps as f64
+            } else {
+                0.0
+            }
+        );
+    }
+    out += &format!(
+        "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
+        "all",
+        total,
+        100.0,
+        if steps > 0 {
+            1000.0 * total / steps as f64
+        } else {
+            0.0
+        }
+    );
+    out
+}
+
+/// `volcano check`: stages in order with their dependencies.
+pub fn describe(p: &Pipeline) -> String {
+    let names: Vec<String> = p.stages().map(|s| s.name.clone()).collect();
+    let types: Vec<&str> = p.stages().map(|s| s.type_name()).collect();
+    let sched = p.schedule();
+    let mut out = String::new();
+    for ph in volcano_core::Phase::ALL {
+        let st = p.store().phase(ph);
+        if st.is_empty() && st.defs().is_empty() {
+            continue;
+        }
+        let attrs: Vec<String> = st
+            .defs()
+            .iter()
+            .map(|d| format!("{} [{}]", d.name, d.unit))
+            .collect();
+        out += &format!(
+            "{ph}: {} particles; attributes: {}\n",
+            st.len(),
+            attrs.join(", ")
+        );
+    }
+    out += &format!("{} stages in order:\n", names.len());
+    for (k, &i) in sched.order.iter().enumerate() {
+        out += &format!(
+            "{:>3}. {} (type {}, wave {})\n",
+            k + 1,
+            names[i],
+            types[i],
+            sched.waves[i]
+        );
+        for (a, b, reasons) in &sched.edges {
+            if *b == i {
+                let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
+                out += &format!("       after {}: {}\n", names[*a], r.join("; "));
+            }
+        }
+    }
+    for w in &sched.warnings {
+        out += &format!("warning: {}\n", w.0);
+    }
+    out
+}
+
+/// `volcano graph`: the stage graph in Graphviz DOT.
+pub fn dot(p: &Pipeline) -> String {
+    let mut out = String::from(
+        "digraph pipeline {\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n",
+    );
+    for (i, s) in p.stages().enumerate() {
+        out += &format!("  s{i} [label=\"{}\\n({})\"];\n", s.name, s.type_name());
+    }
+    for (a, b, reasons) in &p.schedule().edges {
+        let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
+        out += &format!(
+            "  s{a} -> s{b} [label=\"{}\"];\n",
+            r.join("\\n").replace('"', "'")
+        );
+    }
+    out += "}\n";
+    out
+}
+
+/// `volcano stages`: every stage type with its parameters, defaults and units.
+pub fn stage_catalogue() -> String {
+    link_stages();
+    let mut out = String::new();
+    for info in volcano_core::stage::stage_infos() {
+        out += &format!("{}\n    {}\n", info.type_name, info.summary);
+        for p in info.params {
+            let unit = if p.unit.is_empty() {
+                String::new()
+            } else {
+                format!(" [{}]", p.unit)
+            };
+            let default = p
+                .default
+                .map_or("required".to_string(), |d| format!("default {d}"));
+            out += &format!("    {}{unit}: {} ({default})\n", p.name, p.doc);
+        }
+        if let Some(s) = volcano_core::pipeline::example_stage(info) {
+            let acc: Vec<String> = s
+                .accesses()
+                .iter()
+                .map(|a| {
+                    format!(
+                        "{} {}",
+                        format!("{:?}", a.mode).to_lowercase(),
+                        a.target.label()
+                    )
+                })
+                .collect();
+            out += &format!("    accesses (example): {}\n", acc.join(", "));
+        }
+    }
+    out
+}
+
+/// The output folder used when `--out` is not given.
+pub fn default_out_dir(input: &PipelineInput) -> PathBuf {
+    Path::new("out").join(input.stem())
+}
+
+/// `volcano inspect`: channels, message counts, metadata and a per-stage time table.
+pub fn inspection_text(r: &volcano_io::Inspection) -> String {
+    let mut out = String::new();
+    if let Some(f) = r.metadata.get("pipeline_file") {
+        out += &format!(
+            "pipeline: {f}  seed {}  threads {}  volcano {}\n",
+            r.metadata.get("seed").map_or("?", String::as_str),
+            r.metadata.get("threads").map_or("?", String::as_str),
+            r.metadata
+                .get("volcano_version")
+                .map_or("?", String::as_str)
+        );
+    }
+    out += &format!(
+        "{:<32} {:<10} {:<22} {:>9}\n",
+        "channel", "encoding", "schema", "messages"
+    );
+    for c in &r.channels {
+        out += &format!(
+            "{:<32} {:<10} {:<22} {:>9}\n",
+            c.topic, c.encoding, c.schema, c.messages
+        );
+    }
+    let totals: Vec<StageTotal> = r
+        .stages
+        .iter()
+        .map(|s| StageTotal {
+            name: s.name.clone(),
+            total_s: s.total_s,
+        })
+        .collect();
+    out += &format!("\n{} steps\n", r.steps);
+    out += &stage_table(&totals, r.steps);
+    for e in &r.events {
+        out += &format!(
+            "event: {} at step {}: {}\n",
+            e["kind"].as_str().unwrap_or("?"),
+            e["step"],
+            e["message"].as_str().unwrap_or("")
+        );
+    }
+    out
+}
+
+/// Names of every registered stage type, sorted.
+pub fn stage_type_names() -> Vec<&'static str> {
+    link_stages();
+    volcano_core::stage::stage_infos()
+        .iter()
+        .map(|i| i.type_name)
+        .collect()
+}
