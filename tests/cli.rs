@@ -1,0 +1,212 @@
+//! The `volcano` binary: stage registration in the binary itself, exit codes and messages, check / graph /
+//! stages / inspect, and Ctrl-C leaving a finished log.
+
+mod common;
+
+use std::process::{Command, Stdio};
+
+use common::*;
+
+fn volcano() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_volcano"))
+}
+
+/// Stage names declared in the stage crate's sources (`#[typetag::serde(name = "...")]`).
+fn names_in_sources() -> Vec<String> {
+    let mut names = Vec::new();
+    for entry in std::fs::read_dir(repo().join("crates/volcano-stages/src")).expect("src") {
+        let text = std::fs::read_to_string(entry.expect("entry").path()).expect("read");
+        for line in text.lines() {
+            if let Some(rest) = line.trim().strip_prefix("#[typetag::serde(name = \"") {
+                names.push(rest.split('"').next().expect("name").to_string());
+            }
+        }
+    }
+    names.sort();
+    names
+}
+
+/// The typetag trap: a stage crate the binary never names is dropped by the linker. The binary must list
+/// every stage type the sources declare.
+#[test]
+fn every_stage_type_is_registered_in_the_binary() {
+    let out = volcano().args(["stages", "--names"]).output().expect("run");
+    assert!(out.status.success());
+    let listed: Vec<String> = String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .map(str::to_string)
+        .collect();
+    let expected = names_in_sources();
+    assert!(expected.len() >= 2);
+    assert_eq!(listed, expected);
+}
+
+#[test]
+fn stages_lists_parameters_with_defaults_and_units() {
+    let out = volcano().arg("stages").output().expect("run");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("symplectic_euler") && text.contains("skip_solid"),
+        "{text}"
+    );
+    assert!(text.contains("(default \"lava\")"), "{text}");
+    assert!(
+        text.contains("accesses (example): read lava.acceleration"),
+        "{text}"
+    );
+}
+
+#[test]
+fn a_bad_file_exits_non_zero_naming_file_line_stage_and_key() {
+    let dir = temp_dir("cli-bad");
+    let path = dir.join("bad.toml");
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
+        .expect("read")
+        .replace(
+            "type = \"symplectic_euler\"",
+            "type = \"symplectic_euler\"\nskip_solidd = true",
+        );
+    std::fs::write(&path, &text).expect("write");
+    let line = text[..text.find("skip_solidd").expect("key")]
+        .matches('\n')
+        .count()
+        + 1;
+    for sub in ["check", "run", "graph"] {
+        let out = volcano()
+            .args(
+                [sub, path.to_str().expect("path"), "--quiet"]
+                    .iter()
+                    .filter(|a| sub == "run" || **a != "--quiet"),
+            )
+            .current_dir(&dir)
+            .output()
+            .expect("run");
+        assert!(!out.status.success(), "{sub} must fail");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(&format!("bad.toml:{line}:")), "{sub}: {err}");
+        assert!(
+            err.contains("stage `symplectic_euler`")
+                && err.contains("skip_solidd")
+                && err.contains("did you mean `skip_solid`"),
+            "{err}"
+        );
+    }
+    assert!(
+        !dir.join("out").exists(),
+        "a pipeline that does not build writes nothing"
+    );
+}
+
+#[test]
+fn check_and_graph_describe_the_default_pipeline() {
+    let path = repo().join("pipelines/ballistic.toml");
+    let out = volcano().arg("check").arg(&path).output().expect("check");
+    assert!(out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("1. gravity")
+            && text.contains("2. symplectic_euler")
+            && text.contains("after gravity: reads lava.acceleration"),
+        "{text}"
+    );
+    let out = volcano().arg("graph").arg(&path).output().expect("graph");
+    let dot = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"),
+        "{dot}"
+    );
+}
+
+#[test]
+fn run_writes_the_log_refuses_to_overwrite_and_inspect_reads_it() {
+    let dir = temp_dir("cli-run");
+    let out = volcano()
+        .args(["run", "--quiet", "--out", "o"])
+        .current_dir(&dir)
+        .output()
+        .expect("run");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        table.contains("ms/step")
+            && table.contains("gravity")
+            && table.contains("symplectic_euler"),
+        "{table}"
+    );
+    let again = volcano()
+        .args(["run", "--quiet", "--out", "o"])
+        .current_dir(&dir)
+        .output()
+        .expect("run");
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
+    let forced = volcano()
+        .args(["run", "--quiet", "--out", "o", "--force"])
+        .current_dir(&dir)
+        .output()
+        .expect("run");
+    assert!(forced.status.success());
+    let insp = volcano()
+        .arg("inspect")
+        .arg(dir.join("o/run.mcap"))
+        .output()
+        .expect("inspect");
+    let text = String::from_utf8_lossy(&insp.stdout);
+    assert!(
+        text.contains("/volcano/steps")
+            && text.contains("foxglove.PointCloud")
+            && text.contains("symplectic_euler"),
+        "{text}"
+    );
+    assert!(text.contains("event: finished"), "{text}");
+}
+
+#[cfg(unix)]
+#[test]
+fn ctrl_c_stops_the_run_with_a_finished_log() {
+    let dir = temp_dir("cli-int");
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
+        .expect("read")
+        .replace("end_time_s = 0.8", "end_time_s = 100000.0")
+        .replace(
+            "domain_min_m = [-0.5, -0.5, -0.5]",
+            "domain_min_m = [-1e9, -1e9, -1e9]",
+        );
+    std::fs::write(dir.join("long.toml"), text).expect("write");
+    let child = volcano()
+        .args(["run", "long.toml", "--quiet", "--out", "o"])
+        .current_dir(&dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("spawn");
+    // Wait until the log exists (the run has started), then interrupt.
+    let log = dir.join("o/run.mcap");
+    for _ in 0..200 {
+        if log.exists() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(25));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let kill = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(kill.success());
+    let out = child.wait_with_output().expect("wait");
+    assert_eq!(
+        out.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let counts = channel_counts(&log);
+    assert!(counts["/volcano/steps"] > 0);
+    let ev = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+    assert_eq!(ev.last().expect("event")["kind"], "interrupted");
+}

@@ -1,0 +1,364 @@
+//! Bad pipeline input: one test per case, each asserting the error variant and that the message names the file,
+//! line, stage and key at fault.
+
+use volcano::PipelineInput;
+use volcano_io::pipeline_file::{ErrorKind, PipelineFileError};
+
+const SCENE: &str = r#"[scene]
+domain_min_m = [0.0, 0.0, 0.0]
+domain_max_m = [1.0, 1.0, 1.0]
+spacing_m = 0.1
+end_time_s = 0.1
+output_every_s = 0.05
+time_step = { policy = "fixed", dt_s = 0.01 }
+"#;
+
+const BLOCK: &str = r#"
+[[block]]
+type = "fluid_box"
+min_m = [0.2, 0.2, 0.2]
+max_m = [0.6, 0.6, 0.6]
+"#;
+
+const STAGES: &str = r#"
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "symplectic_euler"
+"#;
+
+fn error(text: &str) -> PipelineFileError {
+    let input = PipelineInput::Text {
+        name: "test.toml".into(),
+        text: text.into(),
+    };
+    match input.load().and_then(|l| l.build(Some(1))) {
+        Ok(_) => panic!("expected an error for:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+/// 1-based line of the first occurrence of `needle` in `text`.
+fn line_of(text: &str, needle: &str) -> usize {
+    text[..text.find(needle).expect("needle")]
+        .matches('\n')
+        .count()
+        + 1
+}
+
+fn valid() -> String {
+    format!("{SCENE}{BLOCK}{STAGES}")
+}
+
+#[test]
+fn the_valid_base_pipeline_builds() {
+    let input = PipelineInput::Text {
+        name: "test.toml".into(),
+        text: valid(),
+    };
+    let (p, _) = input.load().and_then(|l| l.build(Some(1))).expect("valid");
+    assert_eq!(p.store().phase(volcano_core::Phase::Lava).len(), 64);
+}
+
+#[test]
+fn toml_syntax_error_names_file_and_line() {
+    let text = valid().replace("spacing_m = 0.1", "spacing_m = = 0.1");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::Syntax(_)), "{e}");
+    assert_eq!(e.line, line_of(&text, "spacing_m"));
+    assert!(
+        e.to_string().starts_with(&format!("test.toml:{}:", e.line)),
+        "{e}"
+    );
+}
+
+#[test]
+fn unknown_stage_type_lists_known_types_and_suggests_the_nearest() {
+    let text = valid().replace("type = \"symplectic_euler\"", "type = \"symplectic_eulr\"");
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::UnknownType {
+            what,
+            found,
+            known,
+            suggestion,
+        } => {
+            assert_eq!(*what, "stage");
+            assert_eq!(found, "symplectic_eulr");
+            assert!(known.contains(&"gravity".to_string()));
+            assert_eq!(suggestion.as_deref(), Some("symplectic_euler"));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(e.line, line_of(&text, "type = \"symplectic_eulr\""));
+    assert!(
+        e.to_string().contains("did you mean `symplectic_euler`"),
+        "{e}"
+    );
+}
+
+#[test]
+fn unknown_stage_parameter_names_stage_key_and_line() {
+    let text = valid().replace(
+        "type = \"symplectic_euler\"",
+        "type = \"symplectic_euler\"\nskip_solids = true",
+    );
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::UnknownKey {
+            key,
+            suggestion,
+            expected,
+        } => {
+            assert_eq!(key, "skip_solids");
+            assert_eq!(suggestion.as_deref(), Some("skip_solid"));
+            assert!(expected.contains(&"phase".to_string()));
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(e.line, line_of(&text, "skip_solids"));
+    assert!(
+        e.section
+            .as_deref()
+            .is_some_and(|s| s.contains("symplectic_euler")),
+        "{e}"
+    );
+}
+
+#[test]
+fn wrong_parameter_type_points_at_the_key() {
+    let text = valid().replace(
+        "type = \"symplectic_euler\"",
+        "type = \"symplectic_euler\"\nskip_solid = \"yes\"",
+    );
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::InvalidValue { .. }), "{e}");
+    assert_eq!(e.line, line_of(&text, "skip_solid ="));
+}
+
+#[test]
+fn missing_scene_parameter_is_named() {
+    let text = valid().replace("spacing_m = 0.1\n", "");
+    let e = error(&text);
+    assert!(
+        matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "spacing_m"),
+        "{e}"
+    );
+}
+
+#[test]
+fn missing_block_parameter_is_named_with_the_block() {
+    let text = valid().replace("max_m = [0.6, 0.6, 0.6]\n", "");
+    let e = error(&text);
+    assert!(
+        matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "max_m"),
+        "{e}"
+    );
+    assert_eq!(e.line, line_of(&text, "[[block]]"));
+    assert!(
+        e.section
+            .as_deref()
+            .is_some_and(|s| s.contains("fluid_box"))
+    );
+}
+
+#[test]
+fn unknown_scene_key_suggests_the_nearest() {
+    let text = valid().replace("spacing_m = 0.1", "spacing_m = 0.1\nspaceing = 0.2");
+    let e = error(&text);
+    assert!(
+        matches!(e.kind, ErrorKind::UnknownKey { ref key, .. } if key == "spaceing"),
+        "{e}"
+    );
+    assert_eq!(e.line, line_of(&text, "spaceing"));
+}
+
+#[test]
+fn a_cycle_names_every_stage_on_it() {
+    let text = valid().replace(
+        "type = \"gravity\"",
+        "type = \"gravity\"\nafter = [\"symplectic_euler\"]",
+    );
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::Cycle { stages, ties }) => {
+            assert_eq!(stages, &["gravity", "symplectic_euler", "gravity"]);
+            assert!(ties.iter().any(|t| t == "lava.acceleration"), "{ties:?}");
+        }
+        other => panic!("{other:?}"),
+    }
+    assert_eq!(e.line, line_of(&text, "[[stage]]"));
+}
+
+#[test]
+fn reading_an_attribute_nothing_provides_names_reader_and_providers() {
+    // Integrating smoke: nothing creates smoke acceleration... gravity could. Drop gravity so nothing writes it
+    // and no block initialises smoke.
+    let text =
+        format!("{SCENE}{BLOCK}\n[[stage]]\ntype = \"symplectic_euler\"\nphase = \"smoke\"\n");
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput {
+            stage,
+            target,
+            providers,
+        }) => {
+            assert_eq!(stage, "symplectic_euler");
+            assert_eq!(target, "smoke.acceleration");
+            // The registered gravity example writes lava acceleration, not smoke: no false hint.
+            assert!(providers.is_empty(), "{providers:?}");
+        }
+        other => panic!("{other:?}"),
+    }
+    let text = format!("{SCENE}{BLOCK}\n[[stage]]\ntype = \"symplectic_euler\"\n");
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput {
+            target,
+            providers,
+            ..
+        }) => {
+            assert_eq!(target, "lava.acceleration");
+            assert_eq!(providers, &["gravity"]);
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(
+        e.to_string().contains("stage types that write it: gravity"),
+        "{e}"
+    );
+}
+
+fn out_of_range(text: &str, key: &str) -> PipelineFileError {
+    let e = error(text);
+    assert!(
+        matches!(e.kind, ErrorKind::OutOfRange { key: ref k, .. } if k == key),
+        "expected {key}: {e}"
+    );
+    e
+}
+
+#[test]
+fn non_positive_dt_is_rejected() {
+    let text = valid().replace("dt_s = 0.01", "dt_s = 0.0");
+    let e = out_of_range(&text, "time_step.dt_s");
+    assert_eq!(e.line, line_of(&text, "time_step"));
+}
+
+#[test]
+fn non_positive_spacing_is_rejected() {
+    let text = valid().replace("spacing_m = 0.1", "spacing_m = -0.1");
+    let e = out_of_range(&text, "spacing_m");
+    assert_eq!(e.line, line_of(&text, "spacing_m"));
+}
+
+#[test]
+fn nan_is_rejected() {
+    let text = valid().replace("spacing_m = 0.1", "spacing_m = nan");
+    out_of_range(&text, "spacing_m");
+}
+
+#[test]
+fn negative_end_time_is_rejected() {
+    let text = valid().replace("end_time_s = 0.1", "end_time_s = -1.0");
+    let e = out_of_range(&text, "end_time_s");
+    assert_eq!(e.line, line_of(&text, "end_time_s"));
+}
+
+#[test]
+fn an_empty_domain_is_rejected() {
+    let text = valid().replace(
+        "domain_max_m = [1.0, 1.0, 1.0]",
+        "domain_max_m = [1.0, 0.0, 1.0]",
+    );
+    out_of_range(&text, "domain_max_m");
+}
+
+#[test]
+fn particles_outside_the_domain_are_rejected() {
+    let text = valid().replace("max_m = [0.6, 0.6, 0.6]", "max_m = [1.6, 0.6, 0.6]");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::OutsideDomain { .. }), "{e}");
+    assert_eq!(e.line, line_of(&text, "[[block]]"));
+}
+
+#[test]
+fn overlapping_fluid_blocks_are_rejected() {
+    let second = BLOCK
+        .replace("[0.2, 0.2, 0.2]", "[0.4, 0.4, 0.4]")
+        .replace("[0.6, 0.6, 0.6]", "[0.8, 0.8, 0.8]");
+    let text = format!("{SCENE}{BLOCK}{second}{STAGES}");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::Overlap { .. }), "{e}");
+    assert!(
+        e.section
+            .as_deref()
+            .is_some_and(|s| s.starts_with("block 1")),
+        "{e}"
+    );
+}
+
+#[test]
+fn fluid_inside_a_boundary_wall_is_an_overlap() {
+    let wall = "\n[[block]]\ntype = \"boundary_plane\"\npoint_m = [0.5, 0.36, 0.5]\nnormal = [0.0, 1.0, 0.0]\nsize_m = 0.8\n";
+    let text = format!("{SCENE}{BLOCK}{wall}{STAGES}");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::Overlap { .. }), "{e}");
+}
+
+#[test]
+fn an_empty_block_is_out_of_range() {
+    let text = valid().replace("max_m = [0.6, 0.6, 0.6]", "max_m = [0.6, 0.1, 0.6]");
+    let e = out_of_range(&text, "max_m");
+    assert_eq!(e.line, line_of(&text, "\nmax_m") + 1);
+}
+
+#[test]
+fn unknown_block_type_suggests_the_nearest() {
+    let text = valid().replace("type = \"fluid_box\"", "type = \"fluid_bx\"");
+    let e = error(&text);
+    assert!(
+        matches!(e.kind, ErrorKind::UnknownType { what: "block", ref suggestion, .. } if suggestion.as_deref() == Some("fluid_box")),
+        "{e}"
+    );
+}
+
+#[test]
+fn stage_parameter_out_of_range_names_stage_and_key() {
+    let text = valid().replace(
+        "type = \"symplectic_euler\"",
+        "type = \"symplectic_euler\"\nphase = \"boundary\"",
+    );
+    let e = out_of_range(&text, "phase");
+    assert_eq!(e.line, line_of(&text, "phase = \"boundary\""));
+    assert!(e.to_string().contains("stage `symplectic_euler`"), "{e}");
+}
+
+#[test]
+fn duplicate_stage_names_point_at_the_second() {
+    let text = format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"gravity\"\n");
+    let e = error(&text);
+    assert!(
+        matches!(
+            e.kind,
+            ErrorKind::Schedule(volcano_core::schedule::ScheduleError::DuplicateName { .. })
+        ),
+        "{e}"
+    );
+    assert_eq!(
+        e.line,
+        text.rfind("[[stage]]")
+            .map(|o| text[..o].matches('\n').count() + 1)
+            .expect("line")
+    );
+}
+
+#[test]
+fn a_missing_file_is_an_io_error_naming_it() {
+    let e = PipelineInput::File("no/such/pipeline.toml".into())
+        .load()
+        .expect_err("missing");
+    assert!(matches!(e.kind, ErrorKind::Io(_)));
+    assert!(e.to_string().starts_with("no/such/pipeline.toml"), "{e}");
+}

@@ -1,0 +1,331 @@
+//! Whole runs: analytic validation of the integrator, the MCAP log (read back with the mcap crate, also after
+//! failures), the finite check, output safety, determinism and every pipeline file.
+
+mod common;
+
+use std::sync::atomic::AtomicBool;
+
+use common::*;
+use volcano::{PipelineInput, RunFailure, RunOptions};
+use volcano_core::{Phase, RunError};
+
+const FIXED: &str = r#"[scene]
+domain_min_m = [-1.0, -2.0, -1.0]
+domain_max_m = [3.0, 2.0, 1.0]
+spacing_m = 0.05
+end_time_s = 0.5
+output_every_s = 0.1
+seed = 3
+time_step = { policy = "fixed", dt_s = 0.001 }
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.1, 0.1, 0.1]
+velocity_m_s = [2.0, 3.0, 0.0]
+
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "symplectic_euler"
+"#;
+
+/// Symplectic Euler with constant g: v_n = v0 + n g dt and x_n = x0 + n dt v0 + g dt^2 n (n + 1) / 2, i.e. the
+/// exact parabola plus g dt t / 2. The run must match the closed form to f32 round-off (1e-4 m relative to a
+/// 1 m flight over 500 steps) and the parabola within |g| dt t / 2 plus the same round-off.
+#[test]
+fn ballistic_flight_matches_the_analytic_solution() {
+    let out = temp_dir("ballistic");
+    let o = run_text("fixed.toml", FIXED, &out).expect("run");
+    assert_eq!(o.steps, 500);
+    let lava = o.pipeline.store().phase(Phase::Lava);
+    let x = lava.vec3("position").expect("x");
+    let (t, dt, g, v0) = (0.5f64, 0.001f64, -9.81f64, [2.0f64, 3.0]);
+    let n = 500.0;
+    // The particle initially at the lattice cell centre (0.025, 0.025, 0.025).
+    let x0 = 0.025;
+    let exact_se_y = x0 + n * dt * v0[1] + g * dt * dt * n * (n + 1.0) / 2.0;
+    let parabola_y = x0 + v0[1] * t + 0.5 * g * t * t;
+    let y = f64::from(x[0].y);
+    assert!(
+        (y - exact_se_y).abs() < 1e-4,
+        "y {y} vs symplectic closed form {exact_se_y}"
+    );
+    assert!(
+        (y - parabola_y).abs() < (g.abs() * dt * t / 2.0) + 1e-4,
+        "y {y} vs parabola {parabola_y}"
+    );
+    let xs = f64::from(x[0].x);
+    assert!((xs - (x0 + v0[0] * t)).abs() < 1e-4, "x {xs}");
+    // Energy: the symplectic integrator keeps KE + PE within O(dt) of its start.
+    let frames =
+        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let e0 = frames[0]["kinetic_energy_j"].as_f64().expect("ke")
+        + frames[0]["potential_energy_j"].as_f64().expect("pe");
+    for f in &frames {
+        let e = f["kinetic_energy_j"].as_f64().expect("ke")
+            + f["potential_energy_j"].as_f64().expect("pe");
+        assert!(
+            (e - e0).abs() / e0.abs() < 0.01,
+            "energy drifted: {e} vs {e0}"
+        );
+    }
+}
+
+#[test]
+fn the_log_has_every_channel_with_schemas_and_the_frames_land_on_output_times() {
+    let out = temp_dir("log");
+    let o = run_text("fixed.toml", FIXED, &out).expect("run");
+    let counts = channel_counts(&o.log_path);
+    assert_eq!(counts["/volcano/steps"], 500);
+    assert_eq!(counts["/volcano/stats"], 6, "frames at 0, 0.1, ..., 0.5 s");
+    assert_eq!(counts["/volcano/particles/lava"], 6);
+    assert_eq!(counts["/volcano/events"], 2);
+    let frames =
+        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    for (k, f) in frames.iter().enumerate() {
+        let t = f["time_s"].as_f64().expect("t");
+        assert!((t - 0.1 * k as f64).abs() < 1e-6, "frame {k} at {t}");
+        assert_eq!(f["counts"]["lava"], 8);
+        assert!(
+            f.get("temperature_min_k").is_none(),
+            "a scene without temperature reports none"
+        );
+    }
+    let steps =
+        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let names: Vec<&str> = steps[0]["stages"]
+        .as_array()
+        .expect("stages")
+        .iter()
+        .map(|s| s["name"].as_str().expect("n"))
+        .collect();
+    assert_eq!(names, ["gravity", "symplectic_euler"]);
+    let insp = volcano_io::inspect(&o.log_path).expect("inspect");
+    assert_eq!(insp.metadata["pipeline_text"], FIXED);
+    assert_eq!(insp.metadata["seed"], "3");
+    assert_eq!(insp.steps, 500);
+    // The point cloud carries x, y, z, id and the exported attributes, in Foxglove's layout.
+    let pc = volcano_io::read_json(&o.log_path, "/volcano/particles/lava").expect("points");
+    let fields: Vec<&str> = pc[0]["fields"]
+        .as_array()
+        .expect("fields")
+        .iter()
+        .map(|f| f["name"].as_str().expect("name"))
+        .collect();
+    assert_eq!(&fields[..4], ["x", "y", "z", "id"]);
+    assert!(fields.contains(&"velocity_x") && fields.contains(&"mass"));
+    assert!(
+        !fields.contains(&"acceleration_x"),
+        "scratch is not exported"
+    );
+    use base64::Engine;
+    let data = base64::engine::general_purpose::STANDARD
+        .decode(pc[0]["data"].as_str().expect("data"))
+        .expect("b64");
+    assert_eq!(
+        data.len() as u64,
+        8 * pc[0]["point_stride"].as_u64().expect("stride")
+    );
+}
+
+fn poisoned(check_scene: bool) -> String {
+    let mut t = FIXED.replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\n\n[[stage]]\ntype = \"test_poison\"\nat_step = 3\nrow = 5\nafter = [\"symplectic_euler\"]");
+    if check_scene {
+        t = t.replace("seed = 3", "seed = 3\ncheck_finite = true");
+    }
+    t
+}
+
+#[test]
+fn the_finite_check_names_stage_step_attribute_and_particle_and_the_log_is_complete() {
+    let out = temp_dir("nan");
+    let e = run_text("poison.toml", &poisoned(true), &out).expect_err("must fail");
+    match &e {
+        RunFailure::Run {
+            source:
+                RunError::NonFinite {
+                    stage,
+                    step,
+                    phase,
+                    attribute,
+                    particle_id,
+                    ..
+                },
+            step: at,
+            log_path,
+        } => {
+            assert_eq!(stage, "test_poison");
+            assert_eq!(*step, 3);
+            assert_eq!(*phase, Phase::Lava);
+            assert_eq!(attribute, "velocity");
+            assert_eq!(*particle_id, 5);
+            assert_eq!(*at, 3);
+            let counts = channel_counts(log_path);
+            assert_eq!(
+                counts["/volcano/steps"], 3,
+                "steps 0, 1, 2 completed and are logged"
+            );
+            let ev =
+                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+            let last = ev.last().expect("event");
+            assert_eq!(last["kind"], "error");
+            assert!(
+                last["message"]
+                    .as_str()
+                    .expect("msg")
+                    .contains("test_poison")
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+    assert!(e.to_string().contains("particle id 5"), "{e}");
+}
+
+#[test]
+fn without_the_check_the_nan_is_not_blamed_on_a_stage() {
+    let out = temp_dir("nan-unchecked");
+    let o = run_text("poison.toml", &poisoned(false), &out).expect("the run itself does not fail");
+    let v = o
+        .pipeline
+        .store()
+        .phase(Phase::Lava)
+        .vec3("velocity")
+        .expect("v");
+    assert!(
+        v[5].y.is_nan(),
+        "the poison stage did write NaN, so the checked run above caught a real value"
+    );
+}
+
+#[test]
+fn a_failing_stage_stops_the_run_and_leaves_a_finished_log() {
+    let out = temp_dir("fail");
+    let text = FIXED.replace(
+        "type = \"gravity\"",
+        "type = \"test_fail\"\nat_step = 7\n\n[[stage]]\ntype = \"gravity\"",
+    );
+    let e = run_text("fail.toml", &text, &out).expect_err("fails");
+    match &e {
+        RunFailure::Run {
+            source: RunError::Stage { stage, step, .. },
+            log_path,
+            ..
+        } => {
+            assert_eq!(stage, "test_fail");
+            assert_eq!(*step, 7);
+            assert_eq!(channel_counts(log_path)["/volcano/steps"], 7);
+            let steps =
+                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+            assert_eq!(
+                steps[6]["stages"][0]["counters"]["steps_seen"], 6.0,
+                "stage reports are logged"
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn an_existing_run_is_not_overwritten_without_force() {
+    let out = temp_dir("force");
+    run_text("fixed.toml", FIXED, &out).expect("first run");
+    let before = std::fs::read(out.join("run.mcap")).expect("log");
+    let input = PipelineInput::Text {
+        name: "fixed.toml".into(),
+        text: FIXED.into(),
+    };
+    let opts = RunOptions {
+        out_dir: out.clone(),
+        threads: Some(1),
+        force: false,
+        ..Default::default()
+    };
+    let e = volcano::run(&input, &opts, &AtomicBool::new(false)).expect_err("refuses");
+    assert!(matches!(e, RunFailure::OutputExists(_)));
+    assert_eq!(
+        std::fs::read(out.join("run.mcap")).expect("log"),
+        before,
+        "the earlier output is intact"
+    );
+}
+
+/// Hash of every column of every phase, ids included.
+fn state_hash(p: &volcano_core::Pipeline) -> u64 {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::collections::hash_map::DefaultHasher::new();
+    for ph in p.store().phases() {
+        ph.ids().hash(&mut h);
+        for (d, c) in ph.columns() {
+            d.name.hash(&mut h);
+            match c {
+                volcano_core::Column::F32(v) => v.iter().for_each(|x| x.to_bits().hash(&mut h)),
+                volcano_core::Column::Vec3(v) => v
+                    .iter()
+                    .for_each(|x| x.to_array().map(f32::to_bits).hash(&mut h)),
+                volcano_core::Column::U32(v) => v.hash(&mut h),
+                volcano_core::Column::U8(v) => v.hash(&mut h),
+            }
+        }
+    }
+    h.finish()
+}
+
+#[test]
+fn the_same_pipeline_seed_and_threads_give_the_same_state() {
+    let a = run_text("fixed.toml", FIXED, &temp_dir("det-a")).expect("a");
+    let b = run_text("fixed.toml", FIXED, &temp_dir("det-b")).expect("b");
+    assert_eq!(state_hash(&a.pipeline), state_hash(&b.pipeline));
+    let c = run_text(
+        "fixed.toml",
+        &FIXED.replace("dt_s = 0.001", "dt_s = 0.0011"),
+        &temp_dir("det-c"),
+    )
+    .expect("c");
+    assert_ne!(
+        state_hash(&a.pipeline),
+        state_hash(&c.pipeline),
+        "the hash sees the state"
+    );
+}
+
+#[test]
+fn every_pipeline_file_checks_and_runs_a_few_steps() {
+    let dir = repo().join("pipelines");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&dir).expect("pipelines/") {
+        let path = entry.expect("entry").path();
+        if path.extension().is_none_or(|e| e != "toml") {
+            continue;
+        }
+        n += 1;
+        let input = PipelineInput::File(path.clone());
+        let out = temp_dir(&format!("pipe-{}", input.stem()));
+        let opts = RunOptions {
+            out_dir: out,
+            threads: Some(2),
+            force: true,
+            max_steps: Some(5),
+            check_finite: true,
+            ..Default::default()
+        };
+        let o = volcano::run(&input, &opts, &AtomicBool::new(false))
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        assert_eq!(o.steps, 5, "{}", path.display());
+        assert!(
+            !o.pipeline.store().is_empty(),
+            "{} has particles",
+            path.display()
+        );
+    }
+    assert!(n >= 1);
+}
+
+#[test]
+fn the_embedded_default_is_the_ballistic_pipeline_file() {
+    assert_eq!(
+        volcano::DEFAULT_PIPELINE,
+        std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("file")
+    );
+}
