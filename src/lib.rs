@@ -162,7 +162,8 @@ pub fn run(
     let start = Instant::now();
     let every = pipeline.scene().output_every_s;
     let mut frames = 0u64;
-    let mut next_output = 0.0f64;
+    // Output frame k is due at k * every (a product, not a running sum, so the times do not drift).
+    let mut next_k = 0u64;
     let mut totals: Vec<StageTotal> = Vec::new();
     let write_frame = |log: &mut RunLog, p: &Pipeline, frame: u64| -> Result<(), LogError> {
         log.log_stats(frame, &p.stats())?;
@@ -170,7 +171,7 @@ pub fn run(
     };
     write_frame(&mut log, &pipeline, frames)?;
     frames += 1;
-    next_output += every;
+    next_k += 1;
     let mut steps = 0u64;
     while !pipeline.finished() && opts.max_steps.is_none_or(|m| steps < m) {
         if interrupt.load(Ordering::SeqCst) {
@@ -189,6 +190,7 @@ pub fn run(
                 log_path,
             });
         }
+        let next_output = next_k as f64 * every;
         pipeline.stop_at_s = Some(next_output);
         let rec = match pipeline.step() {
             Ok(r) => r,
@@ -220,8 +222,8 @@ pub fn run(
         if pipeline.time_s() >= next_output - 1e-9 * every || pipeline.finished() {
             write_frame(&mut log, &pipeline, frames)?;
             frames += 1;
-            while next_output <= pipeline.time_s() + 1e-9 * every {
-                next_output += every;
+            while next_k as f64 * every <= pipeline.time_s() + 1e-9 * every {
+                next_k += 1;
             }
         }
         if let Some(b) = &bar {

@@ -329,3 +329,30 @@ fn the_embedded_default_is_the_ballistic_pipeline_file() {
         std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("file")
     );
 }
+
+/// Output times that the time step does not divide: frames land on them exactly, and no step shrinks below
+/// half the policy's dt (the interval before a stop is split evenly instead of leaving a sliver).
+#[test]
+fn frames_land_on_output_times_without_sliver_steps() {
+    let text = FIXED
+        .replace("dt_s = 0.001", "dt_s = 0.003")
+        .replace("output_every_s = 0.1", "output_every_s = 0.01");
+    let o = run_text("uneven.toml", &text, &temp_dir("uneven")).expect("run");
+    let steps =
+        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    for s in &steps {
+        let dt = s["dt_s"].as_f64().expect("dt");
+        assert!(
+            (0.0015 * 0.999..=0.003 * 1.000_01).contains(&dt),
+            "step {} has dt {dt}",
+            s["step"]
+        );
+    }
+    let frames =
+        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    assert_eq!(frames.len(), 51);
+    for (k, f) in frames.iter().enumerate() {
+        let t = f["time_s"].as_f64().expect("t");
+        assert!((t - k as f64 * 0.01).abs() < 1e-12, "frame {k} at {t}");
+    }
+}

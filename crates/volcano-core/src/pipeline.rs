@@ -273,7 +273,7 @@ impl Pipeline {
             let mut written = Vec::new();
             for a in &node.accesses {
                 if let Target::Attr { phase, attr } = a.target {
-                    if a.mode != Mode::Read {
+                    if matches!(a.mode, Mode::Write | Mode::Accumulate) {
                         written.push((phase, attr));
                     }
                     // Reads of initialised attributes have them; writes allocate; reads of attributes a later
@@ -395,8 +395,10 @@ impl Pipeline {
     }
 
     /// The time step of the next step from the scene's policy, shortened so that no step passes the end time
-    /// or [`Pipeline::stop_at_s`] (output frames land on their times exactly).
-    pub fn next_dt(&self) -> f32 {
+    /// or [`Pipeline::stop_at_s`] (output frames land on their times exactly). When the stop is less than two
+    /// steps away, the remaining interval is split evenly instead of leaving a sliver of a step. Returns the
+    /// step and, when it lands on a stop, that time (the clock is set to it exactly).
+    pub fn next_dt(&self) -> (f32, Option<f64>) {
         let dt = match self.scene.time_step {
             TimeStepPolicy::Fixed { dt_s } => dt_s,
             TimeStepPolicy::Cfl {
@@ -416,17 +418,22 @@ impl Pipeline {
         let stop = self
             .stop_at_s
             .map_or(self.scene.end_time_s, |t| t.min(self.scene.end_time_s));
-        let left = (stop - self.time_s) as f32;
-        if left > 0.0 && left < dt * 1.000_001 {
-            left
+        let left = stop - self.time_s;
+        let d = f64::from(dt);
+        if left <= 0.0 {
+            (dt, None)
+        } else if left <= d * (1.0 + 1e-6) {
+            (left as f32, Some(stop))
+        } else if left < 2.0 * d {
+            ((left / 2.0) as f32, None)
         } else {
-            dt
+            (dt, None)
         }
     }
 
     /// Runs one step of every stage in schedule order.
     pub fn step(&mut self) -> Result<StepRecord, RunError> {
-        let dt_s = self.next_dt();
+        let (dt_s, lands_on) = self.next_dt();
         let t0 = Instant::now();
         for target in &self.schedule.accumulated {
             if let Target::Attr { phase, attr } = target
@@ -502,7 +509,7 @@ impl Pipeline {
                     step: *step,
                     source,
                 })?;
-        *time_s += f64::from(dt_s);
+        *time_s = lands_on.unwrap_or(*time_s + f64::from(dt_s));
         *step += 1;
         Ok(StepRecord {
             step: *step,

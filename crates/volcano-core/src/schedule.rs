@@ -6,7 +6,9 @@
 //! * write-after-write: follows file order; when nothing else orders the two writers it is an *ambiguity*,
 //!   reported at the scene's level (ignore / warn / error);
 //! * accumulate: accumulators need no order among themselves; they follow the last `Write` and precede the next
-//!   reader or writer.
+//!   reader or writer;
+//! * emit: sets attributes of new particles that join at the step boundary, so it adds no edge; it provides the
+//!   attribute for the missing-input check.
 //!
 //! The order is a topological sort that keeps file order where the graph allows; stages of the same
 //! [`Schedule::waves`] level have no dependency between them.
@@ -175,7 +177,7 @@ pub fn build(
     type Uses = (Target, Vec<(usize, Mode)>);
     let mut per_target: BTreeMap<(u8, &'static str), Uses> = BTreeMap::new();
     for (i, n) in nodes.iter().enumerate() {
-        for a in &n.accesses {
+        for a in n.accesses.iter().filter(|a| a.mode != Mode::Emit) {
             per_target
                 .entry(a.target.key())
                 .or_insert((a.target, Vec::new()))
@@ -215,6 +217,7 @@ pub fn build(
                     writers_accumulate = false;
                     readers.clear();
                 }
+                Mode::Emit => unreachable!("emits are filtered out above"),
                 Mode::Accumulate => {
                     for &r in &readers {
                         add(&mut edges, r, i, EdgeReason::WriteAfterRead(label.clone()));

@@ -28,6 +28,10 @@ pub enum Mode {
     /// Adds into the value (e.g. acceleration). Accumulating stages need no order among themselves; the
     /// pipeline zeroes accumulated attributes at the start of every step.
     Accumulate,
+    /// Sets the attribute of newly emitted particles only (staged rows that join the store at the step
+    /// boundary). Needs no order against in-step readers and writers; allocates the column and counts as a
+    /// provider for readers.
+    Emit,
 }
 
 /// What a stage touches.
@@ -81,6 +85,12 @@ impl Access {
         Access {
             target: Target::Attr { phase, attr },
             mode: Mode::Accumulate,
+        }
+    }
+    pub fn emit(phase: Phase, attr: AttrDef) -> Self {
+        Access {
+            target: Target::Attr { phase, attr },
+            mode: Mode::Emit,
         }
     }
     pub fn read_resource(name: &'static str) -> Self {

@@ -3,7 +3,9 @@
 //! Stages know the core, never I/O. Link this crate by calling [`link`] (or naming it in code): a crate the
 //! binary never names is dropped by the linker and its stages silently vanish from the registry.
 
+pub mod emitter;
 pub mod gravity;
+pub mod lifetime;
 pub mod symplectic_euler;
 
 /// Forces this crate (and so every stage registration in it) to be linked. Call it once from the binary.

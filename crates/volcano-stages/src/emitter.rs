@@ -1,0 +1,216 @@
+//! Emitter: a nozzle (a vent) that emits particles into a phase through a disc, layer after layer, so that the
+//! emitted particles keep the scene spacing along the jet. Emission follows a schedule of [start, stop] pulses
+//! (an intermittent eruption); particles get the jet velocity, mass rest_density * spacing^3 and optionally a
+//! temperature.
+//!
+//! Accesses: emits `<phase>.position`, `.velocity`, `.mass` (and `.temperature` when set). New particles join
+//! the store at the step boundary.
+
+use glam::Vec3A;
+use serde::{Deserialize, Serialize};
+use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::{
+    ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
+};
+
+fn lava() -> Phase {
+    Phase::Lava
+}
+fn always() -> Vec<[f64; 2]> {
+    vec![[0.0, f64::MAX]]
+}
+
+/// `type = "emitter"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Emitter {
+    #[serde(default = "lava")]
+    pub phase: Phase,
+    /// Centre of the nozzle disc, m.
+    pub center_m: [f32; 3],
+    /// Jet direction (normalised here).
+    pub direction: [f32; 3],
+    /// Nozzle radius, m.
+    pub radius_m: f32,
+    /// Jet speed, m/s.
+    pub speed_m_s: f32,
+    /// Emission pulses as [start_s, stop_s] pairs, s.
+    #[serde(default = "always")]
+    pub pulses_s: Vec<[f64; 2]>,
+    /// Temperature of emitted particles, K.
+    #[serde(default)]
+    pub temperature_k: Option<f32>,
+    /// Layers emitted so far in the current pulse and that pulse's index (hidden state, checkpointed with the
+    /// stage).
+    #[serde(default, skip_deserializing)]
+    pub layers_emitted: u64,
+    #[serde(default, skip_deserializing)]
+    pub pulse: Option<usize>,
+}
+
+impl Emitter {
+    fn basis(&self) -> (Vec3A, Vec3A, Vec3A) {
+        let n = Vec3A::from_array(self.direction).normalize();
+        let helper = if n.x.abs() < 0.9 { Vec3A::X } else { Vec3A::Y };
+        let e1 = n.cross(helper).normalize();
+        (n, e1, n.cross(e1))
+    }
+
+    /// Offsets of one layer: a square lattice at the spacing clipped to the disc.
+    pub fn layer_offsets(&self, spacing_m: f32) -> Vec<(f32, f32)> {
+        let m = (self.radius_m / spacing_m).floor() as i32;
+        let mut out = Vec::new();
+        for i in -m..=m {
+            for j in -m..=m {
+                let (u, v) = (i as f32 * spacing_m, j as f32 * spacing_m);
+                if u * u + v * v <= self.radius_m * self.radius_m * (1.0 + 1e-5) {
+                    out.push((u, v));
+                }
+            }
+        }
+        out
+    }
+
+    /// The index of the pulse active at time `t`, if any.
+    fn active(&self, t: f64) -> Option<usize> {
+        self.pulses_s.iter().position(|[a, b]| t >= *a && t < *b)
+    }
+}
+
+#[typetag::serde(name = "emitter")]
+impl Stage for Emitter {
+    fn accesses(&self) -> Vec<Access> {
+        let mut v = vec![
+            Access::emit(self.phase, attrs::POSITION),
+            Access::emit(self.phase, attrs::VELOCITY),
+            Access::emit(self.phase, attrs::MASS),
+        ];
+        if self.temperature_k.is_some() {
+            v.push(Access::emit(self.phase, attrs::TEMPERATURE));
+        }
+        v
+    }
+
+    fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {
+            if !ok {
+                p.push(ParamProblem {
+                    key,
+                    value,
+                    message: message.into(),
+                });
+            }
+        };
+        bad(
+            self.phase != Phase::Boundary,
+            "phase",
+            "\"boundary\"".into(),
+            "boundary particles are placed by blocks",
+        );
+        let d = Vec3A::from_array(self.direction);
+        bad(
+            d.is_finite() && d.length() > 1e-6,
+            "direction",
+            format!("{:?}", self.direction),
+            "must be a finite non-zero vector",
+        );
+        bad(
+            self.radius_m.is_finite() && self.radius_m >= 0.0,
+            "radius_m",
+            self.radius_m.to_string(),
+            "must be a finite length >= 0",
+        );
+        bad(
+            self.speed_m_s.is_finite() && self.speed_m_s > 0.0,
+            "speed_m_s",
+            self.speed_m_s.to_string(),
+            "must be > 0 (a jet that does not move cannot emit spaced layers)",
+        );
+        bad(
+            self.pulses_s
+                .iter()
+                .all(|[a, b]| a.is_finite() && b > a && *a >= 0.0),
+            "pulses_s",
+            format!("{:?}", self.pulses_s),
+            "every pulse must be [start_s, stop_s] with 0 <= start_s < stop_s",
+        );
+        if let Some(t) = self.temperature_k {
+            bad(
+                t.is_finite() && t > 0.0,
+                "temperature_k",
+                t.to_string(),
+                "must be a temperature > 0 K",
+            );
+        }
+        let c = Vec3A::from_array(self.center_m);
+        bad(
+            scene.domain().contains(c),
+            "center_m",
+            format!("{:?}", self.center_m),
+            "the nozzle lies outside the domain",
+        );
+        p
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let Some(pulse) = self.active(ctx.time_s) else {
+            self.pulse = None;
+            return Ok(StageReport::default().counter("emitted", 0.0));
+        };
+        if self.pulse != Some(pulse) {
+            self.pulse = Some(pulse);
+            self.layers_emitted = 0;
+        }
+        let [start, stop] = self.pulses_s[pulse];
+        let s = f64::from(ctx.scene.spacing_m);
+        let speed = f64::from(self.speed_m_s);
+        // Layer k (1-based) leaves the nozzle at start + k s / speed; count them in f64 from the pulse start so
+        // the emitted total is exact whatever the time step. The f32 time step drifts by about 1e-7 relative:
+        // a layer due within 1e-4 of a layer spacing counts as due.
+        let t1 = ctx.time_s + f64::from(ctx.dt_s);
+        let due = ((t1.min(stop) - start) * speed / s + 1e-4).floor().max(0.0) as u64;
+        let (n, e1, e2) = self.basis();
+        let offsets = self.layer_offsets(ctx.scene.spacing_m);
+        let c = Vec3A::from_array(self.center_m);
+        let vel = n * self.speed_m_s;
+        let mass = ctx.scene.rest_density_kg_m3 * ctx.scene.particle_volume_m3();
+        let staging = ctx.store.staging(ctx.changes, self.phase);
+        let mut emitted = 0usize;
+        for k in self.layers_emitted + 1..=due {
+            // Place the layer where it is at the end of the step.
+            let travelled = (speed * (t1 - (start + k as f64 * s / speed))).max(0.0) as f32;
+            let base = c + n * travelled;
+            let r = staging.push_default(offsets.len());
+            let x = staging.vec3_mut(attrs::POSITION.name)?;
+            for (j, (u, v)) in offsets.iter().enumerate() {
+                x[r.start + j] = base + e1 * *u + e2 * *v;
+            }
+            staging.vec3_mut(attrs::VELOCITY.name)?[r.clone()].fill(vel);
+            staging.f32_mut(attrs::MASS.name)?[r.clone()].fill(mass);
+            if let Some(t) = self.temperature_k {
+                staging.f32_mut(attrs::TEMPERATURE.name)?[r.clone()].fill(t);
+            }
+            emitted += r.len();
+        }
+        self.layers_emitted = self.layers_emitted.max(due);
+        Ok(StageReport::default().counter("emitted", emitted as f64))
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "emitter",
+        summary: "nozzle emitting layers of particles at the scene spacing on a schedule of pulses",
+        params: &[
+            ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" },
+            ParamInfo { name: "center_m", unit: "m", default: None, doc: "centre of the nozzle disc" },
+            ParamInfo { name: "direction", unit: "1", default: None, doc: "jet direction" },
+            ParamInfo { name: "radius_m", unit: "m", default: None, doc: "nozzle radius" },
+            ParamInfo { name: "speed_m_s", unit: "m/s", default: None, doc: "jet speed" },
+            ParamInfo { name: "pulses_s", unit: "s", default: Some("[[0, inf]]"), doc: "[start_s, stop_s] pulses" },
+            ParamInfo { name: "temperature_k", unit: "K", default: Some("none"), doc: "temperature of emitted particles" },
+        ],
+        example: "center_m = [0.0, 0.0, 0.0]\ndirection = [0.0, 1.0, 0.0]\nradius_m = 0.05\nspeed_m_s = 1.0",
+    }
+}
