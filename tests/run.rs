@@ -356,3 +356,46 @@ fn frames_land_on_output_times_without_sliver_steps() {
         assert!((t - k as f64 * 0.01).abs() < 1e-12, "frame {k} at {t}");
     }
 }
+
+/// Reordering every step permutes the rows (Morton order of support-radius cells) but every particle, found by
+/// its id, ends exactly where it ends without reordering: particles here do not interact, so the order cannot
+/// change the arithmetic.
+#[test]
+fn spatial_reorder_permutes_rows_and_keeps_every_id_with_its_data() {
+    let text = FIXED.replace("spacing_m = 0.05", "spacing_m = 0.02");
+    let plain = run_text("plain.toml", &text, &temp_dir("reorder-a")).expect("plain");
+    let sorted = run_text(
+        "sorted.toml",
+        &text.replace("seed = 3", "seed = 3\nreorder_every_steps = 1"),
+        &temp_dir("reorder-b"),
+    )
+    .expect("sorted");
+    let (a, b) = (
+        plain.pipeline.store().phase(Phase::Lava),
+        sorted.pipeline.store().phase(Phase::Lava),
+    );
+    assert_eq!(a.len(), 125);
+    assert_ne!(a.ids(), b.ids(), "the reorder changed the row order");
+    let (xa, xb) = (
+        a.vec3("position").expect("x"),
+        b.vec3("position").expect("x"),
+    );
+    let (va, vb) = (
+        a.vec3("velocity").expect("v"),
+        b.vec3("velocity").expect("v"),
+    );
+    for (j, &id) in b.ids().iter().enumerate() {
+        let i = a.index_of_id(id).expect("same ids");
+        assert_eq!(xa[i], xb[j], "id {id}");
+        assert_eq!(va[i], vb[j], "id {id}");
+    }
+    let scene = sorted.pipeline.scene();
+    let keys: Vec<u64> = xb
+        .iter()
+        .map(|p| volcano_core::reorder::morton_key(*p, scene.domain().min, scene.support_m()))
+        .collect();
+    assert!(
+        keys.windows(2).all(|w| w[0] <= w[1]),
+        "rows are in cell order"
+    );
+}

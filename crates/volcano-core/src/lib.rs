@@ -7,6 +7,8 @@ pub mod block;
 pub mod column;
 pub mod phase;
 pub mod pipeline;
+pub mod reduce;
+pub mod reorder;
 pub mod scene;
 pub mod schedule;
 pub mod stage;

@@ -254,6 +254,15 @@ impl Pipeline {
             ranges.push((phase, range));
         }
         check_overlaps(&scene, &blocks, &ranges, &store)?;
+        if scene.reorder_every_steps > 0 {
+            for ph in Phase::ALL {
+                crate::reorder::reorder_by_cell(
+                    store.phase_mut(ph),
+                    scene.domain().min,
+                    scene.support_m(),
+                );
+            }
+        }
 
         // Schedule.
         let nodes: Vec<StageNode> = stages
@@ -511,6 +520,15 @@ impl Pipeline {
                 })?;
         *time_s = lands_on.unwrap_or(*time_s + f64::from(dt_s));
         *step += 1;
+        let every = u64::from(scene.reorder_every_steps);
+        if every > 0 && *step % every == 0 {
+            let (origin, cell) = (scene.domain().min, scene.support_m());
+            pool.install(|| {
+                for ph in [Phase::Lava, Phase::Smoke] {
+                    crate::reorder::reorder_by_cell(store.phase_mut(ph), origin, cell);
+                }
+            });
+        }
         Ok(StepRecord {
             step: *step,
             time_s: *time_s,

@@ -86,6 +86,10 @@ pub struct SceneConfig {
     /// Scan the columns every stage wrote for NaN/inf after it runs.
     #[serde(default)]
     pub check_finite: bool,
+    /// Sort moving particles by spatial cell (support radius) every this many steps; 0 = never. Static
+    /// boundary particles are sorted once at the start whenever this is non-zero.
+    #[serde(default)]
+    pub reorder_every_steps: u32,
 }
 
 /// A scene value out of range: the `[scene]` key, its value and why.

@@ -3,11 +3,11 @@
 
 use std::collections::BTreeMap;
 
-use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::attr::attrs;
 use crate::phase::Phase;
+use crate::reduce::{map_reduce, max_f64, sum_f64};
 use crate::scene::SceneConfig;
 use crate::store::ParticleStore;
 
@@ -54,13 +54,8 @@ impl SceneStats {
             if let Ok(t) = p.f32(attrs::TEMPERATURE.name)
                 && !t.is_empty()
             {
-                let (lo, hi) = t
-                    .par_iter()
-                    .fold(
-                        || (f64::MAX, f64::MIN),
-                        |(lo, hi), &x| (lo.min(x.into()), hi.max(x.into())),
-                    )
-                    .reduce(|| (f64::MAX, f64::MIN), |a, b| (a.0.min(b.0), a.1.max(b.1)));
+                let lo = -max_f64(t.len(), |i| -f64::from(t[i]));
+                let hi = max_f64(t.len(), |i| f64::from(t[i]));
                 s.temperature_min_k.insert(p.phase().name().into(), lo);
                 s.temperature_max_k.insert(p.phase().name().into(), hi);
             }
@@ -74,24 +69,20 @@ impl SceneStats {
             ) else {
                 continue;
             };
-            let (ke, pe, vmax) = (0..p.len())
-                .into_par_iter()
-                .fold(
-                    || (0.0f64, 0.0f64, 0.0f64),
-                    |(ke, pe, vm), i| {
-                        let m = f64::from(m[i]);
-                        let v2 = f64::from(v[i].length_squared());
-                        (
-                            ke + 0.5 * m * v2,
-                            pe - m * f64::from(g.dot(x[i])),
-                            vm.max(v2),
-                        )
-                    },
-                )
-                .reduce(
-                    || (0.0, 0.0, 0.0),
-                    |a, b| (a.0 + b.0, a.1 + b.1, a.2.max(b.2)),
-                );
+            let (ke, pe, vmax) = map_reduce(
+                p.len(),
+                || (0.0f64, 0.0f64, 0.0f64),
+                |(ke, pe, vm), i| {
+                    let m = f64::from(m[i]);
+                    let v2 = f64::from(v[i].length_squared());
+                    (
+                        ke + 0.5 * m * v2,
+                        pe - m * f64::from(g.dot(x[i])),
+                        vm.max(v2),
+                    )
+                },
+                |a, b| (a.0 + b.0, a.1 + b.1, a.2.max(b.2)),
+            );
             s.kinetic_energy_j += ke;
             s.potential_energy_j += pe;
             s.max_speed_m_s = s.max_speed_m_s.max(vmax.sqrt());
@@ -110,11 +101,8 @@ impl SceneStats {
             && !rho.is_empty()
         {
             let rho0 = f64::from(scene.rest_density_kg_m3);
-            let (sum, max) = rho
-                .par_iter()
-                .map(|&r| (f64::from(r) / rho0 - 1.0).max(0.0))
-                .fold(|| (0.0, 0.0f64), |(s, m), e| (s + e, m.max(e)))
-                .reduce(|| (0.0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+            let err = |i: usize| (f64::from(rho[i]) / rho0 - 1.0).max(0.0);
+            let (sum, max) = (sum_f64(rho.len(), err), max_f64(rho.len(), err));
             s.density_error_mean = Some(sum / rho.len() as f64);
             s.density_error_max = Some(max);
         }

@@ -266,7 +266,7 @@ impl PhaseStore {
     }
 
     /// Reorders by a key per particle (e.g. its spatial cell index), stable for equal keys.
-    pub fn sort_by_key(&mut self, keys: &[u32]) {
+    pub fn sort_by_key<K: Ord + Copy>(&mut self, keys: &[K]) {
         let mut perm: Vec<u32> = (0..self.len() as u32).collect();
         perm.sort_by_key(|&i| keys[i as usize]);
         self.permute(&perm);

@@ -25,6 +25,17 @@ impl Stage for Gravity {
         vec![Access::accumulate(self.phase, attrs::ACCELERATION)]
     }
 
+    fn validate(&self, _scene: &volcano_core::SceneConfig) -> Vec<volcano_core::ParamProblem> {
+        if self.phase == Phase::Boundary {
+            return vec![volcano_core::ParamProblem {
+                key: "phase",
+                value: "\"boundary\"".into(),
+                message: "boundary particles are static; gravity acts on lava or smoke".into(),
+            }];
+        }
+        Vec::new()
+    }
+
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         use rayon::prelude::*;
         let g = ctx.scene.gravity();

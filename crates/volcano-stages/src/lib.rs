@@ -16,6 +16,31 @@ pub fn link() -> usize {
 
 #[cfg(test)]
 mod tests {
+    /// The parameters a StageInfo documents are exactly the keys the stage accepts: serde's unknown-field
+    /// message lists the accepted keys, which must equal the documented ones.
+    #[test]
+    fn documented_parameters_are_the_accepted_keys() {
+        for info in volcano_core::stage::stage_infos() {
+            let text = format!(
+                "type = \"{}\"\n{}\n__probe__ = 1",
+                info.type_name, info.example
+            );
+            let err = toml::from_str::<Box<dyn volcano_core::Stage>>(&text)
+                .expect_err("probe key must be rejected");
+            let msg = err.message().to_string();
+            assert!(
+                msg.starts_with("unknown field `__probe__`"),
+                "{}: {msg}",
+                info.type_name
+            );
+            let mut accepted: Vec<&str> = msg.split('`').skip(3).step_by(2).collect();
+            let mut documented: Vec<&str> = info.params.iter().map(|p| p.name).collect();
+            accepted.sort_unstable();
+            documented.sort_unstable();
+            assert_eq!(accepted, documented, "{}", info.type_name);
+        }
+    }
+
     /// Every `#[typetag::serde(name = "...")]` in this crate's sources has a StageInfo, and every StageInfo's
     /// example deserializes into its own type.
     #[test]
