@@ -105,6 +105,13 @@ pub enum RunFailure {
         step: u64,
         log_path: PathBuf,
     },
+    #[error("stage `{stage}` panicked at step {step}: {message} (a bug: please report it); the run log is complete in {}", .log_path.display())]
+    Panic {
+        stage: String,
+        step: u64,
+        message: String,
+        log_path: PathBuf,
+    },
     #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
     Interrupted {
         step: u64,
@@ -192,9 +199,38 @@ pub fn run(
         }
         let next_output = next_k as f64 * every;
         pipeline.stop_at_s = Some(next_output);
-        let rec = match pipeline.step() {
-            Ok(r) => r,
-            Err(e) => {
+        let stepped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| pipeline.step()));
+        let rec = match stepped {
+            Ok(Ok(r)) => r,
+            Err(panic) => {
+                let what = panic
+                    .downcast_ref::<String>()
+                    .cloned()
+                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                    .unwrap_or_else(|| "unknown panic".into());
+                let stage = pipeline
+                    .current_stage()
+                    .unwrap_or("(between stages)")
+                    .to_string();
+                let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
+                log.log_event(
+                    time_s,
+                    step,
+                    "error",
+                    &format!("stage `{stage}` panicked: {what}"),
+                )?;
+                log.finish()?;
+                if let Some(b) = &bar {
+                    b.abandon();
+                }
+                return Err(RunFailure::Panic {
+                    stage,
+                    step,
+                    message: what,
+                    log_path,
+                });
+            }
+            Ok(Err(e)) => {
                 let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
                 log.log_event(time_s, step, "error", &e.to_string())?;
                 log.finish()?;

@@ -399,3 +399,35 @@ fn spatial_reorder_permutes_rows_and_keeps_every_id_with_its_data() {
         "rows are in cell order"
     );
 }
+
+#[test]
+fn a_panicking_stage_is_named_and_the_log_is_finished_with_the_reason() {
+    let out = temp_dir("panic");
+    let text = FIXED.replace(
+        "type = \"gravity\"",
+        "type = \"test_panic\"\nat_step = 4\n\n[[stage]]\ntype = \"gravity\"",
+    );
+    let e = run_text("panic.toml", &text, &out).expect_err("panics");
+    match &e {
+        RunFailure::Panic {
+            stage,
+            step,
+            message,
+            log_path,
+        } => {
+            assert_eq!(stage, "test_panic");
+            assert_eq!(*step, 4);
+            assert!(message.contains("deliberate panic at step 4"), "{message}");
+            assert_eq!(channel_counts(log_path)["/volcano/steps"], 4);
+            let ev =
+                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+            assert!(
+                ev.last().expect("event")["message"]
+                    .as_str()
+                    .expect("m")
+                    .contains("test_panic")
+            );
+        }
+        other => panic!("{other:?}"),
+    }
+}

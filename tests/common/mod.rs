@@ -109,3 +109,29 @@ pub fn channel_counts(path: &std::path::Path) -> std::collections::BTreeMap<Stri
         })
         .collect()
 }
+
+/// Panics at a given step (a stage bug).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestPanic {
+    pub at_step: u64,
+}
+
+#[typetag::serde(name = "test_panic")]
+impl Stage for TestPanic {
+    fn accesses(&self) -> Vec<Access> {
+        vec![Access::read(Phase::Lava, attrs::POSITION)]
+    }
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        assert!(
+            ctx.step != self.at_step,
+            "deliberate panic at step {}",
+            ctx.step
+        );
+        Ok(StageReport::default())
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo { type_name: "test_panic", summary: "test only: panics at a step", params: &[], example: "at_step = 1" }
+}

@@ -156,6 +156,8 @@ pub struct Pipeline {
     pub check_finite: bool,
     /// A time the next steps must land on exactly (the next output frame), s.
     pub stop_at_s: Option<f64>,
+    /// The stage running now (so a caller that catches a panic can name it).
+    current: Option<usize>,
 }
 
 /// FNV-1a, to derive each stage's random stream from the seed and its name.
@@ -324,6 +326,7 @@ impl Pipeline {
             step: 0,
             check_finite: false,
             stop_at_s: None,
+            current: None,
         };
         let Pipeline {
             slots,
@@ -373,6 +376,12 @@ impl Pipeline {
     }
     pub fn resources(&self) -> &Resources {
         &self.resources
+    }
+
+    /// The name of the stage that is running (set during [`Pipeline::step`]; after a panic it names the stage
+    /// that panicked).
+    pub fn current_stage(&self) -> Option<&str> {
+        self.current.map(|i| self.slots[i].entry.name.as_str())
     }
 
     /// Stage names in execution order.
@@ -463,9 +472,11 @@ impl Pipeline {
             schedule,
             time_s,
             step,
+            current,
             ..
         } = self;
         for &i in &schedule.order {
+            *current = Some(i);
             let slot = &mut slots[i];
             let start = Instant::now();
             let mut ctx = StepContext {
@@ -511,6 +522,7 @@ impl Pipeline {
                 report,
             });
         }
+        *current = None;
         let (removed, inserted) =
             store
                 .apply_changes(changes)
