@@ -143,6 +143,13 @@ impl Block for FluidBox {
     }
 }
 
+/// Two unit vectors that complete the unit vector `n` to a right-handed orthonormal basis (n, e1, e2).
+pub fn orthonormal_basis(n: Vec3A) -> (Vec3A, Vec3A) {
+    let helper = if n.x.abs() < 0.9 { Vec3A::X } else { Vec3A::Y };
+    let e1 = n.cross(helper).normalize();
+    (e1, n.cross(e1))
+}
+
 /// Appends boundary particles with normals (and optionally a temperature) to the store.
 fn push_boundary(
     store: &mut ParticleStore,
@@ -310,9 +317,7 @@ impl Block for BoundaryPlane {
     ) -> Result<std::ops::Range<usize>, StoreError> {
         let s = scene.spacing_m;
         let n = Vec3A::from_array(self.normal).normalize();
-        let helper = if n.x.abs() < 0.9 { Vec3A::X } else { Vec3A::Y };
-        let e1 = n.cross(helper).normalize();
-        let e2 = n.cross(e1);
+        let (e1, e2) = orthonormal_basis(n);
         let m = lattice_count(self.size_m, s);
         let origin = Vec3A::from_array(self.point_m) - (e1 + e2) * (self.size_m * 0.5);
         let mut pts = Vec::with_capacity(m * m * self.layers as usize);

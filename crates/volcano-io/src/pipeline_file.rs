@@ -230,6 +230,15 @@ impl PipelineSource {
             .position(|l| l.starts_with(&format!("stage `{name}` ")))
     }
 
+    /// A setup failure of a stage (or of a block, which has no stage index).
+    fn setup_err(&self, stage: String, message: String) -> PipelineFileError {
+        let kind = ErrorKind::Setup { message };
+        match self.stage_index(&stage) {
+            Some(i) => self.stage_err(i, None, kind),
+            None => self.err_at(None, Some(stage), kind),
+        }
+    }
+
     /// Locates an error found while building the pipeline.
     pub fn locate(&self, e: BuildError) -> PipelineFileError {
         match e {
@@ -306,38 +315,8 @@ impl PipelineSource {
                     None => self.err_at(None, None, ErrorKind::Schedule(s)),
                 }
             }
-            BuildError::Store { stage, source } => match self.stage_index(&stage) {
-                Some(i) => self.stage_err(
-                    i,
-                    None,
-                    ErrorKind::Setup {
-                        message: source.to_string(),
-                    },
-                ),
-                None => self.err_at(
-                    None,
-                    Some(stage),
-                    ErrorKind::Setup {
-                        message: source.to_string(),
-                    },
-                ),
-            },
-            BuildError::Prepare { stage, source } => match self.stage_index(&stage) {
-                Some(i) => self.stage_err(
-                    i,
-                    None,
-                    ErrorKind::Setup {
-                        message: source.to_string(),
-                    },
-                ),
-                None => self.err_at(
-                    None,
-                    Some(stage),
-                    ErrorKind::Setup {
-                        message: source.to_string(),
-                    },
-                ),
-            },
+            BuildError::Store { stage, source } => self.setup_err(stage, source.to_string()),
+            BuildError::Prepare { stage, source } => self.setup_err(stage, source.to_string()),
             e @ BuildError::Threads { .. } => self.err_at(
                 Some(self.scene.key("threads")),
                 Some("scene".into()),

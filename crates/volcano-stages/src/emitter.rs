@@ -51,9 +51,8 @@ pub struct Emitter {
 impl Emitter {
     fn basis(&self) -> (Vec3A, Vec3A, Vec3A) {
         let n = Vec3A::from_array(self.direction).normalize();
-        let helper = if n.x.abs() < 0.9 { Vec3A::X } else { Vec3A::Y };
-        let e1 = n.cross(helper).normalize();
-        (n, e1, n.cross(e1))
+        let (e1, e2) = volcano_core::block::orthonormal_basis(n);
+        (n, e1, e2)
     }
 
     /// Offsets of one layer: a square lattice at the spacing clipped to the disc.
