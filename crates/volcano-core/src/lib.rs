@@ -5,6 +5,8 @@
 pub mod attr;
 pub mod block;
 pub mod column;
+pub mod kernel;
+pub mod neighbors;
 pub mod phase;
 pub mod pipeline;
 pub mod reduce;

@@ -1,0 +1,220 @@
+//! SPH smoothing kernels in 3D with support radius h (W = 0 for r >= h): Monaghan's cubic spline and
+//! Wendland C2. Kernels are types with plain methods, so a stage is generic over its kernel and dispatches once
+//! per run ([`with_kernel!`]), never per particle.
+
+use glam::Vec3A;
+
+use crate::scene::KernelKind;
+
+/// A radially symmetric kernel with compact support h.
+pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
+    fn new(h: f32) -> Self;
+    /// Support radius, m.
+    fn h(&self) -> f32;
+    /// W(r), 1/m^3.
+    fn w(&self, r: f32) -> f32;
+    /// (dW/dr) / r, so that grad W(x) = x * grad_factor(|x|); finite at r = 0 (where the gradient is zero).
+    fn grad_factor(&self, r: f32) -> f32;
+
+    /// W(0), the self contribution.
+    fn w0(&self) -> f32 {
+        self.w(0.0)
+    }
+
+    /// grad_x W(x), 1/m^4. Odd in x.
+    #[inline]
+    fn grad(&self, x: Vec3A) -> Vec3A {
+        x * self.grad_factor(x.length())
+    }
+
+    /// Brookshaw's approximation of the Laplacian weight used by eq 5 and by Morris et al. 1997:
+    /// 2 (x . grad W) / (|x|^2 + 0.01 h^2), 1/m^5. Multiply by (m_j / rho_j) (A_j - A_i) and sum.
+    #[inline]
+    fn laplacian_weight(&self, x: Vec3A) -> f32 {
+        let r2 = x.length_squared();
+        2.0 * r2 * self.grad_factor(r2.sqrt()) / (r2 + 0.01 * self.h() * self.h())
+    }
+}
+
+/// Monaghan's cubic spline with support h (the form used by SPlisHSPlasH).
+#[derive(Copy, Clone, Debug)]
+pub struct CubicSpline {
+    h: f32,
+    inv_h: f32,
+    sigma: f32,
+}
+
+impl Kernel for CubicSpline {
+    fn new(h: f32) -> Self {
+        CubicSpline {
+            h,
+            inv_h: 1.0 / h,
+            sigma: 8.0 / (std::f32::consts::PI * h * h * h),
+        }
+    }
+    fn h(&self) -> f32 {
+        self.h
+    }
+    #[inline]
+    fn w(&self, r: f32) -> f32 {
+        let q = r * self.inv_h;
+        if q <= 0.5 {
+            self.sigma * (6.0 * q * q * q - 6.0 * q * q + 1.0)
+        } else if q < 1.0 {
+            let t = 1.0 - q;
+            self.sigma * 2.0 * t * t * t
+        } else {
+            0.0
+        }
+    }
+    #[inline]
+    fn grad_factor(&self, r: f32) -> f32 {
+        let q = r * self.inv_h;
+        // dW/dr = sigma / h * dW/dq; divided by r = q h.
+        let s = self.sigma * self.inv_h * self.inv_h;
+        if q <= 0.5 {
+            s * (18.0 * q - 12.0)
+        } else if q < 1.0 {
+            let t = 1.0 - q;
+            -s * 6.0 * t * t / q
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Wendland C2 with support h.
+#[derive(Copy, Clone, Debug)]
+pub struct WendlandC2 {
+    h: f32,
+    inv_h: f32,
+    sigma: f32,
+}
+
+impl Kernel for WendlandC2 {
+    fn new(h: f32) -> Self {
+        WendlandC2 {
+            h,
+            inv_h: 1.0 / h,
+            sigma: 21.0 / (2.0 * std::f32::consts::PI * h * h * h),
+        }
+    }
+    fn h(&self) -> f32 {
+        self.h
+    }
+    #[inline]
+    fn w(&self, r: f32) -> f32 {
+        let q = r * self.inv_h;
+        if q < 1.0 {
+            let t = 1.0 - q;
+            self.sigma * t * t * t * t * (1.0 + 4.0 * q)
+        } else {
+            0.0
+        }
+    }
+    #[inline]
+    fn grad_factor(&self, r: f32) -> f32 {
+        let q = r * self.inv_h;
+        if q < 1.0 {
+            let t = 1.0 - q;
+            // dW/dq = -20 q (1 - q)^3; divided by r = q h.
+            -20.0 * self.sigma * self.inv_h * self.inv_h * t * t * t
+        } else {
+            0.0
+        }
+    }
+}
+
+/// Runs `$body` with `$K` bound to the kernel type of `$kind`: one dispatch per stage run.
+#[macro_export]
+macro_rules! with_kernel {
+    ($kind:expr, $K:ident => $body:expr) => {
+        match $kind {
+            $crate::scene::KernelKind::CubicSpline => {
+                type $K = $crate::kernel::CubicSpline;
+                $body
+            }
+            $crate::scene::KernelKind::WendlandC2 => {
+                type $K = $crate::kernel::WendlandC2;
+                $body
+            }
+        }
+    };
+}
+
+/// W(0) of the scene's kernel (for diagnostics and tests).
+pub fn w0(kind: KernelKind, h: f32) -> f32 {
+    with_kernel!(kind, K => K::new(h).w0())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Integral of W over its support by the midpoint rule in r: 4 pi int_0^h r^2 W(r) dr, 20000 intervals.
+    fn integral<K: Kernel>(k: K) -> f64 {
+        let n = 20_000;
+        let dr = f64::from(k.h()) / n as f64;
+        (0..n)
+            .map(|i| {
+                let r = (i as f64 + 0.5) * dr;
+                4.0 * std::f64::consts::PI * r * r * f64::from(k.w(r as f32)) * dr
+            })
+            .sum()
+    }
+
+    fn check<K: Kernel>() {
+        for h in [0.02f32, 0.1, 1.0] {
+            let k = K::new(h);
+            assert!(
+                (integral(k) - 1.0).abs() < 1e-3,
+                "{k:?}: integral {}",
+                integral(k)
+            );
+            assert_eq!(k.w(h), 0.0);
+            assert_eq!(k.w(1.5 * h), 0.0);
+            assert_eq!(k.grad(Vec3A::new(h, 0.0, 0.0)), Vec3A::ZERO);
+            assert_eq!(k.grad(Vec3A::ZERO), Vec3A::ZERO);
+            for x in [
+                Vec3A::new(0.1, 0.2, -0.3),
+                Vec3A::new(0.45, 0.0, 0.1),
+                Vec3A::new(-0.3, 0.5, 0.6),
+            ] {
+                let x = x * h;
+                // Odd gradient.
+                assert_eq!(k.grad(-x), -k.grad(x));
+                // Gradient equals the finite difference of W along x.
+                let r = x.length();
+                let e = 1e-3 * h;
+                let dwdr = (k.w(r + e) - k.w(r - e)) / (2.0 * e);
+                let g = k.grad(x).dot(x / r);
+                assert!(
+                    (g - dwdr).abs() <= 2e-3 * dwdr.abs().max(k.w0() / h),
+                    "{k:?} r {r}: {g} vs {dwdr}"
+                );
+                // The Laplacian weight is negative (W decreases) inside the support.
+                assert!(k.laplacian_weight(x) < 0.0);
+            }
+        }
+    }
+
+    #[test]
+    fn cubic_spline_is_normalised_odd_and_compact() {
+        check::<CubicSpline>();
+    }
+
+    #[test]
+    fn wendland_c2_is_normalised_odd_and_compact() {
+        check::<WendlandC2>();
+    }
+
+    #[test]
+    fn dispatch_picks_the_scene_kernel() {
+        assert_eq!(w0(KernelKind::CubicSpline, 1.0), CubicSpline::new(1.0).w0());
+        assert_eq!(w0(KernelKind::WendlandC2, 1.0), WendlandC2::new(1.0).w0());
+        assert_ne!(
+            w0(KernelKind::CubicSpline, 1.0),
+            w0(KernelKind::WendlandC2, 1.0)
+        );
+    }
+}
