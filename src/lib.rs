@@ -10,9 +10,9 @@ use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSourc
 use volcano_io::run_log::{LogError, RunLog, RunMeta};
 
 /// The pipeline `volcano run` uses without a file.
-pub const DEFAULT_PIPELINE: &str = include_str!("../pipelines/ballistic.toml");
+pub const DEFAULT_PIPELINE: &str = include_str!("../pipelines/dam_break.toml");
 /// The name it has in messages and logs.
-pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/ballistic.toml>";
+pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/dam_break.toml>";
 
 /// Links every stage crate, so all stage types are registered. Returns the number of stage types.
 pub fn link_stages() -> usize {
@@ -28,18 +28,13 @@ pub enum PipelineInput {
 
 impl PipelineInput {
     pub fn default_pipeline() -> Self {
-        PipelineInput::Text {
-            name: DEFAULT_PIPELINE_NAME.into(),
-            text: DEFAULT_PIPELINE.into(),
-        }
+        PipelineInput::Text { name: DEFAULT_PIPELINE_NAME.into(), text: DEFAULT_PIPELINE.into() }
     }
 
     /// Output folder name: the file stem, or `default`.
     pub fn stem(&self) -> String {
         match self {
-            PipelineInput::File(p) => p
-                .file_stem()
-                .map_or("run".into(), |s| s.to_string_lossy().into_owned()),
+            PipelineInput::File(p) => p.file_stem().map_or("run".into(), |s| s.to_string_lossy().into_owned()),
             PipelineInput::Text { .. } => "default".into(),
         }
     }
@@ -93,57 +88,32 @@ pub enum RunFailure {
     #[error("output folder {0} already holds a run (run.mcap); pass --force to overwrite it")]
     OutputExists(PathBuf),
     #[error("cannot create output folder {path}: {source}")]
-    OutputDir {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    OutputDir { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
     Log(#[from] LogError),
     #[error("{source}\n  the run log up to step {step} is in {log}", log = .log_path.display())]
-    Run {
-        source: RunError,
-        step: u64,
-        log_path: PathBuf,
-    },
+    Run { source: RunError, step: u64, log_path: PathBuf },
     #[error("stage `{stage}` panicked at step {step}: {message} (a bug: please report it); the run log is complete in {}", .log_path.display())]
-    Panic {
-        stage: String,
-        step: u64,
-        message: String,
-        log_path: PathBuf,
-    },
+    Panic { stage: String, step: u64, message: String, log_path: PathBuf },
     #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
-    Interrupted {
-        step: u64,
-        time_s: f64,
-        log_path: PathBuf,
-    },
+    Interrupted { step: u64, time_s: f64, log_path: PathBuf },
 }
 
 /// Builds a pipeline from its input (for `check`, `graph` and tests).
-pub fn build(
-    input: &PipelineInput,
-    threads: Option<usize>,
-) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+pub fn build(input: &PipelineInput, threads: Option<usize>) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
     input.load()?.build(threads)
 }
 
 /// Runs a pipeline to its end time, writing `run.mcap` into the output folder.
-pub fn run(
-    input: &PipelineInput,
-    opts: &RunOptions,
-    interrupt: &AtomicBool,
-) -> Result<RunOutcome, RunFailure> {
+pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
     let (mut pipeline, source) = build(input, opts.threads)?;
     pipeline.check_finite |= opts.check_finite;
     let log_path = opts.out_dir.join("run.mcap");
     if log_path.exists() && !opts.force {
         return Err(RunFailure::OutputExists(opts.out_dir.clone()));
     }
-    std::fs::create_dir_all(&opts.out_dir).map_err(|source| RunFailure::OutputDir {
-        path: opts.out_dir.clone(),
-        source,
-    })?;
+    std::fs::create_dir_all(&opts.out_dir)
+        .map_err(|source| RunFailure::OutputDir { path: opts.out_dir.clone(), source })?;
     let meta = RunMeta {
         pipeline_file: source.file.clone(),
         pipeline_text: source.text.clone(),
@@ -158,11 +128,7 @@ pub fn run(
         0.0,
         0,
         "started",
-        &format!(
-            "{} particles, stages: {}",
-            pipeline.store().len(),
-            pipeline.stage_names().join(", ")
-        ),
+        &format!("{} particles, stages: {}", pipeline.store().len(), pipeline.stage_names().join(", ")),
     )?;
 
     let bar = progress_bar(opts.progress, pipeline.scene().end_time_s);
@@ -184,18 +150,9 @@ pub fn run(
         if interrupt.load(Ordering::SeqCst) {
             let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
             write_frame(&mut log, &pipeline, frames)?;
-            log.log_event(
-                time_s,
-                step,
-                "interrupted",
-                "interrupted by the user (Ctrl-C)",
-            )?;
+            log.log_event(time_s, step, "interrupted", "interrupted by the user (Ctrl-C)")?;
             log.finish()?;
-            return Err(RunFailure::Interrupted {
-                step,
-                time_s,
-                log_path,
-            });
+            return Err(RunFailure::Interrupted { step, time_s, log_path });
         }
         let next_output = next_k as f64 * every;
         pipeline.stop_at_s = Some(next_output);
@@ -208,27 +165,14 @@ pub fn run(
                     .cloned()
                     .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                     .unwrap_or_else(|| "unknown panic".into());
-                let stage = pipeline
-                    .current_stage()
-                    .unwrap_or("(between stages)")
-                    .to_string();
+                let stage = pipeline.current_stage().unwrap_or("(between stages)").to_string();
                 let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
-                log.log_event(
-                    time_s,
-                    step,
-                    "error",
-                    &format!("stage `{stage}` panicked: {what}"),
-                )?;
+                log.log_event(time_s, step, "error", &format!("stage `{stage}` panicked: {what}"))?;
                 log.finish()?;
                 if let Some(b) = &bar {
                     b.abandon();
                 }
-                return Err(RunFailure::Panic {
-                    stage,
-                    step,
-                    message: what,
-                    log_path,
-                });
+                return Err(RunFailure::Panic { stage, step, message: what, log_path });
             }
             Ok(Err(e)) => {
                 let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
@@ -237,21 +181,14 @@ pub fn run(
                 if let Some(b) = &bar {
                     b.abandon();
                 }
-                return Err(RunFailure::Run {
-                    source: e,
-                    step,
-                    log_path,
-                });
+                return Err(RunFailure::Run { source: e, step, log_path });
             }
         };
         steps += 1;
         for s in &rec.stages {
             match totals.iter_mut().find(|t| t.name == s.name) {
                 Some(t) => t.total_s += s.wall_s,
-                None => totals.push(StageTotal {
-                    name: s.name.clone(),
-                    total_s: s.wall_s,
-                }),
+                None => totals.push(StageTotal { name: s.name.clone(), total_s: s.wall_s }),
             }
         }
         log.log_step(&rec)?;
@@ -277,12 +214,7 @@ pub fn run(
     if let Some(b) = &bar {
         b.finish();
     }
-    log.log_event(
-        pipeline.time_s(),
-        pipeline.step_index(),
-        "finished",
-        &format!("{steps} steps"),
-    )?;
+    log.log_event(pipeline.time_s(), pipeline.step_index(), "finished", &format!("{steps} steps"))?;
     log.finish()?;
     Ok(RunOutcome {
         log_path,
@@ -300,10 +232,9 @@ fn progress_bar(enabled: bool, end_time_s: f64) -> Option<indicatif::ProgressBar
         return None;
     }
     let b = indicatif::ProgressBar::new((end_time_s * 1000.0).ceil() as u64);
-    let style =
-        indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> ");
+    let style = indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg}")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> ");
     b.set_style(style);
     Some(b)
 }
@@ -311,31 +242,15 @@ fn progress_bar(enabled: bool, end_time_s: f64) -> Option<indicatif::ProgressBar
 /// The table of time per stage printed after a run: total, share and per step.
 pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
     let total: f64 = stages.iter().map(|s| s.total_s).sum();
-    let width = stages
-        .iter()
-        .map(|s| s.name.len())
-        .max()
-        .unwrap_or(5)
-        .max(5);
-    let mut out = format!(
-        "{:<width$}  {:>10}  {:>7}  {:>12}\n",
-        "stage", "total s", "share", "ms/step"
-    );
+    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(5).max(5);
+    let mut out = format!("{:<width$}  {:>10}  {:>7}  {:>12}\n", "stage", "total s", "share", "ms/step");
     for s in stages {
         out += &format!(
             "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
             s.name,
             s.total_s,
-            if total > 0.0 {
-                100.0 * s.total_s / total
-            } else {
-                0.0
-            },
-            if steps > 0 {
-                1000.0 * s.total_s / steps as f64
-            } else {
-                0.0
-            }
+            if total > 0.0 { 100.0 * s.total_s / total } else { 0.0 },
+            if steps > 0 { 1000.0 * s.total_s / steps as f64 } else { 0.0 }
         );
     }
     out += &format!(
@@ -343,11 +258,7 @@ pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
         "all",
         total,
         100.0,
-        if steps > 0 {
-            1000.0 * total / steps as f64
-        } else {
-            0.0
-        }
+        if steps > 0 { 1000.0 * total / steps as f64 } else { 0.0 }
     );
     out
 }
@@ -363,26 +274,12 @@ pub fn describe(p: &Pipeline) -> String {
         if st.is_empty() && st.defs().is_empty() {
             continue;
         }
-        let attrs: Vec<String> = st
-            .defs()
-            .iter()
-            .map(|d| format!("{} [{}]", d.name, d.unit))
-            .collect();
-        out += &format!(
-            "{ph}: {} particles; attributes: {}\n",
-            st.len(),
-            attrs.join(", ")
-        );
+        let attrs: Vec<String> = st.defs().iter().map(|d| format!("{} [{}]", d.name, d.unit)).collect();
+        out += &format!("{ph}: {} particles; attributes: {}\n", st.len(), attrs.join(", "));
     }
     out += &format!("{} stages in order:\n", names.len());
     for (k, &i) in sched.order.iter().enumerate() {
-        out += &format!(
-            "{:>3}. {} (type {}, wave {})\n",
-            k + 1,
-            names[i],
-            types[i],
-            sched.waves[i]
-        );
+        out += &format!("{:>3}. {} (type {}, wave {})\n", k + 1, names[i], types[i], sched.waves[i]);
         for (a, b, reasons) in &sched.edges {
             if *b == i {
                 let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
@@ -398,18 +295,13 @@ pub fn describe(p: &Pipeline) -> String {
 
 /// `volcano graph`: the stage graph in Graphviz DOT.
 pub fn dot(p: &Pipeline) -> String {
-    let mut out = String::from(
-        "digraph pipeline {\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n",
-    );
+    let mut out = String::from("digraph pipeline {\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n");
     for (i, s) in p.stages().enumerate() {
         out += &format!("  s{i} [label=\"{}\\n({})\"];\n", s.name, s.type_name());
     }
     for (a, b, reasons) in &p.schedule().edges {
         let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
-        out += &format!(
-            "  s{a} -> s{b} [label=\"{}\"];\n",
-            r.join("\\n").replace('"', "'")
-        );
+        out += &format!("  s{a} -> s{b} [label=\"{}\"];\n", r.join("\\n").replace('"', "'"));
     }
     out += "}\n";
     out
@@ -422,27 +314,15 @@ pub fn stage_catalogue() -> String {
     for info in volcano_core::stage::stage_infos() {
         out += &format!("{}\n    {}\n", info.type_name, info.summary);
         for p in info.params {
-            let unit = if p.unit.is_empty() {
-                String::new()
-            } else {
-                format!(" [{}]", p.unit)
-            };
-            let default = p
-                .default
-                .map_or("required".to_string(), |d| format!("default {d}"));
+            let unit = if p.unit.is_empty() { String::new() } else { format!(" [{}]", p.unit) };
+            let default = p.default.map_or("required".to_string(), |d| format!("default {d}"));
             out += &format!("    {}{unit}: {} ({default})\n", p.name, p.doc);
         }
         if let Some(s) = volcano_core::pipeline::example_stage(info) {
             let acc: Vec<String> = s
                 .accesses()
                 .iter()
-                .map(|a| {
-                    format!(
-                        "{} {}",
-                        format!("{:?}", a.mode).to_lowercase(),
-                        a.target.label()
-                    )
-                })
+                .map(|a| format!("{} {}", format!("{:?}", a.mode).to_lowercase(), a.target.label()))
                 .collect();
             out += &format!("    accesses (example): {}\n", acc.join(", "));
         }
@@ -463,29 +343,15 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
             "pipeline: {f}  seed {}  threads {}  volcano {}\n",
             r.metadata.get("seed").map_or("?", String::as_str),
             r.metadata.get("threads").map_or("?", String::as_str),
-            r.metadata
-                .get("volcano_version")
-                .map_or("?", String::as_str)
+            r.metadata.get("volcano_version").map_or("?", String::as_str)
         );
     }
-    out += &format!(
-        "{:<32} {:<10} {:<22} {:>9}\n",
-        "channel", "encoding", "schema", "messages"
-    );
+    out += &format!("{:<32} {:<10} {:<22} {:>9}\n", "channel", "encoding", "schema", "messages");
     for c in &r.channels {
-        out += &format!(
-            "{:<32} {:<10} {:<22} {:>9}\n",
-            c.topic, c.encoding, c.schema, c.messages
-        );
+        out += &format!("{:<32} {:<10} {:<22} {:>9}\n", c.topic, c.encoding, c.schema, c.messages);
     }
-    let totals: Vec<StageTotal> = r
-        .stages
-        .iter()
-        .map(|s| StageTotal {
-            name: s.name.clone(),
-            total_s: s.total_s,
-        })
-        .collect();
+    let totals: Vec<StageTotal> =
+        r.stages.iter().map(|s| StageTotal { name: s.name.clone(), total_s: s.total_s }).collect();
     out += &format!("\n{} steps\n", r.steps);
     out += &stage_table(&totals, r.steps);
     for e in &r.events {
@@ -502,8 +368,5 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
 /// Names of every registered stage type, sorted.
 pub fn stage_type_names() -> Vec<&'static str> {
     link_stages();
-    volcano_core::stage::stage_infos()
-        .iter()
-        .map(|i| i.type_name)
-        .collect()
+    volcano_core::stage::stage_infos().iter().map(|i| i.type_name).collect()
 }

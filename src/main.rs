@@ -10,11 +10,7 @@ use clap::{Parser, Subcommand};
 use volcano::{PipelineInput, RunFailure, RunOptions};
 
 #[derive(Parser)]
-#[command(
-    name = "volcano",
-    version,
-    about = "Particle-based volcano animation: SPH lava, mountain and smoke"
-)]
+#[command(name = "volcano", version, about = "Particle-based volcano animation: SPH lava, mountain and smoke")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -62,38 +58,35 @@ fn main() -> ExitCode {
     match real_main() {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_text(&e));
             ExitCode::FAILURE
         }
     }
 }
 
+/// The error with its causes, each cause only if its text is not already part of the message (our error
+/// messages embed their source, so a plain chain would repeat it).
+fn error_text(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !text.contains(&c) {
+            text = format!("{text}\n  caused by: {c}");
+        }
+    }
+    text
+}
+
 fn real_main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Run {
-            file,
-            out,
-            threads,
-            force,
-            check_finite,
-            max_steps,
-            quiet,
-        } => {
+        Command::Run { file, out, threads, force, check_finite, max_steps, quiet } => {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
             let out_dir = out.unwrap_or_else(|| volcano::default_out_dir(&input));
             let interrupt = Arc::new(AtomicBool::new(false));
             let flag = interrupt.clone();
-            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst))
-                .context("installing the Ctrl-C handler")?;
-            let opts = RunOptions {
-                out_dir,
-                threads,
-                force,
-                progress: !quiet,
-                check_finite,
-                max_steps,
-            };
+            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+            let opts = RunOptions { out_dir, threads, force, progress: !quiet, check_finite, max_steps };
             match volcano::run(&input, &opts, &interrupt) {
                 Ok(o) => {
                     println!(
@@ -138,8 +131,7 @@ fn real_main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect { log } => {
-            let r = volcano_io::run_log::inspect(&log)
-                .with_context(|| format!("reading {}", log.display()))?;
+            let r = volcano_io::run_log::inspect(&log).with_context(|| format!("reading {}", log.display()))?;
             print!("{}", volcano::inspection_text(&r));
             Ok(ExitCode::SUCCESS)
         }

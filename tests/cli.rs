@@ -32,10 +32,7 @@ fn names_in_sources() -> Vec<String> {
 fn every_stage_type_is_registered_in_the_binary() {
     let out = volcano().args(["stages", "--names"]).output().expect("run");
     assert!(out.status.success());
-    let listed: Vec<String> = String::from_utf8_lossy(&out.stdout)
-        .lines()
-        .map(str::to_string)
-        .collect();
+    let listed: Vec<String> = String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect();
     let expected = names_in_sources();
     assert!(expected.len() >= 2);
     assert_eq!(listed, expected);
@@ -45,15 +42,9 @@ fn every_stage_type_is_registered_in_the_binary() {
 fn stages_lists_parameters_with_defaults_and_units() {
     let out = volcano().arg("stages").output().expect("run");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        text.contains("symplectic_euler") && text.contains("skip_solid"),
-        "{text}"
-    );
+    assert!(text.contains("symplectic_euler") && text.contains("skip_solid"), "{text}");
     assert!(text.contains("(default \"lava\")"), "{text}");
-    assert!(
-        text.contains("accesses (example): read lava.acceleration"),
-        "{text}"
-    );
+    assert!(text.contains("accesses (example): read lava.acceleration"), "{text}");
 }
 
 #[test]
@@ -62,22 +53,12 @@ fn a_bad_file_exits_non_zero_naming_file_line_stage_and_key() {
     let path = dir.join("bad.toml");
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
         .expect("read")
-        .replace(
-            "type = \"symplectic_euler\"",
-            "type = \"symplectic_euler\"\nskip_solidd = true",
-        );
+        .replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\nskip_solidd = true");
     std::fs::write(&path, &text).expect("write");
-    let line = text[..text.find("skip_solidd").expect("key")]
-        .matches('\n')
-        .count()
-        + 1;
+    let line = text[..text.find("skip_solidd").expect("key")].matches('\n').count() + 1;
     for sub in ["check", "run", "graph"] {
         let out = volcano()
-            .args(
-                [sub, path.to_str().expect("path"), "--quiet"]
-                    .iter()
-                    .filter(|a| sub == "run" || **a != "--quiet"),
-            )
+            .args([sub, path.to_str().expect("path"), "--quiet"].iter().filter(|a| sub == "run" || **a != "--quiet"))
             .current_dir(&dir)
             .output()
             .expect("run");
@@ -91,10 +72,7 @@ fn a_bad_file_exits_non_zero_naming_file_line_stage_and_key() {
             "{err}"
         );
     }
-    assert!(
-        !dir.join("out").exists(),
-        "a pipeline that does not build writes nothing"
-    );
+    assert!(!dir.join("out").exists(), "a pipeline that does not build writes nothing");
 }
 
 #[test]
@@ -111,55 +89,41 @@ fn check_and_graph_describe_the_default_pipeline() {
     );
     let out = volcano().arg("graph").arg(&path).output().expect("graph");
     let dot = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"),
-        "{dot}"
-    );
+    assert!(dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"), "{dot}");
+}
+
+/// `volcano run` without a file runs the embedded default (the dam break) and writes out/default/run.mcap.
+#[test]
+fn run_without_a_file_runs_the_embedded_default() {
+    let dir = temp_dir("cli-default");
+    let out = volcano().args(["run", "--quiet", "--max-steps", "3"]).current_dir(&dir).output().expect("run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("wcsph") && text.contains("neighbor_search"), "{text}");
+    let insp = volcano_io::inspect(&dir.join("out/default/run.mcap")).expect("log");
+    assert_eq!(insp.steps, 3);
+    assert!(insp.metadata["pipeline_file"].contains("embedded default"));
 }
 
 #[test]
 fn run_writes_the_log_refuses_to_overwrite_and_inspect_reads_it() {
     let dir = temp_dir("cli-run");
-    let out = volcano()
-        .args(["run", "--quiet", "--out", "o"])
-        .current_dir(&dir)
-        .output()
-        .expect("run");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let ballistic = repo().join("pipelines/ballistic.toml");
+    let b = ballistic.to_str().expect("path");
+    let out = volcano().args(["run", b, "--quiet", "--out", "o"]).current_dir(&dir).output().expect("run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        table.contains("ms/step")
-            && table.contains("gravity")
-            && table.contains("symplectic_euler"),
-        "{table}"
-    );
-    let again = volcano()
-        .args(["run", "--quiet", "--out", "o"])
-        .current_dir(&dir)
-        .output()
-        .expect("run");
+    assert!(table.contains("ms/step") && table.contains("gravity") && table.contains("symplectic_euler"), "{table}");
+    let again = volcano().args(["run", b, "--quiet", "--out", "o"]).current_dir(&dir).output().expect("run");
     assert!(!again.status.success());
     assert!(String::from_utf8_lossy(&again.stderr).contains("--force"));
-    let forced = volcano()
-        .args(["run", "--quiet", "--out", "o", "--force"])
-        .current_dir(&dir)
-        .output()
-        .expect("run");
+    let forced =
+        volcano().args(["run", b, "--quiet", "--out", "o", "--force"]).current_dir(&dir).output().expect("run");
     assert!(forced.status.success());
-    let insp = volcano()
-        .arg("inspect")
-        .arg(dir.join("o/run.mcap"))
-        .output()
-        .expect("inspect");
+    let insp = volcano().arg("inspect").arg(dir.join("o/run.mcap")).output().expect("inspect");
     let text = String::from_utf8_lossy(&insp.stdout);
     assert!(
-        text.contains("/volcano/steps")
-            && text.contains("foxglove.PointCloud")
-            && text.contains("symplectic_euler"),
+        text.contains("/volcano/steps") && text.contains("foxglove.PointCloud") && text.contains("symplectic_euler"),
         "{text}"
     );
     assert!(text.contains("event: finished"), "{text}");
@@ -172,10 +136,7 @@ fn ctrl_c_stops_the_run_with_a_finished_log() {
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
         .expect("read")
         .replace("end_time_s = 0.8", "end_time_s = 100000.0")
-        .replace(
-            "domain_min_m = [-0.5, -0.5, -0.5]",
-            "domain_min_m = [-1e9, -1e9, -1e9]",
-        );
+        .replace("domain_min_m = [-0.5, -0.5, -0.5]", "domain_min_m = [-1e9, -1e9, -1e9]");
     std::fs::write(dir.join("long.toml"), text).expect("write");
     let child = volcano()
         .args(["run", "long.toml", "--quiet", "--out", "o"])
@@ -193,18 +154,10 @@ fn ctrl_c_stops_the_run_with_a_finished_log() {
         std::thread::sleep(std::time::Duration::from_millis(25));
     }
     std::thread::sleep(std::time::Duration::from_millis(300));
-    let kill = Command::new("kill")
-        .args(["-INT", &child.id().to_string()])
-        .status()
-        .expect("kill");
+    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill");
     assert!(kill.success());
     let out = child.wait_with_output().expect("wait");
-    assert_eq!(
-        out.status.code(),
-        Some(130),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert_eq!(out.status.code(), Some(130), "{}", String::from_utf8_lossy(&out.stderr));
     let counts = channel_counts(&log);
     assert!(counts["/volcano/steps"] > 0);
     let ev = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_EVENTS).expect("events");

@@ -38,53 +38,31 @@ fn the_fountain_count_follows_rate_and_lifetime() {
             .sum::<f64>()
             * per_layer
     };
-    let frames =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     assert_eq!(frames.len(), 31);
     for f in &frames {
         let t = f["time_s"].as_f64().expect("t");
         let n = f["counts"]["smoke"].as_f64().expect("count");
         // One layer of slack: a layer or an expiry that falls exactly on a frame time may land one step either
         // side of it through f32 round-off of the accumulated distance and age.
-        assert!(
-            (n - expected(t)).abs() <= per_layer,
-            "t = {t}: {n} particles, expected {}",
-            expected(t)
-        );
+        assert!((n - expected(t)).abs() <= per_layer, "t = {t}: {n} particles, expected {}", expected(t));
         if (0.9..=1.0).contains(&t) {
             assert_eq!(n, 0.0, "between the pulses every particle has expired");
         }
     }
-    let plateau = frames
-        .iter()
-        .find(|f| (f["time_s"].as_f64().expect("t") - 0.45).abs() < 1e-9)
-        .expect("frame");
+    let plateau = frames.iter().find(|f| (f["time_s"].as_f64().expect("t") - 0.45).abs() < 1e-9).expect("frame");
     assert_eq!(plateau["counts"]["smoke"], 169);
 
     // Totals from the per-step records: everything emitted was counted, ids are never reused.
-    let steps =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
-    let inserted: u64 = steps
-        .iter()
-        .map(|s| s["inserted"].as_u64().expect("inserted"))
-        .sum();
-    let removed: u64 = steps
-        .iter()
-        .map(|s| s["removed"].as_u64().expect("removed"))
-        .sum();
-    assert_eq!(
-        inserted as f64,
-        per_layer * (20.0 + 10.0),
-        "20 layers in the first pulse, 10 in the second"
-    );
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let inserted: u64 = steps.iter().map(|s| s["inserted"].as_u64().expect("inserted")).sum();
+    let removed: u64 = steps.iter().map(|s| s["removed"].as_u64().expect("removed")).sum();
+    assert_eq!(inserted as f64, per_layer * (20.0 + 10.0), "20 layers in the first pulse, 10 in the second");
     let smoke = o.pipeline.store().phase(Phase::Smoke);
     assert_eq!(smoke.len() as u64, inserted - removed);
     assert_eq!(u64::from(smoke.next_id()), inserted);
     let life_col = smoke.f32("lifetime").expect("lifetime");
-    assert!(
-        life_col.iter().all(|&l| l <= 0.31 + 1e-4),
-        "nobody outlives the lifetime"
-    );
+    assert!(life_col.iter().all(|&l| l <= 0.31 + 1e-4), "nobody outlives the lifetime");
     for (_, c) in smoke.columns() {
         assert_eq!(c.len(), smoke.len());
     }
@@ -97,11 +75,6 @@ fn the_fountain_count_follows_rate_and_lifetime() {
         let a = f64::from(life_col[i]);
         let y = 2.0 * a - 0.5 * 9.81 * a * a;
         let tol = 2.0 * 0.005 + 9.81 * 0.005 * a + 1e-4;
-        assert!(
-            (f64::from(p.y) - y).abs() < tol + 2.0 * 0.005,
-            "id {}: y {} vs {y} at age {a}",
-            smoke.ids()[i],
-            p.y
-        );
+        assert!((f64::from(p.y) - y).abs() < tol + 2.0 * 0.005, "id {}: y {} vs {y} at age {a}", smoke.ids()[i], p.y);
     }
 }

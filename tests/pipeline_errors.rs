@@ -29,10 +29,7 @@ type = "symplectic_euler"
 "#;
 
 fn error(text: &str) -> PipelineFileError {
-    let input = PipelineInput::Text {
-        name: "test.toml".into(),
-        text: text.into(),
-    };
+    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
     match input.load().and_then(|l| l.build(Some(1))) {
         Ok(_) => panic!("expected an error for:\n{text}"),
         Err(e) => e,
@@ -41,10 +38,7 @@ fn error(text: &str) -> PipelineFileError {
 
 /// 1-based line of the first occurrence of `needle` in `text`.
 fn line_of(text: &str, needle: &str) -> usize {
-    text[..text.find(needle).expect("needle")]
-        .matches('\n')
-        .count()
-        + 1
+    text[..text.find(needle).expect("needle")].matches('\n').count() + 1
 }
 
 fn valid() -> String {
@@ -53,10 +47,7 @@ fn valid() -> String {
 
 #[test]
 fn the_valid_base_pipeline_builds() {
-    let input = PipelineInput::Text {
-        name: "test.toml".into(),
-        text: valid(),
-    };
+    let input = PipelineInput::Text { name: "test.toml".into(), text: valid() };
     let (p, _) = input.load().and_then(|l| l.build(Some(1))).expect("valid");
     assert_eq!(p.store().phase(volcano_core::Phase::Lava).len(), 64);
 }
@@ -67,10 +58,7 @@ fn toml_syntax_error_names_file_and_line() {
     let e = error(&text);
     assert!(matches!(e.kind, ErrorKind::Syntax(_)), "{e}");
     assert_eq!(e.line, line_of(&text, "spacing_m"));
-    assert!(
-        e.to_string().starts_with(&format!("test.toml:{}:", e.line)),
-        "{e}"
-    );
+    assert!(e.to_string().starts_with(&format!("test.toml:{}:", e.line)), "{e}");
 }
 
 #[test]
@@ -78,12 +66,7 @@ fn unknown_stage_type_lists_known_types_and_suggests_the_nearest() {
     let text = valid().replace("type = \"symplectic_euler\"", "type = \"symplectic_eulr\"");
     let e = error(&text);
     match &e.kind {
-        ErrorKind::UnknownType {
-            what,
-            found,
-            known,
-            suggestion,
-        } => {
+        ErrorKind::UnknownType { what, found, known, suggestion } => {
             assert_eq!(*what, "stage");
             assert_eq!(found, "symplectic_eulr");
             assert!(known.contains(&"gravity".to_string()));
@@ -92,25 +75,15 @@ fn unknown_stage_type_lists_known_types_and_suggests_the_nearest() {
         other => panic!("{other:?}"),
     }
     assert_eq!(e.line, line_of(&text, "type = \"symplectic_eulr\""));
-    assert!(
-        e.to_string().contains("did you mean `symplectic_euler`"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("did you mean `symplectic_euler`"), "{e}");
 }
 
 #[test]
 fn unknown_stage_parameter_names_stage_key_and_line() {
-    let text = valid().replace(
-        "type = \"symplectic_euler\"",
-        "type = \"symplectic_euler\"\nskip_solids = true",
-    );
+    let text = valid().replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\nskip_solids = true");
     let e = error(&text);
     match &e.kind {
-        ErrorKind::UnknownKey {
-            key,
-            suggestion,
-            expected,
-        } => {
+        ErrorKind::UnknownKey { key, suggestion, expected } => {
             assert_eq!(key, "skip_solids");
             assert_eq!(suggestion.as_deref(), Some("skip_solid"));
             assert!(expected.contains(&"phase".to_string()));
@@ -118,20 +91,12 @@ fn unknown_stage_parameter_names_stage_key_and_line() {
         other => panic!("{other:?}"),
     }
     assert_eq!(e.line, line_of(&text, "skip_solids"));
-    assert!(
-        e.section
-            .as_deref()
-            .is_some_and(|s| s.contains("symplectic_euler")),
-        "{e}"
-    );
+    assert!(e.section.as_deref().is_some_and(|s| s.contains("symplectic_euler")), "{e}");
 }
 
 #[test]
 fn wrong_parameter_type_points_at_the_key() {
-    let text = valid().replace(
-        "type = \"symplectic_euler\"",
-        "type = \"symplectic_euler\"\nskip_solid = \"yes\"",
-    );
+    let text = valid().replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\nskip_solid = \"yes\"");
     let e = error(&text);
     assert!(matches!(e.kind, ErrorKind::InvalidValue { .. }), "{e}");
     assert_eq!(e.line, line_of(&text, "skip_solid ="));
@@ -141,45 +106,29 @@ fn wrong_parameter_type_points_at_the_key() {
 fn missing_scene_parameter_is_named() {
     let text = valid().replace("spacing_m = 0.1\n", "");
     let e = error(&text);
-    assert!(
-        matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "spacing_m"),
-        "{e}"
-    );
+    assert!(matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "spacing_m"), "{e}");
 }
 
 #[test]
 fn missing_block_parameter_is_named_with_the_block() {
     let text = valid().replace("max_m = [0.6, 0.6, 0.6]\n", "");
     let e = error(&text);
-    assert!(
-        matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "max_m"),
-        "{e}"
-    );
+    assert!(matches!(e.kind, ErrorKind::MissingKey { ref key } if key == "max_m"), "{e}");
     assert_eq!(e.line, line_of(&text, "[[block]]"));
-    assert!(
-        e.section
-            .as_deref()
-            .is_some_and(|s| s.contains("fluid_box"))
-    );
+    assert!(e.section.as_deref().is_some_and(|s| s.contains("fluid_box")));
 }
 
 #[test]
 fn unknown_scene_key_suggests_the_nearest() {
     let text = valid().replace("spacing_m = 0.1", "spacing_m = 0.1\nspaceing = 0.2");
     let e = error(&text);
-    assert!(
-        matches!(e.kind, ErrorKind::UnknownKey { ref key, .. } if key == "spaceing"),
-        "{e}"
-    );
+    assert!(matches!(e.kind, ErrorKind::UnknownKey { ref key, .. } if key == "spaceing"), "{e}");
     assert_eq!(e.line, line_of(&text, "spaceing"));
 }
 
 #[test]
 fn a_cycle_names_every_stage_on_it() {
-    let text = valid().replace(
-        "type = \"gravity\"",
-        "type = \"gravity\"\nafter = [\"symplectic_euler\"]",
-    );
+    let text = valid().replace("type = \"gravity\"", "type = \"gravity\"\nafter = [\"symplectic_euler\"]");
     let e = error(&text);
     match &e.kind {
         ErrorKind::Schedule(volcano_core::schedule::ScheduleError::Cycle { stages, ties }) => {
@@ -195,15 +144,10 @@ fn a_cycle_names_every_stage_on_it() {
 fn reading_an_attribute_nothing_provides_names_reader_and_providers() {
     // Integrating smoke: nothing creates smoke acceleration... gravity could. Drop gravity so nothing writes it
     // and no block initialises smoke.
-    let text =
-        format!("{SCENE}{BLOCK}\n[[stage]]\ntype = \"symplectic_euler\"\nphase = \"smoke\"\n");
+    let text = format!("{SCENE}{BLOCK}\n[[stage]]\ntype = \"symplectic_euler\"\nphase = \"smoke\"\n");
     let e = error(&text);
     match &e.kind {
-        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput {
-            stage,
-            target,
-            providers,
-        }) => {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput { stage, target, providers }) => {
             assert_eq!(stage, "symplectic_euler");
             assert_eq!(target, "smoke.acceleration");
             // The registered gravity example writes lava acceleration, not smoke: no false hint.
@@ -214,28 +158,21 @@ fn reading_an_attribute_nothing_provides_names_reader_and_providers() {
     let text = format!("{SCENE}{BLOCK}\n[[stage]]\ntype = \"symplectic_euler\"\n");
     let e = error(&text);
     match &e.kind {
-        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput {
-            target,
-            providers,
-            ..
-        }) => {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput { target, providers, .. }) => {
             assert_eq!(target, "lava.acceleration");
-            assert_eq!(providers, &["gravity"]);
+            assert!(
+                providers.contains(&"gravity".to_string()) && providers.contains(&"wcsph".to_string()),
+                "{providers:?}"
+            );
         }
         other => panic!("{other:?}"),
     }
-    assert!(
-        e.to_string().contains("stage types that write it: gravity"),
-        "{e}"
-    );
+    assert!(e.to_string().contains("stage types that write it: gravity"), "{e}");
 }
 
 fn out_of_range(text: &str, key: &str) -> PipelineFileError {
     let e = error(text);
-    assert!(
-        matches!(e.kind, ErrorKind::OutOfRange { key: ref k, .. } if k == key),
-        "expected {key}: {e}"
-    );
+    assert!(matches!(e.kind, ErrorKind::OutOfRange { key: ref k, .. } if k == key), "expected {key}: {e}");
     e
 }
 
@@ -268,10 +205,7 @@ fn negative_end_time_is_rejected() {
 
 #[test]
 fn an_empty_domain_is_rejected() {
-    let text = valid().replace(
-        "domain_max_m = [1.0, 1.0, 1.0]",
-        "domain_max_m = [1.0, 0.0, 1.0]",
-    );
+    let text = valid().replace("domain_max_m = [1.0, 1.0, 1.0]", "domain_max_m = [1.0, 0.0, 1.0]");
     out_of_range(&text, "domain_max_m");
 }
 
@@ -285,23 +219,17 @@ fn particles_outside_the_domain_are_rejected() {
 
 #[test]
 fn overlapping_fluid_blocks_are_rejected() {
-    let second = BLOCK
-        .replace("[0.2, 0.2, 0.2]", "[0.4, 0.4, 0.4]")
-        .replace("[0.6, 0.6, 0.6]", "[0.8, 0.8, 0.8]");
+    let second = BLOCK.replace("[0.2, 0.2, 0.2]", "[0.4, 0.4, 0.4]").replace("[0.6, 0.6, 0.6]", "[0.8, 0.8, 0.8]");
     let text = format!("{SCENE}{BLOCK}{second}{STAGES}");
     let e = error(&text);
     assert!(matches!(e.kind, ErrorKind::Overlap { .. }), "{e}");
-    assert!(
-        e.section
-            .as_deref()
-            .is_some_and(|s| s.starts_with("block 1")),
-        "{e}"
-    );
+    assert!(e.section.as_deref().is_some_and(|s| s.starts_with("block 1")), "{e}");
 }
 
 #[test]
 fn fluid_inside_a_boundary_wall_is_an_overlap() {
-    let wall = "\n[[block]]\ntype = \"boundary_plane\"\npoint_m = [0.5, 0.36, 0.5]\nnormal = [0.0, 1.0, 0.0]\nsize_m = 0.8\n";
+    let wall =
+        "\n[[block]]\ntype = \"boundary_plane\"\npoint_m = [0.5, 0.36, 0.5]\nnormal = [0.0, 1.0, 0.0]\nsize_m = 0.8\n";
     let text = format!("{SCENE}{BLOCK}{wall}{STAGES}");
     let e = error(&text);
     assert!(matches!(e.kind, ErrorKind::Overlap { .. }), "{e}");
@@ -326,10 +254,7 @@ fn unknown_block_type_suggests_the_nearest() {
 
 #[test]
 fn stage_parameter_out_of_range_names_stage_and_key() {
-    let text = valid().replace(
-        "type = \"symplectic_euler\"",
-        "type = \"symplectic_euler\"\nphase = \"boundary\"",
-    );
+    let text = valid().replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\nphase = \"boundary\"");
     let e = out_of_range(&text, "phase");
     assert_eq!(e.line, line_of(&text, "phase = \"boundary\""));
     assert!(e.to_string().contains("stage `symplectic_euler`"), "{e}");
@@ -339,26 +264,13 @@ fn stage_parameter_out_of_range_names_stage_and_key() {
 fn duplicate_stage_names_point_at_the_second() {
     let text = format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"gravity\"\n");
     let e = error(&text);
-    assert!(
-        matches!(
-            e.kind,
-            ErrorKind::Schedule(volcano_core::schedule::ScheduleError::DuplicateName { .. })
-        ),
-        "{e}"
-    );
-    assert_eq!(
-        e.line,
-        text.rfind("[[stage]]")
-            .map(|o| text[..o].matches('\n').count() + 1)
-            .expect("line")
-    );
+    assert!(matches!(e.kind, ErrorKind::Schedule(volcano_core::schedule::ScheduleError::DuplicateName { .. })), "{e}");
+    assert_eq!(e.line, text.rfind("[[stage]]").map(|o| text[..o].matches('\n').count() + 1).expect("line"));
 }
 
 #[test]
 fn a_missing_file_is_an_io_error_naming_it() {
-    let e = PipelineInput::File("no/such/pipeline.toml".into())
-        .load()
-        .expect_err("missing");
+    let e = PipelineInput::File("no/such/pipeline.toml".into()).load().expect_err("missing");
     assert!(matches!(e.kind, ErrorKind::Io(_)));
     assert!(e.to_string().starts_with("no/such/pipeline.toml"), "{e}");
 }

@@ -48,28 +48,17 @@ fn ballistic_flight_matches_the_analytic_solution() {
     let exact_se_y = x0 + n * dt * v0[1] + g * dt * dt * n * (n + 1.0) / 2.0;
     let parabola_y = x0 + v0[1] * t + 0.5 * g * t * t;
     let y = f64::from(x[0].y);
-    assert!(
-        (y - exact_se_y).abs() < 1e-4,
-        "y {y} vs symplectic closed form {exact_se_y}"
-    );
-    assert!(
-        (y - parabola_y).abs() < (g.abs() * dt * t / 2.0) + 1e-4,
-        "y {y} vs parabola {parabola_y}"
-    );
+    assert!((y - exact_se_y).abs() < 1e-4, "y {y} vs symplectic closed form {exact_se_y}");
+    assert!((y - parabola_y).abs() < (g.abs() * dt * t / 2.0) + 1e-4, "y {y} vs parabola {parabola_y}");
     let xs = f64::from(x[0].x);
     assert!((xs - (x0 + v0[0] * t)).abs() < 1e-4, "x {xs}");
     // Energy: the symplectic integrator keeps KE + PE within O(dt) of its start.
-    let frames =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
-    let e0 = frames[0]["kinetic_energy_j"].as_f64().expect("ke")
-        + frames[0]["potential_energy_j"].as_f64().expect("pe");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let e0 =
+        frames[0]["kinetic_energy_j"].as_f64().expect("ke") + frames[0]["potential_energy_j"].as_f64().expect("pe");
     for f in &frames {
-        let e = f["kinetic_energy_j"].as_f64().expect("ke")
-            + f["potential_energy_j"].as_f64().expect("pe");
-        assert!(
-            (e - e0).abs() / e0.abs() < 0.01,
-            "energy drifted: {e} vs {e0}"
-        );
+        let e = f["kinetic_energy_j"].as_f64().expect("ke") + f["potential_energy_j"].as_f64().expect("pe");
+        assert!((e - e0).abs() / e0.abs() < 0.01, "energy drifted: {e} vs {e0}");
     }
 }
 
@@ -82,25 +71,16 @@ fn the_log_has_every_channel_with_schemas_and_the_frames_land_on_output_times() 
     assert_eq!(counts["/volcano/stats"], 6, "frames at 0, 0.1, ..., 0.5 s");
     assert_eq!(counts["/volcano/particles/lava"], 6);
     assert_eq!(counts["/volcano/events"], 2);
-    let frames =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     for (k, f) in frames.iter().enumerate() {
         let t = f["time_s"].as_f64().expect("t");
         assert!((t - 0.1 * k as f64).abs() < 1e-6, "frame {k} at {t}");
         assert_eq!(f["counts"]["lava"], 8);
-        assert!(
-            f.get("temperature_min_k").is_none(),
-            "a scene without temperature reports none"
-        );
+        assert!(f.get("temperature_min_k").is_none(), "a scene without temperature reports none");
     }
-    let steps =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
-    let names: Vec<&str> = steps[0]["stages"]
-        .as_array()
-        .expect("stages")
-        .iter()
-        .map(|s| s["name"].as_str().expect("n"))
-        .collect();
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let names: Vec<&str> =
+        steps[0]["stages"].as_array().expect("stages").iter().map(|s| s["name"].as_str().expect("n")).collect();
     assert_eq!(names, ["gravity", "symplectic_euler"]);
     let insp = volcano_io::inspect(&o.log_path).expect("inspect");
     assert_eq!(insp.metadata["pipeline_text"], FIXED);
@@ -108,26 +88,14 @@ fn the_log_has_every_channel_with_schemas_and_the_frames_land_on_output_times() 
     assert_eq!(insp.steps, 500);
     // The point cloud carries x, y, z, id and the exported attributes, in Foxglove's layout.
     let pc = volcano_io::read_json(&o.log_path, "/volcano/particles/lava").expect("points");
-    let fields: Vec<&str> = pc[0]["fields"]
-        .as_array()
-        .expect("fields")
-        .iter()
-        .map(|f| f["name"].as_str().expect("name"))
-        .collect();
+    let fields: Vec<&str> =
+        pc[0]["fields"].as_array().expect("fields").iter().map(|f| f["name"].as_str().expect("name")).collect();
     assert_eq!(&fields[..4], ["x", "y", "z", "id"]);
     assert!(fields.contains(&"velocity_x") && fields.contains(&"mass"));
-    assert!(
-        !fields.contains(&"acceleration_x"),
-        "scratch is not exported"
-    );
+    assert!(!fields.contains(&"acceleration_x"), "scratch is not exported");
     use base64::Engine;
-    let data = base64::engine::general_purpose::STANDARD
-        .decode(pc[0]["data"].as_str().expect("data"))
-        .expect("b64");
-    assert_eq!(
-        data.len() as u64,
-        8 * pc[0]["point_stride"].as_u64().expect("stride")
-    );
+    let data = base64::engine::general_purpose::STANDARD.decode(pc[0]["data"].as_str().expect("data")).expect("b64");
+    assert_eq!(data.len() as u64, 8 * pc[0]["point_stride"].as_u64().expect("stride"));
 }
 
 fn poisoned(check_scene: bool) -> String {
@@ -144,15 +112,7 @@ fn the_finite_check_names_stage_step_attribute_and_particle_and_the_log_is_compl
     let e = run_text("poison.toml", &poisoned(true), &out).expect_err("must fail");
     match &e {
         RunFailure::Run {
-            source:
-                RunError::NonFinite {
-                    stage,
-                    step,
-                    phase,
-                    attribute,
-                    particle_id,
-                    ..
-                },
+            source: RunError::NonFinite { stage, step, phase, attribute, particle_id, .. },
             step: at,
             log_path,
         } => {
@@ -163,20 +123,11 @@ fn the_finite_check_names_stage_step_attribute_and_particle_and_the_log_is_compl
             assert_eq!(*particle_id, 5);
             assert_eq!(*at, 3);
             let counts = channel_counts(log_path);
-            assert_eq!(
-                counts["/volcano/steps"], 3,
-                "steps 0, 1, 2 completed and are logged"
-            );
-            let ev =
-                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+            assert_eq!(counts["/volcano/steps"], 3, "steps 0, 1, 2 completed and are logged");
+            let ev = volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
             let last = ev.last().expect("event");
             assert_eq!(last["kind"], "error");
-            assert!(
-                last["message"]
-                    .as_str()
-                    .expect("msg")
-                    .contains("test_poison")
-            );
+            assert!(last["message"].as_str().expect("msg").contains("test_poison"));
         }
         other => panic!("{other:?}"),
     }
@@ -187,41 +138,23 @@ fn the_finite_check_names_stage_step_attribute_and_particle_and_the_log_is_compl
 fn without_the_check_the_nan_is_not_blamed_on_a_stage() {
     let out = temp_dir("nan-unchecked");
     let o = run_text("poison.toml", &poisoned(false), &out).expect("the run itself does not fail");
-    let v = o
-        .pipeline
-        .store()
-        .phase(Phase::Lava)
-        .vec3("velocity")
-        .expect("v");
-    assert!(
-        v[5].y.is_nan(),
-        "the poison stage did write NaN, so the checked run above caught a real value"
-    );
+    let v = o.pipeline.store().phase(Phase::Lava).vec3("velocity").expect("v");
+    assert!(v[5].y.is_nan(), "the poison stage did write NaN, so the checked run above caught a real value");
 }
 
 #[test]
 fn a_failing_stage_stops_the_run_and_leaves_a_finished_log() {
     let out = temp_dir("fail");
-    let text = FIXED.replace(
-        "type = \"gravity\"",
-        "type = \"test_fail\"\nat_step = 7\n\n[[stage]]\ntype = \"gravity\"",
-    );
+    let text =
+        FIXED.replace("type = \"gravity\"", "type = \"test_fail\"\nat_step = 7\n\n[[stage]]\ntype = \"gravity\"");
     let e = run_text("fail.toml", &text, &out).expect_err("fails");
     match &e {
-        RunFailure::Run {
-            source: RunError::Stage { stage, step, .. },
-            log_path,
-            ..
-        } => {
+        RunFailure::Run { source: RunError::Stage { stage, step, .. }, log_path, .. } => {
             assert_eq!(stage, "test_fail");
             assert_eq!(*step, 7);
             assert_eq!(channel_counts(log_path)["/volcano/steps"], 7);
-            let steps =
-                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
-            assert_eq!(
-                steps[6]["stages"][0]["counters"]["steps_seen"], 6.0,
-                "stage reports are logged"
-            );
+            let steps = volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+            assert_eq!(steps[6]["stages"][0]["counters"]["steps_seen"], 6.0, "stage reports are logged");
         }
         other => panic!("{other:?}"),
     }
@@ -232,23 +165,11 @@ fn an_existing_run_is_not_overwritten_without_force() {
     let out = temp_dir("force");
     run_text("fixed.toml", FIXED, &out).expect("first run");
     let before = std::fs::read(out.join("run.mcap")).expect("log");
-    let input = PipelineInput::Text {
-        name: "fixed.toml".into(),
-        text: FIXED.into(),
-    };
-    let opts = RunOptions {
-        out_dir: out.clone(),
-        threads: Some(1),
-        force: false,
-        ..Default::default()
-    };
+    let input = PipelineInput::Text { name: "fixed.toml".into(), text: FIXED.into() };
+    let opts = RunOptions { out_dir: out.clone(), threads: Some(1), force: false, ..Default::default() };
     let e = volcano::run(&input, &opts, &AtomicBool::new(false)).expect_err("refuses");
     assert!(matches!(e, RunFailure::OutputExists(_)));
-    assert_eq!(
-        std::fs::read(out.join("run.mcap")).expect("log"),
-        before,
-        "the earlier output is intact"
-    );
+    assert_eq!(std::fs::read(out.join("run.mcap")).expect("log"), before, "the earlier output is intact");
 }
 
 /// Hash of every column of every phase, ids included.
@@ -261,9 +182,7 @@ fn state_hash(p: &volcano_core::Pipeline) -> u64 {
             d.name.hash(&mut h);
             match c {
                 volcano_core::Column::F32(v) => v.iter().for_each(|x| x.to_bits().hash(&mut h)),
-                volcano_core::Column::Vec3(v) => v
-                    .iter()
-                    .for_each(|x| x.to_array().map(f32::to_bits).hash(&mut h)),
+                volcano_core::Column::Vec3(v) => v.iter().for_each(|x| x.to_array().map(f32::to_bits).hash(&mut h)),
                 volcano_core::Column::U32(v) => v.hash(&mut h),
                 volcano_core::Column::U8(v) => v.hash(&mut h),
             }
@@ -277,17 +196,8 @@ fn the_same_pipeline_seed_and_threads_give_the_same_state() {
     let a = run_text("fixed.toml", FIXED, &temp_dir("det-a")).expect("a");
     let b = run_text("fixed.toml", FIXED, &temp_dir("det-b")).expect("b");
     assert_eq!(state_hash(&a.pipeline), state_hash(&b.pipeline));
-    let c = run_text(
-        "fixed.toml",
-        &FIXED.replace("dt_s = 0.001", "dt_s = 0.0011"),
-        &temp_dir("det-c"),
-    )
-    .expect("c");
-    assert_ne!(
-        state_hash(&a.pipeline),
-        state_hash(&c.pipeline),
-        "the hash sees the state"
-    );
+    let c = run_text("fixed.toml", &FIXED.replace("dt_s = 0.001", "dt_s = 0.0011"), &temp_dir("det-c")).expect("c");
+    assert_ne!(state_hash(&a.pipeline), state_hash(&c.pipeline), "the hash sees the state");
 }
 
 #[test]
@@ -310,23 +220,19 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
             check_finite: true,
             ..Default::default()
         };
-        let o = volcano::run(&input, &opts, &AtomicBool::new(false))
-            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let o =
+            volcano::run(&input, &opts, &AtomicBool::new(false)).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_eq!(o.steps, 5, "{}", path.display());
-        assert!(
-            !o.pipeline.store().is_empty(),
-            "{} has particles",
-            path.display()
-        );
+        assert!(!o.pipeline.store().is_empty(), "{} has particles", path.display());
     }
     assert!(n >= 1);
 }
 
 #[test]
-fn the_embedded_default_is_the_ballistic_pipeline_file() {
+fn the_embedded_default_is_the_dam_break_pipeline_file() {
     assert_eq!(
         volcano::DEFAULT_PIPELINE,
-        std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("file")
+        std::fs::read_to_string(repo().join("pipelines/dam_break.toml")).expect("file")
     );
 }
 
@@ -334,22 +240,14 @@ fn the_embedded_default_is_the_ballistic_pipeline_file() {
 /// half the policy's dt (the interval before a stop is split evenly instead of leaving a sliver).
 #[test]
 fn frames_land_on_output_times_without_sliver_steps() {
-    let text = FIXED
-        .replace("dt_s = 0.001", "dt_s = 0.003")
-        .replace("output_every_s = 0.1", "output_every_s = 0.01");
+    let text = FIXED.replace("dt_s = 0.001", "dt_s = 0.003").replace("output_every_s = 0.1", "output_every_s = 0.01");
     let o = run_text("uneven.toml", &text, &temp_dir("uneven")).expect("run");
-    let steps =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
     for s in &steps {
         let dt = s["dt_s"].as_f64().expect("dt");
-        assert!(
-            (0.0015 * 0.999..=0.003 * 1.000_01).contains(&dt),
-            "step {} has dt {dt}",
-            s["step"]
-        );
+        assert!((0.0015 * 0.999..=0.003 * 1.000_01).contains(&dt), "step {} has dt {dt}", s["step"]);
     }
-    let frames =
-        volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     assert_eq!(frames.len(), 51);
     for (k, f) in frames.iter().enumerate() {
         let t = f["time_s"].as_f64().expect("t");
@@ -364,69 +262,39 @@ fn frames_land_on_output_times_without_sliver_steps() {
 fn spatial_reorder_permutes_rows_and_keeps_every_id_with_its_data() {
     let text = FIXED.replace("spacing_m = 0.05", "spacing_m = 0.02");
     let plain = run_text("plain.toml", &text, &temp_dir("reorder-a")).expect("plain");
-    let sorted = run_text(
-        "sorted.toml",
-        &text.replace("seed = 3", "seed = 3\nreorder_every_steps = 1"),
-        &temp_dir("reorder-b"),
-    )
-    .expect("sorted");
-    let (a, b) = (
-        plain.pipeline.store().phase(Phase::Lava),
-        sorted.pipeline.store().phase(Phase::Lava),
-    );
+    let sorted =
+        run_text("sorted.toml", &text.replace("seed = 3", "seed = 3\nreorder_every_steps = 1"), &temp_dir("reorder-b"))
+            .expect("sorted");
+    let (a, b) = (plain.pipeline.store().phase(Phase::Lava), sorted.pipeline.store().phase(Phase::Lava));
     assert_eq!(a.len(), 125);
     assert_ne!(a.ids(), b.ids(), "the reorder changed the row order");
-    let (xa, xb) = (
-        a.vec3("position").expect("x"),
-        b.vec3("position").expect("x"),
-    );
-    let (va, vb) = (
-        a.vec3("velocity").expect("v"),
-        b.vec3("velocity").expect("v"),
-    );
+    let (xa, xb) = (a.vec3("position").expect("x"), b.vec3("position").expect("x"));
+    let (va, vb) = (a.vec3("velocity").expect("v"), b.vec3("velocity").expect("v"));
     for (j, &id) in b.ids().iter().enumerate() {
         let i = a.index_of_id(id).expect("same ids");
         assert_eq!(xa[i], xb[j], "id {id}");
         assert_eq!(va[i], vb[j], "id {id}");
     }
     let scene = sorted.pipeline.scene();
-    let keys: Vec<u64> = xb
-        .iter()
-        .map(|p| volcano_core::reorder::morton_key(*p, scene.domain().min, scene.support_m()))
-        .collect();
-    assert!(
-        keys.windows(2).all(|w| w[0] <= w[1]),
-        "rows are in cell order"
-    );
+    let keys: Vec<u64> =
+        xb.iter().map(|p| volcano_core::reorder::morton_key(*p, scene.domain().min, scene.support_m())).collect();
+    assert!(keys.windows(2).all(|w| w[0] <= w[1]), "rows are in cell order");
 }
 
 #[test]
 fn a_panicking_stage_is_named_and_the_log_is_finished_with_the_reason() {
     let out = temp_dir("panic");
-    let text = FIXED.replace(
-        "type = \"gravity\"",
-        "type = \"test_panic\"\nat_step = 4\n\n[[stage]]\ntype = \"gravity\"",
-    );
+    let text =
+        FIXED.replace("type = \"gravity\"", "type = \"test_panic\"\nat_step = 4\n\n[[stage]]\ntype = \"gravity\"");
     let e = run_text("panic.toml", &text, &out).expect_err("panics");
     match &e {
-        RunFailure::Panic {
-            stage,
-            step,
-            message,
-            log_path,
-        } => {
+        RunFailure::Panic { stage, step, message, log_path } => {
             assert_eq!(stage, "test_panic");
             assert_eq!(*step, 4);
             assert!(message.contains("deliberate panic at step 4"), "{message}");
             assert_eq!(channel_counts(log_path)["/volcano/steps"], 4);
-            let ev =
-                volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
-            assert!(
-                ev.last().expect("event")["message"]
-                    .as_str()
-                    .expect("m")
-                    .contains("test_panic")
-            );
+            let ev = volcano_io::read_json(log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+            assert!(ev.last().expect("event")["message"].as_str().expect("m").contains("test_panic"));
         }
         other => panic!("{other:?}"),
     }

@@ -72,16 +72,8 @@ pub fn temp_dir(name: &str) -> PathBuf {
 }
 
 pub fn run_text(name: &str, text: &str, out: &std::path::Path) -> Result<RunOutcome, RunFailure> {
-    let input = PipelineInput::Text {
-        name: name.into(),
-        text: text.into(),
-    };
-    let opts = RunOptions {
-        out_dir: out.into(),
-        threads: Some(2),
-        force: true,
-        ..Default::default()
-    };
+    let input = PipelineInput::Text { name: name.into(), text: text.into() };
+    let opts = RunOptions { out_dir: out.into(), threads: Some(2), force: true, ..Default::default() };
     volcano::run(&input, &opts, &AtomicBool::new(false))
 }
 
@@ -89,23 +81,14 @@ pub fn run_text(name: &str, text: &str, out: &std::path::Path) -> Result<RunOutc
 /// finished file).
 pub fn channel_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, u64> {
     let bytes = std::fs::read(path).expect("read log");
-    let summary = mcap::Summary::read(&bytes)
-        .expect("parse")
-        .expect("the log has a summary: it was finished");
+    let summary = mcap::Summary::read(&bytes).expect("parse").expect("the log has a summary: it was finished");
     let stats = summary.stats.expect("statistics");
     summary
         .channels
         .values()
         .map(|c| {
             assert!(c.schema.is_some(), "channel {} has no schema", c.topic);
-            (
-                c.topic.clone(),
-                stats
-                    .channel_message_counts
-                    .get(&c.id)
-                    .copied()
-                    .unwrap_or(0),
-            )
+            (c.topic.clone(), stats.channel_message_counts.get(&c.id).copied().unwrap_or(0))
         })
         .collect()
 }
@@ -123,11 +106,7 @@ impl Stage for TestPanic {
         vec![Access::read(Phase::Lava, attrs::POSITION)]
     }
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        assert!(
-            ctx.step != self.at_step,
-            "deliberate panic at step {}",
-            ctx.step
-        );
+        assert!(ctx.step != self.at_step, "deliberate panic at step {}", ctx.step);
         Ok(StageReport::default())
     }
 }

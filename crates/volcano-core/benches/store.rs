@@ -25,11 +25,7 @@ fn lava_store(n: usize) -> ParticleStore {
     let x = p.vec3_mut("position").expect("x");
     for i in r {
         let f = i as f32;
-        x[i] = Vec3A::new(
-            (f * 0.618_034).fract(),
-            (f * 0.414_213).fract(),
-            (f * 0.732_05).fract(),
-        );
+        x[i] = Vec3A::new((f * 0.618_034).fract(), (f * 0.414_213).fract(), (f * 0.732_05).fract());
     }
     s
 }

@@ -48,39 +48,13 @@ pub struct AttrDef {
 
 impl AttrDef {
     /// A checkpointed, exported attribute.
-    pub const fn state(
-        name: &'static str,
-        kind: AttrKind,
-        unit: &'static str,
-        doc: &'static str,
-    ) -> Self {
-        AttrDef {
-            name,
-            kind,
-            unit,
-            default: 0.0,
-            export: true,
-            checkpoint: true,
-            doc,
-        }
+    pub const fn state(name: &'static str, kind: AttrKind, unit: &'static str, doc: &'static str) -> Self {
+        AttrDef { name, kind, unit, default: 0.0, export: true, checkpoint: true, doc }
     }
 
     /// Per-step scratch: recomputed every step, so neither exported nor checkpointed.
-    pub const fn scratch(
-        name: &'static str,
-        kind: AttrKind,
-        unit: &'static str,
-        doc: &'static str,
-    ) -> Self {
-        AttrDef {
-            name,
-            kind,
-            unit,
-            default: 0.0,
-            export: false,
-            checkpoint: false,
-            doc,
-        }
+    pub const fn scratch(name: &'static str, kind: AttrKind, unit: &'static str, doc: &'static str) -> Self {
+        AttrDef { name, kind, unit, default: 0.0, export: false, checkpoint: false, doc }
     }
 
     pub const fn with_default(mut self, default: f32) -> Self {
@@ -99,56 +73,23 @@ impl AttrDef {
 pub mod attrs {
     use super::{AttrDef, AttrKind};
 
-    pub const POSITION: AttrDef =
-        AttrDef::state("position", AttrKind::Vec3, "m", "particle position x");
-    pub const VELOCITY: AttrDef =
-        AttrDef::state("velocity", AttrKind::Vec3, "m/s", "particle velocity v");
+    pub const POSITION: AttrDef = AttrDef::state("position", AttrKind::Vec3, "m", "particle position x");
+    pub const VELOCITY: AttrDef = AttrDef::state("velocity", AttrKind::Vec3, "m/s", "particle velocity v");
     /// Accumulated every step by force stages (zeroed by the pipeline at the start of a step), so it is scratch.
-    pub const ACCELERATION: AttrDef = AttrDef::scratch(
-        "acceleration",
-        AttrKind::Vec3,
-        "m/s^2",
-        "acceleration a, sum of the force stages",
-    );
+    pub const ACCELERATION: AttrDef =
+        AttrDef::scratch("acceleration", AttrKind::Vec3, "m/s^2", "acceleration a, sum of the force stages");
     pub const MASS: AttrDef = AttrDef::state("mass", AttrKind::F32, "kg", "particle mass m");
-    pub const DENSITY: AttrDef =
-        AttrDef::state("density", AttrKind::F32, "kg/m^3", "SPH density rho");
+    pub const DENSITY: AttrDef = AttrDef::state("density", AttrKind::F32, "kg/m^3", "SPH density rho");
     pub const PRESSURE: AttrDef = AttrDef::state("pressure", AttrKind::F32, "Pa", "pressure p");
-    pub const TEMPERATURE: AttrDef =
-        AttrDef::state("temperature", AttrKind::F32, "K", "temperature T");
-    pub const CONDUCTIVITY: AttrDef = AttrDef::state(
-        "conductivity",
-        AttrKind::F32,
-        "m^2/s",
-        "thermal diffusivity k of eq 4-5",
-    );
-    pub const VISCOSITY: AttrDef = AttrDef::state(
-        "viscosity",
-        AttrKind::F32,
-        "Pa*s",
-        "dynamic viscosity mu (eq 3)",
-    );
+    pub const TEMPERATURE: AttrDef = AttrDef::state("temperature", AttrKind::F32, "K", "temperature T");
+    pub const CONDUCTIVITY: AttrDef =
+        AttrDef::state("conductivity", AttrKind::F32, "m^2/s", "thermal diffusivity k of eq 4-5");
+    pub const VISCOSITY: AttrDef = AttrDef::state("viscosity", AttrKind::F32, "Pa*s", "dynamic viscosity mu (eq 3)");
     /// Lava state: 0 fluid, 1 solid (Algorithm 1); bit 7 flags T >= T_smoke.
-    pub const STATE: AttrDef =
-        AttrDef::state("state", AttrKind::U8, "1", "lava state: 0 fluid, 1 solid");
-    pub const NORMAL: AttrDef = AttrDef::state(
-        "normal",
-        AttrKind::Vec3,
-        "1",
-        "outward unit surface normal n",
-    );
-    pub const VOLUME: AttrDef = AttrDef::state(
-        "volume",
-        AttrKind::F32,
-        "m^3",
-        "boundary volume psi (Akinci 2012)",
-    );
-    pub const LIFETIME: AttrDef = AttrDef::state(
-        "lifetime",
-        AttrKind::F32,
-        "s",
-        "time since the particle was emitted",
-    );
+    pub const STATE: AttrDef = AttrDef::state("state", AttrKind::U8, "1", "lava state: 0 fluid, 1 solid");
+    pub const NORMAL: AttrDef = AttrDef::state("normal", AttrKind::Vec3, "1", "outward unit surface normal n");
+    pub const VOLUME: AttrDef = AttrDef::state("volume", AttrKind::F32, "m^3", "boundary volume psi (Akinci 2012)");
+    pub const LIFETIME: AttrDef = AttrDef::state("lifetime", AttrKind::F32, "s", "time since the particle was emitted");
 
     /// Lava state values stored in [`STATE`].
     pub const STATE_FLUID: u8 = 0;

@@ -19,11 +19,7 @@ pub trait Block: std::fmt::Debug + Send + Sync {
     /// Range checks of its parameters.
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem>;
     /// Appends its particles to the store (columns of [`Block::initialises`] are allocated by the caller).
-    fn generate(
-        &self,
-        scene: &SceneConfig,
-        store: &mut ParticleStore,
-    ) -> Result<std::ops::Range<usize>, StoreError>;
+    fn generate(&self, scene: &SceneConfig, store: &mut ParticleStore) -> Result<std::ops::Range<usize>, StoreError>;
     /// The region the block fills with fluid (for overlap checks), if it is a fluid block.
     fn fluid_region(&self) -> Option<Aabb> {
         None
@@ -105,11 +101,7 @@ impl Block for FluidBox {
         p
     }
 
-    fn generate(
-        &self,
-        scene: &SceneConfig,
-        store: &mut ParticleStore,
-    ) -> Result<std::ops::Range<usize>, StoreError> {
+    fn generate(&self, scene: &SceneConfig, store: &mut ParticleStore) -> Result<std::ops::Range<usize>, StoreError> {
         let s = scene.spacing_m;
         let min = Vec3A::from_array(self.min_m);
         let ext = Vec3A::from_array(self.max_m) - min;
@@ -125,10 +117,8 @@ impl Block for FluidBox {
         let lava = store.phase_mut(Phase::Lava);
         let range = lava.push_default(points.len());
         lava.vec3_mut(attrs::POSITION.name)?[range.clone()].copy_from_slice(&points);
-        lava.vec3_mut(attrs::VELOCITY.name)?[range.clone()]
-            .fill(Vec3A::from_array(self.velocity_m_s));
-        lava.f32_mut(attrs::MASS.name)?[range.clone()]
-            .fill(scene.rest_density_kg_m3 * scene.particle_volume_m3());
+        lava.vec3_mut(attrs::VELOCITY.name)?[range.clone()].fill(Vec3A::from_array(self.velocity_m_s));
+        lava.f32_mut(attrs::MASS.name)?[range.clone()].fill(scene.rest_density_kg_m3 * scene.particle_volume_m3());
         if let Some(t) = self.temperature_k {
             lava.f32_mut(attrs::TEMPERATURE.name)?[range.clone()].fill(t);
         }
@@ -136,10 +126,7 @@ impl Block for FluidBox {
     }
 
     fn fluid_region(&self) -> Option<Aabb> {
-        Some(Aabb {
-            min: self.min_m.into(),
-            max: self.max_m.into(),
-        })
+        Some(Aabb { min: self.min_m.into(), max: self.max_m.into() })
     }
 }
 
@@ -159,10 +146,7 @@ fn push_boundary(
     let b = store.phase_mut(Phase::Boundary);
     let range = b.push_default(points.len());
     let [x, n] = b.columns_mut([attrs::POSITION.name, attrs::NORMAL.name])?;
-    let (x, n) = (
-        x.as_vec3_mut().expect("vec3"),
-        n.as_vec3_mut().expect("vec3"),
-    );
+    let (x, n) = (x.as_vec3_mut().expect("vec3"), n.as_vec3_mut().expect("vec3"));
     for (k, (p, nn)) in points.iter().enumerate() {
         x[range.start + k] = *p;
         n[range.start + k] = *nn;
@@ -212,20 +196,12 @@ impl Block for BoundaryBox {
         check_box(self.min_m, self.max_m, &mut p);
         check_temperature(self.temperature_k, &mut p);
         if self.layers == 0 || self.layers > 16 {
-            p.push(ParamProblem {
-                key: "layers",
-                value: self.layers.to_string(),
-                message: "must be in 1..=16".into(),
-            });
+            p.push(ParamProblem { key: "layers", value: self.layers.to_string(), message: "must be in 1..=16".into() });
         }
         p
     }
 
-    fn generate(
-        &self,
-        scene: &SceneConfig,
-        store: &mut ParticleStore,
-    ) -> Result<std::ops::Range<usize>, StoreError> {
+    fn generate(&self, scene: &SceneConfig, store: &mut ParticleStore) -> Result<std::ops::Range<usize>, StoreError> {
         let s = scene.spacing_m;
         let min = Vec3A::from_array(self.min_m);
         let max = Vec3A::from_array(self.max_m);
@@ -293,28 +269,16 @@ impl Block for BoundaryPlane {
             });
         }
         if !(self.size_m.is_finite() && self.size_m > 0.0) {
-            p.push(ParamProblem {
-                key: "size_m",
-                value: self.size_m.to_string(),
-                message: "must be > 0".into(),
-            });
+            p.push(ParamProblem { key: "size_m", value: self.size_m.to_string(), message: "must be > 0".into() });
         }
         if self.layers == 0 || self.layers > 16 {
-            p.push(ParamProblem {
-                key: "layers",
-                value: self.layers.to_string(),
-                message: "must be in 1..=16".into(),
-            });
+            p.push(ParamProblem { key: "layers", value: self.layers.to_string(), message: "must be in 1..=16".into() });
         }
         check_temperature(self.temperature_k, &mut p);
         p
     }
 
-    fn generate(
-        &self,
-        scene: &SceneConfig,
-        store: &mut ParticleStore,
-    ) -> Result<std::ops::Range<usize>, StoreError> {
+    fn generate(&self, scene: &SceneConfig, store: &mut ParticleStore) -> Result<std::ops::Range<usize>, StoreError> {
         let s = scene.spacing_m;
         let n = Vec3A::from_array(self.normal).normalize();
         let (e1, e2) = orthonormal_basis(n);

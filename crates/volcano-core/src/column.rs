@@ -116,72 +116,36 @@ impl Column {
     pub fn first_non_finite(&self) -> Option<(usize, String)> {
         use rayon::prelude::*;
         match self {
-            Column::F32(v) => v
-                .par_iter()
-                .position_first(|x| !x.is_finite())
-                .map(|i| (i, format!("{}", v[i]))),
-            Column::Vec3(v) => v
-                .par_iter()
-                .position_first(|x| !x.is_finite())
-                .map(|i| (i, format!("{:?}", v[i].to_array()))),
+            Column::F32(v) => v.par_iter().position_first(|x| !x.is_finite()).map(|i| (i, format!("{}", v[i]))),
+            Column::Vec3(v) => {
+                v.par_iter().position_first(|x| !x.is_finite()).map(|i| (i, format!("{:?}", v[i].to_array())))
+            }
             Column::U32(_) | Column::U8(_) => None,
         }
     }
 
     pub fn as_f32(&self) -> Option<&[f32]> {
-        if let Column::F32(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::F32(v) = self { Some(v) } else { None }
     }
     pub fn as_f32_mut(&mut self) -> Option<&mut [f32]> {
-        if let Column::F32(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::F32(v) = self { Some(v) } else { None }
     }
     pub fn as_vec3(&self) -> Option<&[Vec3A]> {
-        if let Column::Vec3(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::Vec3(v) = self { Some(v) } else { None }
     }
     pub fn as_vec3_mut(&mut self) -> Option<&mut [Vec3A]> {
-        if let Column::Vec3(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::Vec3(v) = self { Some(v) } else { None }
     }
     pub fn as_u32(&self) -> Option<&[u32]> {
-        if let Column::U32(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::U32(v) = self { Some(v) } else { None }
     }
     pub fn as_u32_mut(&mut self) -> Option<&mut [u32]> {
-        if let Column::U32(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::U32(v) = self { Some(v) } else { None }
     }
     pub fn as_u8(&self) -> Option<&[u8]> {
-        if let Column::U8(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::U8(v) = self { Some(v) } else { None }
     }
     pub fn as_u8_mut(&mut self) -> Option<&mut [u8]> {
-        if let Column::U8(v) = self {
-            Some(v)
-        } else {
-            None
-        }
+        if let Column::U8(v) = self { Some(v) } else { None }
     }
 }

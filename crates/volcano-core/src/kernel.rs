@@ -46,11 +46,7 @@ pub struct CubicSpline {
 
 impl Kernel for CubicSpline {
     fn new(h: f32) -> Self {
-        CubicSpline {
-            h,
-            inv_h: 1.0 / h,
-            sigma: 8.0 / (std::f32::consts::PI * h * h * h),
-        }
+        CubicSpline { h, inv_h: 1.0 / h, sigma: 8.0 / (std::f32::consts::PI * h * h * h) }
     }
     fn h(&self) -> f32 {
         self.h
@@ -93,11 +89,7 @@ pub struct WendlandC2 {
 
 impl Kernel for WendlandC2 {
     fn new(h: f32) -> Self {
-        WendlandC2 {
-            h,
-            inv_h: 1.0 / h,
-            sigma: 21.0 / (2.0 * std::f32::consts::PI * h * h * h),
-        }
+        WendlandC2 { h, inv_h: 1.0 / h, sigma: 21.0 / (2.0 * std::f32::consts::PI * h * h * h) }
     }
     fn h(&self) -> f32 {
         self.h
@@ -166,20 +158,12 @@ mod tests {
     fn check<K: Kernel>() {
         for h in [0.02f32, 0.1, 1.0] {
             let k = K::new(h);
-            assert!(
-                (integral(k) - 1.0).abs() < 1e-3,
-                "{k:?}: integral {}",
-                integral(k)
-            );
+            assert!((integral(k) - 1.0).abs() < 1e-3, "{k:?}: integral {}", integral(k));
             assert_eq!(k.w(h), 0.0);
             assert_eq!(k.w(1.5 * h), 0.0);
             assert_eq!(k.grad(Vec3A::new(h, 0.0, 0.0)), Vec3A::ZERO);
             assert_eq!(k.grad(Vec3A::ZERO), Vec3A::ZERO);
-            for x in [
-                Vec3A::new(0.1, 0.2, -0.3),
-                Vec3A::new(0.45, 0.0, 0.1),
-                Vec3A::new(-0.3, 0.5, 0.6),
-            ] {
+            for x in [Vec3A::new(0.1, 0.2, -0.3), Vec3A::new(0.45, 0.0, 0.1), Vec3A::new(-0.3, 0.5, 0.6)] {
                 let x = x * h;
                 // Odd gradient.
                 assert_eq!(k.grad(-x), -k.grad(x));
@@ -188,10 +172,7 @@ mod tests {
                 let e = 1e-3 * h;
                 let dwdr = (k.w(r + e) - k.w(r - e)) / (2.0 * e);
                 let g = k.grad(x).dot(x / r);
-                assert!(
-                    (g - dwdr).abs() <= 2e-3 * dwdr.abs().max(k.w0() / h),
-                    "{k:?} r {r}: {g} vs {dwdr}"
-                );
+                assert!((g - dwdr).abs() <= 2e-3 * dwdr.abs().max(k.w0() / h), "{k:?} r {r}: {g} vs {dwdr}");
                 // The Laplacian weight is negative (W decreases) inside the support.
                 assert!(k.laplacian_weight(x) < 0.0);
             }
@@ -212,9 +193,6 @@ mod tests {
     fn dispatch_picks_the_scene_kernel() {
         assert_eq!(w0(KernelKind::CubicSpline, 1.0), CubicSpline::new(1.0).w0());
         assert_eq!(w0(KernelKind::WendlandC2, 1.0), WendlandC2::new(1.0).w0());
-        assert_ne!(
-            w0(KernelKind::CubicSpline, 1.0),
-            w0(KernelKind::WendlandC2, 1.0)
-        );
+        assert_ne!(w0(KernelKind::CubicSpline, 1.0), w0(KernelKind::WendlandC2, 1.0));
     }
 }

@@ -22,9 +22,7 @@ pub use column::Column;
 pub use phase::Phase;
 pub use pipeline::{BuildError, Pipeline, PipelineSpec, RunError, StageEntry, StepRecord};
 pub use scene::SceneConfig;
-pub use stage::{
-    Access, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext,
-};
+pub use stage::{Access, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext};
 pub use stats::SceneStats;
 pub use store::{Changes, ParticleStore, PhaseStore, StoreError};
 

@@ -13,20 +13,11 @@ use crate::scene::Aabb;
 #[derive(Debug, Error, PartialEq)]
 pub enum NeighborError {
     #[error("particle at row {index} is at {position:?} m, outside the domain {min:?}..{max:?} m")]
-    OutsideDomain {
-        index: usize,
-        position: [f32; 3],
-        min: [f32; 3],
-        max: [f32; 3],
-    },
+    OutsideDomain { index: usize, position: [f32; 3], min: [f32; 3], max: [f32; 3] },
     #[error(
         "the grid would need {cells} cells (cell {cell_m} m over {extent:?} m); raise the spacing or shrink the domain"
     )]
-    TooManyCells {
-        cells: u64,
-        cell_m: f32,
-        extent: [f32; 3],
-    },
+    TooManyCells { cells: u64, cell_m: f32, extent: [f32; 3] },
 }
 
 /// Particles sorted into cells.
@@ -54,9 +45,8 @@ impl Grid {
         cell_m: f32,
     ) -> Result<Grid, NeighborError> {
         let skipped = |i: usize| skip.is_some_and(|s| s[i]);
-        if let Some(index) = (0..positions.len())
-            .into_par_iter()
-            .find_first(|&i| !skipped(i) && !domain.contains(positions[i]))
+        if let Some(index) =
+            (0..positions.len()).into_par_iter().find_first(|&i| !skipped(i) && !domain.contains(positions[i]))
         {
             return Err(NeighborError::OutsideDomain {
                 index,
@@ -70,16 +60,9 @@ impl Grid {
             .enumerate()
             .filter(|(i, _)| !skipped(*i))
             .map(|(_, p)| (*p, *p))
-            .reduce(
-                || (Vec3A::splat(f32::MAX), Vec3A::splat(f32::MIN)),
-                |a, b| (a.0.min(b.0), a.1.max(b.1)),
-            );
+            .reduce(|| (Vec3A::splat(f32::MAX), Vec3A::splat(f32::MIN)), |a, b| (a.0.min(b.0), a.1.max(b.1)));
         if lo.x > hi.x {
-            return Ok(Grid {
-                cell_m,
-                inv_cell: 1.0 / cell_m,
-                ..Default::default()
-            });
+            return Ok(Grid { cell_m, inv_cell: 1.0 / cell_m, ..Default::default() });
         }
         let inv_cell = 1.0 / cell_m;
         let origin = lo;
@@ -87,30 +70,13 @@ impl Grid {
         let dims = [0, 1, 2].map(|a| (ext[a] * inv_cell).floor() as i32 + 1);
         let cells = dims.iter().map(|&d| d as u64).product::<u64>();
         if cells > MAX_CELLS {
-            return Err(NeighborError::TooManyCells {
-                cells,
-                cell_m,
-                extent: ext.to_array(),
-            });
+            return Err(NeighborError::TooManyCells { cells, cell_m, extent: ext.to_array() });
         }
-        let mut g = Grid {
-            origin,
-            cell_m,
-            inv_cell,
-            dims,
-            cell_start: Vec::new(),
-            sorted: Vec::new(),
-        };
+        let mut g = Grid { origin, cell_m, inv_cell, dims, cell_start: Vec::new(), sorted: Vec::new() };
         let cell_of: Vec<u32> = positions
             .par_iter()
             .enumerate()
-            .map(|(i, p)| {
-                if skipped(i) {
-                    u32::MAX
-                } else {
-                    g.cell_index(*p)
-                }
-            })
+            .map(|(i, p)| if skipped(i) { u32::MAX } else { g.cell_index(*p) })
             .collect();
         // Counting sort: count, prefix sum, scatter in row order (deterministic order within a cell).
         let mut start = vec![0u32; cells as usize + 1];
@@ -144,6 +110,11 @@ impl Grid {
         let c = self.coords(p);
         let c = [0, 1, 2].map(|a| c[a].clamp(0, self.dims[a] - 1));
         (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as u32
+    }
+
+    /// Cell edge, m.
+    pub fn cell_m(&self) -> f32 {
+        self.cell_m
     }
 
     /// Number of particles in the grid.
@@ -214,6 +185,27 @@ impl NeighborList {
         self.indices.len()
     }
 
+    /// The reverse lists: for each of the `grid_rows` grid particles, the queries that have it as a neighbour,
+    /// in query order (deterministic counting sort, O(pairs)).
+    pub fn transpose(&self, grid_rows: usize) -> NeighborList {
+        let mut offsets = vec![0u32; grid_rows + 1];
+        for &j in &self.indices {
+            offsets[j as usize + 1] += 1;
+        }
+        for k in 0..grid_rows {
+            offsets[k + 1] += offsets[k];
+        }
+        let mut fill = offsets.clone();
+        let mut indices = vec![0u32; self.indices.len()];
+        for i in 0..self.rows() {
+            for &j in self.of(i) {
+                indices[fill[j as usize] as usize] = i as u32;
+                fill[j as usize] += 1;
+            }
+        }
+        NeighborList { offsets, indices }
+    }
+
     /// For every query position, the grid particles strictly within `radius` (excluding the query itself when
     /// `same_set`). Rows with `skip[i]` get no neighbours.
     pub fn build(
@@ -237,8 +229,7 @@ impl NeighborList {
                     let before = idx.len();
                     if !skip.is_some_and(|s| s[i]) {
                         grid.for_each_candidate(p, |j| {
-                            if (same_set && j as usize == i)
-                                || (p - grid_positions[j as usize]).length_squared() >= r2
+                            if (same_set && j as usize == i) || (p - grid_positions[j as usize]).length_squared() >= r2
                             {
                                 return;
                             }
@@ -270,10 +261,7 @@ mod tests {
     use super::*;
 
     fn domain() -> Aabb {
-        Aabb {
-            min: Vec3A::splat(-1.0),
-            max: Vec3A::splat(1.0),
-        }
+        Aabb { min: Vec3A::splat(-1.0), max: Vec3A::splat(1.0) }
     }
 
     #[test]
@@ -286,9 +274,56 @@ mod tests {
     }
 
     #[test]
+    fn transpose_reverses_every_pair() {
+        let l = NeighborList { offsets: vec![0, 2, 2, 3], indices: vec![1, 3, 1] };
+        let t = l.transpose(4);
+        assert_eq!(t.of(0), &[] as &[u32]);
+        assert_eq!(t.of(1), &[0, 2]);
+        assert_eq!(t.of(2), &[] as &[u32]);
+        assert_eq!(t.of(3), &[0]);
+        assert_eq!(t.transpose(3), l);
+    }
+
+    #[test]
     fn an_empty_set_has_no_neighbours() {
         let g = Grid::build(&[], None, &domain(), 0.1).expect("grid");
         let l = NeighborList::build(&[Vec3A::ZERO], None, &g, &[], 0.1, false);
         assert_eq!(l.of(0), &[] as &[u32]);
+    }
+}
+
+/// Name of the neighbour resource in [`crate::stage::Resources`].
+pub const NEIGHBORS: &str = "neighbors";
+
+/// The neighbour lists of one step, per (query phase, grid phase) pair, within the support radius.
+#[derive(Debug, Clone, Default)]
+pub struct Neighbors {
+    /// Search radius (the kernel support), m.
+    pub radius_m: f32,
+    lists: Vec<((crate::Phase, crate::Phase), NeighborList)>,
+}
+
+impl Neighbors {
+    pub fn new(radius_m: f32) -> Self {
+        Neighbors { radius_m, lists: Vec::new() }
+    }
+
+    pub fn insert(&mut self, query: crate::Phase, grid: crate::Phase, list: NeighborList) {
+        self.lists.retain(|(k, _)| *k != (query, grid));
+        self.lists.push(((query, grid), list));
+    }
+
+    /// Neighbours in `grid` of each particle of `query`.
+    pub fn get(&self, query: crate::Phase, grid: crate::Phase) -> Option<&NeighborList> {
+        self.lists.iter().find(|(k, _)| *k == (query, grid)).map(|(_, l)| l)
+    }
+
+    /// Like [`Neighbors::get`], with an error that says which pair to add to the neighbour search.
+    pub fn require(&self, query: crate::Phase, grid: crate::Phase) -> Result<&NeighborList, crate::StageError> {
+        self.get(query, grid).ok_or_else(|| {
+            crate::StageError::Failed(format!(
+                "no {query}-{grid} neighbour lists: add [\"{query}\", \"{grid}\"] to the neighbor_search stage's pairs"
+            ))
+        })
     }
 }

@@ -17,10 +17,7 @@ use crate::block::Block;
 use crate::phase::Phase;
 use crate::scene::{SceneConfig, SceneProblem, TimeStepPolicy};
 use crate::schedule::{self, Schedule, ScheduleError, StageNode};
-use crate::stage::{
-    Mode, ParamProblem, Resources, SetupContext, Stage, StageError, StageReport, StepContext,
-    Target,
-};
+use crate::stage::{Mode, ParamProblem, Resources, SetupContext, Stage, StageError, StageReport, StepContext, Target};
 use crate::stats::SceneStats;
 use crate::store::{Changes, ParticleStore, StoreError};
 
@@ -56,24 +53,11 @@ pub enum BuildError {
     #[error("block {index}: {}: {} (value {})", .problem.key, .problem.message, .problem.value)]
     Block { index: usize, problem: ParamProblem },
     #[error("block {index}: particle at {position:?} m lies outside the domain {min:?}..{max:?} m")]
-    OutsideDomain {
-        index: usize,
-        position: [f32; 3],
-        min: [f32; 3],
-        max: [f32; 3],
-    },
+    OutsideDomain { index: usize, position: [f32; 3], min: [f32; 3], max: [f32; 3] },
     #[error("blocks {first} and {second} overlap: {what}")]
-    Overlap {
-        first: usize,
-        second: usize,
-        what: String,
-    },
+    Overlap { first: usize, second: usize, what: String },
     #[error("stage `{stage}`: {}: {} (value {})", .problem.key, .problem.message, .problem.value)]
-    StageParam {
-        stage: String,
-        index: usize,
-        problem: ParamProblem,
-    },
+    StageParam { stage: String, index: usize, problem: ParamProblem },
     #[error(transparent)]
     Schedule(#[from] ScheduleError),
     #[error("stage `{stage}`: {source}")]
@@ -88,12 +72,7 @@ pub enum BuildError {
 #[derive(Debug, Error)]
 pub enum RunError {
     #[error("stage `{stage}` failed at step {step} (t = {time_s:.6} s): {source}")]
-    Stage {
-        stage: String,
-        step: u64,
-        time_s: f64,
-        source: StageError,
-    },
+    Stage { stage: String, step: u64, time_s: f64, source: StageError },
     #[error(
         "non-finite value after stage `{stage}` at step {step}: {phase}.{attribute} of particle id {particle_id} (row {index}) is {value}"
     )]
@@ -106,6 +85,10 @@ pub enum RunError {
         index: usize,
         value: String,
     },
+    #[error(
+        "unstable at step {step} (t = {time_s:.6} s): {quantity} = {value} exceeds scene.max_speed_m_s = {limit} after stage `{stage}`, which last wrote the velocity; reduce the time step (or the CFL number) or raise the limit"
+    )]
+    Unstable { stage: String, step: u64, time_s: f64, quantity: String, value: f64, limit: f64 },
     #[error("applying emission/deletion after step {step}: {source}")]
     Changes { step: u64, source: StoreError },
 }
@@ -162,9 +145,7 @@ pub struct Pipeline {
 
 /// FNV-1a, to derive each stage's random stream from the seed and its name.
 fn name_hash(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
-        (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3)
-    })
+    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3))
 }
 
 /// Stage types (from their registered examples) that write or accumulate `target`.
@@ -172,11 +153,8 @@ pub fn providers_of(target: &Target) -> Vec<String> {
     crate::stage::stage_infos()
         .into_iter()
         .filter(|info| {
-            example_stage(info).is_some_and(|s| {
-                s.accesses()
-                    .iter()
-                    .any(|a| a.mode != Mode::Read && a.target.key() == target.key())
-            })
+            example_stage(info)
+                .is_some_and(|s| s.accesses().iter().any(|a| a.mode != Mode::Read && a.target.key() == target.key()))
         })
         .map(|info| info.type_name.to_string())
         .collect()
@@ -192,11 +170,7 @@ impl Pipeline {
     /// Validates the spec, generates the initial particles, builds the schedule, allocates columns and
     /// prepares every stage. `threads` overrides `scene.threads` when given.
     pub fn build(spec: PipelineSpec, threads: Option<usize>) -> Result<Self, BuildError> {
-        let PipelineSpec {
-            scene,
-            blocks,
-            stages,
-        } = spec;
+        let PipelineSpec { scene, blocks, stages } = spec;
         if let Some(p) = scene.validate().into_iter().next() {
             return Err(BuildError::Scene(p));
         }
@@ -207,11 +181,7 @@ impl Pipeline {
         }
         for (index, s) in stages.iter().enumerate() {
             if let Some(problem) = s.stage.validate(&scene).into_iter().next() {
-                return Err(BuildError::StageParam {
-                    stage: s.name.clone(),
-                    index,
-                    problem,
-                });
+                return Err(BuildError::StageParam { stage: s.name.clone(), index, problem });
             }
         }
 
@@ -226,25 +196,16 @@ impl Pipeline {
                 store
                     .phase_mut(phase)
                     .ensure(d)
-                    .map_err(|source| BuildError::Store {
-                        stage: format!("block {index}"),
-                        source,
-                    })?;
+                    .map_err(|source| BuildError::Store { stage: format!("block {index}"), source })?;
                 initialised.insert((phase, d.name.to_string()));
             }
             let range = b
                 .generate(&scene, &mut store)
-                .map_err(|source| BuildError::Store {
-                    stage: format!("block {index}"),
-                    source,
-                })?;
+                .map_err(|source| BuildError::Store { stage: format!("block {index}"), source })?;
             let x = store
                 .phase(phase)
                 .vec3(attrs::POSITION.name)
-                .map_err(|source| BuildError::Store {
-                    stage: format!("block {index}"),
-                    source,
-                })?;
+                .map_err(|source| BuildError::Store { stage: format!("block {index}"), source })?;
             if let Some(p) = x[range.clone()].iter().find(|p| !domain.contains(**p)) {
                 return Err(BuildError::OutsideDomain {
                     index,
@@ -258,11 +219,7 @@ impl Pipeline {
         check_overlaps(&scene, &blocks, &ranges, &store)?;
         if scene.reorder_every_steps > 0 {
             for ph in Phase::ALL {
-                crate::reorder::reorder_by_cell(
-                    store.phase_mut(ph),
-                    scene.domain().min,
-                    scene.support_m(),
-                );
+                crate::reorder::reorder_by_cell(store.phase_mut(ph), scene.domain().min, scene.support_m());
             }
         }
 
@@ -292,28 +249,18 @@ impl Pipeline {
                     store
                         .phase_mut(phase)
                         .ensure(&attr)
-                        .map_err(|source| BuildError::Store {
-                            stage: entry.name.clone(),
-                            source,
-                        })?;
+                        .map_err(|source| BuildError::Store { stage: entry.name.clone(), source })?;
                 }
             }
             let rng = Pcg64Mcg::seed_from_u64(scene.seed ^ name_hash(&entry.name));
-            slots.push(Slot {
-                entry,
-                written,
-                rng,
-            });
+            slots.push(Slot { entry, written, rng });
         }
 
         let threads = threads.unwrap_or(scene.threads);
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(threads)
             .build()
-            .map_err(|e| BuildError::Threads {
-                threads,
-                message: e.to_string(),
-            })?;
+            .map_err(|e| BuildError::Threads { threads, message: e.to_string() })?;
         let mut p = Pipeline {
             scene,
             store,
@@ -328,27 +275,12 @@ impl Pipeline {
             stop_at_s: None,
             current: None,
         };
-        let Pipeline {
-            slots,
-            store,
-            resources,
-            scene,
-            pool,
-            schedule,
-            ..
-        } = &mut p;
+        let Pipeline { slots, store, resources, scene, pool, schedule, .. } = &mut p;
         for &i in &schedule.order {
             let slot = &mut slots[i];
-            let mut ctx = SetupContext {
-                store,
-                resources,
-                scene,
-            };
+            let mut ctx = SetupContext { store, resources, scene };
             pool.install(|| slot.entry.stage.prepare(&mut ctx))
-                .map_err(|source| BuildError::Prepare {
-                    stage: slot.entry.name.clone(),
-                    source,
-                })?;
+                .map_err(|source| BuildError::Prepare { stage: slot.entry.name.clone(), source })?;
         }
         Ok(p)
     }
@@ -386,11 +318,7 @@ impl Pipeline {
 
     /// Stage names in execution order.
     pub fn stage_names(&self) -> Vec<&str> {
-        self.schedule
-            .order
-            .iter()
-            .map(|&i| self.slots[i].entry.name.as_str())
-            .collect()
+        self.schedule.order.iter().map(|&i| self.slots[i].entry.name.as_str()).collect()
     }
 
     /// The stage entries in file order.
@@ -419,23 +347,13 @@ impl Pipeline {
     pub fn next_dt(&self) -> (f32, Option<f64>) {
         let dt = match self.scene.time_step {
             TimeStepPolicy::Fixed { dt_s } => dt_s,
-            TimeStepPolicy::Cfl {
-                cfl,
-                min_dt_s,
-                max_dt_s,
-            } => {
+            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
                 let v = self.max_speed();
-                let dt = if v > 0.0 {
-                    cfl * self.scene.spacing_m / v
-                } else {
-                    max_dt_s
-                };
+                let dt = if v > 0.0 { cfl * self.scene.spacing_m / v } else { max_dt_s };
                 dt.clamp(min_dt_s, max_dt_s)
             }
         };
-        let stop = self
-            .stop_at_s
-            .map_or(self.scene.end_time_s, |t| t.min(self.scene.end_time_s));
+        let stop = self.stop_at_s.map_or(self.scene.end_time_s, |t| t.min(self.scene.end_time_s));
         let left = stop - self.time_s;
         let d = f64::from(dt);
         if left <= 0.0 {
@@ -462,19 +380,7 @@ impl Pipeline {
         }
         let check = self.check_finite || self.scene.check_finite;
         let mut timings = Vec::with_capacity(self.slots.len());
-        let Pipeline {
-            slots,
-            store,
-            changes,
-            resources,
-            scene,
-            pool,
-            schedule,
-            time_s,
-            step,
-            current,
-            ..
-        } = self;
+        let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
         for &i in &schedule.order {
             *current = Some(i);
             let slot = &mut slots[i];
@@ -489,14 +395,12 @@ impl Pipeline {
                 step: *step,
                 rng: &mut slot.rng,
             };
-            let report = pool
-                .install(|| slot.entry.stage.run(&mut ctx))
-                .map_err(|source| RunError::Stage {
-                    stage: slot.entry.name.clone(),
-                    step: *step,
-                    time_s: *time_s,
-                    source,
-                })?;
+            let report = pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
+                stage: slot.entry.name.clone(),
+                step: *step,
+                time_s: *time_s,
+                source,
+            })?;
             let wall_s = start.elapsed().as_secs_f64();
             if check {
                 for (phase, attr) in &slot.written {
@@ -516,20 +420,31 @@ impl Pipeline {
                     }
                 }
             }
-            timings.push(StageTiming {
-                name: slot.entry.name.clone(),
-                wall_s,
-                report,
-            });
+            timings.push(StageTiming { name: slot.entry.name.clone(), wall_s, report });
         }
         *current = None;
-        let (removed, inserted) =
-            store
-                .apply_changes(changes)
-                .map_err(|source| RunError::Changes {
+        if let Some(limit) = scene.max_speed_m_s {
+            let v = max_speed_nan(store);
+            if v.is_nan() || v > limit {
+                let stage = schedule
+                    .order
+                    .iter()
+                    .rev()
+                    .map(|&k| &slots[k])
+                    .find(|s| s.written.iter().any(|(ph, a)| *ph != Phase::Boundary && a.name == attrs::VELOCITY.name))
+                    .map_or_else(|| "(none)".to_string(), |s| s.entry.name.clone());
+                return Err(RunError::Unstable {
+                    stage,
                     step: *step,
-                    source,
-                })?;
+                    time_s: *time_s,
+                    quantity: "max speed (m/s)".into(),
+                    value: f64::from(v),
+                    limit: f64::from(limit),
+                });
+            }
+        }
+        let (removed, inserted) =
+            store.apply_changes(changes).map_err(|source| RunError::Changes { step: *step, source })?;
         *time_s = lands_on.unwrap_or(*time_s + f64::from(dt_s));
         *step += 1;
         let every = u64::from(scene.reorder_every_steps);
@@ -552,10 +467,27 @@ impl Pipeline {
         })
     }
 
-    /// Scene statistics of the current state.
+    /// Scene statistics of the current state, with the statistics the stages contribute.
     pub fn stats(&self) -> SceneStats {
-        SceneStats::compute(&self.store, &self.scene, self.time_s, self.step)
+        let mut s = SceneStats::compute(&self.store, &self.scene, self.time_s, self.step);
+        for slot in &self.slots {
+            s.extra.extend(slot.entry.stage.frame_stats(&self.store, &self.scene));
+        }
+        s
     }
+}
+
+/// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
+fn max_speed_nan(store: &ParticleStore) -> f32 {
+    use rayon::prelude::*;
+    let nan_max = |a: f32, b: f32| {
+        if a.is_nan() || b.is_nan() { f32::NAN } else { a.max(b) }
+    };
+    [Phase::Lava, Phase::Smoke]
+        .iter()
+        .filter_map(|&ph| store.phase(ph).vec3(attrs::VELOCITY.name).ok())
+        .map(|v| v.par_iter().map(|x| x.length()).reduce(|| 0.0, nan_max))
+        .fold(0.0, nan_max)
 }
 
 /// Fluid boxes must not overlap each other, and no fluid particle may sit closer than half a spacing to a
@@ -572,18 +504,13 @@ fn check_overlaps(
             if let (Some(a), Some(b)) = (regions[i], regions[j])
                 && a.overlaps(&b)
             {
-                return Err(BuildError::Overlap {
-                    first: i,
-                    second: j,
-                    what: "the fluid boxes intersect".into(),
-                });
+                return Err(BuildError::Overlap { first: i, second: j, what: "the fluid boxes intersect".into() });
             }
         }
     }
-    let (Ok(fx), Ok(bx)) = (
-        store.phase(Phase::Lava).vec3(attrs::POSITION.name),
-        store.phase(Phase::Boundary).vec3(attrs::POSITION.name),
-    ) else {
+    let (Ok(fx), Ok(bx)) =
+        (store.phase(Phase::Lava).vec3(attrs::POSITION.name), store.phase(Phase::Boundary).vec3(attrs::POSITION.name))
+    else {
         return Ok(());
     };
     if bx.is_empty() || fx.is_empty() {
@@ -591,26 +518,17 @@ fn check_overlaps(
     }
     let r = 0.5 * scene.spacing_m * 0.999;
     let cell = |p: glam::Vec3A| ((p / r).floor()).as_ivec3().to_array();
-    let mut grid: std::collections::HashMap<[i32; 3], Vec<usize>> =
-        std::collections::HashMap::new();
+    let mut grid: std::collections::HashMap<[i32; 3], Vec<usize>> = std::collections::HashMap::new();
     for (k, p) in bx.iter().enumerate() {
         grid.entry(cell(*p)).or_default().push(k);
     }
-    let block_of = |phase: Phase, k: usize| {
-        ranges
-            .iter()
-            .position(|(ph, rg)| *ph == phase && rg.contains(&k))
-    };
+    let block_of = |phase: Phase, k: usize| ranges.iter().position(|(ph, rg)| *ph == phase && rg.contains(&k));
     for (k, p) in fx.iter().enumerate() {
         let c = cell(*p);
         for dx in -1..=1 {
             for dy in -1..=1 {
                 for dz in -1..=1 {
-                    for &b in grid
-                        .get(&[c[0] + dx, c[1] + dy, c[2] + dz])
-                        .into_iter()
-                        .flatten()
-                    {
+                    for &b in grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]).into_iter().flatten() {
                         if p.distance(bx[b]) < r {
                             return Err(BuildError::Overlap {
                                 first: block_of(Phase::Lava, k).unwrap_or(0),

@@ -43,10 +43,7 @@ mod tests {
         let sums: Vec<u64> = [1, 2, 3, 8]
             .iter()
             .map(|&t| {
-                let pool = rayon::ThreadPoolBuilder::new()
-                    .num_threads(t)
-                    .build()
-                    .expect("pool");
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(t).build().expect("pool");
                 pool.install(|| sum_f64(n, f)).to_bits()
             })
             .collect();

@@ -22,10 +22,7 @@ fn spread(v: u64) -> u64 {
 /// Morton code of the cell of `p` in a grid of `cell_m` cells anchored at `origin` (coordinates clamped to the
 /// 2^21 cells per axis the code holds).
 pub fn morton_key(p: Vec3A, origin: Vec3A, cell_m: f32) -> u64 {
-    let c = ((p - origin) / cell_m)
-        .floor()
-        .max(Vec3A::ZERO)
-        .min(Vec3A::splat(2_097_151.0));
+    let c = ((p - origin) / cell_m).floor().max(Vec3A::ZERO).min(Vec3A::splat(2_097_151.0));
     spread(c.x as u64) | spread(c.y as u64) << 1 | spread(c.z as u64) << 2
 }
 
@@ -34,10 +31,7 @@ pub fn reorder_by_cell(phase: &mut PhaseStore, origin: Vec3A, cell_m: f32) {
     let Ok(x) = phase.vec3(attrs::POSITION.name) else {
         return;
     };
-    let keys: Vec<u64> = x
-        .par_iter()
-        .map(|p| morton_key(*p, origin, cell_m))
-        .collect();
+    let keys: Vec<u64> = x.par_iter().map(|p| morton_key(*p, origin, cell_m)).collect();
     if keys.windows(2).all(|w| w[0] <= w[1]) {
         return;
     }

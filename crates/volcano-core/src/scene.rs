@@ -21,11 +21,7 @@ pub enum TimeStepPolicy {
     /// The same dt every step.
     Fixed { dt_s: f32 },
     /// dt = cfl * spacing / max speed (lava and smoke), clamped to [min_dt_s, max_dt_s].
-    Cfl {
-        cfl: f32,
-        min_dt_s: f32,
-        max_dt_s: f32,
-    },
+    Cfl { cfl: f32, min_dt_s: f32, max_dt_s: f32 },
 }
 
 /// How to treat two stages that write the same attribute with no order between them but file order.
@@ -90,6 +86,10 @@ pub struct SceneConfig {
     /// boundary particles are sorted once at the start whenever this is non-zero.
     #[serde(default)]
     pub reorder_every_steps: u32,
+    /// Stability limit: a run whose fastest lava or smoke particle exceeds this speed (or whose speed is NaN)
+    /// stops as unstable, naming the stage that last wrote the velocity, m/s.
+    #[serde(default)]
+    pub max_speed_m_s: Option<f32>,
 }
 
 /// A scene value out of range: the `[scene]` key, its value and why.
@@ -116,10 +116,7 @@ impl SceneConfig {
     }
 
     pub fn domain(&self) -> Aabb {
-        Aabb {
-            min: self.domain_min_m.into(),
-            max: self.domain_max_m.into(),
-        }
+        Aabb { min: self.domain_min_m.into(), max: self.domain_max_m.into() }
     }
 
     /// Every out-of-range value (empty when the scene is valid).
@@ -127,20 +124,11 @@ impl SceneConfig {
         let mut out = Vec::new();
         let mut check = |ok: bool, key: &'static str, value: String, message: &str| {
             if !ok {
-                out.push(SceneProblem {
-                    key,
-                    value,
-                    message: message.to_string(),
-                });
+                out.push(SceneProblem { key, value, message: message.to_string() });
             }
         };
         let pos = |x: f64| x.is_finite() && x > 0.0;
-        check(
-            pos(self.spacing_m.into()),
-            "spacing_m",
-            self.spacing_m.to_string(),
-            "must be a finite number > 0",
-        );
+        check(pos(self.spacing_m.into()), "spacing_m", self.spacing_m.to_string(), "must be a finite number > 0");
         check(
             self.support_factor.is_finite() && self.support_factor >= 1.0,
             "support_factor",
@@ -171,44 +159,23 @@ impl SceneConfig {
             format!("{:?}", self.gravity_m_s2),
             "must be finite",
         );
-        let finite = self
-            .domain_min_m
-            .iter()
-            .chain(&self.domain_max_m)
-            .all(|v| v.is_finite());
+        let finite = self.domain_min_m.iter().chain(&self.domain_max_m).all(|v| v.is_finite());
         check(
             finite && (0..3).all(|a| self.domain_max_m[a] > self.domain_min_m[a]),
             "domain_max_m",
-            format!(
-                "{:?} (domain_min_m = {:?})",
-                self.domain_max_m, self.domain_min_m
-            ),
+            format!("{:?} (domain_min_m = {:?})", self.domain_max_m, self.domain_min_m),
             "the domain is empty: every component of domain_max_m must exceed domain_min_m",
         );
+        if let Some(v) = self.max_speed_m_s {
+            check(pos(v.into()), "max_speed_m_s", v.to_string(), "must be a finite speed > 0");
+        }
         match self.time_step {
-            TimeStepPolicy::Fixed { dt_s } => check(
-                pos(dt_s.into()),
-                "time_step.dt_s",
-                dt_s.to_string(),
-                "must be a finite number > 0",
-            ),
-            TimeStepPolicy::Cfl {
-                cfl,
-                min_dt_s,
-                max_dt_s,
-            } => {
-                check(
-                    pos(cfl.into()),
-                    "time_step.cfl",
-                    cfl.to_string(),
-                    "must be a finite number > 0",
-                );
-                check(
-                    pos(min_dt_s.into()),
-                    "time_step.min_dt_s",
-                    min_dt_s.to_string(),
-                    "must be a finite number > 0",
-                );
+            TimeStepPolicy::Fixed { dt_s } => {
+                check(pos(dt_s.into()), "time_step.dt_s", dt_s.to_string(), "must be a finite number > 0")
+            }
+            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
+                check(pos(cfl.into()), "time_step.cfl", cfl.to_string(), "must be a finite number > 0");
+                check(pos(min_dt_s.into()), "time_step.min_dt_s", min_dt_s.to_string(), "must be a finite number > 0");
                 check(
                     pos(max_dt_s.into()) && max_dt_s >= min_dt_s,
                     "time_step.max_dt_s",

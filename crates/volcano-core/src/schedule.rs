@@ -61,42 +61,21 @@ impl fmt::Display for EdgeReason {
 #[derive(Debug, Error, PartialEq)]
 pub enum ScheduleError {
     #[error("cycle: {} (via {})", .stages.join(" -> "), .ties.join(", "))]
-    Cycle {
-        stages: Vec<String>,
-        ties: Vec<String>,
-    },
+    Cycle { stages: Vec<String>, ties: Vec<String> },
     #[error(
         "stages `{first}` and `{second}` both write {target} with no order between them; add `after = [\"{first}\"]` to `{second}` (or set scene.ambiguity = \"warn\")"
     )]
-    Ambiguity {
-        first: String,
-        second: String,
-        target: String,
-    },
-    #[error(
-        "stage `{stage}`: `after` names `{missing}`, which is not a stage of this pipeline (stages: {known})"
-    )]
-    UnknownAfter {
-        stage: String,
-        missing: String,
-        known: String,
-    },
+    Ambiguity { first: String, second: String, target: String },
+    #[error("stage `{stage}`: `after` names `{missing}`, which is not a stage of this pipeline (stages: {known})")]
+    UnknownAfter { stage: String, missing: String, known: String },
     #[error("two stages are named `{name}`: give one of them another `name = \"...\"`")]
     DuplicateName { name: String },
     #[error("stage `{stage}` reads {target}, which no block initialises and no stage writes{}", providers_hint(.providers))]
-    MissingInput {
-        stage: String,
-        target: String,
-        providers: Vec<String>,
-    },
+    MissingInput { stage: String, target: String, providers: Vec<String> },
 }
 
 fn providers_hint(p: &[String]) -> String {
-    if p.is_empty() {
-        String::new()
-    } else {
-        format!("; stage types that write it: {}", p.join(", "))
-    }
+    if p.is_empty() { String::new() } else { format!("; stage types that write it: {}", p.join(", ")) }
 }
 
 /// A warning the schedule found (an ambiguity at level `warn`).
@@ -128,24 +107,18 @@ pub fn build(
     let mut names = BTreeMap::new();
     for (i, n) in nodes.iter().enumerate() {
         if names.insert(n.name.as_str(), i).is_some() {
-            return Err(ScheduleError::DuplicateName {
-                name: n.name.clone(),
-            });
+            return Err(ScheduleError::DuplicateName { name: n.name.clone() });
         }
     }
 
     // Missing inputs: a read of something that nothing provides.
     for n in nodes {
         for a in n.accesses.iter().filter(|a| a.mode == Mode::Read) {
-            let provided_by_stage = nodes.iter().any(|m| {
-                m.accesses
-                    .iter()
-                    .any(|b| b.mode != Mode::Read && b.target.key() == a.target.key())
-            });
+            let provided_by_stage = nodes
+                .iter()
+                .any(|m| m.accesses.iter().any(|b| b.mode != Mode::Read && b.target.key() == a.target.key()));
             let initialised = match a.target {
-                Target::Attr { phase, attr } => {
-                    initialised.contains(&(phase, attr.name.to_string()))
-                }
+                Target::Attr { phase, attr } => initialised.contains(&(phase, attr.name.to_string())),
                 Target::Resource(_) => false,
             };
             if !provided_by_stage && !initialised {
@@ -161,10 +134,7 @@ pub fn build(
     let mut graph: DiGraph<usize, Vec<EdgeReason>> = DiGraph::new();
     let idx: Vec<NodeIndex> = (0..nodes.len()).map(|i| graph.add_node(i)).collect();
     let mut edges: BTreeMap<(usize, usize), Vec<EdgeReason>> = BTreeMap::new();
-    let add = |edges: &mut BTreeMap<(usize, usize), Vec<EdgeReason>>,
-               a: usize,
-               b: usize,
-               r: EdgeReason| {
+    let add = |edges: &mut BTreeMap<(usize, usize), Vec<EdgeReason>>, a: usize, b: usize, r: EdgeReason| {
         if a != b {
             let e = edges.entry((a, b)).or_default();
             if !e.contains(&r) {
@@ -178,11 +148,7 @@ pub fn build(
     let mut per_target: BTreeMap<(u8, &'static str), Uses> = BTreeMap::new();
     for (i, n) in nodes.iter().enumerate() {
         for a in n.accesses.iter().filter(|a| a.mode != Mode::Emit) {
-            per_target
-                .entry(a.target.key())
-                .or_insert((a.target, Vec::new()))
-                .1
-                .push((i, a.mode));
+            per_target.entry(a.target.key()).or_insert((a.target, Vec::new())).1.push((i, a.mode));
         }
     }
     let mut waw_pairs = Vec::new();
@@ -242,11 +208,7 @@ pub fn build(
                 return Err(ScheduleError::UnknownAfter {
                     stage: n.name.clone(),
                     missing: a.clone(),
-                    known: nodes
-                        .iter()
-                        .map(|m| m.name.as_str())
-                        .collect::<Vec<_>>()
-                        .join(", "),
+                    known: nodes.iter().map(|m| m.name.as_str()).collect::<Vec<_>>().join(", "),
                 });
             };
             add(&mut edges, j, i, EdgeReason::Explicit);
@@ -279,10 +241,7 @@ pub fn build(
             }
             let mut stages: Vec<String> = members.iter().map(|&m| nodes[m].name.clone()).collect();
             stages.push(nodes[members[0]].name.clone());
-            return Err(ScheduleError::Cycle {
-                stages,
-                ties: ties.into_iter().collect(),
-            });
+            return Err(ScheduleError::Cycle { stages, ties: ties.into_iter().collect() });
         }
     }
 
@@ -292,9 +251,7 @@ pub fn build(
         let mut without_waw: DiGraph<usize, ()> = DiGraph::new();
         let idx2: Vec<NodeIndex> = (0..nodes.len()).map(|i| without_waw.add_node(i)).collect();
         for (&(a, b), r) in &edges {
-            if r.iter()
-                .any(|x| !matches!(x, EdgeReason::WriteAfterWrite(_)))
-            {
+            if r.iter().any(|x| !matches!(x, EdgeReason::WriteAfterWrite(_))) {
                 without_waw.add_edge(idx2[a], idx2[b], ());
             }
         }
@@ -319,10 +276,8 @@ pub fn build(
         indeg[b] += 1;
         succ[a].push(b);
     }
-    let mut ready: std::collections::BinaryHeap<std::cmp::Reverse<usize>> = (0..n)
-        .filter(|&i| indeg[i] == 0)
-        .map(std::cmp::Reverse)
-        .collect();
+    let mut ready: std::collections::BinaryHeap<std::cmp::Reverse<usize>> =
+        (0..n).filter(|&i| indeg[i] == 0).map(std::cmp::Reverse).collect();
     let mut order = Vec::with_capacity(n);
     let mut waves = vec![0usize; n];
     while let Some(std::cmp::Reverse(i)) = ready.pop() {

@@ -70,40 +70,22 @@ pub struct Access {
 
 impl Access {
     pub fn read(phase: Phase, attr: AttrDef) -> Self {
-        Access {
-            target: Target::Attr { phase, attr },
-            mode: Mode::Read,
-        }
+        Access { target: Target::Attr { phase, attr }, mode: Mode::Read }
     }
     pub fn write(phase: Phase, attr: AttrDef) -> Self {
-        Access {
-            target: Target::Attr { phase, attr },
-            mode: Mode::Write,
-        }
+        Access { target: Target::Attr { phase, attr }, mode: Mode::Write }
     }
     pub fn accumulate(phase: Phase, attr: AttrDef) -> Self {
-        Access {
-            target: Target::Attr { phase, attr },
-            mode: Mode::Accumulate,
-        }
+        Access { target: Target::Attr { phase, attr }, mode: Mode::Accumulate }
     }
     pub fn emit(phase: Phase, attr: AttrDef) -> Self {
-        Access {
-            target: Target::Attr { phase, attr },
-            mode: Mode::Emit,
-        }
+        Access { target: Target::Attr { phase, attr }, mode: Mode::Emit }
     }
     pub fn read_resource(name: &'static str) -> Self {
-        Access {
-            target: Target::Resource(name),
-            mode: Mode::Read,
-        }
+        Access { target: Target::Resource(name), mode: Mode::Read }
     }
     pub fn write_resource(name: &'static str) -> Self {
-        Access {
-            target: Target::Resource(name),
-            mode: Mode::Write,
-        }
+        Access { target: Target::Resource(name), mode: Mode::Write }
     }
 }
 
@@ -133,11 +115,7 @@ pub enum StageError {
     #[error("missing resource `{0}` (declare it as read and put a stage that writes it first)")]
     MissingResource(&'static str),
     #[error("{quantity} is {value}: {reason}")]
-    Unstable {
-        quantity: String,
-        value: f64,
-        reason: String,
-    },
+    Unstable { quantity: String, value: f64, reason: String },
     #[error("{0}")]
     Failed(String),
 }
@@ -161,22 +139,13 @@ impl Resources {
         self.map.insert(name, Box::new(value));
     }
     pub fn get<T: Any>(&self, name: &'static str) -> Result<&T, StageError> {
-        self.map
-            .get(name)
-            .and_then(|b| b.downcast_ref())
-            .ok_or(StageError::MissingResource(name))
+        self.map.get(name).and_then(|b| b.downcast_ref()).ok_or(StageError::MissingResource(name))
     }
     pub fn get_mut<T: Any>(&mut self, name: &'static str) -> Result<&mut T, StageError> {
-        self.map
-            .get_mut(name)
-            .and_then(|b| b.downcast_mut())
-            .ok_or(StageError::MissingResource(name))
+        self.map.get_mut(name).and_then(|b| b.downcast_mut()).ok_or(StageError::MissingResource(name))
     }
     pub fn remove<T: Any>(&mut self, name: &'static str) -> Option<T> {
-        self.map
-            .remove(name)
-            .and_then(|b| b.downcast().ok())
-            .map(|b| *b)
+        self.map.remove(name).and_then(|b| b.downcast().ok()).map(|b| *b)
     }
     pub fn contains(&self, name: &'static str) -> bool {
         self.map.contains_key(name)
@@ -227,6 +196,11 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
 
     /// Runs one step.
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError>;
+
+    /// Scene statistics this stage contributes to every output frame (e.g. `front_x_m`), by name.
+    fn frame_stats(&self, _store: &ParticleStore, _scene: &SceneConfig) -> Vec<(String, f64)> {
+        Vec::new()
+    }
 }
 
 /// Self-description of a stage type for `volcano stages`, error suggestions and the registration test.
@@ -263,16 +237,11 @@ pub fn stage_infos() -> Vec<&'static StageInfo> {
 
 /// The registered stage info for a type name.
 pub fn stage_info(type_name: &str) -> Option<&'static StageInfo> {
-    inventory::iter::<StageInfo>
-        .into_iter()
-        .find(|i| i.type_name == type_name)
+    inventory::iter::<StageInfo>.into_iter().find(|i| i.type_name == type_name)
 }
 
 /// The registered name nearest to `name` (for "did you mean"), if any is reasonably close.
-pub fn nearest_name<'a>(
-    name: &str,
-    candidates: impl IntoIterator<Item = &'a str>,
-) -> Option<&'a str> {
+pub fn nearest_name<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> Option<&'a str> {
     candidates
         .into_iter()
         .map(|c| (strsim::damerau_levenshtein(name, c), c))

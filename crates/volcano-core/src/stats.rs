@@ -43,11 +43,7 @@ pub struct SceneStats {
 
 impl SceneStats {
     pub fn compute(store: &ParticleStore, scene: &SceneConfig, time_s: f64, step: u64) -> Self {
-        let mut s = SceneStats {
-            time_s,
-            step,
-            ..Default::default()
-        };
+        let mut s = SceneStats { time_s, step, ..Default::default() };
         let g = scene.gravity();
         for p in store.phases() {
             s.counts.insert(p.phase().name().into(), p.len() as u64);
@@ -62,11 +58,9 @@ impl SceneStats {
             if p.phase() == Phase::Boundary {
                 continue;
             }
-            let (Ok(v), Ok(m), Ok(x)) = (
-                p.vec3(attrs::VELOCITY.name),
-                p.f32(attrs::MASS.name),
-                p.vec3(attrs::POSITION.name),
-            ) else {
+            let (Ok(v), Ok(m), Ok(x)) =
+                (p.vec3(attrs::VELOCITY.name), p.f32(attrs::MASS.name), p.vec3(attrs::POSITION.name))
+            else {
                 continue;
             };
             let (ke, pe, vmax) = map_reduce(
@@ -75,11 +69,7 @@ impl SceneStats {
                 |(ke, pe, vm), i| {
                     let m = f64::from(m[i]);
                     let v2 = f64::from(v[i].length_squared());
-                    (
-                        ke + 0.5 * m * v2,
-                        pe - m * f64::from(g.dot(x[i])),
-                        vm.max(v2),
-                    )
+                    (ke + 0.5 * m * v2, pe - m * f64::from(g.dot(x[i])), vm.max(v2))
                 },
                 |a, b| (a.0 + b.0, a.1 + b.1, a.2.max(b.2)),
             );
@@ -89,13 +79,9 @@ impl SceneStats {
         }
         let lava = store.phase(Phase::Lava);
         if let Ok(st) = lava.u8(attrs::STATE.name) {
-            let solid = st
-                .iter()
-                .filter(|&&x| x & 0x7f == attrs::STATE_SOLID)
-                .count() as u64;
+            let solid = st.iter().filter(|&&x| x & 0x7f == attrs::STATE_SOLID).count() as u64;
             s.lava_states.insert("solid".into(), solid);
-            s.lava_states
-                .insert("fluid".into(), st.len() as u64 - solid);
+            s.lava_states.insert("fluid".into(), st.len() as u64 - solid);
         }
         if let Ok(rho) = lava.f32(attrs::DENSITY.name)
             && !rho.is_empty()

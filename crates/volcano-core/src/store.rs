@@ -16,21 +16,10 @@ use crate::phase::Phase;
 #[derive(Debug, Error, PartialEq)]
 pub enum StoreError {
     #[error("{phase} has no attribute `{attr}` (present: {present})")]
-    Missing {
-        phase: Phase,
-        attr: String,
-        present: String,
-    },
+    Missing { phase: Phase, attr: String, present: String },
     #[error("{phase}.{attr} is {actual}, not {wanted}")]
-    WrongKind {
-        phase: Phase,
-        attr: String,
-        actual: &'static str,
-        wanted: &'static str,
-    },
-    #[error(
-        "{phase}.{attr} is already registered as {existing} [{existing_unit}], not {new} [{new_unit}]"
-    )]
+    WrongKind { phase: Phase, attr: String, actual: &'static str, wanted: &'static str },
+    #[error("{phase}.{attr} is already registered as {existing} [{existing_unit}], not {new} [{new_unit}]")]
     Conflict {
         phase: Phase,
         attr: String,
@@ -71,13 +60,7 @@ macro_rules! typed_access {
 
 impl PhaseStore {
     pub fn new(phase: Phase) -> Self {
-        PhaseStore {
-            phase,
-            ids: Vec::new(),
-            next_id: 0,
-            defs: Vec::new(),
-            cols: Vec::new(),
-        }
+        PhaseStore { phase, ids: Vec::new(), next_id: 0, defs: Vec::new(), cols: Vec::new() }
     }
 
     pub fn phase(&self) -> Phase {
@@ -122,19 +105,11 @@ impl PhaseStore {
     }
 
     fn index_of(&self, attr: &str) -> Result<usize, StoreError> {
-        self.defs
-            .iter()
-            .position(|d| d.name == attr)
-            .ok_or_else(|| StoreError::Missing {
-                phase: self.phase,
-                attr: attr.to_string(),
-                present: self
-                    .defs
-                    .iter()
-                    .map(|d| d.name)
-                    .collect::<Vec<_>>()
-                    .join(", "),
-            })
+        self.defs.iter().position(|d| d.name == attr).ok_or_else(|| StoreError::Missing {
+            phase: self.phase,
+            attr: attr.to_string(),
+            present: self.defs.iter().map(|d| d.name).collect::<Vec<_>>().join(", "),
+        })
     }
 
     fn wrong_kind(&self, i: usize, wanted: AttrKind) -> StoreError {
@@ -177,21 +152,13 @@ impl PhaseStore {
     }
 
     /// Several distinct columns mutably at once: `let [x, v] = lava.columns_mut(["position", "velocity"])?;`.
-    pub fn columns_mut<const N: usize>(
-        &mut self,
-        attrs: [&str; N],
-    ) -> Result<[&mut Column; N], StoreError> {
+    pub fn columns_mut<const N: usize>(&mut self, attrs: [&str; N]) -> Result<[&mut Column; N], StoreError> {
         let mut idx = [0usize; N];
         for (k, a) in attrs.iter().enumerate() {
             idx[k] = self.index_of(a)?;
         }
         let phase = self.phase;
-        self.cols
-            .get_disjoint_mut(idx)
-            .map_err(|_| StoreError::Aliased {
-                phase,
-                attr: attrs.join(", "),
-            })
+        self.cols.get_disjoint_mut(idx).map_err(|_| StoreError::Aliased { phase, attr: attrs.join(", ") })
     }
 
     typed_access!(f32, f32_mut, as_f32, as_f32_mut, f32, AttrKind::F32);
@@ -235,11 +202,7 @@ impl PhaseStore {
 
     /// Removes the rows whose `keep` flag is false from every column, keeping the order of the others.
     pub fn retain_mask(&mut self, keep: &[bool]) {
-        assert_eq!(
-            keep.len(),
-            self.len(),
-            "mask length must equal the particle count"
-        );
+        assert_eq!(keep.len(), self.len(), "mask length must equal the particle count");
         for c in &mut self.cols {
             c.retain_mask(keep);
         }
@@ -253,11 +216,7 @@ impl PhaseStore {
 
     /// Reorders every column: new row `i` is old row `perm[i]`. Ids travel with their data.
     pub fn permute(&mut self, perm: &[u32]) {
-        assert_eq!(
-            perm.len(),
-            self.len(),
-            "permutation length must equal the particle count"
-        );
+        assert_eq!(perm.len(), self.len(), "permutation length must equal the particle count");
         for c in &mut self.cols {
             c.permute(perm);
         }
@@ -315,8 +274,7 @@ impl Changes {
     }
 
     pub fn is_empty(&self) -> bool {
-        self.removed.iter().all(Vec::is_empty)
-            && self.staged.iter().flatten().all(PhaseStore::is_empty)
+        self.removed.iter().all(Vec::is_empty) && self.staged.iter().flatten().all(PhaseStore::is_empty)
     }
 }
 
@@ -334,9 +292,7 @@ impl Default for ParticleStore {
 
 impl ParticleStore {
     pub fn new() -> Self {
-        ParticleStore {
-            phases: Phase::ALL.map(PhaseStore::new),
-        }
+        ParticleStore { phases: Phase::ALL.map(PhaseStore::new) }
     }
 
     pub fn phase(&self, phase: Phase) -> &PhaseStore {

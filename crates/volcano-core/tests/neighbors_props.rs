@@ -11,9 +11,7 @@ fn brute(q: &[Vec3A], g: &[Vec3A], r: f32, same: bool) -> Vec<Vec<u32>> {
         .enumerate()
         .map(|(i, p)| {
             (0..g.len() as u32)
-                .filter(|&j| {
-                    !(same && j as usize == i) && (*p - g[j as usize]).length_squared() < r * r
-                })
+                .filter(|&j| !(same && j as usize == i) && (*p - g[j as usize]).length_squared() < r * r)
                 .collect()
         })
         .collect()
@@ -21,8 +19,7 @@ fn brute(q: &[Vec3A], g: &[Vec3A], r: f32, same: bool) -> Vec<Vec<u32>> {
 
 /// Points on a lattice of step h/2 (so many lie exactly on cell borders) plus random ones, in [0, 1]^3.
 fn points() -> impl Strategy<Value = Vec<Vec3A>> {
-    let lattice = (0u32..=8, 0u32..=8, 0u32..=8)
-        .prop_map(|(a, b, c)| Vec3A::new(a as f32, b as f32, c as f32) * 0.125);
+    let lattice = (0u32..=8, 0u32..=8, 0u32..=8).prop_map(|(a, b, c)| Vec3A::new(a as f32, b as f32, c as f32) * 0.125);
     let free = (0.0f32..=1.0, 0.0f32..=1.0, 0.0f32..=1.0).prop_map(|(a, b, c)| Vec3A::new(a, b, c));
     proptest::collection::vec(prop_oneof![lattice, free], 0..300)
 }
@@ -56,23 +53,13 @@ fn building_twice_gives_identical_lists() {
     let pts: Vec<Vec3A> = (0..5000)
         .map(|i| {
             let f = i as f32;
-            Vec3A::new(
-                (f * 0.618_034).fract(),
-                (f * 0.414_213).fract(),
-                (f * 0.732_05).fract(),
-            )
+            Vec3A::new((f * 0.618_034).fract(), (f * 0.414_213).fract(), (f * 0.732_05).fract())
         })
         .collect();
-    let domain = Aabb {
-        min: Vec3A::ZERO,
-        max: Vec3A::ONE,
-    };
+    let domain = Aabb { min: Vec3A::ZERO, max: Vec3A::ONE };
     let g = Grid::build(&pts, None, &domain, 0.05).expect("grid");
     let a = NeighborList::build(&pts, None, &g, &pts, 0.05, true);
-    let pool = rayon::ThreadPoolBuilder::new()
-        .num_threads(1)
-        .build()
-        .expect("pool");
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
     let b = pool.install(|| NeighborList::build(&pts, None, &g, &pts, 0.05, true));
     assert_eq!(a, b, "the same lists on 1 thread and on the default pool");
     assert!(a.pairs() > 5000);

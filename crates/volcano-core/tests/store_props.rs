@@ -6,18 +6,8 @@ use proptest::prelude::*;
 use volcano_core::attr::{AttrDef, AttrKind, attrs};
 use volcano_core::{Changes, ParticleStore, Phase};
 
-const TAG: AttrDef = AttrDef::state(
-    "tag",
-    AttrKind::U32,
-    "1",
-    "copy of the id, to check ids keep their data",
-);
-const SCRATCH: AttrDef = AttrDef::scratch(
-    "scratch",
-    AttrKind::F32,
-    "1",
-    "stage scratch, must follow its row",
-);
+const TAG: AttrDef = AttrDef::state("tag", AttrKind::U32, "1", "copy of the id, to check ids keep their data");
+const SCRATCH: AttrDef = AttrDef::scratch("scratch", AttrKind::F32, "1", "stage scratch, must follow its row");
 
 #[derive(Debug, Clone)]
 enum Op {
@@ -129,10 +119,7 @@ fn a_column_registered_twice_with_another_unit_is_a_conflict() {
     let p = store.phase_mut(Phase::Lava);
     p.ensure(&attrs::TEMPERATURE).expect("first");
     let celsius = AttrDef::state("temperature", AttrKind::F32, "degC", "wrong unit");
-    assert!(matches!(
-        p.ensure(&celsius),
-        Err(volcano_core::StoreError::Conflict { .. })
-    ));
+    assert!(matches!(p.ensure(&celsius), Err(volcano_core::StoreError::Conflict { .. })));
 }
 
 #[test]
@@ -140,18 +127,9 @@ fn columns_mut_rejects_aliasing_and_missing_columns() {
     let mut store = ParticleStore::new();
     let p = store.phase_mut(Phase::Lava);
     p.ensure(&attrs::POSITION).expect("ensure");
-    assert!(matches!(
-        p.columns_mut(["position", "position"]),
-        Err(volcano_core::StoreError::Aliased { .. })
-    ));
-    assert!(matches!(
-        p.columns_mut(["position", "velocity"]),
-        Err(volcano_core::StoreError::Missing { .. })
-    ));
-    assert!(matches!(
-        p.f32("position"),
-        Err(volcano_core::StoreError::WrongKind { .. })
-    ));
+    assert!(matches!(p.columns_mut(["position", "position"]), Err(volcano_core::StoreError::Aliased { .. })));
+    assert!(matches!(p.columns_mut(["position", "velocity"]), Err(volcano_core::StoreError::Missing { .. })));
+    assert!(matches!(p.f32("position"), Err(volcano_core::StoreError::WrongKind { .. })));
 }
 
 #[test]
@@ -160,7 +138,6 @@ fn a_column_added_later_covers_existing_particles_with_its_default() {
     let p = store.phase_mut(Phase::Lava);
     p.ensure(&attrs::POSITION).expect("ensure");
     p.push_default(5);
-    p.ensure(&attrs::TEMPERATURE.with_default(300.0))
-        .expect("ensure");
+    p.ensure(&attrs::TEMPERATURE.with_default(300.0)).expect("ensure");
     assert_eq!(p.f32("temperature").expect("t"), &[300.0; 5]);
 }

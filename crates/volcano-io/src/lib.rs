@@ -4,7 +4,5 @@
 pub mod pipeline_file;
 pub mod run_log;
 
-pub use pipeline_file::{
-    ErrorKind, LoadedPipeline, PipelineFileError, PipelineSource, load, parse,
-};
+pub use pipeline_file::{ErrorKind, LoadedPipeline, PipelineFileError, PipelineSource, load, parse};
 pub use run_log::{Inspection, LogError, RunLog, RunMeta, inspect, read_json};

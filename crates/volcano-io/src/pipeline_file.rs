@@ -25,28 +25,15 @@ pub enum ErrorKind {
     /// Not valid TOML.
     Syntax(String),
     /// `type = "..."` names no registered stage (or block) type.
-    UnknownType {
-        what: &'static str,
-        found: String,
-        known: Vec<String>,
-        suggestion: Option<String>,
-    },
+    UnknownType { what: &'static str, found: String, known: Vec<String>, suggestion: Option<String> },
     /// A key that the table does not take.
-    UnknownKey {
-        key: String,
-        expected: Vec<String>,
-        suggestion: Option<String>,
-    },
+    UnknownKey { key: String, expected: Vec<String>, suggestion: Option<String> },
     /// A required key is absent.
     MissingKey { key: String },
     /// A value of the wrong type or form.
     InvalidValue { message: String },
     /// A value outside its allowed range.
-    OutOfRange {
-        key: String,
-        value: String,
-        message: String,
-    },
+    OutOfRange { key: String, value: String, message: String },
     /// Initial particles outside the domain.
     OutsideDomain { message: String },
     /// Two initial blocks overlap.
@@ -62,23 +49,14 @@ impl fmt::Display for ErrorKind {
         match self {
             ErrorKind::Io(m) => write!(f, "cannot read: {m}"),
             ErrorKind::Syntax(m) => write!(f, "TOML syntax error: {m}"),
-            ErrorKind::UnknownType {
-                what,
-                found,
-                known,
-                suggestion,
-            } => {
+            ErrorKind::UnknownType { what, found, known, suggestion } => {
                 write!(f, "unknown {what} type `{found}`")?;
                 if let Some(s) = suggestion {
                     write!(f, "; did you mean `{s}`?")?;
                 }
                 write!(f, " Known {what} types: {}", known.join(", "))
             }
-            ErrorKind::UnknownKey {
-                key,
-                expected,
-                suggestion,
-            } => {
+            ErrorKind::UnknownKey { key, expected, suggestion } => {
                 write!(f, "unknown key `{key}`")?;
                 if let Some(s) = suggestion {
                     write!(f, "; did you mean `{s}`?")?;
@@ -90,14 +68,8 @@ impl fmt::Display for ErrorKind {
             }
             ErrorKind::MissingKey { key } => write!(f, "missing required key `{key}`"),
             ErrorKind::InvalidValue { message } => write!(f, "invalid value: {message}"),
-            ErrorKind::OutOfRange {
-                key,
-                value,
-                message,
-            } => write!(f, "`{key}` = {value}: {message}"),
-            ErrorKind::OutsideDomain { message } | ErrorKind::Overlap { message } => {
-                f.write_str(message)
-            }
+            ErrorKind::OutOfRange { key, value, message } => write!(f, "`{key}` = {value}: {message}"),
+            ErrorKind::OutsideDomain { message } | ErrorKind::Overlap { message } => f.write_str(message),
             ErrorKind::Schedule(e) => write!(f, "{e}"),
             ErrorKind::Setup { message } => f.write_str(message),
         }
@@ -139,12 +111,7 @@ struct TableSpans {
 }
 
 impl TableSpans {
-    fn of(
-        span: Range<usize>,
-        v: &DeValue<'_>,
-        prefix: &str,
-        out: &mut BTreeMap<String, Range<usize>>,
-    ) {
+    fn of(span: Range<usize>, v: &DeValue<'_>, prefix: &str, out: &mut BTreeMap<String, Range<usize>>) {
         let _ = span;
         if let Some(t) = v.as_table() {
             for (k, val) in t {
@@ -158,17 +125,11 @@ impl TableSpans {
     fn new(v: &toml::Spanned<DeValue<'_>>) -> Self {
         let mut keys = BTreeMap::new();
         Self::of(v.span(), v.get_ref(), "", &mut keys);
-        TableSpans {
-            header: v.span(),
-            keys,
-        }
+        TableSpans { header: v.span(), keys }
     }
 
     fn key(&self, key: &str) -> Range<usize> {
-        self.keys
-            .get(key)
-            .cloned()
-            .unwrap_or_else(|| self.header.clone())
+        self.keys.get(key).cloned().unwrap_or_else(|| self.header.clone())
     }
 }
 
@@ -189,27 +150,13 @@ impl PipelineSource {
     fn line_col(&self, offset: usize) -> (usize, usize) {
         let before = &self.text[..offset.min(self.text.len())];
         let line = before.matches('\n').count() + 1;
-        let col = before
-            .rfind('\n')
-            .map_or(before.len(), |p| before.len() - p - 1)
-            + 1;
+        let col = before.rfind('\n').map_or(before.len(), |p| before.len() - p - 1) + 1;
         (line, col)
     }
 
-    fn err_at(
-        &self,
-        span: Option<Range<usize>>,
-        section: Option<String>,
-        kind: ErrorKind,
-    ) -> PipelineFileError {
+    fn err_at(&self, span: Option<Range<usize>>, section: Option<String>, kind: ErrorKind) -> PipelineFileError {
         let (line, column) = span.map_or((0, 0), |s| self.line_col(s.start));
-        PipelineFileError {
-            file: self.file.clone(),
-            line,
-            column,
-            section,
-            kind,
-        }
+        PipelineFileError { file: self.file.clone(), line, column, section, kind }
     }
 
     fn stage_err(&self, index: usize, key: Option<&str>, kind: ErrorKind) -> PipelineFileError {
@@ -225,9 +172,7 @@ impl PipelineSource {
     }
 
     fn stage_index(&self, name: &str) -> Option<usize> {
-        self.stage_labels
-            .iter()
-            .position(|l| l.starts_with(&format!("stage `{name}` ")))
+        self.stage_labels.iter().position(|l| l.starts_with(&format!("stage `{name}` ")))
     }
 
     /// A setup failure of a stage (or of a block, which has no stage index).
@@ -245,57 +190,31 @@ impl PipelineSource {
             BuildError::Scene(p) => self.err_at(
                 Some(self.scene.key(p.key)),
                 Some("scene".into()),
-                ErrorKind::OutOfRange {
-                    key: p.key.into(),
-                    value: p.value,
-                    message: p.message,
-                },
+                ErrorKind::OutOfRange { key: p.key.into(), value: p.value, message: p.message },
             ),
             BuildError::Block { index, problem: p } => self.block_err(
                 index,
                 Some(p.key),
-                ErrorKind::OutOfRange {
-                    key: p.key.into(),
-                    value: p.value,
-                    message: p.message,
-                },
+                ErrorKind::OutOfRange { key: p.key.into(), value: p.value, message: p.message },
             ),
-            e @ BuildError::OutsideDomain { index, .. } => self.block_err(
-                index,
-                None,
-                ErrorKind::OutsideDomain {
-                    message: e.to_string(),
-                },
-            ),
-            BuildError::Overlap {
-                first,
-                second,
-                what,
-            } => self.block_err(
+            e @ BuildError::OutsideDomain { index, .. } => {
+                self.block_err(index, None, ErrorKind::OutsideDomain { message: e.to_string() })
+            }
+            BuildError::Overlap { first, second, what } => self.block_err(
                 second,
                 None,
-                ErrorKind::Overlap {
-                    message: format!("overlaps {}: {what}", self.block_labels[first]),
-                },
+                ErrorKind::Overlap { message: format!("overlaps {}: {what}", self.block_labels[first]) },
             ),
-            BuildError::StageParam {
-                index, problem: p, ..
-            } => self.stage_err(
+            BuildError::StageParam { index, problem: p, .. } => self.stage_err(
                 index,
                 Some(p.key),
-                ErrorKind::OutOfRange {
-                    key: p.key.into(),
-                    value: p.value,
-                    message: p.message,
-                },
+                ErrorKind::OutOfRange { key: p.key.into(), value: p.value, message: p.message },
             ),
             BuildError::Schedule(s) => {
                 let (stage, key) = match &s {
                     ScheduleError::Cycle { stages, .. } => (stages.first().cloned(), None),
                     ScheduleError::Ambiguity { second, .. } => (Some(second.clone()), None),
-                    ScheduleError::UnknownAfter { stage, .. } => {
-                        (Some(stage.clone()), Some("after"))
-                    }
+                    ScheduleError::UnknownAfter { stage, .. } => (Some(stage.clone()), Some("after")),
                     ScheduleError::DuplicateName { name } => (Some(name.clone()), None),
                     ScheduleError::MissingInput { stage, .. } => (Some(stage.clone()), None),
                 };
@@ -320,9 +239,7 @@ impl PipelineSource {
             e @ BuildError::Threads { .. } => self.err_at(
                 Some(self.scene.key("threads")),
                 Some("scene".into()),
-                ErrorKind::Setup {
-                    message: e.to_string(),
-                },
+                ErrorKind::Setup { message: e.to_string() },
             ),
         }
     }
@@ -337,10 +254,7 @@ pub struct LoadedPipeline {
 
 impl LoadedPipeline {
     /// Builds the pipeline; errors are located in the file.
-    pub fn build(
-        self,
-        threads: Option<usize>,
-    ) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+    pub fn build(self, threads: Option<usize>) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
         let LoadedPipeline { spec, source } = self;
         match Pipeline::build(spec, threads) {
             Ok(p) => Ok((p, source)),
@@ -364,11 +278,7 @@ pub fn load(path: &Path) -> Result<LoadedPipeline, PipelineFileError> {
 
 /// The names between backticks in a serde message, in order.
 fn backticked(msg: &str) -> Vec<String> {
-    msg.split('`')
-        .skip(1)
-        .step_by(2)
-        .map(str::to_string)
-        .collect()
+    msg.split('`').skip(1).step_by(2).map(str::to_string).collect()
 }
 
 /// Turns a serde message about a table into an error kind and the key it is about.
@@ -377,30 +287,12 @@ fn classify(msg: &str) -> (ErrorKind, Option<String>) {
     if msg.starts_with("unknown field") && !names.is_empty() {
         let key = names[0].clone();
         let expected: Vec<String> = names[1..].to_vec();
-        let suggestion =
-            nearest_name(&key, expected.iter().map(String::as_str)).map(str::to_string);
-        (
-            ErrorKind::UnknownKey {
-                key: key.clone(),
-                expected,
-                suggestion,
-            },
-            Some(key),
-        )
+        let suggestion = nearest_name(&key, expected.iter().map(String::as_str)).map(str::to_string);
+        (ErrorKind::UnknownKey { key: key.clone(), expected, suggestion }, Some(key))
     } else if msg.starts_with("missing field") && !names.is_empty() {
-        (
-            ErrorKind::MissingKey {
-                key: names[0].clone(),
-            },
-            None,
-        )
+        (ErrorKind::MissingKey { key: names[0].clone() }, None)
     } else {
-        (
-            ErrorKind::InvalidValue {
-                message: msg.trim().to_string(),
-            },
-            None,
-        )
+        (ErrorKind::InvalidValue { message: msg.trim().to_string() }, None)
     }
 }
 
@@ -441,13 +333,8 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
         stage_labels: Vec::new(),
         block_labels: Vec::new(),
     };
-    let doc = DeTable::parse(text).map_err(|e| {
-        source.err_at(
-            e.span(),
-            None,
-            ErrorKind::Syntax(e.message().trim().to_string()),
-        )
-    })?;
+    let doc = DeTable::parse(text)
+        .map_err(|e| source.err_at(e.span(), None, ErrorKind::Syntax(e.message().trim().to_string())))?;
     let root = doc.get_ref();
     let array_spans = |name: &str| -> Vec<TableSpans> {
         root.get(name)
@@ -466,23 +353,16 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
     let document: Document = toml::from_str(text).map_err(|e| {
         let (kind, key) = classify(e.message());
         let span = match &key {
-            Some(k) if root.iter().any(|(rk, _)| rk.get_ref() == k) => root
-                .iter()
-                .find(|(rk, _)| rk.get_ref() == k)
-                .map(|(rk, _)| rk.span()),
+            Some(k) if root.iter().any(|(rk, _)| rk.get_ref() == k) => {
+                root.iter().find(|(rk, _)| rk.get_ref() == k).map(|(rk, _)| rk.span())
+            }
             Some(k) => Some(source.scene.key(k)),
             None => e.span(),
         };
         let in_scene = span.as_ref().is_some_and(|s| {
             source.scene.header.start <= s.start
-                && source
-                    .blocks
-                    .first()
-                    .is_none_or(|b| s.start < b.header.start)
-                && source
-                    .stages
-                    .first()
-                    .is_none_or(|b| s.start < b.header.start)
+                && source.blocks.first().is_none_or(|b| s.start < b.header.start)
+                && source.stages.first().is_none_or(|b| s.start < b.header.start)
         });
         source.err_at(span, in_scene.then(|| "scene".to_string()), kind)
     })?;
@@ -490,11 +370,7 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
     // Blocks.
     let mut blocks: Vec<Box<dyn Block>> = Vec::new();
     for (i, table) in document.block.into_iter().enumerate() {
-        let ty = table
-            .get("type")
-            .and_then(|v| v.as_str())
-            .unwrap_or("?")
-            .to_string();
+        let ty = table.get("type").and_then(|v| v.as_str()).unwrap_or("?").to_string();
         source.block_labels.push(format!("block {i} (type {ty})"));
         if !table.contains_key("type") {
             return Err(source.block_err(i, None, ErrorKind::MissingKey { key: "type".into() }));
@@ -507,14 +383,8 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
                 if msg.starts_with("unknown variant") {
                     let names = backticked(&msg);
                     let known: Vec<String> = names[1..].to_vec();
-                    let suggestion =
-                        nearest_name(&ty, known.iter().map(String::as_str)).map(str::to_string);
-                    let kind = ErrorKind::UnknownType {
-                        what: "block",
-                        found: ty,
-                        known,
-                        suggestion,
-                    };
+                    let suggestion = nearest_name(&ty, known.iter().map(String::as_str)).map(str::to_string);
+                    let kind = ErrorKind::UnknownType { what: "block", found: ty, known, suggestion };
                     return Err(source.block_err(i, Some("type"), kind));
                 }
                 let (kind, key) = classify(&msg);
@@ -527,37 +397,25 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
     // Stages.
     let mut stages = Vec::new();
     for (i, mut table) in document.stage.into_iter().enumerate() {
-        let ty = table
-            .get("type")
-            .and_then(|v| v.as_str())
-            .map(str::to_string);
+        let ty = table.get("type").and_then(|v| v.as_str()).map(str::to_string);
         let name = match table.remove("name") {
             None => ty.clone().unwrap_or_else(|| format!("stage{i}")),
             Some(toml::Value::String(s)) => s,
             Some(other) => {
-                source
-                    .stage_labels
-                    .push(format!("stage {i} (type {})", ty.as_deref().unwrap_or("?")));
-                let kind = ErrorKind::InvalidValue {
-                    message: format!("`name` must be a string, not {other}"),
-                };
+                source.stage_labels.push(format!("stage {i} (type {})", ty.as_deref().unwrap_or("?")));
+                let kind = ErrorKind::InvalidValue { message: format!("`name` must be a string, not {other}") };
                 return Err(source.stage_err(i, Some("name"), kind));
             }
         };
-        source.stage_labels.push(format!(
-            "stage `{name}` (type {})",
-            ty.as_deref().unwrap_or("?")
-        ));
+        source.stage_labels.push(format!("stage `{name}` (type {})", ty.as_deref().unwrap_or("?")));
         let after = match table.remove("after") {
             None => Vec::new(),
-            Some(toml::Value::Array(a)) if a.iter().all(toml::Value::is_str) => a
-                .into_iter()
-                .filter_map(|v| v.as_str().map(str::to_string))
-                .collect(),
+            Some(toml::Value::Array(a)) if a.iter().all(toml::Value::is_str) => {
+                a.into_iter().filter_map(|v| v.as_str().map(str::to_string)).collect()
+            }
             Some(other) => {
-                let kind = ErrorKind::InvalidValue {
-                    message: format!("`after` must be a list of stage names, not {other}"),
-                };
+                let kind =
+                    ErrorKind::InvalidValue { message: format!("`after` must be a list of stage names, not {other}") };
                 return Err(source.stage_err(i, Some("after"), kind));
             }
         };
@@ -565,18 +423,9 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
             return Err(source.stage_err(i, None, ErrorKind::MissingKey { key: "type".into() }));
         };
         if stage_info(&ty).is_none() {
-            let known: Vec<String> = stage_infos()
-                .iter()
-                .map(|s| s.type_name.to_string())
-                .collect();
-            let suggestion =
-                nearest_name(&ty, known.iter().map(String::as_str)).map(str::to_string);
-            let kind = ErrorKind::UnknownType {
-                what: "stage",
-                found: ty,
-                known,
-                suggestion,
-            };
+            let known: Vec<String> = stage_infos().iter().map(|s| s.type_name.to_string()).collect();
+            let suggestion = nearest_name(&ty, known.iter().map(String::as_str)).map(str::to_string);
+            let kind = ErrorKind::UnknownType { what: "stage", found: ty, known, suggestion };
             return Err(source.stage_err(i, Some("type"), kind));
         }
         match toml::Value::Table(table.clone()).try_into::<Box<dyn Stage>>() {
@@ -589,12 +438,5 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
             }
         }
     }
-    Ok(LoadedPipeline {
-        spec: PipelineSpec {
-            scene: document.scene,
-            blocks,
-            stages,
-        },
-        source,
-    })
+    Ok(LoadedPipeline { spec: PipelineSpec { scene: document.scene, blocks, stages }, source })
 }

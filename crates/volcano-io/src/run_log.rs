@@ -24,15 +24,9 @@ use volcano_core::{Column, ParticleStore, Phase, SceneStats, attrs};
 #[derive(Debug, Error)]
 pub enum LogError {
     #[error("run log {path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("run log {path}: {source}")]
-    Mcap {
-        path: PathBuf,
-        source: mcap::McapError,
-    },
+    Mcap { path: PathBuf, source: mcap::McapError },
     #[error("run log {path}: {message}")]
     Format { path: PathBuf, message: String },
 }
@@ -75,10 +69,7 @@ pub struct RunLog {
 
 impl std::fmt::Debug for RunLog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RunLog")
-            .field("path", &self.path)
-            .field("open", &self.writer.is_some())
-            .finish()
+        f.debug_struct("RunLog").field("path", &self.path).field("open", &self.writer.is_some()).finish()
     }
 }
 
@@ -89,14 +80,8 @@ fn ns(time_s: f64) -> u64 {
 impl RunLog {
     /// Creates the log file (overwriting it) and writes the metadata.
     pub fn create(path: &Path, meta: &RunMeta) -> Result<Self, LogError> {
-        let file = File::create(path).map_err(|source| LogError::Io {
-            path: path.into(),
-            source,
-        })?;
-        let mcap_err = |source| LogError::Mcap {
-            path: path.into(),
-            source,
-        };
+        let file = File::create(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+        let mcap_err = |source| LogError::Mcap { path: path.into(), source };
         let mut w = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .profile("")
@@ -104,45 +89,21 @@ impl RunLog {
             .create(BufWriter::new(file))
             .map_err(mcap_err)?;
         let none = BTreeMap::new();
-        let s_steps = w
-            .add_schema("volcano.Step", "jsonschema", STEP_SCHEMA.as_bytes())
-            .map_err(mcap_err)?;
-        let s_stats = w
-            .add_schema("volcano.SceneStats", "jsonschema", STATS_SCHEMA.as_bytes())
-            .map_err(mcap_err)?;
-        let s_events = w
-            .add_schema("volcano.Event", "jsonschema", EVENT_SCHEMA.as_bytes())
-            .map_err(mcap_err)?;
-        let points_schema = w
-            .add_schema(
-                "foxglove.PointCloud",
-                "jsonschema",
-                POINTCLOUD_SCHEMA.as_bytes(),
-            )
-            .map_err(mcap_err)?;
-        let ch_steps = w
-            .add_channel(s_steps, TOPIC_STEPS, "json", &none)
-            .map_err(mcap_err)?;
-        let ch_stats = w
-            .add_channel(s_stats, TOPIC_STATS, "json", &none)
-            .map_err(mcap_err)?;
-        let ch_events = w
-            .add_channel(s_events, TOPIC_EVENTS, "json", &none)
-            .map_err(mcap_err)?;
+        let s_steps = w.add_schema("volcano.Step", "jsonschema", STEP_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let s_stats = w.add_schema("volcano.SceneStats", "jsonschema", STATS_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let s_events = w.add_schema("volcano.Event", "jsonschema", EVENT_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let points_schema =
+            w.add_schema("foxglove.PointCloud", "jsonschema", POINTCLOUD_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let ch_steps = w.add_channel(s_steps, TOPIC_STEPS, "json", &none).map_err(mcap_err)?;
+        let ch_stats = w.add_channel(s_stats, TOPIC_STATS, "json", &none).map_err(mcap_err)?;
+        let ch_events = w.add_channel(s_events, TOPIC_EVENTS, "json", &none).map_err(mcap_err)?;
         let mut m = BTreeMap::new();
         m.insert("pipeline_file".to_string(), meta.pipeline_file.clone());
         m.insert("pipeline_text".to_string(), meta.pipeline_text.clone());
         m.insert("seed".to_string(), meta.seed.to_string());
         m.insert("threads".to_string(), meta.threads.to_string());
-        m.insert(
-            "volcano_version".to_string(),
-            env!("CARGO_PKG_VERSION").to_string(),
-        );
-        w.write_metadata(&mcap::records::Metadata {
-            name: "pipeline".into(),
-            metadata: m,
-        })
-        .map_err(mcap_err)?;
+        m.insert("volcano_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+        w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: m }).map_err(mcap_err)?;
         Ok(RunLog {
             path: path.into(),
             writer: Some(w),
@@ -161,10 +122,8 @@ impl RunLog {
 
     fn write(&mut self, channel: u16, time_s: f64, data: &[u8]) -> Result<(), LogError> {
         let path = self.path.clone();
-        let w = self.writer.as_mut().ok_or_else(|| LogError::Format {
-            path,
-            message: "log already finished".into(),
-        })?;
+        let w =
+            self.writer.as_mut().ok_or_else(|| LogError::Format { path, message: "log already finished".into() })?;
         self.seq += 1;
         let header = mcap::records::MessageHeader {
             channel_id: channel,
@@ -172,53 +131,32 @@ impl RunLog {
             log_time: ns(time_s),
             publish_time: ns(time_s),
         };
-        w.write_to_known_channel(&header, data)
-            .map_err(|source| LogError::Mcap {
-                path: self.path.clone(),
-                source,
-            })
+        w.write_to_known_channel(&header, data).map_err(|source| LogError::Mcap { path: self.path.clone(), source })
     }
 
-    fn write_json(
-        &mut self,
-        channel: u16,
-        time_s: f64,
-        value: &serde_json::Value,
-    ) -> Result<(), LogError> {
-        let bytes = serde_json::to_vec(value).map_err(|e| LogError::Format {
-            path: self.path.clone(),
-            message: e.to_string(),
-        })?;
+    fn write_json(&mut self, channel: u16, time_s: f64, value: &serde_json::Value) -> Result<(), LogError> {
+        let bytes = serde_json::to_vec(value)
+            .map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
         self.write(channel, time_s, &bytes)
     }
 
     /// Per-step stage timings and reports.
     pub fn log_step(&mut self, rec: &StepRecord) -> Result<(), LogError> {
-        let v = serde_json::to_value(rec).map_err(|e| LogError::Format {
-            path: self.path.clone(),
-            message: e.to_string(),
-        })?;
+        let v = serde_json::to_value(rec)
+            .map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
         self.write_json(self.ch_steps, rec.time_s, &v)
     }
 
     /// Scene statistics of an output frame.
     pub fn log_stats(&mut self, frame: u64, stats: &SceneStats) -> Result<(), LogError> {
-        let mut v = serde_json::to_value(stats).map_err(|e| LogError::Format {
-            path: self.path.clone(),
-            message: e.to_string(),
-        })?;
+        let mut v = serde_json::to_value(stats)
+            .map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
         v["frame"] = json!(frame);
         self.write_json(self.ch_stats, stats.time_s, &v)
     }
 
     /// A run event (`started`, `finished`, `error`, `interrupted`, `warning`).
-    pub fn log_event(
-        &mut self,
-        time_s: f64,
-        step: u64,
-        kind: &str,
-        message: &str,
-    ) -> Result<(), LogError> {
+    pub fn log_event(&mut self, time_s: f64, step: u64, kind: &str, message: &str) -> Result<(), LogError> {
         let v = json!({"time_s": time_s, "step": step, "kind": kind, "message": message});
         self.write_json(self.ch_events, time_s, &v)
     }
@@ -261,7 +199,9 @@ impl RunLog {
                     }
                     Column::Vec3(_) => {
                         for (k, c) in ["x", "y", "z"].iter().enumerate() {
-                            fields.push(json!({"name": format!("{}_{c}", def.name), "offset": stride + 4 * k, "type": FLOAT32}));
+                            fields.push(
+                                json!({"name": format!("{}_{c}", def.name), "offset": stride + 4 * k, "type": FLOAT32}),
+                            );
                         }
                         stride += 12;
                     }
@@ -302,16 +242,13 @@ impl RunLog {
                     let topic = format!("{TOPIC_PARTICLES}{}", phase.name());
                     let schema = self.points_schema;
                     let path = self.path.clone();
-                    let w = self.writer.as_mut().ok_or_else(|| LogError::Format {
-                        path,
-                        message: "log already finished".into(),
-                    })?;
+                    let w = self
+                        .writer
+                        .as_mut()
+                        .ok_or_else(|| LogError::Format { path, message: "log already finished".into() })?;
                     let c = w
                         .add_channel(schema, &topic, "json", &BTreeMap::new())
-                        .map_err(|source| LogError::Mcap {
-                            path: self.path.clone(),
-                            source,
-                        })?;
+                        .map_err(|source| LogError::Mcap { path: self.path.clone(), source })?;
                     self.ch_points.insert(phase, c);
                     c
                 }
@@ -324,16 +261,10 @@ impl RunLog {
     /// Writes the summary and footer and closes the file. Idempotent.
     pub fn finish(&mut self) -> Result<(), LogError> {
         if let Some(mut w) = self.writer.take() {
-            w.finish().map_err(|source| LogError::Mcap {
-                path: self.path.clone(),
-                source,
-            })?;
+            w.finish().map_err(|source| LogError::Mcap { path: self.path.clone(), source })?;
             let mut inner = w.into_inner();
             use std::io::Write;
-            inner.flush().map_err(|source| LogError::Io {
-                path: self.path.clone(),
-                source,
-            })?;
+            inner.flush().map_err(|source| LogError::Io { path: self.path.clone(), source })?;
         }
         Ok(())
     }
@@ -374,25 +305,14 @@ pub struct Inspection {
 
 /// Every JSON message of `topic` in a log, in order.
 pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
-    let bytes = std::fs::read(path).map_err(|source| LogError::Io {
-        path: path.into(),
-        source,
-    })?;
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
     let mut out = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap {
-        path: path.into(),
-        source,
-    })? {
-        let m = m.map_err(|source| LogError::Mcap {
-            path: path.into(),
-            source,
-        })?;
+    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })? {
+        let m = m.map_err(|source| LogError::Mcap { path: path.into(), source })?;
         if m.channel.topic == topic {
             out.push(
-                serde_json::from_slice(&m.data).map_err(|e| LogError::Format {
-                    path: path.into(),
-                    message: e.to_string(),
-                })?,
+                serde_json::from_slice(&m.data)
+                    .map_err(|e| LogError::Format { path: path.into(), message: e.to_string() })?,
             );
         }
     }
@@ -401,36 +321,20 @@ pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Log
 
 /// Reads a log's summary, metadata, per-stage totals and events.
 pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
-    let bytes = std::fs::read(path).map_err(|source| LogError::Io {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    let mcap_err = |source| LogError::Mcap { path: path.into(), source };
+    let summary = mcap::Summary::read(&bytes).map_err(mcap_err)?.ok_or_else(|| LogError::Format {
         path: path.into(),
-        source,
+        message: "no summary section: the log was not finished".into(),
     })?;
-    let mcap_err = |source| LogError::Mcap {
-        path: path.into(),
-        source,
-    };
-    let summary = mcap::Summary::read(&bytes)
-        .map_err(mcap_err)?
-        .ok_or_else(|| LogError::Format {
-            path: path.into(),
-            message: "no summary section: the log was not finished".into(),
-        })?;
-    let counts = summary
-        .stats
-        .as_ref()
-        .map(|s| s.channel_message_counts.clone())
-        .unwrap_or_default();
+    let counts = summary.stats.as_ref().map(|s| s.channel_message_counts.clone()).unwrap_or_default();
     let mut channels: Vec<ChannelInfo> = summary
         .channels
         .values()
         .map(|c| ChannelInfo {
             topic: c.topic.clone(),
             encoding: c.message_encoding.clone(),
-            schema: c
-                .schema
-                .as_ref()
-                .map(|s| s.name.clone())
-                .unwrap_or_default(),
+            schema: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
             messages: counts.get(&c.id).copied().unwrap_or(0),
         })
         .collect();
@@ -441,8 +345,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
         let end = start + idx.length as usize;
         if let Some(rec) = bytes.get(start..end)
             && rec.len() > 9
-            && let Ok(mcap::records::Record::Metadata(m)) =
-                mcap::read::parse_record(rec[0], &rec[9..])
+            && let Ok(mcap::records::Record::Metadata(m)) = mcap::read::parse_record(rec[0], &rec[9..])
         {
             metadata.extend(m.metadata);
         }
@@ -459,20 +362,10 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
                     x.total_s += t;
                     x.steps += 1;
                 }
-                None => stages.push(StageTime {
-                    name,
-                    total_s: t,
-                    steps: 1,
-                }),
+                None => stages.push(StageTime { name, total_s: t, steps: 1 }),
             }
         }
     }
     let events = read_json(path, TOPIC_EVENTS)?;
-    Ok(Inspection {
-        channels,
-        metadata,
-        stages,
-        steps,
-        events,
-    })
+    Ok(Inspection { channels, metadata, stages, steps, events })
 }

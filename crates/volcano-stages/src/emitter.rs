@@ -9,9 +9,7 @@
 use glam::Vec3A;
 use serde::{Deserialize, Serialize};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
-use volcano_core::{
-    ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
-};
+use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn lava() -> Phase {
     Phase::Lava
@@ -94,19 +92,10 @@ impl Stage for Emitter {
         let mut p = Vec::new();
         let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {
             if !ok {
-                p.push(ParamProblem {
-                    key,
-                    value,
-                    message: message.into(),
-                });
+                p.push(ParamProblem { key, value, message: message.into() });
             }
         };
-        bad(
-            self.phase != Phase::Boundary,
-            "phase",
-            "\"boundary\"".into(),
-            "boundary particles are placed by blocks",
-        );
+        bad(self.phase != Phase::Boundary, "phase", "\"boundary\"".into(), "boundary particles are placed by blocks");
         let d = Vec3A::from_array(self.direction);
         bad(
             d.is_finite() && d.length() > 1e-6,
@@ -127,20 +116,13 @@ impl Stage for Emitter {
             "must be > 0 (a jet that does not move cannot emit spaced layers)",
         );
         bad(
-            self.pulses_s
-                .iter()
-                .all(|[a, b]| a.is_finite() && b > a && *a >= 0.0),
+            self.pulses_s.iter().all(|[a, b]| a.is_finite() && b > a && *a >= 0.0),
             "pulses_s",
             format!("{:?}", self.pulses_s),
             "every pulse must be [start_s, stop_s] with 0 <= start_s < stop_s",
         );
         if let Some(t) = self.temperature_k {
-            bad(
-                t.is_finite() && t > 0.0,
-                "temperature_k",
-                t.to_string(),
-                "must be a temperature > 0 K",
-            );
+            bad(t.is_finite() && t > 0.0, "temperature_k", t.to_string(), "must be a temperature > 0 K");
         }
         let c = Vec3A::from_array(self.center_m);
         bad(

@@ -39,10 +39,7 @@ impl Stage for Gravity {
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         use rayon::prelude::*;
         let g = ctx.scene.gravity();
-        let a = ctx
-            .store
-            .phase_mut(self.phase)
-            .vec3_mut(attrs::ACCELERATION.name)?;
+        let a = ctx.store.phase_mut(self.phase).vec3_mut(attrs::ACCELERATION.name)?;
         a.par_iter_mut().for_each(|a| *a += g);
         Ok(StageReport::default())
     }

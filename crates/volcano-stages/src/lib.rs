@@ -3,10 +3,14 @@
 //! Stages know the core, never I/O. Link this crate by calling [`link`] (or naming it in code): a crate the
 //! binary never names is dropped by the linker and its stages silently vanish from the registry.
 
+pub mod boundary_volume;
 pub mod emitter;
+pub mod front_position;
 pub mod gravity;
 pub mod lifetime;
+pub mod neighbor_search;
 pub mod symplectic_euler;
+pub mod wcsph;
 
 /// Forces this crate (and so every stage registration in it) to be linked. Call it once from the binary.
 #[inline(never)]
@@ -21,18 +25,10 @@ mod tests {
     #[test]
     fn documented_parameters_are_the_accepted_keys() {
         for info in volcano_core::stage::stage_infos() {
-            let text = format!(
-                "type = \"{}\"\n{}\n__probe__ = 1",
-                info.type_name, info.example
-            );
-            let err = toml::from_str::<Box<dyn volcano_core::Stage>>(&text)
-                .expect_err("probe key must be rejected");
+            let text = format!("type = \"{}\"\n{}\n__probe__ = 1", info.type_name, info.example);
+            let err = toml::from_str::<Box<dyn volcano_core::Stage>>(&text).expect_err("probe key must be rejected");
             let msg = err.message().to_string();
-            assert!(
-                msg.starts_with("unknown field `__probe__`"),
-                "{}: {msg}",
-                info.type_name
-            );
+            assert!(msg.starts_with("unknown field `__probe__`"), "{}: {msg}", info.type_name);
             let mut accepted: Vec<&str> = msg.split('`').skip(3).step_by(2).collect();
             let mut documented: Vec<&str> = info.params.iter().map(|p| p.name).collect();
             accepted.sort_unstable();
@@ -57,8 +53,7 @@ mod tests {
         }
         assert!(names.len() >= 2, "found stage names {names:?}");
         for n in &names {
-            let info = volcano_core::stage::stage_info(n)
-                .unwrap_or_else(|| panic!("no StageInfo for `{n}`"));
+            let info = volcano_core::stage::stage_info(n).unwrap_or_else(|| panic!("no StageInfo for `{n}`"));
             let stage = volcano_core::pipeline::example_stage(info)
                 .unwrap_or_else(|| panic!("example of `{n}` does not deserialize"));
             assert_eq!(stage.typetag_name(), *n);

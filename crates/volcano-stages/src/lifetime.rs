@@ -6,9 +6,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
-use volcano_core::{
-    ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
-};
+use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn smoke() -> Phase {
     Phase::Smoke
@@ -52,17 +50,9 @@ impl Stage for Lifetime {
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let dt = ctx.dt_s;
         let max = self.max_lifetime_s;
-        let life = ctx
-            .store
-            .phase_mut(self.phase)
-            .f32_mut(attrs::LIFETIME.name)?;
+        let life = ctx.store.phase_mut(self.phase).f32_mut(attrs::LIFETIME.name)?;
         life.par_iter_mut().for_each(|l| *l += dt);
-        let expired: Vec<usize> = life
-            .iter()
-            .enumerate()
-            .filter(|(_, l)| **l > max)
-            .map(|(i, _)| i)
-            .collect();
+        let expired: Vec<usize> = life.iter().enumerate().filter(|(_, l)| **l > max).map(|(i, _)| i).collect();
         for &i in &expired {
             ctx.changes.remove(self.phase, i);
         }

@@ -60,38 +60,21 @@ impl Stage for SymplecticEuler {
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let dt = ctx.dt_s;
         let p = ctx.store.phase_mut(self.phase);
-        let state = if self.skip_solid {
-            Some(p.u8(attrs::STATE.name)?.to_vec())
-        } else {
-            None
-        };
-        let [x, v, a] = p.columns_mut([
-            attrs::POSITION.name,
-            attrs::VELOCITY.name,
-            attrs::ACCELERATION.name,
-        ])?;
+        let state = if self.skip_solid { Some(p.u8(attrs::STATE.name)?.to_vec()) } else { None };
+        let [x, v, a] = p.columns_mut([attrs::POSITION.name, attrs::VELOCITY.name, attrs::ACCELERATION.name])?;
         let (x, v, a) = (
-            x.as_vec3_mut()
-                .ok_or(StageError::Failed("position is not vec3".into()))?,
-            v.as_vec3_mut()
-                .ok_or(StageError::Failed("velocity is not vec3".into()))?,
-            a.as_vec3()
-                .ok_or(StageError::Failed("acceleration is not vec3".into()))?,
+            x.as_vec3_mut().ok_or(StageError::Failed("position is not vec3".into()))?,
+            v.as_vec3_mut().ok_or(StageError::Failed("velocity is not vec3".into()))?,
+            a.as_vec3().ok_or(StageError::Failed("acceleration is not vec3".into()))?,
         );
-        x.par_iter_mut()
-            .zip(v.par_iter_mut())
-            .enumerate()
-            .for_each(|(i, (x, v))| {
-                if state
-                    .as_ref()
-                    .is_some_and(|s| s[i] & 0x7f == attrs::STATE_SOLID)
-                {
-                    *v = glam::Vec3A::ZERO;
-                    return;
-                }
-                *v += a[i] * dt;
-                *x += *v * dt;
-            });
+        x.par_iter_mut().zip(v.par_iter_mut()).enumerate().for_each(|(i, (x, v))| {
+            if state.as_ref().is_some_and(|s| s[i] & 0x7f == attrs::STATE_SOLID) {
+                *v = glam::Vec3A::ZERO;
+                return;
+            }
+            *v += a[i] * dt;
+            *x += *v * dt;
+        });
         Ok(StageReport::default())
     }
 }

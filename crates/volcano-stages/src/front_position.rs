@@ -1,0 +1,73 @@
+//! Front position: the largest coordinate of a phase's particles along an axis, reported as a scene statistic
+//! at every output frame (the dam-break front `front_x_m`). Does no work per step.
+//!
+//! Accesses: reads `<phase>.position`.
+
+use serde::{Deserialize, Serialize};
+use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::{ParticleStore, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
+
+fn lava() -> Phase {
+    Phase::Lava
+}
+fn x_axis() -> Axis {
+    Axis::X
+}
+
+/// A coordinate axis.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Axis {
+    X,
+    Y,
+    Z,
+}
+
+/// `type = "front_position"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrontPosition {
+    #[serde(default = "lava")]
+    pub phase: Phase,
+    #[serde(default = "x_axis")]
+    pub axis: Axis,
+}
+
+impl FrontPosition {
+    /// Name of the statistic, e.g. `front_x_m`.
+    pub fn stat_name(&self) -> String {
+        format!("front_{}_m", format!("{:?}", self.axis).to_lowercase())
+    }
+}
+
+#[typetag::serde(name = "front_position")]
+impl Stage for FrontPosition {
+    fn accesses(&self) -> Vec<Access> {
+        vec![Access::read(self.phase, attrs::POSITION)]
+    }
+
+    fn run(&mut self, _ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        Ok(StageReport::default())
+    }
+
+    fn frame_stats(&self, store: &ParticleStore, _scene: &SceneConfig) -> Vec<(String, f64)> {
+        let Ok(x) = store.phase(self.phase).vec3(attrs::POSITION.name) else {
+            return Vec::new();
+        };
+        let a = self.axis as usize;
+        let front = x.iter().map(|p| f64::from(p[a])).fold(f64::NEG_INFINITY, f64::max);
+        if front.is_finite() { vec![(self.stat_name(), front)] } else { Vec::new() }
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "front_position",
+        summary: "largest coordinate of a phase along an axis, logged as front_<axis>_m every output frame",
+        params: &[
+            ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "phase to track" },
+            ParamInfo { name: "axis", unit: "", default: Some("\"x\""), doc: "x, y or z" },
+        ],
+        example: "axis = \"x\"",
+    }
+}

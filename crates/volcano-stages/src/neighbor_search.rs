@@ -1,0 +1,141 @@
+//! Neighbour search: rebuilds the uniform grid of every phase it is asked about (cell = kernel support) and
+//! the neighbour lists of each requested (query, grid) phase pair, every step. Static boundary grids are built
+//! once and reused while the boundary count does not change. Particles outside the domain are an error, or are
+//! deleted with `outside = "remove"` (left out of this step's lists and removed at the step boundary).
+//!
+//! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
+
+use serde::{Deserialize, Serialize};
+use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors};
+use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo};
+use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
+
+/// What to do with a particle outside the domain.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Outside {
+    /// Stop the run, naming the particle.
+    #[default]
+    Error,
+    /// Delete it at the step boundary.
+    Remove,
+}
+
+fn default_pairs() -> Vec<[Phase; 2]> {
+    vec![[Phase::Lava, Phase::Lava], [Phase::Lava, Phase::Boundary]]
+}
+
+/// `type = "neighbor_search"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NeighborSearch {
+    /// (query, grid) phase pairs, e.g. [["lava", "lava"], ["lava", "boundary"]].
+    #[serde(default = "default_pairs")]
+    pub pairs: Vec<[Phase; 2]>,
+    #[serde(default)]
+    pub outside: Outside,
+    #[serde(skip)]
+    boundary_grid: Option<(usize, Grid)>,
+}
+
+impl NeighborSearch {
+    fn phases(&self) -> Vec<Phase> {
+        let mut v: Vec<Phase> = self.pairs.iter().flatten().copied().collect();
+        v.sort();
+        v.dedup();
+        v
+    }
+}
+
+#[typetag::serde(name = "neighbor_search")]
+impl Stage for NeighborSearch {
+    fn accesses(&self) -> Vec<Access> {
+        let mut v: Vec<Access> = self.phases().into_iter().map(|p| Access::read(p, attrs::POSITION)).collect();
+        v.push(Access::write_resource(NEIGHBORS));
+        v
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        if self.pairs.is_empty() {
+            p.push(ParamProblem {
+                key: "pairs",
+                value: "[]".into(),
+                message: "name at least one [query, grid] pair".into(),
+            });
+        }
+        if self.pairs.iter().any(|[q, _]| *q == Phase::Boundary) {
+            p.push(ParamProblem {
+                key: "pairs",
+                value: format!("{:?}", self.pairs),
+                message: "boundary particles are static and need no neighbour lists of their own as queries; \
+                          boundary_volume searches its own"
+                    .into(),
+            });
+        }
+        p
+    }
+
+    fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
+        ctx.resources.insert(NEIGHBORS, Neighbors::new(ctx.scene.support_m()));
+        Ok(())
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let h = ctx.scene.support_m();
+        let domain = ctx.scene.domain();
+        let mut grids: Vec<(Phase, Grid, Option<Vec<bool>>)> = Vec::new();
+        let mut removed = 0usize;
+        for ph in self.phases() {
+            let x = ctx.store.phase(ph).vec3(attrs::POSITION.name)?;
+            let skip = if self.outside == Outside::Remove {
+                let out: Vec<bool> = x.iter().map(|p| !domain.contains(*p)).collect();
+                for (i, _) in out.iter().enumerate().filter(|(_, o)| **o) {
+                    ctx.changes.remove(ph, i);
+                    removed += 1;
+                }
+                out.iter().any(|o| *o).then_some(out)
+            } else {
+                None
+            };
+            let grid = match (&self.boundary_grid, ph) {
+                (Some((n, g)), Phase::Boundary) if *n == x.len() => g.clone(),
+                _ => {
+                    let g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
+                        StageError::Failed(format!("{ph}: {e} (set outside = \"remove\" to delete such particles)"))
+                    })?;
+                    if ph == Phase::Boundary {
+                        self.boundary_grid = Some((x.len(), g.clone()));
+                    }
+                    g
+                }
+            };
+            grids.push((ph, grid, skip));
+        }
+        let mut pairs = 0usize;
+        let nb = ctx.resources.get_mut::<Neighbors>(NEIGHBORS)?;
+        nb.radius_m = h;
+        for &[q, g] in &self.pairs {
+            let qx = ctx.store.phase(q).vec3(attrs::POSITION.name)?;
+            let gx = ctx.store.phase(g).vec3(attrs::POSITION.name)?;
+            let (_, grid, _) = grids.iter().find(|(p, _, _)| *p == g).expect("grid of every phase built");
+            let skip = grids.iter().find(|(p, _, _)| *p == q).and_then(|(_, _, s)| s.as_deref());
+            let list = NeighborList::build(qx, skip, grid, gx, h, q == g);
+            pairs += list.pairs();
+            nb.insert(q, g, list);
+        }
+        Ok(StageReport::default().counter("pairs", pairs as f64).counter("removed_outside", removed as f64))
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "neighbor_search",
+        summary: "uniform-grid neighbour search (counting sort, cell = support) and CSR neighbour lists per phase pair",
+        params: &[
+            ParamInfo { name: "pairs", unit: "", default: Some("[[\"lava\", \"lava\"], [\"lava\", \"boundary\"]]"), doc: "(query, grid) phase pairs" },
+            ParamInfo { name: "outside", unit: "", default: Some("\"error\""), doc: "particles outside the domain: \"error\" or \"remove\"" },
+        ],
+        example: "",
+    }
+}

@@ -1,0 +1,300 @@
+//! Weakly compressible SPH (Becker and Teschner 2007): density by summation over fluid and boundary
+//! neighbours (the paper's eq 7, boundary particles weighted by their volume V_b from `boundary_volume`), the Tait
+//! equation p = B ((rho / rho0)^gamma - 1) clamped at 0 (free surface), the symmetric pressure acceleration
+//! (the -grad p / rho term of eq 2), and Monaghan's artificial viscosity.
+//!
+//! Boundary particles act as pinned SPH particles of mass rho0 V_b: each gets its own density (its wall
+//! neighbours, computed once, plus the fluid around it) and Tait pressure, and the pair force is the same
+//! symmetric term as between fluid particles, -m_b (p_i / rho_i^2 + p_b / rho_b^2) grad W_ib. This is the
+//! gradient of the system's internal energy with the wall particles held in place, so walls do no net work
+//! (energy is conserved), and the wall pushes back with the local fluid pressure (hydrostatics come out right).
+//! Two alternatives were measured and rejected: Akinci's one-sided term -m_b (p_i / rho_i^2) grad W_ib treats the
+//! wall as fluid at zero pressure, so the fluid sinks into it (bottom pressure 16 % high in the hydrostatic
+//! test); the "mirrored" term with p_b = p_i is not the gradient of anything and fed 46 % extra energy into the
+//! dam break.
+//!
+//! Time integration is a separate stage (`symplectic_euler`); the time step comes from the scene
+//! (for WCSPH keep dt below the acoustic limit 0.4 spacing / c with c = sqrt(gamma B / rho0); the spacing is the
+//! cubic spline's smoothing length, half its support).
+//!
+//! Reports the density error (compression only, relative to rho0) every step: mean as the residual and
+//! `density_error_mean` / `density_error_max` counters. A maximum above `max_density_error` (or NaN) stops the
+//! run as unstable.
+//!
+//! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
+//! resource `neighbors`; writes `lava.density`, `lava.pressure`, `boundary.density`, `boundary.pressure`;
+//! accumulates `lava.acceleration`.
+
+use glam::Vec3A;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volcano_core::kernel::Kernel;
+use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors};
+use volcano_core::reduce::{max_f64, sum_f64};
+use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo};
+use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
+
+fn stiffness() -> f32 {
+    50_000.0
+}
+fn seven() -> f32 {
+    7.0
+}
+fn alpha() -> f32 {
+    0.02
+}
+fn half() -> f32 {
+    0.5
+}
+
+/// `type = "wcsph"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Wcsph {
+    /// Tait stiffness B, Pa.
+    #[serde(default = "stiffness")]
+    pub stiffness_pa: f32,
+    /// Tait exponent gamma.
+    #[serde(default = "seven")]
+    pub exponent: f32,
+    /// Monaghan artificial viscosity alpha (dimensionless); 0 disables it.
+    #[serde(default = "alpha")]
+    pub viscosity_alpha: f32,
+    /// Stop as unstable when the largest relative compression exceeds this (0.5 = 50 %).
+    #[serde(default = "half")]
+    pub max_density_error: f32,
+    /// Density of each boundary particle from its wall neighbours alone (static), kg/m^3.
+    #[serde(skip)]
+    wall_density: Vec<f32>,
+}
+
+impl Wcsph {
+    /// Speed of sound of the Tait equation, m/s.
+    pub fn speed_of_sound(&self, rho0: f32) -> f32 {
+        (self.exponent * self.stiffness_pa / rho0).sqrt()
+    }
+}
+
+/// Density of each boundary particle from the wall alone: rho0 sum_b' V_b' W_bb' (itself included). Static.
+pub fn wall_density(scene: &SceneConfig, x: &[Vec3A], vol: &[f32]) -> Result<Vec<f32>, StageError> {
+    let h = scene.support_m();
+    let rho0 = scene.rest_density_kg_m3;
+    let grid = Grid::build(x, None, &scene.domain(), h).map_err(|e| StageError::Failed(format!("boundary: {e}")))?;
+    let list = NeighborList::build(x, None, &grid, x, h, true);
+    Ok(with_kernel!(scene.kernel, K => {
+        let k = K::new(h);
+        (0..x.len())
+            .into_par_iter()
+            .map(|b| {
+                let own = vol[b] * k.w0();
+                rho0 * list.of(b).iter().fold(own, |acc, &c| acc + vol[c as usize] * k.w((x[b] - x[c as usize]).length()))
+            })
+            .collect()
+    }))
+}
+
+/// Density by summation (eq 7) over fluid and boundary neighbours.
+pub fn density<K: Kernel>(
+    k: &K,
+    x: &[Vec3A],
+    m: &[f32],
+    nb: &Neighbors,
+    boundary: Option<(&[Vec3A], &[f32])>,
+    rho0: f32,
+    out: &mut [f32],
+) -> Result<(), StageError> {
+    let ll = nb.require(Phase::Lava, Phase::Lava)?;
+    let lb = match boundary {
+        Some(_) => Some(nb.require(Phase::Lava, Phase::Boundary)?),
+        None => None,
+    };
+    out.par_iter_mut().enumerate().for_each(|(i, rho)| {
+        let xi = x[i];
+        let mut r = m[i] * k.w0();
+        for &j in ll.of(i) {
+            r += m[j as usize] * k.w((xi - x[j as usize]).length());
+        }
+        if let (Some(lb), Some((bx, bv))) = (lb, boundary) {
+            for &b in lb.of(i) {
+                r += rho0 * bv[b as usize] * k.w((xi - bx[b as usize]).length());
+            }
+        }
+        *rho = r;
+    });
+    Ok(())
+}
+
+/// Mean and maximum of the positive relative density errors (compression), deterministic.
+pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
+    let e = |i: usize| (f64::from(rho[i]) / f64::from(rho0) - 1.0).max(0.0);
+    let n = rho.len().max(1) as f64;
+    // max_f64 ignores NaN through f64::max; catch it explicitly so a blow-up is never reported as calm.
+    let nan = rho.par_iter().any(|r| !r.is_finite());
+    let max = if nan { f64::NAN } else { max_f64(rho.len(), e).max(0.0) };
+    (sum_f64(rho.len(), e) / n, max)
+}
+
+#[typetag::serde(name = "wcsph")]
+impl Stage for Wcsph {
+    fn accesses(&self) -> Vec<Access> {
+        vec![
+            Access::read(Phase::Lava, attrs::POSITION),
+            Access::read(Phase::Lava, attrs::VELOCITY),
+            Access::read(Phase::Lava, attrs::MASS),
+            Access::read(Phase::Boundary, attrs::POSITION),
+            Access::read(Phase::Boundary, attrs::VOLUME),
+            Access::read_resource(NEIGHBORS),
+            Access::write(Phase::Lava, attrs::DENSITY),
+            Access::write(Phase::Lava, attrs::PRESSURE),
+            Access::write(Phase::Boundary, attrs::DENSITY),
+            Access::write(Phase::Boundary, attrs::PRESSURE),
+            Access::accumulate(Phase::Lava, attrs::ACCELERATION),
+        ]
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, v: f32, m: &str| {
+            if !ok {
+                p.push(ParamProblem { key, value: v.to_string(), message: m.into() });
+            }
+        };
+        bad(self.stiffness_pa.is_finite() && self.stiffness_pa > 0.0, "stiffness_pa", self.stiffness_pa, "must be > 0");
+        bad(self.exponent.is_finite() && self.exponent >= 1.0, "exponent", self.exponent, "must be >= 1");
+        bad(
+            self.viscosity_alpha.is_finite() && self.viscosity_alpha >= 0.0,
+            "viscosity_alpha",
+            self.viscosity_alpha,
+            "must be >= 0",
+        );
+        bad(
+            self.max_density_error.is_finite() && self.max_density_error > 0.0,
+            "max_density_error",
+            self.max_density_error,
+            "must be > 0",
+        );
+        p
+    }
+
+    fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
+        let b = ctx.store.phase(Phase::Boundary);
+        self.wall_density = wall_density(ctx.scene, b.vec3(attrs::POSITION.name)?, b.f32(attrs::VOLUME.name)?)?;
+        Ok(())
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let rho0 = ctx.scene.rest_density_kg_m3;
+        let h = ctx.scene.support_m();
+        let c = self.speed_of_sound(rho0);
+        let (stiff, gamma, alpha) = (self.stiffness_pa, self.exponent, self.viscosity_alpha);
+        let eos = move |r: f32| (stiff * ((r / rho0).powf(gamma) - 1.0)).max(0.0);
+        let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
+        let [lava, boundary, _] = ctx.store.phases_mut();
+        if self.wall_density.len() != boundary.len() {
+            self.wall_density =
+                wall_density(ctx.scene, boundary.vec3(attrs::POSITION.name)?, boundary.f32(attrs::VOLUME.name)?)?;
+        }
+        let kind_err = || StageError::Failed("column of an unexpected type".into());
+        let [bx, bv, brho, bp] = boundary.columns_mut([
+            attrs::POSITION.name,
+            attrs::VOLUME.name,
+            attrs::DENSITY.name,
+            attrs::PRESSURE.name,
+        ])?;
+        let bx = bx.as_vec3().ok_or_else(kind_err)?;
+        let bv = bv.as_f32().ok_or_else(kind_err)?;
+        let brho = brho.as_f32_mut().ok_or_else(kind_err)?;
+        let bp = bp.as_f32_mut().ok_or_else(kind_err)?;
+        let bnd = (!bx.is_empty()).then_some((bx, bv));
+        let [x, v, m, rho, p, a] = lava.columns_mut([
+            attrs::POSITION.name,
+            attrs::VELOCITY.name,
+            attrs::MASS.name,
+            attrs::DENSITY.name,
+            attrs::PRESSURE.name,
+            attrs::ACCELERATION.name,
+        ])?;
+        let x = x.as_vec3().ok_or_else(kind_err)?;
+        let v = v.as_vec3().ok_or_else(kind_err)?;
+        let m = m.as_f32().ok_or_else(kind_err)?;
+        let rho = rho.as_f32_mut().ok_or_else(kind_err)?;
+        let p = p.as_f32_mut().ok_or_else(kind_err)?;
+        let a = a.as_vec3_mut().ok_or_else(kind_err)?;
+        let wall = &self.wall_density;
+        let (mean, max) = with_kernel!(ctx.scene.kernel, K => {
+            let k = K::new(h);
+            density(&k, x, m, nb, bnd, rho0, rho)?;
+            let rho: &[f32] = rho;
+            p.par_iter_mut().enumerate().for_each(|(i, p)| *p = eos(rho[i]));
+            let p: &[f32] = p;
+            let ll = nb.require(Phase::Lava, Phase::Lava)?;
+            let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
+            // Boundary particles as pinned SPH particles: wall part plus the fluid around them.
+            if let Some(lb) = lb {
+                let bl = lb.transpose(bx.len());
+                brho.par_iter_mut().zip(bp.par_iter_mut()).enumerate().for_each(|(b, (r, pb))| {
+                    let fluid: f32 = bl.of(b).iter().map(|&i| m[i as usize] * k.w((bx[b] - x[i as usize]).length())).sum();
+                    *r = wall[b] + fluid;
+                    *pb = eos(*r);
+                });
+            }
+            let (brho, bp): (&[f32], &[f32]) = (brho, bp);
+            a.par_iter_mut().enumerate().for_each(|(i, ai)| {
+                let (xi, vi) = (x[i], v[i]);
+                let pi = p[i] / (rho[i] * rho[i]);
+                let mut acc = Vec3A::ZERO;
+                for &j in ll.of(i) {
+                    let j = j as usize;
+                    let xij = xi - x[j];
+                    let g = k.grad(xij);
+                    let pj = p[j] / (rho[j] * rho[j]);
+                    let mut term = pi + pj;
+                    let vx = (vi - v[j]).dot(xij);
+                    if alpha > 0.0 && vx < 0.0 {
+                        let rho_bar = 0.5 * (rho[i] + rho[j]);
+                        term += -alpha * c * h * vx / (rho_bar * (xij.length_squared() + 0.01 * h * h));
+                    }
+                    acc -= g * (m[j] * term);
+                }
+                if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
+                    for &b in lb.of(i) {
+                        let b = b as usize;
+                        let term = pi + bp[b] / (brho[b] * brho[b]);
+                        acc -= k.grad(xi - bx[b]) * (rho0 * bv[b] * term);
+                    }
+                }
+                *ai += acc;
+            });
+            compression(rho, rho0)
+        });
+        if !max.is_finite() || max > f64::from(self.max_density_error) {
+            return Err(StageError::Unstable {
+                quantity: "max density error".into(),
+                value: max,
+                reason: format!(
+                    "above max_density_error = {}: the time step is too large for the stiffness (dt should stay \
+                     below the acoustic limit 0.4 spacing / c = {:.2e} s) or the fluid is compressed against a wall",
+                    self.max_density_error,
+                    0.4 * ctx.scene.spacing_m / c
+                ),
+            });
+        }
+        Ok(StageReport { iterations: None, residual: Some(mean), counters: Default::default() }
+            .counter("density_error_mean", mean)
+            .counter("density_error_max", max))
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "wcsph",
+        summary: "weakly compressible SPH: density (eq 7), Tait pressure, pressure force (eq 2), artificial viscosity",
+        params: &[
+            ParamInfo { name: "stiffness_pa", unit: "Pa", default: Some("50000"), doc: "Tait stiffness B" },
+            ParamInfo { name: "exponent", unit: "1", default: Some("7"), doc: "Tait exponent gamma" },
+            ParamInfo { name: "viscosity_alpha", unit: "1", default: Some("0.02"), doc: "Monaghan artificial viscosity alpha" },
+            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
+        ],
+        example: "stiffness_pa = 50000.0",
+    }
+}

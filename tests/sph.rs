@@ -1,0 +1,148 @@
+//! SPH validation at fast resolutions (optimised test build): hydrostatic equilibrium against rho g H, the dam
+//! break's front and energy, and detection of an unstable time step.
+
+mod common;
+
+use common::*;
+use volcano::PipelineInput;
+use volcano::RunFailure;
+use volcano_core::{Phase, RunError};
+
+/// Runs `pipelines/hydrostatic.toml` (2000 particles, 2 s) and checks the settled state. The pressure at the
+/// bottom is the interior pressure profile p(y), fitted by least squares over 0.05 < y < 0.3 m on every step of
+/// the last 0.5 s and extrapolated to the floor y = 0: single particles near the wall and the surface carry the
+/// kernel-truncation bias and the acoustic noise of WCSPH (a 0.3 % density error is a 20 % pressure error at this
+/// stiffness), which the fit and the time average remove. H is the free surface: the top particle centre plus
+/// half a spacing. 5 % is the tolerance; the fit lands within about 2 %.
+#[test]
+fn hydrostatic_tank_settles_to_rho_g_h() {
+    let input = PipelineInput::File(repo().join("pipelines/hydrostatic.toml"));
+    let (mut p, _) = volcano::build(&input, Some(2)).expect("build");
+    p.check_finite = true;
+    let (mut sxx, mut sx, mut sy, mut sxy, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut top = 0.0f64;
+    let mut max_speed_late = 0.0f64;
+    let mut max_error_late = 0.0f64;
+    while !p.finished() {
+        let rec = p.step().expect("step");
+        if p.time_s() < 1.5 {
+            continue;
+        }
+        let lava = p.store().phase(Phase::Lava);
+        let x = lava.vec3("position").expect("x");
+        let pr = lava.f32("pressure").expect("p");
+        for (xi, pi) in x.iter().zip(pr) {
+            let y = f64::from(xi.y);
+            if (0.05..0.3).contains(&y) {
+                let q = f64::from(*pi);
+                sxx += y * y;
+                sx += y;
+                sy += q;
+                sxy += y * q;
+                n += 1.0;
+            }
+        }
+        top = top.max(x.iter().map(|v| f64::from(v.y)).fold(0.0, f64::max));
+        max_speed_late = max_speed_late.max(f64::from(p.max_speed()));
+        let wc = rec.stages.iter().find(|s| s.name == "wcsph").expect("wcsph");
+        max_error_late = max_error_late.max(wc.report.residual.expect("mean density error"));
+    }
+    let slope = (n * sxy - sx * sy) / (n * sxx - sx * sx);
+    let p0 = (sy - slope * sx) / n;
+    let h = top + 0.01;
+    let rho_g_h = 1000.0 * 9.81 * h;
+    eprintln!(
+        "hydrostatic: p(0) = {p0:.0} Pa, rho g H = {rho_g_h:.0} Pa, dp/dy = {slope:.0} Pa/m, mean density error {max_error_late:.4}, max speed {max_speed_late:.3} m/s"
+    );
+    assert!((p0 - rho_g_h).abs() / rho_g_h < 0.05, "bottom pressure {p0:.0} Pa vs rho g H = {rho_g_h:.0} Pa");
+    assert!((slope + 9810.0).abs() / 9810.0 < 0.05, "dp/dy = {slope:.0} Pa/m vs -rho g = -9810 Pa/m");
+    assert!(max_error_late < 0.01, "mean density error {max_error_late} must stay under 1 %");
+    // At rest: the fastest particle (free-surface jitter) stays far below the wave speed sqrt(g H) = 2 m/s.
+    let c = (9.81 * h).sqrt();
+    assert!(max_speed_late < 0.2 * c, "max speed {max_speed_late} m/s against sqrt(gH) = {c} m/s");
+    // No particle left the tank (interior 0.2 x 0.5 x 0.2 m; half a spacing of penetration tolerated).
+    let x = p.store().phase(Phase::Lava).vec3("position").expect("x");
+    assert_eq!(x.len(), 2000);
+    for v in x {
+        assert!(v.x > -0.01 && v.x < 0.21 && v.y > -0.01 && v.z > -0.01 && v.z < 0.21, "escaped: {v:?}");
+    }
+}
+
+/// The default dam break at twice its spacing (1000 particles), 0.6 s.
+fn coarse_dam_break() -> String {
+    std::fs::read_to_string(repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.6")
+        .replace("max_dt_s = 2e-4", "max_dt_s = 4e-4")
+}
+
+#[test]
+fn dam_break_front_advances_and_energy_does_not_grow() {
+    let out = temp_dir("dam");
+    let text = coarse_dam_break().replace("seed = 1", "seed = 1\ncheck_finite = true");
+    let o = run_text("dam_break.toml", &text, &out).expect("run");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    assert_eq!(frames.len(), 31, "50 frames per second over 0.6 s, plus t = 0");
+    let front: Vec<f64> = frames.iter().map(|f| f["extra"]["front_x_m"].as_f64().expect("front_x_m")).collect();
+    assert!((front[0] - 0.19).abs() < 0.011, "starts at the column's edge: {}", front[0]);
+    let wall = 0.8 - 0.02;
+    let reach = front.iter().position(|&f| f >= wall).expect("the front reaches the far wall");
+    for k in 1..=reach {
+        assert!(front[k] >= front[k - 1] - 1e-3, "front retreats at frame {k}: {front:?}");
+    }
+    // Ritter's ideal front moves at 2 sqrt(g 2a) = 5.6 m/s; real fronts are slower (about 2 sqrt(g a) at first).
+    // The front must reach the far wall (0.6 m away) between 0.15 s and 0.5 s.
+    let t_reach = frames[reach]["time_s"].as_f64().expect("t");
+    assert!((0.15..0.5).contains(&t_reach), "front reached the wall at {t_reach} s");
+    let e: Vec<f64> = frames
+        .iter()
+        .map(|f| f["kinetic_energy_j"].as_f64().expect("ke") + f["potential_energy_j"].as_f64().expect("pe"))
+        .collect();
+    let e0 = e[0];
+    let scale = frames[0]["potential_energy_j"].as_f64().expect("pe").abs();
+    for (k, ek) in e.iter().enumerate() {
+        // 1 % of the initial potential energy absorbs the elastic energy stored in the weakly compressible fluid.
+        assert!(*ek <= e0 + 0.01 * scale, "energy grew at frame {k}: {ek} vs {e0}");
+    }
+    assert!(e.last().expect("e") < &(e0 - 0.05 * scale), "the flow dissipates energy");
+    let lava = o.pipeline.store().phase(Phase::Lava);
+    for v in lava.vec3("position").expect("x") {
+        assert!(v.x > -0.01 && v.x < 0.81 && v.y > -0.01 && v.y < 0.61 && v.z > -0.01 && v.z < 0.11, "escaped: {v:?}");
+    }
+}
+
+/// dt = 10 ms, 12 times the acoustic limit, with the CFL limit disabled: the run must stop as unstable, naming the
+/// stage, the step and the quantity, with the log intact up to that step.
+#[test]
+fn an_unstable_time_step_is_detected_and_named() {
+    let out = temp_dir("unstable");
+    let text = coarse_dam_break().replace(
+        "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-6, max_dt_s = 4e-4 }",
+        "time_step = { policy = \"fixed\", dt_s = 0.01 }",
+    );
+    assert!(text.contains("dt_s = 0.01"));
+    let e = run_text("unstable.toml", &text, &out).expect_err("must blow up");
+    let (step, log_path, msg) = match &e {
+        RunFailure::Run { source, step, log_path } => {
+            match source {
+                RunError::Stage { stage, source: volcano_core::StageError::Unstable { quantity, .. }, .. } => {
+                    assert_eq!(stage, "wcsph");
+                    assert_eq!(quantity, "max density error");
+                }
+                RunError::Unstable { stage, quantity, .. } => {
+                    assert_eq!(stage, "symplectic_euler");
+                    assert!(quantity.contains("speed"));
+                }
+                other => panic!("not reported as unstable: {other}"),
+            }
+            (*step, log_path.clone(), e.to_string())
+        }
+        other => panic!("{other:?}"),
+    };
+    assert!(step > 0 && step < 60, "detected within the blow-up, at step {step}");
+    assert!(msg.contains(&format!("step {step}")), "{msg}");
+    assert_eq!(channel_counts(&log_path)["/volcano/steps"], step);
+    let ev = volcano_io::read_json(&log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+    assert_eq!(ev.last().expect("event")["kind"], "error");
+}
