@@ -31,18 +31,20 @@ pub struct Grid {
     cell_start: Vec<u32>,
     /// Particle rows in cell order (rows skipped by the build are absent).
     sorted: Vec<u32>,
+    /// Their positions, in the same order, so candidate loops stream contiguous memory.
+    sorted_pos: Vec<Vec3A>,
 }
 
 const MAX_CELLS: u64 = 1 << 28;
 
 impl Grid {
-    /// Sorts `positions` into cells of `cell_m`. Rows with `skip[i]` set are left out. Every other row must lie
-    /// inside `domain`.
+    /// Sorts `positions` into cells for queries of radius up to `radius_m` (cells of radius/2 where memory allows,
+    /// else of the radius). Rows with `skip[i]` set are left out. Every other row must lie inside `domain`.
     pub fn build(
         positions: &[Vec3A],
         skip: Option<&[bool]>,
         domain: &Aabb,
-        cell_m: f32,
+        radius_m: f32,
     ) -> Result<Grid, NeighborError> {
         let skipped = |i: usize| skip.is_some_and(|s| s[i]);
         if let Some(index) =
@@ -62,17 +64,26 @@ impl Grid {
             .map(|(_, p)| (*p, *p))
             .reduce(|| (Vec3A::splat(f32::MAX), Vec3A::splat(f32::MIN)), |a, b| (a.0.min(b.0), a.1.max(b.1)));
         if lo.x > hi.x {
-            return Ok(Grid { cell_m, inv_cell: 1.0 / cell_m, ..Default::default() });
+            return Ok(Grid { cell_m: radius_m, inv_cell: 1.0 / radius_m, ..Default::default() });
         }
-        let inv_cell = 1.0 / cell_m;
         let origin = lo;
         let ext = hi - lo;
+        let count_cells =
+            |c: f32| [0, 1, 2].map(|a| (ext[a] / c).floor() as i64 + 1).iter().map(|&d| d as u64).product::<u64>();
+        // Cells of half the search radius visit about half as many candidates as cells of the radius; use them
+        // when the dense cell array stays within a budget of 8 cells per particle (sparse scenes keep full cells).
+        // Cells of half the search radius visit about half as many candidates as cells of the radius; use them
+        // when the dense cell array stays within a budget of 8 cells per particle (sparse scenes keep full cells).
+        let n_in = positions.len() as u64;
+        let cell_m = if count_cells(radius_m * 0.5) <= (8 * n_in).max(1 << 16) { radius_m * 0.5 } else { radius_m };
+        let inv_cell = 1.0 / cell_m;
         let dims = [0, 1, 2].map(|a| (ext[a] * inv_cell).floor() as i32 + 1);
-        let cells = dims.iter().map(|&d| d as u64).product::<u64>();
+        let cells = count_cells(cell_m);
         if cells > MAX_CELLS {
             return Err(NeighborError::TooManyCells { cells, cell_m, extent: ext.to_array() });
         }
-        let mut g = Grid { origin, cell_m, inv_cell, dims, cell_start: Vec::new(), sorted: Vec::new() };
+        let mut g =
+            Grid { origin, cell_m, inv_cell, dims, cell_start: Vec::new(), sorted: Vec::new(), sorted_pos: Vec::new() };
         let cell_of: Vec<u32> = positions
             .par_iter()
             .enumerate()
@@ -96,6 +107,7 @@ impl Grid {
                 fill[c as usize] += 1;
             }
         }
+        g.sorted_pos = sorted.par_iter().map(|&i| positions[i as usize]).collect();
         g.cell_start = start;
         g.sorted = sorted;
         Ok(g)
@@ -126,58 +138,95 @@ impl Grid {
         self.sorted.is_empty()
     }
 
-    /// Calls `f(j)` for every grid particle j in the 27 cells around `p` (a superset of those within one cell
-    /// size); callers test the distance.
+    /// Calls `f(j, x_j)` for every grid particle j in the cells that intersect the ball of radius `r` around `p`
+    /// (a superset of the particles within `r`; callers test the distance). `r` must not exceed the radius the
+    /// grid was built for.
     #[inline]
-    pub fn for_each_candidate(&self, p: Vec3A, mut f: impl FnMut(u32)) {
+    pub fn for_each_candidate(&self, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
         if self.sorted.is_empty() {
             return;
         }
-        let c = self.coords(p);
-        for dz in -1..=1 {
-            let z = c[2] + dz;
-            if z < 0 || z >= self.dims[2] {
-                continue;
+        let rel = (p - self.origin) * self.inv_cell;
+        let rc = r * self.inv_cell;
+        let lo = (rel - rc).floor();
+        let hi = (rel + rc).floor();
+        let clamp = |v: f32, a: usize| (v as i32).clamp(-1, self.dims[a]);
+        let (x0, x1) = (clamp(lo.x, 0).max(0), clamp(hi.x, 0).min(self.dims[0] - 1));
+        let (y0, y1) = (clamp(lo.y, 1).max(0), clamp(hi.y, 1).min(self.dims[1] - 1));
+        let (z0, z1) = (clamp(lo.z, 2).max(0), clamp(hi.z, 2).min(self.dims[2] - 1));
+        if x0 > x1 {
+            return;
+        }
+        let rc2 = rc * rc;
+        // Distance (in cells) from the query to the nearest point of cell interval [c, c + 1] along one axis.
+        let gap = |q: f32, c: i32| {
+            let c = c as f32;
+            if q < c {
+                c - q
+            } else if q > c + 1.0 {
+                q - c - 1.0
+            } else {
+                0.0
             }
-            for dy in -1..=1 {
-                let y = c[1] + dy;
-                if y < 0 || y >= self.dims[1] {
+        };
+        for z in z0..=z1 {
+            let dz = gap(rel.z, z);
+            for y in y0..=y1 {
+                let dy = gap(rel.y, y);
+                if dy * dy + dz * dz >= rc2 {
                     continue;
                 }
                 let row = self.dims[0] * (y + self.dims[1] * z);
-                let x0 = (c[0] - 1).max(0);
-                let x1 = (c[0] + 1).min(self.dims[0] - 1);
-                if x0 > x1 {
-                    continue;
-                }
                 // Cells x0..=x1 of this row are contiguous in `sorted`.
                 let a = self.cell_start[(row + x0) as usize] as usize;
                 let b = self.cell_start[(row + x1 + 1) as usize] as usize;
-                for &j in &self.sorted[a..b] {
-                    f(j);
+                for (&j, &xj) in self.sorted[a..b].iter().zip(&self.sorted_pos[a..b]) {
+                    f(j, xj);
                 }
             }
         }
     }
 }
 
-/// Neighbour lists in compressed rows: the neighbours of query i are `indices[offsets[i]..offsets[i + 1]]`.
-#[derive(Debug, Clone, Default, PartialEq)]
+/// Neighbour lists: the neighbours of query i are
+/// `indices[start[i]..start[i] + len[i]]`: segments are stored in the order the build visits the queries (grid
+/// cell order), which need not be row order.
+#[derive(Debug, Clone, Default)]
 pub struct NeighborList {
-    pub offsets: Vec<u32>,
-    pub indices: Vec<u32>,
+    start: Vec<u32>,
+    len: Vec<u32>,
+    indices: Vec<u32>,
+}
+
+impl PartialEq for NeighborList {
+    /// Equal when every row has the same neighbours in the same order (whatever the storage layout).
+    fn eq(&self, o: &Self) -> bool {
+        self.rows() == o.rows() && (0..self.rows()).all(|i| self.of(i) == o.of(i))
+    }
 }
 
 impl NeighborList {
+    /// Builds lists from per-row neighbour vectors (row order), for tests and small cases.
+    pub fn from_rows(rows: &[Vec<u32>]) -> Self {
+        let mut l = NeighborList::default();
+        for r in rows {
+            l.start.push(l.indices.len() as u32);
+            l.len.push(r.len() as u32);
+            l.indices.extend_from_slice(r);
+        }
+        l
+    }
+
     /// Neighbours of query row `i`.
     #[inline]
     pub fn of(&self, i: usize) -> &[u32] {
-        &self.indices[self.offsets[i] as usize..self.offsets[i + 1] as usize]
+        let s = self.start[i] as usize;
+        &self.indices[s..s + self.len[i] as usize]
     }
 
     /// Number of query rows.
     pub fn rows(&self) -> usize {
-        self.offsets.len().saturating_sub(1)
+        self.len.len()
     }
 
     /// Total number of pairs.
@@ -188,14 +237,15 @@ impl NeighborList {
     /// The reverse lists: for each of the `grid_rows` grid particles, the queries that have it as a neighbour,
     /// in query order (deterministic counting sort, O(pairs)).
     pub fn transpose(&self, grid_rows: usize) -> NeighborList {
-        let mut offsets = vec![0u32; grid_rows + 1];
+        let mut start = vec![0u32; grid_rows + 1];
         for &j in &self.indices {
-            offsets[j as usize + 1] += 1;
+            start[j as usize + 1] += 1;
         }
         for k in 0..grid_rows {
-            offsets[k + 1] += offsets[k];
+            start[k + 1] += start[k];
         }
-        let mut fill = offsets.clone();
+        let len: Vec<u32> = (0..grid_rows).map(|k| start[k + 1] - start[k]).collect();
+        let mut fill = start.clone();
         let mut indices = vec![0u32; self.indices.len()];
         for i in 0..self.rows() {
             for &j in self.of(i) {
@@ -203,19 +253,14 @@ impl NeighborList {
                 fill[j as usize] += 1;
             }
         }
-        NeighborList { offsets, indices }
+        start.pop();
+        NeighborList { start, len, indices }
     }
 
     /// For every query position, the grid particles strictly within `radius` (excluding the query itself when
-    /// `same_set`). Rows with `skip[i]` get no neighbours.
-    pub fn build(
-        queries: &[Vec3A],
-        skip: Option<&[bool]>,
-        grid: &Grid,
-        grid_positions: &[Vec3A],
-        radius: f32,
-        same_set: bool,
-    ) -> NeighborList {
+    /// `same_set`); `radius` must not exceed the grid's build radius. Rows with `skip[i]` get no neighbours.
+    /// Rows are processed in order in parallel chunks and concatenated in order (deterministic).
+    pub fn build(queries: &[Vec3A], skip: Option<&[bool]>, grid: &Grid, radius: f32, same_set: bool) -> NeighborList {
         const CHUNK: usize = 1024;
         let r2 = radius * radius;
         let parts: Vec<(Vec<u32>, Vec<u32>)> = queries
@@ -228,12 +273,10 @@ impl NeighborList {
                     let i = c * CHUNK + k;
                     let before = idx.len();
                     if !skip.is_some_and(|s| s[i]) {
-                        grid.for_each_candidate(p, |j| {
-                            if (same_set && j as usize == i) || (p - grid_positions[j as usize]).length_squared() >= r2
-                            {
-                                return;
+                        grid.for_each_candidate(p, radius, |j, xj| {
+                            if (p - xj).length_squared() < r2 && !(same_set && j as usize == i) {
+                                idx.push(j);
                             }
-                            idx.push(j);
                         });
                     }
                     counts.push((idx.len() - before) as u32);
@@ -241,18 +284,19 @@ impl NeighborList {
                 (counts, idx)
             })
             .collect();
-        let total: usize = parts.iter().map(|p| p.1.len()).sum();
-        let mut offsets = Vec::with_capacity(queries.len() + 1);
-        let mut indices = Vec::with_capacity(total);
-        offsets.push(0u32);
+        let n = queries.len();
+        let mut list = NeighborList { start: Vec::with_capacity(n), len: Vec::with_capacity(n), indices: Vec::new() };
+        list.indices.reserve(parts.iter().map(|p| p.1.len()).sum());
         for (counts, idx) in parts {
+            let mut at = list.indices.len() as u32;
             for c in counts {
-                let last = *offsets.last().expect("non-empty");
-                offsets.push(last + c);
+                list.start.push(at);
+                list.len.push(c);
+                at += c;
             }
-            indices.extend_from_slice(&idx);
+            list.indices.extend_from_slice(&idx);
         }
-        NeighborList { offsets, indices }
+        list
     }
 }
 
@@ -275,7 +319,7 @@ mod tests {
 
     #[test]
     fn transpose_reverses_every_pair() {
-        let l = NeighborList { offsets: vec![0, 2, 2, 3], indices: vec![1, 3, 1] };
+        let l = NeighborList::from_rows(&[vec![1, 3], vec![], vec![1]]);
         let t = l.transpose(4);
         assert_eq!(t.of(0), &[] as &[u32]);
         assert_eq!(t.of(1), &[0, 2]);
@@ -287,7 +331,7 @@ mod tests {
     #[test]
     fn an_empty_set_has_no_neighbours() {
         let g = Grid::build(&[], None, &domain(), 0.1).expect("grid");
-        let l = NeighborList::build(&[Vec3A::ZERO], None, &g, &[], 0.1, false);
+        let l = NeighborList::build(&[Vec3A::ZERO], None, &g, 0.1, false);
         assert_eq!(l.of(0), &[] as &[u32]);
     }
 }

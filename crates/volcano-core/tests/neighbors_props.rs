@@ -30,7 +30,7 @@ proptest! {
     fn lists_equal_brute_force(a in points(), b in points(), r in prop_oneof![Just(0.25f32), 0.05f32..0.5]) {
         let domain = Aabb { min: Vec3A::ZERO, max: Vec3A::ONE };
         let ga = Grid::build(&a, None, &domain, r).expect("grid a");
-        let la = NeighborList::build(&a, None, &ga, &a, r, true);
+        let la = NeighborList::build(&a, None, &ga, r, true);
         let expect = brute(&a, &a, r, true);
         for (i, e) in expect.iter().enumerate() {
             let mut got = la.of(i).to_vec();
@@ -38,7 +38,7 @@ proptest! {
             prop_assert_eq!(&got, e, "row {} of the same set", i);
         }
         // Across sets: queries from b against the grid of a.
-        let lb = NeighborList::build(&b, None, &ga, &a, r, false);
+        let lb = NeighborList::build(&b, None, &ga, r, false);
         let expect = brute(&b, &a, r, false);
         for (i, e) in expect.iter().enumerate() {
             let mut got = lb.of(i).to_vec();
@@ -58,9 +58,9 @@ fn building_twice_gives_identical_lists() {
         .collect();
     let domain = Aabb { min: Vec3A::ZERO, max: Vec3A::ONE };
     let g = Grid::build(&pts, None, &domain, 0.05).expect("grid");
-    let a = NeighborList::build(&pts, None, &g, &pts, 0.05, true);
+    let a = NeighborList::build(&pts, None, &g, 0.05, true);
     let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("pool");
-    let b = pool.install(|| NeighborList::build(&pts, None, &g, &pts, 0.05, true));
+    let b = pool.install(|| NeighborList::build(&pts, None, &g, 0.05, true));
     assert_eq!(a, b, "the same lists on 1 thread and on the default pool");
     assert!(a.pairs() > 5000);
 }

@@ -50,7 +50,7 @@ fn compute(
     let x = b.vec3(attrs::POSITION.name)?.to_vec();
     let h = scene.support_m();
     let grid = Grid::build(&x, None, &scene.domain(), h).map_err(|e| StageError::Failed(format!("boundary: {e}")))?;
-    let list = NeighborList::build(&x, None, &grid, &x, h, true);
+    let list = NeighborList::build(&x, None, &grid, h, true);
     let vol = b.f32_mut(attrs::VOLUME.name)?;
     with_kernel!(scene.kernel, K => {
         let k = K::new(h);

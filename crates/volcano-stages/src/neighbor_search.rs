@@ -34,8 +34,9 @@ pub struct NeighborSearch {
     pub pairs: Vec<[Phase; 2]>,
     #[serde(default)]
     pub outside: Outside,
+    /// Grids per phase with the particle count they were built for.
     #[serde(skip)]
-    boundary_grid: Option<(usize, Grid)>,
+    grids: Vec<(Phase, usize, Grid)>,
 }
 
 impl NeighborSearch {
@@ -84,8 +85,8 @@ impl Stage for NeighborSearch {
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let h = ctx.scene.support_m();
         let domain = ctx.scene.domain();
-        let mut grids: Vec<(Phase, Grid, Option<Vec<bool>>)> = Vec::new();
         let mut removed = 0usize;
+        let mut skips: Vec<(Phase, Option<Vec<bool>>)> = Vec::new();
         for ph in self.phases() {
             let x = ctx.store.phase(ph).vec3(attrs::POSITION.name)?;
             let skip = if self.outside == Outside::Remove {
@@ -98,29 +99,26 @@ impl Stage for NeighborSearch {
             } else {
                 None
             };
-            let grid = match (&self.boundary_grid, ph) {
-                (Some((n, g)), Phase::Boundary) if *n == x.len() => g.clone(),
-                _ => {
-                    let g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
-                        StageError::Failed(format!("{ph}: {e} (set outside = \"remove\" to delete such particles)"))
-                    })?;
-                    if ph == Phase::Boundary {
-                        self.boundary_grid = Some((x.len(), g.clone()));
-                    }
-                    g
-                }
-            };
-            grids.push((ph, grid, skip));
+            // Static boundary grids are kept while the boundary count does not change; moving phases are
+            // sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
+            let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
+            if !reuse {
+                let g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
+                    StageError::Failed(format!("{ph}: {e} (set outside = \"remove\" to delete such particles)"))
+                })?;
+                self.grids.retain(|(p, _, _)| *p != ph);
+                self.grids.push((ph, x.len(), g));
+            }
+            skips.push((ph, skip));
         }
         let mut pairs = 0usize;
         let nb = ctx.resources.get_mut::<Neighbors>(NEIGHBORS)?;
         nb.radius_m = h;
         for &[q, g] in &self.pairs {
             let qx = ctx.store.phase(q).vec3(attrs::POSITION.name)?;
-            let gx = ctx.store.phase(g).vec3(attrs::POSITION.name)?;
-            let (_, grid, _) = grids.iter().find(|(p, _, _)| *p == g).expect("grid of every phase built");
-            let skip = grids.iter().find(|(p, _, _)| *p == q).and_then(|(_, _, s)| s.as_deref());
-            let list = NeighborList::build(qx, skip, grid, gx, h, q == g);
+            let (_, _, grid) = self.grids.iter().find(|(p, _, _)| *p == g).expect("grid of every phase built");
+            let skip = skips.iter().find(|(p, _)| *p == q).and_then(|(_, s)| s.as_deref());
+            let list = NeighborList::build(qx, skip, grid, h, q == g);
             pairs += list.pairs();
             nb.insert(q, g, list);
         }

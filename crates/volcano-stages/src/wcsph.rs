@@ -80,7 +80,7 @@ pub fn wall_density(scene: &SceneConfig, x: &[Vec3A], vol: &[f32]) -> Result<Vec
     let h = scene.support_m();
     let rho0 = scene.rest_density_kg_m3;
     let grid = Grid::build(x, None, &scene.domain(), h).map_err(|e| StageError::Failed(format!("boundary: {e}")))?;
-    let list = NeighborList::build(x, None, &grid, x, h, true);
+    let list = NeighborList::build(x, None, &grid, h, true);
     Ok(with_kernel!(scene.kernel, K => {
         let k = K::new(h);
         (0..x.len())

@@ -1,0 +1,91 @@
+//! SPH stages at 100k fluid particles: the density summation alone, and one whole WCSPH step (neighbour
+//! search, boundary, gravity, WCSPH, integration) through the pipeline, as a user runs it.
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use volcano_core::kernel::{CubicSpline, Kernel};
+use volcano_core::neighbors::{NEIGHBORS, Neighbors};
+use volcano_core::{Phase, Pipeline, PipelineSpec, StageEntry, attrs};
+
+/// A 0.92 m cube of water (46^3 = 97k particles at 0.02 m) in a closed tank, at rest.
+const SCENE: &str = r#"
+[scene]
+domain_min_m = [-0.1, -0.1, -0.1]
+domain_max_m = [1.1, 1.1, 1.1]
+spacing_m = 0.02
+end_time_s = 10.0
+output_every_s = 1.0
+time_step = { policy = "fixed", dt_s = 0.0003 }
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.92, 0.92, 0.92]
+
+[[block]]
+type = "boundary_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.92, 1.0, 0.92]
+
+[[stage]]
+type = "neighbor_search"
+
+[[stage]]
+type = "boundary_volume"
+
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "wcsph"
+
+[[stage]]
+type = "symplectic_euler"
+"#;
+
+/// Builds the pipeline from the TOML above (the bench has no I/O crate: the tables are deserialized here).
+fn pipeline() -> Pipeline {
+    volcano_stages::link();
+    #[derive(serde::Deserialize)]
+    struct Doc {
+        scene: volcano_core::SceneConfig,
+        block: Vec<Box<dyn volcano_core::block::Block>>,
+        stage: Vec<Box<dyn volcano_core::Stage>>,
+    }
+    let doc: Doc = toml::from_str(SCENE).expect("scene");
+    let stages = doc
+        .stage
+        .into_iter()
+        .map(|stage| StageEntry { name: stage.typetag_name().to_string(), after: vec![], stage })
+        .collect();
+    Pipeline::build(PipelineSpec { scene: doc.scene, blocks: doc.block, stages }, None).expect("pipeline")
+}
+
+fn sph(c: &mut Criterion) {
+    let mut g = c.benchmark_group("sph_100k");
+    g.sample_size(10);
+    let mut p = pipeline();
+    p.step().expect("first step builds the neighbour lists");
+    let n = p.store().phase(Phase::Lava).len();
+    assert!(n > 90_000, "{n} particles");
+    {
+        let lava = p.store().phase(Phase::Lava);
+        let boundary = p.store().phase(Phase::Boundary);
+        let nb = p.resources().get::<Neighbors>(NEIGHBORS).expect("neighbours");
+        let x = lava.vec3(attrs::POSITION.name).expect("x").to_vec();
+        let m = lava.f32(attrs::MASS.name).expect("m").to_vec();
+        let bx = boundary.vec3(attrs::POSITION.name).expect("bx").to_vec();
+        let bv = boundary.f32(attrs::VOLUME.name).expect("bv").to_vec();
+        let k = CubicSpline::new(p.scene().support_m());
+        let mut rho = vec![0.0f32; n];
+        g.bench_function("density", |b| {
+            b.iter(|| {
+                volcano_stages::wcsph::density(&k, &x, &m, nb, Some((&bx, &bv)), 1000.0, &mut rho).expect("density")
+            })
+        });
+    }
+    g.bench_function("wcsph_step", |b| b.iter(|| p.step().expect("step")));
+    g.finish();
+}
+
+criterion_group!(benches, sph);
+criterion_main!(benches);
