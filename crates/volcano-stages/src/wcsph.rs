@@ -1,7 +1,8 @@
 //! Weakly compressible SPH (Becker and Teschner 2007): density by summation over fluid and boundary
 //! neighbours (the paper's eq 7, boundary particles weighted by their volume V_b from `boundary_volume`), the Tait
 //! equation p = B ((rho / rho0)^gamma - 1) clamped at 0 (free surface), the symmetric pressure acceleration
-//! (the -grad p / rho term of eq 2), and Monaghan's artificial viscosity.
+//! (the -grad p / rho term of eq 2), Monaghan's artificial viscosity and optionally a physical kinematic
+//! viscosity in the standard Laplacian form (the mu lap v term of eq 2).
 //!
 //! Boundary particles act as pinned SPH particles of mass rho0 V_b: each gets its own density (its wall
 //! neighbours, computed once, plus the fluid around it) and Tait pressure, and the pair force is the same
@@ -60,6 +61,10 @@ pub struct Wcsph {
     /// Monaghan artificial viscosity alpha (dimensionless); 0 disables it.
     #[serde(default = "alpha")]
     pub viscosity_alpha: f32,
+    /// Physical kinematic viscosity nu of the standard SPH Laplacian form (Monaghan 2005):
+    /// a_i += 2 (d + 2) nu sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij, m^2/s; 0 disables it.
+    #[serde(default)]
+    pub kinematic_viscosity_m2_s: f32,
     /// Stop as unstable when the largest relative compression exceeds this (0.5 = 50 %).
     #[serde(default = "half")]
     pub max_density_error: f32,
@@ -187,6 +192,8 @@ impl Stage for Wcsph {
         let h = ctx.scene.support_m();
         let c = self.speed_of_sound(rho0);
         let (stiff, gamma, alpha) = (self.stiffness_pa, self.exponent, self.viscosity_alpha);
+        // 2 (d + 2) nu with d = 3.
+        let visc = 10.0 * self.kinematic_viscosity_m2_s;
         let eos = move |r: f32| (stiff * ((r / rho0).powf(gamma) - 1.0)).max(0.0);
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
         let [lava, boundary, _] = ctx.store.phases_mut();
@@ -250,10 +257,13 @@ impl Stage for Wcsph {
                     let pj = p[j] / (rho[j] * rho[j]);
                     let mut term = pi + pj;
                     let vx = (vi - v[j]).dot(xij);
+                    let r2h = xij.length_squared() + 0.01 * h * h;
                     if alpha > 0.0 && vx < 0.0 {
                         let rho_bar = 0.5 * (rho[i] + rho[j]);
-                        term += -alpha * c * h * vx / (rho_bar * (xij.length_squared() + 0.01 * h * h));
+                        term += -alpha * c * h * vx / (rho_bar * r2h);
                     }
+                    // Laplacian viscosity: -visc (v_ij . x_ij) / (rho_j r2h) enters with the same -m_j grad W.
+                    term -= visc * vx / (rho[j] * r2h);
                     acc -= g * (m[j] * term);
                 }
                 if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
@@ -294,6 +304,7 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "exponent", unit: "1", default: Some("7"), doc: "Tait exponent gamma" },
             ParamInfo { name: "viscosity_alpha", unit: "1", default: Some("0.02"), doc: "Monaghan artificial viscosity alpha" },
             ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
+            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
         ],
         example: "stiffness_pa = 50000.0",
     }
