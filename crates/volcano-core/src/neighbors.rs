@@ -33,6 +33,9 @@ pub struct Grid {
     sorted: Vec<u32>,
     /// Their positions, in the same order, so candidate loops stream contiguous memory.
     sorted_pos: Vec<Vec3A>,
+    /// Optional: per cell, whether any particle lies within the query radius of it (see
+    /// [`Grid::compute_near_mask`]); queries from cells without are answered at once.
+    near: Option<Vec<bool>>,
 }
 
 const MAX_CELLS: u64 = 1 << 28;
@@ -82,8 +85,16 @@ impl Grid {
         if cells > MAX_CELLS {
             return Err(NeighborError::TooManyCells { cells, cell_m, extent: ext.to_array() });
         }
-        let mut g =
-            Grid { origin, cell_m, inv_cell, dims, cell_start: Vec::new(), sorted: Vec::new(), sorted_pos: Vec::new() };
+        let mut g = Grid {
+            origin,
+            cell_m,
+            inv_cell,
+            dims,
+            cell_start: Vec::new(),
+            sorted: Vec::new(),
+            sorted_pos: Vec::new(),
+            near: None,
+        };
         let cell_of: Vec<u32> = positions
             .par_iter()
             .enumerate()
@@ -122,6 +133,51 @@ impl Grid {
         let c = self.coords(p);
         let c = [0, 1, 2].map(|a| c[a].clamp(0, self.dims[a] - 1));
         (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as u32
+    }
+
+    /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells),
+    /// so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
+    /// (static boundaries).
+    pub fn compute_near_mask(&mut self, radius: f32) {
+        let [nx, ny, nz] = self.dims.map(|d| d as usize);
+        if nx * ny * nz == 0 {
+            return;
+        }
+        let k = (radius * self.inv_cell).ceil() as usize;
+        let idx = |x: usize, y: usize, z: usize| x + nx * (y + ny * z);
+        let mut m: Vec<bool> = (0..nx * ny * nz).map(|c| self.cell_start[c + 1] > self.cell_start[c]).collect();
+        let dims = [nx, ny, nz];
+        for axis in 0..3 {
+            let src = m.clone();
+            for z in 0..nz {
+                for y in 0..ny {
+                    for x in 0..nx {
+                        let c = [x, y, z];
+                        let lo = c[axis].saturating_sub(k);
+                        let hi = (c[axis] + k).min(dims[axis] - 1);
+                        let hit = (lo..=hi).any(|t| {
+                            let mut cc = c;
+                            cc[axis] = t;
+                            src[idx(cc[0], cc[1], cc[2])]
+                        });
+                        m[idx(x, y, z)] = hit;
+                    }
+                }
+            }
+        }
+        self.near = Some(m);
+    }
+
+    /// False when the mask says no particle lies within the query radius of `p`'s cell.
+    #[inline]
+    fn maybe_near(&self, p: Vec3A) -> bool {
+        let Some(m) = &self.near else { return true };
+        let c = ((p - self.origin) * self.inv_cell).floor();
+        let c = [c.x as i32, c.y as i32, c.z as i32];
+        if (0..3).any(|a| c[a] < 0 || c[a] >= self.dims[a]) {
+            return true;
+        }
+        m[(c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as usize]
     }
 
     /// Cell edge, m.
@@ -272,7 +328,7 @@ impl NeighborList {
                 for (k, &p) in chunk.iter().enumerate() {
                     let i = c * CHUNK + k;
                     let before = idx.len();
-                    if !skip.is_some_and(|s| s[i]) {
+                    if !skip.is_some_and(|s| s[i]) && grid.maybe_near(p) {
                         grid.for_each_candidate(p, radius, |j, xj| {
                             if (p - xj).length_squared() < r2 && !(same_set && j as usize == i) {
                                 idx.push(j);

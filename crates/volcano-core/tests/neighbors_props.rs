@@ -64,3 +64,24 @@ fn building_twice_gives_identical_lists() {
     assert_eq!(a, b, "the same lists on 1 thread and on the default pool");
     assert!(a.pairs() > 5000);
 }
+
+/// The near mask only skips queries that have no neighbours: lists with and without it are identical.
+#[test]
+fn the_near_mask_changes_no_list() {
+    let wall: Vec<Vec3A> =
+        (0..40).flat_map(|i| (0..40).map(move |j| Vec3A::new(i as f32 * 0.025, 0.0, j as f32 * 0.025))).collect();
+    let queries: Vec<Vec3A> = (0..2000)
+        .map(|i| {
+            let f = i as f32;
+            Vec3A::new((f * 0.618_034).fract(), (f * 0.414_213).fract(), (f * 0.732_05).fract())
+        })
+        .collect();
+    let domain = Aabb { min: Vec3A::splat(-0.1), max: Vec3A::splat(1.1) };
+    let plain = Grid::build(&wall, None, &domain, 0.05).expect("grid");
+    let mut masked = plain.clone();
+    masked.compute_near_mask(0.05);
+    let a = NeighborList::build(&queries, None, &plain, 0.05, false);
+    let b = NeighborList::build(&queries, None, &masked, 0.05, false);
+    assert_eq!(a, b);
+    assert!(a.pairs() > 100, "some queries are near the wall");
+}

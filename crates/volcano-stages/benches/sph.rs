@@ -84,6 +84,27 @@ fn sph(c: &mut Criterion) {
         });
     }
     g.bench_function("wcsph_step", |b| b.iter(|| p.step().expect("step")));
+
+    // Memory order: the same fluid with its rows shuffled (what mixing does to a store that is never reordered)
+    // against the rows sorted by cell (Morton order, what `reorder_every_steps` maintains).
+    let shuffled = |p: &mut Pipeline| {
+        let n = p.store().phase(Phase::Lava).len() as u64;
+        let perm: Vec<u32> = {
+            let mut v: Vec<(u64, u32)> =
+                (0..n as u32).map(|i| ((u64::from(i) * 0x9e37_79b9_7f4a_7c15) % 1_000_003, i)).collect();
+            v.sort_unstable();
+            v.into_iter().map(|(_, i)| i).collect()
+        };
+        p.store_mut().phase_mut(Phase::Lava).permute(&perm);
+    };
+    let mut unsorted = pipeline();
+    shuffled(&mut unsorted);
+    g.bench_function("wcsph_step_shuffled_rows", |b| b.iter(|| unsorted.step().expect("step")));
+    let mut sorted = pipeline();
+    shuffled(&mut sorted);
+    let (origin, cell) = (sorted.scene().domain().min, sorted.scene().support_m());
+    volcano_core::reorder::reorder_by_cell(sorted.store_mut().phase_mut(Phase::Lava), origin, cell);
+    g.bench_function("wcsph_step_cell_sorted_rows", |b| b.iter(|| sorted.step().expect("step")));
     g.finish();
 }
 

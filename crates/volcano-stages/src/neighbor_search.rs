@@ -103,9 +103,13 @@ impl Stage for NeighborSearch {
             // sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
             let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
             if !reuse {
-                let g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
+                let mut g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
                     StageError::Failed(format!("{ph}: {e} (set outside = \"remove\" to delete such particles)"))
                 })?;
+                if ph == Phase::Boundary {
+                    // Reused for many steps: worth a mask that lets far-away queries skip the grid at once.
+                    g.compute_near_mask(h);
+                }
                 self.grids.retain(|(p, _, _)| *p != ph);
                 self.grids.push((ph, x.len(), g));
             }

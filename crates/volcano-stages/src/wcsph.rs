@@ -194,7 +194,16 @@ impl Stage for Wcsph {
         let (stiff, gamma, alpha) = (self.stiffness_pa, self.exponent, self.viscosity_alpha);
         // 2 (d + 2) nu with d = 3.
         let visc = 10.0 * self.kinematic_viscosity_m2_s;
-        let eos = move |r: f32| (stiff * ((r / rho0).powf(gamma) - 1.0)).max(0.0);
+        // Tait EOS; the usual integer exponent (7) by multiplications, far cheaper than powf.
+        let int_gamma = (gamma.fract() == 0.0 && (1.0..=16.0).contains(&gamma)).then_some(gamma as i32);
+        let eos = move |r: f32| {
+            let q = r / rho0;
+            let qg = match int_gamma {
+                Some(n) => q.powi(n),
+                None => q.powf(gamma),
+            };
+            (stiff * (qg - 1.0)).max(0.0)
+        };
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
         let [lava, boundary, _] = ctx.store.phases_mut();
         if self.wall_density.len() != boundary.len() {
