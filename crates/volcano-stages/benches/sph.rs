@@ -91,7 +91,7 @@ fn sph(c: &mut Criterion) {
         let n = p.store().phase(Phase::Lava).len() as u64;
         let perm: Vec<u32> = {
             let mut v: Vec<(u64, u32)> =
-                (0..n as u32).map(|i| ((u64::from(i) * 0x9e37_79b9_7f4a_7c15) % 1_000_003, i)).collect();
+                (0..n as u32).map(|i| (u64::from(i).wrapping_mul(0x9e37_79b9_7f4a_7c15) % 1_000_003, i)).collect();
             v.sort_unstable();
             v.into_iter().map(|(_, i)| i).collect()
         };
