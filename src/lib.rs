@@ -122,6 +122,7 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
     };
     let mut log = RunLog::create(&log_path, &meta)?;
     for w in &pipeline.schedule().warnings {
+        eprintln!("warning: {}", w.0);
         log.log_event(0.0, 0, "warning", &w.0)?;
     }
     log.log_event(

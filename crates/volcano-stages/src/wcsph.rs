@@ -255,15 +255,19 @@ impl Stage for Wcsph {
                 });
             }
             let (brho, bp): (&[f32], &[f32]) = (brho, bp);
+            // Per-particle factors of the pair terms, computed once instead of per pair.
+            let p_rho2: Vec<f32> = (0..rho.len()).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
+            let inv_rho: Vec<f32> = rho.par_iter().map(|r| 1.0 / r).collect();
+            let bp_rho2: Vec<f32> = (0..brho.len()).into_par_iter().map(|b| bp[b] / (brho[b] * brho[b])).collect();
             a.par_iter_mut().enumerate().for_each(|(i, ai)| {
                 let (xi, vi) = (x[i], v[i]);
-                let pi = p[i] / (rho[i] * rho[i]);
+                let pi = p_rho2[i];
                 let mut acc = Vec3A::ZERO;
                 for &j in ll.of(i) {
                     let j = j as usize;
                     let xij = xi - x[j];
                     let g = k.grad(xij);
-                    let pj = p[j] / (rho[j] * rho[j]);
+                    let pj = p_rho2[j];
                     let mut term = pi + pj;
                     let vx = (vi - v[j]).dot(xij);
                     let r2h = xij.length_squared() + 0.01 * h * h;
@@ -272,13 +276,13 @@ impl Stage for Wcsph {
                         term += -alpha * c * h * vx / (rho_bar * r2h);
                     }
                     // Laplacian viscosity: -visc (v_ij . x_ij) / (rho_j r2h) enters with the same -m_j grad W.
-                    term -= visc * vx / (rho[j] * r2h);
+                    term -= visc * vx * inv_rho[j] / r2h;
                     acc -= g * (m[j] * term);
                 }
                 if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
                     for &b in lb.of(i) {
                         let b = b as usize;
-                        let term = pi + bp[b] / (brho[b] * brho[b]);
+                        let term = pi + bp_rho2[b];
                         acc -= k.grad(xi - bx[b]) * (rho0 * bv[b] * term);
                     }
                 }
