@@ -33,6 +33,8 @@ pub struct Grid {
     sorted: Vec<u32>,
     /// Their positions, in the same order, so candidate loops stream contiguous memory.
     sorted_pos: Vec<Vec3A>,
+    /// Per row of the input, its index in `sorted` (u32::MAX for skipped rows).
+    rank: Vec<u32>,
     /// Optional: per cell, whether any particle lies within the query radius of it (see
     /// [`Grid::compute_near_mask`]); queries from cells without are answered at once.
     near: Option<Vec<bool>>,
@@ -93,6 +95,7 @@ impl Grid {
             cell_start: Vec::new(),
             sorted: Vec::new(),
             sorted_pos: Vec::new(),
+            rank: Vec::new(),
             near: None,
         };
         let cell_of: Vec<u32> = positions
@@ -119,6 +122,10 @@ impl Grid {
             }
         }
         g.sorted_pos = sorted.par_iter().map(|&i| positions[i as usize]).collect();
+        g.rank = vec![u32::MAX; positions.len()];
+        for (k, &i) in sorted.iter().enumerate() {
+            g.rank[i as usize] = k as u32;
+        }
         g.cell_start = start;
         g.sorted = sorted;
         Ok(g)
@@ -133,6 +140,53 @@ impl Grid {
         let c = self.coords(p);
         let c = [0, 1, 2].map(|a| c[a].clamp(0, self.dims[a] - 1));
         (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as u32
+    }
+
+    /// Like [`Grid::for_each_candidate`] for a grid particle of sorted index `k` at `p`, but only the candidates
+    /// after it in grid order (later rows of cells, later cells of its row, later particles of its cell): each
+    /// pair of the set is visited once.
+    #[inline]
+    fn for_each_forward_candidate(&self, k: usize, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
+        let rel = (p - self.origin) * self.inv_cell;
+        let rc = r * self.inv_cell;
+        let lo = (rel - rc).floor();
+        let hi = (rel + rc).floor();
+        let c = rel.floor();
+        let (cy, cz) = (c.y as i32, c.z as i32);
+        let clamp = |v: f32, a: usize| (v as i32).clamp(-1, self.dims[a]);
+        let (x0, x1) = (clamp(lo.x, 0).max(0), clamp(hi.x, 0).min(self.dims[0] - 1));
+        let (y0, y1) = (clamp(lo.y, 1).max(0), clamp(hi.y, 1).min(self.dims[1] - 1));
+        let z1 = clamp(hi.z, 2).min(self.dims[2] - 1);
+        let rc2 = rc * rc;
+        let gap = |q: f32, c: i32| {
+            let c = c as f32;
+            if q < c {
+                c - q
+            } else if q > c + 1.0 {
+                q - c - 1.0
+            } else {
+                0.0
+            }
+        };
+        for z in cz..=z1 {
+            let dz = gap(rel.z, z);
+            let ys = if z == cz { cy } else { y0 };
+            for y in ys..=y1 {
+                let dy = gap(rel.y, y);
+                if dy * dy + dz * dz >= rc2 {
+                    continue;
+                }
+                let row = self.dims[0] * (y + self.dims[1] * z);
+                let a = if z == cz && y == cy { k + 1 } else { self.cell_start[(row + x0) as usize] as usize };
+                let b = self.cell_start[(row + x1 + 1) as usize] as usize;
+                if a >= b {
+                    continue;
+                }
+                for (&j, &xj) in self.sorted[a..b].iter().zip(&self.sorted_pos[a..b]) {
+                    f(j, xj);
+                }
+            }
+        }
     }
 
     /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells),
@@ -313,10 +367,92 @@ impl NeighborList {
         NeighborList { start, len, indices }
     }
 
+    /// Lists of a set against its own grid: each pair is found once by scanning only the cells after a particle
+    /// in grid order (about half the candidates), then written into both rows. Rows keep a deterministic order:
+    /// a row's own forward neighbours in scan order, then the rows that found it, in row order.
+    fn build_symmetric(positions: &[Vec3A], grid: &Grid, radius: f32) -> NeighborList {
+        const CHUNK: usize = 1024;
+        let r2 = radius * radius;
+        let n = positions.len();
+        let half: Vec<(Vec<u32>, Vec<u32>)> = positions
+            .par_chunks(CHUNK)
+            .enumerate()
+            .map(|(c, chunk)| {
+                let mut counts = Vec::with_capacity(chunk.len());
+                let mut idx = Vec::with_capacity(chunk.len() * 20);
+                for (k, &p) in chunk.iter().enumerate() {
+                    let i = c * CHUNK + k;
+                    let before = idx.len();
+                    let rk = grid.rank[i];
+                    if rk != u32::MAX {
+                        grid.for_each_forward_candidate(rk as usize, p, radius, |j, xj| {
+                            if (p - xj).length_squared() < r2 {
+                                idx.push(j);
+                            }
+                        });
+                    }
+                    counts.push((idx.len() - before) as u32);
+                }
+                (counts, idx)
+            })
+            .collect();
+        // Row sizes: own forward pairs plus the times the row was found by others.
+        let mut len = vec![0u32; n];
+        let mut row = 0usize;
+        for (counts, idx) in &half {
+            let mut at = 0usize;
+            for &c in counts {
+                len[row] += c;
+                for &j in &idx[at..at + c as usize] {
+                    len[j as usize] += 1;
+                }
+                at += c as usize;
+                row += 1;
+            }
+        }
+        let mut start = Vec::with_capacity(n);
+        let mut total = 0u32;
+        for &l in &len {
+            start.push(total);
+            total += l;
+        }
+        let mut fill = start.clone();
+        let mut indices = vec![0u32; total as usize];
+        // Own forward neighbours first, for every row, so that each row's order does not depend on others.
+        let mut row = 0usize;
+        for (counts, idx) in &half {
+            let mut at = 0usize;
+            for &c in counts {
+                let seg = &idx[at..at + c as usize];
+                let f = fill[row] as usize;
+                indices[f..f + seg.len()].copy_from_slice(seg);
+                fill[row] += c;
+                at += c as usize;
+                row += 1;
+            }
+        }
+        let mut row = 0u32;
+        for (counts, idx) in &half {
+            let mut at = 0usize;
+            for &c in counts {
+                for &j in &idx[at..at + c as usize] {
+                    indices[fill[j as usize] as usize] = row;
+                    fill[j as usize] += 1;
+                }
+                at += c as usize;
+                row += 1;
+            }
+        }
+        NeighborList { start, len, indices }
+    }
+
     /// For every query position, the grid particles strictly within `radius` (excluding the query itself when
     /// `same_set`); `radius` must not exceed the grid's build radius. Rows with `skip[i]` get no neighbours.
     /// Rows are processed in order in parallel chunks and concatenated in order (deterministic).
     pub fn build(queries: &[Vec3A], skip: Option<&[bool]>, grid: &Grid, radius: f32, same_set: bool) -> NeighborList {
+        if same_set && grid.rank.len() == queries.len() {
+            return Self::build_symmetric(queries, grid, radius);
+        }
         const CHUNK: usize = 1024;
         let r2 = radius * radius;
         let parts: Vec<(Vec<u32>, Vec<u32>)> = queries
