@@ -9,6 +9,7 @@ pub mod front_position;
 pub mod gravity;
 pub mod lifetime;
 pub mod neighbor_search;
+pub mod pcisph;
 pub mod symplectic_euler;
 pub mod wcsph;
 

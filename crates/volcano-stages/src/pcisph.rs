@@ -1,0 +1,263 @@
+//! Predictive-corrective incompressible SPH (Solenthaler and Pajarola 2009), the paper's pressure solver
+//! (section 3.1). Each step: from the velocities after the non-pressure forces (gravity, viscosity: whatever the
+//! stages before it accumulated into the acceleration), predict positions, compute the predicted density with
+//! fluid and boundary neighbours (the paper's eq 7), raise each pressure by delta times its density error, and
+//! recompute the pressure acceleration, until the compression is under the tolerance.
+//!
+//! * delta is precomputed from a full prototype neighbourhood (a particle inside the scene's lattice):
+//!   delta = 1 / (beta sum_j |grad W_0j|^2) with beta = 2 (dt m / rho0)^2 (the sum of gradients vanishes on the
+//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt.
+//! * The stopping test measures compression only: the mean of the positive density errors must be under
+//!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
+//!   expanded surface particles cancel compressed ones and stops too early.
+//! * Boundary particles mirror the fluid pressure (Akinci et al. 2012, as in SPlisHSPlasH's PCISPH):
+//!   -rho0 V_b (p_i / rho_i^2 + p_i / rho0^2) grad W_ib.
+//!
+//! Reports iterations, the final mean compression as the residual, and `density_error_mean` / `_max`; a run that
+//! ends a step above `max_density_error` (or NaN) stops as unstable.
+//!
+//! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
+//! resource `neighbors` and `lava.acceleration` (the non-pressure part); writes `lava.density`,
+//! `lava.pressure` and `lava.acceleration` (adding the pressure part).
+
+use glam::Vec3A;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volcano_core::kernel::Kernel;
+use volcano_core::neighbors::{NEIGHBORS, Neighbors};
+use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
+
+use crate::wcsph::{compression, density};
+
+fn tol() -> f32 {
+    0.001
+}
+fn max_tol() -> f32 {
+    0.01
+}
+fn three() -> u32 {
+    3
+}
+fn hundred() -> u32 {
+    100
+}
+fn half() -> f32 {
+    0.5
+}
+
+/// `type = "pcisph"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pcisph {
+    /// Mean compression (positive relative density error) to reach, 1 (0.001 = 0.1 %).
+    #[serde(default = "tol")]
+    pub tolerance: f32,
+    /// Largest compression of any particle to reach, 1.
+    #[serde(default = "max_tol")]
+    pub max_tolerance: f32,
+    #[serde(default = "three")]
+    pub min_iterations: u32,
+    #[serde(default = "hundred")]
+    pub max_iterations: u32,
+    /// Physical kinematic viscosity nu (the Laplacian form of `wcsph`), m^2/s.
+    #[serde(default)]
+    pub kinematic_viscosity_m2_s: f32,
+    /// Stop as unstable when a step ends with a compression above this.
+    #[serde(default = "half")]
+    pub max_density_error: f32,
+}
+
+/// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
+pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f32 {
+    let n = (k.h() / spacing).ceil() as i32 + 1;
+    let mut sum = 0.0f32;
+    for i in -n..=n {
+        for j in -n..=n {
+            for l in -n..=n {
+                let x = Vec3A::new(i as f32, j as f32, l as f32) * spacing;
+                if x.length() < k.h() && (i, j, l) != (0, 0, 0) {
+                    sum += k.grad(x).length_squared();
+                }
+            }
+        }
+    }
+    let beta = 2.0 * (mass / rho0) * (mass / rho0);
+    1.0 / (beta * sum)
+}
+
+#[typetag::serde(name = "pcisph")]
+impl Stage for Pcisph {
+    fn accesses(&self) -> Vec<Access> {
+        vec![
+            Access::read(Phase::Lava, attrs::POSITION),
+            Access::read(Phase::Lava, attrs::VELOCITY),
+            Access::read(Phase::Lava, attrs::MASS),
+            Access::read(Phase::Boundary, attrs::POSITION),
+            Access::read(Phase::Boundary, attrs::VOLUME),
+            Access::read_resource(NEIGHBORS),
+            Access::read(Phase::Lava, attrs::ACCELERATION),
+            Access::write(Phase::Lava, attrs::DENSITY),
+            Access::write(Phase::Lava, attrs::PRESSURE),
+            Access::write(Phase::Lava, attrs::ACCELERATION),
+        ]
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, v: String, m: &str| {
+            if !ok {
+                p.push(ParamProblem { key, value: v, message: m.into() });
+            }
+        };
+        bad(self.tolerance.is_finite() && self.tolerance > 0.0, "tolerance", self.tolerance.to_string(), "must be > 0");
+        bad(
+            self.max_tolerance.is_finite() && self.max_tolerance >= self.tolerance,
+            "max_tolerance",
+            self.max_tolerance.to_string(),
+            "must be >= tolerance",
+        );
+        bad(
+            self.min_iterations >= 1 && self.min_iterations <= self.max_iterations,
+            "min_iterations",
+            self.min_iterations.to_string(),
+            "must be in 1..=max_iterations",
+        );
+        bad(
+            self.kinematic_viscosity_m2_s.is_finite() && self.kinematic_viscosity_m2_s >= 0.0,
+            "kinematic_viscosity_m2_s",
+            self.kinematic_viscosity_m2_s.to_string(),
+            "must be >= 0",
+        );
+        bad(
+            self.max_density_error.is_finite() && self.max_density_error > 0.0,
+            "max_density_error",
+            self.max_density_error.to_string(),
+            "must be > 0",
+        );
+        p
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let rho0 = ctx.scene.rest_density_kg_m3;
+        let h = ctx.scene.support_m();
+        let dt = ctx.dt_s;
+        let visc = 10.0 * self.kinematic_viscosity_m2_s;
+        let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
+        let [lava, boundary, _] = ctx.store.phases_mut();
+        let bx = boundary.vec3(attrs::POSITION.name)?;
+        let bv = boundary.f32(attrs::VOLUME.name)?;
+        let bnd = (!bx.is_empty()).then_some((bx, bv));
+        let kind_err = || StageError::Failed("column of an unexpected type".into());
+        let [x, v, m, rho, p, a] = lava.columns_mut([
+            attrs::POSITION.name,
+            attrs::VELOCITY.name,
+            attrs::MASS.name,
+            attrs::DENSITY.name,
+            attrs::PRESSURE.name,
+            attrs::ACCELERATION.name,
+        ])?;
+        let x = x.as_vec3().ok_or_else(kind_err)?;
+        let v = v.as_vec3().ok_or_else(kind_err)?;
+        let m = m.as_f32().ok_or_else(kind_err)?;
+        let rho = rho.as_f32_mut().ok_or_else(kind_err)?;
+        let p = p.as_f32_mut().ok_or_else(kind_err)?;
+        let a = a.as_vec3_mut().ok_or_else(kind_err)?;
+        let n = x.len();
+        if n == 0 {
+            return Ok(StageReport::default());
+        }
+        let (iterations, mean, max) = with_kernel!(ctx.scene.kernel, K => {
+            let k = K::new(h);
+            let ll = nb.require(Phase::Lava, Phase::Lava)?;
+            let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
+            // Non-pressure acceleration: what the force stages accumulated, plus the viscosity of this stage.
+            let mut a_np: Vec<Vec3A> = a.to_vec();
+            if visc > 0.0 {
+                density(&k, x, m, nb, bnd, rho0, rho)?;
+                let rho_now: &[f32] = rho;
+                a_np.par_iter_mut().enumerate().for_each(|(i, ai)| {
+                    let mut acc = Vec3A::ZERO;
+                    for &j in ll.of(i) {
+                        let j = j as usize;
+                        let xij = x[i] - x[j];
+                        let vx = (v[i] - v[j]).dot(xij);
+                        acc += k.grad(xij) * (m[j] * visc * vx / (rho_now[j] * (xij.length_squared() + 0.01 * h * h)));
+                    }
+                    *ai += acc;
+                });
+            }
+            let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
+            p.fill(0.0);
+            let mut a_p = vec![Vec3A::ZERO; n];
+            let mut xs = vec![Vec3A::ZERO; n];
+            let mut it = 0u32;
+            let (mean, max) = loop {
+                // Predict with the current pressure acceleration (the integrator's symplectic Euler).
+                xs.par_iter_mut().enumerate().for_each(|(i, xi)| {
+                    let vs = v[i] + (a_np[i] + a_p[i]) * dt;
+                    *xi = x[i] + vs * dt;
+                });
+                density(&k, &xs, m, nb, bnd, rho0, rho)?;
+                let (mean, max) = compression(rho, rho0);
+                let converged = mean <= f64::from(self.tolerance) && max <= f64::from(self.max_tolerance);
+                if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
+                    break (mean, max);
+                }
+                it += 1;
+                let rho_s: &[f32] = rho;
+                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + delta * (rho_s[i] - rho0)).max(0.0));
+                let pr: &[f32] = p;
+                a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
+                    let pi = pr[i] / (rho_s[i] * rho_s[i]);
+                    let mut acc = Vec3A::ZERO;
+                    for &j in ll.of(i) {
+                        let j = j as usize;
+                        let pj = pr[j] / (rho_s[j] * rho_s[j]);
+                        acc -= k.grad(x[i] - x[j]) * (m[j] * (pi + pj));
+                    }
+                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
+                        let pb = pi + pr[i] / (rho0 * rho0);
+                        for &b in lb.of(i) {
+                            let b = b as usize;
+                            acc -= k.grad(x[i] - bx[b]) * (rho0 * bv[b] * pb);
+                        }
+                    }
+                    *api = acc;
+                });
+            };
+            a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
+            (it, mean, max)
+        });
+        if !max.is_finite() || max > f64::from(self.max_density_error) {
+            return Err(StageError::Unstable {
+                quantity: "max density error".into(),
+                value: max,
+                reason: format!(
+                    "above max_density_error = {} after {iterations} iterations: the time step is too large \
+                     (lower the CFL number or max_dt_s) or max_iterations too small",
+                    self.max_density_error
+                ),
+            });
+        }
+        Ok(StageReport { iterations: Some(iterations), residual: Some(mean), counters: Default::default() }
+            .counter("density_error_mean", mean)
+            .counter("density_error_max", max))
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "pcisph",
+        summary: "PCISPH (Solenthaler and Pajarola 2009): predict-correct pressure iterations to a compression tolerance (eq 7)",
+        params: &[
+            ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean compression to reach" },
+            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.01"), doc: "largest compression to reach" },
+            ParamInfo { name: "min_iterations", unit: "1", default: Some("3"), doc: "iterations at least" },
+            ParamInfo { name: "max_iterations", unit: "1", default: Some("100"), doc: "iterations at most" },
+            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
+            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
+        ],
+        example: "tolerance = 0.001",
+    }
+}
