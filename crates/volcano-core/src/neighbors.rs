@@ -142,53 +142,6 @@ impl Grid {
         (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as u32
     }
 
-    /// Like [`Grid::for_each_candidate`] for a grid particle of sorted index `k` at `p`, but only the candidates
-    /// after it in grid order (later rows of cells, later cells of its row, later particles of its cell): each
-    /// pair of the set is visited once.
-    #[inline]
-    fn for_each_forward_candidate(&self, k: usize, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
-        let rel = (p - self.origin) * self.inv_cell;
-        let rc = r * self.inv_cell;
-        let lo = (rel - rc).floor();
-        let hi = (rel + rc).floor();
-        let c = rel.floor();
-        let (cy, cz) = (c.y as i32, c.z as i32);
-        let clamp = |v: f32, a: usize| (v as i32).clamp(-1, self.dims[a]);
-        let (x0, x1) = (clamp(lo.x, 0).max(0), clamp(hi.x, 0).min(self.dims[0] - 1));
-        let (y0, y1) = (clamp(lo.y, 1).max(0), clamp(hi.y, 1).min(self.dims[1] - 1));
-        let z1 = clamp(hi.z, 2).min(self.dims[2] - 1);
-        let rc2 = rc * rc;
-        let gap = |q: f32, c: i32| {
-            let c = c as f32;
-            if q < c {
-                c - q
-            } else if q > c + 1.0 {
-                q - c - 1.0
-            } else {
-                0.0
-            }
-        };
-        for z in cz..=z1 {
-            let dz = gap(rel.z, z);
-            let ys = if z == cz { cy } else { y0 };
-            for y in ys..=y1 {
-                let dy = gap(rel.y, y);
-                if dy * dy + dz * dz >= rc2 {
-                    continue;
-                }
-                let row = self.dims[0] * (y + self.dims[1] * z);
-                let a = if z == cz && y == cy { k + 1 } else { self.cell_start[(row + x0) as usize] as usize };
-                let b = self.cell_start[(row + x1 + 1) as usize] as usize;
-                if a >= b {
-                    continue;
-                }
-                for (&j, &xj) in self.sorted[a..b].iter().zip(&self.sorted_pos[a..b]) {
-                    f(j, xj);
-                }
-            }
-        }
-    }
-
     /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells),
     /// so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
     /// (static boundaries).
@@ -252,7 +205,20 @@ impl Grid {
     /// (a superset of the particles within `r`; callers test the distance). `r` must not exceed the radius the
     /// grid was built for.
     #[inline]
-    pub fn for_each_candidate(&self, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
+    pub fn for_each_candidate(&self, p: Vec3A, r: f32, f: impl FnMut(u32, Vec3A)) {
+        self.scan(p, r, None, f);
+    }
+
+    /// Like [`Grid::for_each_candidate`] for the grid particle of sorted index `k` at `p`, but only the
+    /// candidates after it in grid order (later rows of cells, later cells of its row, later particles of its
+    /// cell): each pair of the set is visited once.
+    #[inline]
+    fn for_each_forward_candidate(&self, k: usize, p: Vec3A, r: f32, f: impl FnMut(u32, Vec3A)) {
+        self.scan(p, r, Some(k), f);
+    }
+
+    #[inline]
+    fn scan(&self, p: Vec3A, r: f32, forward_of: Option<usize>, mut f: impl FnMut(u32, Vec3A)) {
         if self.sorted.is_empty() {
             return;
         }
@@ -263,9 +229,15 @@ impl Grid {
         let clamp = |v: f32, a: usize| (v as i32).clamp(-1, self.dims[a]);
         let (x0, x1) = (clamp(lo.x, 0).max(0), clamp(hi.x, 0).min(self.dims[0] - 1));
         let (y0, y1) = (clamp(lo.y, 1).max(0), clamp(hi.y, 1).min(self.dims[1] - 1));
-        let (z0, z1) = (clamp(lo.z, 2).max(0), clamp(hi.z, 2).min(self.dims[2] - 1));
+        let (mut z0, z1) = (clamp(lo.z, 2).max(0), clamp(hi.z, 2).min(self.dims[2] - 1));
         if x0 > x1 {
             return;
+        }
+        // Forward scans start at the particle's own row of cells.
+        let own = rel.floor();
+        let (cy, cz) = (own.y as i32, own.z as i32);
+        if forward_of.is_some() {
+            z0 = cz;
         }
         let rc2 = rc * rc;
         // Distance (in cells) from the query to the nearest point of cell interval [c, c + 1] along one axis.
@@ -281,15 +253,23 @@ impl Grid {
         };
         for z in z0..=z1 {
             let dz = gap(rel.z, z);
-            for y in y0..=y1 {
+            let ys = if forward_of.is_some() && z == cz { cy } else { y0 };
+            for y in ys..=y1 {
                 let dy = gap(rel.y, y);
                 if dy * dy + dz * dz >= rc2 {
                     continue;
                 }
                 let row = self.dims[0] * (y + self.dims[1] * z);
-                // Cells x0..=x1 of this row are contiguous in `sorted`.
-                let a = self.cell_start[(row + x0) as usize] as usize;
+                // Cells x0..=x1 of this row are contiguous in `sorted`; a forward scan of its own row starts
+                // right after the particle.
+                let a = match forward_of {
+                    Some(k) if z == cz && y == cy => k + 1,
+                    _ => self.cell_start[(row + x0) as usize] as usize,
+                };
                 let b = self.cell_start[(row + x1 + 1) as usize] as usize;
+                if a >= b {
+                    continue;
+                }
                 for (&j, &xj) in self.sorted[a..b].iter().zip(&self.sorted_pos[a..b]) {
                     f(j, xj);
                 }

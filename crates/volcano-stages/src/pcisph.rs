@@ -28,7 +28,7 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wcsph::{compression, density};
+use crate::wcsph::{FluidColumns, compression, density};
 
 fn tol() -> f32 {
     0.001
@@ -148,21 +148,7 @@ impl Stage for Pcisph {
         let bx = boundary.vec3(attrs::POSITION.name)?;
         let bv = boundary.f32(attrs::VOLUME.name)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
-        let kind_err = || StageError::Failed("column of an unexpected type".into());
-        let [x, v, m, rho, p, a] = lava.columns_mut([
-            attrs::POSITION.name,
-            attrs::VELOCITY.name,
-            attrs::MASS.name,
-            attrs::DENSITY.name,
-            attrs::PRESSURE.name,
-            attrs::ACCELERATION.name,
-        ])?;
-        let x = x.as_vec3().ok_or_else(kind_err)?;
-        let v = v.as_vec3().ok_or_else(kind_err)?;
-        let m = m.as_f32().ok_or_else(kind_err)?;
-        let rho = rho.as_f32_mut().ok_or_else(kind_err)?;
-        let p = p.as_f32_mut().ok_or_else(kind_err)?;
-        let a = a.as_vec3_mut().ok_or_else(kind_err)?;
+        let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let n = x.len();
         if n == 0 {
             return Ok(StageReport::default());

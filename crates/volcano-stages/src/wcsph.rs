@@ -80,6 +80,40 @@ impl Wcsph {
     }
 }
 
+/// The lava columns a pressure solver works on, borrowed together.
+#[derive(Debug)]
+pub struct FluidColumns<'a> {
+    pub x: &'a [Vec3A],
+    pub v: &'a [Vec3A],
+    pub m: &'a [f32],
+    pub rho: &'a mut [f32],
+    pub p: &'a mut [f32],
+    pub a: &'a mut [Vec3A],
+}
+
+impl<'a> FluidColumns<'a> {
+    /// Borrows position, velocity and mass to read, density, pressure and acceleration to write.
+    pub fn borrow(lava: &'a mut volcano_core::PhaseStore) -> Result<Self, StageError> {
+        let kind_err = || StageError::Failed("lava column of an unexpected type".into());
+        let [x, v, m, rho, p, a] = lava.columns_mut([
+            attrs::POSITION.name,
+            attrs::VELOCITY.name,
+            attrs::MASS.name,
+            attrs::DENSITY.name,
+            attrs::PRESSURE.name,
+            attrs::ACCELERATION.name,
+        ])?;
+        Ok(FluidColumns {
+            x: x.as_vec3().ok_or_else(kind_err)?,
+            v: v.as_vec3().ok_or_else(kind_err)?,
+            m: m.as_f32().ok_or_else(kind_err)?,
+            rho: rho.as_f32_mut().ok_or_else(kind_err)?,
+            p: p.as_f32_mut().ok_or_else(kind_err)?,
+            a: a.as_vec3_mut().ok_or_else(kind_err)?,
+        })
+    }
+}
+
 /// Density of each boundary particle from the wall alone: rho0 sum_b' V_b' W_bb' (itself included). Static.
 pub fn wall_density(scene: &SceneConfig, x: &[Vec3A], vol: &[f32]) -> Result<Vec<f32>, StageError> {
     let h = scene.support_m();
@@ -222,20 +256,7 @@ impl Stage for Wcsph {
         let brho = brho.as_f32_mut().ok_or_else(kind_err)?;
         let bp = bp.as_f32_mut().ok_or_else(kind_err)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
-        let [x, v, m, rho, p, a] = lava.columns_mut([
-            attrs::POSITION.name,
-            attrs::VELOCITY.name,
-            attrs::MASS.name,
-            attrs::DENSITY.name,
-            attrs::PRESSURE.name,
-            attrs::ACCELERATION.name,
-        ])?;
-        let x = x.as_vec3().ok_or_else(kind_err)?;
-        let v = v.as_vec3().ok_or_else(kind_err)?;
-        let m = m.as_f32().ok_or_else(kind_err)?;
-        let rho = rho.as_f32_mut().ok_or_else(kind_err)?;
-        let p = p.as_f32_mut().ok_or_else(kind_err)?;
-        let a = a.as_vec3_mut().ok_or_else(kind_err)?;
+        let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let wall = &self.wall_density;
         let (mean, max) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
