@@ -28,7 +28,7 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wcsph::{FluidColumns, compression, density};
+use crate::wcsph::{FluidColumns, compression, density, density_report, solver_reads};
 
 fn tol() -> f32 {
     0.001
@@ -89,18 +89,14 @@ pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f3
 #[typetag::serde(name = "pcisph")]
 impl Stage for Pcisph {
     fn accesses(&self) -> Vec<Access> {
-        vec![
-            Access::read(Phase::Lava, attrs::POSITION),
-            Access::read(Phase::Lava, attrs::VELOCITY),
-            Access::read(Phase::Lava, attrs::MASS),
-            Access::read(Phase::Boundary, attrs::POSITION),
-            Access::read(Phase::Boundary, attrs::VOLUME),
-            Access::read_resource(NEIGHBORS),
+        let mut v = solver_reads();
+        v.extend([
             Access::read(Phase::Lava, attrs::ACCELERATION),
             Access::write(Phase::Lava, attrs::DENSITY),
             Access::write(Phase::Lava, attrs::PRESSURE),
             Access::write(Phase::Lava, attrs::ACCELERATION),
-        ]
+        ]);
+        v
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -215,20 +211,12 @@ impl Stage for Pcisph {
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
             (it, mean, max)
         });
-        if !max.is_finite() || max > f64::from(self.max_density_error) {
-            return Err(StageError::Unstable {
-                quantity: "max density error".into(),
-                value: max,
-                reason: format!(
-                    "above max_density_error = {} after {iterations} iterations: the time step is too large \
-                     (lower the CFL number or max_dt_s) or max_iterations too small",
-                    self.max_density_error
-                ),
-            });
-        }
-        Ok(StageReport { iterations: Some(iterations), residual: Some(mean), counters: Default::default() }
-            .counter("density_error_mean", mean)
-            .counter("density_error_max", max))
+        density_report(mean, max, self.max_density_error, Some(iterations), || {
+            format!(
+                "after {iterations} iterations: the time step is too large (lower the CFL number or max_dt_s) or \
+                 max_iterations too small"
+            )
+        })
     }
 }
 

@@ -173,22 +173,52 @@ pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
     (sum_f64(rho.len(), e) / n, max)
 }
 
+/// What every pressure solver reads: the fluid's positions, velocities and masses, the walls and the
+/// neighbour lists.
+pub fn solver_reads() -> Vec<Access> {
+    vec![
+        Access::read(Phase::Lava, attrs::POSITION),
+        Access::read(Phase::Lava, attrs::VELOCITY),
+        Access::read(Phase::Lava, attrs::MASS),
+        Access::read(Phase::Boundary, attrs::POSITION),
+        Access::read(Phase::Boundary, attrs::VOLUME),
+        Access::read_resource(NEIGHBORS),
+    ]
+}
+
+/// A pressure solver's step report: the mean compression as residual, mean and max as counters. A maximum
+/// above `limit` (or NaN) is an instability, explained by `hint`.
+pub fn density_report(
+    mean: f64,
+    max: f64,
+    limit: f32,
+    iterations: Option<u32>,
+    hint: impl FnOnce() -> String,
+) -> Result<StageReport, StageError> {
+    if !max.is_finite() || max > f64::from(limit) {
+        return Err(StageError::Unstable {
+            quantity: "max density error".into(),
+            value: max,
+            reason: format!("above max_density_error = {limit}: {}", hint()),
+        });
+    }
+    Ok(StageReport { iterations, residual: Some(mean), counters: Default::default() }
+        .counter("density_error_mean", mean)
+        .counter("density_error_max", max))
+}
+
 #[typetag::serde(name = "wcsph")]
 impl Stage for Wcsph {
     fn accesses(&self) -> Vec<Access> {
-        vec![
-            Access::read(Phase::Lava, attrs::POSITION),
-            Access::read(Phase::Lava, attrs::VELOCITY),
-            Access::read(Phase::Lava, attrs::MASS),
-            Access::read(Phase::Boundary, attrs::POSITION),
-            Access::read(Phase::Boundary, attrs::VOLUME),
-            Access::read_resource(NEIGHBORS),
+        let mut v = solver_reads();
+        v.extend([
             Access::write(Phase::Lava, attrs::DENSITY),
             Access::write(Phase::Lava, attrs::PRESSURE),
             Access::write(Phase::Boundary, attrs::DENSITY),
             Access::write(Phase::Boundary, attrs::PRESSURE),
             Access::accumulate(Phase::Lava, attrs::ACCELERATION),
-        ]
+        ]);
+        v
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -311,21 +341,14 @@ impl Stage for Wcsph {
             });
             compression(rho, rho0)
         });
-        if !max.is_finite() || max > f64::from(self.max_density_error) {
-            return Err(StageError::Unstable {
-                quantity: "max density error".into(),
-                value: max,
-                reason: format!(
-                    "above max_density_error = {}: the time step is too large for the stiffness (dt should stay \
-                     below the acoustic limit 0.4 spacing / c = {:.2e} s) or the fluid is compressed against a wall",
-                    self.max_density_error,
-                    0.4 * ctx.scene.spacing_m / c
-                ),
-            });
-        }
-        Ok(StageReport { iterations: None, residual: Some(mean), counters: Default::default() }
-            .counter("density_error_mean", mean)
-            .counter("density_error_max", max))
+        let spacing = ctx.scene.spacing_m;
+        density_report(mean, max, self.max_density_error, None, || {
+            format!(
+                "the time step is too large for the stiffness (dt should stay below the acoustic limit \
+                 0.4 spacing / c = {:.2e} s) or the fluid is compressed against a wall",
+                0.4 * spacing / c
+            )
+        })
     }
 }
 
