@@ -351,31 +351,18 @@ impl NeighborList {
     /// in grid order (about half the candidates), then written into both rows. Rows keep a deterministic order:
     /// a row's own forward neighbours in scan order, then the rows that found it, in row order.
     fn build_symmetric(positions: &[Vec3A], grid: &Grid, radius: f32) -> NeighborList {
-        const CHUNK: usize = 1024;
         let r2 = radius * radius;
         let n = positions.len();
-        let half: Vec<(Vec<u32>, Vec<u32>)> = positions
-            .par_chunks(CHUNK)
-            .enumerate()
-            .map(|(c, chunk)| {
-                let mut counts = Vec::with_capacity(chunk.len());
-                let mut idx = Vec::with_capacity(chunk.len() * 20);
-                for (k, &p) in chunk.iter().enumerate() {
-                    let i = c * CHUNK + k;
-                    let before = idx.len();
-                    let rk = grid.rank[i];
-                    if rk != u32::MAX {
-                        grid.for_each_forward_candidate(rk as usize, p, radius, |j, xj| {
-                            if (p - xj).length_squared() < r2 {
-                                idx.push(j);
-                            }
-                        });
+        let half = gather_chunks(positions, 20, |i, p, idx| {
+            let rk = grid.rank[i];
+            if rk != u32::MAX {
+                grid.for_each_forward_candidate(rk as usize, p, radius, |j, xj| {
+                    if (p - xj).length_squared() < r2 {
+                        idx.push(j);
                     }
-                    counts.push((idx.len() - before) as u32);
-                }
-                (counts, idx)
-            })
-            .collect();
+                });
+            }
+        });
         // Row sizes: own forward pairs plus the times the row was found by others.
         let mut len = vec![0u32; n];
         let mut row = 0usize;
@@ -433,29 +420,16 @@ impl NeighborList {
         if same_set && grid.rank.len() == queries.len() {
             return Self::build_symmetric(queries, grid, radius);
         }
-        const CHUNK: usize = 1024;
         let r2 = radius * radius;
-        let parts: Vec<(Vec<u32>, Vec<u32>)> = queries
-            .par_chunks(CHUNK)
-            .enumerate()
-            .map(|(c, chunk)| {
-                let mut counts = Vec::with_capacity(chunk.len());
-                let mut idx = Vec::with_capacity(chunk.len() * 40);
-                for (k, &p) in chunk.iter().enumerate() {
-                    let i = c * CHUNK + k;
-                    let before = idx.len();
-                    if !skip.is_some_and(|s| s[i]) && grid.maybe_near(p) {
-                        grid.for_each_candidate(p, radius, |j, xj| {
-                            if (p - xj).length_squared() < r2 && !(same_set && j as usize == i) {
-                                idx.push(j);
-                            }
-                        });
+        let parts = gather_chunks(queries, 40, |i, p, idx| {
+            if !skip.is_some_and(|s| s[i]) && grid.maybe_near(p) {
+                grid.for_each_candidate(p, radius, |j, xj| {
+                    if (p - xj).length_squared() < r2 && !(same_set && j as usize == i) {
+                        idx.push(j);
                     }
-                    counts.push((idx.len() - before) as u32);
-                }
-                (counts, idx)
-            })
-            .collect();
+                });
+            }
+        });
         let n = queries.len();
         let mut list = NeighborList { start: Vec::with_capacity(n), len: Vec::with_capacity(n), indices: Vec::new() };
         list.indices.reserve(parts.iter().map(|p| p.1.len()).sum());
@@ -506,6 +480,31 @@ mod tests {
         let l = NeighborList::build(&[Vec3A::ZERO], None, &g, 0.1, false);
         assert_eq!(l.of(0), &[] as &[u32]);
     }
+}
+
+/// Runs `per_query(i, p_i, out)` for every query in parallel chunks of 1024 (in row order within a chunk) and
+/// returns per chunk the neighbour count of each query and the neighbours it pushed, in chunk order
+/// (deterministic for any thread count). `expect` is the expected neighbours per query, for capacity.
+fn gather_chunks(
+    queries: &[Vec3A],
+    expect: usize,
+    per_query: impl Fn(usize, Vec3A, &mut Vec<u32>) + Sync,
+) -> Vec<(Vec<u32>, Vec<u32>)> {
+    const CHUNK: usize = 1024;
+    queries
+        .par_chunks(CHUNK)
+        .enumerate()
+        .map(|(c, chunk)| {
+            let mut counts = Vec::with_capacity(chunk.len());
+            let mut idx = Vec::with_capacity(chunk.len() * expect);
+            for (k, &p) in chunk.iter().enumerate() {
+                let before = idx.len();
+                per_query(c * CHUNK + k, p, &mut idx);
+                counts.push((idx.len() - before) as u32);
+            }
+            (counts, idx)
+        })
+        .collect()
 }
 
 /// Name of the neighbour resource in [`crate::stage::Resources`].
