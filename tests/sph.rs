@@ -10,35 +10,51 @@ use volcano_core::{Phase, RunError};
 
 /// Runs `pipelines/hydrostatic.toml` (2000 particles, 2 s) and checks the settled state. The pressure at the
 /// bottom is the interior pressure profile p(y), fitted by least squares over 0.05 < y < 0.3 m on every step of
-/// the last 0.5 s and extrapolated to the floor y = 0: single particles near the wall and the surface carry the
-/// kernel-truncation bias and the acoustic noise of WCSPH (a 0.3 % density error is a 20 % pressure error at this
-/// stiffness), which the fit and the time average remove. H is the free surface: the top particle centre plus
-/// half a spacing. 5 % is the issue's tolerance; the fit lands within about 2 %.
+/// the last 0.5 s and extrapolated to the floor y = 0. The fit takes the central particles only, whose kernel
+/// support (2 spacings) never crosses a side wall: near a wall each solver's boundary term carries its own
+/// discretisation bias (with the side-wall particles in, the fits move by 1-20 %, most for DFSPH), and the
+/// comparison with rho g H is a statement about the fluid. Single particles carry the acoustic noise of WCSPH (a
+/// 0.3 % density error is a 20 % pressure error at this stiffness), which the fit and the time average remove. H
+/// is the free surface: the top particle centre plus half a spacing. Measured: p(0) -0.7 %, dp/dy -0.1 %; the
+/// band is the issue's 2 %.
 #[test]
 fn hydrostatic_tank_settles_to_rho_g_h() {
     let input = PipelineInput::File(repo().join("pipelines/hydrostatic.toml"));
-    hydrostatic(input, "wcsph", 0.05, 0.01);
+    hydrostatic(input, "wcsph", 2.0, 0.02, 0.01);
 }
 
-/// The same tank with the pressure solver swapped for PCISPH by its `type` line (and a time step 13 times
-/// larger, which PCISPH allows): the mean compression stays under its 0.1 % tolerance (plus 10 % for the final
-/// iteration's rounding) and nothing leaks. The floor pressure lands at +5.5 % of rho g H (dp/dy +7 %): the
-/// band here is 8 %; issue 4 asks for 2 %, which is still open (PCISPH's pressure has no physical equation of
-/// state, and the mirrored wall term over-pushes near the floor).
-#[test]
-fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
+/// The tank with the pressure solver swapped by its `type` line, a 13 times larger time step (4 ms, which the
+/// incompressible solvers allow) and 4 s to settle.
+fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
     let text = std::fs::read_to_string(repo().join("pipelines/hydrostatic.toml"))
         .expect("read")
         .replace(
             "type = \"wcsph\"\nstiffness_pa = 100000.0\nviscosity_alpha = 0.5",
-            "type = \"pcisph\"\nkinematic_viscosity_m2_s = 0.01",
+            &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.01"),
         )
-        .replace("max_dt_s = 3e-4", "max_dt_s = 4e-3");
-    assert!(text.contains("pcisph"));
-    hydrostatic(PipelineInput::Text { name: "hydrostatic_pcisph.toml".into(), text }, "pcisph", 0.08, 0.0011);
+        .replace("max_dt_s = 3e-4", "max_dt_s = 4e-3")
+        .replace("end_time_s = 2.0", "end_time_s = 4.0");
+    assert!(text.contains(solver) && text.contains("4e-3") && text.contains("4.0"));
+    let input = PipelineInput::Text { name: format!("hydrostatic_{solver}.toml"), text };
+    // The mean compression stays under the solver's 0.1 % tolerance (plus 10 % for the final iteration's rounding).
+    hydrostatic(input, solver, 4.0, pressure_tol, 0.0011);
 }
 
-fn hydrostatic(input: PipelineInput, solver: &str, pressure_tol: f64, error_tol: f64) {
+/// PCISPH: the tolerance is met and nothing leaks, but the pressure is high: p(0) +4.3 %, dp/dy +5.6 % (the
+/// particles jitter at 0.1-0.2 m/s where the other solvers rest below 0.04). The band here is 8 %; issue 4 asks
+/// for 2 %, which is still open.
+#[test]
+fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
+    incompressible_hydrostatic("pcisph", 0.08);
+}
+
+/// DFSPH: p(0) -2.7 %, dp/dy -2.4 % after 4 s (-4.6 % and -5.3 % after 2 s: it is still settling). Band 4 %.
+#[test]
+fn hydrostatic_tank_with_dfsph_meets_its_tolerance() {
+    incompressible_hydrostatic("dfsph", 0.04);
+}
+
+fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64, error_tol: f64) {
     let (mut p, _) = volcano::build(&input, Some(2)).expect("build");
     p.check_finite = true;
     let (mut sxx, mut sx, mut sy, mut sxy, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -47,7 +63,7 @@ fn hydrostatic(input: PipelineInput, solver: &str, pressure_tol: f64, error_tol:
     let mut max_error_late = 0.0f64;
     while !p.finished() {
         let rec = p.step().expect("step");
-        if p.time_s() < 1.5 {
+        if p.time_s() < end_s - 0.5 {
             continue;
         }
         let lava = p.store().phase(Phase::Lava);
@@ -55,7 +71,8 @@ fn hydrostatic(input: PipelineInput, solver: &str, pressure_tol: f64, error_tol:
         let pr = lava.f32("pressure").expect("p");
         for (xi, pi) in x.iter().zip(pr) {
             let y = f64::from(xi.y);
-            if (0.05..0.3).contains(&y) {
+            let central = (0.05..0.15).contains(&xi.x) && (0.05..0.15).contains(&xi.z);
+            if (0.05..0.3).contains(&y) && central {
                 let q = f64::from(*pi);
                 sxx += y * y;
                 sx += y;
@@ -169,11 +186,12 @@ fn an_unstable_time_step_is_detected_and_named() {
     assert_eq!(ev.last().expect("event")["kind"], "error");
 }
 
-/// Swapping WCSPH for PCISPH by the `type` line: at dt = 1 ms (WCSPH's reference runs at its CFL-limited
-/// 4e-4 s) the fronts agree within 3 % of the tank length at every frame (measured: 1.1 %).
-#[test]
-fn pcisph_front_agrees_with_wcsph() {
-    let reference = run_text("dam_wcsph.toml", &coarse_dam_break(), &temp_dir("front-wcsph")).expect("wcsph");
+/// Swapping WCSPH for an incompressible solver by the `type` line: at dt = 1 ms (WCSPH's reference runs at its
+/// CFL-limited 4e-4 s) the fronts agree within 3 % of the tank length at every frame (measured: PCISPH 1.1 %,
+/// DFSPH see its test), and the iterations are logged.
+fn front_agrees_with_wcsph(solver: &str) {
+    let reference =
+        run_text("dam_wcsph.toml", &coarse_dam_break(), &temp_dir(&format!("front-wcsph-{solver}"))).expect("wcsph");
     let text = coarse_dam_break()
         .replace(
             "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-6, max_dt_s = 4e-4 }",
@@ -181,10 +199,10 @@ fn pcisph_front_agrees_with_wcsph() {
         )
         .replace(
             "type = \"wcsph\"\nstiffness_pa = 50000.0\nviscosity_alpha = 0.02",
-            "type = \"pcisph\"\nkinematic_viscosity_m2_s = 0.001",
+            &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.001"),
         );
-    assert!(text.contains("pcisph") && text.contains("dt_s = 0.001"));
-    let pci = run_text("dam_pcisph.toml", &text, &temp_dir("front-pcisph")).expect("pcisph");
+    assert!(text.contains(solver) && text.contains("dt_s = 0.001"));
+    let out = run_text(&format!("dam_{solver}.toml"), &text, &temp_dir(&format!("front-{solver}"))).expect(solver);
     let fronts = |o: &volcano::RunOutcome| -> Vec<(f64, f64)> {
         volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
             .expect("stats")
@@ -192,16 +210,69 @@ fn pcisph_front_agrees_with_wcsph() {
             .map(|f| (f["time_s"].as_f64().expect("t"), f["extra"]["front_x_m"].as_f64().expect("front")))
             .collect()
     };
-    let (a, b) = (fronts(&reference), fronts(&pci));
+    let (a, b) = (fronts(&reference), fronts(&out));
     assert_eq!(a.len(), b.len());
+    let mut worst = 0.0f64;
     for ((ta, fa), (tb, fb)) in a.iter().zip(&b) {
         assert!((ta - tb).abs() < 1e-9);
-        assert!((fa - fb).abs() < 0.03 * 0.8, "t = {ta}: wcsph {fa} vs pcisph {fb}");
+        worst = worst.max((fa - fb).abs() / 0.8);
+        assert!((fa - fb).abs() < 0.03 * 0.8, "t = {ta}: wcsph {fa} vs {solver} {fb}");
     }
-    let steps = volcano_io::read_json(&pci.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
-    let it = steps[100]["stages"].as_array().expect("stages").iter().find(|s| s["name"] == "pcisph").expect("pcisph")
+    eprintln!("{solver}: largest front deviation from wcsph {:.2} % of the tank", 100.0 * worst);
+    let steps = volcano_io::read_json(&out.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let it = steps[100]["stages"].as_array().expect("stages").iter().find(|s| s["name"] == solver).expect(solver)
         ["iterations"]
         .as_u64()
         .expect("iterations are logged");
-    assert!((3..=100).contains(&it), "{it} iterations");
+    assert!((2..=100).contains(&it), "{it} iterations");
+}
+
+#[test]
+fn pcisph_front_agrees_with_wcsph() {
+    front_agrees_with_wcsph("pcisph");
+}
+
+#[test]
+fn dfsph_front_agrees_with_wcsph() {
+    front_agrees_with_wcsph("dfsph");
+}
+
+/// The stability advantage: at dt = 3 ms (7 times WCSPH's acoustic limit of 4.3e-4 s) WCSPH stops as unstable
+/// within a few steps, reported as such, while PCISPH and DFSPH run the whole 0.6 s and keep every particle in
+/// the tank. Measured on this scene (fixed dt, 1 ms to 5 ms): WCSPH survives up to 1.5 ms; DFSPH up to 4 ms;
+/// PCISPH at 1, 1.5, 3 and 4 ms but it loses a particle through a two-layer wall at 2 ms and 5 ms (its wall term
+/// alone cannot stop a fast particle: the collision stage of issue 5 is the remedy).
+#[test]
+fn incompressible_solvers_survive_a_time_step_wcsph_cannot() {
+    let with = |solver_lines: &str| {
+        coarse_dam_break()
+            .replace(
+                "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-6, max_dt_s = 4e-4 }",
+                "time_step = { policy = \"fixed\", dt_s = 0.003 }",
+            )
+            .replace("type = \"wcsph\"\nstiffness_pa = 50000.0\nviscosity_alpha = 0.02", solver_lines)
+    };
+    let wc = run_text("wcsph_3ms.toml", &with("type = \"wcsph\""), &temp_dir("stab-wcsph"));
+    match wc {
+        Err(RunFailure::Run { source: RunError::Stage { stage, source, .. }, step, .. }) => {
+            assert_eq!(stage, "wcsph");
+            assert!(matches!(source, volcano_core::StageError::Unstable { .. }), "{source}");
+            assert!(step < 50, "stopped at step {step}");
+        }
+        Err(RunFailure::Run { source: RunError::Unstable { .. }, .. }) => {}
+        other => panic!("WCSPH at 3 ms must stop as unstable: {:?}", other.map(|o| o.steps)),
+    }
+    for solver in ["pcisph", "dfsph"] {
+        let text = with(&format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.001"));
+        assert!(text.contains(solver) && text.contains("dt_s = 0.003"));
+        let o = run_text(&format!("{solver}_3ms.toml"), &text, &temp_dir(&format!("stab-{solver}")))
+            .unwrap_or_else(|e| panic!("{solver} at 3 ms: {e}"));
+        assert!((o.time_s - 0.6).abs() < 1e-9, "{solver} ran to {} s", o.time_s);
+        for v in o.pipeline.store().phase(Phase::Lava).vec3("position").expect("x") {
+            assert!(
+                v.x > -0.01 && v.x < 0.81 && v.y > -0.01 && v.y < 0.61 && v.z > -0.01 && v.z < 0.11,
+                "{solver}: escaped: {v:?}"
+            );
+        }
+    }
 }

@@ -4,6 +4,7 @@
 //! binary never names is dropped by the linker and its stages silently vanish from the registry.
 
 pub mod boundary_volume;
+pub mod dfsph;
 pub mod emitter;
 pub mod front_position;
 pub mod gravity;

@@ -92,17 +92,26 @@ pub struct FluidColumns<'a> {
 }
 
 impl<'a> FluidColumns<'a> {
+    /// The attribute names, in the order of [`FluidColumns::from_columns`].
+    pub const NAMES: [&'static str; 6] = [
+        attrs::POSITION.name,
+        attrs::VELOCITY.name,
+        attrs::MASS.name,
+        attrs::DENSITY.name,
+        attrs::PRESSURE.name,
+        attrs::ACCELERATION.name,
+    ];
+
     /// Borrows position, velocity and mass to read, density, pressure and acceleration to write.
     pub fn borrow(lava: &'a mut volcano_core::PhaseStore) -> Result<Self, StageError> {
+        Self::from_columns(lava.columns_mut(Self::NAMES)?)
+    }
+
+    /// The same from columns borrowed by the caller (in the order of [`FluidColumns::NAMES`]), for solvers that
+    /// borrow further lava columns in the same call.
+    pub fn from_columns(cols: [&'a mut volcano_core::Column; 6]) -> Result<Self, StageError> {
         let kind_err = || StageError::Failed("lava column of an unexpected type".into());
-        let [x, v, m, rho, p, a] = lava.columns_mut([
-            attrs::POSITION.name,
-            attrs::VELOCITY.name,
-            attrs::MASS.name,
-            attrs::DENSITY.name,
-            attrs::PRESSURE.name,
-            attrs::ACCELERATION.name,
-        ])?;
+        let [x, v, m, rho, p, a] = cols;
         Ok(FluidColumns {
             x: x.as_vec3().ok_or_else(kind_err)?,
             v: v.as_vec3().ok_or_else(kind_err)?,

@@ -1,0 +1,470 @@
+//! Divergence-free SPH (Bender and Koschier 2015, 2017), the state-of-the-art alternative to the paper's PCISPH
+//! (section 3.1). Two solvers per step, each a Jacobi-style iteration on a per-particle stiffness kappa, each
+//! with its own tolerance and warm start:
+//!
+//! 1. **Divergence-free solver** on the velocity the step starts with, at the current positions (where the
+//!    original runs it at the end of the previous step: the same state): drives the density rate
+//!    D rho_i / Dt = sum_j m_j (v_i - v_j) . grad W_ij (+ walls rho0 V_b v_i . grad W_ib) towards zero, until the
+//!    mean positive rate times dt / rho0 is under `divergence_tolerance`. Particles with fewer than 60 % of a full
+//!    neighbourhood are left out (a free surface would otherwise be pulled together).
+//! 2. **Constant-density solver** on v* = v + dt a_np (a_np: what the force stages before it accumulated): the
+//!    predicted density rho*_i = rho_i + dt sum_j m_j (v*_i - v*_j) . grad W_ij is driven to rho0, until the mean
+//!    compression is under `tolerance` and the largest under `max_tolerance`, exactly PCISPH's stopping test.
+//!
+//! Both use kappa_i = b_i alpha_i / dt^2 with the DFSPH factor alpha_i = rho_i / (|sum_j m_j grad W_ij|^2 +
+//! sum_j |m_j grad W_ij|^2) (walls in the first sum, as pinned particles with mass rho0 V_b and no velocity
+//! change), and the velocity update dv_i = -dt [sum_j m_j (kappa_i / rho_i + kappa_j / rho_j) grad W_ij +
+//! sum_b rho0 V_b (kappa_i / rho_i) grad W_ib]. This is the pressure acceleration of eq 2 with p = kappa rho; the
+//! constant-density solver's total kappa times rho is written as the pressure.
+//!
+//! Warm start: each solver starts from half its total kappa of the previous step (as SPlisHSPlasH does). Only
+//! compressed particles add stiffness, so a warm start cannot be taken back within the step: a full warm start
+//! over-pushed and blew up the hydrostatic tank at dt = 4 ms in 11 steps, half of it needs about half the
+//! iterations of a cold start (12 against 28 there). The totals live in the store
+//! as the checkpointed attributes `dfsph_kappa` and `dfsph_kappa_v`, so they follow reordering, emission and
+//! restarts.
+//!
+//! The stage writes the whole velocity change as an acceleration: a_i = (v_new_i - v_i) / dt, which the
+//! `symplectic_euler` stage integrates.
+//!
+//! Reports the constant-density iterations (and `divergence_iterations`), the density error of the state the
+//! step starts from (compression, mean as residual, `density_error_mean` / `_max`) and the solvers' final
+//! predicted errors (`predicted_density_error`, `divergence_error`). A step that starts above
+//! `max_density_error` (or NaN) stops the run as unstable.
+//!
+//! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
+//! resource `neighbors` and `lava.acceleration` (the non-pressure part); writes `lava.density`,
+//! `lava.pressure`, `lava.acceleration` (the whole velocity change), `lava.dfsph_kappa`, `lava.dfsph_kappa_v`.
+
+use glam::Vec3A;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volcano_core::kernel::Kernel;
+use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors};
+use volcano_core::reduce::{max_f64, sum_f64};
+use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::{
+    AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
+    with_kernel,
+};
+
+use crate::wcsph::{FluidColumns, compression, density, density_report, solver_reads};
+
+/// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
+pub const KAPPA: AttrDef =
+    AttrDef::state("dfsph_kappa", AttrKind::F32, "m^2/s^2", "DFSPH constant-density stiffness (warm start)")
+        .exported(false);
+/// Total stiffness of the divergence-free solver in the last step (its warm start), m^2/s^2.
+pub const KAPPA_V: AttrDef =
+    AttrDef::state("dfsph_kappa_v", AttrKind::F32, "m^2/s^2", "DFSPH divergence-free stiffness (warm start)")
+        .exported(false);
+
+fn tol() -> f32 {
+    0.001
+}
+fn max_tol() -> f32 {
+    0.01
+}
+fn one() -> u32 {
+    1
+}
+fn two() -> u32 {
+    2
+}
+fn hundred() -> u32 {
+    100
+}
+fn half() -> f32 {
+    0.5
+}
+fn yes() -> bool {
+    true
+}
+
+/// `type = "dfsph"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Dfsph {
+    /// Mean predicted compression to reach in the constant-density solver, 1 (0.001 = 0.1 %).
+    #[serde(default = "tol")]
+    pub tolerance: f32,
+    /// Largest predicted compression of any particle to reach, 1.
+    #[serde(default = "max_tol")]
+    pub max_tolerance: f32,
+    #[serde(default = "two")]
+    pub min_iterations: u32,
+    #[serde(default = "hundred")]
+    pub max_iterations: u32,
+    /// Run the divergence-free solver.
+    #[serde(default = "yes")]
+    pub divergence_free: bool,
+    /// Mean positive density rate times dt / rho0 to reach in the divergence-free solver, 1.
+    #[serde(default = "tol")]
+    pub divergence_tolerance: f32,
+    #[serde(default = "one")]
+    pub divergence_min_iterations: u32,
+    #[serde(default = "hundred")]
+    pub divergence_max_iterations: u32,
+    /// Physical kinematic viscosity nu (the Laplacian form of `wcsph`), m^2/s.
+    #[serde(default)]
+    pub kinematic_viscosity_m2_s: f32,
+    /// Stop as unstable when a step starts with a compression above this.
+    #[serde(default = "half")]
+    pub max_density_error: f32,
+}
+
+/// Neighbours (fluid and wall) of a particle inside a full lattice neighbourhood.
+pub fn lattice_neighbours(support_m: f32, spacing_m: f32) -> usize {
+    let n = (support_m / spacing_m).ceil() as i32 + 1;
+    let mut count = 0;
+    for i in -n..=n {
+        for j in -n..=n {
+            for l in -n..=n {
+                let r = Vec3A::new(i as f32, j as f32, l as f32) * spacing_m;
+                if r.length() < support_m && (i, j, l) != (0, 0, 0) {
+                    count += 1;
+                }
+            }
+        }
+    }
+    count
+}
+
+/// What one Jacobi sweep needs: the kernel, the lists, the walls and the per-particle factors.
+struct System<'a, K> {
+    k: &'a K,
+    x: &'a [Vec3A],
+    m: &'a [f32],
+    rho: &'a [f32],
+    ll: &'a NeighborList,
+    lb: Option<&'a NeighborList>,
+    bx: &'a [Vec3A],
+    bv: &'a [f32],
+    rho0: f32,
+    dt: f32,
+}
+
+impl<K: Kernel> System<'_, K> {
+    /// The density rate sum_j m_j (v_i - v_j) . grad W_ij + sum_b rho0 V_b v_i . grad W_ib, kg/(m^3 s).
+    fn density_rate(&self, v: &[Vec3A], out: &mut [f32]) {
+        out.par_iter_mut().enumerate().for_each(|(i, o)| {
+            let (xi, vi) = (self.x[i], v[i]);
+            let mut r = 0.0;
+            for &j in self.ll.of(i) {
+                let j = j as usize;
+                r += self.m[j] * (vi - v[j]).dot(self.k.grad(xi - self.x[j]));
+            }
+            if let Some(lb) = self.lb {
+                for &b in lb.of(i) {
+                    let b = b as usize;
+                    r += self.rho0 * self.bv[b] * vi.dot(self.k.grad(xi - self.bx[b]));
+                }
+            }
+            *o = r;
+        });
+    }
+
+    /// v_i -= dt [sum_j m_j (kr_i + kr_j) grad W_ij + sum_b rho0 V_b kr_i grad W_ib] with kr = kappa / rho.
+    fn apply(&self, kr: &[f32], v: &mut [Vec3A]) {
+        v.par_iter_mut().enumerate().for_each(|(i, vi)| {
+            let xi = self.x[i];
+            let mut acc = Vec3A::ZERO;
+            for &j in self.ll.of(i) {
+                let j = j as usize;
+                acc += self.k.grad(xi - self.x[j]) * (self.m[j] * (kr[i] + kr[j]));
+            }
+            if let Some(lb) = self.lb
+                && kr[i] != 0.0
+            {
+                for &b in lb.of(i) {
+                    let b = b as usize;
+                    acc += self.k.grad(xi - self.bx[b]) * (self.rho0 * self.bv[b] * kr[i]);
+                }
+            }
+            *vi -= acc * self.dt;
+        });
+    }
+
+    /// The DFSPH factor rho_i / (|sum_j m_j grad W_ij|^2 + sum_j |m_j grad W_ij|^2), 0 for an
+    /// isolated particle; and whether the particle has at least `min_neighbours` neighbours.
+    fn factors(&self, min_neighbours: usize) -> (Vec<f32>, Vec<bool>) {
+        (0..self.x.len())
+            .into_par_iter()
+            .map(|i| {
+                let xi = self.x[i];
+                let mut sum = Vec3A::ZERO;
+                let mut sum2 = 0.0f32;
+                for &j in self.ll.of(i) {
+                    let g = self.k.grad(xi - self.x[j as usize]) * self.m[j as usize];
+                    sum += g;
+                    sum2 += g.length_squared();
+                }
+                let mut count = self.ll.of(i).len();
+                if let Some(lb) = self.lb {
+                    for &b in lb.of(i) {
+                        sum += self.k.grad(xi - self.bx[b as usize]) * (self.rho0 * self.bv[b as usize]);
+                    }
+                    count += lb.of(i).len();
+                }
+                let denom = sum.length_squared() + sum2;
+                let alpha = if denom > 1e-12 * self.rho[i] { self.rho[i] / denom } else { 0.0 };
+                (alpha, count >= min_neighbours)
+            })
+            .unzip()
+    }
+}
+
+/// One solver: warm start, then sweeps until `converged(errors)`; returns the iterations and the final errors.
+/// `residual(v, b)` writes the signed per-particle source b_i (kappa = b alpha, so kg/(m^3 s^2)) and returns the
+/// (mean, max) error measure of its positive part.
+#[allow(clippy::too_many_arguments)]
+fn solve<K: Kernel>(
+    sys: &System<'_, K>,
+    alpha: &[f32],
+    kappa: &mut [f32],
+    warm: f32,
+    v: &mut [Vec3A],
+    min_it: u32,
+    max_it: u32,
+    mut residual: impl FnMut(&[Vec3A], &mut [f32]) -> (f64, f64),
+    converged: impl Fn(f64, f64) -> bool,
+) -> (u32, f64, f64) {
+    let n = v.len();
+    let mut kr = vec![0.0f32; n];
+    kr.par_iter_mut().zip(kappa.par_iter_mut()).enumerate().for_each(|(i, (kr, k))| {
+        *k *= warm;
+        *kr = *k / sys.rho[i];
+    });
+    if warm > 0.0 {
+        sys.apply(&kr, v);
+    }
+    let mut b = vec![0.0f32; n];
+    let mut it = 0;
+    loop {
+        let (mean, max) = residual(v, &mut b);
+        if !max.is_finite() || it >= min_it && converged(mean, max) || it >= max_it {
+            return (it, mean, max);
+        }
+        it += 1;
+        // Only compressed particles push (increments >= 0): a signed Jacobi update without relaxation diverges on
+        // this system (measured: the hydrostatic tank exploded in its second step).
+        kr.par_iter_mut().zip(kappa.par_iter_mut()).enumerate().for_each(|(i, (kr, k))| {
+            let inc = b[i].max(0.0) * alpha[i];
+            *k += inc;
+            *kr = inc / sys.rho[i];
+        });
+        sys.apply(&kr, v);
+    }
+}
+
+#[typetag::serde(name = "dfsph")]
+impl Stage for Dfsph {
+    fn accesses(&self) -> Vec<Access> {
+        let mut v = solver_reads();
+        v.extend([
+            Access::read(Phase::Lava, attrs::ACCELERATION),
+            Access::write(Phase::Lava, attrs::DENSITY),
+            Access::write(Phase::Lava, attrs::PRESSURE),
+            Access::write(Phase::Lava, attrs::ACCELERATION),
+            Access::write(Phase::Lava, KAPPA),
+            Access::write(Phase::Lava, KAPPA_V),
+        ]);
+        v
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, v: String, m: &str| {
+            if !ok {
+                p.push(ParamProblem { key, value: v, message: m.into() });
+            }
+        };
+        bad(self.tolerance.is_finite() && self.tolerance > 0.0, "tolerance", self.tolerance.to_string(), "must be > 0");
+        bad(
+            self.max_tolerance.is_finite() && self.max_tolerance >= self.tolerance,
+            "max_tolerance",
+            self.max_tolerance.to_string(),
+            "must be >= tolerance",
+        );
+        bad(
+            self.min_iterations >= 1 && self.min_iterations <= self.max_iterations,
+            "min_iterations",
+            self.min_iterations.to_string(),
+            "must be in 1..=max_iterations",
+        );
+        bad(
+            self.divergence_tolerance.is_finite() && self.divergence_tolerance > 0.0,
+            "divergence_tolerance",
+            self.divergence_tolerance.to_string(),
+            "must be > 0",
+        );
+        bad(
+            self.divergence_min_iterations <= self.divergence_max_iterations,
+            "divergence_min_iterations",
+            self.divergence_min_iterations.to_string(),
+            "must be <= divergence_max_iterations",
+        );
+        bad(
+            self.kinematic_viscosity_m2_s.is_finite() && self.kinematic_viscosity_m2_s >= 0.0,
+            "kinematic_viscosity_m2_s",
+            self.kinematic_viscosity_m2_s.to_string(),
+            "must be >= 0",
+        );
+        bad(
+            self.max_density_error.is_finite() && self.max_density_error > 0.0,
+            "max_density_error",
+            self.max_density_error.to_string(),
+            "must be > 0",
+        );
+        p
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let rho0 = ctx.scene.rest_density_kg_m3;
+        let h = ctx.scene.support_m();
+        let dt = ctx.dt_s;
+        let visc = 10.0 * self.kinematic_viscosity_m2_s;
+        let min_neighbours = (0.6 * lattice_neighbours(h, ctx.scene.spacing_m) as f32) as usize;
+        let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
+        let [lava, boundary, _] = ctx.store.phases_mut();
+        let bx = boundary.vec3(attrs::POSITION.name)?;
+        let bv = boundary.f32(attrs::VOLUME.name)?;
+        let bnd = (!bx.is_empty()).then_some((bx, bv));
+        let [c0, c1, c2, c3, c4, c5, kap, kap_v] = lava.columns_mut([
+            FluidColumns::NAMES[0],
+            FluidColumns::NAMES[1],
+            FluidColumns::NAMES[2],
+            FluidColumns::NAMES[3],
+            FluidColumns::NAMES[4],
+            FluidColumns::NAMES[5],
+            KAPPA.name,
+            KAPPA_V.name,
+        ])?;
+        let FluidColumns { x, v, m, rho, p, a } = FluidColumns::from_columns([c0, c1, c2, c3, c4, c5])?;
+        let kind_err = || StageError::Failed("dfsph kappa column of an unexpected type".into());
+        let kappa = kap.as_f32_mut().ok_or_else(kind_err)?;
+        let kappa_v = kap_v.as_f32_mut().ok_or_else(kind_err)?;
+        let n = x.len();
+        if n == 0 {
+            return Ok(StageReport::default());
+        }
+        let (tol, max_tol, tol_v) =
+            (f64::from(self.tolerance), f64::from(self.max_tolerance), self.divergence_tolerance);
+        let out = with_kernel!(ctx.scene.kernel, K => {
+            let k = K::new(h);
+            let ll = nb.require(Phase::Lava, Phase::Lava)?;
+            let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
+            density(&k, x, m, nb, bnd, rho0, rho)?;
+            let rho: &[f32] = rho;
+            let (err_mean, err_max) = compression(rho, rho0);
+            let sys = System { k: &k, x, m, rho, ll, lb, bx, bv, rho0, dt };
+            let (alpha, full) = sys.factors(min_neighbours);
+            let mut vs = v.to_vec();
+            // 1. Divergence-free solver on the velocity the step starts with.
+            let (div_it, div_err) = if self.divergence_free {
+                let (it, mean, _) = solve(
+                    &sys,
+                    &alpha,
+                    kappa_v,
+                    0.5,
+                    &mut vs,
+                    self.divergence_min_iterations,
+                    self.divergence_max_iterations,
+                    |v, b| {
+                        sys.density_rate(v, b);
+                        b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = if full[i] { *bi / dt } else { 0.0 });
+                        let scale = f64::from(dt * dt / rho0);
+                        (sum_f64(n, |i| f64::from(b[i].max(0.0))) * scale / n as f64, 0.0)
+                    },
+                    |mean, _| mean <= f64::from(tol_v),
+                );
+                (it, mean)
+            } else {
+                kappa_v.fill(0.0);
+                (0, 0.0)
+            };
+            // 2. Non-pressure forces: a_np from the stages before, plus this stage's viscosity.
+            let a_np: Vec<Vec3A> = if visc > 0.0 {
+                (0..n)
+                    .into_par_iter()
+                    .map(|i| {
+                        let mut acc = a[i];
+                        for &j in ll.of(i) {
+                            let j = j as usize;
+                            let xij = x[i] - x[j];
+                            let vx = (v[i] - v[j]).dot(xij);
+                            acc += k.grad(xij) * (m[j] * visc * vx / (rho[j] * (xij.length_squared() + 0.01 * h * h)));
+                        }
+                        acc
+                    })
+                    .collect()
+            } else {
+                a.to_vec()
+            };
+            vs.par_iter_mut().zip(a_np.par_iter()).for_each(|(vi, ai)| *vi += *ai * dt);
+            // 3. Constant-density solver on v*.
+            let (it, pred_mean, _) = solve(
+                &sys,
+                &alpha,
+                kappa,
+                0.5,
+                &mut vs,
+                self.min_iterations,
+                self.max_iterations,
+                |v, b| {
+                    sys.density_rate(v, b);
+                    b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0);
+                    let (mean, max) = compression_of_excess(b, rho0);
+                    b.par_iter_mut().for_each(|bi| *bi /= dt * dt);
+                    (mean, max)
+                },
+                |mean, max| mean <= tol && max <= max_tol,
+            );
+            let inv_dt = 1.0 / dt;
+            a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = (vs[i] - v[i]) * inv_dt);
+            // Both solvers' pushes act in this step: p / rho^2 = (kappa + kappa_v) / rho.
+            p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (kappa[i] + kappa_v[i]) * rho[i]);
+            (it, div_it, err_mean, err_max, pred_mean, div_err)
+        });
+        let (it, div_it, err_mean, err_max, pred_mean, div_err) = out;
+        let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {
+            format!(
+                "after {it} iterations: the time step is too large (lower the CFL number or max_dt_s) or \
+                 max_iterations too small"
+            )
+        })?;
+        Ok(report
+            .counter("predicted_density_error", pred_mean)
+            .counter("divergence_iterations", f64::from(div_it))
+            .counter("divergence_error", div_err))
+    }
+}
+
+/// Mean and maximum of the compression max(rho*_i - rho0, 0) / rho0 from b_i = rho*_i - rho0 (NaN if any is).
+fn compression_of_excess(b: &[f32], rho0: f32) -> (f64, f64) {
+    let n = b.len().max(1) as f64;
+    let r = f64::from(rho0);
+    let nan = b.par_iter().any(|x| !x.is_finite());
+    let max = if nan { f64::NAN } else { max_f64(b.len(), |i| f64::from(b[i])).max(0.0) / r };
+    (sum_f64(b.len(), |i| f64::from(b[i].max(0.0))) / (n * r), max)
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "dfsph",
+        summary: "DFSPH (Bender and Koschier 2017): divergence-free and constant-density solvers with warm starts (eq 2, 7)",
+        params: &[
+            ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean predicted compression to reach" },
+            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.01"), doc: "largest predicted compression to reach" },
+            ParamInfo { name: "min_iterations", unit: "1", default: Some("2"), doc: "constant-density iterations at least" },
+            ParamInfo { name: "max_iterations", unit: "1", default: Some("100"), doc: "constant-density iterations at most" },
+            ParamInfo { name: "divergence_free", unit: "", default: Some("true"), doc: "run the divergence-free solver" },
+            ParamInfo { name: "divergence_tolerance", unit: "1", default: Some("0.001"), doc: "mean density rate x dt / rho0 to reach" },
+            ParamInfo { name: "divergence_min_iterations", unit: "1", default: Some("1"), doc: "divergence iterations at least" },
+            ParamInfo { name: "divergence_max_iterations", unit: "1", default: Some("100"), doc: "divergence iterations at most" },
+            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
+            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
+        ],
+        example: "tolerance = 0.001",
+    }
+}
