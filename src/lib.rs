@@ -6,6 +6,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
 use volcano_core::{Pipeline, RunError};
+use volcano_io::checkpoint::{CheckpointError, CheckpointMeta};
 use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSource};
 use volcano_io::run_log::{LogError, RunLog, RunMeta};
 
@@ -59,6 +60,8 @@ pub struct RunOptions {
     pub check_finite: bool,
     /// Stop after this many steps (used to smoke-test every pipeline file).
     pub max_steps: Option<u64>,
+    /// Write a checkpoint at the first output frame at or after every multiple of this simulated time, s.
+    pub checkpoint_every_s: Option<f64>,
 }
 
 /// Per-stage total time of a run.
@@ -77,6 +80,10 @@ pub struct RunOutcome {
     pub frames: u64,
     pub wall_s: f64,
     pub stages: Vec<StageTotal>,
+    /// [`Pipeline::state_hash`] at the end: equal for equal runs (same pipeline, seed and thread count).
+    pub state_hash: u64,
+    /// Checkpoints written, in order.
+    pub checkpoints: Vec<PathBuf>,
     pub pipeline: Pipeline,
 }
 
@@ -97,6 +104,10 @@ pub enum RunFailure {
     Panic { stage: String, step: u64, message: String, log_path: PathBuf },
     #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
     Interrupted { step: u64, time_s: f64, log_path: PathBuf },
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("checkpoint {}: {message}", .path.display())]
+    Restore { path: PathBuf, message: String },
 }
 
 /// Builds a pipeline from its input (for `check`, `graph` and tests).
@@ -106,7 +117,50 @@ pub fn build(input: &PipelineInput, threads: Option<usize>) -> Result<(Pipeline,
 
 /// Runs a pipeline to its end time, writing `run.mcap` into the output folder.
 pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
-    let (mut pipeline, source) = build(input, opts.threads)?;
+    let (pipeline, source) = build(input, opts.threads)?;
+    drive(pipeline, &source, opts, interrupt, None)
+}
+
+/// Continues a run from a checkpoint written by `run` with `checkpoint_every_s`: rebuilds the pipeline from the
+/// text saved in it, restores the particles, the stages' state and the clock, checks the state hash, and runs to
+/// the end time, writing a new `run.mcap` into the output folder. With the same thread count (the checkpoint's,
+/// unless `opts.threads` overrides it) the end state equals the uninterrupted run's bit for bit.
+pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
+    let c = volcano_io::read_checkpoint(checkpoint)?;
+    let input = PipelineInput::Text { name: c.meta.pipeline_file.clone(), text: c.meta.pipeline_text.clone() };
+    let (mut pipeline, source) = build(&input, opts.threads.or(Some(c.meta.threads)))?;
+    let restore_err = |message: String| RunFailure::Restore { path: checkpoint.to_path_buf(), message };
+    pipeline.restore(c.state, c.phases).map_err(|e| restore_err(e.to_string()))?;
+    let hash = pipeline.state_hash();
+    if hash != c.meta.state_hash {
+        return Err(restore_err(format!(
+            "the restored state hashes to {hash:#018x}, the checkpoint says {:#018x} (a corrupt file?)",
+            c.meta.state_hash
+        )));
+    }
+    let from = Resumed {
+        path: checkpoint.to_path_buf(),
+        frames_written: c.meta.frames_written,
+        next_frame: c.meta.next_frame,
+    };
+    drive(pipeline, &source, opts, interrupt, Some(from))
+}
+
+/// Where a resumed run picks up the driver's counters.
+struct Resumed {
+    path: PathBuf,
+    frames_written: u64,
+    next_frame: u64,
+}
+
+/// The step loop of `run` and `resume`: output frames, checkpoints, progress, and a finished log on every exit.
+fn drive(
+    mut pipeline: Pipeline,
+    source: &PipelineSource,
+    opts: &RunOptions,
+    interrupt: &AtomicBool,
+    resumed: Option<Resumed>,
+) -> Result<RunOutcome, RunFailure> {
     pipeline.check_finite |= opts.check_finite;
     let log_path = opts.out_dir.join("run.mcap");
     if log_path.exists() && !opts.force {
@@ -121,31 +175,45 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
         threads: pipeline.threads(),
     };
     let mut log = RunLog::create(&log_path, &meta)?;
+    let (t0, step0) = (pipeline.time_s(), pipeline.step_index());
     for w in &pipeline.schedule().warnings {
         eprintln!("warning: {}", w.0);
-        log.log_event(0.0, 0, "warning", &w.0)?;
+        log.log_event(t0, step0, "warning", &w.0)?;
     }
+    let started = match &resumed {
+        Some(r) => format!("resumed from {} at t = {t0} s, step {step0}; ", r.path.display()),
+        None => String::new(),
+    };
     log.log_event(
-        0.0,
-        0,
+        t0,
+        step0,
         "started",
-        &format!("{} particles, stages: {}", pipeline.store().len(), pipeline.stage_names().join(", ")),
+        &format!("{started}{} particles, stages: {}", pipeline.store().len(), pipeline.stage_names().join(", ")),
     )?;
-
     let bar = progress_bar(opts.progress, pipeline.scene().end_time_s);
     let start = Instant::now();
     let every = pipeline.scene().output_every_s;
-    let mut frames = 0u64;
-    // Output frame k is due at k * every (a product, not a running sum, so the times do not drift).
-    let mut next_k = 0u64;
     let mut totals: Vec<StageTotal> = Vec::new();
     let write_frame = |log: &mut RunLog, p: &Pipeline, frame: u64| -> Result<(), LogError> {
         log.log_stats(frame, &p.stats())?;
         log.log_particles(p.time_s(), p.store())
     };
-    write_frame(&mut log, &pipeline, frames)?;
-    frames += 1;
-    next_k += 1;
+    // Output frame k is due at k * every (a product, not a running sum, so the times do not drift). A resumed
+    // log starts with the checkpoint's frame again, under its number.
+    let (mut frames, mut next_k) = match &resumed {
+        Some(r) => {
+            write_frame(&mut log, &pipeline, r.frames_written.saturating_sub(1))?;
+            (r.frames_written, r.next_frame)
+        }
+        None => {
+            write_frame(&mut log, &pipeline, 0)?;
+            (1, 1)
+        }
+    };
+    let ckpt_every = opts.checkpoint_every_s.filter(|t| *t > 0.0);
+    let ckpt_dir = opts.out_dir.join("checkpoints");
+    let mut next_ckpt_k = ckpt_every.map_or(u64::MAX, |t| (pipeline.time_s() / t + 1e-9).floor() as u64 + 1);
+    let mut checkpoints = Vec::new();
     let mut steps = 0u64;
     while !pipeline.finished() && opts.max_steps.is_none_or(|m| steps < m) {
         if interrupt.load(Ordering::SeqCst) {
@@ -199,6 +267,33 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
             while next_k as f64 * every <= pipeline.time_s() + 1e-9 * every {
                 next_k += 1;
             }
+            if let Some(t) = ckpt_every
+                && !pipeline.finished()
+                && pipeline.time_s() >= next_ckpt_k as f64 * t - 1e-9 * t
+            {
+                let path = ckpt_dir.join(format!("step-{:08}.ckpt", pipeline.step_index()));
+                let meta = CheckpointMeta {
+                    pipeline_file: source.file.clone(),
+                    pipeline_text: source.text.clone(),
+                    threads: pipeline.threads(),
+                    frames_written: frames,
+                    next_frame: next_k,
+                    state_hash: pipeline.state_hash(),
+                };
+                let written = std::fs::create_dir_all(&ckpt_dir)
+                    .map_err(|source| CheckpointError::Io { path: ckpt_dir.clone(), source })
+                    .and_then(|()| volcano_io::write_checkpoint(&path, &meta, &pipeline));
+                if let Err(e) = written {
+                    log.log_event(pipeline.time_s(), pipeline.step_index(), "error", &e.to_string())?;
+                    log.finish()?;
+                    return Err(e.into());
+                }
+                log.log_event(pipeline.time_s(), pipeline.step_index(), "checkpoint", &path.display().to_string())?;
+                checkpoints.push(path);
+                while next_ckpt_k as f64 * t <= pipeline.time_s() + 1e-9 * t {
+                    next_ckpt_k += 1;
+                }
+            }
         }
         if let Some(b) = &bar {
             let el = start.elapsed().as_secs_f64().max(1e-9);
@@ -215,7 +310,13 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
     if let Some(b) = &bar {
         b.finish();
     }
-    log.log_event(pipeline.time_s(), pipeline.step_index(), "finished", &format!("{steps} steps"))?;
+    let state_hash = pipeline.state_hash();
+    log.log_event(
+        pipeline.time_s(),
+        pipeline.step_index(),
+        "finished",
+        &format!("{steps} steps, state hash {state_hash:#018x}"),
+    )?;
     log.finish()?;
     Ok(RunOutcome {
         log_path,
@@ -224,6 +325,8 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
         frames,
         wall_s: start.elapsed().as_secs_f64(),
         stages: totals,
+        state_hash,
+        checkpoints,
         pipeline,
     })
 }
@@ -332,6 +435,14 @@ pub fn stage_catalogue() -> String {
 }
 
 /// The output folder used when `--out` is not given.
+/// `volcano resume`'s output folder: `resume-<checkpoint stem>` in the run folder that holds `checkpoints/`.
+pub fn default_resume_dir(checkpoint: &Path) -> PathBuf {
+    let stem = checkpoint.file_stem().map_or("checkpoint".into(), |s| s.to_string_lossy().into_owned());
+    let dir = checkpoint.parent().unwrap_or(Path::new("."));
+    let run_dir = if dir.file_name().is_some_and(|n| n == "checkpoints") { dir.parent().unwrap_or(dir) } else { dir };
+    run_dir.join(format!("resume-{stem}"))
+}
+
 pub fn default_out_dir(input: &PipelineInput) -> PathBuf {
     Path::new("out").join(input.stem())
 }

@@ -1,4 +1,4 @@
-//! `volcano`: run, check, graph and inspect pipelines.
+//! `volcano`: run, resume, check, graph and inspect pipelines.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -16,29 +16,65 @@ struct Cli {
     command: Command,
 }
 
+/// Options shared by `run` and `resume`.
+#[derive(clap::Args)]
+struct RunArgs {
+    /// Output folder (run: default out/<file stem>; resume: default <run folder>/resume-<checkpoint name>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Worker threads (default: the scene's `threads`, 0 = all cores; resume: the checkpoint's).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Overwrite an existing run in the output folder.
+    #[arg(long)]
+    force: bool,
+    /// Scan every column a stage wrote for NaN/inf and stop naming the stage.
+    #[arg(long)]
+    check_finite: bool,
+    /// Stop after this many steps.
+    #[arg(long)]
+    max_steps: Option<u64>,
+    /// Write a checkpoint into <out>/checkpoints at the first output frame at or after every multiple of this
+    /// simulated time (s).
+    #[arg(long, value_name = "SECONDS")]
+    checkpoint_every: Option<f64>,
+    /// No progress bar.
+    #[arg(long)]
+    quiet: bool,
+}
+
+impl RunArgs {
+    fn options(self, default_out: PathBuf) -> anyhow::Result<RunOptions> {
+        if let Some(t) = self.checkpoint_every
+            && !(t.is_finite() && t > 0.0)
+        {
+            anyhow::bail!("--checkpoint-every must be a positive number of seconds, not {t}");
+        }
+        Ok(RunOptions {
+            out_dir: self.out.unwrap_or(default_out),
+            threads: self.threads,
+            force: self.force,
+            progress: !self.quiet,
+            check_finite: self.check_finite,
+            max_steps: self.max_steps,
+            checkpoint_every_s: self.checkpoint_every,
+        })
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Run a pipeline (the embedded default when no file is given) and write run.mcap to the output folder.
     Run {
         file: Option<PathBuf>,
-        /// Output folder (default out/<file stem>).
-        #[arg(long)]
-        out: Option<PathBuf>,
-        /// Worker threads (default: the scene's `threads`, 0 = all cores).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Overwrite an existing run in the output folder.
-        #[arg(long)]
-        force: bool,
-        /// Scan every column a stage wrote for NaN/inf and stop naming the stage.
-        #[arg(long)]
-        check_finite: bool,
-        /// Stop after this many steps.
-        #[arg(long)]
-        max_steps: Option<u64>,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
+        #[command(flatten)]
+        args: RunArgs,
+    },
+    /// Continue a run from a checkpoint written with --checkpoint-every (bit for bit with the same threads).
+    Resume {
+        checkpoint: PathBuf,
+        #[command(flatten)]
+        args: RunArgs,
     },
     /// Validate a pipeline and print its stages in order with their dependencies.
     Check { file: PathBuf },
@@ -80,33 +116,16 @@ fn error_text(e: &anyhow::Error) -> String {
 fn real_main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Run { file, out, threads, force, check_finite, max_steps, quiet } => {
+        Command::Run { file, args } => {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
-            let out_dir = out.unwrap_or_else(|| volcano::default_out_dir(&input));
-            let interrupt = Arc::new(AtomicBool::new(false));
-            let flag = interrupt.clone();
-            ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
-            let opts = RunOptions { out_dir, threads, force, progress: !quiet, check_finite, max_steps };
-            match volcano::run(&input, &opts, &interrupt) {
-                Ok(o) => {
-                    println!(
-                        "{} steps to t = {:.4} s in {:.2} s wall ({} frames) on {} threads; log: {}",
-                        o.steps,
-                        o.time_s,
-                        o.wall_s,
-                        o.frames,
-                        o.pipeline.threads(),
-                        o.log_path.display()
-                    );
-                    print!("{}", volcano::stage_table(&o.stages, o.steps));
-                    Ok(ExitCode::SUCCESS)
-                }
-                Err(e @ RunFailure::Interrupted { .. }) => {
-                    eprintln!("{e}");
-                    Ok(ExitCode::from(130))
-                }
-                Err(e) => Err(e.into()),
-            }
+            let opts = args.options(volcano::default_out_dir(&input))?;
+            let interrupt = interrupt_flag()?;
+            report(volcano::run(&input, &opts, &interrupt))
+        }
+        Command::Resume { checkpoint, args } => {
+            let opts = args.options(volcano::default_resume_dir(&checkpoint))?;
+            let interrupt = interrupt_flag()?;
+            report(volcano::resume(&checkpoint, &opts, &interrupt))
         }
         Command::Check { file } => {
             let (p, _) = volcano::build(&PipelineInput::File(file.clone()), None)?;
@@ -135,6 +154,42 @@ fn real_main() -> anyhow::Result<ExitCode> {
             print!("{}", volcano::inspection_text(&r));
             Ok(ExitCode::SUCCESS)
         }
+    }
+}
+
+/// A flag Ctrl-C sets; the run loop stops at the next step and finishes the log.
+fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
+    let interrupt = Arc::new(AtomicBool::new(false));
+    let flag = interrupt.clone();
+    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
+    Ok(interrupt)
+}
+
+/// Prints a finished run's summary and stage table; Ctrl-C exits with 130, other failures as errors.
+fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<ExitCode> {
+    match outcome {
+        Ok(o) => {
+            println!(
+                "{} steps to t = {:.4} s in {:.2} s wall ({} frames) on {} threads; log: {}",
+                o.steps,
+                o.time_s,
+                o.wall_s,
+                o.frames,
+                o.pipeline.threads(),
+                o.log_path.display()
+            );
+            for c in &o.checkpoints {
+                println!("checkpoint: {}", c.display());
+            }
+            println!("state hash: {:#018x}", o.state_hash);
+            print!("{}", volcano::stage_table(&o.stages, o.steps));
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e @ RunFailure::Interrupted { .. }) => {
+            eprintln!("{e}");
+            Ok(ExitCode::from(130))
+        }
+        Err(e) => Err(e.into()),
     }
 }
 

@@ -163,3 +163,30 @@ fn ctrl_c_stops_the_run_with_a_finished_log() {
     let ev = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_EVENTS).expect("events");
     assert_eq!(ev.last().expect("event")["kind"], "interrupted");
 }
+
+/// `volcano run --checkpoint-every` then `volcano resume`: both print the same state hash, and the resumed run
+/// lands in `resume-<checkpoint>` beside the checkpoints by default.
+#[test]
+fn resume_from_the_cli_prints_the_uninterrupted_hash() {
+    let dir = temp_dir("cli-resume");
+    let out = volcano()
+        .args(["run", "pipelines/fountain.toml", "--quiet", "--threads", "2", "--checkpoint-every", "0.5", "--out"])
+        .arg(dir.join("run"))
+        .current_dir(repo())
+        .output()
+        .expect("run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout).to_string();
+    let hash = |t: &str| t.lines().find_map(|l| l.strip_prefix("state hash: ")).map(str::to_string);
+    let ckpt = text.lines().find_map(|l| l.strip_prefix("checkpoint: ")).expect("a checkpoint is printed").to_string();
+    let resumed = volcano().args(["resume", &ckpt, "--quiet"]).output().expect("resume");
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
+    let rtext = String::from_utf8_lossy(&resumed.stdout).to_string();
+    assert_eq!(hash(&rtext), hash(&text), "{text}\n{rtext}");
+    let stem = std::path::Path::new(&ckpt).file_stem().expect("stem").to_string_lossy().to_string();
+    assert!(dir.join("run").join(format!("resume-{stem}")).join("run.mcap").exists(), "{rtext}");
+    let bad = volcano().args(["run", "pipelines/fountain.toml", "--checkpoint-every=0"]).current_dir(repo()).output();
+    let bad = bad.expect("run");
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--checkpoint-every must be a positive"));
+}

@@ -2,10 +2,10 @@
 //! whether it is exported (logs, snapshots) and checkpointed. The store keeps each column together with its
 //! definition, so logs and checkpoints iterate the store instead of hand-written lists.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Element type of a column.
-#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash, Serialize)]
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum AttrKind {
     /// `f32` scalar.

@@ -58,6 +58,47 @@ impl Column {
         self.len() == 0
     }
 
+    /// Bytes per element in [`Column::write_le`] (vectors as three `f32`, without the SIMD padding).
+    pub fn element_bytes(kind: AttrKind) -> usize {
+        match kind {
+            AttrKind::F32 | AttrKind::U32 => 4,
+            AttrKind::Vec3 => 12,
+            AttrKind::U8 => 1,
+        }
+    }
+
+    /// Appends the values as little-endian bytes (for checkpoints and state hashes; bit exact).
+    pub fn write_le(&self, out: &mut Vec<u8>) {
+        out.reserve(self.len() * Self::element_bytes(self.kind()));
+        match self {
+            Column::F32(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
+            Column::Vec3(v) => {
+                v.iter().flat_map(|x| x.to_array()).for_each(|x| out.extend_from_slice(&x.to_le_bytes()))
+            }
+            Column::U32(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
+            Column::U8(v) => out.extend_from_slice(v),
+        }
+    }
+
+    /// The column of `kind` written by [`Column::write_le`]; `None` when the byte count does not fit the kind.
+    pub fn read_le(kind: AttrKind, bytes: &[u8]) -> Option<Column> {
+        if !bytes.len().is_multiple_of(Self::element_bytes(kind)) {
+            return None;
+        }
+        let f32s = || bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]));
+        Some(match kind {
+            AttrKind::F32 => Column::F32(f32s().collect()),
+            AttrKind::Vec3 => {
+                let v: Vec<f32> = f32s().collect();
+                Column::Vec3(v.chunks_exact(3).map(|c| Vec3A::new(c[0], c[1], c[2])).collect())
+            }
+            AttrKind::U32 => {
+                Column::U32(bytes.chunks_exact(4).map(|c| u32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect())
+            }
+            AttrKind::U8 => Column::U8(bytes.to_vec()),
+        })
+    }
+
     /// Appends `n` default values of `def`.
     pub fn extend_default(&mut self, def: &AttrDef, n: usize) {
         let d = def.default;

@@ -20,11 +20,14 @@ pub mod store;
 pub use attr::{AttrDef, AttrKind, attrs};
 pub use column::Column;
 pub use phase::Phase;
-pub use pipeline::{BuildError, Pipeline, PipelineSpec, RunError, StageEntry, StepRecord};
+pub use pipeline::{
+    BuildError, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry, StageState,
+    StepRecord,
+};
 pub use scene::SceneConfig;
 pub use stage::{Access, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext};
 pub use stats::SceneStats;
-pub use store::{Changes, ParticleStore, PhaseStore, StoreError};
+pub use store::{Changes, ParticleStore, PhaseStore, RestoreError, StoreError};
 
 /// Re-exported so stage crates register with the same inventory and typetag versions.
 pub use inventory;

@@ -93,6 +93,46 @@ pub enum RunError {
     Changes { step: u64, source: StoreError },
 }
 
+/// Why a saved state could not be restored into a pipeline.
+#[derive(Debug, Error)]
+pub enum RestoreFailure {
+    #[error(transparent)]
+    Store(#[from] crate::store::RestoreError),
+    #[error("the checkpoint has no state for stage `{0}` (it was saved by another pipeline)")]
+    MissingStage(String),
+    #[error("the checkpoint has state for stage `{0}`, which this pipeline does not have")]
+    UnknownStage(String),
+    #[error("stage `{stage}`: {source}")]
+    Stage { stage: String, source: StageError },
+}
+
+/// The run state a checkpoint saves besides the particles: the clock and, per stage, its random stream and
+/// hidden state ([`Stage::save_state`]).
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct RunState {
+    pub time_s: f64,
+    pub step: u64,
+    pub stages: Vec<StageState>,
+}
+
+/// One stage's part of a [`RunState`].
+#[derive(Clone, Debug, Serialize, serde::Deserialize)]
+pub struct StageState {
+    pub name: String,
+    pub rng: Pcg64Mcg,
+    #[serde(default)]
+    pub state: serde_json::Value,
+}
+
+/// The saved particles of one phase: ids, id counter and the checkpointed columns.
+#[derive(Clone, Debug)]
+pub struct SavedPhase {
+    pub phase: Phase,
+    pub ids: Vec<u32>,
+    pub next_id: u32,
+    pub columns: Vec<(String, crate::column::Column)>,
+}
+
 /// Timing and report of one stage in one step.
 #[derive(Clone, Debug, Serialize)]
 pub struct StageTiming {
@@ -143,9 +183,20 @@ pub struct Pipeline {
     current: Option<usize>,
 }
 
+/// FNV-1a 64, streamed.
+struct Fnv(u64);
+
+impl Fnv {
+    fn write(&mut self, bytes: &[u8]) {
+        self.0 = bytes.iter().fold(self.0, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    }
+}
+
 /// FNV-1a, to derive each stage's random stream from the seed and its name.
 fn name_hash(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3))
+    let mut h = Fnv(0xcbf2_9ce4_8422_2325);
+    h.write(name.as_bytes());
+    h.0
 }
 
 /// Stage types (from their registered examples) that write or accumulate `target`.
@@ -465,6 +516,102 @@ impl Pipeline {
             removed,
             stages: timings,
         })
+    }
+
+    /// The clock, random streams and stage states (see [`RunState`]); with [`Pipeline::saved_phases`] it is a
+    /// checkpoint.
+    pub fn run_state(&self) -> RunState {
+        RunState {
+            time_s: self.time_s,
+            step: self.step,
+            stages: self
+                .slots
+                .iter()
+                .map(|s| StageState {
+                    name: s.entry.name.clone(),
+                    rng: s.rng.clone(),
+                    state: s.entry.stage.save_state(),
+                })
+                .collect(),
+        }
+    }
+
+    /// The checkpointed columns of every phase (see [`crate::attr::AttrDef::checkpoint`]).
+    pub fn saved_phases(&self) -> Vec<SavedPhase> {
+        Phase::ALL
+            .iter()
+            .map(|&phase| {
+                let p = self.store.phase(phase);
+                SavedPhase {
+                    phase,
+                    ids: p.ids().to_vec(),
+                    next_id: p.next_id(),
+                    columns: p
+                        .columns()
+                        .filter(|(d, _)| d.checkpoint)
+                        .map(|(d, c)| (d.name.to_string(), c.clone()))
+                        .collect(),
+                }
+            })
+            .collect()
+    }
+
+    /// Continues from a checkpoint: replaces the particles, prepares every stage again on them (caches follow
+    /// the restored store), then restores each stage's random stream and hidden state and the clock. The
+    /// pipeline must be built from the same pipeline file the checkpoint was written with.
+    pub fn restore(&mut self, state: RunState, phases: Vec<SavedPhase>) -> Result<(), RestoreFailure> {
+        for s in &state.stages {
+            if !self.slots.iter().any(|slot| slot.entry.name == s.name) {
+                return Err(RestoreFailure::UnknownStage(s.name.clone()));
+            }
+        }
+        if let Some(slot) = self.slots.iter().find(|slot| !state.stages.iter().any(|s| s.name == slot.entry.name)) {
+            return Err(RestoreFailure::MissingStage(slot.entry.name.clone()));
+        }
+        for saved in phases {
+            self.store.phase_mut(saved.phase).restore(saved.ids, saved.next_id, saved.columns)?;
+        }
+        self.changes = Changes::default();
+        let Pipeline { slots, store, resources, scene, pool, schedule, .. } = self;
+        for &i in &schedule.order {
+            let slot = &mut slots[i];
+            let mut ctx = SetupContext { store, resources, scene };
+            pool.install(|| slot.entry.stage.prepare(&mut ctx))
+                .map_err(|source| RestoreFailure::Stage { stage: slot.entry.name.clone(), source })?;
+        }
+        for s in state.stages {
+            let slot = self.slots.iter_mut().find(|slot| slot.entry.name == s.name).expect("checked above");
+            slot.rng = s.rng;
+            slot.entry
+                .stage
+                .load_state(&s.state)
+                .map_err(|source| RestoreFailure::Stage { stage: s.name.clone(), source })?;
+        }
+        self.time_s = state.time_s;
+        self.step = state.step;
+        Ok(())
+    }
+
+    /// A 64-bit FNV-1a hash of everything a checkpoint saves: the clock, every phase's ids and checkpointed
+    /// columns bit for bit, and every stage's random stream and hidden state. Equal hashes mean equal runs.
+    pub fn state_hash(&self) -> u64 {
+        let mut h = Fnv(0xcbf2_9ce4_8422_2325);
+        h.write(&self.time_s.to_le_bytes());
+        h.write(&self.step.to_le_bytes());
+        for phase in Phase::ALL {
+            h.write(phase.name().as_bytes());
+            self.store.phase(phase).visit_state(|name, bytes| {
+                h.write(name.as_bytes());
+                h.write(&(bytes.len() as u64).to_le_bytes());
+                h.write(bytes);
+            });
+        }
+        for s in self.run_state().stages {
+            h.write(s.name.as_bytes());
+            h.write(serde_json::to_string(&s.rng).unwrap_or_default().as_bytes());
+            h.write(s.state.to_string().as_bytes());
+        }
+        h.0
     }
 
     /// Scene statistics of the current state, with the statistics the stages contribute.

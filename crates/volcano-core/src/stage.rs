@@ -197,6 +197,19 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
     /// Runs one step.
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError>;
 
+    /// Hidden state a checkpoint must carry for a resumed run to equal the uninterrupted one (counters, phases
+    /// of a schedule), as JSON; `null` when the stage has none. Per-particle state belongs in the store as a
+    /// checkpointed attribute instead (it must follow reordering and emission), and caches that `prepare`
+    /// rebuilds from the store are not state. The stage's random stream is saved by the pipeline.
+    fn save_state(&self) -> serde_json::Value {
+        serde_json::Value::Null
+    }
+
+    /// Restores what [`Stage::save_state`] returned (called after `prepare` on the restored store).
+    fn load_state(&mut self, _state: &serde_json::Value) -> Result<(), StageError> {
+        Ok(())
+    }
+
     /// Scene statistics this stage contributes to every output frame (e.g. `front_x_m`), by name.
     fn frame_stats(&self, _store: &ParticleStore, _scene: &SceneConfig) -> Vec<(String, f64)> {
         Vec::new()

@@ -253,6 +253,69 @@ impl PhaseStore {
         self.ids = ids;
         self.next_id = next_id;
     }
+
+    /// Replaces the particles by saved ones (a checkpoint): `columns` must hold every checkpointed attribute of
+    /// this phase, with the length of `ids`; attributes that are not checkpointed (scratch) get their defaults.
+    /// Saved attributes this store does not have are an error too: the checkpoint belongs to another pipeline.
+    pub fn restore(&mut self, ids: Vec<u32>, next_id: u32, columns: Vec<(String, Column)>) -> Result<(), RestoreError> {
+        let n = ids.len();
+        let mut cols: Vec<Column> = self.defs.iter().map(|d| Column::new(d, n)).collect();
+        let mut seen = vec![false; self.defs.len()];
+        for (name, col) in columns {
+            let i = self
+                .defs
+                .iter()
+                .position(|d| d.name == name)
+                .ok_or_else(|| RestoreError::Unknown { phase: self.phase, attr: name.clone() })?;
+            let def = &self.defs[i];
+            if col.kind() != def.kind || col.len() != n {
+                return Err(RestoreError::Shape {
+                    phase: self.phase,
+                    attr: name,
+                    detail: format!(
+                        "{} values of {}, expected {n} of {}",
+                        col.len(),
+                        col.kind().name(),
+                        def.kind.name()
+                    ),
+                });
+            }
+            cols[i] = col;
+            seen[i] = true;
+        }
+        if let Some(d) = self.defs.iter().zip(&seen).find(|(d, s)| d.checkpoint && !**s).map(|(d, _)| d) {
+            return Err(RestoreError::Missing { phase: self.phase, attr: d.name.to_string() });
+        }
+        self.ids = ids;
+        self.next_id = next_id;
+        self.cols = cols;
+        Ok(())
+    }
+
+    /// Feeds ids, the id counter and every checkpointed column (in registration order) into `f` as bytes:
+    /// exactly what a checkpoint saves, for state hashes.
+    pub fn visit_state(&self, mut f: impl FnMut(&str, &[u8])) {
+        let mut buf = Vec::new();
+        Column::U32(self.ids.clone()).write_le(&mut buf);
+        buf.extend_from_slice(&self.next_id.to_le_bytes());
+        f("ids", &buf);
+        for (d, c) in self.columns().filter(|(d, _)| d.checkpoint) {
+            buf.clear();
+            c.write_le(&mut buf);
+            f(d.name, &buf);
+        }
+    }
+}
+
+/// Why saved particles do not fit a store.
+#[derive(Debug, Error, PartialEq)]
+pub enum RestoreError {
+    #[error("the checkpoint has {phase}.{attr}, which this pipeline does not use")]
+    Unknown { phase: Phase, attr: String },
+    #[error("the checkpoint lacks {phase}.{attr}, which this pipeline needs")]
+    Missing { phase: Phase, attr: String },
+    #[error("{phase}.{attr} in the checkpoint has {detail}")]
+    Shape { phase: Phase, attr: String, detail: String },
 }
 
 /// Emission and deletion requested during a step, applied at the step boundary.

@@ -141,3 +141,49 @@ fn a_column_added_later_covers_existing_particles_with_its_default() {
     p.ensure(&attrs::TEMPERATURE.with_default(300.0)).expect("ensure");
     assert_eq!(p.f32("temperature").expect("t"), &[300.0; 5]);
 }
+
+proptest! {
+    /// Column bytes round-trip bit for bit (NaN payloads and signed zeros included), for every kind.
+    #[test]
+    fn column_bytes_round_trip(bits in proptest::collection::vec(any::<u32>(), 0..60)) {
+        use volcano_core::Column;
+        let f: Vec<f32> = bits.iter().map(|b| f32::from_bits(*b)).collect();
+        let v: Vec<Vec3A> = f.chunks_exact(3).map(|c| Vec3A::new(c[0], c[1], c[2])).collect();
+        let bytes: Vec<u8> = bits.iter().map(|b| *b as u8).collect();
+        for col in [Column::F32(f.clone()), Column::Vec3(v), Column::U32(bits.clone()), Column::U8(bytes)] {
+            let mut buf = Vec::new();
+            col.write_le(&mut buf);
+            let back = Column::read_le(col.kind(), &buf).expect("fits");
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            col.write_le(&mut a);
+            back.write_le(&mut b);
+            prop_assert_eq!(a, b);
+            prop_assert_eq!(back.len(), col.len());
+        }
+    }
+}
+
+/// Restoring saved particles: scratch columns come back as defaults, a missing checkpointed column or one of the
+/// wrong length is refused.
+#[test]
+fn restore_checks_the_saved_columns() {
+    use volcano_core::{Column, RestoreError};
+    let mut p = volcano_core::PhaseStore::new(Phase::Lava);
+    p.ensure(&attrs::POSITION).expect("position");
+    p.ensure(&SCRATCH).expect("scratch");
+    p.push_default(3);
+    let pos = Column::Vec3(vec![Vec3A::ONE; 2]);
+    p.restore(vec![7, 9], 10, vec![("position".into(), pos.clone())]).expect("restore");
+    assert_eq!(p.ids(), &[7, 9]);
+    assert_eq!(p.next_id(), 10);
+    assert_eq!(p.f32("scratch").expect("scratch"), &[0.0, 0.0]);
+    assert_eq!(
+        p.restore(vec![1], 2, vec![]),
+        Err(RestoreError::Missing { phase: Phase::Lava, attr: "position".into() })
+    );
+    assert!(matches!(p.restore(vec![1], 2, vec![("position".into(), pos.clone())]), Err(RestoreError::Shape { .. })));
+    assert!(matches!(
+        p.restore(vec![7, 9], 10, vec![("position".into(), pos), ("temperature".into(), Column::F32(vec![0.0; 2]))]),
+        Err(RestoreError::Unknown { .. })
+    ));
+}

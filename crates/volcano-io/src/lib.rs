@@ -1,8 +1,11 @@
-//! Volcano I/O: pipeline files (parsing with located errors) and MCAP run logs (writing and inspecting).
+//! Volcano I/O: pipeline files (parsing with located errors), MCAP run logs (writing and inspecting) and
+//! checkpoints.
 //! I/O knows the core, never the stages.
 
+pub mod checkpoint;
 pub mod pipeline_file;
 pub mod run_log;
 
+pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, read_checkpoint, write_checkpoint};
 pub use pipeline_file::{ErrorKind, LoadedPipeline, PipelineFileError, PipelineSource, load, parse};
 pub use run_log::{Inspection, LogError, RunLog, RunMeta, inspect, read_json};

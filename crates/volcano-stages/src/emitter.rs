@@ -38,12 +38,19 @@ pub struct Emitter {
     /// Temperature of emitted particles, K.
     #[serde(default)]
     pub temperature_k: Option<f32>,
-    /// Layers emitted so far in the current pulse and that pulse's index (hidden state, checkpointed with the
-    /// stage).
-    #[serde(default, skip_deserializing)]
-    pub layers_emitted: u64,
-    #[serde(default, skip_deserializing)]
-    pub pulse: Option<usize>,
+    /// Layers emitted so far in the current pulse and that pulse's index (hidden state, checkpointed through
+    /// `save_state`).
+    #[serde(skip)]
+    layers_emitted: u64,
+    #[serde(skip)]
+    pulse: Option<usize>,
+}
+
+/// The emitter's hidden state in checkpoints.
+#[derive(Serialize, Deserialize)]
+struct EmitterState {
+    layers_emitted: u64,
+    pulse: Option<usize>,
 }
 
 impl Emitter {
@@ -76,6 +83,16 @@ impl Emitter {
 
 #[typetag::serde(name = "emitter")]
 impl Stage for Emitter {
+    fn save_state(&self) -> serde_json::Value {
+        serde_json::json!(EmitterState { layers_emitted: self.layers_emitted, pulse: self.pulse })
+    }
+
+    fn load_state(&mut self, state: &serde_json::Value) -> Result<(), StageError> {
+        let s = EmitterState::deserialize(state).map_err(|e| StageError::Failed(format!("emitter state: {e}")))?;
+        (self.layers_emitted, self.pulse) = (s.layers_emitted, s.pulse);
+        Ok(())
+    }
+
     fn accesses(&self) -> Vec<Access> {
         let mut v = vec![
             Access::emit(self.phase, attrs::POSITION),

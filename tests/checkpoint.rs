@@ -1,0 +1,140 @@
+//! Restart and determinism: a run resumed from a checkpoint ends in the same state, bit for bit, as the
+//! uninterrupted run (the state hash covers every checkpointed column, the clock, every stage's random stream and
+//! hidden state); the same pipeline, seed and thread count always give the same hash, pinned per solver in
+//! `tests/golden/state_hashes.txt`; a damaged checkpoint is refused with a message naming the file.
+
+mod common;
+
+use std::path::Path;
+use std::sync::atomic::AtomicBool;
+
+use common::*;
+use volcano::{PipelineInput, RunFailure, RunOptions, RunOutcome};
+
+fn options(out: &Path, checkpoint_every_s: Option<f64>) -> RunOptions {
+    RunOptions { out_dir: out.into(), threads: Some(2), force: true, checkpoint_every_s, ..Default::default() }
+}
+
+fn run(name: &str, text: &str, out: &Path, every: Option<f64>) -> RunOutcome {
+    let input = PipelineInput::Text { name: name.into(), text: text.into() };
+    volcano::run(&input, &options(out, every), &AtomicBool::new(false)).expect("run")
+}
+
+/// The coarse dam break (1000 particles) for 0.3 s with `solver` in place of WCSPH.
+fn dam_break(solver: &str) -> String {
+    let lines = match solver {
+        "wcsph" => "type = \"wcsph\"\nstiffness_pa = 50000.0\nviscosity_alpha = 0.02".to_string(),
+        s => format!("type = \"{s}\"\nkinematic_viscosity_m2_s = 0.001"),
+    };
+    let text = std::fs::read_to_string(repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.3")
+        .replace("max_dt_s = 2e-4", "max_dt_s = 1e-3")
+        .replace("reorder_every_steps = 50", "reorder_every_steps = 7")
+        .replace("type = \"wcsph\"\nstiffness_pa = 50000.0\nviscosity_alpha = 0.02", &lines);
+    assert!(text.contains(&format!("type = \"{solver}\"")) && text.contains("end_time_s = 0.3"));
+    text
+}
+
+/// Resumes from every checkpoint of `reference` and compares the end state's hash.
+fn every_resume_matches(reference: &RunOutcome, label: &str) {
+    assert!(reference.checkpoints.len() >= 2, "{label}: checkpoints {:?}", reference.checkpoints);
+    for (k, ckpt) in reference.checkpoints.iter().enumerate() {
+        let out = temp_dir(&format!("resume-{label}-{k}"));
+        let resumed = volcano::resume(ckpt, &options(&out, None), &AtomicBool::new(false)).expect("resume");
+        assert!((resumed.time_s - reference.time_s).abs() < 1e-12);
+        assert_eq!(
+            resumed.state_hash,
+            reference.state_hash,
+            "{label}: resumed from {} ends in another state",
+            ckpt.display()
+        );
+        assert!(resumed.steps > 0 && resumed.steps < reference.steps);
+        // The resumed log starts where the checkpoint was taken and is finished.
+        let counts = channel_counts(&resumed.log_path);
+        assert_eq!(counts["/volcano/steps"], resumed.steps);
+    }
+}
+
+/// DFSPH keeps per-particle warm starts in the store; reordering every 7 steps permutes them with the
+/// particles; the CFL time step depends on the velocities. All of it must come back.
+#[test]
+fn a_resumed_dfsph_dam_break_equals_the_uninterrupted_run() {
+    let reference = run("dam_dfsph.toml", &dam_break("dfsph"), &temp_dir("ckpt-dfsph"), Some(0.1));
+    every_resume_matches(&reference, "dfsph");
+}
+
+/// The fountain's emitter counts layers per pulse (stage hidden state) and the lifetime stage deletes
+/// particles: emission, deletion and the id counter must come back.
+#[test]
+fn a_resumed_fountain_equals_the_uninterrupted_run() {
+    let text = std::fs::read_to_string(repo().join("pipelines/fountain.toml")).expect("read");
+    let reference = run("fountain.toml", &text, &temp_dir("ckpt-fountain"), Some(0.4));
+    // Checkpoints at 0.4 s (first pulse), 0.8 s (between pulses), 1.2 s (second pulse).
+    assert_eq!(reference.checkpoints.len(), 3);
+    every_resume_matches(&reference, "fountain");
+}
+
+/// The same pipeline, seed and thread count give the same state hash, run after run; the hash of each solver is
+/// pinned in `tests/golden/state_hashes.txt`. A change that alters the numerics changes these on purpose: rerun
+/// with `VOLCANO_BLESS=1` to write the new hashes, and say why in the commit.
+#[test]
+fn golden_state_hashes_per_solver() {
+    let golden_path = repo().join("tests/golden/state_hashes.txt");
+    let golden = std::fs::read_to_string(&golden_path).unwrap_or_default();
+    let bless = std::env::var_os("VOLCANO_BLESS").is_some();
+    let mut lines = Vec::new();
+    for solver in ["wcsph", "pcisph", "dfsph"] {
+        let text = dam_break(solver).replace("end_time_s = 0.3", "end_time_s = 0.1");
+        let a = run("golden.toml", &text, &temp_dir(&format!("golden-a-{solver}")), None);
+        let b = run("golden.toml", &text, &temp_dir(&format!("golden-b-{solver}")), None);
+        assert_eq!(a.state_hash, b.state_hash, "{solver}: two runs of the same pipeline differ");
+        let line = format!("{solver} {:#018x}", a.state_hash);
+        if !bless {
+            assert!(
+                golden.lines().any(|l| l.trim() == line),
+                "{solver}: state hash {:#018x} is not the golden one in {} (rerun with VOLCANO_BLESS=1 if the \
+                 numerics changed on purpose)",
+                a.state_hash,
+                golden_path.display()
+            );
+        }
+        lines.push(line);
+    }
+    if bless {
+        std::fs::create_dir_all(golden_path.parent().expect("dir")).expect("mkdir");
+        std::fs::write(&golden_path, lines.join("\n") + "\n").expect("write golden");
+    }
+}
+
+/// A truncated checkpoint and one with a flipped data byte are refused, naming the file; nothing is written
+/// over the original run.
+#[test]
+fn a_damaged_checkpoint_is_refused() {
+    let reference = run("dam_wcsph.toml", &dam_break("wcsph"), &temp_dir("ckpt-damaged"), Some(0.1));
+    let ckpt = &reference.checkpoints[0];
+    let bytes = std::fs::read(ckpt).expect("read");
+    let dir = temp_dir("damaged");
+
+    let truncated = dir.join("truncated.ckpt");
+    std::fs::write(&truncated, &bytes[..bytes.len() - 100]).expect("write");
+    let e =
+        volcano::resume(&truncated, &options(&dir.join("a"), None), &AtomicBool::new(false)).expect_err("truncated");
+    assert!(matches!(e, RunFailure::Checkpoint(_)), "{e}");
+    assert!(e.to_string().contains("truncated.ckpt") && e.to_string().contains("beyond the file's end"), "{e}");
+
+    let mut flipped = bytes.clone();
+    let last = flipped.len() - 5;
+    flipped[last] ^= 0x40;
+    let path = dir.join("flipped.ckpt");
+    std::fs::write(&path, &flipped).expect("write");
+    let e = volcano::resume(&path, &options(&dir.join("b"), None), &AtomicBool::new(false)).expect_err("flipped");
+    assert!(matches!(e, RunFailure::Restore { .. }), "{e}");
+    assert!(e.to_string().contains("flipped.ckpt") && e.to_string().contains("hashes to"), "{e}");
+
+    let garbage = dir.join("garbage.ckpt");
+    std::fs::write(&garbage, b"hello").expect("write");
+    let e = volcano::resume(&garbage, &options(&dir.join("c"), None), &AtomicBool::new(false)).expect_err("garbage");
+    assert!(e.to_string().contains("not a Volcano checkpoint"), "{e}");
+}
