@@ -1,6 +1,8 @@
 //! The `volcano` application: wires pipeline files (volcano-io), the core pipeline and the stages together.
 //! `volcano run` is [`run`]; the CLI in `main.rs` is a thin layer over this module.
 
+pub mod sweep;
+
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;

@@ -1,4 +1,4 @@
-//! `volcano`: run, resume, check, graph and inspect pipelines.
+//! `volcano`: run, resume, sweep, check, graph and inspect pipelines.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -76,6 +76,23 @@ enum Command {
         #[command(flatten)]
         args: RunArgs,
     },
+    /// Run every combination of a sweep ([sweep] table in the file and/or --set), judge each stable or unstable,
+    /// and write results.csv, stability.csv and speed-accuracy and stability charts (PNG, SVG).
+    Sweep {
+        file: PathBuf,
+        /// KEY=V1,V2,... with KEY one of solver, dt, scene.KEY, STAGE.KEY (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUES")]
+        sets: Vec<String>,
+        /// Output folder (default out/<file stem>-sweep).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Worker threads of every run (default: the scene's).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Overwrite an existing sweep in the output folder.
+        #[arg(long)]
+        force: bool,
+    },
     /// Validate a pipeline and print its stages in order with their dependencies.
     Check { file: PathBuf },
     /// Print the stage graph in Graphviz DOT.
@@ -126,6 +143,39 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let opts = args.options(volcano::default_resume_dir(&checkpoint))?;
             let interrupt = interrupt_flag()?;
             report(volcano::resume(&checkpoint, &opts, &interrupt))
+        }
+        Command::Sweep { file, sets, out, threads, force } => {
+            let sets = sets
+                .iter()
+                .map(|a| volcano_io::sweep::parse_set(a).map_err(anyhow::Error::msg))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let input = PipelineInput::File(file);
+            let out_dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", input.stem())));
+            let opts = volcano::sweep::SweepOptions { out_dir, threads, force, sets };
+            let interrupt = interrupt_flag()?;
+            let o = volcano::sweep::sweep(&input, &opts, &interrupt, &mut |r, i, n| {
+                eprintln!(
+                    "[{i}/{n}] {}: {} ({} steps, {:.2} s wall){}",
+                    r.combination.label,
+                    r.status.name(),
+                    r.steps,
+                    r.wall_s,
+                    if r.reason.is_empty() {
+                        String::new()
+                    } else {
+                        format!(": {}", r.reason.lines().next().unwrap_or(""))
+                    }
+                );
+            })?;
+            print!("{}", volcano::sweep::results_table(&o));
+            println!("results: {}", o.results_csv.display());
+            if let Some(p) = &o.stability_csv {
+                println!("stability: {}", p.display());
+            }
+            for c in &o.charts {
+                println!("chart: {}", c.display());
+            }
+            Ok(ExitCode::SUCCESS)
         }
         Command::Check { file } => {
             let (p, _) = volcano::build(&PipelineInput::File(file.clone()), None)?;

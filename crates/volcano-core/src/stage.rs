@@ -116,6 +116,10 @@ pub enum StageError {
     MissingResource(&'static str),
     #[error("{quantity} is {value}: {reason}")]
     Unstable { quantity: String, value: f64, reason: String },
+    /// A particle left the simulation domain (a symptom of instability, or of an open scene that should delete
+    /// such particles).
+    #[error("{phase} particle at row {index} is at {position:?} m, outside the domain {min:?}..{max:?} m{hint}")]
+    Escaped { phase: Phase, index: usize, position: [f32; 3], min: [f32; 3], max: [f32; 3], hint: String },
     #[error("{0}")]
     Failed(String),
 }

@@ -2,9 +2,11 @@
 //! checkpoints.
 //! I/O knows the core, never the stages.
 
+pub mod charts;
 pub mod checkpoint;
 pub mod pipeline_file;
 pub mod run_log;
+pub mod sweep;
 
 pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, read_checkpoint, write_checkpoint};
 pub use pipeline_file::{ErrorKind, LoadedPipeline, PipelineFileError, PipelineSource, load, parse};

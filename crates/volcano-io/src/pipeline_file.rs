@@ -320,6 +320,9 @@ struct Document {
     block: Vec<toml::Table>,
     #[serde(default)]
     stage: Vec<toml::Table>,
+    /// Read by `volcano sweep` only (see [`crate::sweep`]).
+    #[serde(default, rename = "sweep")]
+    _sweep: Option<toml::Table>,
 }
 
 /// Parses pipeline text; `file` names it in errors.

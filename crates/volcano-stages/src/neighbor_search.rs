@@ -6,7 +6,7 @@
 //! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
 
 use serde::{Deserialize, Serialize};
-use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors};
+use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, NeighborList, Neighbors};
 use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
@@ -103,8 +103,16 @@ impl Stage for NeighborSearch {
             // sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
             let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
             if !reuse {
-                let mut g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| {
-                    StageError::Failed(format!("{ph}: {e} (set outside = \"remove\" to delete such particles)"))
+                let mut g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| match e {
+                    NeighborError::OutsideDomain { index, position, min, max } => StageError::Escaped {
+                        phase: ph,
+                        index,
+                        position,
+                        min,
+                        max,
+                        hint: " (set outside = \"remove\" to delete such particles)".into(),
+                    },
+                    e => StageError::Failed(format!("{ph}: {e}")),
                 })?;
                 if ph == Phase::Boundary {
                     // Reused for many steps: worth a mask that lets far-away queries skip the grid at once.

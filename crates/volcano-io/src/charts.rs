@@ -1,0 +1,246 @@
+//! Charts of sweeps, as PNG and SVG (plotters, pure Rust, with the DejaVu Sans font shipped in `assets/`):
+//! speed against accuracy (one labelled point per configuration) and the stability map (stable and unstable
+//! time steps per group, with the largest stable one).
+
+use std::path::{Path, PathBuf};
+use std::sync::Once;
+
+use plotters::coord::Shift;
+use plotters::prelude::*;
+use thiserror::Error;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static REGISTER: Once = Once::new();
+
+/// A chart could not be drawn or written.
+#[derive(Debug, Error)]
+#[error("chart {path}: {message}")]
+pub struct ChartError {
+    pub path: PathBuf,
+    pub message: String,
+}
+
+/// One configuration on the speed-accuracy chart.
+#[derive(Debug, Clone)]
+pub struct SpeedPoint {
+    pub label: String,
+    /// Points of one series share a colour (e.g. the solver).
+    pub series: String,
+    /// Wall-clock seconds per simulated second.
+    pub wall_per_sim_s: f64,
+    /// Time average of the mean compression, and its maximum over the run (relative, 1).
+    pub density_error_mean: f64,
+    pub density_error_max: f64,
+    /// Largest front-position deviation from the reference run, relative to the domain length along the front's
+    /// axis; `None` without a front statistic.
+    pub front_deviation: Option<f64>,
+}
+
+/// One run on the stability chart.
+#[derive(Debug, Clone)]
+pub struct StabilityPoint {
+    pub group: String,
+    pub dt_s: f64,
+    pub stable: bool,
+}
+
+const COLOURS: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(23, 190, 207),
+];
+
+fn register_font() {
+    REGISTER.call_once(|| {
+        // The bytes are the shipped, valid TTF; a failure here would show as missing text, not a crash.
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+}
+
+/// A log axis range around the positive values, padded; values <= 0 are shown at the floor.
+fn log_range(values: impl Iterator<Item = f64>, floor: f64) -> (f64, f64) {
+    let v: Vec<f64> = values.filter(|x| x.is_finite() && *x > 0.0).collect();
+    let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = v.iter().copied().fold(0.0, f64::max);
+    if v.is_empty() {
+        return (floor, floor * 100.0);
+    }
+    let (lo, hi) = if hi / lo < 3.0 { (lo / 2.0, hi * 2.0) } else { (lo / 1.6, hi * 1.6) };
+    (lo.max(floor * 0.9), hi.max(floor * 10.0))
+}
+
+fn draw_err<E: std::error::Error>(path: &Path) -> impl Fn(E) -> ChartError + '_ {
+    move |e| ChartError { path: path.to_path_buf(), message: e.to_string() }
+}
+
+/// A chart that can draw itself on any plotters backend.
+trait Drawing {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String>;
+}
+
+/// Writes `<stem>.png` and `<stem>.svg` of the drawing.
+fn both(stem: &Path, size: (u32, u32), d: &impl Drawing) -> Result<Vec<PathBuf>, ChartError> {
+    register_font();
+    let png = stem.with_extension("png");
+    let svg = stem.with_extension("svg");
+    {
+        let root = BitMapBackend::new(&png, size).into_drawing_area();
+        d.draw(&root).map_err(|message| ChartError { path: png.clone(), message })?;
+        root.present().map_err(draw_err(&png))?;
+    }
+    {
+        let root = SVGBackend::new(&svg, size).into_drawing_area();
+        d.draw(&root).map_err(|message| ChartError { path: svg.clone(), message })?;
+        root.present().map_err(draw_err(&svg))?;
+    }
+    Ok(vec![png, svg])
+}
+
+/// The speed-accuracy chart: three panels (mean density error, max density error, front deviation) against
+/// wall time per simulated second, log-log, one labelled point per configuration, coloured by series.
+pub fn speed_accuracy(points: &[SpeedPoint], title: &str, stem: &Path) -> Result<Vec<PathBuf>, ChartError> {
+    both(stem, (1800, 640), &SpeedChart { points, title })
+}
+
+struct SpeedChart<'a> {
+    points: &'a [SpeedPoint],
+    title: &'a str,
+}
+
+type Get = fn(&SpeedPoint) -> Option<f64>;
+
+impl Drawing for SpeedChart<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        let points = self.points;
+        let series: Vec<String> = points.iter().fold(Vec::new(), |mut v, p| {
+            if !v.contains(&p.series) {
+                v.push(p.series.clone());
+            }
+            v
+        });
+        let colour = |s: &str| COLOURS[series.iter().position(|x| x == s).unwrap_or(0) % COLOURS.len()];
+        let x_range = log_range(points.iter().map(|p| p.wall_per_sim_s), 1e-3);
+        let panels: [(&str, Get); 3] = [
+            ("mean density error (time average)", |p| Some(p.density_error_mean)),
+            ("max density error", |p| Some(p.density_error_max)),
+            ("front deviation / domain length", |p| p.front_deviation),
+        ];
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let (top, body) = root.split_vertically(50);
+        top.titled(self.title, ("sans-serif", 26)).map_err(|e| e.to_string())?;
+        for ((name, get), area) in panels.iter().zip(body.split_evenly((1, 3))) {
+            let y_range = log_range(points.iter().filter_map(get), 1e-6);
+            let mut chart = ChartBuilder::on(&area)
+                .margin(16)
+                .x_label_area_size(48)
+                .y_label_area_size(72)
+                .caption(*name, ("sans-serif", 20))
+                .build_cartesian_2d((x_range.0..x_range.1).log_scale(), (y_range.0..y_range.1).log_scale())
+                .map_err(|e| e.to_string())?;
+            chart
+                .configure_mesh()
+                .x_desc("wall time per simulated second (s/s)")
+                .y_desc(*name)
+                .label_style(("sans-serif", 14))
+                .axis_desc_style(("sans-serif", 15))
+                .y_label_formatter(&|y| format!("{y:.0e}"))
+                .draw()
+                .map_err(|e| e.to_string())?;
+            for (k, p) in points.iter().enumerate() {
+                let Some(y) = get(p) else { continue };
+                let y = y.max(y_range.0);
+                let c = colour(&p.series);
+                // Alternate labels above and below their points, so neighbours overlap less.
+                let dy = if k % 2 == 0 { -16 } else { 6 };
+                chart
+                    .draw_series(std::iter::once(
+                        EmptyElement::at((p.wall_per_sim_s, y))
+                            + Circle::new((0, 0), 6, c.filled())
+                            + Text::new(p.label.clone(), (9, dy), ("sans-serif", 13).into_font().color(&BLACK)),
+                    ))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The stability chart: per group (a row), every run's time step as a green dot (stable) or a red cross
+/// (unstable), log time axis, with the largest stable time step written on the row.
+pub fn stability(
+    points: &[StabilityPoint],
+    largest: &[(String, Option<f64>)],
+    title: &str,
+    stem: &Path,
+) -> Result<Vec<PathBuf>, ChartError> {
+    let height = 160 + 70 * largest.len().max(1) as u32;
+    both(stem, (1100, height), &StabilityChart { points, largest, title })
+}
+
+struct StabilityChart<'a> {
+    points: &'a [StabilityPoint],
+    largest: &'a [(String, Option<f64>)],
+    title: &'a str,
+}
+
+impl Drawing for StabilityChart<'_> {
+    fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
+        let groups: Vec<String> = self.largest.iter().map(|(g, _)| g.clone()).collect();
+        let n = groups.len().max(1);
+        let x_range = log_range(self.points.iter().map(|p| p.dt_s), 1e-7);
+        root.fill(&WHITE).map_err(|e| e.to_string())?;
+        let label_of = |y: &f64| {
+            let i = y.round();
+            if (y - i).abs() < 1e-6 && i >= 0.0 {
+                groups.get(i as usize).cloned().unwrap_or_default()
+            } else {
+                String::new()
+            }
+        };
+        let mut chart = ChartBuilder::on(root)
+            .margin(20)
+            .caption(self.title, ("sans-serif", 24))
+            .x_label_area_size(50)
+            .y_label_area_size(260)
+            .build_cartesian_2d((x_range.0..x_range.1).log_scale(), -0.5f64..(n as f64 - 0.5))
+            .map_err(|e| e.to_string())?;
+        chart
+            .configure_mesh()
+            .x_desc("time step dt (s)")
+            .y_labels(2 * n + 1)
+            .y_label_formatter(&label_of)
+            .x_label_formatter(&|x| format!("{x:.1e}"))
+            .label_style(("sans-serif", 15))
+            .axis_desc_style(("sans-serif", 16))
+            .disable_y_mesh()
+            .draw()
+            .map_err(|e| e.to_string())?;
+        let green = RGBColor(44, 160, 44);
+        let red = RGBColor(214, 39, 40);
+        for p in self.points {
+            let Some(row) = groups.iter().position(|g| *g == p.group) else { continue };
+            let at = (p.dt_s, row as f64);
+            if p.stable {
+                chart.draw_series(std::iter::once(Circle::new(at, 7, green.filled()))).map_err(|e| e.to_string())?;
+            } else {
+                chart
+                    .draw_series(std::iter::once(Cross::new(at, 7, red.stroke_width(3))))
+                    .map_err(|e| e.to_string())?;
+            }
+        }
+        for (row, (_, best)) in self.largest.iter().enumerate() {
+            let text = match best {
+                Some(dt) => format!("largest stable dt {dt:.2e} s"),
+                None => "no stable run".into(),
+            };
+            let at = (x_range.0 * 1.05, row as f64 + 0.32);
+            chart
+                .draw_series(std::iter::once(Text::new(text, at, ("sans-serif", 14).into_font().color(&BLACK))))
+                .map_err(|e| e.to_string())?;
+        }
+        Ok(())
+    }
+}

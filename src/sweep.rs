@@ -1,0 +1,549 @@
+//! `volcano sweep`: runs every combination of a sweep (see [`volcano_io::sweep`]), each with its own MCAP log,
+//! judges each run stable or unstable, finds the largest stable time step per group, and writes
+//! `results.csv`, `stability.csv` and the charts `speed_accuracy.{png,svg}` and `stability.{png,svg}`.
+//!
+//! A run is **unstable** when a stage reports an instability (NaN, a density error above the solver's
+//! `max_density_error`, the scene's speed limit, a particle leaving the domain), when its largest density error
+//! exceeds the sweep's `max_density_error`, or when lava particles end up outside the boundary particles'
+//! bounding box (grown by one spacing). Unstable runs are results, not crashes: they are tabled and charted.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use volcano_core::{Phase, RunError, StageError, attrs};
+use volcano_io::charts::{self, SpeedPoint, StabilityPoint};
+use volcano_io::sweep::{Axis, Combination, SweepSpec, combination, expand, show, sweep_spec, write_csv};
+
+use crate::{PipelineInput, RunFailure, RunOptions};
+
+/// Options of `volcano sweep`.
+#[derive(Debug, Clone, Default)]
+pub struct SweepOptions {
+    pub out_dir: PathBuf,
+    pub threads: Option<usize>,
+    pub force: bool,
+    /// `--set` axes, added to (or replacing) the file's `[sweep]` keys.
+    pub sets: Vec<Axis>,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Status {
+    Stable,
+    Unstable,
+    /// It stopped for a reason that is not an instability (a stage failure, a panic).
+    Failed,
+}
+
+impl Status {
+    pub fn name(self) -> &'static str {
+        match self {
+            Status::Stable => "stable",
+            Status::Unstable => "unstable",
+            Status::Failed => "failed",
+        }
+    }
+}
+
+/// One run of a sweep and what it measured.
+#[derive(Debug, Clone)]
+pub struct SweepRun {
+    pub combination: Combination,
+    pub status: Status,
+    /// Why it is unstable or failed (empty when stable).
+    pub reason: String,
+    pub steps: u64,
+    pub simulated_s: f64,
+    pub wall_s: f64,
+    /// Mean pressure-solver iterations per step (solvers that iterate).
+    pub iterations_mean: Option<f64>,
+    /// Mean over steps of the mean compression, and the largest compression of any step.
+    pub density_error_mean: Option<f64>,
+    pub density_error_max: Option<f64>,
+    /// Largest deviation of the front position from the reference run over the common frames, relative to the
+    /// domain length along the front's axis.
+    pub front_deviation: Option<f64>,
+    pub escaped: usize,
+    pub log_path: PathBuf,
+    pub is_reference: bool,
+    /// Added by the time-step bisection.
+    pub refined: bool,
+    /// Front positions per frame (time, position), for the deviation.
+    fronts: Vec<(f64, f64)>,
+}
+
+impl SweepRun {
+    pub fn wall_per_simulated_s(&self) -> f64 {
+        self.wall_s / self.simulated_s.max(1e-12)
+    }
+
+    /// The time step of the run, when it was swept.
+    pub fn dt_s(&self) -> Option<f64> {
+        self.combination.settings.iter().find(|(k, _)| k == "dt").and_then(|(_, v)| v.as_float())
+    }
+
+    /// Its stability group: the label without the time step.
+    pub fn group(&self) -> String {
+        let g: Vec<String> = self
+            .combination
+            .settings
+            .iter()
+            .filter(|(k, _)| k != "dt")
+            .map(|(k, v)| format!("{k}={}", show(v)))
+            .collect();
+        if g.is_empty() { "all".into() } else { g.join(" ") }
+    }
+}
+
+/// What a sweep produced.
+#[derive(Debug)]
+pub struct SweepOutcome {
+    pub runs: Vec<SweepRun>,
+    /// Per group, the largest stable time step (every smaller swept one stable too); empty without a `dt` axis.
+    pub stability: Vec<(String, Option<f64>)>,
+    pub results_csv: PathBuf,
+    pub stability_csv: Option<PathBuf>,
+    pub charts: Vec<PathBuf>,
+}
+
+/// Why a sweep could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum SweepFailure {
+    #[error(transparent)]
+    Pipeline(#[from] volcano_io::PipelineFileError),
+    #[error("{0}")]
+    Spec(String),
+    #[error("output folder {0} already holds a sweep (results.csv); pass --force to overwrite it")]
+    OutputExists(PathBuf),
+    #[error("{path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Chart(#[from] charts::ChartError),
+    /// A run could not even start or write its log (not a property of the configuration).
+    #[error("sweep run `{label}`: {source}")]
+    Run { label: String, source: Box<RunFailure> },
+    #[error("interrupted during `{label}`; the results so far are in {}", .csv.display())]
+    Interrupted { label: String, csv: PathBuf },
+}
+
+/// Runs a sweep over the pipeline `input`. `on_run` sees every run as it finishes, with its number and the
+/// number of runs planned so far.
+pub fn sweep(
+    input: &PipelineInput,
+    opts: &SweepOptions,
+    interrupt: &AtomicBool,
+    on_run: &mut dyn FnMut(&SweepRun, usize, usize),
+) -> Result<SweepOutcome, SweepFailure> {
+    let base = input.load()?;
+    let (file, text) = (base.source.file.clone(), base.source.text.clone());
+    let scene = base.spec.scene.clone();
+    let spec = sweep_spec(&file, &text, opts.sets.clone())?;
+    if spec.axes.is_empty() {
+        return Err(SweepFailure::Spec(format!(
+            "{file}: nothing to sweep: add a [sweep] table (e.g. solver = [\"wcsph\", \"dfsph\"]) or --set KEY=V1,V2"
+        )));
+    }
+    let mut combos = expand(&text, &spec).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
+    let reference = if spec.reference.is_empty() {
+        0
+    } else {
+        let r =
+            combination(&text, &spec.reference).map_err(|e| SweepFailure::Spec(format!("{file}: reference: {e}")))?;
+        match combos.iter().position(|c| c.text == r.text) {
+            Some(i) => i,
+            None => {
+                combos.insert(0, r);
+                0
+            }
+        }
+    };
+    // Every combination must build before any runs: a bad value is reported at once, naming the combination.
+    for c in &combos {
+        let name = format!("{file} [{}]", c.label);
+        PipelineInput::Text { name, text: c.text.clone() }.load()?.build(opts.threads)?;
+    }
+    let results_csv = opts.out_dir.join("results.csv");
+    if results_csv.exists() && !opts.force {
+        return Err(SweepFailure::OutputExists(opts.out_dir.clone()));
+    }
+    std::fs::create_dir_all(&opts.out_dir).map_err(|source| SweepFailure::Io { path: opts.out_dir.clone(), source })?;
+
+    let ctx = Judge { spec: &spec, file: &file, out: &opts.out_dir, threads: opts.threads, spacing: scene.spacing_m };
+    let mut runs = Vec::new();
+    let planned = combos.len();
+    for (i, c) in combos.into_iter().enumerate() {
+        let mut run = ctx.run(c, interrupt, &results_csv, &runs)?;
+        run.is_reference = i == reference;
+        on_run(&run, i + 1, planned);
+        runs.push(run);
+    }
+    // Bisect the time step between the largest stable and the smallest unstable run of each group.
+    for _ in 0..spec.refine_dt {
+        for (group, (lo, hi)) in brackets(&runs) {
+            let template = runs.iter().find(|r| r.group() == group && r.dt_s() == Some(lo)).expect("bracket run");
+            let mut settings = template.combination.settings.clone();
+            let mid = (lo * hi).sqrt();
+            let mid = format!("{mid:.3e}").parse::<f64>().unwrap_or(mid);
+            for (k, v) in settings.iter_mut() {
+                if k == "dt" {
+                    *v = toml::Value::Float(mid);
+                }
+            }
+            let c = combination(&text, &settings).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
+            let mut run = ctx.run(c, interrupt, &results_csv, &runs)?;
+            run.refined = true;
+            on_run(&run, runs.len() + 1, runs.len() + 1);
+            runs.push(run);
+        }
+    }
+    // Front deviation from the reference run, relative to the domain length along the front's axis.
+    let domain = |axis: usize| f64::from(scene.domain_max_m[axis] - scene.domain_min_m[axis]);
+    let ref_fronts = runs.iter().find(|r| r.is_reference).map(|r| r.fronts.clone()).unwrap_or_default();
+    let front_axis = front_axis(&runs);
+    for r in &mut runs {
+        if let (Some(axis), false) = (front_axis, ref_fronts.is_empty() || r.fronts.is_empty()) {
+            let dev = r
+                .fronts
+                .iter()
+                .filter_map(|(t, f)| {
+                    ref_fronts.iter().find(|(tr, _)| (tr - t).abs() < 1e-9).map(|(_, fr)| (f - fr).abs())
+                })
+                .fold(0.0, f64::max);
+            r.front_deviation = Some(dev / domain(axis));
+        }
+    }
+    write_results(&results_csv, &spec, &runs)?;
+    let mut charts_out = Vec::new();
+    let stem = input.stem();
+    let points: Vec<SpeedPoint> = runs
+        .iter()
+        .filter(|r| r.status == Status::Stable)
+        .map(|r| SpeedPoint {
+            label: r.combination.label.clone() + if r.is_reference { " (reference)" } else { "" },
+            series: series_of(r),
+            wall_per_sim_s: r.wall_per_simulated_s(),
+            density_error_mean: r.density_error_mean.unwrap_or(0.0),
+            density_error_max: r.density_error_max.unwrap_or(0.0),
+            front_deviation: r.front_deviation,
+        })
+        .collect();
+    let unstable = runs.iter().filter(|r| r.status != Status::Stable).count();
+    let title =
+        format!("{stem}: speed against accuracy ({} stable runs; {unstable} unstable, see stability)", points.len());
+    charts_out.extend(charts::speed_accuracy(&points, &title, &opts.out_dir.join("speed_accuracy"))?);
+    let has_dt = spec.axes.iter().any(|a| a.key == "dt");
+    let (stability, stability_csv) = if has_dt {
+        let table = largest_stable(&runs);
+        let pts: Vec<StabilityPoint> = runs
+            .iter()
+            .filter_map(|r| {
+                r.dt_s().map(|dt| StabilityPoint { group: r.group(), dt_s: dt, stable: r.status == Status::Stable })
+            })
+            .collect();
+        let title = format!("{stem}: stability of the time step");
+        charts_out.extend(charts::stability(&pts, &table, &title, &opts.out_dir.join("stability"))?);
+        let path = opts.out_dir.join("stability.csv");
+        let rows: Vec<Vec<String>> = table
+            .iter()
+            .map(|(g, dt)| {
+                let smallest_unstable = runs
+                    .iter()
+                    .filter(|r| r.group() == *g && r.status != Status::Stable)
+                    .filter_map(SweepRun::dt_s)
+                    .fold(f64::INFINITY, f64::min);
+                vec![
+                    g.clone(),
+                    dt.map_or(String::new(), |d| d.to_string()),
+                    if smallest_unstable.is_finite() { smallest_unstable.to_string() } else { String::new() },
+                ]
+            })
+            .collect();
+        write_csv(&path, &["group", "largest_stable_dt_s", "smallest_unstable_dt_s"], &rows)
+            .map_err(|source| SweepFailure::Io { path: path.clone(), source })?;
+        (table, Some(path))
+    } else {
+        (Vec::new(), None)
+    };
+    Ok(SweepOutcome { runs, stability, results_csv, stability_csv, charts: charts_out })
+}
+
+/// Runs and judges one combination.
+struct Judge<'a> {
+    spec: &'a SweepSpec,
+    file: &'a str,
+    out: &'a Path,
+    threads: Option<usize>,
+    spacing: f32,
+}
+
+impl Judge<'_> {
+    fn run(
+        &self,
+        c: Combination,
+        interrupt: &AtomicBool,
+        csv: &Path,
+        so_far: &[SweepRun],
+    ) -> Result<SweepRun, SweepFailure> {
+        let input = PipelineInput::Text { name: format!("{} [{}]", self.file, c.label), text: c.text.clone() };
+        let dir = self.out.join(c.folder());
+        let opts =
+            RunOptions { out_dir: dir, threads: self.threads, force: true, check_finite: true, ..Default::default() };
+        let result = crate::run(&input, &opts, interrupt);
+        let mut run = SweepRun {
+            combination: c,
+            status: Status::Stable,
+            reason: String::new(),
+            steps: 0,
+            simulated_s: 0.0,
+            wall_s: 0.0,
+            iterations_mean: None,
+            density_error_mean: None,
+            density_error_max: None,
+            front_deviation: None,
+            escaped: 0,
+            log_path: opts.out_dir.join("run.mcap"),
+            is_reference: false,
+            refined: false,
+            fronts: Vec::new(),
+        };
+        match result {
+            Ok(o) => {
+                run.steps = o.steps;
+                run.simulated_s = o.time_s;
+                run.wall_s = o.wall_s;
+                run.escaped = escaped(&o.pipeline, self.spacing);
+            }
+            Err(RunFailure::Run { source, step, .. }) => {
+                run.steps = step;
+                run.wall_s = f64::NAN;
+                run.status = match &source {
+                    RunError::Stage { source: StageError::Unstable { .. } | StageError::Escaped { .. }, .. }
+                    | RunError::Unstable { .. }
+                    | RunError::NonFinite { .. } => Status::Unstable,
+                    _ => Status::Failed,
+                };
+                run.reason = source.to_string();
+            }
+            Err(RunFailure::Panic { stage, message, step, .. }) => {
+                run.steps = step;
+                run.wall_s = f64::NAN;
+                run.status = Status::Failed;
+                run.reason = format!("stage `{stage}` panicked: {message}");
+            }
+            Err(RunFailure::Interrupted { .. }) => {
+                write_results(csv, self.spec, so_far)?;
+                return Err(SweepFailure::Interrupted { label: run.combination.label, csv: csv.to_path_buf() });
+            }
+            Err(e) => return Err(SweepFailure::Run { label: run.combination.label, source: Box::new(e) }),
+        }
+        self.measure(&mut run)?;
+        if run.status == Status::Stable {
+            if let Some(max) = run.density_error_max.filter(|m| *m > self.spec.max_density_error) {
+                run.status = Status::Unstable;
+                run.reason = format!(
+                    "max density error {max:.4} above the sweep's max_density_error = {}",
+                    self.spec.max_density_error
+                );
+            } else if self.spec.check_escape && run.escaped > 0 {
+                run.status = Status::Unstable;
+                run.reason = format!("{} lava particles escaped the boundary's bounding box", run.escaped);
+            }
+        }
+        Ok(run)
+    }
+
+    /// Reads the solver's iterations and density errors per step, and the front per frame, from the log.
+    fn measure(&self, run: &mut SweepRun) -> Result<(), SweepFailure> {
+        let read = |topic| {
+            volcano_io::read_json(&run.log_path, topic)
+                .map_err(|e| SweepFailure::Run { label: run.combination.label.clone(), source: Box::new(e.into()) })
+        };
+        let steps = read(volcano_io::run_log::TOPIC_STEPS)?;
+        let (mut it, mut it_n, mut mean, mut n, mut max) = (0.0, 0usize, 0.0, 0usize, 0.0f64);
+        if run.wall_s.is_nan() {
+            // A run that stopped early has no total: the sum of its logged steps.
+            run.wall_s = steps.iter().filter_map(|s| s["wall_s"].as_f64()).sum();
+        }
+        for s in &steps {
+            let Some(stages) = s["stages"].as_array() else { continue };
+            for st in stages.iter().filter(|st| st["counters"]["density_error_mean"].is_number()) {
+                mean += st["counters"]["density_error_mean"].as_f64().unwrap_or(0.0);
+                max = max.max(st["counters"]["density_error_max"].as_f64().unwrap_or(0.0));
+                n += 1;
+                if let Some(i) = st["iterations"].as_f64() {
+                    it += i;
+                    it_n += 1;
+                }
+            }
+            if let Some(t) = s["time_s"].as_f64() {
+                run.simulated_s = run.simulated_s.max(t);
+            }
+        }
+        if n > 0 {
+            run.density_error_mean = Some(mean / n as f64);
+            run.density_error_max = Some(max);
+        }
+        if it_n > 0 {
+            run.iterations_mean = Some(it / it_n as f64);
+        }
+        for f in read(volcano_io::run_log::TOPIC_STATS)? {
+            let front = f["extra"].as_object().and_then(|m| m.iter().find(|(k, _)| k.starts_with("front_")));
+            if let (Some(t), Some((_, v))) = (f["time_s"].as_f64(), front) {
+                run.fronts.push((t, v.as_f64().unwrap_or(f64::NAN)));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The axis (0, 1, 2) of the front statistic the runs log (`front_x_m` ...), if any.
+fn front_axis(runs: &[SweepRun]) -> Option<usize> {
+    let log = runs.iter().find(|r| !r.fronts.is_empty())?.log_path.clone();
+    let stats = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_STATS).ok()?;
+    let extra = stats.first()?["extra"].as_object()?.clone();
+    let key = extra.keys().find(|k| k.starts_with("front_"))?;
+    ["front_x", "front_y", "front_z"].iter().position(|p| key.starts_with(p))
+}
+
+/// Lava particles outside the boundary particles' bounding box grown by one spacing.
+fn escaped(p: &volcano_core::Pipeline, spacing: f32) -> usize {
+    let store = p.store();
+    let Ok(b) = store.phase(Phase::Boundary).vec3(attrs::POSITION.name) else { return 0 };
+    if b.is_empty() {
+        return 0;
+    }
+    let lo = b.iter().fold(glam::Vec3A::splat(f32::INFINITY), |a, x| a.min(*x)) - spacing;
+    let hi = b.iter().fold(glam::Vec3A::splat(f32::NEG_INFINITY), |a, x| a.max(*x)) + spacing;
+    store
+        .phase(Phase::Lava)
+        .vec3(attrs::POSITION.name)
+        .map_or(0, |x| x.iter().filter(|v| v.cmplt(lo).any() || v.cmpgt(hi).any()).count())
+}
+
+/// The colour series of a run: its solver if swept, else its group.
+fn series_of(r: &SweepRun) -> String {
+    r.combination.value("solver").unwrap_or_else(|| r.group())
+}
+
+/// Per group: the largest swept dt such that it and every smaller one are stable.
+pub fn largest_stable(runs: &[SweepRun]) -> Vec<(String, Option<f64>)> {
+    let mut groups: Vec<String> = Vec::new();
+    for r in runs {
+        if r.dt_s().is_some() && !groups.contains(&r.group()) {
+            groups.push(r.group());
+        }
+    }
+    groups
+        .into_iter()
+        .map(|g| {
+            let mut dts: Vec<(f64, bool)> = runs
+                .iter()
+                .filter(|r| r.group() == g)
+                .filter_map(|r| r.dt_s().map(|d| (d, r.status == Status::Stable)))
+                .collect();
+            dts.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let best = dts.iter().take_while(|(_, ok)| *ok).last().map(|(d, _)| *d);
+            (g, best)
+        })
+        .collect()
+}
+
+/// Per group with a stable dt below an unstable one: (largest stable, smallest unstable above it).
+fn brackets(runs: &[SweepRun]) -> Vec<(String, (f64, f64))> {
+    largest_stable(runs)
+        .into_iter()
+        .filter_map(|(g, best)| {
+            let lo = best?;
+            let hi = runs
+                .iter()
+                .filter(|r| r.group() == g && r.status != Status::Stable)
+                .filter_map(SweepRun::dt_s)
+                .filter(|d| *d > lo)
+                .fold(f64::INFINITY, f64::min);
+            (hi.is_finite() && hi / lo > 1.05).then_some((g, (lo, hi)))
+        })
+        .collect()
+}
+
+/// Writes `results.csv`: one row per run.
+fn write_results(path: &Path, spec: &SweepSpec, runs: &[SweepRun]) -> Result<(), SweepFailure> {
+    let keys: Vec<&str> = spec.axes.iter().map(|a| a.key.as_str()).collect();
+    let mut header = vec!["label"];
+    header.extend(&keys);
+    header.extend([
+        "status",
+        "reference",
+        "refined",
+        "steps",
+        "simulated_s",
+        "wall_s",
+        "wall_per_simulated_s",
+        "iterations_mean",
+        "density_error_mean",
+        "density_error_max",
+        "front_deviation",
+        "escaped",
+        "reason",
+        "notes",
+        "log",
+    ]);
+    let opt = |v: Option<f64>| v.map_or(String::new(), |x| format!("{x:.6e}"));
+    let rows: Vec<Vec<String>> = runs
+        .iter()
+        .map(|r| {
+            let mut row = vec![r.combination.label.clone()];
+            row.extend(keys.iter().map(|k| r.combination.value(k).unwrap_or_default()));
+            row.extend([
+                r.status.name().to_string(),
+                r.is_reference.to_string(),
+                r.refined.to_string(),
+                r.steps.to_string(),
+                format!("{:.6}", r.simulated_s),
+                format!("{:.4}", r.wall_s),
+                format!("{:.4}", r.wall_per_simulated_s()),
+                r.iterations_mean.map_or(String::new(), |x| format!("{x:.2}")),
+                opt(r.density_error_mean),
+                opt(r.density_error_max),
+                opt(r.front_deviation),
+                r.escaped.to_string(),
+                r.reason.clone(),
+                r.combination.notes.join("; "),
+                r.log_path.display().to_string(),
+            ]);
+            row
+        })
+        .collect();
+    write_csv(path, &header, &rows).map_err(|source| SweepFailure::Io { path: path.to_path_buf(), source })
+}
+
+/// The results as a text table for the terminal.
+pub fn results_table(o: &SweepOutcome) -> String {
+    let mut s = format!(
+        "{:<44} {:>9} {:>7} {:>10} {:>7} {:>10} {:>10} {:>9}\n",
+        "configuration", "status", "steps", "wall/sim", "iters", "rho err", "rho max", "front"
+    );
+    for r in &o.runs {
+        let f = |v: Option<f64>, p: usize| v.map_or("-".to_string(), |x| format!("{x:.p$e}"));
+        s += &format!(
+            "{:<44} {:>9} {:>7} {:>10.3} {:>7} {:>10} {:>10} {:>9}\n",
+            format!("{}{}", r.combination.label, if r.is_reference { " (ref)" } else { "" }),
+            r.status.name(),
+            r.steps,
+            r.wall_per_simulated_s(),
+            r.iterations_mean.map_or("-".to_string(), |x| format!("{x:.1}")),
+            f(r.density_error_mean, 2),
+            f(r.density_error_max, 2),
+            r.front_deviation.map_or("-".to_string(), |x| format!("{:.2}%", 100.0 * x)),
+        );
+        if r.status != Status::Stable {
+            s += &format!("    {}: {}\n", r.status.name(), r.reason.lines().next().unwrap_or(""));
+        }
+    }
+    if !o.stability.is_empty() {
+        s += "\nlargest stable time step per group:\n";
+        for (g, dt) in &o.stability {
+            s += &format!("  {g:<42} {}\n", dt.map_or("none of the swept steps".to_string(), |d| format!("{d:.3e} s")));
+        }
+    }
+    s
+}
