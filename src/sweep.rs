@@ -3,8 +3,8 @@
 //! `results.csv`, `stability.csv` and the charts `speed_accuracy.{png,svg}` and `stability.{png,svg}`.
 //!
 //! A run is **unstable** when a stage reports an instability (NaN, a density error above the solver's
-//! `max_density_error`, the scene's speed limit, a particle leaving the domain), when its largest density error
-//! exceeds the sweep's `max_density_error`, or when lava particles end up outside the boundary particles'
+//! `max_density_error`, the scene's speed limit, a particle leaving the domain), when its density error exceeds
+//! the sweep's `max_density_error` (any particle) or `mean_density_error` (a step's mean), or when lava particles end up outside the boundary particles'
 //! bounding box (grown by one spacing). Unstable runs are results, not crashes: they are tabled and charted.
 
 use std::path::{Path, PathBuf};
@@ -60,6 +60,8 @@ pub struct SweepRun {
     /// Mean over steps of the mean compression, and the largest compression of any step.
     pub density_error_mean: Option<f64>,
     pub density_error_max: Option<f64>,
+    /// The largest mean compression of any step.
+    pub density_error_mean_peak: Option<f64>,
     /// Largest deviation of the front position from the reference run over the common frames, relative to the
     /// domain length along the front's axis.
     pub front_deviation: Option<f64>,
@@ -299,6 +301,7 @@ impl Judge<'_> {
             iterations_mean: None,
             density_error_mean: None,
             density_error_max: None,
+            density_error_mean_peak: None,
             front_deviation: None,
             escaped: 0,
             log_path: opts.out_dir.join("run.mcap"),
@@ -344,6 +347,12 @@ impl Judge<'_> {
                     "max density error {max:.4} above the sweep's max_density_error = {}",
                     self.spec.max_density_error
                 );
+            } else if let Some(peak) = run.density_error_mean_peak.filter(|m| *m > self.spec.mean_density_error) {
+                run.status = Status::Unstable;
+                run.reason = format!(
+                    "the mean density error of a step reached {peak:.4}, above the sweep's mean_density_error = {}",
+                    self.spec.mean_density_error
+                );
             } else if self.spec.check_escape && run.escaped > 0 {
                 run.status = Status::Unstable;
                 run.reason = format!("{} lava particles escaped the boundary's bounding box", run.escaped);
@@ -359,7 +368,7 @@ impl Judge<'_> {
                 .map_err(|e| SweepFailure::Run { label: run.combination.label.clone(), source: Box::new(e.into()) })
         };
         let steps = read(volcano_io::run_log::TOPIC_STEPS)?;
-        let (mut it, mut it_n, mut mean, mut n, mut max) = (0.0, 0usize, 0.0, 0usize, 0.0f64);
+        let (mut it, mut it_n, mut mean, mut n, mut max, mut peak) = (0.0, 0usize, 0.0, 0usize, 0.0f64, 0.0f64);
         if run.wall_s.is_nan() {
             // A run that stopped early has no total: the sum of its logged steps.
             run.wall_s = steps.iter().filter_map(|s| s["wall_s"].as_f64()).sum();
@@ -367,7 +376,9 @@ impl Judge<'_> {
         for s in &steps {
             let Some(stages) = s["stages"].as_array() else { continue };
             for st in stages.iter().filter(|st| st["counters"]["density_error_mean"].is_number()) {
-                mean += st["counters"]["density_error_mean"].as_f64().unwrap_or(0.0);
+                let m = st["counters"]["density_error_mean"].as_f64().unwrap_or(0.0);
+                mean += m;
+                peak = peak.max(m);
                 max = max.max(st["counters"]["density_error_max"].as_f64().unwrap_or(0.0));
                 n += 1;
                 if let Some(i) = st["iterations"].as_f64() {
@@ -382,6 +393,7 @@ impl Judge<'_> {
         if n > 0 {
             run.density_error_mean = Some(mean / n as f64);
             run.density_error_max = Some(max);
+            run.density_error_mean_peak = Some(peak);
         }
         if it_n > 0 {
             run.iterations_mean = Some(it / it_n as f64);

@@ -239,9 +239,9 @@ fn dfsph_front_agrees_with_wcsph() {
 
 /// The stability advantage: at dt = 3 ms (7 times WCSPH's acoustic limit of 4.3e-4 s) WCSPH stops as unstable
 /// within a few steps, reported as such, while PCISPH and DFSPH run the whole 0.6 s and keep every particle in
-/// the tank. Measured on this scene (fixed dt, 1 ms to 5 ms): WCSPH survives up to 1.5 ms; DFSPH up to 4 ms;
-/// PCISPH at 1, 1.5, 3 and 4 ms but it loses a particle through a two-layer wall at 2 ms and 5 ms (its wall term
-/// alone cannot stop a fast particle: the collision stage of issue 5 is the remedy).
+/// the tank. Measured on this scene (fixed dt, 1 ms to 5 ms): WCSPH survives up to 1.5 ms; PCISPH and DFSPH
+/// up to 4 ms (PCISPH needed its per-particle delta cap and a 5 % max_tolerance to get there: with the prototype
+/// delta alone, or a 1 % bound, one particle at the impact on the far wall was shot out).
 #[test]
 fn incompressible_solvers_survive_a_time_step_wcsph_cannot() {
     let with = |solver_lines: &str| {

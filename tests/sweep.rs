@@ -18,7 +18,7 @@ fn tiny() -> String {
         .replace("end_time_s = 1.0", "end_time_s = 0.3")
         .replace("solver = [\"wcsph\", \"pcisph\", \"dfsph\"]", "solver = [\"wcsph\", \"dfsph\"]")
         .replace("dt = [2e-4, 5e-4, 1e-3, 2e-3, 4e-3]", "dt = [1e-3, 3e-3]")
-        .replace("dt = 1e-4 }", "dt = 4e-4 }");
+        .replace("dt = 2e-4 }", "dt = 4e-4 }");
     assert!(
         text.contains("dt = [1e-3, 3e-3]") && text.contains("dt = 4e-4 }") && text.contains("[\"wcsph\", \"dfsph\"]")
     );

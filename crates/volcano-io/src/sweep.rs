@@ -13,8 +13,9 @@
 //!   combinations that come out the same are run once.
 //!
 //! Other keys of `[sweep]`: `reference` (a table of settings: the run the front positions are compared with;
-//! default the first combination), `max_density_error` (a run whose largest density error exceeds it is
-//! unstable; default 0.1), `check_escape` (a run that loses particles out of the boundary's bounding box is
+//! default the first combination), `max_density_error` and `mean_density_error` (a run is unstable when the
+//! largest compression of any particle in a step, or the mean compression of a step, exceeds them; defaults
+//! 0.5 and 0.01: single particles at an impact compress far more than the fluid does), `check_escape` (a run that loses particles out of the boundary's bounding box is
 //! unstable; default true), `refine_dt` (bisection steps between the largest stable and the smallest unstable
 //! `dt` of each group; default 0).
 
@@ -28,7 +29,7 @@ use volcano_core::{Mode, Phase, attrs};
 use crate::pipeline_file::{ErrorKind, PipelineFileError};
 
 /// Keys of `[sweep]` that are settings of the sweep itself, not swept keys.
-const OPTIONS: [&str; 4] = ["reference", "max_density_error", "check_escape", "refine_dt"];
+const OPTIONS: [&str; 5] = ["reference", "max_density_error", "mean_density_error", "check_escape", "refine_dt"];
 
 /// One swept key and the values to try.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,7 +44,10 @@ pub struct SweepSpec {
     pub axes: Vec<Axis>,
     /// Settings of the reference run (empty: the first combination).
     pub reference: Vec<(String, toml::Value)>,
+    /// Bound on the largest compression of any particle in any step.
     pub max_density_error: f64,
+    /// Bound on the mean compression of any step.
+    pub mean_density_error: f64,
     pub check_escape: bool,
     pub refine_dt: u32,
 }
@@ -116,8 +120,14 @@ pub fn sweep_spec(file: &str, text: &str, cli: Vec<Axis>) -> Result<SweepSpec, P
         PipelineFileError { file: file.to_string(), line, column, section: Some("sweep".into()), kind }
     };
     let doc = DeTable::parse(text).map_err(|e| err(e.span(), ErrorKind::Syntax(e.message().trim().to_string())))?;
-    let mut spec =
-        SweepSpec { axes: Vec::new(), reference: Vec::new(), max_density_error: 0.1, check_escape: true, refine_dt: 0 };
+    let mut spec = SweepSpec {
+        axes: Vec::new(),
+        reference: Vec::new(),
+        max_density_error: 0.5,
+        mean_density_error: 0.01,
+        check_escape: true,
+        refine_dt: 0,
+    };
     let table: toml::Table = toml::from_str(text).map_err(|e| err(e.span(), ErrorKind::Syntax(e.message().into())))?;
     if let Some(sweep) = table.get("sweep") {
         let spans = doc.get_ref().get("sweep").and_then(|v| v.get_ref().as_table());
@@ -133,10 +143,18 @@ pub fn sweep_spec(file: &str, text: &str, cli: Vec<Axis>) -> Result<SweepSpec, P
                 ("reference", toml::Value::Table(t)) => {
                     spec.reference = t.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
                 }
-                ("max_density_error", v) => match v.as_float().or_else(|| v.as_integer().map(|i| i as f64)) {
-                    Some(x) if x > 0.0 && x.is_finite() => spec.max_density_error = x,
-                    _ => return Err(bad("must be a number > 0".into())),
-                },
+                ("max_density_error" | "mean_density_error", v) => {
+                    match v.as_float().or_else(|| v.as_integer().map(|i| i as f64)) {
+                        Some(x) if x > 0.0 && x.is_finite() => {
+                            *if key == "max_density_error" {
+                                &mut spec.max_density_error
+                            } else {
+                                &mut spec.mean_density_error
+                            } = x
+                        }
+                        _ => return Err(bad("must be a number > 0".into())),
+                    }
+                }
                 ("check_escape", toml::Value::Boolean(b)) => spec.check_escape = *b,
                 ("refine_dt", toml::Value::Integer(n)) if (0..=10).contains(n) => spec.refine_dt = *n as u32,
                 (k, _) if OPTIONS.contains(&k) => {

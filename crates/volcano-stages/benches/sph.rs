@@ -1,5 +1,11 @@
-//! SPH stages at 100k fluid particles: the density summation alone, and one whole WCSPH step (neighbour
-//! search, boundary, gravity, WCSPH, integration) through the pipeline, as a user runs it.
+//! SPH stages at 100k fluid particles: the density summation alone, one whole step (neighbour search, boundary,
+//! gravity, pressure solver, integration) through the pipeline, as a user runs it, for each pressure solver, and
+//! the effect of memory order on a WCSPH step.
+//!
+//! The solvers run at their own working time steps, at equal tolerance (mean compression 0.1 %): WCSPH at its
+//! acoustic limit 3e-4 s, PCISPH and DFSPH at 2e-3 s. The scene is a 0.92 m cube of water at rest in a tank
+//! (hydrostatic: the incompressible solvers carry the full hydrostatic pressure every step). Iterations per step
+//! are printed next to the timings.
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use volcano_core::kernel::{CubicSpline, Kernel};
@@ -44,6 +50,21 @@ type = "symplectic_euler"
 
 /// Builds the pipeline from the TOML above (the bench has no I/O crate: the tables are deserialized here).
 fn pipeline() -> Pipeline {
+    pipeline_with(SCENE)
+}
+
+/// The scene with the pressure solver swapped by its type line, at the solver's own time step.
+fn solver_pipeline(solver: &str) -> Pipeline {
+    let text = match solver {
+        "wcsph" => SCENE.to_string(),
+        s => SCENE
+            .replace("type = \"wcsph\"", &format!("type = \"{s}\"\ntolerance = 0.001"))
+            .replace("dt_s = 0.0003", "dt_s = 0.002"),
+    };
+    pipeline_with(&text)
+}
+
+fn pipeline_with(text: &str) -> Pipeline {
     volcano_stages::link();
     #[derive(serde::Deserialize)]
     struct Doc {
@@ -51,7 +72,7 @@ fn pipeline() -> Pipeline {
         block: Vec<Box<dyn volcano_core::block::Block>>,
         stage: Vec<Box<dyn volcano_core::Stage>>,
     }
-    let doc: Doc = toml::from_str(SCENE).expect("scene");
+    let doc: Doc = toml::from_str(text).expect("scene");
     let stages = doc
         .stage
         .into_iter()
@@ -84,6 +105,23 @@ fn sph(c: &mut Criterion) {
         });
     }
     g.bench_function("wcsph_step", |b| b.iter(|| p.step().expect("step")));
+    for solver in ["wcsph", "pcisph", "dfsph"] {
+        let mut sp = solver_pipeline(solver);
+        // Settle into the solver's steady state first (DFSPH's warm start, the CFL-free fixed step).
+        for _ in 0..5 {
+            sp.step().expect("warm-up step");
+        }
+        let mut iterations = Vec::new();
+        g.bench_function(format!("{solver}_solver_step"), |b| {
+            b.iter(|| {
+                let rec = sp.step().expect("step");
+                let st = rec.stages.iter().find(|s| s.name == solver).expect("solver stage");
+                iterations.push(st.report.iterations.unwrap_or(0));
+            })
+        });
+        let mean = iterations.iter().map(|&i| f64::from(i)).sum::<f64>() / iterations.len().max(1) as f64;
+        eprintln!("{solver}: {mean:.1} pressure iterations per step (mean over the measured steps)");
+    }
 
     // Memory order: the same fluid with its rows shuffled (what mixing does to a store that is never reordered)
     // against the rows sorted by cell (Morton order, what `reorder_every_steps` maintains).

@@ -48,7 +48,7 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::wcsph::{FluidColumns, compression, density, density_report, solver_reads};
+use crate::wcsph::{FluidColumns, compression, density, density_report, laplacian_viscosity, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -384,23 +384,10 @@ impl Stage for Dfsph {
                 (0, 0.0)
             };
             // 2. Non-pressure forces: a_np from the stages before, plus this stage's viscosity.
-            let a_np: Vec<Vec3A> = if visc > 0.0 {
-                (0..n)
-                    .into_par_iter()
-                    .map(|i| {
-                        let mut acc = a[i];
-                        for &j in ll.of(i) {
-                            let j = j as usize;
-                            let xij = x[i] - x[j];
-                            let vx = (v[i] - v[j]).dot(xij);
-                            acc += k.grad(xij) * (m[j] * visc * vx / (rho[j] * (xij.length_squared() + 0.01 * h * h)));
-                        }
-                        acc
-                    })
-                    .collect()
-            } else {
-                a.to_vec()
-            };
+            let mut a_np: Vec<Vec3A> = a.to_vec();
+            if visc > 0.0 {
+                laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
+            }
             vs.par_iter_mut().zip(a_np.par_iter()).for_each(|(vi, ai)| *vi += *ai * dt);
             // 3. Constant-density solver on v*.
             let (it, pred_mean, _) = solve(

@@ -6,7 +6,12 @@
 //!
 //! * delta is precomputed from a full prototype neighbourhood (a particle inside the scene's lattice):
 //!   delta = 1 / (beta sum_j |grad W_0j|^2) with beta = 2 (dt m / rho0)^2 (the sum of gradients vanishes on the
-//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt.
+//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt. Each particle uses the smaller of it and the same
+//!   factor from its own neighbourhood (walls included), which is stiffer only where a particle is pressed
+//!   against a wall with few fluid neighbours: the prototype's delta over-corrects there and diverges at impacts.
+//! * Warm start (default): the iterations start from half the last step's pressure (a stored, checkpointed
+//!   column); the correction is signed, so an over-push is taken back. It halves the iterations of the
+//!   hydrostatic tank (31 against 57 per step at dt = 4 ms).
 //! * The stopping test measures compression only: the mean of the positive density errors must be under
 //!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
 //!   expanded surface particles cancel compressed ones and stops too early.
@@ -28,13 +33,13 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wcsph::{FluidColumns, compression, density, density_report, solver_reads};
+use crate::wcsph::{FluidColumns, compression, density, density_report, laplacian_viscosity, solver_reads};
 
 fn tol() -> f32 {
     0.001
 }
 fn max_tol() -> f32 {
-    0.01
+    0.05
 }
 fn three() -> u32 {
     3
@@ -53,7 +58,9 @@ pub struct Pcisph {
     /// Mean compression (positive relative density error) to reach, 1 (0.001 = 0.1 %).
     #[serde(default = "tol")]
     pub tolerance: f32,
-    /// Largest compression of any particle to reach, 1.
+    /// Largest compression of any particle to reach, 1. The default 5 % only stops single particles from being
+    /// crushed: at 1 % the iterations kept pumping one particle pressed into a corner at the dam break's impact
+    /// until it was shot out at 20 m/s (coarse dam break, dt = 1 ms).
     #[serde(default = "max_tol")]
     pub max_tolerance: f32,
     #[serde(default = "three")]
@@ -66,6 +73,14 @@ pub struct Pcisph {
     /// Stop as unstable when a step ends with a compression above this.
     #[serde(default = "half")]
     pub max_density_error: f32,
+    /// Start each step's iterations from the last step's pressure instead of zero. The correction is signed
+    /// (an expanded particle loses pressure), so a warm start that pushes too hard is taken back.
+    #[serde(default = "yes")]
+    pub warm_start: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
@@ -155,23 +170,67 @@ impl Stage for Pcisph {
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
             // Non-pressure acceleration: what the force stages accumulated, plus the viscosity of this stage.
             let mut a_np: Vec<Vec3A> = a.to_vec();
-            if visc > 0.0 {
+            let warm = self.warm_start;
+            if visc > 0.0 || warm {
                 density(&k, x, m, nb, bnd, rho0, rho)?;
-                let rho_now: &[f32] = rho;
-                a_np.par_iter_mut().enumerate().for_each(|(i, ai)| {
+            }
+            if visc > 0.0 {
+                laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
+            }
+            let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
+            // Per particle, the same factor from its actual neighbourhood (walls included, at their mirrored
+            // weight), capped at the prototype's: delta_i = rho0^2 / (2 dt^2 (|g_f + g_b|^2 + s_f)) with
+            // g_f = sum_j m_j grad W_ij, g_b = sum_b rho0 V_b grad W_ib, s_f = sum_j |m_j grad W_ij|^2. Inside the
+            // fluid it equals the prototype's; a particle pressed against a wall with few fluid neighbours has a
+            // larger |g|^2, and the prototype's delta would over-correct it (measured: the dam break's impact
+            // on the far wall diverged at dt = 3 ms).
+            let deltas: Vec<f32> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let mut g = Vec3A::ZERO;
+                    let mut s_f = 0.0f32;
+                    for &j in ll.of(i) {
+                        let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
+                        g += gj;
+                        s_f += gj.length_squared();
+                    }
+                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
+                        for &b in lb.of(i) {
+                            g += k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]);
+                        }
+                    }
+                    let denom = 2.0 * dt * dt * (g.length_squared() + s_f);
+                    if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
+                })
+                .collect();
+            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, walls mirroring p_i.
+            let pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
+                let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
+                a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
+                    let pi = p_rho2[i];
                     let mut acc = Vec3A::ZERO;
                     for &j in ll.of(i) {
                         let j = j as usize;
-                        let xij = x[i] - x[j];
-                        let vx = (v[i] - v[j]).dot(xij);
-                        acc += k.grad(xij) * (m[j] * visc * vx / (rho_now[j] * (xij.length_squared() + 0.01 * h * h)));
+                        acc -= k.grad(x[i] - x[j]) * (m[j] * (pi + p_rho2[j]));
                     }
-                    *ai += acc;
+                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
+                        let pb = pi + p[i] / (rho0 * rho0);
+                        for &b in lb.of(i) {
+                            let b = b as usize;
+                            acc -= k.grad(x[i] - bx[b]) * (rho0 * bv[b] * pb);
+                        }
+                    }
+                    *api = acc;
                 });
-            }
-            let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
-            p.fill(0.0);
+            };
             let mut a_p = vec![Vec3A::ZERO; n];
+            if warm {
+                // Start from half the last step's pressure (it follows its particles through reordering).
+                p.par_iter_mut().for_each(|pi| *pi *= 0.5);
+                pressure_accel(p, rho, &mut a_p);
+            } else {
+                p.fill(0.0);
+            }
             let mut xs = vec![Vec3A::ZERO; n];
             let mut it = 0u32;
             let (mean, max) = loop {
@@ -188,25 +247,8 @@ impl Stage for Pcisph {
                 }
                 it += 1;
                 let rho_s: &[f32] = rho;
-                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + delta * (rho_s[i] - rho0)).max(0.0));
-                let pr: &[f32] = p;
-                a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
-                    let pi = pr[i] / (rho_s[i] * rho_s[i]);
-                    let mut acc = Vec3A::ZERO;
-                    for &j in ll.of(i) {
-                        let j = j as usize;
-                        let pj = pr[j] / (rho_s[j] * rho_s[j]);
-                        acc -= k.grad(x[i] - x[j]) * (m[j] * (pi + pj));
-                    }
-                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
-                        let pb = pi + pr[i] / (rho0 * rho0);
-                        for &b in lb.of(i) {
-                            let b = b as usize;
-                            acc -= k.grad(x[i] - bx[b]) * (rho0 * bv[b] * pb);
-                        }
-                    }
-                    *api = acc;
-                });
+                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + deltas[i] * (rho_s[i] - rho0)).max(0.0));
+                pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
             (it, mean, max)
@@ -226,11 +268,12 @@ volcano_core::inventory::submit! {
         summary: "PCISPH (Solenthaler and Pajarola 2009): predict-correct pressure iterations to a compression tolerance (eq 7)",
         params: &[
             ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean compression to reach" },
-            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.01"), doc: "largest compression to reach" },
+            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.05"), doc: "largest compression to reach" },
             ParamInfo { name: "min_iterations", unit: "1", default: Some("3"), doc: "iterations at least" },
             ParamInfo { name: "max_iterations", unit: "1", default: Some("100"), doc: "iterations at most" },
             ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
             ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
+            ParamInfo { name: "warm_start", unit: "", default: Some("true"), doc: "start from the last step's pressure" },
         ],
         example: "tolerance = 0.001",
     }

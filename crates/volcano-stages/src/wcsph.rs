@@ -172,6 +172,32 @@ pub fn density<K: Kernel>(
     Ok(())
 }
 
+/// Adds the standard SPH Laplacian viscosity (Monaghan 2005, the mu lap v term of eq 2) to `a`:
+/// visc sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij with visc = 2 (d + 2) nu.
+#[allow(clippy::too_many_arguments)]
+pub fn laplacian_viscosity<K: Kernel>(
+    k: &K,
+    x: &[Vec3A],
+    v: &[Vec3A],
+    m: &[f32],
+    rho: &[f32],
+    ll: &NeighborList,
+    visc: f32,
+    a: &mut [Vec3A],
+) {
+    let eps = 0.01 * k.h() * k.h();
+    a.par_iter_mut().enumerate().for_each(|(i, ai)| {
+        let mut acc = Vec3A::ZERO;
+        for &j in ll.of(i) {
+            let j = j as usize;
+            let xij = x[i] - x[j];
+            let vx = (v[i] - v[j]).dot(xij);
+            acc += k.grad(xij) * (m[j] * visc * vx / (rho[j] * (xij.length_squared() + eps)));
+        }
+        *ai += acc;
+    });
+}
+
 /// Mean and maximum of the positive relative density errors (compression), deterministic.
 pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
     let e = |i: usize| (f64::from(rho[i]) / f64::from(rho0) - 1.0).max(0.0);
