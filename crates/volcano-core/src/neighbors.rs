@@ -507,6 +507,47 @@ fn gather_chunks(
         .collect()
 }
 
+/// Per-pair values of a neighbour list (kernel gradients, say), computed once in parallel and then read row by
+/// row in the list's neighbour order: `row(i)[k]` belongs to the pair (i, `list.of(i)[k]`). Iterative solvers
+/// that sweep the same pairs many times per step read these instead of re-evaluating the kernel.
+#[derive(Debug, Clone, Default)]
+pub struct PairData<T> {
+    offs: Vec<usize>,
+    data: Vec<T>,
+}
+
+impl<T: Copy + Default + Send + Sync> PairData<T> {
+    /// `f(i, j)` for every pair of `list`.
+    pub fn build(list: &NeighborList, f: impl Fn(usize, u32) -> T + Sync) -> Self {
+        let n = list.rows();
+        let mut offs = Vec::with_capacity(n + 1);
+        offs.push(0);
+        for i in 0..n {
+            offs.push(offs[i] + list.len[i] as usize);
+        }
+        let mut data = vec![T::default(); offs[n]];
+        let mut rows: Vec<&mut [T]> = Vec::with_capacity(n);
+        let mut rest = data.as_mut_slice();
+        for i in 0..n {
+            let (row, tail) = rest.split_at_mut(list.len[i] as usize);
+            rows.push(row);
+            rest = tail;
+        }
+        rows.into_par_iter().enumerate().with_min_len(64).for_each(|(i, row)| {
+            for (o, &j) in row.iter_mut().zip(list.of(i)) {
+                *o = f(i, j);
+            }
+        });
+        PairData { offs, data }
+    }
+
+    /// The values of row `i`'s pairs.
+    #[inline]
+    pub fn row(&self, i: usize) -> &[T] {
+        &self.data[self.offs[i]..self.offs[i + 1]]
+    }
+}
+
 /// Name of the neighbour resource in [`crate::stage::Resources`].
 pub const NEIGHBORS: &str = "neighbors";
 

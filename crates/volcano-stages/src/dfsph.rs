@@ -40,7 +40,7 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
-use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors};
+use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{
@@ -130,57 +130,64 @@ pub fn lattice_neighbours(support_m: f32, spacing_m: f32) -> usize {
     count
 }
 
-/// What one Jacobi sweep needs: the kernel, the lists, the walls and the per-particle factors.
-struct System<'a, K> {
-    k: &'a K,
-    x: &'a [Vec3A],
-    m: &'a [f32],
+/// What one Jacobi sweep needs: the lists, with the weighted kernel gradients of every fluid pair computed once
+/// per step (m_j grad W_ij: every sweep of both solvers reads them, so the kernel is evaluated once instead of
+/// once per sweep), the walls' sum per particle (walls do not move, so only sum_b rho0 V_b grad W_ib enters),
+/// and the densities.
+struct System<'a> {
     rho: &'a [f32],
     ll: &'a NeighborList,
     lb: Option<&'a NeighborList>,
-    bx: &'a [Vec3A],
-    bv: &'a [f32],
-    rho0: f32,
+    gl: PairData<Vec3A>,
+    /// sum_b rho0 V_b grad W_ib per particle (zero without walls).
+    gb: Vec<Vec3A>,
     dt: f32,
 }
 
-impl<K: Kernel> System<'_, K> {
+impl<'a> System<'a> {
+    #[allow(clippy::too_many_arguments)]
+    fn new<K: Kernel>(
+        k: &K,
+        x: &[Vec3A],
+        m: &[f32],
+        rho: &'a [f32],
+        ll: &'a NeighborList,
+        lb: Option<&'a NeighborList>,
+        walls: Option<(&[Vec3A], &[f32])>,
+        rho0: f32,
+        dt: f32,
+    ) -> Self {
+        let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
+        let gb = match (lb, walls) {
+            (Some(lb), Some((bx, bv))) => (0..x.len())
+                .into_par_iter()
+                .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
+                .collect(),
+            _ => vec![Vec3A::ZERO; x.len()],
+        };
+        System { rho, ll, lb, gl, gb, dt }
+    }
+
     /// The density rate sum_j m_j (v_i - v_j) . grad W_ij + sum_b rho0 V_b v_i . grad W_ib, kg/(m^3 s).
     fn density_rate(&self, v: &[Vec3A], out: &mut [f32]) {
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
-            let (xi, vi) = (self.x[i], v[i]);
+            let vi = v[i];
             let mut r = 0.0;
-            for &j in self.ll.of(i) {
-                let j = j as usize;
-                r += self.m[j] * (vi - v[j]).dot(self.k.grad(xi - self.x[j]));
+            for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                r += (vi - v[j as usize]).dot(*g);
             }
-            if let Some(lb) = self.lb {
-                for &b in lb.of(i) {
-                    let b = b as usize;
-                    r += self.rho0 * self.bv[b] * vi.dot(self.k.grad(xi - self.bx[b]));
-                }
-            }
-            *o = r;
+            *o = r + vi.dot(self.gb[i]);
         });
     }
 
     /// v_i -= dt [sum_j m_j (kr_i + kr_j) grad W_ij + sum_b rho0 V_b kr_i grad W_ib] with kr = kappa / rho.
     fn apply(&self, kr: &[f32], v: &mut [Vec3A]) {
         v.par_iter_mut().enumerate().for_each(|(i, vi)| {
-            let xi = self.x[i];
             let mut acc = Vec3A::ZERO;
-            for &j in self.ll.of(i) {
-                let j = j as usize;
-                acc += self.k.grad(xi - self.x[j]) * (self.m[j] * (kr[i] + kr[j]));
+            for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                acc += *g * (kr[i] + kr[j as usize]);
             }
-            if let Some(lb) = self.lb
-                && kr[i] != 0.0
-            {
-                for &b in lb.of(i) {
-                    let b = b as usize;
-                    acc += self.k.grad(xi - self.bx[b]) * (self.rho0 * self.bv[b] * kr[i]);
-                }
-            }
+            acc += self.gb[i] * kr[i];
             *vi -= acc * self.dt;
         });
     }
@@ -188,24 +195,17 @@ impl<K: Kernel> System<'_, K> {
     /// The DFSPH factor rho_i / (|sum_j m_j grad W_ij|^2 + sum_j |m_j grad W_ij|^2), 0 for an
     /// isolated particle; and whether the particle has at least `min_neighbours` neighbours.
     fn factors(&self, min_neighbours: usize) -> (Vec<f32>, Vec<bool>) {
-        (0..self.x.len())
+        (0..self.rho.len())
             .into_par_iter()
             .map(|i| {
-                let xi = self.x[i];
                 let mut sum = Vec3A::ZERO;
                 let mut sum2 = 0.0f32;
-                for &j in self.ll.of(i) {
-                    let g = self.k.grad(xi - self.x[j as usize]) * self.m[j as usize];
-                    sum += g;
+                for g in self.gl.row(i) {
+                    sum += *g;
                     sum2 += g.length_squared();
                 }
-                let mut count = self.ll.of(i).len();
-                if let Some(lb) = self.lb {
-                    for &b in lb.of(i) {
-                        sum += self.k.grad(xi - self.bx[b as usize]) * (self.rho0 * self.bv[b as usize]);
-                    }
-                    count += lb.of(i).len();
-                }
+                sum += self.gb[i];
+                let count = self.ll.of(i).len() + self.lb.map_or(0, |lb| lb.of(i).len());
                 let denom = sum.length_squared() + sum2;
                 let alpha = if denom > 1e-12 * self.rho[i] { self.rho[i] / denom } else { 0.0 };
                 (alpha, count >= min_neighbours)
@@ -218,8 +218,8 @@ impl<K: Kernel> System<'_, K> {
 /// `residual(v, b)` writes the signed per-particle source b_i (kappa = b alpha, so kg/(m^3 s^2)) and returns the
 /// (mean, max) error measure of its positive part.
 #[allow(clippy::too_many_arguments)]
-fn solve<K: Kernel>(
-    sys: &System<'_, K>,
+fn solve(
+    sys: &System<'_>,
     alpha: &[f32],
     kappa: &mut [f32],
     warm: f32,
@@ -357,7 +357,7 @@ impl Stage for Dfsph {
             density(&k, x, m, nb, bnd, rho0, rho)?;
             let rho: &[f32] = rho;
             let (err_mean, err_max) = compression(rho, rho0);
-            let sys = System { k: &k, x, m, rho, ll, lb, bx, bv, rho0, dt };
+            let sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
             let (alpha, full) = sys.factors(min_neighbours);
             let mut vs = v.to_vec();
             // 1. Divergence-free solver on the velocity the step starts with.

@@ -15,8 +15,11 @@
 //! * The stopping test measures compression only: the mean of the positive density errors must be under
 //!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
 //!   expanded surface particles cancel compressed ones and stops too early.
-//! * Boundary particles mirror the fluid pressure (Akinci et al. 2012, as in SPlisHSPlasH's PCISPH):
-//!   -rho0 V_b (p_i / rho_i^2 + p_i / rho0^2) grad W_ib.
+//! * Boundary particles mirror the fluid particle's pressure and density: -rho0 V_b (2 p_i / rho_i^2) grad W_ib
+//!   (Akinci et al. 2012's wall volumes with the mirrored pressure). Measured alternatives: the one-sided term
+//!   p_i / rho_i^2 lets the fluid into the wall (hydrostatic floor pressure +18 %, the peer dam break blew up at
+//!   once); mirroring p_i at the rest density, p_i / rho_i^2 + p_i / rho0^2, blew up the peer dam break at 14k
+//!   particles (a jet in the floor-wall corner).
 //!
 //! Reports iterations, the final mean compression as the residual, and `density_error_mean` / `_max`; a run that
 //! ends a step above `max_density_error` (or NaN) stops as unstable.
@@ -29,7 +32,7 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
-use volcano_core::neighbors::{NEIGHBORS, Neighbors};
+use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
@@ -203,24 +206,27 @@ impl Stage for Pcisph {
                     if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
                 })
                 .collect();
-            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, walls mirroring p_i.
+            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, walls mirroring p_i and rho_i. The gradients are taken at
+            // the step's positions, so they are computed once (m_j grad W_ij per fluid pair; the walls' sum
+            // sum_b rho0 V_b grad W_ib per particle) and read by every iteration.
+            let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
+            let gb: Vec<Vec3A> = match (lb, bnd) {
+                (Some(lb), Some((bx, bv))) => (0..n)
+                    .into_par_iter()
+                    .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
+                    .collect(),
+                _ => vec![Vec3A::ZERO; n],
+            };
             let pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
                 let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
                 a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
                     let pi = p_rho2[i];
                     let mut acc = Vec3A::ZERO;
-                    for &j in ll.of(i) {
-                        let j = j as usize;
-                        acc -= k.grad(x[i] - x[j]) * (m[j] * (pi + p_rho2[j]));
+                    for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
+                        acc -= *g * (pi + p_rho2[j as usize]);
                     }
-                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
-                        let pb = pi + p[i] / (rho0 * rho0);
-                        for &b in lb.of(i) {
-                            let b = b as usize;
-                            acc -= k.grad(x[i] - bx[b]) * (rho0 * bv[b] * pb);
-                        }
-                    }
-                    *api = acc;
+                    // A wall particle mirrors both the pressure and the density of i: p_b / rho_b^2 = p_i / rho_i^2.
+                    *api = acc - gb[i] * (2.0 * pi);
                 });
             };
             let mut a_p = vec![Vec3A::ZERO; n];
