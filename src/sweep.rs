@@ -221,7 +221,8 @@ pub fn sweep(
         .iter()
         .filter(|r| r.status == Status::Stable)
         .map(|r| SpeedPoint {
-            label: r.combination.label.clone() + if r.is_reference { " (reference)" } else { "" },
+            // The colour says the solver; the label the rest.
+            label: short_label(r) + if r.is_reference { " (reference)" } else { "" },
             series: series_of(r),
             wall_per_sim_s: r.wall_per_simulated_s(),
             density_error_mean: r.density_error_mean.unwrap_or(0.0),
@@ -288,8 +289,9 @@ impl Judge<'_> {
     ) -> Result<SweepRun, SweepFailure> {
         let input = PipelineInput::Text { name: format!("{} [{}]", self.file, c.label), text: c.text.clone() };
         let dir = self.out.join(c.folder());
-        let opts =
-            RunOptions { out_dir: dir, threads: self.threads, force: true, check_finite: true, ..Default::default() };
+        // NaN is caught by the solvers' density-error reports and the scene's speed limit; the per-stage finite
+        // scan (`check_finite` in the scene) stays the scene's choice, so timings compare with other tools.
+        let opts = RunOptions { out_dir: dir, threads: self.threads, force: true, ..Default::default() };
         let result = crate::run(&input, &opts, interrupt);
         let mut run = SweepRun {
             combination: c,
@@ -430,6 +432,13 @@ fn escaped(p: &volcano_core::Pipeline, spacing: f32) -> usize {
         .phase(Phase::Lava)
         .vec3(attrs::POSITION.name)
         .map_or(0, |x| x.iter().filter(|v| v.cmplt(lo).any() || v.cmpgt(hi).any()).count())
+}
+
+/// A run's label without its solver setting (the chart's colour carries it).
+fn short_label(r: &SweepRun) -> String {
+    let rest: Vec<String> =
+        r.combination.settings.iter().filter(|(k, _)| k != "solver").map(|(k, v)| format!("{k}={}", show(v))).collect();
+    if rest.is_empty() { r.combination.label.clone() } else { rest.join(" ") }
 }
 
 /// The colour series of a run: its solver if swept, else its group.

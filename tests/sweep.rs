@@ -91,9 +91,12 @@ fn the_sweep_writes_results_stability_and_charts() {
         } else {
             let svg = String::from_utf8(bytes).expect("utf-8");
             assert!(svg.contains("<svg"), "{}", c.display());
-            let wanted =
-                if c.to_string_lossy().contains("stability") { "largest stable dt" } else { "solver=dfsph dt=0.003" };
-            assert!(svg.contains(wanted), "{} lacks {wanted}", c.display());
+            // The speed chart labels points by their time step and names the solvers in its legend.
+            let wanted: &[&str] =
+                if c.to_string_lossy().contains("stability") { &["largest stable dt"] } else { &["dt=0.003", "dfsph"] };
+            for w in wanted {
+                assert!(svg.contains(w), "{} lacks {w}", c.display());
+            }
         }
     }
 

@@ -519,6 +519,17 @@ pub struct PairData<T> {
 impl<T: Copy + Default + Send + Sync> PairData<T> {
     /// `f(i, j)` for every pair of `list`.
     pub fn build(list: &NeighborList, f: impl Fn(usize, u32) -> T + Sync) -> Self {
+        Self::build_rows(list, |i, row| {
+            for (o, &j) in row.iter_mut().zip(list.of(i)) {
+                *o = f(i, j);
+            }
+        })
+        .0
+    }
+
+    /// `f(i, row)` fills row `i` (its pairs in `list.of(i)` order) and returns a per-row value, collected in
+    /// row order: one pass over the pairs can yield both the pair data and a row sum (say, the density).
+    pub fn build_rows<R: Send>(list: &NeighborList, f: impl Fn(usize, &mut [T]) -> R + Sync) -> (Self, Vec<R>) {
         let n = list.rows();
         let mut offs = Vec::with_capacity(n + 1);
         offs.push(0);
@@ -533,12 +544,8 @@ impl<T: Copy + Default + Send + Sync> PairData<T> {
             rows.push(row);
             rest = tail;
         }
-        rows.into_par_iter().enumerate().with_min_len(64).for_each(|(i, row)| {
-            for (o, &j) in row.iter_mut().zip(list.of(i)) {
-                *o = f(i, j);
-            }
-        });
-        PairData { offs, data }
+        let per_row: Vec<R> = rows.into_par_iter().enumerate().with_min_len(64).map(|(i, row)| f(i, row)).collect();
+        (PairData { offs, data }, per_row)
     }
 
     /// The values of row `i`'s pairs.

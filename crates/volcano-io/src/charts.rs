@@ -149,20 +149,31 @@ impl Drawing for SpeedChart<'_> {
                 .y_label_formatter(&|y| format!("{y:.0e}"))
                 .draw()
                 .map_err(|e| e.to_string())?;
-            for (k, p) in points.iter().enumerate() {
-                let Some(y) = get(p) else { continue };
-                let y = y.max(y_range.0);
-                let c = colour(&p.series);
-                // Alternate labels above and below their points, so neighbours overlap less.
-                let dy = if k % 2 == 0 { -16 } else { 6 };
+            for name in &series {
+                let c = colour(name);
+                let mine: Vec<(usize, &SpeedPoint)> =
+                    points.iter().enumerate().filter(|(_, p)| p.series == *name && get(p).is_some()).collect();
                 chart
-                    .draw_series(std::iter::once(
+                    .draw_series(mine.iter().map(|&(k, p)| {
+                        let y = get(p).unwrap_or(y_range.0).max(y_range.0);
+                        // Alternate labels above and below their points, so neighbours overlap less.
+                        let dy = if k % 2 == 0 { -16 } else { 6 };
                         EmptyElement::at((p.wall_per_sim_s, y))
                             + Circle::new((0, 0), 6, c.filled())
-                            + Text::new(p.label.clone(), (9, dy), ("sans-serif", 13).into_font().color(&BLACK)),
-                    ))
-                    .map_err(|e| e.to_string())?;
+                            + Text::new(p.label.clone(), (9, dy), ("sans-serif", 13).into_font().color(&BLACK))
+                    }))
+                    .map_err(|e| e.to_string())?
+                    .label(name.as_str())
+                    .legend(move |(x, y)| Circle::new((x + 8, y), 6, c.filled()));
             }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerLeft)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 14))
+                .draw()
+                .map_err(|e| e.to_string())?;
         }
         Ok(())
     }

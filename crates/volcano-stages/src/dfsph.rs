@@ -48,7 +48,7 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::wcsph::{FluidColumns, compression, density, density_report, laplacian_viscosity, solver_reads};
+use crate::wcsph::{FluidColumns, compression, density_report, laplacian_viscosity, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -145,26 +145,50 @@ struct System<'a> {
 }
 
 impl<'a> System<'a> {
+    /// One pass over the pairs: the density (eq 7, fluid and walls) into `rho`, the fluid pairs' weighted
+    /// gradients and the walls' gradient sum, each distance computed once.
     #[allow(clippy::too_many_arguments)]
     fn new<K: Kernel>(
         k: &K,
         x: &[Vec3A],
         m: &[f32],
-        rho: &'a [f32],
+        rho: &'a mut [f32],
         ll: &'a NeighborList,
         lb: Option<&'a NeighborList>,
         walls: Option<(&[Vec3A], &[f32])>,
         rho0: f32,
         dt: f32,
     ) -> Self {
-        let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
-        let gb = match (lb, walls) {
+        let (gl, fluid) = PairData::build_rows(ll, |i, row| {
+            let mut r = m[i] * k.w0();
+            for (o, &j) in row.iter_mut().zip(ll.of(i)) {
+                let j = j as usize;
+                let xij = x[i] - x[j];
+                let d = xij.length();
+                r += m[j] * k.w(d);
+                *o = xij * (k.grad_factor(d) * m[j]);
+            }
+            r
+        });
+        let wall: Vec<(f32, Vec3A)> = match (lb, walls) {
             (Some(lb), Some((bx, bv))) => (0..x.len())
                 .into_par_iter()
-                .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
+                .map(|i| {
+                    let (mut r, mut g) = (0.0f32, Vec3A::ZERO);
+                    for &b in lb.of(i) {
+                        let xib = x[i] - bx[b as usize];
+                        let d = xib.length();
+                        let psi = rho0 * bv[b as usize];
+                        r += psi * k.w(d);
+                        g += xib * (k.grad_factor(d) * psi);
+                    }
+                    (r, g)
+                })
                 .collect(),
-            _ => vec![Vec3A::ZERO; x.len()],
+            _ => vec![(0.0, Vec3A::ZERO); x.len()],
         };
+        rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i] + wall[i].0);
+        let gb = wall.into_iter().map(|(_, g)| g).collect();
         System { rho, ll, lb, gl, gb, dt }
     }
 
@@ -354,10 +378,9 @@ impl Stage for Dfsph {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
-            density(&k, x, m, nb, bnd, rho0, rho)?;
-            let rho: &[f32] = rho;
-            let (err_mean, err_max) = compression(rho, rho0);
             let sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
+            let rho: &[f32] = sys.rho;
+            let (err_mean, err_max) = compression(rho, rho0);
             let (alpha, full) = sys.factors(min_neighbours);
             let mut vs = v.to_vec();
             // 1. Divergence-free solver on the velocity the step starts with.
