@@ -6,9 +6,10 @@
 //!
 //! * delta is precomputed from a full prototype neighbourhood (a particle inside the scene's lattice):
 //!   delta = 1 / (beta sum_j |grad W_0j|^2) with beta = 2 (dt m / rho0)^2 (the sum of gradients vanishes on the
-//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt. Each particle uses the smaller of it and the same
-//!   factor from its own neighbourhood (walls included), which is stiffer only where a particle is pressed
-//!   against a wall with few fluid neighbours: the prototype's delta over-corrects there and diverges at impacts.
+//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt. Each particle uses the smaller of it and half the
+//!   inverse of its own Jacobi diagonal, rho0^2 / (2 dt^2 ((g_f + g_b) . (g_f + 2 g_b) + s_f)) with
+//!   g_f = sum_j m_j grad W_ij, g_b = sum_b rho0 V_b grad W_ib, s_f = sum_j |m_j grad W_ij|^2 (equal to the
+//!   prototype's inside the fluid; smaller where a particle is pressed against a wall with few fluid neighbours).
 //! * Warm start (default): the iterations start from half the last step's pressure (a stored, checkpointed
 //!   column); the correction is signed, so an over-push is taken back. It halves the iterations of the
 //!   hydrostatic tank (31 against 57 per step at dt = 4 ms).
@@ -20,6 +21,11 @@
 //!   p_i / rho_i^2 lets the fluid into the wall (hydrostatic floor pressure +18 %, the peer dam break blew up at
 //!   once); mirroring p_i at the rest density, p_i / rho_i^2 + p_i / rho0^2, blew up the peer dam break at 14k
 //!   particles (a jet in the floor-wall corner).
+//!
+//! * A divergence guard: the iteration is a relaxed Jacobi on a nonlinear prediction and can diverge under an
+//!   impulsive load (a 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). The
+//!   best iterate is kept; when the error score doubles from it, or has not improved for 8 iterations, the step
+//!   goes on with the best iterate and its error is reported (`diverged` = 1 in the step's counters).
 //!
 //! Reports iterations, the final mean compression as the residual, and `density_error_mean` / `_max`; a run that
 //! ends a step above `max_density_error` (or NaN) stops as unstable.
@@ -167,7 +173,7 @@ impl Stage for Pcisph {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let (iterations, mean, max) = with_kernel!(ctx.scene.kernel, K => {
+        let (iterations, mean, max, diverged) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
@@ -181,28 +187,25 @@ impl Stage for Pcisph {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
             }
             let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
-            // Per particle, the same factor from its actual neighbourhood (walls included, at their mirrored
-            // weight), capped at the prototype's: delta_i = rho0^2 / (2 dt^2 (|g_f + g_b|^2 + s_f)) with
-            // g_f = sum_j m_j grad W_ij, g_b = sum_b rho0 V_b grad W_ib, s_f = sum_j |m_j grad W_ij|^2. Inside the
-            // fluid it equals the prototype's; a particle pressed against a wall with few fluid neighbours has a
-            // larger |g|^2, and the prototype's delta would over-correct it (measured: the dam break's impact
-            // on the far wall diverged at dt = 3 ms).
+            // Per particle: half the inverse Jacobi diagonal of its own neighbourhood (walls at their mirrored
+            // weight), capped at the prototype's (see the module doc).
             let deltas: Vec<f32> = (0..n)
                 .into_par_iter()
                 .map(|i| {
-                    let mut g = Vec3A::ZERO;
+                    let mut g_f = Vec3A::ZERO;
+                    let mut g_b = Vec3A::ZERO;
                     let mut s_f = 0.0f32;
                     for &j in ll.of(i) {
                         let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
-                        g += gj;
+                        g_f += gj;
                         s_f += gj.length_squared();
                     }
                     if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
                         for &b in lb.of(i) {
-                            g += k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]);
+                            g_b += k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]);
                         }
                     }
-                    let denom = 2.0 * dt * dt * (g.length_squared() + s_f);
+                    let denom = 2.0 * dt * dt * ((g_f + g_b).dot(g_f + 2.0 * g_b) + s_f);
                     if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
                 })
                 .collect();
@@ -239,6 +242,14 @@ impl Stage for Pcisph {
             }
             let mut xs = vec![Vec3A::ZERO; n];
             let mut it = 0u32;
+            // The best iterate so far (score, mean compression, max, pressure, pressure acceleration, density): the
+            // iteration is a relaxed Jacobi on a nonlinear prediction and can diverge on impulsive loads (a
+            // 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). When the mean
+            // score doubles from its best, or has not improved for 8 iterations, the best iterate is kept
+            // and the step goes on with its error reported.
+            let mut best: Option<(f64, f64, f64, Vec<f32>, Vec<Vec3A>, Vec<f32>)> = None;
+            let mut stalled = 0u32;
+            let mut diverged = false;
             let (mean, max) = loop {
                 // Predict with the current pressure acceleration (the integrator's symplectic Euler).
                 xs.par_iter_mut().enumerate().for_each(|(i, xi)| {
@@ -251,20 +262,39 @@ impl Stage for Pcisph {
                 if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
                     break (mean, max);
                 }
+                // Both criteria in one score, each relative to its tolerance.
+                let score = mean / f64::from(self.tolerance) + max / f64::from(self.max_tolerance);
+                match &best {
+                    Some((b, ..)) if score >= *b => stalled += 1,
+                    _ => {
+                        best = Some((score, mean, max, p.to_vec(), a_p.clone(), rho.to_vec()));
+                        stalled = 0;
+                    }
+                }
+                if let Some((b, bmean, bmax, bp, bap, brho)) = &best
+                    && (score > 2.0 * b || stalled >= 8)
+                {
+                    p.copy_from_slice(bp);
+                    a_p.copy_from_slice(bap);
+                    rho.copy_from_slice(brho);
+                    diverged = true;
+                    break (*bmean, *bmax);
+                }
                 it += 1;
                 let rho_s: &[f32] = rho;
                 p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + deltas[i] * (rho_s[i] - rho0)).max(0.0));
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
-            (it, mean, max)
+            (it, mean, max, diverged)
         });
-        density_report(mean, max, self.max_density_error, Some(iterations), || {
+        let report = density_report(mean, max, self.max_density_error, Some(iterations), || {
             format!(
                 "after {iterations} iterations: the time step is too large (lower the CFL number or max_dt_s) or \
                  max_iterations too small"
             )
-        })
+        })?;
+        Ok(report.counter("diverged", if diverged { 1.0 } else { 0.0 }))
     }
 }
 
