@@ -92,6 +92,17 @@ fn yes() -> bool {
     true
 }
 
+/// The best iterate of a step, for the divergence guard: its error score (mean / tolerance + max /
+/// max_tolerance), mean and max compression, pressure, pressure acceleration and predicted density.
+struct Best {
+    score: f64,
+    mean: f64,
+    max: f64,
+    p: Vec<f32>,
+    a_p: Vec<Vec3A>,
+    rho: Vec<f32>,
+}
+
 /// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
 pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f32 {
     let n = (k.h() / spacing).ceil() as i32 + 1;
@@ -247,7 +258,7 @@ impl Stage for Pcisph {
             // 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). When the mean
             // score doubles from its best, or has not improved for 8 iterations, the best iterate is kept
             // and the step goes on with its error reported.
-            let mut best: Option<(f64, f64, f64, Vec<f32>, Vec<Vec3A>, Vec<f32>)> = None;
+            let mut best: Option<Best> = None;
             let mut stalled = 0u32;
             let mut diverged = false;
             let (mean, max) = loop {
@@ -265,20 +276,20 @@ impl Stage for Pcisph {
                 // Both criteria in one score, each relative to its tolerance.
                 let score = mean / f64::from(self.tolerance) + max / f64::from(self.max_tolerance);
                 match &best {
-                    Some((b, ..)) if score >= *b => stalled += 1,
+                    Some(b) if score >= b.score => stalled += 1,
                     _ => {
-                        best = Some((score, mean, max, p.to_vec(), a_p.clone(), rho.to_vec()));
+                        best = Some(Best { score, mean, max, p: p.to_vec(), a_p: a_p.clone(), rho: rho.to_vec() });
                         stalled = 0;
                     }
                 }
-                if let Some((b, bmean, bmax, bp, bap, brho)) = &best
-                    && (score > 2.0 * b || stalled >= 8)
+                if let Some(b) = &best
+                    && (score > 2.0 * b.score || stalled >= 8)
                 {
-                    p.copy_from_slice(bp);
-                    a_p.copy_from_slice(bap);
-                    rho.copy_from_slice(brho);
+                    p.copy_from_slice(&b.p);
+                    a_p.copy_from_slice(&b.a_p);
+                    rho.copy_from_slice(&b.rho);
                     diverged = true;
-                    break (*bmean, *bmax);
+                    break (b.mean, b.max);
                 }
                 it += 1;
                 let rho_s: &[f32] = rho;
