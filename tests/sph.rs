@@ -40,7 +40,7 @@ fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
     hydrostatic(input, solver, 4.0, pressure_tol, 0.0011);
 }
 
-/// PCISPH: the tolerance is met and nothing leaks, but the pressure is high: p(0) +4.2 %, dp/dy +5.4 % (the
+/// PCISPH: the tolerance is met and nothing leaks, but the pressure is high: p(0) +4.2 %, dp/dy +5.3 % (the
 /// particles jitter at 0.1-0.2 m/s where the other solvers rest below 0.04). The band here is 8 %; issue 4 asks
 /// for 2 %, which is still open.
 #[test]

@@ -48,7 +48,7 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::wcsph::{FluidColumns, compression, density_report, laplacian_viscosity, solver_reads};
+use crate::wcsph::{FluidColumns, compression, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -297,49 +297,28 @@ impl Stage for Dfsph {
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
-        let mut p = Vec::new();
-        let mut bad = |ok: bool, key: &'static str, v: String, m: &str| {
-            if !ok {
-                p.push(ParamProblem { key, value: v, message: m.into() });
-            }
-        };
-        bad(self.tolerance.is_finite() && self.tolerance > 0.0, "tolerance", self.tolerance.to_string(), "must be > 0");
-        bad(
-            self.max_tolerance.is_finite() && self.max_tolerance >= self.tolerance,
-            "max_tolerance",
-            self.max_tolerance.to_string(),
-            "must be >= tolerance",
+        let mut p = iterative_checks(
+            self.tolerance,
+            self.max_tolerance,
+            self.min_iterations,
+            self.max_iterations,
+            self.kinematic_viscosity_m2_s,
+            self.max_density_error,
         );
-        bad(
-            self.min_iterations >= 1 && self.min_iterations <= self.max_iterations,
-            "min_iterations",
-            self.min_iterations.to_string(),
-            "must be in 1..=max_iterations",
-        );
-        bad(
-            self.divergence_tolerance.is_finite() && self.divergence_tolerance > 0.0,
-            "divergence_tolerance",
-            self.divergence_tolerance.to_string(),
-            "must be > 0",
-        );
-        bad(
-            self.divergence_min_iterations <= self.divergence_max_iterations,
-            "divergence_min_iterations",
-            self.divergence_min_iterations.to_string(),
-            "must be <= divergence_max_iterations",
-        );
-        bad(
-            self.kinematic_viscosity_m2_s.is_finite() && self.kinematic_viscosity_m2_s >= 0.0,
-            "kinematic_viscosity_m2_s",
-            self.kinematic_viscosity_m2_s.to_string(),
-            "must be >= 0",
-        );
-        bad(
-            self.max_density_error.is_finite() && self.max_density_error > 0.0,
-            "max_density_error",
-            self.max_density_error.to_string(),
-            "must be > 0",
-        );
+        if !(self.divergence_tolerance.is_finite() && self.divergence_tolerance > 0.0) {
+            p.push(ParamProblem {
+                key: "divergence_tolerance",
+                value: self.divergence_tolerance.to_string(),
+                message: "must be > 0".into(),
+            });
+        }
+        if self.divergence_min_iterations > self.divergence_max_iterations {
+            p.push(ParamProblem {
+                key: "divergence_min_iterations",
+                value: self.divergence_min_iterations.to_string(),
+                message: "must be <= divergence_max_iterations".into(),
+            });
+        }
         p
     }
 

@@ -6,10 +6,12 @@
 //!
 //! * delta is precomputed from a full prototype neighbourhood (a particle inside the scene's lattice):
 //!   delta = 1 / (beta sum_j |grad W_0j|^2) with beta = 2 (dt m / rho0)^2 (the sum of gradients vanishes on the
-//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt. Each particle uses the smaller of it and half the
-//!   inverse of its own Jacobi diagonal, rho0^2 / (2 dt^2 ((g_f + g_b) . (g_f + 2 g_b) + s_f)) with
-//!   g_f = sum_j m_j grad W_ij, g_b = sum_b rho0 V_b grad W_ib, s_f = sum_j |m_j grad W_ij|^2 (equal to the
-//!   prototype's inside the fluid; smaller where a particle is pressed against a wall with few fluid neighbours).
+//!   symmetric lattice), scaled by 1 / dt^2 for the step's dt. Each particle uses the smaller of it and the same
+//!   factor from its own neighbourhood, rho0^2 / (2 dt^2 (|g_f + g_b|^2 + s_f)) with g_f = sum_j m_j grad W_ij,
+//!   g_b = sum_b rho0 V_b grad W_ib, s_f = sum_j |m_j grad W_ij|^2 (equal to the prototype's inside the fluid;
+//!   smaller where a particle is pressed against a wall with few fluid neighbours). Half the inverse of the
+//!   exact Jacobi diagonal, with (g_f + g_b) . (g_f + 2 g_b) for the mirrored walls, was measured too: the
+//!   8000-particle dam break then lost PCISPH's stability at 1 and 1.4 ms.
 //! * Warm start (default): the iterations start from half the last step's pressure (a stored, checkpointed
 //!   column); the correction is signed, so an over-push is taken back. It halves the iterations of the
 //!   hydrostatic tank (31 against 57 per step at dt = 4 ms).
@@ -24,8 +26,10 @@
 //!
 //! * A divergence guard: the iteration is a relaxed Jacobi on a nonlinear prediction and can diverge under an
 //!   impulsive load (a 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). The
-//!   best iterate is kept; when the error score doubles from it, or has not improved for 8 iterations, the step
-//!   goes on with the best iterate and its error is reported (`diverged` = 1 in the step's counters).
+//!   best iterate is kept; after 20 iterations, when the error score doubles from it, the step goes on with the
+//!   best iterate and its error is reported (`diverged` = 1 in the step's counters). Stopping also when the score
+//!   stalls, or from the first iteration, cut the hydrostatic tank's slow settling iterations short, and the
+//!   tank blew up a few steps later.
 //!
 //! Reports iterations, the final mean compression as the residual, and `density_error_mean` / `_max`; a run that
 //! ends a step above `max_density_error` (or NaN) stops as unstable.
@@ -42,7 +46,9 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wcsph::{FluidColumns, compression, density, density_report, laplacian_viscosity, solver_reads};
+use crate::wcsph::{
+    FluidColumns, compression, density, density_report, iterative_checks, laplacian_viscosity, solver_reads,
+};
 
 fn tol() -> f32 {
     0.001
@@ -135,38 +141,14 @@ impl Stage for Pcisph {
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
-        let mut p = Vec::new();
-        let mut bad = |ok: bool, key: &'static str, v: String, m: &str| {
-            if !ok {
-                p.push(ParamProblem { key, value: v, message: m.into() });
-            }
-        };
-        bad(self.tolerance.is_finite() && self.tolerance > 0.0, "tolerance", self.tolerance.to_string(), "must be > 0");
-        bad(
-            self.max_tolerance.is_finite() && self.max_tolerance >= self.tolerance,
-            "max_tolerance",
-            self.max_tolerance.to_string(),
-            "must be >= tolerance",
-        );
-        bad(
-            self.min_iterations >= 1 && self.min_iterations <= self.max_iterations,
-            "min_iterations",
-            self.min_iterations.to_string(),
-            "must be in 1..=max_iterations",
-        );
-        bad(
-            self.kinematic_viscosity_m2_s.is_finite() && self.kinematic_viscosity_m2_s >= 0.0,
-            "kinematic_viscosity_m2_s",
-            self.kinematic_viscosity_m2_s.to_string(),
-            "must be >= 0",
-        );
-        bad(
-            self.max_density_error.is_finite() && self.max_density_error > 0.0,
-            "max_density_error",
-            self.max_density_error.to_string(),
-            "must be > 0",
-        );
-        p
+        iterative_checks(
+            self.tolerance,
+            self.max_tolerance,
+            self.min_iterations,
+            self.max_iterations,
+            self.kinematic_viscosity_m2_s,
+            self.max_density_error,
+        )
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
@@ -198,8 +180,7 @@ impl Stage for Pcisph {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
             }
             let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
-            // Per particle: half the inverse Jacobi diagonal of its own neighbourhood (walls at their mirrored
-            // weight), capped at the prototype's (see the module doc).
+            // Per particle: the factor of its own neighbourhood, capped at the prototype's (see the module doc).
             let deltas: Vec<f32> = (0..n)
                 .into_par_iter()
                 .map(|i| {
@@ -216,7 +197,7 @@ impl Stage for Pcisph {
                             g_b += k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]);
                         }
                     }
-                    let denom = 2.0 * dt * dt * ((g_f + g_b).dot(g_f + 2.0 * g_b) + s_f);
+                    let denom = 2.0 * dt * dt * ((g_f + g_b).length_squared() + s_f);
                     if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
                 })
                 .collect();
@@ -255,11 +236,10 @@ impl Stage for Pcisph {
             let mut it = 0u32;
             // The best iterate so far (score, mean compression, max, pressure, pressure acceleration, density): the
             // iteration is a relaxed Jacobi on a nonlinear prediction and can diverge on impulsive loads (a
-            // 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). When the mean
-            // score doubles from its best, or has not improved for 8 iterations, the best iterate is kept
-            // and the step goes on with its error reported.
+            // 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). When the
+            // score doubles from its best (after 20 iterations), the best iterate is kept and the step goes on
+            // with its error reported.
             let mut best: Option<Best> = None;
-            let mut stalled = 0u32;
             let mut diverged = false;
             let (mean, max) = loop {
                 // Predict with the current pressure acceleration (the integrator's symplectic Euler).
@@ -275,15 +255,14 @@ impl Stage for Pcisph {
                 }
                 // Both criteria in one score, each relative to its tolerance.
                 let score = mean / f64::from(self.tolerance) + max / f64::from(self.max_tolerance);
-                match &best {
-                    Some(b) if score >= b.score => stalled += 1,
-                    _ => {
-                        best = Some(Best { score, mean, max, p: p.to_vec(), a_p: a_p.clone(), rho: rho.to_vec() });
-                        stalled = 0;
-                    }
+                if best.as_ref().is_none_or(|b| score < b.score) {
+                    best = Some(Best { score, mean, max, p: p.to_vec(), a_p: a_p.clone(), rho: rho.to_vec() });
                 }
+                // Early transients (a warm start settling in) are not divergence: the guard waits 20 iterations,
+                // and a slow or non-monotonic iteration is left to run to max_iterations.
                 if let Some(b) = &best
-                    && (score > 2.0 * b.score || stalled >= 8)
+                    && it >= 20
+                    && score > 2.0 * b.score
                 {
                     p.copy_from_slice(&b.p);
                     a_p.copy_from_slice(&b.a_p);

@@ -208,6 +208,49 @@ pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
     (sum_f64(rho.len(), e) / n, max)
 }
 
+/// Range checks of the settings the iterative solvers (PCISPH, DFSPH) share.
+pub fn iterative_checks(
+    tolerance: f32,
+    max_tolerance: f32,
+    min_iterations: u32,
+    max_iterations: u32,
+    kinematic_viscosity_m2_s: f32,
+    max_density_error: f32,
+) -> Vec<ParamProblem> {
+    let mut p = Vec::new();
+    let mut bad = |ok: bool, key: &'static str, v: String, m: &str| {
+        if !ok {
+            p.push(ParamProblem { key, value: v, message: m.into() });
+        }
+    };
+    bad(tolerance.is_finite() && tolerance > 0.0, "tolerance", tolerance.to_string(), "must be > 0");
+    bad(
+        max_tolerance.is_finite() && max_tolerance >= tolerance,
+        "max_tolerance",
+        max_tolerance.to_string(),
+        "must be >= tolerance",
+    );
+    bad(
+        min_iterations >= 1 && min_iterations <= max_iterations,
+        "min_iterations",
+        min_iterations.to_string(),
+        "must be in 1..=max_iterations",
+    );
+    bad(
+        kinematic_viscosity_m2_s.is_finite() && kinematic_viscosity_m2_s >= 0.0,
+        "kinematic_viscosity_m2_s",
+        kinematic_viscosity_m2_s.to_string(),
+        "must be >= 0",
+    );
+    bad(
+        max_density_error.is_finite() && max_density_error > 0.0,
+        "max_density_error",
+        max_density_error.to_string(),
+        "must be > 0",
+    );
+    p
+}
+
 /// What every pressure solver reads: the fluid's positions, velocities and masses, the walls and the
 /// neighbour lists.
 pub fn solver_reads() -> Vec<Access> {
