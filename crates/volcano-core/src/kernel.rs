@@ -36,6 +36,24 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
     }
 }
 
+/// The offsets of a particle's neighbours in a full cubic lattice of `spacing_m` within `support_m` (itself
+/// excluded): the prototype neighbourhood of solvers' precomputed factors.
+pub fn lattice_neighbourhood(support_m: f32, spacing_m: f32) -> Vec<Vec3A> {
+    let n = (support_m / spacing_m).ceil() as i32 + 1;
+    let mut out = Vec::new();
+    for i in -n..=n {
+        for j in -n..=n {
+            for l in -n..=n {
+                let x = Vec3A::new(i as f32, j as f32, l as f32) * spacing_m;
+                if x.length() < support_m && (i, j, l) != (0, 0, 0) {
+                    out.push(x);
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Monaghan's cubic spline with support h (the form used by SPlisHSPlasH).
 #[derive(Copy, Clone, Debug)]
 pub struct CubicSpline {

@@ -39,7 +39,7 @@
 use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::Kernel;
+use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
@@ -111,23 +111,6 @@ pub struct Dfsph {
     /// Stop as unstable when a step starts with a compression above this.
     #[serde(default = "half")]
     pub max_density_error: f32,
-}
-
-/// Neighbours (fluid and wall) of a particle inside a full lattice neighbourhood.
-pub fn lattice_neighbours(support_m: f32, spacing_m: f32) -> usize {
-    let n = (support_m / spacing_m).ceil() as i32 + 1;
-    let mut count = 0;
-    for i in -n..=n {
-        for j in -n..=n {
-            for l in -n..=n {
-                let r = Vec3A::new(i as f32, j as f32, l as f32) * spacing_m;
-                if r.length() < support_m && (i, j, l) != (0, 0, 0) {
-                    count += 1;
-                }
-            }
-        }
-    }
-    count
 }
 
 /// What one Jacobi sweep needs: the lists, with the weighted kernel gradients of every fluid pair computed once
@@ -327,7 +310,7 @@ impl Stage for Dfsph {
         let h = ctx.scene.support_m();
         let dt = ctx.dt_s;
         let visc = 10.0 * self.kinematic_viscosity_m2_s;
-        let min_neighbours = (0.6 * lattice_neighbours(h, ctx.scene.spacing_m) as f32) as usize;
+        let min_neighbours = (0.6 * lattice_neighbourhood(h, ctx.scene.spacing_m).len() as f32) as usize;
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
         let [lava, boundary, _] = ctx.store.phases_mut();
         let bx = boundary.vec3(attrs::POSITION.name)?;

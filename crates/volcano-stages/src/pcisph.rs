@@ -41,7 +41,7 @@
 use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::Kernel;
+use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
@@ -111,18 +111,7 @@ struct Best {
 
 /// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
 pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f32 {
-    let n = (k.h() / spacing).ceil() as i32 + 1;
-    let mut sum = 0.0f32;
-    for i in -n..=n {
-        for j in -n..=n {
-            for l in -n..=n {
-                let x = Vec3A::new(i as f32, j as f32, l as f32) * spacing;
-                if x.length() < k.h() && (i, j, l) != (0, 0, 0) {
-                    sum += k.grad(x).length_squared();
-                }
-            }
-        }
-    }
+    let sum: f32 = lattice_neighbourhood(k.h(), spacing).iter().map(|x| k.grad(*x).length_squared()).sum();
     let beta = 2.0 * (mass / rho0) * (mass / rho0);
     1.0 / (beta * sum)
 }
