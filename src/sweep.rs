@@ -70,8 +70,9 @@ pub struct SweepRun {
     pub is_reference: bool,
     /// Added by the time-step bisection.
     pub refined: bool,
-    /// Front positions per frame (time, position), for the deviation.
+    /// Front positions per frame (time, position), for the deviation, and the statistic's name.
     fronts: Vec<(f64, f64)>,
+    front_key: Option<String>,
 }
 
 impl SweepRun {
@@ -310,6 +311,7 @@ impl Judge<'_> {
             is_reference: false,
             refined: false,
             fronts: Vec::new(),
+            front_key: None,
         };
         match result {
             Ok(o) => {
@@ -402,8 +404,9 @@ impl Judge<'_> {
         }
         for f in read(volcano_io::run_log::TOPIC_STATS)? {
             let front = f["extra"].as_object().and_then(|m| m.iter().find(|(k, _)| k.starts_with("front_")));
-            if let (Some(t), Some((_, v))) = (f["time_s"].as_f64(), front) {
+            if let (Some(t), Some((k, v))) = (f["time_s"].as_f64(), front) {
                 run.fronts.push((t, v.as_f64().unwrap_or(f64::NAN)));
+                run.front_key.get_or_insert_with(|| k.clone());
             }
         }
         Ok(())
@@ -412,10 +415,7 @@ impl Judge<'_> {
 
 /// The axis (0, 1, 2) of the front statistic the runs log (`front_x_m` ...), if any.
 fn front_axis(runs: &[SweepRun]) -> Option<usize> {
-    let log = runs.iter().find(|r| !r.fronts.is_empty())?.log_path.clone();
-    let stats = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_STATS).ok()?;
-    let extra = stats.first()?["extra"].as_object()?.clone();
-    let key = extra.keys().find(|k| k.starts_with("front_"))?;
+    let key = runs.iter().find_map(|r| r.front_key.as_deref())?;
     ["front_x", "front_y", "front_z"].iter().position(|p| key.starts_with(p))
 }
 

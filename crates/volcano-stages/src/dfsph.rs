@@ -41,14 +41,16 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
-use volcano_core::reduce::{max_f64, sum_f64};
+use volcano_core::reduce::sum_f64;
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
     with_kernel,
 };
 
-use crate::wcsph::{FluidColumns, compression, density_report, iterative_checks, laplacian_viscosity, solver_reads};
+use crate::wcsph::{
+    FluidColumns, compression, compression_by, density_report, iterative_checks, laplacian_viscosity, solver_reads,
+};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -386,7 +388,8 @@ impl Stage for Dfsph {
                 |v, b| {
                     sys.density_rate(v, b);
                     b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0);
-                    let (mean, max) = compression_of_excess(b, rho0);
+                    // b_i = rho*_i - rho0: the relative error is b_i / rho0.
+                    let (mean, max) = compression_by(b.len(), |i| f64::from(b[i]) / f64::from(rho0));
                     b.par_iter_mut().for_each(|bi| *bi /= dt * dt);
                     (mean, max)
                 },
@@ -410,15 +413,6 @@ impl Stage for Dfsph {
             .counter("divergence_iterations", f64::from(div_it))
             .counter("divergence_error", div_err))
     }
-}
-
-/// Mean and maximum of the compression max(rho*_i - rho0, 0) / rho0 from b_i = rho*_i - rho0 (NaN if any is).
-fn compression_of_excess(b: &[f32], rho0: f32) -> (f64, f64) {
-    let n = b.len().max(1) as f64;
-    let r = f64::from(rho0);
-    let nan = b.par_iter().any(|x| !x.is_finite());
-    let max = if nan { f64::NAN } else { max_f64(b.len(), |i| f64::from(b[i])).max(0.0) / r };
-    (sum_f64(b.len(), |i| f64::from(b[i].max(0.0))) / (n * r), max)
 }
 
 volcano_core::inventory::submit! {

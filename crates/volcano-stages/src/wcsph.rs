@@ -200,12 +200,17 @@ pub fn laplacian_viscosity<K: Kernel>(
 
 /// Mean and maximum of the positive relative density errors (compression), deterministic.
 pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
-    let e = |i: usize| (f64::from(rho[i]) / f64::from(rho0) - 1.0).max(0.0);
-    let n = rho.len().max(1) as f64;
+    compression_by(rho.len(), |i| f64::from(rho[i]) / f64::from(rho0) - 1.0)
+}
+
+/// Mean and maximum over `n` particles of the positive part of the relative density error `error(i)`
+/// (deterministic); the maximum is NaN when any error is not finite.
+pub fn compression_by(n: usize, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64) {
+    let e = |i: usize| error(i).max(0.0);
     // max_f64 ignores NaN through f64::max; catch it explicitly so a blow-up is never reported as calm.
-    let nan = rho.par_iter().any(|r| !r.is_finite());
-    let max = if nan { f64::NAN } else { max_f64(rho.len(), e).max(0.0) };
-    (sum_f64(rho.len(), e) / n, max)
+    let nan = (0..n).into_par_iter().any(|i| !error(i).is_finite());
+    let max = if nan { f64::NAN } else { max_f64(n, e).max(0.0) };
+    (sum_f64(n, e) / n.max(1) as f64, max)
 }
 
 /// Range checks of the settings the iterative solvers (PCISPH, DFSPH) share.
