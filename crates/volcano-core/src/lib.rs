@@ -2,6 +2,7 @@
 //! trait with declared accesses, the stage graph built from them, initial particle blocks, and the pipeline
 //! that runs, times and checks stages. The core knows no stage.
 
+pub mod artifact;
 pub mod attr;
 pub mod block;
 pub mod column;
@@ -18,15 +19,18 @@ pub mod stage;
 pub mod stats;
 pub mod store;
 
+pub use artifact::{Artifact, ArtifactData, ColorMap, Image, Mesh};
 pub use attr::{AttrDef, AttrKind, attrs};
 pub use column::Column;
 pub use phase::Phase;
 pub use pipeline::{
-    BuildError, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry, StageState,
-    StepRecord,
+    BuildError, FrameRecord, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry,
+    StageState, StepRecord,
 };
 pub use scene::SceneConfig;
-pub use stage::{Access, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext};
+pub use stage::{
+    Access, Cadence, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext,
+};
 pub use stats::SceneStats;
 pub use store::{Changes, ParticleStore, PhaseStore, RestoreError, StoreError};
 

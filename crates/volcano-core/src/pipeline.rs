@@ -17,7 +17,9 @@ use crate::block::Block;
 use crate::phase::Phase;
 use crate::scene::{SceneConfig, SceneProblem, TimeStepPolicy};
 use crate::schedule::{self, Schedule, ScheduleError, StageNode};
-use crate::stage::{Mode, ParamProblem, Resources, SetupContext, Stage, StageError, StageReport, StepContext, Target};
+use crate::stage::{
+    Cadence, Mode, ParamProblem, Resources, SetupContext, Stage, StageError, StageReport, StepContext, Target,
+};
 use crate::stats::SceneStats;
 use crate::store::{Changes, ParticleStore, StoreError};
 
@@ -153,6 +155,15 @@ pub struct StepRecord {
     pub inserted: usize,
     pub removed: usize,
     pub stages: Vec<StageTiming>,
+}
+
+/// What the frame stages produced at one output frame.
+#[derive(Clone, Debug)]
+pub struct FrameRecord {
+    pub time_s: f64,
+    pub step: u64,
+    pub stages: Vec<StageTiming>,
+    pub artifacts: Vec<crate::artifact::Artifact>,
 }
 
 #[derive(Debug)]
@@ -433,8 +444,18 @@ impl Pipeline {
                 source: StageError::Failed(format!("no stage named `{name}` in this pipeline")),
             });
         };
-        let mut ctx =
-            StepContext { store, changes, resources, scene, dt_s, time_s: *time_s, step: *step, rng: &mut slot.rng };
+        let mut artifacts = Vec::new();
+        let mut ctx = StepContext {
+            store,
+            changes,
+            resources,
+            scene,
+            dt_s,
+            time_s: *time_s,
+            step: *step,
+            rng: &mut slot.rng,
+            artifacts: &mut artifacts,
+        };
         let report = pool.install(|| slot.entry.stage.run(&mut ctx));
         *changes = Changes::default();
         report.map_err(|source| RunError::Stage { stage: name.to_string(), step: *step, time_s: *time_s, source })
@@ -453,9 +474,13 @@ impl Pipeline {
         let check = self.check_finite || self.scene.check_finite;
         let mut timings = Vec::with_capacity(self.slots.len());
         let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
+        let mut artifacts = Vec::new();
         for &i in &schedule.order {
-            *current = Some(i);
             let slot = &mut slots[i];
+            if slot.entry.stage.cadence() != Cadence::Step {
+                continue;
+            }
+            *current = Some(i);
             let start = Instant::now();
             let mut ctx = StepContext {
                 store,
@@ -466,6 +491,7 @@ impl Pipeline {
                 time_s: *time_s,
                 step: *step,
                 rng: &mut slot.rng,
+                artifacts: &mut artifacts,
             };
             let report = pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
                 stage: slot.entry.name.clone(),
@@ -537,6 +563,53 @@ impl Pipeline {
             removed,
             stages: timings,
         })
+    }
+
+    /// Runs the frame stages ([`Cadence::Frame`]: surface extraction, rendering) once, in schedule order, on the
+    /// current state, and returns their timings and artifacts. The driver calls it at every output frame. Frame
+    /// stages only read particles (they may write resources for each other); emissions they queue are dropped.
+    pub fn frame(&mut self) -> Result<FrameRecord, RunError> {
+        let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
+        let mut artifacts = Vec::new();
+        let mut stages = Vec::new();
+        for &i in &schedule.order {
+            let slot = &mut slots[i];
+            if slot.entry.stage.cadence() != Cadence::Frame {
+                continue;
+            }
+            *current = Some(i);
+            let start = Instant::now();
+            let first = artifacts.len();
+            let mut ctx = StepContext {
+                store,
+                changes,
+                resources,
+                scene,
+                dt_s: 0.0,
+                time_s: *time_s,
+                step: *step,
+                rng: &mut slot.rng,
+                artifacts: &mut artifacts,
+            };
+            let report = pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
+                stage: slot.entry.name.clone(),
+                step: *step,
+                time_s: *time_s,
+                source,
+            })?;
+            for a in &mut artifacts[first..] {
+                a.stage.clone_from(&slot.entry.name);
+            }
+            stages.push(StageTiming { name: slot.entry.name.clone(), wall_s: start.elapsed().as_secs_f64(), report });
+        }
+        *current = None;
+        *changes = Changes::default();
+        Ok(FrameRecord { time_s: *time_s, step: *step, stages, artifacts })
+    }
+
+    /// Whether any stage runs per output frame.
+    pub fn has_frame_stages(&self) -> bool {
+        self.slots.iter().any(|s| s.entry.stage.cadence() == Cadence::Frame)
     }
 
     /// The clock, random streams and stage states (see [`RunState`]); with [`Pipeline::saved_phases`] it is a

@@ -171,6 +171,19 @@ pub struct StepContext<'a> {
     pub step: u64,
     /// This stage's own random stream, seeded from the scene seed and the stage name (deterministic).
     pub rng: &'a mut Pcg64Mcg,
+    /// Meshes and images of this output frame (frame stages push here; the driver writes them).
+    pub artifacts: &'a mut Vec<crate::artifact::Artifact>,
+}
+
+/// When a stage runs.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Cadence {
+    /// Every time step (the physics).
+    Step,
+    /// Once per output frame, after the frame's last step and before its statistics (surface extraction,
+    /// rendering): [`crate::Pipeline::frame`].
+    Frame,
 }
 
 /// What a stage sees once before the first step.
@@ -198,8 +211,13 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
         Ok(())
     }
 
-    /// Runs one step.
+    /// Runs one step (or one output frame, for a [`Cadence::Frame`] stage).
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError>;
+
+    /// Whether the stage runs every step or once per output frame. Fixed by the stage type.
+    fn cadence(&self) -> Cadence {
+        Cadence::Step
+    }
 
     /// Hidden state a checkpoint must carry for a resumed run to equal the uninterrupted one (counters, phases
     /// of a schedule), as JSON; `null` when the stage has none. Per-particle state belongs in the store as a

@@ -1,0 +1,149 @@
+//! What frame stages produce besides the store: triangle meshes and images, handed to the driver at each output
+//! frame (which writes them as PLY and PNG through volcano-io), and a temperature colour map both use.
+
+use std::sync::Arc;
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+/// A triangle mesh with per-vertex data, indexed. Triangles are counter-clockwise seen from outside (their
+/// normal points out of the enclosed volume).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mesh {
+    pub positions: Vec<Vec3>,
+    /// Unit outward normals per vertex (the negative field gradient).
+    pub normals: Vec<Vec3>,
+    /// Interpolated temperature per vertex, K (eq 12); empty when the particles carry none.
+    pub temperature_k: Vec<f32>,
+    /// Share of solid lava in the SPH average at each vertex, 0..1; empty when the particles carry no state.
+    pub solid_fraction: Vec<f32>,
+    /// Display colour per vertex (sRGB), from the temperature colour map.
+    pub colors: Vec<[u8; 3]>,
+    pub triangles: Vec<[u32; 3]>,
+}
+
+impl Mesh {
+    /// The triangle's mean vertex temperature, K (the paper's mesh temperature), when there is one.
+    pub fn triangle_temperature_k(&self, t: usize) -> Option<f32> {
+        if self.temperature_k.is_empty() {
+            return None;
+        }
+        let [a, b, c] = self.triangles[t];
+        Some((self.temperature_k[a as usize] + self.temperature_k[b as usize] + self.temperature_k[c as usize]) / 3.0)
+    }
+
+    /// Whether the triangle belongs to the solid lava surface (mean solid fraction of its vertices above 1/2).
+    pub fn triangle_is_solid(&self, t: usize) -> bool {
+        if self.solid_fraction.is_empty() {
+            return false;
+        }
+        let [a, b, c] = self.triangles[t];
+        self.solid_fraction[a as usize] + self.solid_fraction[b as usize] + self.solid_fraction[c as usize] > 1.5
+    }
+}
+
+/// An 8-bit sRGB image, rows top to bottom.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Image {
+    pub width: u32,
+    pub height: u32,
+    pub rgb: Vec<u8>,
+}
+
+/// One artifact's payload.
+#[derive(Clone, Debug)]
+pub enum ArtifactData {
+    Mesh(Arc<Mesh>),
+    Image(Arc<Image>),
+}
+
+/// An artifact of an output frame.
+#[derive(Clone, Debug)]
+pub struct Artifact {
+    /// The stage that made it (the pipeline fills it in).
+    pub stage: String,
+    pub data: ArtifactData,
+}
+
+/// A piecewise-linear colour map over temperature: stops of (temperature K, sRGB colour), ascending. Below the
+/// first stop and above the last the end colours hold.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct ColorMap {
+    pub stops: Vec<(f32, [u8; 3])>,
+}
+
+impl ColorMap {
+    /// The paper's Fig. 5 look: black-brown crust below 900 K, dark red at 1000 K, red, orange, yellow and a
+    /// yellow-white above 1400 K (the glow colours of cooling basalt).
+    pub fn lava() -> Self {
+        ColorMap {
+            stops: vec![
+                (800.0, [24, 18, 16]),
+                (950.0, [60, 22, 14]),
+                (1050.0, [150, 20, 8]),
+                (1150.0, [220, 50, 10]),
+                (1250.0, [250, 120, 20]),
+                (1350.0, [255, 200, 60]),
+                (1450.0, [255, 245, 190]),
+            ],
+        }
+    }
+
+    /// Checks the stops: at least one, finite, strictly ascending.
+    pub fn problem(&self) -> Option<String> {
+        if self.stops.is_empty() {
+            return Some("needs at least one [temperature_k, [r, g, b]] stop".into());
+        }
+        for w in self.stops.windows(2) {
+            if w[1].0.partial_cmp(&w[0].0) != Some(std::cmp::Ordering::Greater) {
+                return Some(format!("stops must ascend in temperature: {} K then {} K", w[0].0, w[1].0));
+            }
+        }
+        self.stops.iter().find(|s| !s.0.is_finite()).map(|s| format!("stop temperature {} is not finite", s.0))
+    }
+
+    /// The colour at `t_k`, linear in sRGB between stops.
+    pub fn color(&self, t_k: f32) -> [u8; 3] {
+        let s = &self.stops;
+        let Some(first) = s.first() else { return [0, 0, 0] };
+        if t_k.is_nan() || t_k <= first.0 {
+            return first.1;
+        }
+        for w in s.windows(2) {
+            if t_k <= w[1].0 {
+                let f = (t_k - w[0].0) / (w[1].0 - w[0].0);
+                let mix = |a: u8, b: u8| (f32::from(a) + f * (f32::from(b) - f32::from(a))).round() as u8;
+                return [mix(w[0].1[0], w[1].1[0]), mix(w[0].1[1], w[1].1[1]), mix(w[0].1[2], w[1].1[2])];
+            }
+        }
+        s[s.len() - 1].1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn color_map_interpolates_and_clamps() {
+        let m = ColorMap { stops: vec![(1000.0, [0, 0, 0]), (1200.0, [200, 100, 50])] };
+        assert_eq!(m.color(900.0), [0, 0, 0]);
+        assert_eq!(m.color(1100.0), [100, 50, 25]);
+        assert_eq!(m.color(1300.0), [200, 100, 50]);
+        assert_eq!(m.color(f32::NAN), [0, 0, 0]);
+        assert!(m.problem().is_none());
+        let bad = ColorMap { stops: vec![(1000.0, [0, 0, 0]), (900.0, [1, 1, 1])] };
+        assert!(bad.problem().is_some_and(|p| p.contains("ascend")));
+        assert!(ColorMap::lava().problem().is_none());
+        // Hotter is brighter along the lava map.
+        let lum = |c: [u8; 3]| u32::from(c[0]) + u32::from(c[1]) + u32::from(c[2]);
+        let l = ColorMap::lava();
+        let mut last = 0;
+        for t in (800..1500).step_by(50) {
+            let v = lum(l.color(t as f32));
+            assert!(v >= last, "luminance falls at {t} K");
+            last = v;
+        }
+    }
+}

@@ -1,0 +1,594 @@
+//! Marching cubes over the SPH volume field of a particle set, with the paper's eq 12 temperature carried in the
+//! same loop (section 5.1). Used by the `surface_extraction` stage and its benchmarks.
+//!
+//! The field at a grid vertex v is the unsmoothed SPH volume fraction f(v) = sum_j V_j W(|v - x_j|), with
+//! V_j = (2 r)^3 (the volume of a particle of radius r in the lattice it was sampled on) and Monaghan's cubic
+//! spline of compact support 2 l r (l, the smoothing length in radii: splashsurf's convention). The surface is
+//! f = iso_threshold. In the same loop every vertex gets eq 12, T_v = sum_j T_j W_vj / sum_j W_vj, and the same
+//! average of the particles' solid flag (so fluid and solid lava surfaces are told apart).
+//!
+//! Sparse and parallel: the grid is cut into blocks of 16^3 cells; a block is evaluated only when a particle's
+//! support reaches it, densely (no hashing), one block per rayon task. Each particle adds its kernel only to
+//! the vertices inside its support sphere (the x range of every grid row is solved for, not tested). Block
+//! faces are shared by construction: both neighbours sum the same particles in the same (index) order, so a
+//! shared vertex gets bitwise the same value and the mesh has no cracks; vertices on block faces are merged by
+//! their global edge key, interior ones are numbered directly.
+//!
+//! The case table is derived, not typed in: for each of the 256 corner configurations the crossing edges of
+//! every cube face are joined into oriented segments (on an ambiguous face the inside corners are kept apart;
+//! the rule depends on the face alone, so the two cubes that share a face agree), the segments chain into
+//! closed loops and each loop is fanned into triangles. Every mesh edge then has exactly two triangles: the
+//! surface is closed and manifold (away from the grid's bounds, which the field never reaches), and every
+//! triangle faces out of the fluid.
+
+use std::sync::OnceLock;
+
+use glam::{Vec3, Vec3A};
+use rayon::prelude::*;
+use volcano_core::Mesh;
+use volcano_core::kernel::{CubicSpline, Kernel};
+use volcano_core::neighbors::Grid;
+use volcano_core::scene::Aabb;
+
+/// Cells per block edge.
+const B: usize = 16;
+/// Vertices per block edge.
+const BV: usize = B + 1;
+
+/// Surface reconstruction settings (splashsurf's parameters and defaults).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SurfaceParams {
+    /// Particle radius r, m (half the sampling spacing).
+    pub particle_radius_m: f32,
+    /// Smoothing length in radii; the kernel's compact support is twice it.
+    pub smoothing_length_radii: f32,
+    /// Marching-cubes cell edge in radii.
+    pub cube_size_radii: f32,
+    /// Iso value of the volume fraction.
+    pub iso_threshold: f32,
+}
+
+impl SurfaceParams {
+    /// splashsurf's recommended settings: l = 2 r, cube 0.5 r, threshold 0.6.
+    pub fn with_radius(particle_radius_m: f32) -> Self {
+        SurfaceParams { particle_radius_m, smoothing_length_radii: 2.0, cube_size_radii: 0.5, iso_threshold: 0.6 }
+    }
+
+    pub fn support_m(&self) -> f32 {
+        2.0 * self.smoothing_length_radii * self.particle_radius_m
+    }
+
+    pub fn cube_m(&self) -> f32 {
+        self.cube_size_radii * self.particle_radius_m
+    }
+}
+
+/// The particles to mesh, with their optional temperature and solid flags (one per particle).
+#[derive(Clone, Copy, Debug)]
+pub struct SurfaceInput<'a> {
+    pub positions: &'a [Vec3A],
+    pub temperature_k: Option<&'a [f32]>,
+    pub solid: Option<&'a [bool]>,
+}
+
+/// Cube corner c sits at (c & 1, c >> 1 & 1, c >> 2 & 1).
+fn corner(c: usize) -> [usize; 3] {
+    [c & 1, (c >> 1) & 1, (c >> 2) & 1]
+}
+
+/// Cube edge e = 4 axis + k runs along `axis` from its base corner; k packs the other two coordinates (the lower
+/// axis in bit 0).
+fn edge(e: usize) -> (usize, [usize; 3]) {
+    let axis = e / 4;
+    let k = e % 4;
+    let (u, v) = match axis {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    let mut base = [0; 3];
+    base[u] = k & 1;
+    base[v] = (k >> 1) & 1;
+    (axis, base)
+}
+
+fn corner_index(c: [usize; 3]) -> usize {
+    c[0] | (c[1] << 1) | (c[2] << 2)
+}
+
+fn edge_index(axis: usize, base: [usize; 3]) -> usize {
+    let (u, v) = match axis {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    };
+    axis * 4 + base[u] + 2 * base[v]
+}
+
+fn to_vec(c: [usize; 3]) -> Vec3 {
+    Vec3::new(c[0] as f32, c[1] as f32, c[2] as f32)
+}
+
+fn edge_mid(e: usize) -> Vec3 {
+    let (axis, base) = edge(e);
+    let mut p = to_vec(base);
+    p[axis] += 0.5;
+    p
+}
+
+/// The triangles (as cube-edge triples) of one corner configuration; bit c of `case` set = corner c inside.
+fn triangulate_case(case: usize) -> Vec<[u8; 3]> {
+    let inside = |c: usize| case >> c & 1 == 1;
+    // next[e] = the crossing edge that follows e along its loop.
+    let mut next = [usize::MAX; 12];
+    for axis in 0..3 {
+        let (u, v) = match axis {
+            0 => (1, 2),
+            1 => (0, 2),
+            _ => (0, 1),
+        };
+        for side in 0..2 {
+            let mut n = Vec3::ZERO;
+            n[axis] = if side == 0 { -1.0 } else { 1.0 };
+            // The face's corners in cyclic order, and the edge from each to the next.
+            let cyc = [(0, 0), (1, 0), (1, 1), (0, 1)].map(|(a, b)| {
+                let mut c = [0; 3];
+                c[axis] = side;
+                c[u] = a;
+                c[v] = b;
+                c
+            });
+            let face_edge = |i: usize| {
+                let (p, q) = (cyc[i], cyc[(i + 1) % 4]);
+                let ax = (0..3).find(|&d| p[d] != q[d]).unwrap_or(0);
+                let mut base = p;
+                base[ax] = p[ax].min(q[ax]);
+                edge_index(ax, base)
+            };
+            let ins: Vec<bool> = cyc.iter().map(|&c| inside(corner_index(c))).collect();
+            let crossings: Vec<usize> = (0..4).filter(|&i| ins[i] != ins[(i + 1) % 4]).collect();
+            let mut segments: Vec<(usize, usize, [usize; 3])> = Vec::new();
+            match crossings.len() {
+                2 => {
+                    let c = cyc[(0..4).find(|&i| ins[i]).unwrap_or(0)];
+                    segments.push((face_edge(crossings[0]), face_edge(crossings[1]), c));
+                }
+                4 => {
+                    // Ambiguous face: cut every inside corner off on its own.
+                    for i in (0..4).filter(|&i| ins[i]) {
+                        segments.push((face_edge((i + 3) % 4), face_edge(i), cyc[i]));
+                    }
+                }
+                _ => {}
+            }
+            for (a, b, c) in segments {
+                // Orient so that (q - p) x n points towards the inside corner.
+                let (p, q) = (edge_mid(a), edge_mid(b));
+                let (from, to) = if (q - p).cross(n).dot(to_vec(c) - p) > 0.0 { (a, b) } else { (b, a) };
+                next[from] = to;
+            }
+        }
+    }
+    let mut tris = Vec::new();
+    let mut seen = [false; 12];
+    for start in 0..12 {
+        if next[start] == usize::MAX || seen[start] {
+            continue;
+        }
+        let mut lp = Vec::new();
+        let mut e = start;
+        while !seen[e] {
+            seen[e] = true;
+            lp.push(e);
+            e = next[e];
+        }
+        for i in 1..lp.len().saturating_sub(1) {
+            tris.push([lp[0] as u8, lp[i] as u8, lp[i + 1] as u8]);
+        }
+    }
+    tris
+}
+
+/// The 256 cases, derived once.
+pub fn case_table() -> &'static [Vec<[u8; 3]>] {
+    static TABLE: OnceLock<Vec<Vec<[u8; 3]>>> = OnceLock::new();
+    TABLE.get_or_init(|| (0..256).map(triangulate_case).collect())
+}
+
+/// One block's mesh before merging. Vertex keys are global edge ids; `boundary` marks vertices on a block face
+/// (the only ones another block can also create).
+#[derive(Default)]
+struct BlockMesh {
+    keys: Vec<u64>,
+    boundary: Vec<bool>,
+    positions: Vec<Vec3>,
+    temperature_k: Vec<f32>,
+    solid: Vec<f32>,
+    triangles: Vec<[u32; 3]>,
+}
+
+/// Reusable per-thread buffers of one block.
+struct Scratch {
+    w: Vec<f32>,
+    wt: Vec<f32>,
+    ws: Vec<f32>,
+    edge_vertex: Vec<u32>,
+}
+
+impl Scratch {
+    fn new() -> Self {
+        let n = BV * BV * BV;
+        Scratch { w: vec![0.0; n], wt: vec![0.0; n], ws: vec![0.0; n], edge_vertex: vec![u32::MAX; 3 * n] }
+    }
+}
+
+/// The grid: origin index (in cells) and vertex counts per axis.
+#[derive(Clone, Copy)]
+struct McGrid {
+    origin: Vec3A,
+    cube: f32,
+    /// Vertices per axis.
+    n: [usize; 3],
+    /// Blocks per axis.
+    nb: [usize; 3],
+}
+
+/// Reconstructs the surface of `input` (positions, normals, temperature, solid fraction and triangles; colours
+/// are left to the caller). An empty input gives an empty mesh.
+pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Mesh {
+    let x = input.positions;
+    if x.is_empty() {
+        return Mesh::default();
+    }
+    let h = params.support_m();
+    let cube = params.cube_m();
+    let (lo, hi) = x
+        .par_iter()
+        .fold(|| (Vec3A::splat(f32::INFINITY), Vec3A::splat(f32::NEG_INFINITY)), |(a, b), p| (a.min(*p), b.max(*p)))
+        .reduce(
+            || (Vec3A::splat(f32::INFINITY), Vec3A::splat(f32::NEG_INFINITY)),
+            |(a, b), (c, d)| (a.min(c), b.max(d)),
+        );
+    // One spare cell beyond the support on each side, so the outermost vertices are outside (f = 0).
+    let i0 = ((lo - Vec3A::splat(h)) / cube).floor() - Vec3A::ONE;
+    let i1 = ((hi + Vec3A::splat(h)) / cube).ceil() + Vec3A::ONE;
+    let origin = i0 * cube;
+    let cells = (i1 - i0).to_array().map(|c| c.max(1.0) as usize);
+    let grid = McGrid { origin, cube, n: cells.map(|c| c + 1), nb: cells.map(|c| c.div_ceil(B)) };
+
+    // (block, particle) pairs for every block a particle's support reaches, sorted by block then particle.
+    let h_cells = h / cube;
+    let pairs = {
+        let mut pairs: Vec<u64> = x
+            .par_iter()
+            .enumerate()
+            .flat_map_iter(|(j, p)| {
+                let g = (*p - origin) / cube;
+                let lo = (g - Vec3A::splat(h_cells)).ceil().max(Vec3A::ZERO).to_array().map(|v| v as usize);
+                let hi = (g + Vec3A::splat(h_cells)).floor().to_array().map(|v| v as usize);
+                let b_lo = lo.map(|v| v.saturating_sub(1) / B);
+                let b_hi: [usize; 3] = std::array::from_fn(|d| (hi[d] / B).min(grid.nb[d] - 1));
+                let nb = grid.nb;
+                (b_lo[2]..=b_hi[2]).flat_map(move |bz| {
+                    (b_lo[1]..=b_hi[1]).flat_map(move |by| {
+                        (b_lo[0]..=b_hi[0]).map(move |bx| ((((bz * nb[1] + by) * nb[0] + bx) as u64) << 32) | j as u64)
+                    })
+                })
+            })
+            .collect();
+        pairs.par_sort_unstable();
+        pairs
+    };
+    // Runs of equal block ids.
+    let mut runs: Vec<(usize, usize)> = Vec::new();
+    let mut s = 0;
+    for k in 1..=pairs.len() {
+        if k == pairs.len() || pairs[k] >> 32 != pairs[s] >> 32 {
+            runs.push((s, k));
+            s = k;
+        }
+    }
+    let norm = {
+        let v = (2.0 * params.particle_radius_m).powi(3);
+        v * 8.0 / (std::f32::consts::PI * h * h * h)
+    };
+    let threshold = params.iso_threshold / norm;
+    let volume_factor = relative_volumes(x, lo, hi, h, norm);
+    let table = case_table();
+    let blocks: Vec<BlockMesh> = runs
+        .par_iter()
+        .map_init(Scratch::new, |scratch, &(a, b)| {
+            let block = (pairs[a] >> 32) as usize;
+            let members = pairs[a..b].iter().map(|p| (*p & 0xffff_ffff) as usize);
+            block_mesh(input, &volume_factor, &grid, h_cells, threshold, block, members, scratch, table)
+        })
+        .collect();
+    merge(blocks)
+}
+
+/// Each particle's volume relative to (2 r)^3: rho_0 / rho_j with rho_j the SPH density of the particles
+/// with the same kernel (splashsurf's convention: a particle at the surface, with fewer neighbours, counts for a
+/// larger volume, so the iso surface sits where the particles' volume ends).
+fn relative_volumes(x: &[Vec3A], lo: Vec3A, hi: Vec3A, h: f32, norm: f32) -> Vec<f32> {
+    let domain = Aabb { min: lo - Vec3A::splat(h), max: hi + Vec3A::splat(h) };
+    let Ok(grid) = Grid::build(x, None, &domain, h) else {
+        return vec![1.0; x.len()];
+    };
+    let kernel = CubicSpline::new(h);
+    let v = norm / kernel.w0();
+    x.par_iter()
+        .map(|p| {
+            let mut sum = 0.0f32;
+            grid.for_each_candidate(*p, h, |_, q| sum += kernel.w(p.distance(q)));
+            1.0 / (v * sum).max(1e-6)
+        })
+        .collect()
+}
+
+/// Evaluates one block's field and marches its cells.
+#[allow(clippy::too_many_arguments)]
+fn block_mesh(
+    input: &SurfaceInput<'_>,
+    volume_factor: &[f32],
+    grid: &McGrid,
+    h_cells: f32,
+    threshold: f32,
+    block: usize,
+    members: impl Iterator<Item = usize>,
+    scratch: &mut Scratch,
+    table: &[Vec<[u8; 3]>],
+) -> BlockMesh {
+    let bx = block % grid.nb[0];
+    let by = (block / grid.nb[0]) % grid.nb[1];
+    let bz = block / (grid.nb[0] * grid.nb[1]);
+    let base = [bx * B, by * B, bz * B];
+    // Vertices of this block per axis (the last block may be cut by the grid).
+    let len: [usize; 3] = std::array::from_fn(|d| (grid.n[d] - base[d]).min(BV));
+    let Scratch { w, wt, ws, edge_vertex } = scratch;
+    w.fill(0.0);
+    let with_t = input.temperature_k.is_some();
+    let with_s = input.solid.is_some();
+    if with_t {
+        wt.fill(0.0);
+    }
+    if with_s {
+        ws.fill(0.0);
+    }
+    let h2 = h_cells * h_cells;
+    let inv_h = 1.0 / h_cells;
+    let base_f = Vec3A::new(base[0] as f32, base[1] as f32, base[2] as f32);
+    for j in members {
+        // The particle in block-local cell units.
+        let g = (input.positions[j] - grid.origin) / grid.cube - base_f;
+        let vf = volume_factor[j];
+        let t = input.temperature_k.map_or(0.0, |t| t[j]);
+        let s = input.solid.map_or(0.0, |s| if s[j] { 1.0 } else { 0.0 });
+        let z0 = (g.z - h_cells).ceil().max(0.0) as usize;
+        let z1 = ((g.z + h_cells).floor() as isize).min(len[2] as isize - 1);
+        if z1 < z0 as isize {
+            continue;
+        }
+        for z in z0..=z1 as usize {
+            let dz = z as f32 - g.z;
+            let y0 = (g.y - h_cells).ceil().max(0.0) as usize;
+            let y1 = ((g.y + h_cells).floor() as isize).min(len[1] as isize - 1);
+            if y1 < 0 {
+                continue;
+            }
+            for y in y0..=y1 as usize {
+                let dy = y as f32 - g.y;
+                let r2yz = dy * dy + dz * dz;
+                let left = h2 - r2yz;
+                if left <= 0.0 {
+                    continue;
+                }
+                let half = left.sqrt();
+                let x0 = (g.x - half).ceil().max(0.0) as usize;
+                let x1 = ((g.x + half).floor() as isize).min(len[0] as isize - 1);
+                if x1 < x0 as isize {
+                    continue;
+                }
+                let row = (z * BV + y) * BV;
+                for xi in x0..=x1 as usize {
+                    let dx = xi as f32 - g.x;
+                    let q = (dx * dx + r2yz).sqrt() * inv_h;
+                    // Monaghan's cubic spline without its constant (applied in the threshold).
+                    let k = if q <= 0.5 {
+                        6.0 * q * q * (q - 1.0) + 1.0
+                    } else {
+                        let u = (1.0 - q).max(0.0);
+                        2.0 * u * u * u
+                    };
+                    let k = k * vf;
+                    let i = row + xi;
+                    w[i] += k;
+                    if with_t {
+                        wt[i] += k * t;
+                    }
+                    if with_s {
+                        ws[i] += k * s;
+                    }
+                }
+            }
+        }
+    }
+
+    let mut out = BlockMesh::default();
+    edge_vertex.fill(u32::MAX);
+    let cells: [usize; 3] = std::array::from_fn(|d| len[d].saturating_sub(1).min(B));
+    let idx = |x: usize, y: usize, z: usize| (z * BV + y) * BV + x;
+    for z in 0..cells[2] {
+        for y in 0..cells[1] {
+            for xc in 0..cells[0] {
+                let mut case = 0usize;
+                for c in 0..8 {
+                    let [ox, oy, oz] = corner(c);
+                    if w[idx(xc + ox, y + oy, z + oz)] >= threshold {
+                        case |= 1 << c;
+                    }
+                }
+                if case == 0 || case == 255 {
+                    continue;
+                }
+                for tri in &table[case] {
+                    let mut v = [0u32; 3];
+                    for (slot, &e) in v.iter_mut().zip(tri) {
+                        let (axis, eb) = edge(e as usize);
+                        let (vx, vy, vz) = (xc + eb[0], y + eb[1], z + eb[2]);
+                        let key_local = 3 * idx(vx, vy, vz) + axis;
+                        if edge_vertex[key_local] == u32::MAX {
+                            edge_vertex[key_local] = out.positions.len() as u32;
+                            let a = idx(vx, vy, vz);
+                            let mut q = [vx, vy, vz];
+                            q[axis] += 1;
+                            let b = idx(q[0], q[1], q[2]);
+                            let (fa, fb) = (w[a], w[b]);
+                            let f = ((threshold - fa) / (fb - fa)).clamp(0.0, 1.0);
+                            let mut p = Vec3::new(vx as f32, vy as f32, vz as f32);
+                            p[axis] += f;
+                            out.positions.push(Vec3::from(grid.origin) + (p + Vec3::from(base_f)) * grid.cube);
+                            // Eq 12 at both ends (an end without particles takes the other's value), then linear.
+                            let avg = |num: &[f32]| {
+                                let ta = if fa > 0.0 { num[a] / fa } else { num[b] / fb };
+                                let tb = if fb > 0.0 { num[b] / fb } else { ta };
+                                ta + f * (tb - ta)
+                            };
+                            if with_t {
+                                out.temperature_k.push(avg(wt));
+                            }
+                            if with_s {
+                                out.solid.push(avg(ws));
+                            }
+                            let gv = [base[0] + vx, base[1] + vy, base[2] + vz];
+                            let global = (gv[2] * grid.n[1] + gv[1]) * grid.n[0] + gv[0];
+                            out.keys.push(3 * global as u64 + axis as u64);
+                            let local = [vx, vy, vz];
+                            out.boundary.push((0..3).any(|d| d != axis && (local[d] == 0 || local[d] == B)));
+                        }
+                        *slot = edge_vertex[key_local];
+                    }
+                    out.triangles.push(v);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Concatenates the blocks, merges vertices on block faces by key, and computes area-weighted normals.
+fn merge(blocks: Vec<BlockMesh>) -> Mesh {
+    let mut vstart = Vec::with_capacity(blocks.len() + 1);
+    let mut tstart = Vec::with_capacity(blocks.len() + 1);
+    let (mut nv, mut nt) = (0usize, 0usize);
+    for b in &blocks {
+        vstart.push(nv);
+        tstart.push(nt);
+        nv += b.positions.len();
+        nt += b.triangles.len();
+    }
+    // canonical[v]: the first provisional vertex with v's key (itself for interior vertices).
+    let mut canonical: Vec<u32> = (0..nv as u32).collect();
+    let mut shared: Vec<(u64, u32)> = blocks
+        .iter()
+        .zip(&vstart)
+        .flat_map(|(b, &s)| {
+            b.keys
+                .iter()
+                .zip(&b.boundary)
+                .enumerate()
+                .filter(|(_, (_, on))| **on)
+                .map(move |(i, (k, _))| (*k, (s + i) as u32))
+        })
+        .collect();
+    shared.par_sort_unstable();
+    for run in shared.chunk_by(|a, b| a.0 == b.0) {
+        for &(_, v) in &run[1..] {
+            canonical[v as usize] = run[0].1;
+        }
+    }
+    let mut new_index = vec![u32::MAX; nv];
+    let mut count = 0u32;
+    for v in 0..nv {
+        if canonical[v] as usize == v {
+            new_index[v] = count;
+            count += 1;
+        }
+    }
+    let with_t = blocks.iter().any(|b| !b.temperature_k.is_empty());
+    let with_s = blocks.iter().any(|b| !b.solid.is_empty());
+    let mut mesh = Mesh {
+        positions: Vec::with_capacity(count as usize),
+        temperature_k: Vec::with_capacity(if with_t { count as usize } else { 0 }),
+        solid_fraction: Vec::with_capacity(if with_s { count as usize } else { 0 }),
+        triangles: Vec::with_capacity(nt),
+        ..Default::default()
+    };
+    for (b, &s) in blocks.iter().zip(&vstart) {
+        for i in 0..b.positions.len() {
+            if canonical[s + i] as usize == s + i {
+                mesh.positions.push(b.positions[i]);
+                if with_t {
+                    mesh.temperature_k.push(b.temperature_k[i]);
+                }
+                if with_s {
+                    mesh.solid_fraction.push(b.solid[i]);
+                }
+            }
+        }
+    }
+    for (b, &s) in blocks.iter().zip(&vstart) {
+        for t in &b.triangles {
+            let m = t.map(|v| new_index[canonical[s + v as usize] as usize]);
+            if m[0] != m[1] && m[1] != m[2] && m[0] != m[2] {
+                mesh.triangles.push(m);
+            }
+        }
+    }
+    let mut normals = vec![Vec3::ZERO; mesh.positions.len()];
+    for t in &mesh.triangles {
+        let [a, b, c] = t.map(|v| mesh.positions[v as usize]);
+        let n = (b - a).cross(c - a);
+        for &v in t {
+            normals[v as usize] += n;
+        }
+    }
+    mesh.normals = normals.into_iter().map(|n| n.normalize_or_zero()).collect();
+    mesh
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every case's triangles close up: each edge of the case's polygons is used once in each direction, except
+    /// edges on the cube faces, which must appear once (their twin is in the neighbouring cube).
+    #[test]
+    fn case_table_polygons_are_closed_and_oriented() {
+        for (case, tris) in case_table().iter().enumerate() {
+            let crossing = (0..12)
+                .filter(|&e| {
+                    let (axis, b) = edge(e);
+                    let mut q = b;
+                    q[axis] += 1;
+                    (case >> corner_index(b) & 1) != (case >> corner_index(q) & 1)
+                })
+                .count();
+            // Each crossing point belongs to exactly one loop: the triangles use every crossing edge.
+            let mut used = [false; 12];
+            for t in tris {
+                for &e in t {
+                    used[e as usize] = true;
+                }
+            }
+            assert_eq!(used.iter().filter(|u| **u).count(), crossing, "case {case}");
+            if case == 0 || case == 255 {
+                assert!(tris.is_empty());
+            }
+        }
+        // Corner 0 alone inside: one triangle facing away from it.
+        let t = &case_table()[1];
+        assert_eq!(t.len(), 1);
+        let [a, b, c] = t[0].map(|e| edge_mid(e as usize));
+        assert!((b - a).cross(c - a).dot(Vec3::ONE) > 0.0);
+    }
+}

@@ -1,0 +1,175 @@
+//! Surface extraction (the paper's section 5.1): once per output frame, marching cubes over the lava particles'
+//! SPH volume field, with every grid vertex's temperature from eq 12 (T_v = sum_j T_j W_vj / sum_j W_vj)
+//! computed in the same loop, interpolated linearly to the surface vertices; the mean of a triangle's three
+//! vertices is its temperature. Vertices are coloured by a temperature colour map like Fig. 5 (configurable).
+//! Each vertex also carries the solid share of the same average, so the fluid and the solid lava surfaces are
+//! told apart (a triangle is solid when its vertices' mean share is above 1/2). See [`crate::marching_cubes`].
+//!
+//! Frame stage: runs after the last step of every output frame. The mesh goes to the driver (a binary PLY per
+//! frame, `<out>/<stage name>/NNNNN.ply`) and to the resource `surface` for the `render` stage.
+//!
+//! Reports `vertices` and `triangles`.
+//!
+//! Accesses: reads `lava.position` (and `lava.temperature`, `lava.state` unless `temperature` / `state` are
+//! false); writes resource `surface`.
+
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo};
+use volcano_core::{
+    Artifact, ArtifactData, ColorMap, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
+    StepContext, attrs,
+};
+
+use crate::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
+
+/// The resource holding the latest frame's surface (`Arc<Mesh>`).
+pub const SURFACE_RESOURCE: &str = "surface";
+
+fn two() -> f32 {
+    2.0
+}
+fn half() -> f32 {
+    0.5
+}
+fn iso() -> f32 {
+    0.6
+}
+fn yes() -> bool {
+    true
+}
+
+/// `type = "surface_extraction"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurfaceExtraction {
+    /// Particle radius, m (default: half the scene spacing).
+    #[serde(default)]
+    pub particle_radius_m: Option<f32>,
+    /// Smoothing length in particle radii; the kernel support is twice it.
+    #[serde(default = "two")]
+    pub smoothing_length_radii: f32,
+    /// Marching-cubes cell size in particle radii (0.5 is splashsurf's recommendation; 1.0 is 8x cheaper).
+    #[serde(default = "half")]
+    pub cube_size_radii: f32,
+    /// Iso value of the particle volume fraction.
+    #[serde(default = "iso")]
+    pub iso_threshold: f32,
+    /// Carry eq 12's temperature (reads `lava.temperature`).
+    #[serde(default = "yes")]
+    pub temperature: bool,
+    /// Carry the solid share (reads `lava.state`).
+    #[serde(default = "yes")]
+    pub state: bool,
+    /// Colour map stops as [[temperature_k, [r, g, b]], ...], ascending (default: the lava map of Fig. 5).
+    #[serde(default = "ColorMap::lava")]
+    pub color_map: ColorMap,
+    /// Hand the mesh to the driver to write as PLY (false: only for `render`).
+    #[serde(default = "yes")]
+    pub write_mesh: bool,
+}
+
+impl SurfaceExtraction {
+    /// The reconstruction settings for a scene.
+    pub fn params(&self, scene: &SceneConfig) -> SurfaceParams {
+        SurfaceParams {
+            particle_radius_m: self.particle_radius_m.unwrap_or(0.5 * scene.spacing_m),
+            smoothing_length_radii: self.smoothing_length_radii,
+            cube_size_radii: self.cube_size_radii,
+            iso_threshold: self.iso_threshold,
+        }
+    }
+}
+
+#[typetag::serde(name = "surface_extraction")]
+impl Stage for SurfaceExtraction {
+    fn accesses(&self) -> Vec<Access> {
+        let mut a = vec![Access::read(Phase::Lava, attrs::POSITION)];
+        if self.temperature {
+            a.push(Access::read(Phase::Lava, attrs::TEMPERATURE));
+        }
+        if self.state {
+            a.push(Access::read(Phase::Lava, attrs::STATE));
+        }
+        a.push(Access::write_resource(SURFACE_RESOURCE));
+        a
+    }
+
+    fn cadence(&self) -> Cadence {
+        Cadence::Frame
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {
+            if !ok {
+                p.push(ParamProblem { key, value, message: message.into() });
+            }
+        };
+        if let Some(r) = self.particle_radius_m {
+            bad(r.is_finite() && r > 0.0, "particle_radius_m", r.to_string(), "must be > 0 m");
+        }
+        let l = self.smoothing_length_radii;
+        bad(l.is_finite() && l >= 0.5, "smoothing_length_radii", l.to_string(), "must be >= 0.5 radii");
+        let c = self.cube_size_radii;
+        bad(
+            c.is_finite() && c >= 0.05 && c <= 2.0 * l,
+            "cube_size_radii",
+            c.to_string(),
+            "must be between 0.05 radii and the kernel support (2 x smoothing_length_radii)",
+        );
+        let t = self.iso_threshold;
+        bad(t.is_finite() && t > 0.0 && t < 1.0, "iso_threshold", t.to_string(), "must be in (0, 1)");
+        if let Some(m) = self.color_map.problem() {
+            bad(false, "color_map", format!("{:?}", self.color_map.stops), &m);
+        }
+        p
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let params = self.params(ctx.scene);
+        let lava = ctx.store.phase(Phase::Lava);
+        let positions = lava.vec3(attrs::POSITION.name)?;
+        let temperature_k = if self.temperature { Some(lava.f32(attrs::TEMPERATURE.name)?) } else { None };
+        let solid: Option<Vec<bool>> = if self.state {
+            Some(lava.u8(attrs::STATE.name)?.iter().map(|s| attrs::is_solid(*s)).collect())
+        } else {
+            None
+        };
+        let input = SurfaceInput { positions, temperature_k, solid: solid.as_deref() };
+        let mut mesh: Mesh = reconstruct(&input, &params);
+        mesh.colors = if mesh.temperature_k.is_empty() {
+            vec![self.color_map.color(f32::INFINITY); mesh.positions.len()]
+        } else {
+            mesh.temperature_k.iter().map(|t| self.color_map.color(*t)).collect()
+        };
+        let report = StageReport::default()
+            .counter("vertices", mesh.positions.len() as f64)
+            .counter("triangles", mesh.triangles.len() as f64);
+        let mesh = Arc::new(mesh);
+        if self.write_mesh {
+            ctx.artifacts.push(Artifact { stage: String::new(), data: ArtifactData::Mesh(mesh.clone()) });
+        }
+        ctx.resources.insert(SURFACE_RESOURCE, mesh);
+        Ok(report)
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "surface_extraction",
+        summary: "per frame: marching cubes over the lava with eq 12 temperatures and a colour map (sec. 5.1)",
+        params: &[
+            ParamInfo { name: "particle_radius_m", unit: "m", default: Some("spacing / 2"), doc: "particle radius" },
+            ParamInfo { name: "smoothing_length_radii", unit: "1", default: Some("2.0"), doc: "kernel support / 2" },
+            ParamInfo { name: "cube_size_radii", unit: "1", default: Some("0.5"), doc: "cell edge" },
+            ParamInfo { name: "iso_threshold", unit: "1", default: Some("0.6"), doc: "iso value of the volume fraction" },
+            ParamInfo { name: "temperature", unit: "", default: Some("true"), doc: "carry eq 12's temperature" },
+            ParamInfo { name: "state", unit: "", default: Some("true"), doc: "carry the solid share" },
+            ParamInfo { name: "color_map", unit: "K, sRGB", default: Some("lava (Fig. 5)"), doc: "[[T, [r, g, b]], ...]" },
+            ParamInfo { name: "write_mesh", unit: "", default: Some("true"), doc: "write a PLY mesh per frame" },
+        ],
+        example: "cube_size_radii = 1.0",
+    }
+}
