@@ -2,6 +2,7 @@
 //! `volcano run` is [`run`]; the CLI in `main.rs` is a thin layer over this module.
 
 pub mod compare;
+pub mod surface;
 pub mod sweep;
 
 use std::path::{Path, PathBuf};
@@ -14,9 +15,9 @@ use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSourc
 use volcano_io::run_log::{LogError, RunLog, RunMeta};
 
 /// The pipeline `volcano run` uses without a file.
-pub const DEFAULT_PIPELINE: &str = include_str!("../pipelines/dam_break.toml");
+pub const DEFAULT_PIPELINE: &str = include_str!("../pipelines/eruption_small.toml");
 /// The name it has in messages and logs.
-pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/dam_break.toml>";
+pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/eruption_small.toml>";
 
 /// Links every stage crate, so all stage types are registered. Returns the number of stage types.
 pub fn link_stages() -> usize {
@@ -83,6 +84,8 @@ pub struct RunOutcome {
     pub frames: u64,
     pub wall_s: f64,
     pub stages: Vec<StageTotal>,
+    /// Per frame stage (surface extraction, rendering) its total over all output frames.
+    pub frame_stages: Vec<StageTotal>,
     /// [`Pipeline::state_hash`] at the end: equal for equal runs (same pipeline, seed and thread count).
     pub state_hash: u64,
     /// Checkpoints written, in order.
@@ -107,6 +110,8 @@ pub enum RunFailure {
     Panic { stage: String, step: u64, message: String, log_path: PathBuf },
     #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
     Interrupted { step: u64, time_s: f64, log_path: PathBuf },
+    #[error("{source}; the run log is complete in {}", .log_path.display())]
+    FrameFile { source: volcano_io::frame_files::FrameFileError, log_path: PathBuf },
     #[error(transparent)]
     Checkpoint(#[from] CheckpointError),
     #[error("checkpoint {}: {message}", .path.display())]
@@ -197,19 +202,16 @@ fn drive(
     let start = Instant::now();
     let every = pipeline.scene().output_every_s;
     let mut totals: Vec<StageTotal> = Vec::new();
-    let write_frame = |log: &mut RunLog, p: &Pipeline, frame: u64| -> Result<(), LogError> {
-        log.log_stats(frame, &p.stats())?;
-        log.log_particles(p.time_s(), p.store())
-    };
+    let mut book = FrameBook::new(&pipeline, opts);
     // Output frame k is due at k * every (a product, not a running sum, so the times do not drift). A resumed
     // log starts with the checkpoint's frame again, under its number.
     let (mut frames, mut next_k) = match &resumed {
         Some(r) => {
-            write_frame(&mut log, &pipeline, r.frames_written.saturating_sub(1))?;
+            book.write(&mut log, &mut pipeline, bar.as_ref(), r.frames_written.saturating_sub(1))?;
             (r.frames_written, r.next_frame)
         }
         None => {
-            write_frame(&mut log, &pipeline, 0)?;
+            book.write(&mut log, &mut pipeline, bar.as_ref(), 0)?;
             (1, 1)
         }
     };
@@ -221,7 +223,7 @@ fn drive(
     while !pipeline.finished() && opts.max_steps.is_none_or(|m| steps < m) {
         if interrupt.load(Ordering::SeqCst) {
             let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
-            write_frame(&mut log, &pipeline, frames)?;
+            book.write(&mut log, &mut pipeline, bar.as_ref(), frames)?;
             log.log_event(time_s, step, "interrupted", "interrupted by the user (Ctrl-C)")?;
             log.finish()?;
             return Err(RunFailure::Interrupted { step, time_s, log_path });
@@ -232,11 +234,7 @@ fn drive(
         let rec = match stepped {
             Ok(Ok(r)) => r,
             Err(panic) => {
-                let what = panic
-                    .downcast_ref::<String>()
-                    .cloned()
-                    .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                    .unwrap_or_else(|| "unknown panic".into());
+                let what = panic_text(&*panic);
                 let stage = pipeline.current_stage().unwrap_or("(between stages)").to_string();
                 let (step, time_s) = (pipeline.step_index(), pipeline.time_s());
                 log.log_event(time_s, step, "error", &format!("stage `{stage}` panicked: {what}"))?;
@@ -257,6 +255,7 @@ fn drive(
             }
         };
         steps += 1;
+        book.add_step(&rec);
         for s in &rec.stages {
             match totals.iter_mut().find(|t| t.name == s.name) {
                 Some(t) => t.total_s += s.wall_s,
@@ -265,7 +264,7 @@ fn drive(
         }
         log.log_step(&rec)?;
         if pipeline.time_s() >= next_output - 1e-9 * every || pipeline.finished() {
-            write_frame(&mut log, &pipeline, frames)?;
+            book.write(&mut log, &mut pipeline, bar.as_ref(), frames)?;
             frames += 1;
             while next_k as f64 * every <= pipeline.time_s() + 1e-9 * every {
                 next_k += 1;
@@ -328,10 +327,163 @@ fn drive(
         frames,
         wall_s: start.elapsed().as_secs_f64(),
         stages: totals,
+        frame_stages: book.totals,
         state_hash,
         checkpoints,
         pipeline,
     })
+}
+
+/// The driver's bookkeeping between output frames: steps and stage wall time since the last frame, for the
+/// paper's Table 2 columns, and the writing of a frame (frame stages, their files, statistics, particles).
+struct FrameBook {
+    out_dir: PathBuf,
+    print: bool,
+    steps: u64,
+    simulation_s: f64,
+    stage_s: std::collections::BTreeMap<String, f64>,
+    /// Stage names by role in Table 2.
+    heat_transition: Vec<String>,
+    surface: Vec<String>,
+    printed_header: bool,
+    /// Frame stage totals.
+    totals: Vec<StageTotal>,
+}
+
+impl FrameBook {
+    fn new(p: &Pipeline, opts: &RunOptions) -> Self {
+        let named = |types: &[&str]| {
+            p.stages().filter(|e| types.contains(&e.type_name())).map(|e| e.name.clone()).collect::<Vec<_>>()
+        };
+        FrameBook {
+            out_dir: opts.out_dir.clone(),
+            print: opts.progress,
+            steps: 0,
+            simulation_s: 0.0,
+            stage_s: Default::default(),
+            heat_transition: named(&["heat", "state_transition"]),
+            surface: named(&["surface_extraction"]),
+            printed_header: false,
+            totals: Vec::new(),
+        }
+    }
+
+    fn add_step(&mut self, rec: &volcano_core::StepRecord) {
+        self.steps += 1;
+        self.simulation_s += rec.wall_s;
+        for s in &rec.stages {
+            *self.stage_s.entry(s.name.clone()).or_default() += s.wall_s;
+        }
+    }
+
+    /// Runs the frame stages, writes their files, and logs the statistics, the particles and the Table 2 row.
+    /// A failing frame stage or file ends the run with the log finished.
+    fn write(
+        &mut self,
+        log: &mut RunLog,
+        p: &mut Pipeline,
+        bar: Option<&indicatif::ProgressBar>,
+        frame: u64,
+    ) -> Result<(), RunFailure> {
+        let log_path = log.path().to_path_buf();
+        let mut files = Vec::new();
+        let mut frame_stages = Vec::new();
+        if p.has_frame_stages() {
+            let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| p.frame()));
+            let (step, time_s) = (p.step_index(), p.time_s());
+            let rec = match ran {
+                Ok(Ok(r)) => r,
+                Ok(Err(e)) => {
+                    log.log_event(time_s, step, "error", &e.to_string())?;
+                    log.finish()?;
+                    return Err(RunFailure::Run { source: e, step, log_path });
+                }
+                Err(panic) => {
+                    let message = panic_text(&*panic);
+                    let stage = p.current_stage().unwrap_or("(frame)").to_string();
+                    log.log_event(time_s, step, "error", &format!("stage `{stage}` panicked: {message}"))?;
+                    log.finish()?;
+                    return Err(RunFailure::Panic { stage, step, message, log_path });
+                }
+            };
+            for a in &rec.artifacts {
+                match volcano_io::frame_files::write_artifact(&self.out_dir, frame, time_s, a) {
+                    Ok(path) => files.push(path),
+                    Err(e) => {
+                        log.log_event(time_s, step, "error", &e.to_string())?;
+                        log.finish()?;
+                        return Err(RunFailure::FrameFile { source: e, log_path });
+                    }
+                }
+            }
+            for t in &rec.stages {
+                match self.totals.iter_mut().find(|s| s.name == t.name) {
+                    Some(s) => s.total_s += t.wall_s,
+                    None => self.totals.push(StageTotal { name: t.name.clone(), total_s: t.wall_s }),
+                }
+            }
+            frame_stages = rec.stages;
+        }
+        let stats = p.stats();
+        log.log_stats(frame, &stats)?;
+        log.log_particles(p.time_s(), p.store())?;
+        let count = |m: &std::collections::BTreeMap<String, u64>, k: &str| m.get(k).copied().unwrap_or(0);
+        let sum = |names: &[String], from: &dyn Fn(&str) -> f64| names.iter().map(|n| from(n)).sum::<f64>();
+        let heat_s = sum(&self.heat_transition, &|n| self.stage_s.get(n).copied().unwrap_or(0.0));
+        let surface_s =
+            sum(&self.surface, &|n| frame_stages.iter().filter(|t| t.name == n).map(|t| t.wall_s).sum::<f64>());
+        let lava_total = count(&stats.counts, "lava");
+        let row = serde_json::json!({
+            "frame": frame,
+            "time_s": p.time_s(),
+            "step": p.step_index(),
+            "steps": self.steps,
+            "lava_fluid": stats.lava_states.get("fluid").copied().unwrap_or(lava_total),
+            "lava_solid": count(&stats.lava_states, "solid"),
+            "lava_total": lava_total,
+            "mountain": count(&stats.counts, "boundary"),
+            "smoke": count(&stats.counts, "smoke"),
+            "heat_transition_s": heat_s,
+            "simulation_s": self.simulation_s,
+            "surface_s": surface_s,
+            "frame_stages": frame_stages,
+            "files": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+        });
+        log.log_frame(p.time_s(), &row)?;
+        if self.print && p.has_frame_stages() {
+            let mut text = String::new();
+            if !self.printed_header {
+                text += "frame   time s  lava fluid  lava solid  lava total  mountain   smoke  heat+trans s  simulation s  surface s\n";
+                self.printed_header = true;
+            }
+            text += &format!(
+                "{frame:>5} {:>8.3} {:>11} {:>11} {:>11} {:>9} {:>7} {heat_s:>13.3} {:>13.3} {surface_s:>10.3}",
+                p.time_s(),
+                row["lava_fluid"],
+                row["lava_solid"],
+                lava_total,
+                row["mountain"],
+                row["smoke"],
+                self.simulation_s,
+            );
+            match bar {
+                Some(b) if !b.is_hidden() => b.println(text),
+                _ => println!("{text}"),
+            }
+        }
+        self.steps = 0;
+        self.simulation_s = 0.0;
+        self.stage_s.clear();
+        Ok(())
+    }
+}
+
+fn panic_text(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "unknown panic".into())
 }
 
 fn progress_bar(enabled: bool, end_time_s: f64) -> Option<indicatif::ProgressBar> {
@@ -367,6 +519,20 @@ pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
         100.0,
         if steps > 0 { 1000.0 * total / steps as f64 } else { 0.0 }
     );
+    out
+}
+
+/// The table of the frame stages after a run: total and per output frame.
+pub fn frame_stage_table(stages: &[StageTotal], frames: u64) -> String {
+    if stages.is_empty() {
+        return String::new();
+    }
+    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(11).max(11);
+    let mut out = format!("{:<width$}  {:>10}  {:>12}\n", "frame stage", "total s", "ms/frame");
+    for s in stages {
+        let per = if frames > 0 { 1000.0 * s.total_s / frames as f64 } else { 0.0 };
+        out += &format!("{:<width$}  {:>10.4}  {per:>12.2}\n", s.name, s.total_s);
+    }
     out
 }
 

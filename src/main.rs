@@ -118,6 +118,34 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Reconstruct the surface of a particle file (PLY) with marching cubes, splashsurf's parameters and
+    /// defaults, carrying eq 12 temperatures when the file has a `temperature` property (and the solid share
+    /// with a `state` property); writes a PLY mesh and prints timings and the mesh's edge topology.
+    Surface {
+        /// Particles as PLY (x, y, z and optional scalars), e.g. from `volcano export`.
+        input: PathBuf,
+        /// Output mesh (PLY).
+        #[arg(long)]
+        out: PathBuf,
+        /// Particle radius, m.
+        #[arg(long)]
+        particle_radius: f32,
+        /// Smoothing length in radii (kernel support = 2x).
+        #[arg(long, default_value_t = 2.0)]
+        smoothing_length: f32,
+        /// Marching-cubes cell size in radii.
+        #[arg(long, default_value_t = 0.5)]
+        cube_size: f32,
+        /// Iso value of the particle volume fraction.
+        #[arg(long, default_value_t = 0.6)]
+        iso: f32,
+        /// Worker threads (default: all cores).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Also check the mesh's edge topology (closed, manifold, oriented) after the timing.
+        #[arg(long)]
+        check: bool,
+    },
     /// Chart frame statistics of finished runs side by side over time (PNG, SVG) and write them as CSV.
     Compare {
         /// Run logs (run.mcap) to compare.
@@ -239,6 +267,17 @@ fn real_main() -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
+        Command::Surface { input, out, particle_radius, smoothing_length, cube_size, iso, threads, check } => {
+            let params = volcano_stages::marching_cubes::SurfaceParams {
+                particle_radius_m: particle_radius,
+                smoothing_length_radii: smoothing_length,
+                cube_size_radii: cube_size,
+                iso_threshold: iso,
+            };
+            let r = volcano::surface::surface_file(&input, &out, &params, threads, check)?;
+            println!("{r}");
+            Ok(ExitCode::SUCCESS)
+        }
         Command::Compare { logs, stats, out, title } => {
             for p in volcano::compare::compare(&logs, &stats, &out, &title)? {
                 println!("{}", p.display());
@@ -279,6 +318,7 @@ fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<Ex
             }
             println!("state hash: {:#018x}", o.state_hash);
             print!("{}", volcano::stage_table(&o.stages, o.steps));
+            print!("{}", volcano::frame_stage_table(&o.frame_stages, o.frames));
             Ok(ExitCode::SUCCESS)
         }
         Err(e @ RunFailure::Interrupted { .. }) => {

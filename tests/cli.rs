@@ -92,14 +92,17 @@ fn check_and_graph_describe_the_default_pipeline() {
     assert!(dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"), "{dot}");
 }
 
-/// `volcano run` without a file runs the embedded default (the dam break) and writes out/default/run.mcap.
+/// `volcano run` without a file runs the embedded default (the small eruption) and writes out/default/run.mcap
+/// and the first frame's mesh and image.
 #[test]
 fn run_without_a_file_runs_the_embedded_default() {
     let dir = temp_dir("cli-default");
     let out = volcano().args(["run", "--quiet", "--max-steps", "3"]).current_dir(&dir).output().expect("run");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("wcsph") && text.contains("neighbor_search"), "{text}");
+    assert!(text.contains("pcisph") && text.contains("neighbor_search") && text.contains("frame stage"), "{text}");
+    assert!(dir.join("out/default/render/00000.png").is_file());
+    assert!(dir.join("out/default/surface_extraction/00000.ply").is_file());
     let insp = volcano_io::inspect(&dir.join("out/default/run.mcap")).expect("log");
     assert_eq!(insp.steps, 3);
     assert!(insp.metadata["pipeline_file"].contains("embedded default"));
@@ -189,4 +192,44 @@ fn resume_from_the_cli_prints_the_uninterrupted_hash() {
     let bad = bad.expect("run");
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("--checkpoint-every must be a positive"));
+}
+
+/// `volcano surface` meshes a particle file like splashsurf would (same parameters), carries the temperature
+/// property, checks the topology on request, and names the file and line of a malformed input.
+#[test]
+fn surface_meshes_a_particle_file_and_rejects_a_bad_one() {
+    let dir = temp_dir("cli-surface");
+    let (x, t) = volcano_stages::marching_cubes::wave_block(3000, 0.05);
+    let input = dir.join("p.ply");
+    std::fs::write(&input, volcano_io::particle_file::points_ply(&x, &[("temperature", &t)])).expect("write");
+    let out = volcano()
+        .args(["surface", "p.ply", "--out", "m.ply", "--particle-radius", "0.025", "--check", "--threads", "2"])
+        .current_dir(&dir)
+        .output()
+        .expect("surface");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("with eq 12 temperatures") && text.contains("closed and manifold"), "{text}");
+    let mesh = std::fs::read(dir.join("m.ply")).expect("mesh");
+    assert!(mesh.starts_with(b"ply\nformat binary_little_endian 1.0\n"));
+    std::fs::write(
+        &input,
+        "ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nend_header\n1 2\n",
+    )
+    .expect("write");
+    let bad = volcano()
+        .args(["surface", "p.ply", "--out", "m2.ply", "--particle-radius", "0.025"])
+        .current_dir(&dir)
+        .output()
+        .expect("surface");
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("p.ply") && err.contains("x, y and z"), "{err}");
+    assert!(!dir.join("m2.ply").exists(), "no mesh for a bad input");
+    let neg = volcano()
+        .args(["surface", "m.ply", "--out", "m3.ply", "--particle-radius=-1"])
+        .current_dir(&dir)
+        .output()
+        .expect("surface");
+    assert!(String::from_utf8_lossy(&neg.stderr).contains("particle_radius_m"), "names the parameter");
 }

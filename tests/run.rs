@@ -229,10 +229,10 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
 }
 
 #[test]
-fn the_embedded_default_is_the_dam_break_pipeline_file() {
+fn the_embedded_default_is_the_small_eruption_pipeline_file() {
     assert_eq!(
         volcano::DEFAULT_PIPELINE,
-        std::fs::read_to_string(repo().join("pipelines/dam_break.toml")).expect("file")
+        std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("file")
     );
 }
 

@@ -42,6 +42,42 @@ impl Mesh {
     }
 }
 
+/// Edge topology of a mesh: edges with one triangle (holes), edges with more than two triangles or traversed
+/// twice in the same direction (non-manifold or inconsistently oriented). All zero: closed, manifold, oriented.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EdgeReport {
+    pub edges: usize,
+    pub open: usize,
+    pub bad: usize,
+}
+
+impl Mesh {
+    /// Counts open and bad edges (see [`EdgeReport`]), by sorting the directed edges.
+    pub fn edge_report(&self) -> EdgeReport {
+        let mut directed: Vec<(u32, u32)> =
+            self.triangles.iter().flat_map(|t| [(t[0], t[1]), (t[1], t[2]), (t[2], t[0])]).collect();
+        directed.sort_unstable();
+        let mut r = EdgeReport::default();
+        let mut undirected: Vec<(u32, u32)> = Vec::with_capacity(directed.len());
+        for w in directed.chunk_by(|a, b| a == b) {
+            if w.len() > 1 {
+                r.bad += 1;
+            }
+            undirected.push((w[0].0.min(w[0].1), w[0].0.max(w[0].1)));
+        }
+        undirected.sort_unstable();
+        for w in undirected.chunk_by(|a, b| a == b) {
+            r.edges += 1;
+            match w.len() {
+                1 => r.open += 1,
+                2 => {}
+                _ => r.bad += 1,
+            }
+        }
+        r
+    }
+}
+
 /// An 8-bit sRGB image, rows top to bottom.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Image {
@@ -74,18 +110,19 @@ pub struct ColorMap {
 }
 
 impl ColorMap {
-    /// The paper's Fig. 5 look: black-brown crust below 900 K, dark red at 1000 K, red, orange, yellow and a
-    /// yellow-white above 1400 K (the glow colours of cooling basalt).
+    /// The paper's Fig. 5 look: black-brown crust below 900 K, dark red at 1050 K, red, orange, yellow at
+    /// 1450 K and yellow-white above 1500 K (the glow colours of cooling basalt).
     pub fn lava() -> Self {
         ColorMap {
             stops: vec![
-                (800.0, [24, 18, 16]),
-                (950.0, [60, 22, 14]),
-                (1050.0, [150, 20, 8]),
-                (1150.0, [220, 50, 10]),
-                (1250.0, [250, 120, 20]),
-                (1350.0, [255, 200, 60]),
-                (1450.0, [255, 245, 190]),
+                (800.0, [22, 17, 15]),
+                (950.0, [58, 24, 16]),
+                (1050.0, [140, 22, 8]),
+                (1150.0, [210, 45, 8]),
+                (1250.0, [245, 105, 15]),
+                (1350.0, [255, 170, 40]),
+                (1450.0, [255, 225, 120]),
+                (1550.0, [255, 245, 200]),
             ],
         }
     }
@@ -124,6 +161,22 @@ impl ColorMap {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn edge_report_finds_holes_and_flipped_triangles() {
+        // A tetrahedron, outward.
+        let p = [Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::Z];
+        let mut m = Mesh {
+            positions: p.to_vec(),
+            triangles: vec![[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]],
+            ..Default::default()
+        };
+        assert_eq!(m.edge_report(), EdgeReport { edges: 6, open: 0, bad: 0 });
+        m.triangles[3] = [0, 2, 3];
+        assert_eq!(m.edge_report().bad, 3);
+        m.triangles.pop();
+        assert_eq!(m.edge_report().open, 3);
+    }
 
     #[test]
     fn color_map_interpolates_and_clamps() {

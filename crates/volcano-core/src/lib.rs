@@ -19,7 +19,7 @@ pub mod stage;
 pub mod stats;
 pub mod store;
 
-pub use artifact::{Artifact, ArtifactData, ColorMap, Image, Mesh};
+pub use artifact::{Artifact, ArtifactData, ColorMap, EdgeReport, Image, Mesh};
 pub use attr::{AttrDef, AttrKind, attrs};
 pub use column::Column;
 pub use phase::Phase;

@@ -1,10 +1,12 @@
-//! Volcano I/O: pipeline files (parsing with located errors), MCAP run logs (writing and inspecting) and
-//! checkpoints.
+//! Volcano I/O: pipeline files (parsing with located errors), MCAP run logs (writing and inspecting),
+//! checkpoints, particle exports, meshes (PLY), frames (PNG) and charts.
 //! I/O knows the core, never the stages.
 
 pub mod charts;
 pub mod checkpoint;
 pub mod export;
+pub mod frame_files;
+pub mod particle_file;
 pub mod pipeline_file;
 pub mod run_log;
 pub mod sweep;

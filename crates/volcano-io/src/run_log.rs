@@ -3,6 +3,9 @@
 //! * `/volcano/stats` (JSON): per output frame the scene statistics;
 //! * `/volcano/particles/<phase>` (JSON, `foxglove.PointCloud`): particle snapshots at the output cadence with
 //!   position and every exported attribute the scene has, so Foxglove shows them in 3D;
+//! * `/volcano/frames` (JSON): per output frame the paper's Table 2 columns (lava fluid / solid / total,
+//!   mountain and smoke counts; heat + transition, simulation and surface extraction wall time since the
+//!   previous frame), the frame stages' timings and reports, and the files written;
 //! * `/volcano/events` (JSON): how the run started (fresh or resumed) and ended (finished, error, interrupted),
 //!   warnings and checkpoints written;
 //! * metadata `pipeline`: the pipeline file name and text, seed, threads and Volcano version.
@@ -44,11 +47,13 @@ pub struct RunMeta {
 pub const TOPIC_STEPS: &str = "/volcano/steps";
 pub const TOPIC_STATS: &str = "/volcano/stats";
 pub const TOPIC_EVENTS: &str = "/volcano/events";
+pub const TOPIC_FRAMES: &str = "/volcano/frames";
 pub const TOPIC_PARTICLES: &str = "/volcano/particles/";
 
 const STEP_SCHEMA: &str = r#"{"title":"volcano.Step","type":"object","properties":{"step":{"type":"integer"},"time_s":{"type":"number"},"dt_s":{"type":"number"},"wall_s":{"type":"number"},"inserted":{"type":"integer"},"removed":{"type":"integer"},"stages":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"wall_s":{"type":"number"},"iterations":{"type":"integer"},"residual":{"type":"number"},"counters":{"type":"object","additionalProperties":{"type":"number"}}},"required":["name","wall_s"]}}},"required":["step","time_s","dt_s","stages"]}"#;
 const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"counts":{"type":"object","additionalProperties":{"type":"integer"}},"lava_states":{"type":"object","additionalProperties":{"type":"integer"}},"max_speed_m_s":{"type":"number"},"density_error_mean":{"type":"number"},"density_error_max":{"type":"number"},"temperature_min_k":{"type":"object","additionalProperties":{"type":"number"}},"temperature_max_k":{"type":"object","additionalProperties":{"type":"number"}},"kinetic_energy_j":{"type":"number"},"potential_energy_j":{"type":"number"},"extra":{"type":"object","additionalProperties":{"type":"number"}}},"required":["time_s","step","counts"]}"#;
 const EVENT_SCHEMA: &str = r#"{"title":"volcano.Event","type":"object","properties":{"time_s":{"type":"number"},"step":{"type":"integer"},"kind":{"type":"string","enum":["started","finished","error","interrupted","warning","checkpoint"]},"message":{"type":"string"}},"required":["kind","message"]}"#;
+const FRAME_SCHEMA: &str = r#"{"title":"volcano.Frame","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"steps":{"type":"integer"},"lava_fluid":{"type":"integer"},"lava_solid":{"type":"integer"},"lava_total":{"type":"integer"},"mountain":{"type":"integer"},"smoke":{"type":"integer"},"heat_transition_s":{"type":"number"},"simulation_s":{"type":"number"},"surface_s":{"type":"number"},"frame_stages":{"type":"array"},"files":{"type":"array","items":{"type":"string"}}},"required":["frame","time_s"]}"#;
 const POINTCLOUD_SCHEMA: &str = r#"{"title":"foxglove.PointCloud","description":"A collection of N-dimensional points, which may contain additional fields with information like normals, intensity, etc.","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"title":"foxglove.Pose","type":"object","properties":{"position":{"title":"foxglove.Vector3","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"title":"foxglove.Quaternion","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}},"point_stride":{"type":"integer","minimum":0},"fields":{"type":"array","items":{"title":"foxglove.PackedElementField","type":"object","properties":{"name":{"type":"string"},"offset":{"type":"integer","minimum":0},"type":{"title":"foxglove.NumericType","oneOf":[{"title":"UNKNOWN","const":0},{"title":"UINT8","const":1},{"title":"INT8","const":2},{"title":"UINT16","const":3},{"title":"INT16","const":4},{"title":"UINT32","const":5},{"title":"INT32","const":6},{"title":"FLOAT32","const":7},{"title":"FLOAT64","const":8}]}}}},"data":{"type":"string","contentEncoding":"base64"}}}"#;
 
 /// Foxglove NumericType values.
@@ -63,6 +68,7 @@ pub struct RunLog {
     ch_steps: u16,
     ch_stats: u16,
     ch_events: u16,
+    ch_frames: u16,
     points_schema: u16,
     ch_points: BTreeMap<Phase, u16>,
     seq: u32,
@@ -98,6 +104,8 @@ impl RunLog {
         let ch_steps = w.add_channel(s_steps, TOPIC_STEPS, "json", &none).map_err(mcap_err)?;
         let ch_stats = w.add_channel(s_stats, TOPIC_STATS, "json", &none).map_err(mcap_err)?;
         let ch_events = w.add_channel(s_events, TOPIC_EVENTS, "json", &none).map_err(mcap_err)?;
+        let s_frames = w.add_schema("volcano.Frame", "jsonschema", FRAME_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let ch_frames = w.add_channel(s_frames, TOPIC_FRAMES, "json", &none).map_err(mcap_err)?;
         let mut m = BTreeMap::new();
         m.insert("pipeline_file".to_string(), meta.pipeline_file.clone());
         m.insert("pipeline_text".to_string(), meta.pipeline_text.clone());
@@ -111,6 +119,7 @@ impl RunLog {
             ch_steps,
             ch_stats,
             ch_events,
+            ch_frames,
             points_schema,
             ch_points: BTreeMap::new(),
             seq: 0,
@@ -154,6 +163,11 @@ impl RunLog {
             .map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
         v["frame"] = json!(frame);
         self.write_json(self.ch_stats, stats.time_s, &v)
+    }
+
+    /// An output frame's Table 2 row, frame stage timings and files (see the module doc).
+    pub fn log_frame(&mut self, time_s: f64, value: &serde_json::Value) -> Result<(), LogError> {
+        self.write_json(self.ch_frames, time_s, value)
     }
 
     /// A run event (`started`, `finished`, `error`, `interrupted`, `warning`).

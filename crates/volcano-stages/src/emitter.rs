@@ -3,8 +3,12 @@
 //! (an intermittent eruption); particles get the jet velocity, mass rest_density * spacing^3 and optionally a
 //! temperature.
 //!
-//! Accesses: emits `<phase>.position`, `.velocity`, `.mass` (and `.temperature` when set). New particles join
-//! the store at the step boundary.
+//! With `clearance = true` a layer is only placed where no particle of the phase lies within 0.8 spacings of
+//! it (a vent under a pool of its own lava would otherwise stack particles into the pool and blow it apart);
+//! the layers a blocked vent misses are dropped, so a blocked vent erupts less. Reported as `blocked_layers`.
+//!
+//! Accesses: emits `<phase>.position`, `.velocity`, `.mass` (and `.temperature` when set); reads
+//! `<phase>.position` with `clearance`. New particles join the store at the step boundary.
 
 use glam::Vec3A;
 use serde::{Deserialize, Serialize};
@@ -38,6 +42,9 @@ pub struct Emitter {
     /// Temperature of emitted particles, K.
     #[serde(default)]
     pub temperature_k: Option<f32>,
+    /// Place a layer only where it does not overlap particles of the phase.
+    #[serde(default)]
+    pub clearance: bool,
     /// Layers emitted so far in the current pulse and that pulse's index (hidden state, checkpointed through
     /// `save_state`).
     #[serde(skip)]
@@ -101,6 +108,9 @@ impl Stage for Emitter {
         ];
         if self.temperature_k.is_some() {
             v.push(Access::emit(self.phase, attrs::TEMPERATURE));
+        }
+        if self.clearance {
+            v.push(Access::read(self.phase, attrs::POSITION));
         }
         v
     }
@@ -173,12 +183,38 @@ impl Stage for Emitter {
         let c = Vec3A::from_array(self.center_m);
         let vel = n * self.speed_m_s;
         let mass = ctx.scene.rest_density_kg_m3 * ctx.scene.particle_volume_m3();
+        // The particles near the nozzle: the slab the layers of this step occupy, widened by the clearance.
+        let clear = 0.8 * ctx.scene.spacing_m;
+        let reach = self.radius_m + clear;
+        let depth = self.speed_m_s * ctx.dt_s + clear;
+        let near: Vec<Vec3A> = if self.clearance && due > self.layers_emitted {
+            use rayon::prelude::*;
+            let x = ctx.store.phase(self.phase).vec3(attrs::POSITION.name)?;
+            x.par_iter()
+                .filter(|p| {
+                    let d = **p - c;
+                    let along = d.dot(n);
+                    along > -clear && along < depth && (d - n * along).length_squared() < reach * reach
+                })
+                .copied()
+                .collect()
+        } else {
+            Vec::new()
+        };
         let staging = ctx.store.staging(ctx.changes, self.phase);
         let mut emitted = 0usize;
+        let mut blocked = 0u64;
         for k in self.layers_emitted + 1..=due {
             // Place the layer where it is at the end of the step.
             let travelled = (speed * (t1 - (start + k as f64 * s / speed))).max(0.0) as f32;
             let base = c + n * travelled;
+            if offsets.iter().any(|(u, v)| {
+                let q = base + e1 * *u + e2 * *v;
+                near.iter().any(|p| p.distance_squared(q) < clear * clear)
+            }) {
+                blocked += due - k + 1;
+                break;
+            }
             let r = staging.push_default(offsets.len());
             let x = staging.vec3_mut(attrs::POSITION.name)?;
             for (j, (u, v)) in offsets.iter().enumerate() {
@@ -192,7 +228,7 @@ impl Stage for Emitter {
             emitted += r.len();
         }
         self.layers_emitted = self.layers_emitted.max(due);
-        Ok(StageReport::default().counter("emitted", emitted as f64))
+        Ok(StageReport::default().counter("emitted", emitted as f64).counter("blocked_layers", blocked as f64))
     }
 }
 
@@ -208,6 +244,7 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "speed_m_s", unit: "m/s", default: None, doc: "jet speed" },
             ParamInfo { name: "pulses_s", unit: "s", default: Some("[[0, inf]]"), doc: "[start_s, stop_s] pulses" },
             ParamInfo { name: "temperature_k", unit: "K", default: Some("none"), doc: "temperature of emitted particles" },
+            ParamInfo { name: "clearance", unit: "", default: Some("false"), doc: "skip layers that would overlap" },
         ],
         example: "center_m = [0.0, 0.0, 0.0]\ndirection = [0.0, 1.0, 0.0]\nradius_m = 0.05\nspeed_m_s = 1.0",
     }

@@ -15,6 +15,7 @@ pub mod lifetime;
 pub mod marching_cubes;
 pub mod neighbor_search;
 pub mod pcisph;
+pub mod render;
 pub mod smoke_dynamics;
 pub mod smoke_emitter;
 pub mod state_transition;

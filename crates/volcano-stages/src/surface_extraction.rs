@@ -100,29 +100,15 @@ impl Stage for SurfaceExtraction {
         Cadence::Frame
     }
 
-    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
-        let mut p = Vec::new();
-        let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {
-            if !ok {
-                p.push(ParamProblem { key, value, message: message.into() });
-            }
-        };
-        if let Some(r) = self.particle_radius_m {
-            bad(r.is_finite() && r > 0.0, "particle_radius_m", r.to_string(), "must be > 0 m");
-        }
-        let l = self.smoothing_length_radii;
-        bad(l.is_finite() && l >= 0.5, "smoothing_length_radii", l.to_string(), "must be >= 0.5 radii");
-        let c = self.cube_size_radii;
-        bad(
-            c.is_finite() && c >= 0.05 && c <= 2.0 * l,
-            "cube_size_radii",
-            c.to_string(),
-            "must be between 0.05 radii and the kernel support (2 x smoothing_length_radii)",
-        );
-        let t = self.iso_threshold;
-        bad(t.is_finite() && t > 0.0 && t < 1.0, "iso_threshold", t.to_string(), "must be in (0, 1)");
+    fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p: Vec<ParamProblem> = self
+            .params(scene)
+            .problems()
+            .into_iter()
+            .map(|(key, value, message)| ParamProblem { key, value, message: message.into() })
+            .collect();
         if let Some(m) = self.color_map.problem() {
-            bad(false, "color_map", format!("{:?}", self.color_map.stops), &m);
+            p.push(ParamProblem { key: "color_map", value: format!("{:?}", self.color_map.stops), message: m });
         }
         p
     }

@@ -1,0 +1,622 @@
+//! Rendering: once per output frame, a headless software rasteriser draws the scene from a camera into an
+//! image (the driver writes it as `<out>/<stage name>/NNNNN.png`): the lava surface of `surface_extraction`
+//! (the `surface` resource) shaded in its temperature colours, with hot lava glowing (its colour is emitted,
+//! not lit: fully above `glow_full_k`, not at all below `glow_start_k`) and crust lit by a sun and the sky; the
+//! mountain as lit surfels (oriented by its normals, tinted by the colour map where it is hot); smoke as
+//! translucent particles that fade over their lifetime. Without a surface the lava is drawn as particles.
+//!
+//! The image is rendered at `supersample`^2 samples per pixel and box-filtered. Work is split in horizontal
+//! strips, one rayon task each, with the primitives binned per strip; every strip draws its primitives in a
+//! fixed order, so the image is deterministic. Smoke is order-independent: one smoke colour, so its cover is
+//! the product of the particles' transmittances.
+//!
+//! Accesses: reads `boundary.position`, `boundary.normal` (`mountain = true`), resource `surface`
+//! (`lava = "surface"`) or `lava.position` (`lava = "particles"`; and `lava.temperature` with `temperature`),
+//! `smoke.position`, `smoke.lifetime` (`smoke = true`); temperatures of the boundary when it has them.
+
+use std::sync::Arc;
+
+use glam::Vec3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo};
+use volcano_core::{
+    Artifact, ArtifactData, ColorMap, Image, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
+    StepContext, attrs,
+};
+
+use crate::surface_extraction::SURFACE_RESOURCE;
+
+/// How the lava is drawn.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LavaDraw {
+    /// The `surface_extraction` mesh.
+    Surface,
+    /// Particles as lit discs.
+    Particles,
+    None,
+}
+
+fn width() -> u32 {
+    960
+}
+fn height() -> u32 {
+    540
+}
+fn fov() -> f32 {
+    40.0
+}
+fn two() -> u32 {
+    2
+}
+fn yes() -> bool {
+    true
+}
+fn surface() -> LavaDraw {
+    LavaDraw::Surface
+}
+fn glow_start() -> f32 {
+    950.0
+}
+fn glow_full() -> f32 {
+    1300.0
+}
+fn smoke_life() -> f32 {
+    2.0
+}
+fn smoke_opacity() -> f32 {
+    0.12
+}
+fn rock() -> [u8; 3] {
+    [112, 102, 94]
+}
+
+/// `type = "render"`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Render {
+    /// Camera position, m (default: looking at the domain centre from above one corner).
+    #[serde(default)]
+    pub eye_m: Option<[f32; 3]>,
+    /// Point the camera looks at, m (default: the domain centre).
+    #[serde(default)]
+    pub look_at_m: Option<[f32; 3]>,
+    /// Up direction (default: against gravity, or +y without gravity).
+    #[serde(default)]
+    pub up: Option<[f32; 3]>,
+    /// Vertical field of view, degrees.
+    #[serde(default = "fov")]
+    pub fov_deg: f32,
+    #[serde(default = "width")]
+    pub width_px: u32,
+    #[serde(default = "height")]
+    pub height_px: u32,
+    /// Samples per pixel along each axis (anti-aliasing).
+    #[serde(default = "two")]
+    pub supersample: u32,
+    /// Direction towards the sun (default: from above, behind the camera's left shoulder).
+    #[serde(default)]
+    pub sun_direction: Option<[f32; 3]>,
+    #[serde(default = "surface")]
+    pub lava: LavaDraw,
+    /// Colour the lava particles by temperature (`lava = "particles"`; reads `lava.temperature`).
+    #[serde(default = "yes")]
+    pub temperature: bool,
+    #[serde(default = "yes")]
+    pub mountain: bool,
+    #[serde(default = "yes")]
+    pub smoke: bool,
+    /// Rock colour of the mountain (sRGB).
+    #[serde(default = "rock")]
+    pub mountain_color: [u8; 3],
+    /// Lava starts to glow at this temperature, K.
+    #[serde(default = "glow_start")]
+    pub glow_start_k: f32,
+    /// Lava at or above this temperature emits its full colour, K.
+    #[serde(default = "glow_full")]
+    pub glow_full_k: f32,
+    /// Colour map of lava particles and of hot rock (default: the lava map).
+    #[serde(default = "ColorMap::lava")]
+    pub color_map: ColorMap,
+    /// Smoke fades out over this age, s (the smoke lifetime).
+    #[serde(default = "smoke_life")]
+    pub smoke_lifetime_s: f32,
+    /// Opacity of one fresh smoke particle.
+    #[serde(default = "smoke_opacity")]
+    pub smoke_opacity: f32,
+}
+
+/// A pinhole camera.
+#[derive(Clone, Copy, Debug)]
+struct Camera {
+    eye: Vec3,
+    /// The scene's up (for the sky light).
+    world_up: Vec3,
+    right: Vec3,
+    up: Vec3,
+    forward: Vec3,
+    focal_px: f32,
+    cx: f32,
+    cy: f32,
+}
+
+impl Camera {
+    /// Screen position (x right, y down, in samples) and view depth, m; None behind the near plane.
+    #[inline]
+    fn project(&self, p: Vec3) -> Option<(f32, f32, f32)> {
+        let d = p - self.eye;
+        let z = d.dot(self.forward);
+        if z < 1e-3 {
+            return None;
+        }
+        let k = self.focal_px / z;
+        Some((self.cx + k * d.dot(self.right), self.cy - k * d.dot(self.up), z))
+    }
+}
+
+/// A screen-space disc: centre, radius (samples), depth, linear colour and opacity.
+#[derive(Clone, Copy, Debug)]
+struct Splat {
+    x: f32,
+    y: f32,
+    r: f32,
+    z: f32,
+    color: Vec3,
+    alpha: f32,
+}
+
+/// Screen x, y (samples) and 1 / depth (1/m) of a point.
+type Projected = (f32, f32, f32);
+
+/// A projected triangle: screen x, y and 1/depth per corner, and the lit linear colour per corner.
+#[derive(Clone, Copy, Debug)]
+struct Tri {
+    p: [Projected; 3],
+    c: [Vec3; 3],
+}
+
+fn srgb_to_linear(c: [u8; 3]) -> Vec3 {
+    let f = |v: u8| {
+        let v = f32::from(v) / 255.0;
+        if v <= 0.04045 { v / 12.92 } else { ((v + 0.055) / 1.055).powf(2.4) }
+    };
+    Vec3::new(f(c[0]), f(c[1]), f(c[2]))
+}
+
+fn linear_to_srgb(c: Vec3) -> [u8; 3] {
+    let f = |v: f32| {
+        let v = v.clamp(0.0, 1.0);
+        let s = if v <= 0.003_130_8 { 12.92 * v } else { 1.055 * v.powf(1.0 / 2.4) - 0.055 };
+        (s * 255.0 + 0.5) as u8
+    };
+    [f(c.x), f(c.y), f(c.z)]
+}
+
+fn smoothstep(a: f32, b: f32, t: f32) -> f32 {
+    let x = ((t - a) / (b - a)).clamp(0.0, 1.0);
+    x * x * (3.0 - 2.0 * x)
+}
+
+impl Render {
+    fn camera(&self, scene: &SceneConfig, w: u32, h: u32) -> Camera {
+        let d = scene.domain();
+        let centre = Vec3::from((d.min + d.max) * 0.5);
+        let g = Vec3::from(scene.gravity());
+        let up = self.up.map(Vec3::from).unwrap_or(if g.length() > 0.0 { -g } else { Vec3::Y }).normalize_or(Vec3::Y);
+        let look = self.look_at_m.map_or(centre, Vec3::from);
+        let eye = self.eye_m.map_or_else(
+            || {
+                // From above a corner, far enough to see the whole domain.
+                let (e1, e2) = up.any_orthonormal_pair();
+                let dir = (0.75 * e1 + 0.55 * e2 + 0.55 * up).normalize();
+                let radius = Vec3::from(d.max - d.min).length() * 0.5;
+                look + dir * radius / (0.5 * self.fov_deg.to_radians()).tan() * 0.9
+            },
+            Vec3::from,
+        );
+        let forward = (look - eye).normalize_or(Vec3::NEG_Z);
+        let right = forward.cross(up).normalize_or(Vec3::X);
+        let cam_up = right.cross(forward);
+        Camera {
+            eye,
+            world_up: up,
+            right,
+            up: cam_up,
+            forward,
+            focal_px: 0.5 * h as f32 / (0.5 * self.fov_deg.to_radians()).tan(),
+            cx: 0.5 * w as f32,
+            cy: 0.5 * h as f32,
+        }
+    }
+
+    fn sun(&self, cam: &Camera) -> Vec3 {
+        self.sun_direction
+            .map(Vec3::from)
+            .unwrap_or(-0.7 * cam.right + 0.6 * cam.up + 0.25 * cam.forward)
+            .normalize_or(Vec3::Y)
+    }
+
+    /// Lit colour of a surface point of base colour `base` (linear), normal `n` and glow `e` in 0..1, under a
+    /// sun and a sky around `up`.
+    fn shade(base: Vec3, n: Vec3, view: Vec3, sun: Vec3, up: Vec3, e: f32) -> Vec3 {
+        // Two-sided: a normal that faces away from the camera is flipped.
+        let n = if n.dot(view) > 0.0 { -n } else { n };
+        let diffuse = n.dot(sun).max(0.0);
+        let sky = 0.5 + 0.5 * n.dot(up);
+        let lit = base * (0.9 * diffuse + 0.08 + 0.22 * sky);
+        // Glowing lava keeps a little of its relief.
+        lit * (1.0 - 0.85 * e) + base * e
+    }
+}
+
+#[typetag::serde(name = "render")]
+impl Stage for Render {
+    fn accesses(&self) -> Vec<Access> {
+        let mut a = Vec::new();
+        if self.mountain {
+            a.push(Access::read(Phase::Boundary, attrs::POSITION));
+            a.push(Access::read(Phase::Boundary, attrs::NORMAL));
+        }
+        match self.lava {
+            LavaDraw::Surface => a.push(Access::read_resource(SURFACE_RESOURCE)),
+            LavaDraw::Particles => {
+                a.push(Access::read(Phase::Lava, attrs::POSITION));
+                if self.temperature {
+                    a.push(Access::read(Phase::Lava, attrs::TEMPERATURE));
+                }
+            }
+            LavaDraw::None => {}
+        }
+        if self.smoke {
+            a.push(Access::read(Phase::Smoke, attrs::POSITION));
+            a.push(Access::read(Phase::Smoke, attrs::LIFETIME));
+        }
+        a
+    }
+
+    fn cadence(&self) -> Cadence {
+        Cadence::Frame
+    }
+
+    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {
+            if !ok {
+                p.push(ParamProblem { key, value, message: message.into() });
+            }
+        };
+        bad(self.fov_deg > 1.0 && self.fov_deg < 170.0, "fov_deg", self.fov_deg.to_string(), "must be in (1, 170)");
+        let size_ok = |v: u32| (16..=8192).contains(&v);
+        bad(size_ok(self.width_px), "width_px", self.width_px.to_string(), "must be 16 to 8192 pixels");
+        bad(size_ok(self.height_px), "height_px", self.height_px.to_string(), "must be 16 to 8192 pixels");
+        bad((1..=4).contains(&self.supersample), "supersample", self.supersample.to_string(), "must be 1 to 4");
+        bad(
+            self.glow_full_k > self.glow_start_k,
+            "glow_full_k",
+            self.glow_full_k.to_string(),
+            "must be above glow_start_k",
+        );
+        bad(self.smoke_lifetime_s > 0.0, "smoke_lifetime_s", self.smoke_lifetime_s.to_string(), "must be > 0 s");
+        bad(
+            self.smoke_opacity > 0.0 && self.smoke_opacity <= 1.0,
+            "smoke_opacity",
+            self.smoke_opacity.to_string(),
+            "must be in (0, 1]",
+        );
+        if let (Some(e), Some(l)) = (self.eye_m, self.look_at_m)
+            && Vec3::from(e).distance(Vec3::from(l)) < 1e-6
+        {
+            bad(false, "eye_m", format!("{e:?}"), "must differ from look_at_m");
+        }
+        if let Some(m) = self.color_map.problem() {
+            bad(false, "color_map", format!("{:?}", self.color_map.stops), &m);
+        }
+        p
+    }
+
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let ss = self.supersample;
+        let (w, h) = (self.width_px * ss, self.height_px * ss);
+        let cam = self.camera(ctx.scene, w, h);
+        let sun = self.sun(&cam);
+        let up = cam.world_up;
+        // Rows of samples per strip: a multiple of the supersampling.
+        let strip = 8 * ss;
+        let spacing = ctx.scene.spacing_m;
+        let store = &*ctx.store;
+
+        // Opaque splats: the mountain, and lava particles when drawn as such.
+        let mut splats: Vec<Splat> = Vec::new();
+        if self.mountain {
+            let b = store.phase(Phase::Boundary);
+            let x = b.vec3(attrs::POSITION.name)?;
+            let n = b.vec3(attrs::NORMAL.name)?;
+            let t = b.f32(attrs::TEMPERATURE.name).ok();
+            let rock = srgb_to_linear(self.mountain_color);
+            let this = &*self;
+            splats.par_extend((0..x.len()).into_par_iter().filter_map(|i| {
+                let p = Vec3::from(x[i]);
+                let (sx, sy, z) = cam.project(p)?;
+                let e = t.map_or(0.0, |t| smoothstep(this.glow_start_k, this.glow_full_k, t[i]));
+                // A little per-particle variation of the rock (a hash of the row), so the flanks read as rock.
+                let jitter = 0.88 + 0.24 * ((i as u32).wrapping_mul(2_654_435_761) >> 24) as f32 / 255.0;
+                let rock = rock * jitter;
+                let base = match t {
+                    Some(t) if e > 0.0 => rock * (1.0 - e) + srgb_to_linear(this.color_map.color(t[i])) * e,
+                    _ => rock,
+                };
+                let color = Render::shade(base, Vec3::from(n[i]), (p - cam.eye).normalize(), sun, up, e);
+                Some(Splat { x: sx, y: sy, r: 0.9 * spacing * cam.focal_px / z, z, color, alpha: 1.0 })
+            }));
+        }
+        let mut tris: Vec<Tri> = Vec::new();
+        match self.lava {
+            LavaDraw::Surface => {
+                let mesh: &Arc<Mesh> = ctx.resources.get(SURFACE_RESOURCE)?;
+                let (gs, gf) = (self.glow_start_k, self.glow_full_k);
+                let lit: Vec<Option<(Projected, Vec3)>> = (0..mesh.positions.len())
+                    .into_par_iter()
+                    .map(|v| {
+                        let p = mesh.positions[v];
+                        let (sx, sy, z) = cam.project(p)?;
+                        let e = mesh.temperature_k.get(v).map_or(0.0, |t| smoothstep(gs, gf, *t));
+                        let base = srgb_to_linear(mesh.colors.get(v).copied().unwrap_or([200, 60, 20]));
+                        let c = Render::shade(base, mesh.normals[v], (p - cam.eye).normalize(), sun, up, e);
+                        Some(((sx, sy, 1.0 / z), c))
+                    })
+                    .collect();
+                tris.par_extend(mesh.triangles.par_iter().filter_map(|t| {
+                    let [a, b, c] = t.map(|v| lit[v as usize]);
+                    let (a, b, c) = (a?, b?, c?);
+                    Some(Tri { p: [a.0, b.0, c.0], c: [a.1, b.1, c.1] })
+                }));
+            }
+            LavaDraw::Particles => {
+                let l = store.phase(Phase::Lava);
+                let x = l.vec3(attrs::POSITION.name)?;
+                let t = if self.temperature { Some(l.f32(attrs::TEMPERATURE.name)?) } else { None };
+                let water = srgb_to_linear([40, 105, 190]);
+                let this = &*self;
+                splats.par_extend((0..x.len()).into_par_iter().filter_map(|i| {
+                    let p = Vec3::from(x[i]);
+                    let (sx, sy, z) = cam.project(p)?;
+                    let (base, e) = match t {
+                        Some(t) => (
+                            srgb_to_linear(this.color_map.color(t[i])),
+                            smoothstep(this.glow_start_k, this.glow_full_k, t[i]),
+                        ),
+                        None => (water, 0.0),
+                    };
+                    // A sphere seen from the camera: lit as its normal towards the eye.
+                    let color = Render::shade(base, (cam.eye - p).normalize(), (p - cam.eye).normalize(), sun, up, e);
+                    Some(Splat { x: sx, y: sy, r: 0.6 * spacing * cam.focal_px / z, z, color, alpha: 1.0 })
+                }));
+            }
+            LavaDraw::None => {}
+        }
+        let mut smoke: Vec<Splat> = Vec::new();
+        if self.smoke {
+            let s = store.phase(Phase::Smoke);
+            let x = s.vec3(attrs::POSITION.name)?;
+            let age = s.f32(attrs::LIFETIME.name)?;
+            let (life, op) = (self.smoke_lifetime_s, self.smoke_opacity);
+            smoke.par_extend((0..x.len()).into_par_iter().filter_map(|i| {
+                let (sx, sy, z) = cam.project(Vec3::from(x[i]))?;
+                let fade = (1.0 - age[i] / life).clamp(0.0, 1.0);
+                // Puffs grow as they age.
+                let r = (1.2 + 1.5 * (1.0 - fade)) * spacing * cam.focal_px / z;
+                Some(Splat { x: sx, y: sy, r, z, color: Vec3::ZERO, alpha: op * fade })
+            }));
+        }
+
+        // Bin by strip.
+        let strips = h.div_ceil(strip) as usize;
+        let strip_range = |y0: f32, y1: f32| {
+            let a = (y0.max(0.0) as u32 / strip) as usize;
+            let b = ((y1.min(h as f32 - 1.0)).max(0.0) as u32 / strip) as usize;
+            (a, b.min(strips - 1))
+        };
+        let bin = |n: usize, range: &dyn Fn(usize) -> Option<(f32, f32)>| {
+            let mut bins: Vec<Vec<u32>> = vec![Vec::new(); strips];
+            for i in 0..n {
+                if let Some((y0, y1)) = range(i)
+                    && y1 >= 0.0
+                    && y0 <= h as f32
+                {
+                    let (a, b) = strip_range(y0, y1);
+                    for bin in &mut bins[a..=b] {
+                        bin.push(i as u32);
+                    }
+                }
+            }
+            bins
+        };
+        let on_screen_x = |x0: f32, x1: f32| x1 >= 0.0 && x0 <= w as f32;
+        let splat_bins = bin(splats.len(), &|i| {
+            let s = &splats[i];
+            on_screen_x(s.x - s.r, s.x + s.r).then_some((s.y - s.r, s.y + s.r))
+        });
+        let tri_bins = bin(tris.len(), &|i| {
+            let t = &tris[i];
+            let (x0, x1) = (t.p[0].0.min(t.p[1].0).min(t.p[2].0), t.p[0].0.max(t.p[1].0).max(t.p[2].0));
+            let (y0, y1) = (t.p[0].1.min(t.p[1].1).min(t.p[2].1), t.p[0].1.max(t.p[1].1).max(t.p[2].1));
+            on_screen_x(x0, x1).then_some((y0, y1))
+        });
+        let smoke_bins = bin(smoke.len(), &|i| {
+            let s = &smoke[i];
+            on_screen_x(s.x - s.r, s.x + s.r).then_some((s.y - s.r, s.y + s.r))
+        });
+        let sky_top = srgb_to_linear([118, 150, 196]);
+        let sky_low = srgb_to_linear([214, 218, 226]);
+        let smoke_color = srgb_to_linear([62, 60, 62]);
+
+        // Draw every strip, then box-filter into the image.
+        let ow = self.width_px as usize;
+        let strip_pixels: Vec<Vec<u8>> = (0..strips)
+            .into_par_iter()
+            .map(|sidx| {
+                let y0 = sidx as u32 * strip;
+                let rows = strip.min(h - y0) as usize;
+                let wu = w as usize;
+                let mut color: Vec<Vec3> = (0..rows)
+                    .flat_map(|r| {
+                        let f = (y0 as f32 + r as f32) / h as f32;
+                        std::iter::repeat_n(sky_top * (1.0 - f) + sky_low * f, wu)
+                    })
+                    .collect();
+                let mut depth = vec![f32::INFINITY; rows * wu];
+                let mut trans = vec![1.0f32; rows * wu];
+                let yf0 = y0 as f32;
+                for &i in &splat_bins[sidx] {
+                    let s = &splats[i as usize];
+                    raster_disc(s, yf0, rows, wu, |k, _| {
+                        if s.z < depth[k] {
+                            depth[k] = s.z;
+                            color[k] = s.color;
+                        }
+                    });
+                }
+                for &i in &tri_bins[sidx] {
+                    raster_triangle(&tris[i as usize], yf0, rows, wu, |k, inv_z, c| {
+                        let z = 1.0 / inv_z;
+                        if z < depth[k] {
+                            depth[k] = z;
+                            color[k] = c;
+                        }
+                    });
+                }
+                for &i in &smoke_bins[sidx] {
+                    let s = &smoke[i as usize];
+                    raster_disc(s, yf0, rows, wu, |k, d2| {
+                        if s.z < depth[k] {
+                            // Soft edge: full opacity in the middle, none at the rim.
+                            let a = s.alpha * (1.0 - d2) * (1.0 - d2);
+                            trans[k] *= 1.0 - a;
+                        }
+                    });
+                }
+                for k in 0..rows * wu {
+                    color[k] = smoke_color * (1.0 - trans[k]) + color[k] * trans[k];
+                }
+                // Box filter ss x ss (strips are a multiple of ss rows, except a cut last one).
+                let ssu = ss as usize;
+                let out_rows = rows / ssu;
+                let mut px = vec![0u8; out_rows * ow * 3];
+                let norm = 1.0 / (ssu * ssu) as f32;
+                for oy in 0..out_rows {
+                    for ox in 0..ow {
+                        let mut acc = Vec3::ZERO;
+                        for dy in 0..ssu {
+                            for dx in 0..ssu {
+                                acc += color[(oy * ssu + dy) * wu + ox * ssu + dx];
+                            }
+                        }
+                        let c = linear_to_srgb(acc * norm);
+                        px[(oy * ow + ox) * 3..(oy * ow + ox) * 3 + 3].copy_from_slice(&c);
+                    }
+                }
+                px
+            })
+            .collect();
+        let rgb: Vec<u8> = strip_pixels.concat();
+        let image = Image { width: self.width_px, height: (rgb.len() / (3 * ow)) as u32, rgb };
+        let report = StageReport::default()
+            .counter("splats", splats.len() as f64)
+            .counter("triangles", tris.len() as f64)
+            .counter("smoke", smoke.len() as f64);
+        ctx.artifacts.push(Artifact { stage: String::new(), data: ArtifactData::Image(Arc::new(image)) });
+        Ok(report)
+    }
+}
+
+/// Calls `f(sample index in the strip, squared distance / r^2)` for the samples of the strip (rows from `y0`)
+/// covered by a disc.
+#[inline]
+fn raster_disc(s: &Splat, y0: f32, rows: usize, w: usize, mut f: impl FnMut(usize, f32)) {
+    let r = s.r.max(0.5);
+    let ya = ((s.y - r - y0).floor().max(0.0)) as usize;
+    let yb = ((s.y + r - y0).ceil().min(rows as f32 - 1.0)).max(-1.0);
+    if yb < ya as f32 {
+        return;
+    }
+    let inv_r2 = 1.0 / (r * r);
+    for yy in ya..=yb as usize {
+        let dy = yy as f32 + 0.5 + y0 - s.y;
+        let left = r * r - dy * dy;
+        if left < 0.0 {
+            continue;
+        }
+        let half = left.sqrt();
+        let xa = ((s.x - half - 0.5).ceil().max(0.0)) as usize;
+        let xb = (s.x + half - 0.5).floor().min(w as f32 - 1.0);
+        if xb < xa as f32 {
+            continue;
+        }
+        for xx in xa..=xb as usize {
+            let dx = xx as f32 + 0.5 - s.x;
+            f(yy * w + xx, (dx * dx + dy * dy) * inv_r2);
+        }
+    }
+}
+
+/// Calls `f(sample index, 1/depth, colour)` for the samples of the strip whose centres the triangle covers
+/// (either winding), interpolating linearly in screen space.
+#[inline]
+fn raster_triangle(t: &Tri, y0: f32, rows: usize, w: usize, mut f: impl FnMut(usize, f32, Vec3)) {
+    let [(x0, y0p, z0), (x1, y1p, z1), (x2, y2p, z2)] = t.p;
+    let area = (x1 - x0) * (y2p - y0p) - (x2 - x0) * (y1p - y0p);
+    if area.abs() < 1e-12 {
+        return;
+    }
+    let inv = 1.0 / area;
+    let xa = (x0.min(x1).min(x2) - 0.5).ceil().max(0.0) as usize;
+    let xb = (x0.max(x1).max(x2) - 0.5).floor().min(w as f32 - 1.0);
+    let ya = (y0p.min(y1p).min(y2p) - y0 - 0.5).ceil().max(0.0) as usize;
+    let yb = (y0p.max(y1p).max(y2p) - y0 - 0.5).floor().min(rows as f32 - 1.0);
+    if xb < xa as f32 || yb < ya as f32 {
+        return;
+    }
+    for yy in ya..=yb as usize {
+        let py = yy as f32 + 0.5 + y0;
+        for xx in xa..=xb as usize {
+            let px = xx as f32 + 0.5;
+            let w0 = ((x1 - px) * (y2p - py) - (x2 - px) * (y1p - py)) * inv;
+            let w1 = ((x2 - px) * (y0p - py) - (x0 - px) * (y2p - py)) * inv;
+            let w2 = 1.0 - w0 - w1;
+            if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
+                continue;
+            }
+            let inv_z = w0 * z0 + w1 * z1 + w2 * z2;
+            f(yy * w + xx, inv_z, t.c[0] * w0 + t.c[1] * w1 + t.c[2] * w2);
+        }
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo {
+        type_name: "render",
+        summary: "per frame: a PNG of the lava surface in temperature colours, the mountain and the smoke",
+        params: &[
+            ParamInfo { name: "eye_m", unit: "m", default: Some("above a domain corner"), doc: "camera position" },
+            ParamInfo { name: "look_at_m", unit: "m", default: Some("domain centre"), doc: "camera target" },
+            ParamInfo { name: "up", unit: "1", default: Some("against gravity"), doc: "camera up" },
+            ParamInfo { name: "fov_deg", unit: "deg", default: Some("40.0"), doc: "vertical field of view" },
+            ParamInfo { name: "width_px", unit: "px", default: Some("960"), doc: "image width" },
+            ParamInfo { name: "height_px", unit: "px", default: Some("540"), doc: "image height" },
+            ParamInfo { name: "supersample", unit: "1", default: Some("2"), doc: "samples per pixel per axis" },
+            ParamInfo { name: "sun_direction", unit: "1", default: Some("upper left"), doc: "towards the sun" },
+            ParamInfo { name: "lava", unit: "", default: Some("\"surface\""), doc: "surface, particles or none" },
+            ParamInfo { name: "temperature", unit: "", default: Some("true"), doc: "colour lava particles by T" },
+            ParamInfo { name: "mountain", unit: "", default: Some("true"), doc: "draw boundary particles" },
+            ParamInfo { name: "smoke", unit: "", default: Some("true"), doc: "draw smoke particles" },
+            ParamInfo { name: "mountain_color", unit: "sRGB", default: Some("[112, 102, 94]"), doc: "rock colour" },
+            ParamInfo { name: "glow_start_k", unit: "K", default: Some("950.0"), doc: "lava starts to glow" },
+            ParamInfo { name: "glow_full_k", unit: "K", default: Some("1300.0"), doc: "lava fully emissive" },
+            ParamInfo { name: "color_map", unit: "K, sRGB", default: Some("lava"), doc: "for particles and hot rock" },
+            ParamInfo { name: "smoke_lifetime_s", unit: "s", default: Some("2.0"), doc: "smoke fades over it" },
+            ParamInfo { name: "smoke_opacity", unit: "1", default: Some("0.12"), doc: "one fresh smoke particle" },
+        ],
+        example: "lava = \"particles\"\ntemperature = false\nsmoke = false\nwidth_px = 64\nheight_px = 48",
+    }
+}

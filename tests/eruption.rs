@@ -1,0 +1,127 @@
+//! The eruption scene (the paper's Fig. 8 and Table 2), as the embedded default runs it: every output frame
+//! writes a surface mesh (PLY) and an image (PNG) and logs the Table 2 columns; the lava crusts and solidifies
+//! low on the flank, and the second eruption melts some of the crust again.
+
+mod common;
+
+use common::*;
+use volcano_core::{Phase, attrs};
+
+fn eruption_text() -> String {
+    std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read")
+}
+
+/// A PLY element: name, count and properties as (type, name).
+type Element = (String, usize, Vec<(String, String)>);
+
+/// The header of a binary PLY: its elements, and the header's length.
+fn ply_header(bytes: &[u8]) -> (Vec<Element>, usize) {
+    let end = bytes.windows(11).position(|w| w == b"end_header\n").expect("end_header") + 11;
+    let text = std::str::from_utf8(&bytes[..end]).expect("ascii header");
+    let mut elements: Vec<Element> = Vec::new();
+    for line in text.lines() {
+        let f: Vec<&str> = line.split_whitespace().collect();
+        match f.as_slice() {
+            ["element", name, n] => elements.push((name.to_string(), n.parse().expect("count"), Vec::new())),
+            ["property", "list", ..] => {
+                elements.last_mut().expect("element").2.push(("list".into(), f[4].to_string()));
+            }
+            ["property", ty, name] => elements.last_mut().expect("element").2.push((ty.to_string(), name.to_string())),
+            _ => {}
+        }
+    }
+    (elements, end)
+}
+
+#[test]
+fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
+    let text = eruption_text().replacen("end_time_s = 6.0", "end_time_s = 0.8", 1).replacen(
+        "output_every_s = 0.1",
+        "output_every_s = 0.4",
+        1,
+    );
+    let out = temp_dir("eruption-frames");
+    let o = run_text("eruption_small.toml", &text, &out).expect("run");
+    assert_eq!(o.frames, 3);
+    let rows = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_FRAMES).expect("frames");
+    assert_eq!(rows.len(), 3);
+    let last = &rows[2];
+    let lava = o.pipeline.store().phase(Phase::Lava).len() as u64;
+    assert_eq!(last["lava_total"].as_u64(), Some(lava));
+    assert_eq!(last["lava_fluid"].as_u64().expect("fluid") + last["lava_solid"].as_u64().expect("solid"), lava);
+    assert_eq!(last["mountain"].as_u64(), Some(o.pipeline.store().phase(Phase::Boundary).len() as u64));
+    assert!(last["smoke"].as_u64().expect("smoke") > 0, "hot lava smokes: {last}");
+    for key in ["heat_transition_s", "simulation_s", "surface_s"] {
+        assert!(last[key].as_f64().expect(key) > 0.0, "{key}: {last}");
+    }
+    assert!(last["simulation_s"].as_f64() > last["heat_transition_s"].as_f64());
+    let files: Vec<&str> = last["files"].as_array().expect("files").iter().filter_map(|f| f.as_str()).collect();
+    assert_eq!(files.len(), 2, "{files:?}");
+
+    // The mesh: a valid binary PLY whose size matches its header, with temperatures in the lava's range.
+    let ply = std::fs::read(out.join("surface_extraction/00002.ply")).expect("ply");
+    let (elements, header) = ply_header(&ply);
+    let (ref vname, nv, ref vprops) = elements[0];
+    let (ref fname, nf, _) = elements[1];
+    assert_eq!((vname.as_str(), fname.as_str()), ("vertex", "face"));
+    assert!(nv > 100 && nf > 100, "{nv} vertices, {nf} faces");
+    let stride: usize = vprops.iter().map(|(ty, _)| if ty == "uchar" { 1 } else { 4 }).sum();
+    assert_eq!(ply.len(), header + nv * stride + nf * (1 + 12 + 1), "file size against header");
+    let names: Vec<&str> = vprops.iter().map(|p| p.1.as_str()).collect();
+    assert_eq!(names, ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "temperature", "solid_fraction"]);
+    let t_off = 6 * 4 + 3;
+    let t = o.pipeline.store().phase(Phase::Lava).f32(attrs::TEMPERATURE.name).expect("T");
+    let (lo, hi) = t.iter().fold((f32::MAX, f32::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    for v in 0..nv {
+        let o = header + v * stride + t_off;
+        let tv = f32::from_le_bytes([ply[o], ply[o + 1], ply[o + 2], ply[o + 3]]);
+        assert!(tv >= lo - 1e-2 && tv <= hi + 1e-2, "vertex {v}: {tv} K outside the lava's {lo}..{hi} K");
+    }
+
+    // The image: the configured size, sky at the top, glowing lava somewhere.
+    let img = image::open(out.join("render/00002.png")).expect("png").to_rgb8();
+    assert_eq!(img.dimensions(), (960, 540));
+    let sky = img.get_pixel(5, 5);
+    assert!(sky[2] > sky[0], "sky is blue at the top: {sky:?}");
+    let glowing = img.pixels().filter(|p| p[0] > 200 && p[1] > 60 && p[2] < 120).count();
+    assert!(glowing > 500, "{glowing} glowing lava pixels");
+    let rock = img.pixels().filter(|p| p[0].abs_diff(p[1]) < 25 && p[0] > 40 && p[0] < 160).count();
+    assert!(rock > 50_000, "{rock} rock pixels");
+}
+
+/// The whole small eruption (6 s): the lava stays bounded (no explosion), cools against the 600 K rock and
+/// solidifies where it has run furthest, low on the flank, while it stays fluid near the vent; the second
+/// eruption (3.0-4.2 s) runs over the crust and melts some of it. (Measured: 388 solid of 1659 at 6 s, 12
+/// particles re-melted, all after 3 s; the fastest particle stayed under 4 m/s.)
+#[test]
+fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
+    let out = temp_dir("eruption-full");
+    let o = run_text("eruption_small.toml", &eruption_text(), &out).expect("run");
+    let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    for f in &stats {
+        assert!(f["max_speed_m_s"].as_f64().expect("speed") < 8.0, "a spray: {f}");
+    }
+    let lava = o.pipeline.store().phase(Phase::Lava);
+    let x = lava.vec3(attrs::POSITION.name).expect("x");
+    let st = lava.u8(attrs::STATE.name).expect("state");
+    let solid: Vec<f32> = (0..x.len()).filter(|&i| attrs::is_solid(st[i])).map(|i| x[i].y).collect();
+    let fluid: Vec<f32> = (0..x.len()).filter(|&i| !attrs::is_solid(st[i])).map(|i| x[i].y).collect();
+    assert!(x.len() > 1000, "{} lava particles", x.len());
+    assert!(solid.len() > 100, "{} solid", solid.len());
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    assert!(mean(&solid) < mean(&fluid), "solid at {} m, fluid at {} m", mean(&solid), mean(&fluid));
+    assert!(mean(&solid) < 0.7, "the crust lies low on the flank: {} m", mean(&solid));
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let (mut early, mut late) = (0.0, 0.0);
+    for s in &steps {
+        let t = s["time_s"].as_f64().expect("t");
+        for st in s["stages"].as_array().expect("stages") {
+            if st["name"] == "state_transition" {
+                let m = st["counters"]["melted"].as_f64().expect("melted");
+                if t < 3.0 { early += m } else { late += m }
+            }
+        }
+    }
+    assert!(late > 0.0, "the second eruption melts some crust");
+    assert_eq!(early, 0.0, "nothing melts before the second eruption");
+}
