@@ -90,6 +90,8 @@ pub struct RunOutcome {
     pub state_hash: u64,
     /// Checkpoints written, in order.
     pub checkpoints: Vec<PathBuf>,
+    /// MP4 videos of the rendered frames (when ffmpeg is on the PATH), one per rendering stage.
+    pub videos: Vec<PathBuf>,
     pub pipeline: Pipeline,
 }
 
@@ -313,6 +315,17 @@ fn drive(
         b.finish();
     }
     let state_hash = pipeline.state_hash();
+    let mut videos = Vec::new();
+    for stage in &book.image_stages {
+        match encode_video(&opts.out_dir, stage, 1.0 / every) {
+            Ok(Some(v)) => {
+                log.log_event(pipeline.time_s(), pipeline.step_index(), "video", &v.display().to_string())?;
+                videos.push(v);
+            }
+            Ok(None) => {}
+            Err(message) => log.log_event(pipeline.time_s(), pipeline.step_index(), "warning", &message)?,
+        }
+    }
     log.log_event(
         pipeline.time_s(),
         pipeline.step_index(),
@@ -330,8 +343,42 @@ fn drive(
         frame_stages: book.totals,
         state_hash,
         checkpoints,
+        videos,
         pipeline,
     })
+}
+
+/// Encodes `<out>/<stage>/*.png` as `<out>/<stage>.mp4` (H.264, `fps` frames per second: real time at the
+/// output cadence) when `ffmpeg` is on the PATH; `Ok(None)` without ffmpeg, `Err` (a warning, the frames stay)
+/// when it fails.
+fn encode_video(out_dir: &Path, stage: &str, fps: f64) -> Result<Option<PathBuf>, String> {
+    let found = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !found {
+        return Ok(None);
+    }
+    let video = out_dir.join(format!("{stage}.mp4"));
+    let pattern = out_dir.join(stage).join("*.png");
+    let out = std::process::Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-framerate", &format!("{fps}"), "-pattern_type", "glob", "-i"])
+        .arg(&pattern)
+        .args(["-c:v", "libx264", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"])
+        .arg(&video)
+        .output()
+        .map_err(|e| format!("running ffmpeg for {}: {e}", video.display()))?;
+    if out.status.success() && video.is_file() {
+        Ok(Some(video))
+    } else {
+        Err(format!(
+            "ffmpeg could not encode {} (the PNG frames are kept): {}",
+            video.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
 }
 
 /// The driver's bookkeeping between output frames: steps and stage wall time since the last frame, for the
@@ -348,6 +395,8 @@ struct FrameBook {
     printed_header: bool,
     /// Frame stage totals.
     totals: Vec<StageTotal>,
+    /// Stages that wrote images.
+    image_stages: std::collections::BTreeSet<String>,
 }
 
 impl FrameBook {
@@ -365,6 +414,7 @@ impl FrameBook {
             surface: named(&["surface_extraction"]),
             printed_header: false,
             totals: Vec::new(),
+            image_stages: Default::default(),
         }
     }
 
@@ -407,6 +457,9 @@ impl FrameBook {
                 }
             };
             for a in &rec.artifacts {
+                if matches!(a.data, volcano_core::ArtifactData::Image(_)) {
+                    self.image_stages.insert(a.stage.clone());
+                }
                 match volcano_io::frame_files::write_artifact(&self.out_dir, frame, time_s, a) {
                     Ok(path) => files.push(path),
                     Err(e) => {

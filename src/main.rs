@@ -316,6 +316,9 @@ fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<Ex
             for c in &o.checkpoints {
                 println!("checkpoint: {}", c.display());
             }
+            for v in &o.videos {
+                println!("video: {}", v.display());
+            }
             println!("state hash: {:#018x}", o.state_hash);
             print!("{}", volcano::stage_table(&o.stages, o.steps));
             print!("{}", volcano::frame_stage_table(&o.frame_stages, o.frames));

@@ -233,3 +233,53 @@ fn surface_meshes_a_particle_file_and_rejects_a_bad_one() {
         .expect("surface");
     assert!(String::from_utf8_lossy(&neg.stderr).contains("particle_radius_m"), "names the parameter");
 }
+
+/// With an `ffmpeg` on the PATH the rendered frames become `<out>/render.mp4` at the output frame rate; when
+/// ffmpeg fails the run still succeeds, keeps its frames and logs a warning. (A stand-in ffmpeg records its
+/// arguments; the real one is not needed here.)
+#[cfg(unix)]
+#[test]
+fn rendered_frames_become_a_video_when_ffmpeg_is_present() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = temp_dir("cli-video");
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).expect("bin");
+    let fake = |exit: u8| {
+        let script = format!(
+            "#!/bin/sh\nif [ \"$1\" = \"-version\" ]; then exit 0; fi\nfor last; do :; done\n\
+             echo \"$@\" > \"$(dirname \"$last\")/ffmpeg_args.txt\"\n[ {exit} = 0 ] && touch \"$last\"\nexit {exit}\n"
+        );
+        let f = bin.join("ffmpeg");
+        std::fs::write(&f, script).expect("script");
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+    };
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default());
+    let eruption = repo().join("pipelines/eruption_small.toml");
+    let run = |out: &str| {
+        volcano()
+            .arg("run")
+            .arg(&eruption)
+            .args(["--quiet", "--max-steps", "2", "--out", out])
+            .env("PATH", &path)
+            .current_dir(&dir)
+            .output()
+            .expect("run")
+    };
+    fake(0);
+    let ok = run("a");
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("video: a/render.mp4"));
+    assert!(dir.join("a/render.mp4").is_file());
+    let args = std::fs::read_to_string(dir.join("a/ffmpeg_args.txt")).expect("args");
+    assert!(args.contains("-framerate 10") && args.contains("a/render/*.png"), "{args}");
+    fake(1);
+    let failed = run("b");
+    assert!(failed.status.success(), "a failing ffmpeg does not fail the run");
+    assert!(dir.join("b/render/00000.png").is_file() && !dir.join("b/render.mp4").exists());
+    let insp = volcano_io::inspect(&dir.join("b/run.mcap")).expect("log");
+    assert!(
+        insp.events.iter().any(|e| e["message"].as_str().is_some_and(|m| m.contains("ffmpeg could not encode"))),
+        "{:?}",
+        insp.events
+    );
+}

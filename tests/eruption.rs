@@ -66,7 +66,7 @@ fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
     assert_eq!((vname.as_str(), fname.as_str()), ("vertex", "face"));
     assert!(nv > 100 && nf > 100, "{nv} vertices, {nf} faces");
     let stride: usize = vprops.iter().map(|(ty, _)| if ty == "uchar" { 1 } else { 4 }).sum();
-    assert_eq!(ply.len(), header + nv * stride + nf * (1 + 12 + 1), "file size against header");
+    assert_eq!(ply.len(), header + nv * stride + nf * (1 + 12 + 1 + 4), "file size against header");
     let names: Vec<&str> = vprops.iter().map(|p| p.1.as_str()).collect();
     assert_eq!(names, ["x", "y", "z", "nx", "ny", "nz", "red", "green", "blue", "temperature", "solid_fraction"]);
     let t_off = 6 * 4 + 3;
@@ -76,6 +76,23 @@ fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
         let o = header + v * stride + t_off;
         let tv = f32::from_le_bytes([ply[o], ply[o + 1], ply[o + 2], ply[o + 3]]);
         assert!(tv >= lo - 1e-2 && tv <= hi + 1e-2, "vertex {v}: {tv} K outside the lava's {lo}..{hi} K");
+    }
+
+    // Each face's temperature is the mean of its vertices' (the paper's mesh temperature).
+    let f32_at = |o: usize| f32::from_le_bytes([ply[o], ply[o + 1], ply[o + 2], ply[o + 3]]);
+    let faces = header + nv * stride;
+    for f in [0, nf / 2, nf - 1] {
+        let o = faces + f * 18;
+        assert_eq!(ply[o], 3);
+        let idx: Vec<usize> = (0..3)
+            .map(|k| i32::from_le_bytes(ply[o + 1 + 4 * k..o + 5 + 4 * k].try_into().expect("4")) as usize)
+            .collect();
+        let mean = idx.iter().map(|&v| f32_at(header + v * stride + t_off)).sum::<f32>() / 3.0;
+        assert!(
+            (f32_at(o + 14) - mean).abs() < 1e-3,
+            "face {f}: {} K against the vertex mean {mean} K",
+            f32_at(o + 14)
+        );
     }
 
     // The image: the configured size, sky at the top, glowing lava somewhere.

@@ -1,6 +1,7 @@
 //! The files of an output frame's artifacts: a surface mesh as binary PLY (little endian; opens in Blender,
 //! ParaView, MeshLab) with per-vertex position, normal, colour, temperature and solid share, and per-face
-//! `solid` (1 on the solid lava surface); an image as PNG. Files are written to a temporary name and renamed,
+//! `solid` (1 on the solid lava surface) and `temperature` (the mean of its vertices, the paper's mesh
+//! temperature); an image as PNG. Files are written to a temporary name and renamed,
 //! so a frame file on disk is always whole.
 
 use std::path::{Path, PathBuf};
@@ -18,7 +19,7 @@ pub enum FrameFileError {
 
 /// The PLY bytes of a mesh. Vertex properties: x y z nx ny nz (float), red green blue (uchar), and
 /// temperature (float, K) / solid_fraction (float) when the mesh has them; faces: vertex_indices (uchar count,
-/// int indices) and solid (uchar).
+/// int indices), solid (uchar) and temperature (float, K, with vertex temperatures).
 pub fn mesh_ply(mesh: &Mesh, comment: &str) -> Vec<u8> {
     let n = mesh.positions.len();
     let with_t = mesh.temperature_k.len() == n && n > 0;
@@ -40,9 +41,13 @@ pub fn mesh_ply(mesh: &Mesh, comment: &str) -> Vec<u8> {
         h += "property float solid_fraction\n";
     }
     h += &format!(
-        "element face {}\nproperty list uchar int vertex_indices\nproperty uchar solid\nend_header\n",
+        "element face {}\nproperty list uchar int vertex_indices\nproperty uchar solid\n",
         mesh.triangles.len()
     );
+    if with_t {
+        h += "property float temperature\n";
+    }
+    h += "end_header\n";
     let mut out = h.into_bytes();
     out.reserve(n * 33 + mesh.triangles.len() * 14);
     for v in 0..n {
@@ -70,6 +75,9 @@ pub fn mesh_ply(mesh: &Mesh, comment: &str) -> Vec<u8> {
             out.extend_from_slice(&(i as i32).to_le_bytes());
         }
         out.push(u8::from(mesh.triangle_is_solid(t)));
+        if with_t {
+            out.extend_from_slice(&mesh.triangle_temperature_k(t).unwrap_or(f32::NAN).to_le_bytes());
+        }
     }
     out
 }
