@@ -512,11 +512,11 @@ impl FrameBook {
             text += &format!(
                 "{frame:>5} {:>8.3} {:>11} {:>11} {:>11} {:>9} {:>7} {heat_s:>13.3} {:>13.3} {surface_s:>10.3}",
                 p.time_s(),
-                row["lava_fluid"],
-                row["lava_solid"],
+                row["lava_fluid"].as_u64().unwrap_or(0),
+                row["lava_solid"].as_u64().unwrap_or(0),
                 lava_total,
-                row["mountain"],
-                row["smoke"],
+                row["mountain"].as_u64().unwrap_or(0),
+                row["smoke"].as_u64().unwrap_or(0),
                 self.simulation_s,
             );
             match bar {

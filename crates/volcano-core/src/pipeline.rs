@@ -444,21 +444,10 @@ impl Pipeline {
                 source: StageError::Failed(format!("no stage named `{name}` in this pipeline")),
             });
         };
-        let mut artifacts = Vec::new();
-        let mut ctx = StepContext {
-            store,
-            changes,
-            resources,
-            scene,
-            dt_s,
-            time_s: *time_s,
-            step: *step,
-            rng: &mut slot.rng,
-            artifacts: &mut artifacts,
-        };
-        let report = pool.install(|| slot.entry.stage.run(&mut ctx));
+        let env = Env { store, changes, resources, scene, pool, dt_s, time_s: *time_s, step: *step };
+        let report = run_slot(slot, env, &mut Vec::new());
         *changes = Changes::default();
-        report.map_err(|source| RunError::Stage { stage: name.to_string(), step: *step, time_s: *time_s, source })
+        report
     }
 
     pub fn step(&mut self) -> Result<StepRecord, RunError> {
@@ -482,23 +471,8 @@ impl Pipeline {
             }
             *current = Some(i);
             let start = Instant::now();
-            let mut ctx = StepContext {
-                store,
-                changes,
-                resources,
-                scene,
-                dt_s,
-                time_s: *time_s,
-                step: *step,
-                rng: &mut slot.rng,
-                artifacts: &mut artifacts,
-            };
-            let report = pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
-                stage: slot.entry.name.clone(),
-                step: *step,
-                time_s: *time_s,
-                source,
-            })?;
+            let env = Env { store, changes, resources, scene, pool, dt_s, time_s: *time_s, step: *step };
+            let report = run_slot(slot, env, &mut artifacts)?;
             let wall_s = start.elapsed().as_secs_f64();
             if check {
                 for (phase, attr) in &slot.written {
@@ -580,23 +554,8 @@ impl Pipeline {
             *current = Some(i);
             let start = Instant::now();
             let first = artifacts.len();
-            let mut ctx = StepContext {
-                store,
-                changes,
-                resources,
-                scene,
-                dt_s: 0.0,
-                time_s: *time_s,
-                step: *step,
-                rng: &mut slot.rng,
-                artifacts: &mut artifacts,
-            };
-            let report = pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
-                stage: slot.entry.name.clone(),
-                step: *step,
-                time_s: *time_s,
-                source,
-            })?;
+            let env = Env { store, changes, resources, scene, pool, dt_s: 0.0, time_s: *time_s, step: *step };
+            let report = run_slot(slot, env, &mut artifacts)?;
             for a in &mut artifacts[first..] {
                 a.stage.clone_from(&slot.entry.name);
             }
@@ -716,6 +675,34 @@ impl Pipeline {
         }
         s
     }
+}
+
+/// What a stage runs against, borrowed from the pipeline.
+struct Env<'a> {
+    store: &'a mut ParticleStore,
+    changes: &'a mut Changes,
+    resources: &'a mut Resources,
+    scene: &'a SceneConfig,
+    pool: &'a rayon::ThreadPool,
+    dt_s: f32,
+    time_s: f64,
+    step: u64,
+}
+
+/// Runs one stage in the pipeline's thread pool; an error names the stage, step and time.
+fn run_slot(
+    slot: &mut Slot,
+    env: Env<'_>,
+    artifacts: &mut Vec<crate::artifact::Artifact>,
+) -> Result<StageReport, RunError> {
+    let Env { store, changes, resources, scene, pool, dt_s, time_s, step } = env;
+    let mut ctx = StepContext { store, changes, resources, scene, dt_s, time_s, step, rng: &mut slot.rng, artifacts };
+    pool.install(|| slot.entry.stage.run(&mut ctx)).map_err(|source| RunError::Stage {
+        stage: slot.entry.name.clone(),
+        step,
+        time_s,
+        source,
+    })
 }
 
 /// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.

@@ -52,9 +52,7 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::wcsph::{
-    FluidColumns, compression, compression_by, density_report, iterative_checks, laplacian_viscosity, solver_reads,
-};
+use crate::wcsph::{FluidColumns, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -361,7 +359,7 @@ impl Stage for Dfsph {
             let mut sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
             sys.pinned = pin;
             let rho: &[f32] = sys.rho;
-            let (err_mean, err_max) = compression(rho, rho0);
+            let (err_mean, err_max) = crate::wcsph::fluid_compression(rho, rho0, sys.pinned.as_deref());
             let (alpha, full) = sys.factors(min_neighbours);
             let mut vs = v.to_vec();
             // 1. Divergence-free solver on the velocity the step starts with.
@@ -408,7 +406,9 @@ impl Stage for Dfsph {
                     sys.density_rate(v, b);
                     b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0);
                     // b_i = rho*_i - rho0: the relative error is b_i / rho0.
-                    let (mean, max) = compression_by(b.len(), |i| f64::from(b[i]) / f64::from(rho0));
+                    let (mean, max) = crate::wcsph::fluid_compression_by(b.len(), sys.pinned.as_deref(), |i| {
+                        f64::from(b[i]) / f64::from(rho0)
+                    });
                     b.par_iter_mut().for_each(|bi| *bi /= dt * dt);
                     (mean, max)
                 },

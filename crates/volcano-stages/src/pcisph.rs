@@ -49,9 +49,7 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wcsph::{
-    FluidColumns, compression, density, density_report, iterative_checks, laplacian_viscosity, solver_reads,
-};
+use crate::wcsph::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 
 fn tol() -> f32 {
     0.001
@@ -251,7 +249,7 @@ impl Stage for Pcisph {
                     *xi = x[i] + vs * dt;
                 });
                 density(&k, &xs, m, nb, bnd, rho0, rho)?;
-                let (mean, max) = compression(rho, rho0);
+                let (mean, max) = crate::wcsph::fluid_compression(rho, rho0, pin.as_deref());
                 let converged = mean <= f64::from(self.tolerance) && max <= f64::from(self.max_tolerance);
                 if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
                     break (mean, max);

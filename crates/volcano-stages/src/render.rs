@@ -2,8 +2,9 @@
 //! image (the driver writes it as `<out>/<stage name>/NNNNN.png`): the lava surface of `surface_extraction`
 //! (the `surface` resource) shaded in its temperature colours, with hot lava glowing (its colour is emitted,
 //! not lit: fully above `glow_full_k`, not at all below `glow_start_k`) and crust lit by a sun and the sky; the
-//! mountain as lit surfels (oriented by its normals, tinted by the colour map where it is hot); smoke as
-//! translucent particles that fade over their lifetime. Without a surface the lava is drawn as particles.
+//! mountain as lit surfels (oriented by its normals, back-facing ones culled, tinted by the colour map where it
+//! is hot); smoke as translucent particles that fade over their lifetime. Without a surface the lava is drawn
+//! as particles.
 //!
 //! The image is rendered at `supersample`^2 samples per pixel and box-filtered. Work is split in horizontal
 //! strips, one rayon task each, with the primitives binned per strip; every strip draws its primitives in a
@@ -338,6 +339,12 @@ impl Stage for Render {
             splats.par_extend((0..x.len()).into_par_iter().filter_map(|i| {
                 let p = Vec3::from(x[i]);
                 let (sx, sy, z) = cam.project(p)?;
+                // Back-facing surfels (the far side of a wall, inner layers seen through a rim) are culled: the
+                // front surface covers them, and flipped they would show as dark specks at silhouettes.
+                let view = (p - cam.eye).normalize();
+                if Vec3::from(n[i]).dot(view) > 0.25 {
+                    return None;
+                }
                 let e = t.map_or(0.0, |t| smoothstep(this.glow_start_k, this.glow_full_k, t[i]));
                 // A little per-particle variation of the rock (a hash of the row), so the flanks read as rock.
                 let jitter = 0.88 + 0.24 * ((i as u32).wrapping_mul(2_654_435_761) >> 24) as f32 / 255.0;
@@ -346,7 +353,7 @@ impl Stage for Render {
                     Some(t) if e > 0.0 => rock * (1.0 - e) + srgb_to_linear(this.color_map.color(t[i])) * e,
                     _ => rock,
                 };
-                let color = Render::shade(base, Vec3::from(n[i]), (p - cam.eye).normalize(), sun, up, e);
+                let color = Render::shade(base, Vec3::from(n[i]), view, sun, up, e);
                 Some(Splat { x: sx, y: sy, r: 0.9 * spacing * cam.focal_px / z, z, color, alpha: 1.0 })
             }));
         }

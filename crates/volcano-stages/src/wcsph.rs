@@ -203,6 +203,24 @@ pub fn compression(rho: &[f32], rho0: f32) -> (f64, f64) {
     compression_by(rho.len(), |i| f64::from(rho[i]) / f64::from(rho0) - 1.0)
 }
 
+/// [`compression`] of the moving fluid only: pinned particles (solid lava, see [`pinned`]) are boundary, and a
+/// pinned particle pressed into the wall or into other solid lava cannot be decompressed by any pressure; it
+/// would hold an iterative solver at its maximum iterations every step (measured in the eruption: one trapped
+/// solid particle at 8.2 % for 1.2 s of steps, 100 PCISPH iterations each).
+pub fn fluid_compression(rho: &[f32], rho0: f32, pinned: Option<&[bool]>) -> (f64, f64) {
+    fluid_compression_by(rho.len(), pinned, |i| f64::from(rho[i]) / f64::from(rho0) - 1.0)
+}
+
+/// [`compression_by`] over the particles that are not pinned (the mean is over those).
+pub fn fluid_compression_by(n: usize, pinned: Option<&[bool]>, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64) {
+    let Some(pin) = pinned else {
+        return compression_by(n, error);
+    };
+    let fluid = pin.par_iter().filter(|p| !**p).count();
+    let (mean, max) = compression_by(n, |i| if pin[i] { 0.0 } else { error(i) });
+    (mean * n as f64 / fluid.max(1) as f64, max)
+}
+
 /// Mean and maximum over `n` particles of the positive part of the relative density error `error(i)`
 /// (deterministic); the maximum is NaN when any error is not finite.
 pub fn compression_by(n: usize, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64) {
@@ -459,5 +477,24 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
         ],
         example: "stiffness_pa = 50000.0",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A pinned (solid) particle pressed into the wall counts neither in the mean nor in the maximum of the
+    /// fluid's compression, and the mean is over the fluid particles.
+    #[test]
+    fn pinned_particles_are_left_out_of_the_fluid_compression() {
+        let rho = [1000.0, 1010.0, 990.0, 1082.0];
+        let all = compression(&rho, 1000.0);
+        assert!((all.1 - 0.082).abs() < 1e-6 && (all.0 - 0.092 / 4.0).abs() < 1e-6, "{all:?}");
+        let pin = [false, false, false, true];
+        let fluid = fluid_compression(&rho, 1000.0, Some(&pin));
+        assert!((fluid.1 - 0.01).abs() < 1e-6, "{fluid:?}");
+        assert!((fluid.0 - 0.01 / 3.0).abs() < 1e-6, "{fluid:?}");
+        assert_eq!(fluid_compression(&rho, 1000.0, None), all);
     }
 }
