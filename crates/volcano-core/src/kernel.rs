@@ -47,6 +47,19 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
     fn diffusion_weight(&self, r: f32) -> f32 {
         (-2.0 * self.r_dw_dr(r) / (r * r + 0.01 * self.h() * self.h())).max(0.0)
     }
+
+    /// r dW/dr for four distances at once (SIMD where a kernel overrides it; lane by lane otherwise).
+    #[inline]
+    fn r_dw_dr4(&self, r: glam::Vec4) -> glam::Vec4 {
+        glam::Vec4::new(self.r_dw_dr(r.x), self.r_dw_dr(r.y), self.r_dw_dr(r.z), self.r_dw_dr(r.w))
+    }
+
+    /// [`Kernel::diffusion_weight`] for four distances given as squared distances `r2`.
+    #[inline]
+    fn diffusion_weight4(&self, r2: glam::Vec4) -> glam::Vec4 {
+        let h2 = glam::Vec4::splat(0.01 * self.h() * self.h());
+        (-2.0 * self.r_dw_dr4(r2.sqrt()) / (r2 + h2)).max(glam::Vec4::ZERO)
+    }
 }
 
 /// The offsets of a particle's neighbours in a full cubic lattice of `spacing_m` within `support_m` (itself
@@ -121,6 +134,15 @@ impl Kernel for CubicSpline {
             0.0
         }
     }
+    #[inline]
+    fn r_dw_dr4(&self, r: glam::Vec4) -> glam::Vec4 {
+        // Branch-free: W = sigma (2 (1 - q)^3 - 8 (1/2 - q)^3) with both powers clamped at 0, so
+        // q dW/dq = sigma q (24 (1/2 - q)^2 - 6 (1 - q)^2) with the same clamps.
+        let q = r * self.inv_h;
+        let a = (glam::Vec4::ONE - q).max(glam::Vec4::ZERO);
+        let b = (glam::Vec4::splat(0.5) - q).max(glam::Vec4::ZERO);
+        self.sigma * q * (24.0 * b * b - 6.0 * a * a)
+    }
 }
 
 /// Wendland C2 with support h.
@@ -168,6 +190,12 @@ impl Kernel for WendlandC2 {
         } else {
             0.0
         }
+    }
+    #[inline]
+    fn r_dw_dr4(&self, r: glam::Vec4) -> glam::Vec4 {
+        let q = r * self.inv_h;
+        let t = (glam::Vec4::ONE - q).max(glam::Vec4::ZERO);
+        -20.0 * self.sigma * q * q * t * t * t
     }
 }
 
@@ -247,6 +275,26 @@ mod tests {
     fn r_dw_dr_is_r2_grad_factor() {
         r_dw_dr_matches::<CubicSpline>();
         r_dw_dr_matches::<WendlandC2>();
+    }
+
+    /// The four-lane forms equal the scalar ones (past the support too).
+    fn four_lanes_match<K: Kernel>() {
+        let k = K::new(0.04);
+        for i in 0..120 {
+            let r = glam::Vec4::new(0.0004 * i as f32, 0.00041 * i as f32, 0.0002 * i as f32 + 0.001, 0.035);
+            let (a, g) = (k.r_dw_dr4(r), k.diffusion_weight4(r * r));
+            for l in 0..4 {
+                let (b, h) = (k.r_dw_dr(r[l]), k.diffusion_weight(r[l]));
+                assert!((a[l] - b).abs() <= 1e-5 * b.abs().max(1.0), "r = {}: {} vs {b}", r[l], a[l]);
+                assert!((g[l] - h).abs() <= 1e-5 * h.abs().max(1.0), "r = {}: {} vs {h}", r[l], g[l]);
+            }
+        }
+    }
+
+    #[test]
+    fn four_lane_kernels_match_the_scalar_ones() {
+        four_lanes_match::<CubicSpline>();
+        four_lanes_match::<WendlandC2>();
     }
 
     #[test]
