@@ -311,6 +311,8 @@ impl LavaRows<'_> {
     /// New temperatures into `out`; returns (largest s_i sum_j C_ij / M_i, heat sum M T, first particle with
     /// k <= 0 and its k). Pair terms in f32 (C_ij and u_j - u_i are exactly antisymmetric, so the exchange
     /// conserves heat up to the rows' rounding), each row summed in f32 and applied in f64.
+    // The closures are the form's pair law, each inlined into the pair loop.
+    #[allow(clippy::too_many_arguments)]
     fn explicit<K: Kernel>(
         &self,
         w: &K,
