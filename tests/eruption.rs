@@ -142,3 +142,27 @@ fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
     assert!(late > 0.0, "the second eruption melts some crust");
     assert_eq!(early, 0.0, "nothing melts before the second eruption");
 }
+
+/// Bad settings of the frame stages stop the build with the file, line, stage and key.
+#[test]
+fn bad_frame_stage_settings_name_stage_and_key() {
+    let base = eruption_text();
+    let cases = [
+        ("fov_deg = 38.0", "fov_deg = 0.0", "render", "fov_deg"),
+        ("cube_size_radii = 1.0", "cube_size_radii = 1.0\niso_threshold = 1.5", "surface_extraction", "iso_threshold"),
+        (
+            "cube_size_radii = 1.0",
+            "cube_size_radii = 1.0\ncolor_map = [[1200.0, [0, 0, 0]], [1000.0, [255, 255, 255]]]",
+            "surface_extraction",
+            "ascend",
+        ),
+        ("fov_deg = 38.0", "fov_deg = 38.0\nsupersample = 9", "render", "supersample"),
+    ];
+    for (from, to, stage, key) in cases {
+        assert!(base.contains(from), "{from}");
+        let text = base.replacen(from, to, 1);
+        let input = volcano::PipelineInput::Text { name: "eruption_small.toml".into(), text };
+        let e = volcano::build(&input, Some(1)).expect_err("bad setting").to_string();
+        assert!(e.contains("eruption_small.toml:") && e.contains(stage) && e.contains(key), "{e}");
+    }
+}
