@@ -67,7 +67,7 @@ fn smoke_life() -> f32 {
     2.0
 }
 fn smoke_opacity() -> f32 {
-    0.12
+    0.07
 }
 fn rock() -> [u8; 3] {
     [112, 102, 94]
@@ -412,7 +412,7 @@ impl Stage for Render {
                 let (sx, sy, z) = cam.project(Vec3::from(x[i]))?;
                 let fade = (1.0 - age[i] / life).clamp(0.0, 1.0);
                 // Puffs grow as they age.
-                let r = (1.2 + 1.5 * (1.0 - fade)) * spacing * cam.focal_px / z;
+                let r = (2.0 + 3.0 * (1.0 - fade)) * spacing * cam.focal_px / z;
                 Some(Splat { x: sx, y: sy, r, z, color: Vec3::ZERO, alpha: op * fade })
             }));
         }
@@ -456,7 +456,7 @@ impl Stage for Render {
         });
         let sky_top = srgb_to_linear([118, 150, 196]);
         let sky_low = srgb_to_linear([214, 218, 226]);
-        let smoke_color = srgb_to_linear([62, 60, 62]);
+        let smoke_color = srgb_to_linear([88, 86, 88]);
 
         // Draw every strip, then box-filter into the image.
         let ow = self.width_px as usize;
@@ -622,7 +622,7 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "glow_full_k", unit: "K", default: Some("1300.0"), doc: "lava fully emissive" },
             ParamInfo { name: "color_map", unit: "K, sRGB", default: Some("lava"), doc: "for particles and hot rock" },
             ParamInfo { name: "smoke_lifetime_s", unit: "s", default: Some("2.0"), doc: "smoke fades over it" },
-            ParamInfo { name: "smoke_opacity", unit: "1", default: Some("0.12"), doc: "one fresh smoke particle" },
+            ParamInfo { name: "smoke_opacity", unit: "1", default: Some("0.07"), doc: "one fresh smoke particle" },
         ],
         example: "lava = \"particles\"\ntemperature = false\nsmoke = false\nwidth_px = 64\nheight_px = 48",
     }
