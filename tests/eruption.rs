@@ -166,3 +166,21 @@ fn bad_frame_stage_settings_name_stage_and_key() {
         assert!(e.contains("eruption_small.toml:") && e.contains(stage) && e.contains(key), "{e}");
     }
 }
+
+/// A scene without lava temperatures or a surface stage renders its fluid as lit particles: the dam break with a
+/// `render` stage (`lava = "particles"`, `temperature = false`, `smoke = false`) writes water-blue frames.
+#[test]
+fn a_scene_without_surfaces_renders_its_particles() {
+    let text = std::fs::read_to_string(repo().join("pipelines/dam_break.toml")).expect("read")
+        + "\n[[stage]]\ntype = \"render\"\nlava = \"particles\"\ntemperature = false\nsmoke = false\n\
+           width_px = 320\nheight_px = 180\n";
+    let out = temp_dir("render-particles");
+    let input = volcano::PipelineInput::Text { name: "dam_render.toml".into(), text };
+    let opts = volcano::RunOptions { out_dir: out.clone(), threads: Some(2), max_steps: Some(3), ..Default::default() };
+    volcano::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run");
+    let img = image::open(out.join("render/00000.png")).expect("png").to_rgb8();
+    assert_eq!(img.dimensions(), (320, 180));
+    // Water (sRGB 40, 105, 190 lit) and not sky (red 118 and above).
+    let water = img.pixels().filter(|p| p[0] < 90 && p[2] > 60 && p[2] > p[0] + 50).count();
+    assert!(water > 500, "{water} water pixels");
+}
