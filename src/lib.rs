@@ -203,7 +203,6 @@ fn drive(
     let bar = progress_bar(opts.progress, pipeline.scene().end_time_s);
     let start = Instant::now();
     let every = pipeline.scene().output_every_s;
-    let mut totals: Vec<StageTotal> = Vec::new();
     let mut book = FrameBook::new(&pipeline, opts);
     // Output frame k is due at k * every (a product, not a running sum, so the times do not drift). A resumed
     // log starts with the checkpoint's frame again, under its number.
@@ -258,12 +257,6 @@ fn drive(
         };
         steps += 1;
         book.add_step(&rec);
-        for s in &rec.stages {
-            match totals.iter_mut().find(|t| t.name == s.name) {
-                Some(t) => t.total_s += s.wall_s,
-                None => totals.push(StageTotal { name: s.name.clone(), total_s: s.wall_s }),
-            }
-        }
         log.log_step(&rec)?;
         if pipeline.time_s() >= next_output - 1e-9 * every || pipeline.finished() {
             book.write(&mut log, &mut pipeline, bar.as_ref(), frames)?;
@@ -339,8 +332,8 @@ fn drive(
         time_s: pipeline.time_s(),
         frames,
         wall_s: start.elapsed().as_secs_f64(),
-        stages: totals,
-        frame_stages: book.totals,
+        stages: book.step_totals,
+        frame_stages: book.frame_totals,
         state_hash,
         checkpoints,
         videos,
@@ -393,8 +386,9 @@ struct FrameBook {
     heat_transition: Vec<String>,
     surface: Vec<String>,
     printed_header: bool,
-    /// Frame stage totals.
-    totals: Vec<StageTotal>,
+    /// Whole-run totals per step stage and per frame stage, in first-run order.
+    step_totals: Vec<StageTotal>,
+    frame_totals: Vec<StageTotal>,
     /// Stages that wrote images.
     image_stages: std::collections::BTreeSet<String>,
 }
@@ -413,7 +407,8 @@ impl FrameBook {
             heat_transition: named(&["heat", "state_transition"]),
             surface: named(&["surface_extraction"]),
             printed_header: false,
-            totals: Vec::new(),
+            step_totals: Vec::new(),
+            frame_totals: Vec::new(),
             image_stages: Default::default(),
         }
     }
@@ -423,6 +418,7 @@ impl FrameBook {
         self.simulation_s += rec.wall_s;
         for s in &rec.stages {
             *self.stage_s.entry(s.name.clone()).or_default() += s.wall_s;
+            add_total(&mut self.step_totals, &s.name, s.wall_s);
         }
     }
 
@@ -470,10 +466,7 @@ impl FrameBook {
                 }
             }
             for t in &rec.stages {
-                match self.totals.iter_mut().find(|s| s.name == t.name) {
-                    Some(s) => s.total_s += t.wall_s,
-                    None => self.totals.push(StageTotal { name: t.name.clone(), total_s: t.wall_s }),
-                }
+                add_total(&mut self.frame_totals, &t.name, t.wall_s);
             }
             frame_stages = rec.stages;
         }
@@ -481,10 +474,8 @@ impl FrameBook {
         log.log_stats(frame, &stats)?;
         log.log_particles(p.time_s(), p.store())?;
         let count = |m: &std::collections::BTreeMap<String, u64>, k: &str| m.get(k).copied().unwrap_or(0);
-        let sum = |names: &[String], from: &dyn Fn(&str) -> f64| names.iter().map(|n| from(n)).sum::<f64>();
-        let heat_s = sum(&self.heat_transition, &|n| self.stage_s.get(n).copied().unwrap_or(0.0));
-        let surface_s =
-            sum(&self.surface, &|n| frame_stages.iter().filter(|t| t.name == n).map(|t| t.wall_s).sum::<f64>());
+        let heat_s: f64 = self.heat_transition.iter().filter_map(|n| self.stage_s.get(n)).sum();
+        let surface_s: f64 = frame_stages.iter().filter(|t| self.surface.contains(&t.name)).map(|t| t.wall_s).sum();
         let lava_total = count(&stats.counts, "lava");
         let row = serde_json::json!({
             "frame": frame,
@@ -528,6 +519,14 @@ impl FrameBook {
         self.simulation_s = 0.0;
         self.stage_s.clear();
         Ok(())
+    }
+}
+
+/// Adds `s` seconds to the stage `name` in `totals` (appended on its first run).
+fn add_total(totals: &mut Vec<StageTotal>, name: &str, s: f64) {
+    match totals.iter_mut().find(|t| t.name == name) {
+        Some(t) => t.total_s += s,
+        None => totals.push(StageTotal { name: name.to_string(), total_s: s }),
     }
 }
 

@@ -84,8 +84,7 @@ pub fn surface_file(
             params,
         )
     });
-    let map = ColorMap::lava();
-    mesh.colors = mesh.temperature_k.iter().map(|t| map.color(*t)).collect();
+    mesh.color_by(&ColorMap::lava());
     let reconstruct_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();
     let bytes = volcano_io::frame_files::mesh_ply(&mesh, &format!("volcano surface of {}", input.display()));

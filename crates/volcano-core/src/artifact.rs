@@ -32,6 +32,15 @@ impl Mesh {
         Some((self.temperature_k[a as usize] + self.temperature_k[b as usize] + self.temperature_k[c as usize]) / 3.0)
     }
 
+    /// Sets the vertex colours from the temperature colour map (the map's hot end without temperatures).
+    pub fn color_by(&mut self, map: &ColorMap) {
+        self.colors = if self.temperature_k.is_empty() {
+            vec![map.color(f32::INFINITY); self.positions.len()]
+        } else {
+            self.temperature_k.iter().map(|t| map.color(*t)).collect()
+        };
+    }
+
     /// Whether the triangle belongs to the solid lava surface (mean solid fraction of its vertices above 1/2).
     pub fn triangle_is_solid(&self, t: usize) -> bool {
         if self.solid_fraction.is_empty() {

@@ -115,15 +115,20 @@ pub struct SurfaceInput<'a> {
 fn edge(e: usize) -> (usize, [usize; 3]) {
     let axis = e / 4;
     let k = e % 4;
-    let (u, v) = match axis {
-        0 => (1, 2),
-        1 => (0, 2),
-        _ => (0, 1),
-    };
+    let (u, v) = other_axes(axis);
     let mut base = [0; 3];
     base[u] = k & 1;
     base[v] = (k >> 1) & 1;
     (axis, base)
+}
+
+/// The two axes other than `axis`, ascending.
+fn other_axes(axis: usize) -> (usize, usize) {
+    match axis {
+        0 => (1, 2),
+        1 => (0, 2),
+        _ => (0, 1),
+    }
 }
 
 fn corner_index(c: [usize; 3]) -> usize {
@@ -131,11 +136,7 @@ fn corner_index(c: [usize; 3]) -> usize {
 }
 
 fn edge_index(axis: usize, base: [usize; 3]) -> usize {
-    let (u, v) = match axis {
-        0 => (1, 2),
-        1 => (0, 2),
-        _ => (0, 1),
-    };
+    let (u, v) = other_axes(axis);
     axis * 4 + base[u] + 2 * base[v]
 }
 
@@ -156,11 +157,7 @@ fn triangulate_case(case: usize) -> Vec<[u8; 3]> {
     // next[e] = the crossing edge that follows e along its loop.
     let mut next = [usize::MAX; 12];
     for axis in 0..3 {
-        let (u, v) = match axis {
-            0 => (1, 2),
-            1 => (0, 2),
-            _ => (0, 1),
-        };
+        let (u, v) = other_axes(axis);
         for side in 0..2 {
             let mut n = Vec3::ZERO;
             n[axis] = if side == 0 { -1.0 } else { 1.0 };

@@ -125,11 +125,7 @@ impl Stage for SurfaceExtraction {
         };
         let input = SurfaceInput { positions, temperature_k, solid: solid.as_deref() };
         let mut mesh: Mesh = reconstruct(&input, &params);
-        mesh.colors = if mesh.temperature_k.is_empty() {
-            vec![self.color_map.color(f32::INFINITY); mesh.positions.len()]
-        } else {
-            mesh.temperature_k.iter().map(|t| self.color_map.color(*t)).collect()
-        };
+        mesh.color_by(&self.color_map);
         let report = StageReport::default()
             .counter("vertices", mesh.positions.len() as f64)
             .counter("triangles", mesh.triangles.len() as f64);
