@@ -23,38 +23,66 @@ fn hydrostatic_tank_settles_to_rho_g_h() {
     hydrostatic(input, "wcsph", 2.0, 0.02, 0.01);
 }
 
-/// The tank with the pressure solver swapped by its `type` line, a 13 times larger time step (4 ms, which the
-/// incompressible solvers allow) and 4 s to settle.
-fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
+/// The tank with the pressure solver swapped by its `type` line (plus `extra` settings of it), a 13 times larger
+/// time step (4 ms, which the incompressible solvers allow) and 4 s to settle.
+fn incompressible_tank(solver: &str, extra: &str) -> PipelineInput {
     let text = std::fs::read_to_string(repo().join("pipelines/hydrostatic.toml"))
         .expect("read")
         .replace(
             "type = \"wcsph\"\nstiffness_pa = 100000.0\nviscosity_alpha = 0.5",
-            &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.01"),
+            &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.01\n{extra}"),
         )
         .replace("max_dt_s = 3e-4", "max_dt_s = 4e-3")
         .replace("end_time_s = 2.0", "end_time_s = 4.0");
     assert!(text.contains(solver) && text.contains("4e-3") && text.contains("4.0"));
-    let input = PipelineInput::Text { name: format!("hydrostatic_{solver}.toml"), text };
-    // The mean compression stays under the solver's 0.1 % tolerance (plus 10 % for the final iteration's rounding).
-    hydrostatic(input, solver, 4.0, pressure_tol, 0.0011);
+    PipelineInput::Text { name: format!("hydrostatic_{solver}.toml"), text }
 }
 
-/// PCISPH: the tolerance is met and nothing leaks, but the pressure is high: p(0) +4.2 %, dp/dy +5.3 % (the
-/// particles jitter at 0.1-0.2 m/s where the other solvers rest below 0.04). The band here is 8 %; issue 4 asks
-/// for 2 %, which is still open.
+fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
+    // The mean compression stays under the solver's 0.1 % tolerance (plus 10 % for the final iteration's rounding).
+    hydrostatic(incompressible_tank(solver, ""), solver, 4.0, pressure_tol, 0.0011);
+}
+
+/// PCISPH with the default extrapolated wall pressure: p(0) +0.7 %, dp/dy -0.3 %, max speed 0.008 m/s. Band 2 %
+/// (the issue's). With `wall_pressure = "mirrored"` (the earlier default) the side walls drove a convection cell
+/// (0.23 m/s) and the profile was 5.3 % too steep (`mirrored_walls_drive_a_convection_cell`).
 #[test]
 fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
-    incompressible_hydrostatic("pcisph", 0.08);
+    incompressible_hydrostatic("pcisph", 0.02);
 }
 
-/// DFSPH: p(0) -2.7 %, dp/dy -2.4 % after 4 s (-4.6 % and -5.3 % after 2 s: it is still settling). Band 4 %.
+/// DFSPH: p(0) +0.9 %, dp/dy +0.9 % after 4 s, max speed 0.05 m/s (one-sided walls, the earlier default: -2.7 %
+/// and -2.4 %). Band 2 %.
 #[test]
 fn hydrostatic_tank_with_dfsph_meets_its_tolerance() {
-    incompressible_hydrostatic("dfsph", 0.04);
+    incompressible_hydrostatic("dfsph", 0.02);
 }
 
-fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64, error_tol: f64) {
+/// The mirrored wall pressure (p_b = p_i) is a force field with a curl where the hydrostatic gradient runs along
+/// a side wall (see `wall_pressure`): PCISPH's tank then never comes to rest. This pins the mechanism the default
+/// avoids, and shows that the at-rest and pressure checks above can fail: measured max speed 0.23 m/s, dp/dy
+/// +5.3 %.
+#[test]
+fn mirrored_walls_drive_a_convection_cell() {
+    let m = tank_state(incompressible_tank("pcisph", "wall_pressure = \"mirrored\""), "pcisph", 4.0);
+    let c = (9.81 * m.height_m).sqrt();
+    assert!(m.max_speed > 0.075 * c, "max speed {} m/s: the circulation is gone", m.max_speed);
+    assert!(-m.slope / 9810.0 - 1.0 > 0.03, "dp/dy = {:.0} Pa/m", m.slope);
+}
+
+/// What the settled tank gives: the fitted pressure profile p(y) = p0 + slope y over the central particles
+/// (see `hydrostatic_tank_settles_to_rho_g_h`), the free-surface height, the largest mean compression and speed
+/// of the last 0.5 s, and the final pipeline.
+struct Tank {
+    p0: f64,
+    slope: f64,
+    height_m: f64,
+    max_error: f64,
+    max_speed: f64,
+    pipeline: volcano_core::Pipeline,
+}
+
+fn tank_state(input: PipelineInput, solver: &str, end_s: f64) -> Tank {
     let (mut p, _) = volcano::build(&input, Some(2)).expect("build");
     p.check_finite = true;
     let (mut sxx, mut sx, mut sy, mut sxy, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -88,7 +116,12 @@ fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64
     }
     let slope = (n * sxy - sx * sy) / (n * sxx - sx * sx);
     let p0 = (sy - slope * sx) / n;
-    let h = top + 0.01;
+    Tank { p0, slope, height_m: top + 0.01, max_error: max_error_late, max_speed: max_speed_late, pipeline: p }
+}
+
+fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64, error_tol: f64) {
+    let Tank { p0, slope, height_m: h, max_error: max_error_late, max_speed: max_speed_late, pipeline: p } =
+        tank_state(input, solver, end_s);
     let rho_g_h = 1000.0 * 9.81 * h;
     eprintln!(
         "hydrostatic ({solver}): p(0) = {p0:.0} Pa, rho g H = {rho_g_h:.0} Pa, dp/dy = {slope:.0} Pa/m, mean density error {max_error_late:.4}, max speed {max_speed_late:.3} m/s"
@@ -96,9 +129,11 @@ fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64
     assert!((p0 - rho_g_h).abs() / rho_g_h < pressure_tol, "bottom pressure {p0:.0} Pa vs rho g H = {rho_g_h:.0} Pa");
     assert!((slope + 9810.0).abs() / 9810.0 < pressure_tol.max(0.05), "dp/dy = {slope:.0} Pa/m vs -rho g = -9810 Pa/m");
     assert!(max_error_late < error_tol, "mean density error {max_error_late} must stay under {error_tol}");
-    // At rest: the fastest particle (free-surface jitter) stays far below the wave speed sqrt(g H) = 2 m/s.
+    // At rest: the fastest particle stays far below the wave speed sqrt(g H) = 2 m/s. Measured 0.008-0.05 m/s; a
+    // spurious wall force drives a circulation of 0.2 m/s and more (PCISPH with mirrored walls: 0.23 m/s), which
+    // the bound of 0.075 sqrt(g H) = 0.15 m/s catches.
     let c = (9.81 * h).sqrt();
-    assert!(max_speed_late < 0.2 * c, "max speed {max_speed_late} m/s against sqrt(gH) = {c} m/s");
+    assert!(max_speed_late < 0.075 * c, "max speed {max_speed_late} m/s against sqrt(gH) = {c} m/s");
     // No particle left the tank (interior 0.2 x 0.5 x 0.2 m; half a spacing of penetration tolerated).
     let x = p.store().phase(Phase::Lava).vec3("position").expect("x");
     assert_eq!(x.len(), 2000);

@@ -52,6 +52,7 @@ use volcano_core::{
     with_kernel,
 };
 
+use crate::wall_pressure::{ExtrapolatedWalls, WallPressure};
 use crate::wcsph::{FluidColumns, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
@@ -118,6 +119,9 @@ pub struct Dfsph {
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[serde(default)]
     pub solid_lava: bool,
+    /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
+    #[serde(default)]
+    pub wall_pressure: WallPressure,
 }
 
 /// What one Jacobi sweep needs: the lists, with the weighted kernel gradients of every fluid pair computed once
@@ -134,6 +138,16 @@ struct System<'a> {
     dt: f32,
     /// Solid lava held in place (no velocity change), when the stage's `solid_lava` is on.
     pinned: Option<Vec<bool>>,
+    /// The wall term: extrapolated wall pressures, or the factor c of c kr_i (mirrored 2, one-sided 1).
+    walls: Walls,
+    /// 1 / rho0^2.
+    inv_rho0_sq: f32,
+}
+
+/// The wall term of [`System::apply`] (see [`crate::wall_pressure`]).
+enum Walls {
+    Extrapolated(Box<ExtrapolatedWalls>),
+    Own(f32),
 }
 
 impl<'a> System<'a> {
@@ -181,7 +195,24 @@ impl<'a> System<'a> {
         };
         rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i] + wall[i].0);
         let gb = wall.into_iter().map(|(_, g)| g).collect();
-        System { rho, ll, lb, gl, gb, dt, pinned: None }
+        System { rho, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), inv_rho0_sq: 1.0 / (rho0 * rho0) }
+    }
+
+    /// Extrapolated walls: their pressures (over rho0^2) from the fluid's total stiffness `kappa` (p_f = kappa_f
+    /// rho_f), with the hydrostatic part when `hydrostatic`, into `total`, and the change from its previous values
+    /// into `change`. Nothing for mirrored or one-sided walls.
+    fn update_walls(&self, kappa: &[f32], hydrostatic: bool, rho0: f32, total: &mut [f32], change: &mut [f32]) {
+        if let Walls::Extrapolated(w) = &self.walls {
+            w.pressures_over_rho2(|f| kappa[f] * self.rho[f], hydrostatic, rho0, total, Some(change));
+        }
+    }
+
+    /// Number of boundary particles with a pressure of their own (extrapolated walls), else 0.
+    fn wall_count(&self) -> usize {
+        match &self.walls {
+            Walls::Extrapolated(w) => w.walls(),
+            Walls::Own(_) => 0,
+        }
     }
 
     /// The density rate sum_j m_j (v_i - v_j) . grad W_ij + sum_b rho0 V_b v_i . grad W_ib, kg/(m^3 s).
@@ -196,8 +227,10 @@ impl<'a> System<'a> {
         });
     }
 
-    /// v_i -= dt [sum_j m_j (kr_i + kr_j) grad W_ij + sum_b rho0 V_b kr_i grad W_ib] with kr = kappa / rho.
-    fn apply(&self, kr: &[f32], v: &mut [Vec3A]) {
+    /// v_i -= dt [sum_j m_j (kr_i + kr_j) grad W_ij + sum_b rho0 V_b (kr_i + kb_b) grad W_ib] with
+    /// kr = kappa / rho and the walls' kb = p_b / rho0^2 (extrapolated; mirrored and one-sided walls use
+    /// kb_b = kr_i and 0).
+    fn apply(&self, kr: &[f32], kb: &[f32], v: &mut [Vec3A]) {
         v.par_iter_mut().enumerate().for_each(|(i, vi)| {
             if self.pinned.as_ref().is_some_and(|p| p[i]) {
                 return;
@@ -206,7 +239,11 @@ impl<'a> System<'a> {
             for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
                 acc += *g * (kr[i] + kr[j as usize]);
             }
-            acc += self.gb[i] * kr[i];
+            match (&self.walls, self.lb) {
+                (Walls::Extrapolated(w), Some(lb)) => acc += w.term(lb, i, kr[i], kb),
+                (Walls::Own(c), _) => acc += self.gb[i] * (c * kr[i]),
+                (Walls::Extrapolated(_), None) => {}
+            }
             *vi -= acc * self.dt;
         });
     }
@@ -225,7 +262,15 @@ impl<'a> System<'a> {
                 }
                 sum += self.gb[i];
                 let count = self.ll.of(i).len() + self.lb.map_or(0, |lb| lb.of(i).len());
-                let denom = sum.length_squared() + sum2;
+                // Walls that answer i's own push (extrapolated: i's share of their pressure, p_i = kappa_i rho_i;
+                // mirrored: all of it) stiffen the diagonal, (g_f + g_b) . (g_f + g_b + g_own) + sum_j |m_j
+                // grad W_ij|^2; where g_own opposes g_f + g_b the one-sided diagonal is kept (never a larger
+                // step than one-sided walls take).
+                let own = match &self.walls {
+                    Walls::Extrapolated(w) => w.own_share[i] * (self.rho[i] * self.rho[i] * self.inv_rho0_sq),
+                    Walls::Own(c) => self.gb[i] * (c - 1.0),
+                };
+                let denom = sum.dot(sum + own).max(sum.length_squared()) + sum2;
                 let alpha = if denom > 1e-12 * self.rho[i] { self.rho[i] / denom } else { 0.0 };
                 (alpha, count >= min_neighbours)
             })
@@ -242,6 +287,8 @@ fn solve(
     alpha: &[f32],
     kappa: &mut [f32],
     warm: f32,
+    hydrostatic: bool,
+    rho0: f32,
     v: &mut [Vec3A],
     min_it: u32,
     max_it: u32,
@@ -254,8 +301,16 @@ fn solve(
         *k *= warm;
         *kr = *k / sys.rho[i];
     });
-    if warm > 0.0 {
-        sys.apply(&kr, v);
+    // Extrapolated walls: their pressure follows the fluid's total stiffness, and each sweep applies its change
+    // (the velocity update is incremental); the first application carries the warm start's and the hydrostatic
+    // part.
+    let walls = sys.wall_count();
+    let (mut kb_total, mut kb) = (vec![0.0f32; walls], vec![0.0f32; walls]);
+    if walls > 0 {
+        sys.update_walls(kappa, hydrostatic, rho0, &mut kb_total, &mut kb);
+    }
+    if warm > 0.0 || walls > 0 && hydrostatic {
+        sys.apply(&kr, &kb, v);
     }
     let mut b = vec![0.0f32; n];
     let mut it = 0;
@@ -272,7 +327,10 @@ fn solve(
             *k += inc;
             *kr = inc / sys.rho[i];
         });
-        sys.apply(&kr, v);
+        if walls > 0 {
+            sys.update_walls(kappa, hydrostatic, rho0, &mut kb_total, &mut kb);
+        }
+        sys.apply(&kr, &kb, v);
     }
 }
 
@@ -358,6 +416,19 @@ impl Stage for Dfsph {
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
             let mut sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
             sys.pinned = pin;
+            sys.walls = match (self.wall_pressure.own_pressure_factor(), lb, bnd) {
+                (None, Some(lb), Some((bx, bv))) => Walls::Extrapolated(Box::new(ExtrapolatedWalls::new(
+                    &k,
+                    x,
+                    bx,
+                    bv,
+                    lb,
+                    Vec3A::from_array(ctx.scene.gravity_m_s2),
+                    rho0,
+                    sys.pinned.as_deref(),
+                ))),
+                (own, _, _) => Walls::Own(own.unwrap_or(1.0)),
+            };
             let rho: &[f32] = sys.rho;
             let (err_mean, err_max) = crate::wcsph::fluid_compression(rho, rho0, sys.pinned.as_deref());
             let (alpha, full) = sys.factors(min_neighbours);
@@ -369,6 +440,8 @@ impl Stage for Dfsph {
                     &alpha,
                     kappa_v,
                     0.5,
+                    false,
+                    rho0,
                     &mut vs,
                     self.divergence_min_iterations,
                     self.divergence_max_iterations,
@@ -399,6 +472,8 @@ impl Stage for Dfsph {
                 &alpha,
                 kappa,
                 0.5,
+                true,
+                rho0,
                 &mut vs,
                 self.min_iterations,
                 self.max_iterations,
@@ -450,6 +525,7 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
             ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
             ParamInfo { name: "solid_lava", unit: "", default: Some("false"), doc: "solid lava is pinned and acts as a rigid boundary (reads lava.state)" },
+            ParamInfo { name: "wall_pressure", unit: "", default: Some("extrapolated"), doc: "wall pressure: extrapolated (Adami 2012), mirrored or one_sided" },
         ],
         example: "tolerance = 0.001",
     }

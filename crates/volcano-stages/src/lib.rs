@@ -23,6 +23,7 @@ pub mod surface_extraction;
 pub mod symplectic_euler;
 pub mod viscosity;
 pub mod viscosity_law;
+pub mod wall_pressure;
 pub mod wcsph;
 
 /// Forces this crate (and so every stage registration in it) to be linked. Call it once from the binary.

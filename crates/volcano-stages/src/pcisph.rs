@@ -18,11 +18,14 @@
 //! * The stopping test measures compression only: the mean of the positive density errors must be under
 //!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
 //!   expanded surface particles cancel compressed ones and stops too early.
-//! * Boundary particles mirror the fluid particle's pressure and density: -rho0 V_b (2 p_i / rho_i^2) grad W_ib
-//!   (Akinci et al. 2012's wall volumes with the mirrored pressure). Measured alternatives: the one-sided term
-//!   p_i / rho_i^2 lets the fluid into the wall (hydrostatic floor pressure +18 %, the peer dam break blew up at
-//!   once); mirroring p_i at the rest density, p_i / rho_i^2 + p_i / rho0^2, blew up the peer dam break at 14k
-//!   particles (a jet in the floor-wall corner).
+//! * Boundary particles (Akinci et al. 2012's wall volumes) push with the wall pressure of `wall_pressure`
+//!   (see [`crate::wall_pressure`]): by default the fluid pressure extrapolated to the wall with its hydrostatic
+//!   part (Adami et al. 2012), recomputed every iteration from the current pressures. Measured alternatives:
+//!   mirroring p_i (`mirrored`, the default before) drove a convection cell in the hydrostatic tank (pressure
+//!   profile 5.3 % too steep) and put the peer dam break's front 4.4 % of the tank behind SPlisHSPlasH's; the
+//!   one-sided term p_i / rho_i^2 (`one_sided`) lets the fluid into the wall (hydrostatic floor pressure +18 %,
+//!   the peer dam break blew up at once); mirroring p_i at the rest density, p_i / rho_i^2 + p_i / rho0^2, blew
+//!   up the peer dam break at 14k particles (a jet in the floor-wall corner).
 //!
 //! * A divergence guard: the iteration is a relaxed Jacobi on a nonlinear prediction and can diverge under an
 //!   impulsive load (a 59k-particle block landing on the floor at dt = 5 ms diverged after 60 iterations). The
@@ -49,6 +52,7 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, ParamInfo, StageInfo};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
+use crate::wall_pressure::{ExtrapolatedWalls, WallPressure};
 use crate::wcsph::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 
 fn tol() -> f32 {
@@ -96,6 +100,9 @@ pub struct Pcisph {
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[serde(default)]
     pub solid_lava: bool,
+    /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
+    #[serde(default)]
+    pub wall_pressure: WallPressure,
 }
 
 fn yes() -> bool {
@@ -157,6 +164,7 @@ impl Stage for Pcisph {
         let bx = boundary.vec3(attrs::POSITION.name)?;
         let bv = boundary.f32(attrs::VOLUME.name)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
+
         let pin = crate::wcsph::pinned(lava, self.solid_lava)?;
         let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let n = x.len();
@@ -202,23 +210,49 @@ impl Stage for Pcisph {
             // the step's positions, so they are computed once (m_j grad W_ij per fluid pair; the walls' sum
             // sum_b rho0 V_b grad W_ib per particle) and read by every iteration.
             let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
-            let gb: Vec<Vec3A> = match (lb, bnd) {
-                (Some(lb), Some((bx, bv))) => (0..n)
+            let own = self.wall_pressure.own_pressure_factor();
+            let walls = match (own, lb, bnd) {
+                (None, Some(lb), Some((bx, bv))) => {
+                    Some(ExtrapolatedWalls::new(
+                    &k,
+                    x,
+                    bx,
+                    bv,
+                    lb,
+                    Vec3A::from_array(ctx.scene.gravity_m_s2),
+                    rho0,
+                    pin.as_deref(),
+                ))
+                }
+                _ => None,
+            };
+            let gb: Vec<Vec3A> = match (lb, bnd, own) {
+                (Some(lb), Some((bx, bv)), Some(_)) => (0..n)
                     .into_par_iter()
                     .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
                     .collect(),
                 _ => vec![Vec3A::ZERO; n],
             };
-            let pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
+            // p_b / rho0^2 per boundary particle (extrapolated walls only).
+            let mut pb = vec![0.0f32; if walls.is_some() { bnd.map_or(0, |(bx, _)| bx.len()) } else { 0 }];
+            let c_own = own.unwrap_or(0.0);
+            let mut pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
                 let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
+                if let Some(w) = &walls {
+                    w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
+                }
+                let pb: &[f32] = &pb;
                 a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
                     let pi = p_rho2[i];
                     let mut acc = Vec3A::ZERO;
                     for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
                         acc -= *g * (pi + p_rho2[j as usize]);
                     }
-                    // A wall particle mirrors both the pressure and the density of i: p_b / rho_b^2 = p_i / rho_i^2.
-                    *api = acc - gb[i] * (2.0 * pi);
+                    *api = match (&walls, lb) {
+                        (Some(w), Some(lb)) => acc - w.term(lb, i, pi, pb),
+                        // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum.
+                        _ => acc - gb[i] * (c_own * pi),
+                    };
                 });
             };
             let mut a_p = vec![Vec3A::ZERO; n];
@@ -302,6 +336,7 @@ volcano_core::inventory::submit! {
             ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
             ParamInfo { name: "warm_start", unit: "", default: Some("true"), doc: "start from the last step's pressure" },
             ParamInfo { name: "solid_lava", unit: "", default: Some("false"), doc: "solid lava is pinned and acts as a rigid boundary (reads lava.state)" },
+            ParamInfo { name: "wall_pressure", unit: "", default: Some("extrapolated"), doc: "wall pressure: extrapolated (Adami 2012), mirrored or one_sided" },
         ],
         example: "tolerance = 0.001",
     }
