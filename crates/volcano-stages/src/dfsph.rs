@@ -239,10 +239,9 @@ impl<'a> System<'a> {
             for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
                 acc += *g * (kr[i] + kr[j as usize]);
             }
-            match (&self.walls, self.lb) {
-                (Walls::Extrapolated(w), Some(lb)) => acc += w.term(lb, i, kr[i], kb),
-                (Walls::Own(c), _) => acc += self.gb[i] * (c * kr[i]),
-                (Walls::Extrapolated(_), None) => {}
+            match &self.walls {
+                Walls::Extrapolated(w) => acc += w.term(i, kr[i], kb),
+                Walls::Own(c) => acc += self.gb[i] * (c * kr[i]),
             }
             *vi -= acc * self.dt;
         });

@@ -234,7 +234,7 @@ impl Stage for Pcisph {
                 _ => vec![Vec3A::ZERO; n],
             };
             // p_b / rho0^2 per boundary particle (extrapolated walls only).
-            let mut pb = vec![0.0f32; if walls.is_some() { bnd.map_or(0, |(bx, _)| bx.len()) } else { 0 }];
+            let mut pb = vec![0.0f32; walls.as_ref().map_or(0, |w| w.walls())];
             let c_own = own.unwrap_or(0.0);
             let mut pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
                 let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
@@ -248,10 +248,10 @@ impl Stage for Pcisph {
                     for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
                         acc -= *g * (pi + p_rho2[j as usize]);
                     }
-                    *api = match (&walls, lb) {
-                        (Some(w), Some(lb)) => acc - w.term(lb, i, pi, pb),
+                    *api = match &walls {
+                        Some(w) => acc - w.term(i, pi, pb),
                         // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum.
-                        _ => acc - gb[i] * (c_own * pi),
+                        None => acc - gb[i] * (c_own * pi),
                     };
                 });
             };

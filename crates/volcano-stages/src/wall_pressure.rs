@@ -58,12 +58,15 @@ pub struct ExtrapolatedWalls {
     around: NeighborList,
     /// W_bf / sum_f W_bf per (boundary, fluid) pair of `around`.
     weight: PairData<f32>,
-    /// The hydrostatic part rho0 g . sum_f (x_b - x_f) W_bf / sum_f W_bf per boundary particle, Pa.
-    hydrostatic_pa: Vec<f32>,
-    /// Boundary particles with fluid around them (the only ones whose pressure is needed).
+    /// Boundary particles with fluid around them (the only ones whose pressure is needed), one slot each: the
+    /// pressure arrays are indexed by slot.
     active: Vec<u32>,
+    /// The hydrostatic part rho0 g . sum_f (x_b - x_f) W_bf / sum_f W_bf per slot, Pa.
+    hydrostatic_pa: Vec<f32>,
+    /// The slot of b per (fluid, boundary) pair (i, b) of the fluid's boundary list.
+    slot: PairData<u32>,
     /// rho0 V_b grad W_ib per (fluid, boundary) pair of the fluid's boundary list.
-    pub grad: PairData<Vec3A>,
+    grad: PairData<Vec3A>,
     /// Per fluid particle i: sum_b rho0 V_b (W_bi / sum_f W_bf) grad W_ib, the walls' push per unit of i's own
     /// p_i / rho0^2 (i's share in its walls' pressures), for the solvers' diagonal.
     pub own_share: Vec<Vec3A>,
@@ -92,7 +95,7 @@ impl ExtrapolatedWalls {
         pinned: Option<&[bool]>,
     ) -> Self {
         let around = lb.transpose(bx.len());
-        let (weight, hydrostatic_pa) = PairData::build_rows(&around, |b, row| {
+        let (weight, hydrostatic_all) = PairData::build_rows(&around, |b, row| {
             let mut sum_w = 0.0f32;
             let mut lever = 0.0f32;
             for (o, &f) in row.iter_mut().zip(around.of(b)) {
@@ -113,7 +116,14 @@ impl ExtrapolatedWalls {
                 0.0
             }
         });
-        let active = (0..bx.len() as u32).filter(|&b| !around.of(b as usize).is_empty()).collect();
+        let active: Vec<u32> = (0..bx.len() as u32).filter(|&b| !around.of(b as usize).is_empty()).collect();
+        let hydrostatic_pa = active.iter().map(|&b| hydrostatic_all[b as usize]).collect();
+        let mut slot_of = vec![u32::MAX; bx.len()];
+        for (k, &b) in active.iter().enumerate() {
+            slot_of[b as usize] = k as u32;
+        }
+        // Every boundary neighbour of a fluid particle has that particle around it, so it has a slot.
+        let slot = PairData::build(lb, |_, b| slot_of[b as usize]);
         let grad = PairData::build(lb, |i, b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]));
         let own_share = (0..x.len())
             .into_par_iter()
@@ -130,18 +140,18 @@ impl ExtrapolatedWalls {
                 g
             })
             .collect();
-        ExtrapolatedWalls { around, weight, hydrostatic_pa, active, grad, own_share }
+        ExtrapolatedWalls { around, weight, active, hydrostatic_pa, slot, grad, own_share }
     }
 
-    /// Number of boundary particles (the length of the pressure arrays).
+    /// Number of wall slots (boundary particles with fluid around them): the length of the pressure arrays.
     pub fn walls(&self) -> usize {
-        self.around.rows()
+        self.active.len()
     }
 
     /// The wall pressures over rho0^2 (the p_b / rho0^2 of the pair term, m^5/(kg s^2)) from the fluid pressures
-    /// `p_fluid(f)`, Pa, with the hydrostatic part when `hydrostatic`; written into `out` (one entry per
-    /// boundary particle; walls without fluid around keep their value). With `change`, the difference from
-    /// the values `out` held before is written there (for incremental velocity updates).
+    /// `p_fluid(f)`, Pa, with the hydrostatic part when `hydrostatic`; written into `out` (one entry per slot,
+    /// [`Self::walls`]). With `change`, the difference from the values `out` held before is written there (for
+    /// incremental velocity updates).
     pub fn pressures_over_rho2(
         &self,
         p_fluid: impl Fn(usize) -> f32 + Sync,
@@ -151,41 +161,34 @@ impl ExtrapolatedWalls {
         change: Option<&mut [f32]>,
     ) {
         let inv = 1.0 / (rho0 * rho0);
-        let vals: Vec<f32> = self
-            .active
-            .par_iter()
-            .map(|&b| {
-                let b = b as usize;
-                let mut p: f32 =
-                    self.around.of(b).iter().zip(self.weight.row(b)).map(|(&f, w)| p_fluid(f as usize) * w).sum();
-                if hydrostatic {
-                    p += self.hydrostatic_pa[b];
-                }
-                p.max(0.0) * inv
-            })
-            .collect();
+        let value = |k: usize| {
+            let b = self.active[k] as usize;
+            let mut p: f32 =
+                self.around.of(b).iter().zip(self.weight.row(b)).map(|(&f, w)| p_fluid(f as usize) * w).sum();
+            if hydrostatic {
+                p += self.hydrostatic_pa[k];
+            }
+            p.max(0.0) * inv
+        };
         match change {
             Some(change) => {
-                for (&b, v) in self.active.iter().zip(vals) {
-                    change[b as usize] = v - out[b as usize];
-                    out[b as usize] = v;
-                }
+                out.par_iter_mut().zip(change.par_iter_mut()).enumerate().with_min_len(256).for_each(|(k, (o, c))| {
+                    let v = value(k);
+                    *c = v - *o;
+                    *o = v;
+                })
             }
-            None => {
-                for (&b, v) in self.active.iter().zip(vals) {
-                    out[b as usize] = v;
-                }
-            }
+            None => out.par_iter_mut().enumerate().with_min_len(256).for_each(|(k, o)| *o = value(k)),
         }
     }
 
-    /// sum_b rho0 V_b (pi + pb[b]) grad W_ib for fluid particle `i` (its boundary neighbours in `lb`), with
-    /// `pi` = p_i / rho_i^2 and `pb` from [`Self::pressures_over_rho2`].
+    /// sum_b rho0 V_b (pi + pb_b) grad W_ib for fluid particle `i` over its boundary neighbours, with
+    /// `pi` = p_i / rho_i^2 and `pb` (per slot) from [`Self::pressures_over_rho2`].
     #[inline]
-    pub fn term(&self, lb: &NeighborList, i: usize, pi: f32, pb: &[f32]) -> Vec3A {
+    pub fn term(&self, i: usize, pi: f32, pb: &[f32]) -> Vec3A {
         let mut acc = Vec3A::ZERO;
-        for (&b, g) in lb.of(i).iter().zip(self.grad.row(i)) {
-            acc += *g * (pi + pb[b as usize]);
+        for (&k, g) in self.slot.row(i).iter().zip(self.grad.row(i)) {
+            acc += *g * (pi + pb[k as usize]);
         }
         acc
     }
@@ -223,7 +226,8 @@ mod tests {
         let lb = NeighborList::from_rows(&rows);
         let walls = ExtrapolatedWalls::new(&k, &x, &bx, &bv, &lb, Vec3A::new(0.0, -g, 0.0), rho0, None);
         let p: Vec<f32> = x.iter().map(|v| rho0 * g * (height - v.y)).collect();
-        let mut pb = vec![-1.0f32; bx.len()];
+        let mut pb = vec![-1.0f32; walls.walls()];
+        assert_eq!(walls.walls(), bx.len(), "every floor particle has fluid above it");
         walls.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
         let centre = bx.iter().position(|b| (b.x - 0.09).abs() < 1e-4 && (b.z - 0.09).abs() < 1e-4).expect("centre");
         let expected = rho0 * g * (height + 0.5 * s);
