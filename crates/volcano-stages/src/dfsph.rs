@@ -14,8 +14,17 @@
 //! Both use kappa_i = b_i alpha_i / dt^2 with the DFSPH factor alpha_i = rho_i / (|sum_j m_j grad W_ij|^2 +
 //! sum_j |m_j grad W_ij|^2) (walls in the first sum, as pinned particles with mass rho0 V_b and no velocity
 //! change), and the velocity update dv_i = -dt [sum_j m_j (kappa_i / rho_i + kappa_j / rho_j) grad W_ij +
-//! sum_b rho0 V_b (kappa_i / rho_i) grad W_ib]. This is the pressure acceleration of eq 2 with p = kappa rho; the
-//! constant-density solver's total kappa times rho is written as the pressure.
+//! sum_b rho0 V_b (kappa_i / rho_i + p_b / rho0^2) grad W_ib]. This is the pressure acceleration of eq 2 with
+//! p = kappa rho; the constant-density solver's total kappa times rho is written as the pressure.
+//!
+//! Walls (`wall_pressure`, see [`crate::wall_pressure`]): by default p_b is the fluid's pressure (kappa rho)
+//! extrapolated to each wall particle, with the hydrostatic part in the constant-density solver (Adami et al.
+//! 2012); as the velocity update is incremental, each sweep applies the change of the walls' pressure, the first
+//! one the warm start's and the hydrostatic part. A wall that answers i's own push (i's share of its pressure)
+//! enters the factor alpha_i below. In the hydrostatic tank the one-sided walls (p_b = 0, the earlier default
+//! and SPlisHSPlasH's) left the central pressure profile 2.7 % low, extrapolated +0.9 %; the 8000-particle dam
+//! break's largest stable dt went from 2.0 to 1.4 ms (instability at the margin is chaotic: a run of the same
+//! file in another particle order survived 2 ms).
 //!
 //! Warm start: each solver starts from half its total kappa of the previous step (as SPlisHSPlasH does). Only
 //! compressed particles add stiffness, so a warm start cannot be taken back within the step: a full warm start
@@ -53,7 +62,7 @@ use volcano_core::{
 };
 
 use crate::wall_pressure::{ExtrapolatedWalls, WallPressure};
-use crate::wcsph::{FluidColumns, density_report, iterative_checks, laplacian_viscosity, solver_reads};
+use crate::wcsph::{FluidColumns, density_report, iterative_checks, solver_reads};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -130,9 +139,12 @@ pub struct Dfsph {
 /// and the densities.
 struct System<'a> {
     rho: &'a [f32],
+    x: &'a [Vec3A],
     ll: &'a NeighborList,
     lb: Option<&'a NeighborList>,
-    gl: PairData<Vec3A>,
+    /// m_j (dW/dr)(r_ij) / r_ij per pair: m_j grad W_ij = (x_i - x_j) times it. Four bytes a pair instead of a
+    /// gradient's sixteen: the sweeps read the positions (cache-resident) and this stream.
+    gl: PairData<f32>,
     /// sum_b rho0 V_b grad W_ib per particle (zero without walls).
     gb: Vec<Vec3A>,
     dt: f32,
@@ -156,7 +168,7 @@ impl<'a> System<'a> {
     #[allow(clippy::too_many_arguments)]
     fn new<K: Kernel>(
         k: &K,
-        x: &[Vec3A],
+        x: &'a [Vec3A],
         m: &[f32],
         rho: &'a mut [f32],
         ll: &'a NeighborList,
@@ -172,7 +184,7 @@ impl<'a> System<'a> {
                 let xij = x[i] - x[j];
                 let d = xij.length();
                 r += m[j] * k.w(d);
-                *o = xij * (k.grad_factor(d) * m[j]);
+                *o = k.grad_factor(d) * m[j];
             }
             r
         });
@@ -195,7 +207,7 @@ impl<'a> System<'a> {
         };
         rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i] + wall[i].0);
         let gb = wall.into_iter().map(|(_, g)| g).collect();
-        System { rho, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), inv_rho0_sq: 1.0 / (rho0 * rho0) }
+        System { rho, x, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), inv_rho0_sq: 1.0 / (rho0 * rho0) }
     }
 
     /// Extrapolated walls: their pressures (over rho0^2) from the fluid's total stiffness `kappa` (p_f = kappa_f
@@ -218,10 +230,11 @@ impl<'a> System<'a> {
     /// The density rate sum_j m_j (v_i - v_j) . grad W_ij + sum_b rho0 V_b v_i . grad W_ib, kg/(m^3 s).
     fn density_rate(&self, v: &[Vec3A], out: &mut [f32]) {
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
-            let vi = v[i];
+            let (vi, xi) = (v[i], self.x[i]);
             let mut r = 0.0;
-            for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
-                r += (vi - v[j as usize]).dot(*g);
+            for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                let j = j as usize;
+                r += (vi - v[j]).dot((xi - self.x[j]) * *f);
             }
             *o = r + vi.dot(self.gb[i]);
         });
@@ -235,15 +248,33 @@ impl<'a> System<'a> {
             if self.pinned.as_ref().is_some_and(|p| p[i]) {
                 return;
             }
+            let (xi, kri) = (self.x[i], kr[i]);
             let mut acc = Vec3A::ZERO;
-            for (&j, g) in self.ll.of(i).iter().zip(self.gl.row(i)) {
-                acc += *g * (kr[i] + kr[j as usize]);
+            for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                let j = j as usize;
+                acc += ((xi - self.x[j]) * *f) * (kri + kr[j]);
             }
             match &self.walls {
                 Walls::Extrapolated(w) => acc += w.term(i, kr[i], kb),
                 Walls::Own(c) => acc += self.gb[i] * (c * kr[i]),
             }
             *vi -= acc * self.dt;
+        });
+    }
+
+    /// The Laplacian viscosity of `wcsph::laplacian_viscosity` (the mu lap v term of eq 2) from the stored pair
+    /// factors: visc sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + eps) grad W_ij added to `a`.
+    fn viscosity(&self, v: &[Vec3A], visc: f32, eps: f32, a: &mut [Vec3A]) {
+        a.par_iter_mut().enumerate().for_each(|(i, ai)| {
+            let (xi, vi) = (self.x[i], v[i]);
+            let mut acc = Vec3A::ZERO;
+            for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                let j = j as usize;
+                let xij = xi - self.x[j];
+                let vx = (vi - v[j]).dot(xij);
+                acc += xij * (*f * visc * vx / (self.rho[j] * (xij.length_squared() + eps)));
+            }
+            *ai += acc;
         });
     }
 
@@ -255,8 +286,9 @@ impl<'a> System<'a> {
             .map(|i| {
                 let mut sum = Vec3A::ZERO;
                 let mut sum2 = 0.0f32;
-                for g in self.gl.row(i) {
-                    sum += *g;
+                for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
+                    let g = (self.x[i] - self.x[j as usize]) * *f;
+                    sum += g;
                     sum2 += g.length_squared();
                 }
                 sum += self.gb[i];
@@ -415,18 +447,11 @@ impl Stage for Dfsph {
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
             let mut sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
             sys.pinned = pin;
-            sys.walls = match (self.wall_pressure.own_pressure_factor(), lb, bnd) {
-                (None, Some(lb), Some((bx, bv))) => Walls::Extrapolated(Box::new(ExtrapolatedWalls::new(
-                    &k,
-                    x,
-                    bx,
-                    bv,
-                    lb,
-                    Vec3A::from_array(ctx.scene.gravity_m_s2),
-                    rho0,
-                    sys.pinned.as_deref(),
-                ))),
-                (own, _, _) => Walls::Own(own.unwrap_or(1.0)),
+            let mode = self.wall_pressure;
+            let g = ctx.scene.gravity_m_s2;
+            sys.walls = match ExtrapolatedWalls::for_mode(mode, &k, x, bnd, lb, g, rho0, sys.pinned.as_deref()) {
+                Some(w) => Walls::Extrapolated(Box::new(w)),
+                None => Walls::Own(mode.own_pressure_factor().unwrap_or(1.0)),
             };
             let rho: &[f32] = sys.rho;
             let (err_mean, err_max) = crate::wcsph::fluid_compression(rho, rho0, sys.pinned.as_deref());
@@ -460,7 +485,7 @@ impl Stage for Dfsph {
             // 2. Non-pressure forces: a_np from the stages before, plus this stage's viscosity.
             let mut a_np: Vec<Vec3A> = a.to_vec();
             if visc > 0.0 {
-                laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
+                sys.viscosity(v, visc, 0.01 * h * h, &mut a_np);
             }
             vs.par_iter_mut().zip(a_np.par_iter()).enumerate().for_each(|(i, (vi, ai))| {
                 *vi = if sys.pinned.as_ref().is_some_and(|p| p[i]) { Vec3A::ZERO } else { *vi + *ai * dt };

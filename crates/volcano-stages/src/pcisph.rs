@@ -211,21 +211,8 @@ impl Stage for Pcisph {
             // sum_b rho0 V_b grad W_ib per particle) and read by every iteration.
             let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
             let own = self.wall_pressure.own_pressure_factor();
-            let walls = match (own, lb, bnd) {
-                (None, Some(lb), Some((bx, bv))) => {
-                    Some(ExtrapolatedWalls::new(
-                    &k,
-                    x,
-                    bx,
-                    bv,
-                    lb,
-                    Vec3A::from_array(ctx.scene.gravity_m_s2),
-                    rho0,
-                    pin.as_deref(),
-                ))
-                }
-                _ => None,
-            };
+            let g = ctx.scene.gravity_m_s2;
+            let walls = ExtrapolatedWalls::for_mode(self.wall_pressure, &k, x, bnd, lb, g, rho0, pin.as_deref());
             let gb: Vec<Vec3A> = match (lb, bnd, own) {
                 (Some(lb), Some((bx, bv)), Some(_)) => (0..n)
                     .into_par_iter()

@@ -73,6 +73,28 @@ pub struct ExtrapolatedWalls {
 }
 
 impl ExtrapolatedWalls {
+    /// The extrapolated walls of a solver's step when `mode` asks for them and the scene has walls (`walls`:
+    /// boundary positions and volumes, `lb` the fluid's boundary lists); `None` otherwise (the solver then uses
+    /// [`WallPressure::own_pressure_factor`]).
+    #[allow(clippy::too_many_arguments)]
+    pub fn for_mode<K: Kernel>(
+        mode: WallPressure,
+        k: &K,
+        x: &[Vec3A],
+        walls: Option<(&[Vec3A], &[f32])>,
+        lb: Option<&NeighborList>,
+        gravity_m_s2: [f32; 3],
+        rho0: f32,
+        pinned: Option<&[bool]>,
+    ) -> Option<Self> {
+        match (mode, walls, lb) {
+            (WallPressure::Extrapolated, Some((bx, bv)), Some(lb)) => {
+                Some(Self::new(k, x, bx, bv, lb, Vec3A::from_array(gravity_m_s2), rho0, pinned))
+            }
+            _ => None,
+        }
+    }
+
     /// `lb`: the fluid particles' boundary neighbours; `x`: fluid positions; `bx`, `bv`: boundary positions and
     /// volumes; `gravity`: the body acceleration the walls hold against, m/s^2; `pinned`: fluid-phase particles
     /// held in place (solid lava), left out of the extrapolation: they are rigid boundary themselves, and their
@@ -95,7 +117,8 @@ impl ExtrapolatedWalls {
         pinned: Option<&[bool]>,
     ) -> Self {
         let around = lb.transpose(bx.len());
-        let (weight, hydrostatic_all) = PairData::build_rows(&around, |b, row| {
+        // Per boundary row: the normalised weights, and (1 / sum_f W_bf, the hydrostatic part).
+        let (weight, per_wall) = PairData::build_rows(&around, |b, row| {
             let mut sum_w = 0.0f32;
             let mut lever = 0.0f32;
             for (o, &f) in row.iter_mut().zip(around.of(b)) {
@@ -110,36 +133,36 @@ impl ExtrapolatedWalls {
                 lever += gravity.dot(d) * w;
             }
             if sum_w > 0.0 {
-                row.iter_mut().for_each(|w| *w /= sum_w);
-                rho0 * lever / sum_w
+                let inv = 1.0 / sum_w;
+                row.iter_mut().for_each(|w| *w *= inv);
+                (inv, rho0 * lever * inv)
             } else {
-                0.0
+                (0.0, 0.0)
             }
         });
         let active: Vec<u32> = (0..bx.len() as u32).filter(|&b| !around.of(b as usize).is_empty()).collect();
-        let hydrostatic_pa = active.iter().map(|&b| hydrostatic_all[b as usize]).collect();
+        let hydrostatic_pa = active.iter().map(|&b| per_wall[b as usize].1).collect();
         let mut slot_of = vec![u32::MAX; bx.len()];
         for (k, &b) in active.iter().enumerate() {
             slot_of[b as usize] = k as u32;
         }
         // Every boundary neighbour of a fluid particle has that particle around it, so it has a slot.
         let slot = PairData::build(lb, |_, b| slot_of[b as usize]);
-        let grad = PairData::build(lb, |i, b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]));
-        let own_share = (0..x.len())
-            .into_par_iter()
-            .map(|i| {
-                let mut g = Vec3A::ZERO;
-                for (&b, gb) in lb.of(i).iter().zip(grad.row(i)) {
-                    let b = b as usize;
-                    // i's weight in b's row: b's row holds i (the lists are each other's transpose).
-                    let pos = around.of(b).iter().position(|&f| f as usize == i);
-                    if let Some(pos) = pos {
-                        g += *gb * weight.row(b)[pos];
-                    }
+        // The pair gradients and, in the same pass, i's share W_bi / sum_f W_bf of each wall's pressure.
+        let (grad, own_share) = PairData::build_rows(lb, |i, row| {
+            let mut share = Vec3A::ZERO;
+            let own = !pinned.is_some_and(|p| p[i]);
+            for (o, &b) in row.iter_mut().zip(lb.of(i)) {
+                let b = b as usize;
+                let d = x[i] - bx[b];
+                let r = d.length();
+                *o = d * (k.grad_factor(r) * rho0 * bv[b]);
+                if own {
+                    share += *o * (k.w(r) * per_wall[b].0);
                 }
-                g
-            })
-            .collect();
+            }
+            share
+        });
         ExtrapolatedWalls { around, weight, active, hydrostatic_pa, slot, grad, own_share }
     }
 
