@@ -43,7 +43,7 @@ fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
     hydrostatic(incompressible_tank(solver, ""), solver, 4.0, pressure_tol, 0.0011);
 }
 
-/// PCISPH with the default extrapolated wall pressure: p(0) +0.7 %, dp/dy -0.3 %, max speed 0.008 m/s. Band 2 %
+/// PCISPH with the default extrapolated wall pressure: p(0) +1.1 %, dp/dy +0.6 %, max speed 0.016 m/s. Band 2 %
 /// (the issue's). With `wall_pressure = "mirrored"` (the earlier default) the side walls drove a convection cell
 /// (0.23 m/s) and the profile was 5.3 % too steep (`mirrored_walls_drive_a_convection_cell`).
 #[test]
@@ -51,7 +51,7 @@ fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
     incompressible_hydrostatic("pcisph", 0.02);
 }
 
-/// DFSPH: p(0) +0.9 %, dp/dy +0.9 % after 4 s, max speed 0.05 m/s (one-sided walls, the earlier default: -2.7 %
+/// DFSPH: p(0) +1.4 %, dp/dy +1.5 % after 4 s, max speed 0.056 m/s (one-sided walls, the earlier default: -2.7 %
 /// and -2.4 %). Band 2 %.
 #[test]
 fn hydrostatic_tank_with_dfsph_meets_its_tolerance() {
@@ -129,7 +129,7 @@ fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64
     assert!((p0 - rho_g_h).abs() / rho_g_h < pressure_tol, "bottom pressure {p0:.0} Pa vs rho g H = {rho_g_h:.0} Pa");
     assert!((slope + 9810.0).abs() / 9810.0 < pressure_tol.max(0.05), "dp/dy = {slope:.0} Pa/m vs -rho g = -9810 Pa/m");
     assert!(max_error_late < error_tol, "mean density error {max_error_late} must stay under {error_tol}");
-    // At rest: the fastest particle stays far below the wave speed sqrt(g H) = 2 m/s. Measured 0.008-0.05 m/s; a
+    // At rest: the fastest particle stays far below the wave speed sqrt(g H) = 2 m/s. Measured 0.016-0.056 m/s; a
     // spurious wall force drives a circulation of 0.2 m/s and more (PCISPH with mirrored walls: 0.23 m/s), which
     // the bound of 0.075 sqrt(g H) = 0.15 m/s catches.
     let c = (9.81 * h).sqrt();
@@ -275,7 +275,7 @@ fn dfsph_front_agrees_with_wcsph() {
 /// The stability advantage: at dt = 2 ms (4.7 times WCSPH's acoustic limit of 4.3e-4 s) WCSPH fails, reported
 /// as such (here a particle shot through the wall and out of the domain), while PCISPH and DFSPH run the whole
 /// 0.6 s and keep every particle in the tank. Measured on this scene (fixed dt, 1 ms to 5 ms): WCSPH survives up
-/// to 1.5 ms, PCISPH up to 2 ms, DFSPH up to 4 ms.
+/// to 1.5 ms, PCISPH and DFSPH up to 4 ms (PCISPH with the mirrored walls of before: 2 ms).
 #[test]
 fn incompressible_solvers_survive_a_time_step_wcsph_cannot() {
     let with = |solver_lines: &str| {

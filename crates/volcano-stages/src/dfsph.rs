@@ -22,9 +22,9 @@
 //! 2012); as the velocity update is incremental, each sweep applies the change of the walls' pressure, the first
 //! one the warm start's and the hydrostatic part. A wall that answers i's own push (i's share of its pressure)
 //! enters the factor alpha_i below. In the hydrostatic tank the one-sided walls (p_b = 0, the earlier default
-//! and SPlisHSPlasH's) left the central pressure profile 2.7 % low, extrapolated +0.9 %; the 8000-particle dam
-//! break's largest stable dt went from 2.0 to 1.4 ms (instability at the margin is chaotic: a run of the same
-//! file in another particle order survived 2 ms).
+//! and SPlisHSPlasH's) left the central pressure profile 2.7 % low, extrapolated +1.4 %; the 8000-particle dam
+//! break stays stable at 2 ms (at that margin the outcome is chaotic: one build of the scheme failed at 2 ms in
+//! one particle order and survived it in another).
 //!
 //! Warm start: each solver starts from half its total kappa of the previous step (as SPlisHSPlasH does). Only
 //! compressed particles add stiffness, so a warm start cannot be taken back within the step: a full warm start

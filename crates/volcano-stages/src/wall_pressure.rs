@@ -15,7 +15,7 @@
 //! does not vanish where the hydrostatic gradient runs along a side wall. With `mirrored` PCISPH it drove a
 //! steady convection cell (fluid sinking along the side walls at 1.9 cm/s, rising in the middle at 1.3-1.8
 //! cm/s, max speed 0.23 m/s at rest) and the central pressure profile was 5.3 % too steep; extrapolated, the
-//! fluid rests (max 0.017 m/s) and the profile is within 1.6 %. The same change moved PCISPH's dam-break front
+//! fluid rests (max 0.016 m/s) and the profile is within 1.1 %. The same change moved PCISPH's dam-break front
 //! from 4.4 % to 2.0 % of the tank from SPlisHSPlasH's and made dt = 2 ms stable on the 8000-particle dam
 //! break (`mirrored` blew up there).
 //!
