@@ -108,7 +108,7 @@ fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
 
 /// The whole small eruption (6 s): the lava stays bounded (no explosion), cools against the 600 K rock and
 /// solidifies where it has run furthest, low on the flank, while it stays fluid near the vent; the second
-/// eruption (3.0-4.2 s) runs over the crust and melts some of it. (Measured: 388 solid of 1659 at 6 s, 12
+/// eruption (3.0-4.2 s) runs over the crust and melts some of it. (Measured: 379 solid of 1659 at 6 s, 17
 /// particles re-melted, all after 3 s; the fastest particle stayed under 4 m/s.)
 #[test]
 fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
