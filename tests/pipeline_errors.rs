@@ -290,3 +290,18 @@ fn unknown_nested_variant_in_a_block_names_its_key() {
     assert!(msg.contains("`chanel`") && msg.contains("`channel`") && msg.contains("(in height.shape)"), "{msg}");
     assert!(msg.contains("block 1 (type boundary_heightfield)"), "{msg}");
 }
+
+/// An unknown wall pressure of a pressure solver names the line, the stage, the key and the accepted choices.
+#[test]
+fn unknown_wall_pressure_names_stage_key_and_choices() {
+    let text = valid().replace(
+        "type = \"gravity\"",
+        "type = \"gravity\"\n\n[[stage]]\ntype = \"pcisph\"\nwall_pressure = \"mirror\"",
+    );
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::InvalidValue { .. }), "{e}");
+    assert_eq!(e.line, line_of(&text, "wall_pressure ="));
+    let msg = e.to_string();
+    assert!(msg.contains("pcisph") && msg.contains("`mirror`") && msg.contains("(in wall_pressure)"), "{msg}");
+    assert!(msg.contains("`extrapolated`") && msg.contains("`mirrored`") && msg.contains("`one_sided`"), "{msg}");
+}
