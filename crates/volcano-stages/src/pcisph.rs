@@ -164,7 +164,6 @@ impl Stage for Pcisph {
         let bx = boundary.vec3(attrs::POSITION.name)?;
         let bv = boundary.f32(attrs::VOLUME.name)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
-
         let pin = crate::wcsph::pinned(lava, self.solid_lava)?;
         let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let n = x.len();
@@ -218,9 +217,9 @@ impl Stage for Pcisph {
                     .into_par_iter()
                     .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
                     .collect(),
-                _ => vec![Vec3A::ZERO; n],
+                _ => Vec::new(),
             };
-            // p_b / rho0^2 per boundary particle (extrapolated walls only).
+            // p_b / rho0^2 per wall slot (extrapolated walls only).
             let mut pb = vec![0.0f32; walls.as_ref().map_or(0, |w| w.walls())];
             let c_own = own.unwrap_or(0.0);
             let mut pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
@@ -237,8 +236,8 @@ impl Stage for Pcisph {
                     }
                     *api = match &walls {
                         Some(w) => acc - w.term(i, pi, pb),
-                        // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum.
-                        None => acc - gb[i] * (c_own * pi),
+                        // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum (none: no walls).
+                        None => gb.get(i).map_or(acc, |g| acc - *g * (c_own * pi)),
                     };
                 });
             };
