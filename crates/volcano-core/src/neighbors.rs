@@ -350,6 +350,37 @@ impl NeighborList {
         NeighborList { start, len, indices }
     }
 
+    /// [`Self::transpose`] restricted to the grid particles that some query has as a neighbour: row k of the
+    /// result belongs to grid particle `active[k]` (ascending), with its queries in query order. Returns the
+    /// lists and `active`. For a large static set of which only a band takes part (walls near the fluid).
+    pub fn transpose_active(&self, grid_rows: usize) -> (NeighborList, Vec<u32>) {
+        let mut count = vec![0u32; grid_rows];
+        for &j in &self.indices {
+            count[j as usize] += 1;
+        }
+        let active: Vec<u32> = (0..grid_rows as u32).filter(|&j| count[j as usize] > 0).collect();
+        let mut row_of = vec![u32::MAX; grid_rows];
+        let mut start = Vec::with_capacity(active.len());
+        let mut len = Vec::with_capacity(active.len());
+        let mut at = 0u32;
+        for (k, &j) in active.iter().enumerate() {
+            row_of[j as usize] = k as u32;
+            start.push(at);
+            len.push(count[j as usize]);
+            at += count[j as usize];
+        }
+        let mut fill = start.clone();
+        let mut indices = vec![0u32; at as usize];
+        for i in 0..self.rows() {
+            for &j in self.of(i) {
+                let k = row_of[j as usize] as usize;
+                indices[fill[k] as usize] = i as u32;
+                fill[k] += 1;
+            }
+        }
+        (NeighborList { start, len, indices }, active)
+    }
+
     /// Lists of a set against its own grid: each pair is found once by scanning only the cells after a particle
     /// in grid order (about half the candidates), then written into both rows. Rows keep a deterministic order:
     /// a row's own forward neighbours in scan order, then the rows that found it, in row order.
@@ -507,6 +538,12 @@ mod tests {
         assert_eq!(t.of(2), &[] as &[u32]);
         assert_eq!(t.of(3), &[0]);
         assert_eq!(t.transpose(3), l);
+        // Only the grid rows that are someone's neighbour, with the same queries in the same order.
+        let (a, active) = l.transpose_active(4);
+        assert_eq!(active, vec![1, 3]);
+        assert_eq!(a.rows(), 2);
+        assert_eq!(a.of(0), t.of(1));
+        assert_eq!(a.of(1), t.of(3));
     }
 
     #[test]

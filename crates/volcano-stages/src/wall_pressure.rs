@@ -54,12 +54,12 @@ impl WallPressure {
 /// gradients rho0 V_b grad W_ib.
 #[derive(Debug)]
 pub struct ExtrapolatedWalls {
-    /// For each boundary particle, the fluid particles around it (the transpose of the fluid-boundary lists).
+    /// Per slot (a boundary particle with fluid around it, the only ones whose pressure is needed; the pressure
+    /// arrays are indexed by slot), the fluid particles around it: the fluid-boundary lists transposed.
     around: NeighborList,
-    /// W_bf / sum_f W_bf per (boundary, fluid) pair of `around`.
+    /// W_bf / sum_f W_bf per (slot, fluid) pair of `around`.
     weight: PairData<f32>,
-    /// Boundary particles with fluid around them (the only ones whose pressure is needed), one slot each: the
-    /// pressure arrays are indexed by slot.
+    /// The boundary particle of each slot.
     active: Vec<u32>,
     /// The hydrostatic part rho0 g . sum_f (x_b - x_f) W_bf / sum_f W_bf per slot, Pa.
     hydrostatic_pa: Vec<f32>,
@@ -116,12 +116,13 @@ impl ExtrapolatedWalls {
         rho0: f32,
         pinned: Option<&[bool]>,
     ) -> Self {
-        let around = lb.transpose(bx.len());
-        // Per boundary row: the normalised weights, and (1 / sum_f W_bf, the hydrostatic part).
-        let (weight, per_wall) = PairData::build_rows(&around, |b, row| {
+        let (around, active) = lb.transpose_active(bx.len());
+        // Per slot: the normalised weights, and (1 / sum_f W_bf, the hydrostatic part).
+        let (weight, per_slot) = PairData::build_rows(&around, |slot, row| {
+            let b = active[slot] as usize;
             let mut sum_w = 0.0f32;
             let mut lever = 0.0f32;
-            for (o, &f) in row.iter_mut().zip(around.of(b)) {
+            for (o, &f) in row.iter_mut().zip(around.of(slot)) {
                 if pinned.is_some_and(|p| p[f as usize]) {
                     *o = 0.0;
                     continue;
@@ -140,8 +141,7 @@ impl ExtrapolatedWalls {
                 (0.0, 0.0)
             }
         });
-        let active: Vec<u32> = (0..bx.len() as u32).filter(|&b| !around.of(b as usize).is_empty()).collect();
-        let hydrostatic_pa = active.iter().map(|&b| per_wall[b as usize].1).collect();
+        let hydrostatic_pa = per_slot.iter().map(|w| w.1).collect();
         let mut slot_of = vec![u32::MAX; bx.len()];
         for (k, &b) in active.iter().enumerate() {
             slot_of[b as usize] = k as u32;
@@ -158,7 +158,7 @@ impl ExtrapolatedWalls {
                 let r = d.length();
                 *o = d * (k.grad_factor(r) * rho0 * bv[b]);
                 if own {
-                    share += *o * (k.w(r) * per_wall[b].0);
+                    share += *o * (k.w(r) * per_slot[slot_of[b] as usize].0);
                 }
             }
             share
@@ -185,9 +185,8 @@ impl ExtrapolatedWalls {
     ) {
         let inv = 1.0 / (rho0 * rho0);
         let value = |k: usize| {
-            let b = self.active[k] as usize;
             let mut p: f32 =
-                self.around.of(b).iter().zip(self.weight.row(b)).map(|(&f, w)| p_fluid(f as usize) * w).sum();
+                self.around.of(k).iter().zip(self.weight.row(k)).map(|(&f, w)| p_fluid(f as usize) * w).sum();
             if hydrostatic {
                 p += self.hydrostatic_pa[k];
             }
