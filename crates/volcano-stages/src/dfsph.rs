@@ -152,8 +152,8 @@ struct System<'a> {
     pinned: Option<Vec<bool>>,
     /// The wall term: extrapolated wall pressures, or the factor c of c kr_i (mirrored 2, one-sided 1).
     walls: Walls,
-    /// 1 / rho0^2.
-    inv_rho0_sq: f32,
+    /// The rest density, kg/m^3.
+    rho0: f32,
 }
 
 /// The wall term of [`System::apply`] (see [`crate::wall_pressure`]).
@@ -207,15 +207,15 @@ impl<'a> System<'a> {
         };
         rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i] + wall[i].0);
         let gb = wall.into_iter().map(|(_, g)| g).collect();
-        System { rho, x, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), inv_rho0_sq: 1.0 / (rho0 * rho0) }
+        System { rho, x, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), rho0 }
     }
 
     /// Extrapolated walls: their pressures (over rho0^2) from the fluid's total stiffness `kappa` (p_f = kappa_f
     /// rho_f), with the hydrostatic part when `hydrostatic`, into `total`, and the change from its previous values
     /// into `change`. Nothing for mirrored or one-sided walls.
-    fn update_walls(&self, kappa: &[f32], hydrostatic: bool, rho0: f32, total: &mut [f32], change: &mut [f32]) {
+    fn update_walls(&self, kappa: &[f32], hydrostatic: bool, total: &mut [f32], change: &mut [f32]) {
         if let Walls::Extrapolated(w) = &self.walls {
-            w.pressures_over_rho2(|f| kappa[f] * self.rho[f], hydrostatic, rho0, total, Some(change));
+            w.pressures_over_rho2(|f| kappa[f] * self.rho[f], hydrostatic, self.rho0, total, Some(change));
         }
     }
 
@@ -298,7 +298,7 @@ impl<'a> System<'a> {
                 // grad W_ij|^2; where g_own opposes g_f + g_b the one-sided diagonal is kept (never a larger
                 // step than one-sided walls take).
                 let own = match &self.walls {
-                    Walls::Extrapolated(w) => w.own_share[i] * (self.rho[i] * self.rho[i] * self.inv_rho0_sq),
+                    Walls::Extrapolated(w) => w.own_share[i] * (self.rho[i] * self.rho[i] / (self.rho0 * self.rho0)),
                     Walls::Own(c) => self.gb[i] * (c - 1.0),
                 };
                 let denom = sum.dot(sum + own).max(sum.length_squared()) + sum2;
@@ -319,7 +319,6 @@ fn solve(
     kappa: &mut [f32],
     warm: f32,
     hydrostatic: bool,
-    rho0: f32,
     v: &mut [Vec3A],
     min_it: u32,
     max_it: u32,
@@ -337,9 +336,7 @@ fn solve(
     // part.
     let walls = sys.wall_count();
     let (mut kb_total, mut kb) = (vec![0.0f32; walls], vec![0.0f32; walls]);
-    if walls > 0 {
-        sys.update_walls(kappa, hydrostatic, rho0, &mut kb_total, &mut kb);
-    }
+    sys.update_walls(kappa, hydrostatic, &mut kb_total, &mut kb);
     if warm > 0.0 || walls > 0 && hydrostatic {
         sys.apply(&kr, &kb, v);
     }
@@ -358,9 +355,7 @@ fn solve(
             *k += inc;
             *kr = inc / sys.rho[i];
         });
-        if walls > 0 {
-            sys.update_walls(kappa, hydrostatic, rho0, &mut kb_total, &mut kb);
-        }
+        sys.update_walls(kappa, hydrostatic, &mut kb_total, &mut kb);
         sys.apply(&kr, &kb, v);
     }
 }
@@ -465,7 +460,6 @@ impl Stage for Dfsph {
                     kappa_v,
                     0.5,
                     false,
-                    rho0,
                     &mut vs,
                     self.divergence_min_iterations,
                     self.divergence_max_iterations,
@@ -497,7 +491,6 @@ impl Stage for Dfsph {
                 kappa,
                 0.5,
                 true,
-                rho0,
                 &mut vs,
                 self.min_iterations,
                 self.max_iterations,
