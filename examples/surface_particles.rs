@@ -1,4 +1,4 @@
-//! Writes a synthetic free-surface fluid (`volcano_stages::marching_cubes::wave_block`) as a binary PLY with
+//! Writes a synthetic free-surface fluid (`volcano_stages::surface::marching_cubes::wave_block`) as a binary PLY with
 //! temperatures: the particles of the side-by-side surface reconstruction comparison (`scripts/surface_peer.sh`).
 //!
 //! usage: cargo run --release --example surface_particles -- N OUT.ply [SPACING_M (0.05)]
@@ -13,7 +13,7 @@ fn main() -> anyhow::Result<()> {
         Some(s) => s.parse().map_err(|_| anyhow::anyhow!("SPACING_M must be a length, not `{s}`"))?,
         None => 0.05,
     };
-    let (x, t) = volcano_stages::marching_cubes::wave_block(n, spacing);
+    let (x, t) = volcano_stages::surface::marching_cubes::wave_block(n, spacing);
     std::fs::write(out, volcano_io::particle_file::points_ply(&x, &[("temperature", &t)]))?;
     println!("{} particles at spacing {spacing} m -> {out}", x.len());
     Ok(())

@@ -7,7 +7,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use volcano::{PipelineInput, RunFailure, RunOptions};
+use volcano_core::run::{Event, EventKind, Frame, Sink, SinkError};
+use volcano_core::{Pipeline, StepRecord};
+use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
 #[derive(Parser)]
 #[command(name = "volcano", version, about = "Particle-based volcano animation: SPH lava, mountain and smoke")]
@@ -44,17 +46,16 @@ struct RunArgs {
 }
 
 impl RunArgs {
-    fn options(self, default_out: PathBuf) -> anyhow::Result<RunOptions> {
+    fn options(&self, default_out: PathBuf) -> anyhow::Result<RunOptions> {
         if let Some(t) = self.checkpoint_every
             && !(t.is_finite() && t > 0.0)
         {
             anyhow::bail!("--checkpoint-every must be a positive number of seconds, not {t}");
         }
         Ok(RunOptions {
-            out_dir: self.out.unwrap_or(default_out),
+            out_dir: self.out.clone().unwrap_or(default_out),
             threads: self.threads,
             force: self.force,
-            progress: !self.quiet,
             check_finite: self.check_finite,
             max_steps: self.max_steps,
             checkpoint_every_s: self.checkpoint_every,
@@ -191,14 +192,16 @@ fn real_main() -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Run { file, args } => {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
-            let opts = args.options(volcano::default_out_dir(&input))?;
+            let opts = args.options(volcano_run::default_out_dir(&input))?;
             let interrupt = interrupt_flag()?;
-            report(volcano::run(&input, &opts, &interrupt))
+            let mut progress = Progress::new(!args.quiet);
+            report(volcano_run::run_with(&input, &opts, &interrupt, &mut [&mut progress]))
         }
         Command::Resume { checkpoint, args } => {
-            let opts = args.options(volcano::default_resume_dir(&checkpoint))?;
+            let opts = args.options(volcano_run::default_resume_dir(&checkpoint))?;
             let interrupt = interrupt_flag()?;
-            report(volcano::resume(&checkpoint, &opts, &interrupt))
+            let mut progress = Progress::new(!args.quiet);
+            report(volcano_run::resume_with(&checkpoint, &opts, &interrupt, &mut [&mut progress]))
         }
         Command::Sweep { file, sets, out, threads, force } => {
             let sets = sets
@@ -207,9 +210,9 @@ fn real_main() -> anyhow::Result<ExitCode> {
                 .collect::<anyhow::Result<Vec<_>>>()?;
             let input = PipelineInput::File(file);
             let out_dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", input.stem())));
-            let opts = volcano::sweep::SweepOptions { out_dir, threads, force, sets };
+            let opts = volcano_run::sweep::SweepOptions { out_dir, threads, force, sets };
             let interrupt = interrupt_flag()?;
-            let o = volcano::sweep::sweep(&input, &opts, &interrupt, &mut |r, i, n| {
+            let o = volcano_run::sweep::sweep(&input, &opts, &interrupt, &mut |r, i, n| {
                 eprintln!(
                     "[{i}/{n}] {}: {} ({} steps, {:.2} s wall){}",
                     r.combination.label,
@@ -223,7 +226,7 @@ fn real_main() -> anyhow::Result<ExitCode> {
                     }
                 );
             })?;
-            print!("{}", volcano::sweep::results_table(&o));
+            print!("{}", volcano_run::sweep::results_table(&o));
             println!("results: {}", o.results_csv.display());
             if let Some(p) = &o.stability_csv {
                 println!("stability: {}", p.display());
@@ -234,24 +237,24 @@ fn real_main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Check { file } => {
-            let (p, _) = volcano::build(&PipelineInput::File(file.clone()), None)?;
+            let (p, _) = volcano_run::build(&PipelineInput::File(file.clone()), None)?;
             println!("{}: ok", file.display());
-            print!("{}", volcano::describe(&p));
+            print!("{}", volcano_run::describe(&p));
             Ok(ExitCode::SUCCESS)
         }
         Command::Graph { file } => {
-            let (p, _) = volcano::build(&PipelineInput::File(file), None)?;
-            print!("{}", volcano::dot(&p));
+            let (p, _) = volcano_run::build(&PipelineInput::File(file), None)?;
+            print!("{}", volcano_run::dot(&p));
             Ok(ExitCode::SUCCESS)
         }
         Command::Stages { names } => {
-            volcano::link_stages();
+            volcano_run::link_stages();
             if names {
                 for i in volcano_core_infos() {
                     println!("{i}");
                 }
             } else {
-                print!("{}", volcano::stage_catalogue());
+                print!("{}", volcano_run::stage_catalogue());
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -268,31 +271,120 @@ fn real_main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Surface { input, out, particle_radius, smoothing_length, cube_size, iso, threads, check } => {
-            let params = volcano_stages::marching_cubes::SurfaceParams {
+            let params = volcano_stages::surface::marching_cubes::SurfaceParams {
                 particle_radius_m: particle_radius,
                 smoothing_length_radii: smoothing_length,
                 cube_size_radii: cube_size,
                 iso_threshold: iso,
             };
-            let r = volcano::surface::surface_file(&input, &out, &params, threads, check)?;
+            let r = volcano_run::surface::surface_file(&input, &out, &params, threads, check)?;
             println!("{r}");
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { logs, stats, out, title } => {
-            for p in volcano::compare::compare(&logs, &stats, &out, &title)? {
+            for p in volcano_run::compare::compare(&logs, &stats, &out, &title)? {
                 println!("{}", p.display());
             }
             Ok(ExitCode::SUCCESS)
         }
         Command::Inspect { log } => {
             let r = volcano_io::run_log::inspect(&log).with_context(|| format!("reading {}", log.display()))?;
-            print!("{}", volcano::inspection_text(&r));
+            print!("{}", volcano_run::inspection_text(&r));
             Ok(ExitCode::SUCCESS)
         }
     }
 }
 
 /// A flag Ctrl-C sets; the run loop stops at the next step and finishes the log.
+/// The run's progress on the terminal: a bar with the simulated time and steps per second, the paper's Table 2
+/// row per output frame (scenes with frame stages), and warnings on stderr.
+struct Progress {
+    enabled: bool,
+    bar: Option<indicatif::ProgressBar>,
+    steps: u64,
+    start: std::time::Instant,
+    printed_header: bool,
+}
+
+impl Progress {
+    fn new(enabled: bool) -> Self {
+        Progress { enabled, bar: None, steps: 0, start: std::time::Instant::now(), printed_header: false }
+    }
+}
+
+impl Sink for Progress {
+    fn on_start(&mut self, p: &Pipeline) -> Result<(), SinkError> {
+        if !self.enabled {
+            return Ok(());
+        }
+        let b = indicatif::ProgressBar::new((p.scene().end_time_s * 1000.0).ceil() as u64);
+        let style = indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> ");
+        b.set_style(style);
+        self.bar = Some(b);
+        self.start = std::time::Instant::now();
+        Ok(())
+    }
+
+    fn on_step(&mut self, p: &Pipeline, _rec: &StepRecord) -> Result<(), SinkError> {
+        self.steps += 1;
+        if let Some(b) = &self.bar {
+            let el = self.start.elapsed().as_secs_f64().max(1e-9);
+            b.set_position((p.time_s() * 1000.0) as u64);
+            b.set_message(format!(
+                "t = {:.3} s, step {}, {} particles, {:.1} steps/s",
+                p.time_s(),
+                p.step_index(),
+                p.store().len(),
+                self.steps as f64 / el
+            ));
+        }
+        Ok(())
+    }
+
+    fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        if !self.enabled || !p.has_frame_stages() {
+            return Ok(());
+        }
+        let mut text = String::new();
+        if !self.printed_header {
+            text += volcano_core::run::FrameRow::HEADER;
+            text += "\n";
+            self.printed_header = true;
+        }
+        text += &frame.row.line();
+        match &self.bar {
+            Some(b) if !b.is_hidden() => b.println(text),
+            _ => println!("{text}"),
+        }
+        Ok(())
+    }
+
+    fn on_event(&mut self, e: &Event) -> Result<(), SinkError> {
+        if e.kind == EventKind::Warning {
+            eprintln!("warning: {}", e.message);
+        }
+        Ok(())
+    }
+
+    fn on_end(&mut self, _p: &Pipeline, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        if let Some(b) = &self.bar {
+            b.finish();
+        }
+        Ok(())
+    }
+
+    fn close(&mut self) -> Result<(), SinkError> {
+        if let Some(b) = self.bar.take()
+            && !b.is_finished()
+        {
+            b.abandon();
+        }
+        Ok(())
+    }
+}
+
 fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
     let interrupt = Arc::new(AtomicBool::new(false));
     let flag = interrupt.clone();
@@ -301,7 +393,7 @@ fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
 }
 
 /// Prints a finished run's summary and stage table; Ctrl-C exits with 130, other failures as errors.
-fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<ExitCode> {
+fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>) -> anyhow::Result<ExitCode> {
     match outcome {
         Ok(o) => {
             println!(
@@ -320,8 +412,8 @@ fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<Ex
                 println!("video: {}", v.display());
             }
             println!("state hash: {:#018x}", o.state_hash);
-            print!("{}", volcano::stage_table(&o.stages, o.steps));
-            print!("{}", volcano::frame_stage_table(&o.frame_stages, o.frames));
+            print!("{}", volcano_run::stage_table(&o.stages, o.steps));
+            print!("{}", volcano_run::frame_stage_table(&o.frame_stages, o.frames));
             Ok(ExitCode::SUCCESS)
         }
         Err(e @ RunFailure::Interrupted { .. }) => {
@@ -333,5 +425,5 @@ fn report(outcome: Result<volcano::RunOutcome, RunFailure>) -> anyhow::Result<Ex
 }
 
 fn volcano_core_infos() -> Vec<&'static str> {
-    volcano::stage_type_names()
+    volcano_run::stage_type_names()
 }

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::sync::atomic::AtomicBool;
 
 use common::*;
-use volcano::{PipelineInput, RunFailure, RunOptions, RunOutcome};
+use volcano_run::{PipelineInput, RunFailure, RunOptions, RunOutcome};
 
 fn options(out: &Path, checkpoint_every_s: Option<f64>) -> RunOptions {
     RunOptions { out_dir: out.into(), threads: Some(2), force: true, checkpoint_every_s, ..Default::default() }
@@ -17,7 +17,7 @@ fn options(out: &Path, checkpoint_every_s: Option<f64>) -> RunOptions {
 
 fn run(name: &str, text: &str, out: &Path, every: Option<f64>) -> RunOutcome {
     let input = PipelineInput::Text { name: name.into(), text: text.into() };
-    volcano::run(&input, &options(out, every), &AtomicBool::new(false)).expect("run")
+    volcano_run::run(&input, &options(out, every), &AtomicBool::new(false)).expect("run")
 }
 
 /// The coarse dam break (1000 particles) for 0.3 s with `solver` in place of WCSPH.
@@ -42,7 +42,7 @@ fn every_resume_matches(reference: &RunOutcome, label: &str) {
     assert!(reference.checkpoints.len() >= 2, "{label}: checkpoints {:?}", reference.checkpoints);
     for (k, ckpt) in reference.checkpoints.iter().enumerate() {
         let out = temp_dir(&format!("resume-{label}-{k}"));
-        let resumed = volcano::resume(ckpt, &options(&out, None), &AtomicBool::new(false)).expect("resume");
+        let resumed = volcano_run::resume(ckpt, &options(&out, None), &AtomicBool::new(false)).expect("resume");
         assert!((resumed.time_s - reference.time_s).abs() < 1e-12);
         assert_eq!(
             resumed.state_hash,
@@ -119,8 +119,8 @@ fn a_damaged_checkpoint_is_refused() {
 
     let truncated = dir.join("truncated.ckpt");
     std::fs::write(&truncated, &bytes[..bytes.len() - 100]).expect("write");
-    let e =
-        volcano::resume(&truncated, &options(&dir.join("a"), None), &AtomicBool::new(false)).expect_err("truncated");
+    let e = volcano_run::resume(&truncated, &options(&dir.join("a"), None), &AtomicBool::new(false))
+        .expect_err("truncated");
     assert!(matches!(e, RunFailure::Checkpoint(_)), "{e}");
     assert!(e.to_string().contains("truncated.ckpt") && e.to_string().contains("beyond the file's end"), "{e}");
 
@@ -129,12 +129,13 @@ fn a_damaged_checkpoint_is_refused() {
     flipped[last] ^= 0x40;
     let path = dir.join("flipped.ckpt");
     std::fs::write(&path, &flipped).expect("write");
-    let e = volcano::resume(&path, &options(&dir.join("b"), None), &AtomicBool::new(false)).expect_err("flipped");
+    let e = volcano_run::resume(&path, &options(&dir.join("b"), None), &AtomicBool::new(false)).expect_err("flipped");
     assert!(matches!(e, RunFailure::Restore { .. }), "{e}");
     assert!(e.to_string().contains("flipped.ckpt") && e.to_string().contains("hashes to"), "{e}");
 
     let garbage = dir.join("garbage.ckpt");
     std::fs::write(&garbage, b"hello").expect("write");
-    let e = volcano::resume(&garbage, &options(&dir.join("c"), None), &AtomicBool::new(false)).expect_err("garbage");
+    let e =
+        volcano_run::resume(&garbage, &options(&dir.join("c"), None), &AtomicBool::new(false)).expect_err("garbage");
     assert!(e.to_string().contains("not a Volcano checkpoint"), "{e}");
 }

@@ -14,8 +14,16 @@ fn volcano() -> Command {
 /// Stage names declared in the stage crate's sources (`#[typetag::serde(name = "...")]`).
 fn names_in_sources() -> Vec<String> {
     let mut names = Vec::new();
-    for entry in std::fs::read_dir(repo().join("crates/volcano-stages/src")).expect("src") {
-        let text = std::fs::read_to_string(entry.expect("entry").path()).expect("read");
+    let mut files = Vec::new();
+    let mut dirs = vec![repo().join("crates/volcano-stages/src")];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(dir).expect("src") {
+            let path = entry.expect("entry").path();
+            if path.is_dir() { dirs.push(path) } else { files.push(path) }
+        }
+    }
+    for file in files {
+        let text = std::fs::read_to_string(file).expect("read");
         for line in text.lines() {
             if let Some(rest) = line.trim().strip_prefix("#[typetag::serde(name = \"") {
                 names.push(rest.split('"').next().expect("name").to_string());
@@ -199,7 +207,7 @@ fn resume_from_the_cli_prints_the_uninterrupted_hash() {
 #[test]
 fn surface_meshes_a_particle_file_and_rejects_a_bad_one() {
     let dir = temp_dir("cli-surface");
-    let (x, t) = volcano_stages::marching_cubes::wave_block(3000, 0.05);
+    let (x, t) = volcano_stages::surface::marching_cubes::wave_block(3000, 0.05);
     let input = dir.join("p.ply");
     std::fs::write(&input, volcano_io::particle_file::points_ply(&x, &[("temperature", &t)])).expect("write");
     let out = volcano()

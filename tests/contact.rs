@@ -4,12 +4,12 @@
 
 mod common;
 
-use volcano::PipelineInput;
 use volcano_core::{Phase, Pipeline};
+use volcano_run::PipelineInput;
 
 fn build(text: String) -> Pipeline {
     let input = PipelineInput::Text { name: "contact.toml".into(), text };
-    volcano::build(&input, Some(2)).expect("build").0
+    volcano_run::build(&input, Some(2)).expect("build").0
 }
 
 const S: f64 = 0.05;

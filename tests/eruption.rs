@@ -161,8 +161,8 @@ fn bad_frame_stage_settings_name_stage_and_key() {
     for (from, to, stage, key) in cases {
         assert!(base.contains(from), "{from}");
         let text = base.replacen(from, to, 1);
-        let input = volcano::PipelineInput::Text { name: "eruption_small.toml".into(), text };
-        let e = volcano::build(&input, Some(1)).expect_err("bad setting").to_string();
+        let input = volcano_run::PipelineInput::Text { name: "eruption_small.toml".into(), text };
+        let e = volcano_run::build(&input, Some(1)).expect_err("bad setting").to_string();
         assert!(e.contains("eruption_small.toml:") && e.contains(stage) && e.contains(key), "{e}");
     }
 }
@@ -175,9 +175,10 @@ fn a_scene_without_surfaces_renders_its_particles() {
         + "\n[[stage]]\ntype = \"render\"\nlava = \"particles\"\ntemperature = false\nsmoke = false\n\
            width_px = 320\nheight_px = 180\n";
     let out = temp_dir("render-particles");
-    let input = volcano::PipelineInput::Text { name: "dam_render.toml".into(), text };
-    let opts = volcano::RunOptions { out_dir: out.clone(), threads: Some(2), max_steps: Some(3), ..Default::default() };
-    volcano::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run");
+    let input = volcano_run::PipelineInput::Text { name: "dam_render.toml".into(), text };
+    let opts =
+        volcano_run::RunOptions { out_dir: out.clone(), threads: Some(2), max_steps: Some(3), ..Default::default() };
+    volcano_run::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run");
     let img = image::open(out.join("render/00000.png")).expect("png").to_rgb8();
     assert_eq!(img.dimensions(), (320, 180));
     // Water (sRGB 40, 105, 190 lit) and not sky (red 118 and above).

@@ -4,8 +4,8 @@
 mod common;
 
 use common::*;
-use volcano::PipelineInput;
 use volcano_core::{Phase, Pipeline, RunError, StageError};
+use volcano_run::PipelineInput;
 
 /// Lava diffusivity of the contact tests, m^2/s: large enough that heat spreads a few spacings in a second.
 const K: f64 = 1e-3;
@@ -72,7 +72,7 @@ mountain_conductivity_m2_s = {K}
         d = w + 0.1,
     );
     let input = PipelineInput::Text { name: "bar.toml".into(), text };
-    volcano::build(&input, Some(2)).expect("build").0
+    volcano_run::build(&input, Some(2)).expect("build").0
 }
 
 fn run_to_end(p: &mut Pipeline) -> Result<(), RunError> {
@@ -218,7 +218,7 @@ tolerance_k = 1e-6
 "#
         );
         let input = PipelineInput::Text { name: "closed.toml".into(), text };
-        let mut p = volcano::build(&input, Some(2)).expect("build").0;
+        let mut p = volcano_run::build(&input, Some(2)).expect("build").0;
         let heat = |p: &Pipeline| {
             let lava = p.store().phase(Phase::Lava);
             let b = p.store().phase(Phase::Boundary);
@@ -303,7 +303,7 @@ mountain = "insulated"
 "#
         );
         let input = PipelineInput::Text { name: "split.toml".into(), text };
-        let mut p = volcano::build(&input, Some(2)).expect("build").0;
+        let mut p = volcano_run::build(&input, Some(2)).expect("build").0;
         run_to_end(&mut p).expect("run");
         let t = p.store().phase(Phase::Lava).f32("temperature").expect("T");
         let spread = t.iter().map(|v| (f64::from(*v) - 1200.0).abs()).fold(0.0, f64::max);

@@ -19,7 +19,7 @@ fn frames_until(file: &str, end_line: &str, end_s: f64) -> Vec<serde_json::Value
 }
 
 fn stat(f: &serde_json::Value, key: &str) -> f64 {
-    volcano::compare::stat_value(f, key).unwrap_or_else(|| panic!("no {key} in {f}"))
+    volcano_run::compare::stat_value(f, key).unwrap_or_else(|| panic!("no {key} in {f}"))
 }
 
 /// Fig. 6: the two slope files differ in one line (the viscosity law). Both start alike, but the lava whose
@@ -90,8 +90,8 @@ fn casa_friction_slows_the_lava() {
 #[test]
 fn scenes_allocate_only_their_attributes() {
     let columns = |file: &str, phase: Phase| -> Vec<String> {
-        let input = volcano::PipelineInput::File(repo().join("pipelines").join(file));
-        let (p, _) = volcano::build(&input, Some(1)).expect("build");
+        let input = volcano_run::PipelineInput::File(repo().join("pipelines").join(file));
+        let (p, _) = volcano_run::build(&input, Some(1)).expect("build");
         p.store().phase(phase).columns().map(|(d, _)| d.name.to_string()).collect()
     };
     let dam = columns("dam_break.toml", Phase::Lava);
@@ -110,8 +110,8 @@ fn scenes_allocate_only_their_attributes() {
 fn smoke_plume_rises_and_expires() {
     let text = std::fs::read_to_string(repo().join("pipelines/smoke_plume.toml")).expect("read");
     let text = text.replacen("end_time_s = 3.0", "end_time_s = 2.3", 1);
-    let input = volcano::PipelineInput::Text { name: "smoke_plume.toml".into(), text };
-    let (mut p, _) = volcano::build(&input, Some(2)).expect("build");
+    let input = volcano_run::PipelineInput::Text { name: "smoke_plume.toml".into(), text };
+    let (mut p, _) = volcano_run::build(&input, Some(2)).expect("build");
     let mut removed = 0;
     while !p.finished() {
         removed += p.step().expect("step").removed;

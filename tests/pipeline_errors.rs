@@ -1,8 +1,8 @@
 //! Bad pipeline input: one test per case, each asserting the error variant and that the message names the file,
 //! line, stage and key at fault.
 
-use volcano::PipelineInput;
 use volcano_io::pipeline_file::{ErrorKind, PipelineFileError};
+use volcano_run::PipelineInput;
 
 const SCENE: &str = r#"[scene]
 domain_min_m = [0.0, 0.0, 0.0]

@@ -6,8 +6,8 @@ mod common;
 use std::sync::atomic::AtomicBool;
 
 use common::*;
-use volcano::{PipelineInput, RunFailure, RunOptions};
 use volcano_core::{Phase, RunError};
+use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
 const FIXED: &str = r#"[scene]
 domain_min_m = [-1.0, -2.0, -1.0]
@@ -167,7 +167,7 @@ fn an_existing_run_is_not_overwritten_without_force() {
     let before = std::fs::read(out.join("run.mcap")).expect("log");
     let input = PipelineInput::Text { name: "fixed.toml".into(), text: FIXED.into() };
     let opts = RunOptions { out_dir: out.clone(), threads: Some(1), force: false, ..Default::default() };
-    let e = volcano::run(&input, &opts, &AtomicBool::new(false)).expect_err("refuses");
+    let e = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect_err("refuses");
     assert!(matches!(e, RunFailure::OutputExists(_)));
     assert_eq!(std::fs::read(out.join("run.mcap")).expect("log"), before, "the earlier output is intact");
 }
@@ -220,8 +220,8 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
             check_finite: true,
             ..Default::default()
         };
-        let o =
-            volcano::run(&input, &opts, &AtomicBool::new(false)).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+        let o = volcano_run::run(&input, &opts, &AtomicBool::new(false))
+            .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_eq!(o.steps, 5, "{}", path.display());
         assert!(!o.pipeline.store().is_empty(), "{} has particles", path.display());
     }
@@ -231,7 +231,7 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
 #[test]
 fn the_embedded_default_is_the_small_eruption_pipeline_file() {
     assert_eq!(
-        volcano::DEFAULT_PIPELINE,
+        volcano_run::DEFAULT_PIPELINE,
         std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("file")
     );
 }

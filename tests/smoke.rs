@@ -3,8 +3,8 @@
 mod common;
 
 use glam::Vec3A;
-use volcano::PipelineInput;
 use volcano_core::{Phase, Pipeline};
+use volcano_run::PipelineInput;
 
 const DT: f64 = 0.002;
 const RATE: f64 = 50.0;
@@ -54,7 +54,7 @@ rate_hz = {rate_hz}
         end = DT * steps as f64,
     );
     let input = PipelineInput::Text { name: "smoke.toml".into(), text };
-    let mut p = volcano::build(&input, Some(2)).expect("build").0;
+    let mut p = volcano_run::build(&input, Some(2)).expect("build").0;
     while !p.finished() {
         p.step().expect("step");
     }
@@ -163,7 +163,7 @@ phase = "smoke"
 "#
     );
     let input = PipelineInput::Text { name: "puff.toml".into(), text };
-    volcano::build(&input, Some(2)).expect("build").0
+    volcano_run::build(&input, Some(2)).expect("build").0
 }
 
 fn run(p: &mut Pipeline) -> Vec<volcano_core::StepRecord> {

@@ -5,8 +5,8 @@
 mod common;
 
 use common::*;
-use volcano::PipelineInput;
 use volcano_core::{Phase, Pipeline, attrs};
+use volcano_run::PipelineInput;
 
 const T_PLATE: f64 = 800.0;
 const T_LAVA: f64 = 1400.0;
@@ -17,7 +17,7 @@ const SPACING: f64 = 0.01;
 
 fn build(text: String) -> Pipeline {
     let input = PipelineInput::Text { name: "solidification.toml".into(), text };
-    volcano::build(&input, Some(2)).expect("build").0
+    volcano_run::build(&input, Some(2)).expect("build").0
 }
 
 /// A lava layer 0.3 x 0.15 x 0.3 m at T_LAVA on a plate at T_PLATE (two boundary layers below y = 0, fixed

@@ -4,9 +4,9 @@
 mod common;
 
 use common::*;
-use volcano::PipelineInput;
-use volcano::RunFailure;
 use volcano_core::{Phase, RunError};
+use volcano_run::PipelineInput;
+use volcano_run::RunFailure;
 
 /// Runs `pipelines/hydrostatic.toml` (2000 particles, 2 s) and checks the settled state. The pressure at the
 /// bottom is the interior pressure profile p(y), fitted by least squares over 0.05 < y < 0.3 m on every step of
@@ -83,7 +83,7 @@ struct Tank {
 }
 
 fn tank_state(input: PipelineInput, solver: &str, end_s: f64) -> Tank {
-    let (mut p, _) = volcano::build(&input, Some(2)).expect("build");
+    let (mut p, _) = volcano_run::build(&input, Some(2)).expect("build");
     p.check_finite = true;
     let (mut sxx, mut sx, mut sy, mut sxy, mut n) = (0.0f64, 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let mut top = 0.0f64;
@@ -238,7 +238,7 @@ fn front_agrees_with_wcsph(solver: &str) {
         );
     assert!(text.contains(solver) && text.contains("dt_s = 0.001"));
     let out = run_text(&format!("dam_{solver}.toml"), &text, &temp_dir(&format!("front-{solver}"))).expect(solver);
-    let fronts = |o: &volcano::RunOutcome| -> Vec<(f64, f64)> {
+    let fronts = |o: &volcano_run::RunOutcome| -> Vec<(f64, f64)> {
         volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
             .expect("stats")
             .iter()

@@ -1,4 +1,4 @@
-//! Marching cubes with eq 12 temperatures (volcano_stages::marching_cubes): a particle sphere gives a closed,
+//! Marching cubes with eq 12 temperatures (volcano_stages::surface::marching_cubes): a particle sphere gives a closed,
 //! manifold, outward-oriented mesh with the particles' volume and about the sphere's area; temperatures follow
 //! a gradient.
 
@@ -6,7 +6,7 @@ use std::collections::HashMap;
 
 use glam::{Vec3, Vec3A};
 use volcano_core::Mesh;
-use volcano_stages::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
+use volcano_stages::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
 
 /// Lattice points of spacing `s` inside a sphere of radius `radius` around `c`.
 fn sphere(c: Vec3A, radius: f32, s: f32) -> Vec<Vec3A> {

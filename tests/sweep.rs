@@ -6,9 +6,9 @@ mod common;
 use std::sync::atomic::AtomicBool;
 
 use common::*;
-use volcano::PipelineInput;
-use volcano::sweep::{Status, SweepFailure, SweepOptions, sweep};
 use volcano_io::sweep::parse_set;
+use volcano_run::PipelineInput;
+use volcano_run::sweep::{Status, SweepFailure, SweepOptions, sweep};
 
 /// `pipelines/solver_comparison.toml` at twice the spacing, 0.3 s, two solvers and two time steps.
 fn tiny() -> String {

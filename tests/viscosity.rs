@@ -3,8 +3,8 @@
 
 mod common;
 
-use volcano::PipelineInput;
 use volcano_core::{Phase, Pipeline, RunError, StageError};
+use volcano_run::PipelineInput;
 
 const SPACING: f64 = 0.01;
 /// Channel: 8 layers between the plates.
@@ -68,7 +68,7 @@ type = "symplectic_euler"
 "#
     );
     let input = PipelineInput::Text { name: "channel.toml".into(), text };
-    volcano::build(&input, Some(2)).expect("build").0
+    volcano_run::build(&input, Some(2)).expect("build").0
 }
 
 fn run_to_end(p: &mut Pipeline) -> Result<(), RunError> {

@@ -6,9 +6,9 @@ use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
-use volcano::{PipelineInput, RunFailure, RunOptions, RunOutcome};
-use volcano_core::stage::{Access, StageInfo};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
+use volcano_run::{PipelineInput, RunFailure, RunOptions, RunOutcome};
 
 /// Writes NaN into the velocity of one lava particle at a given step.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -32,7 +32,7 @@ impl Stage for TestPoison {
 }
 
 volcano_core::inventory::submit! {
-    StageInfo { type_name: "test_poison", summary: "test only: NaN into a velocity", params: &[], example: "at_step = 1\nrow = 0" }
+    StageInfo { type_name: "test_poison", table2: Table2Column::None, summary: "test only: NaN into a velocity", params: &[], example: "at_step = 1\nrow = 0" }
 }
 
 /// Returns an error at a given step.
@@ -56,7 +56,7 @@ impl Stage for TestFail {
 }
 
 volcano_core::inventory::submit! {
-    StageInfo { type_name: "test_fail", summary: "test only: fails at a step", params: &[], example: "at_step = 1" }
+    StageInfo { type_name: "test_fail", table2: Table2Column::None, summary: "test only: fails at a step", params: &[], example: "at_step = 1" }
 }
 
 /// Writes one thermal diffusivity for lava left of x = 0 and another for the rest.
@@ -85,6 +85,7 @@ impl Stage for TestConductivitySplit {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "test_conductivity_split",
+        table2: Table2Column::None,
         summary: "test only: two lava diffusivities split at x = 0",
         params: &[],
         example: "left_m2_s = 1e-3\nright_m2_s = 1e-4",
@@ -121,6 +122,7 @@ impl Stage for TestErfWalls {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "test_erf_walls",
+        table2: Table2Column::None,
         summary: "test only: boundary temperature from the analytic contact solution",
         params: &[],
         example: "hot_k = 1400.0\ncold_k = 1000.0\ndiffusivity_m2_s = 1e-3",
@@ -203,6 +205,7 @@ impl Stage for TestRotation {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "test_rotation",
+        table2: Table2Column::None,
         summary: "test only: a rigid rotation at the first step",
         params: &[],
         example: "phase = \"smoke\"\nomega_1_s = [0.0, 0.0, 1.0]\ncentre_m = [0.0, 0.0, 0.0]",
@@ -224,7 +227,7 @@ pub fn temp_dir(name: &str) -> PathBuf {
 pub fn run_text(name: &str, text: &str, out: &std::path::Path) -> Result<RunOutcome, RunFailure> {
     let input = PipelineInput::Text { name: name.into(), text: text.into() };
     let opts = RunOptions { out_dir: out.into(), threads: Some(2), force: true, ..Default::default() };
-    volcano::run(&input, &opts, &AtomicBool::new(false))
+    volcano_run::run(&input, &opts, &AtomicBool::new(false))
 }
 
 /// Topic -> message count, read with the mcap crate from the summary section (which exists only in a
@@ -262,5 +265,5 @@ impl Stage for TestPanic {
 }
 
 volcano_core::inventory::submit! {
-    StageInfo { type_name: "test_panic", summary: "test only: panics at a step", params: &[], example: "at_step = 1" }
+    StageInfo { type_name: "test_panic", table2: Table2Column::None, summary: "test only: panics at a step", params: &[], example: "at_step = 1" }
 }

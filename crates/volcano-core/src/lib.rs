@@ -2,6 +2,7 @@
 //! trait with declared accesses, the stage graph built from them, initial particle blocks, and the pipeline
 //! that runs, times and checks stages. The core knows no stage.
 
+pub mod access;
 pub mod artifact;
 pub mod attr;
 pub mod block;
@@ -12,6 +13,7 @@ pub mod phase;
 pub mod pipeline;
 pub mod reduce;
 pub mod reorder;
+pub mod run;
 pub mod scene;
 pub mod schedule;
 pub mod solve;
@@ -19,6 +21,7 @@ pub mod stage;
 pub mod stats;
 pub mod store;
 
+pub use access::{AccessGuard, Undeclared};
 pub use artifact::{Artifact, ArtifactData, ColorMap, EdgeReport, Image, Mesh};
 pub use attr::{AttrDef, AttrKind, attrs};
 pub use column::Column;
@@ -30,6 +33,7 @@ pub use pipeline::{
 pub use scene::SceneConfig;
 pub use stage::{
     Access, Cadence, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext,
+    Table2Column,
 };
 pub use stats::SceneStats;
 pub use store::{Changes, ParticleStore, PhaseStore, RestoreError, StoreError};

@@ -114,9 +114,8 @@ pub fn build(
     // Missing inputs: a read of something that nothing provides.
     for n in nodes {
         for a in n.accesses.iter().filter(|a| a.mode == Mode::Read) {
-            let provided_by_stage = nodes
-                .iter()
-                .any(|m| m.accesses.iter().any(|b| b.mode != Mode::Read && b.target.key() == a.target.key()));
+            let provided_by_stage =
+                nodes.iter().any(|m| m.accesses.iter().any(|b| !b.mode.is_read() && b.target.key() == a.target.key()));
             let initialised = match a.target {
                 Target::Attr { phase, attr } => initialised.contains(&(phase, attr.name.to_string())),
                 Target::Resource(_) => false,
@@ -163,7 +162,7 @@ pub fn build(
         }
         for &(i, mode) in uses {
             match mode {
-                Mode::Read => {
+                Mode::Read | Mode::ReadIfPresent => {
                     for &w in &writers {
                         add(&mut edges, w, i, EdgeReason::ReadAfterWrite(label.clone()));
                     }

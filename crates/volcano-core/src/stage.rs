@@ -7,11 +7,13 @@
 
 use std::any::Any;
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use rand_pcg::Pcg64Mcg;
 use serde::Serialize;
 use thiserror::Error;
 
+use crate::access::{AccessGuard, GuardSlot, Undeclared};
 use crate::attr::AttrDef;
 use crate::phase::Phase;
 use crate::scene::SceneConfig;
@@ -28,10 +30,31 @@ pub enum Mode {
     /// Adds into the value (e.g. acceleration). Accumulating stages need no order among themselves; the
     /// pipeline zeroes accumulated attributes at the start of every step.
     Accumulate,
+    /// Reads the value when the column exists (an optional input, e.g. the mountain's temperature for the glow of
+    /// the render): ordered like a read, but neither required nor allocated.
+    ReadIfPresent,
     /// Sets the attribute of newly emitted particles only (staged rows that join the store at the step
     /// boundary). Needs no order against in-step readers and writers; allocates the column and counts as a
     /// provider for readers.
     Emit,
+}
+
+impl Mode {
+    /// The snake_case name (as `volcano stages` prints it).
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Read => "read",
+            Mode::Write => "write",
+            Mode::Accumulate => "accumulate",
+            Mode::ReadIfPresent => "read_if_present",
+            Mode::Emit => "emit",
+        }
+    }
+
+    /// Whether the stage reads the target and so depends on its writers (`read` and `read_if_present`).
+    pub fn is_read(self) -> bool {
+        matches!(self, Mode::Read | Mode::ReadIfPresent)
+    }
 }
 
 /// What a stage touches.
@@ -78,6 +101,9 @@ impl Access {
     pub fn accumulate(phase: Phase, attr: AttrDef) -> Self {
         Access { target: Target::Attr { phase, attr }, mode: Mode::Accumulate }
     }
+    pub fn read_if_present(phase: Phase, attr: AttrDef) -> Self {
+        Access { target: Target::Attr { phase, attr }, mode: Mode::ReadIfPresent }
+    }
     pub fn emit(phase: Phase, attr: AttrDef) -> Self {
         Access { target: Target::Attr { phase, attr }, mode: Mode::Emit }
     }
@@ -112,6 +138,8 @@ impl StageReport {
 pub enum StageError {
     #[error(transparent)]
     Store(#[from] StoreError),
+    #[error("{0}")]
+    Undeclared(Undeclared),
     #[error("missing resource `{0}` (declare it as read and put a stage that writes it first)")]
     MissingResource(&'static str),
     #[error("{quantity} is {value}: {reason}")]
@@ -132,27 +160,40 @@ pub struct ParamProblem {
     pub message: String,
 }
 
-/// Shared resources by name (neighbor structures and the like). Looked up once per stage and step.
+/// Shared resources by name (neighbor structures and the like). Looked up once per stage and step; while a
+/// stage runs, every lookup is checked against its declared accesses ([`crate::access`]).
 #[derive(Debug, Default)]
 pub struct Resources {
     map: BTreeMap<&'static str, Box<dyn Any + Send + Sync>>,
+    guard: GuardSlot,
 }
 
 impl Resources {
+    /// Stores a resource (a write of it). Refused, with the value dropped, when the running stage did not
+    /// declare the write (the violation is recorded and fails the step).
     pub fn insert<T: Any + Send + Sync>(&mut self, name: &'static str, value: T) {
-        self.map.insert(name, Box::new(value));
+        if self.guard.check_resource(name, true).is_ok() {
+            self.map.insert(name, Box::new(value));
+        }
     }
     pub fn get<T: Any>(&self, name: &'static str) -> Result<&T, StageError> {
+        self.guard.check_resource(name, false).map_err(StageError::Undeclared)?;
         self.map.get(name).and_then(|b| b.downcast_ref()).ok_or(StageError::MissingResource(name))
     }
     pub fn get_mut<T: Any>(&mut self, name: &'static str) -> Result<&mut T, StageError> {
+        self.guard.check_resource(name, true).map_err(StageError::Undeclared)?;
         self.map.get_mut(name).and_then(|b| b.downcast_mut()).ok_or(StageError::MissingResource(name))
     }
     pub fn remove<T: Any>(&mut self, name: &'static str) -> Option<T> {
+        self.guard.check_resource(name, true).ok()?;
         self.map.remove(name).and_then(|b| b.downcast().ok()).map(|b| *b)
     }
     pub fn contains(&self, name: &'static str) -> bool {
-        self.map.contains_key(name)
+        self.guard.check_resource(name, false).is_ok() && self.map.contains_key(name)
+    }
+    /// Arms or disarms the access check (the pipeline does, around each stage).
+    pub fn set_guard(&mut self, guard: Option<&Arc<AccessGuard>>) {
+        self.guard = GuardSlot(guard.cloned());
     }
 }
 
@@ -238,11 +279,24 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
     }
 }
 
+/// Which column of the paper's Table 2 (per output frame) a stage type's wall time counts in.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Table2Column {
+    /// Only in the simulation total.
+    None,
+    /// "Heat + transition": heat conduction and the state transition.
+    HeatTransition,
+    /// "Surface extraction" (a frame stage).
+    Surface,
+}
+
 /// Self-description of a stage type for `volcano stages`, error suggestions and the registration test.
 #[derive(Debug)]
 pub struct StageInfo {
     /// The `type` name in pipeline files (snake_case); equals the typetag name.
     pub type_name: &'static str,
+    /// The Table 2 column its wall time counts in.
+    pub table2: Table2Column,
     /// One line: what it computes and which equation.
     pub summary: &'static str,
     pub params: &'static [ParamInfo],

@@ -5,9 +5,12 @@
 //! in [`Changes`] and applied by [`ParticleStore::apply_changes`] at the step boundary to every column at once,
 //! stage scratch included, since scratch columns live in the same store.
 
+use std::sync::Arc;
+
 use glam::Vec3A;
 use thiserror::Error;
 
+use crate::access::{AccessGuard, GuardSlot, Undeclared};
 use crate::attr::{AttrDef, AttrKind};
 use crate::column::Column;
 use crate::phase::Phase;
@@ -30,6 +33,8 @@ pub enum StoreError {
     },
     #[error("the same column {phase}.{attr} was requested twice in one borrow")]
     Aliased { phase: Phase, attr: String },
+    #[error("{0}")]
+    Undeclared(Undeclared),
 }
 
 /// The columns of one phase.
@@ -40,16 +45,18 @@ pub struct PhaseStore {
     next_id: u32,
     defs: Vec<AttrDef>,
     cols: Vec<Column>,
+    /// The running stage's declared accesses, checked on every column lookup (see [`crate::access`]).
+    guard: GuardSlot,
 }
 
 macro_rules! typed_access {
     ($get:ident, $get_mut:ident, $as:ident, $as_mut:ident, $t:ty, $kind:expr) => {
         pub fn $get(&self, attr: &str) -> Result<&[$t], StoreError> {
-            let i = self.index_of(attr)?;
+            let i = self.index_of(attr, false)?;
             self.cols[i].$as().ok_or_else(|| self.wrong_kind(i, $kind))
         }
         pub fn $get_mut(&mut self, attr: &str) -> Result<&mut [$t], StoreError> {
-            let i = self.index_of(attr)?;
+            let i = self.index_of(attr, true)?;
             if self.cols[i].kind() != $kind {
                 return Err(self.wrong_kind(i, $kind));
             }
@@ -60,7 +67,7 @@ macro_rules! typed_access {
 
 impl PhaseStore {
     pub fn new(phase: Phase) -> Self {
-        PhaseStore { phase, ids: Vec::new(), next_id: 0, defs: Vec::new(), cols: Vec::new() }
+        PhaseStore { phase, ids: Vec::new(), next_id: 0, defs: Vec::new(), cols: Vec::new(), guard: GuardSlot(None) }
     }
 
     pub fn phase(&self) -> Phase {
@@ -104,7 +111,10 @@ impl PhaseStore {
         self.defs.iter().find(|d| d.name == attr)
     }
 
-    fn index_of(&self, attr: &str) -> Result<usize, StoreError> {
+    /// The row of `attr` in the registry, after checking the lookup against the running stage's declarations
+    /// (`write`: a mutable borrow).
+    fn index_of(&self, attr: &str, write: bool) -> Result<usize, StoreError> {
+        self.guard.check_attr(self.phase, attr, write).map_err(StoreError::Undeclared)?;
         self.defs.iter().position(|d| d.name == attr).ok_or_else(|| StoreError::Missing {
             phase: self.phase,
             attr: attr.to_string(),
@@ -143,11 +153,11 @@ impl PhaseStore {
     }
 
     pub fn column(&self, attr: &str) -> Result<&Column, StoreError> {
-        Ok(&self.cols[self.index_of(attr)?])
+        Ok(&self.cols[self.index_of(attr, false)?])
     }
 
     pub fn column_mut(&mut self, attr: &str) -> Result<&mut Column, StoreError> {
-        let i = self.index_of(attr)?;
+        let i = self.index_of(attr, true)?;
         Ok(&mut self.cols[i])
     }
 
@@ -155,10 +165,45 @@ impl PhaseStore {
     pub fn columns_mut<const N: usize>(&mut self, attrs: [&str; N]) -> Result<[&mut Column; N], StoreError> {
         let mut idx = [0usize; N];
         for (k, a) in attrs.iter().enumerate() {
-            idx[k] = self.index_of(a)?;
+            idx[k] = self.index_of(a, true)?;
         }
         let phase = self.phase;
         self.cols.get_disjoint_mut(idx).map_err(|_| StoreError::Aliased { phase, attr: attrs.join(", ") })
+    }
+
+    /// Columns to read and columns to write at once, as the stage declared them:
+    /// `let ([a], [x, v]) = lava.columns_split(["acceleration"], ["position", "velocity"])?;`. The written ones
+    /// must be distinct from each other and from the read ones.
+    pub fn columns_split<const R: usize, const W: usize>(
+        &mut self,
+        reads: [&str; R],
+        writes: [&str; W],
+    ) -> Result<([&Column; R], [&mut Column; W]), StoreError> {
+        let mut ridx = [0usize; R];
+        for (k, a) in reads.iter().enumerate() {
+            ridx[k] = self.index_of(a, false)?;
+        }
+        let mut widx = [0usize; W];
+        for (k, a) in writes.iter().enumerate() {
+            widx[k] = self.index_of(a, true)?;
+        }
+        let aliased = (0..W).any(|k| widx[..k].contains(&widx[k]) || ridx.contains(&widx[k]));
+        if aliased {
+            return Err(StoreError::Aliased { phase: self.phase, attr: [&reads[..], &writes[..]].concat().join(", ") });
+        }
+        let mut r: [Option<&Column>; R] = [None; R];
+        let mut w: [Option<&mut Column>; W] = std::array::from_fn(|_| None);
+        for (i, c) in self.cols.iter_mut().enumerate() {
+            if let Some(k) = widx.iter().position(|&x| x == i) {
+                w[k] = Some(c);
+            } else if ridx.contains(&i) {
+                let c: &Column = c;
+                for (slot, _) in r.iter_mut().zip(&ridx).filter(|(_, x)| **x == i) {
+                    *slot = Some(c);
+                }
+            }
+        }
+        Ok((r.map(|c| c.expect("every read index was found")), w.map(|c| c.expect("every write index was found"))))
     }
 
     typed_access!(f32, f32_mut, as_f32, as_f32_mut, f32, AttrKind::F32);
@@ -244,6 +289,7 @@ impl PhaseStore {
             next_id: 0,
             defs: self.defs.clone(),
             cols: self.defs.iter().map(|d| Column::empty(d.kind)).collect(),
+            guard: GuardSlot(None),
         }
     }
 
@@ -383,6 +429,14 @@ impl ParticleStore {
 
     pub fn is_empty(&self) -> bool {
         self.len() == 0
+    }
+
+    /// Arms (`Some`) or disarms (`None`) the access check of every phase: while armed, every column lookup is
+    /// checked against the guard's declarations ([`crate::access`]). The pipeline arms it around each stage.
+    pub fn set_guard(&mut self, guard: Option<&Arc<AccessGuard>>) {
+        for p in &mut self.phases {
+            p.guard = GuardSlot(guard.cloned());
+        }
     }
 
     /// Staging rows for particles to emit into `phase`, with the phase's columns. Push with

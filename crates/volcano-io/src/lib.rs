@@ -1,5 +1,6 @@
 //! Volcano I/O: pipeline files (parsing with located errors), MCAP run logs (writing and inspecting),
-//! checkpoints, particle exports, meshes (PLY), frames (PNG) and charts.
+//! checkpoints, particle exports, meshes (PLY), frames (PNG), charts, and the run's sinks (log, frame files,
+//! checkpoints) for the core's run loop.
 //! I/O knows the core, never the stages.
 
 pub mod charts;
@@ -9,6 +10,7 @@ pub mod frame_files;
 pub mod particle_file;
 pub mod pipeline_file;
 pub mod run_log;
+pub mod sinks;
 pub mod sweep;
 
 pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, read_checkpoint, write_checkpoint};

@@ -155,7 +155,7 @@ fn lava(c: &mut Criterion) {
         let k = CubicSpline::new(p.scene().support_m());
         let mut rho = vec![0.0f32; n];
         timed(&mut g, "density", || {
-            volcano_stages::wcsph::density(&k, &x, &m, nb, Some((&bx, &bv)), 1000.0, &mut rho).expect("density")
+            volcano_stages::sph::solver::density(&k, &x, &m, nb, Some((&bx, &bv)), 1000.0, &mut rho).expect("density")
         })
     };
     let mut rows = Vec::new();

@@ -86,7 +86,8 @@ fn sph(c: &mut Criterion) {
         let mut rho = vec![0.0f32; n];
         g.bench_function("density", |b| {
             b.iter(|| {
-                volcano_stages::wcsph::density(&k, &x, &m, nb, Some((&bx, &bv)), 1000.0, &mut rho).expect("density")
+                volcano_stages::sph::solver::density(&k, &x, &m, nb, Some((&bx, &bv)), 1000.0, &mut rho)
+                    .expect("density")
             })
         });
     }

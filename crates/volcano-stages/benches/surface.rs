@@ -1,10 +1,10 @@
-//! Surface extraction (marching cubes with eq 12 temperatures, `volcano_stages::marching_cubes`) at 100k and
+//! Surface extraction (marching cubes with eq 12 temperatures, `volcano_stages::surface::marching_cubes`) at 100k and
 //! 1M particles of a free-surface fluid (`wave_block`: a jittered block with a standing-wave top and spray), at
 //! splashsurf's settings (particle radius 0.025 m, smoothing length 2 radii, cube 0.5 radii, threshold 0.6),
 //! with and without the temperature, so the cost of eq 12 shows as a ratio.
 
 use criterion::{Criterion, criterion_group, criterion_main};
-use volcano_stages::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct, wave_block};
+use volcano_stages::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct, wave_block};
 
 fn surface(c: &mut Criterion) {
     let params = SurfaceParams::with_radius(0.025);

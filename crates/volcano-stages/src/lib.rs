@@ -1,30 +1,54 @@
-//! Volcano's physical processes, one [`volcano_core::Stage`] per file, each registered by its snake_case name.
+//! Volcano's physical processes, one [`volcano_core::Stage`] per file in a folder of its physics, each registered by
+//! its snake_case name.
 //!
 //! Stages know the core, never I/O. Link this crate by calling [`link`] (or naming it in code): a crate the
 //! binary never names is dropped by the linker and its stages silently vanish from the registry.
 
-pub mod boundary_volume;
-pub mod collision;
-pub mod dfsph;
-pub mod emitter;
-pub mod friction;
-pub mod front_position;
-pub mod gravity;
-pub mod heat;
-pub mod lifetime;
-pub mod marching_cubes;
-pub mod neighbor_search;
-pub mod pcisph;
-pub mod render;
-pub mod smoke_dynamics;
-pub mod smoke_emitter;
-pub mod state_transition;
-pub mod surface_extraction;
-pub mod symplectic_euler;
-pub mod viscosity;
-pub mod viscosity_law;
-pub mod wall_pressure;
-pub mod wcsph;
+/// The pressure solvers and what they share: `wcsph`, `pcisph`, `dfsph`, their common helpers
+/// ([`sph::solver`]) and the wall pressure of the incompressible ones. A new solver goes here.
+pub mod sph {
+    pub mod dfsph;
+    pub mod pcisph;
+    pub mod solver;
+    pub mod wall_pressure;
+    pub mod wcsph;
+}
+
+/// Lava multiphysics: heat conduction, the viscosity law and the viscous force, the state transition, collision
+/// and ground friction.
+pub mod lava {
+    pub mod collision;
+    pub mod friction;
+    pub mod heat;
+    pub mod state_transition;
+    pub mod viscosity;
+    pub mod viscosity_law;
+}
+
+/// Smoke: emission from hot lava and the smoke dynamics.
+pub mod smoke {
+    pub mod smoke_dynamics;
+    pub mod smoke_emitter;
+}
+
+/// Per-frame output stages: marching cubes, the surface extraction and the renderer.
+pub mod surface {
+    pub mod marching_cubes;
+    pub mod render;
+    pub mod surface_extraction;
+}
+
+/// What every particle scene uses: neighbour search, boundary volumes, gravity, time integration, emission,
+/// lifetime and the front position.
+pub mod particles {
+    pub mod boundary_volume;
+    pub mod emitter;
+    pub mod front_position;
+    pub mod gravity;
+    pub mod lifetime;
+    pub mod neighbor_search;
+    pub mod symplectic_euler;
+}
 
 /// Forces this crate (and so every stage registration in it) to be linked. Call it once from the binary.
 #[inline(never)]
@@ -55,10 +79,21 @@ mod tests {
     /// example deserializes into its own type.
     #[test]
     fn every_stage_in_the_sources_is_registered() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src");
+        let mut files = Vec::new();
+        let mut dirs = vec![std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("src")];
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(dir).expect("src dir") {
+                let path = entry.expect("entry").path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else {
+                    files.push(path);
+                }
+            }
+        }
         let mut names = Vec::new();
-        for entry in std::fs::read_dir(dir).expect("src dir") {
-            let text = std::fs::read_to_string(entry.expect("entry").path()).expect("read");
+        for file in files {
+            let text = std::fs::read_to_string(file).expect("read");
             for line in text.lines() {
                 if let Some(rest) = line.trim().strip_prefix("#[typetag::serde(name = \"") {
                     names.push(rest.split('"').next().expect("name").to_string());

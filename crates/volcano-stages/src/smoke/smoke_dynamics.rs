@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::reduce::sum_f64;
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 fn air() -> f32 {
@@ -174,6 +174,7 @@ impl Stage for SmokeDynamics {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "smoke_dynamics",
+        table2: Table2Column::None,
         summary: "smoke SPH: density, gas pressure, buoyancy and vorticity confinement, no viscosity (sec 4.3)",
         params: &[
             ParamInfo { name: "rest_density_kg_m3", unit: "kg/m^3", default: Some("1.2"), doc: "rest density of smoke" },

@@ -17,7 +17,7 @@
 //! sum_b rho0 V_b (kappa_i / rho_i + p_b / rho0^2) grad W_ib]. This is the pressure acceleration of eq 2 with
 //! p = kappa rho; the constant-density solver's total kappa times rho is written as the pressure.
 //!
-//! Walls (`wall_pressure`, see [`crate::wall_pressure`]): by default p_b is the fluid's pressure (kappa rho)
+//! Walls (`wall_pressure`, see [`crate::sph::wall_pressure`]): by default p_b is the fluid's pressure (kappa rho)
 //! extrapolated to each wall particle, with the hydrostatic part in the constant-density solver (Adami et al.
 //! 2012); as the velocity update is incremental, each sweep applies the change of the walls' pressure, the first
 //! one the warm start's and the hydrostatic part. A wall that answers i's own push (i's share of its pressure)
@@ -42,7 +42,7 @@
 //! `max_density_error` (or NaN) stops the run as unstable.
 //!
 //! With `solid_lava`, solid lava (Algorithm 1) gets no velocity change: it is in the density sums and pushes
-//! with its own stiffness, a rigid boundary for the fluid (see `wcsph::pinned`).
+//! with its own stiffness, a rigid boundary for the fluid (see `sph::solver::pinned`).
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
@@ -55,14 +55,14 @@ use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::sum_f64;
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
     with_kernel,
 };
 
-use crate::wall_pressure::{ExtrapolatedWalls, WallPressure};
-use crate::wcsph::{FluidColumns, density_report, iterative_checks, solver_reads};
+use crate::sph::solver::{FluidColumns, density_report, iterative_checks, solver_reads};
+use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
 pub const KAPPA: AttrDef =
@@ -156,7 +156,7 @@ struct System<'a> {
     rho0: f32,
 }
 
-/// The wall term of [`System::apply`] (see [`crate::wall_pressure`]).
+/// The wall term of [`System::apply`] (see [`crate::sph::wall_pressure`]).
 enum Walls {
     Extrapolated(Box<ExtrapolatedWalls>),
     Own(f32),
@@ -262,7 +262,7 @@ impl<'a> System<'a> {
         });
     }
 
-    /// The Laplacian viscosity of `wcsph::laplacian_viscosity` (the mu lap v term of eq 2) from the stored pair
+    /// The Laplacian viscosity of `sph::solver::laplacian_viscosity` (the mu lap v term of eq 2) from the stored pair
     /// factors: visc sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + eps) grad W_ij added to `a`.
     fn viscosity(&self, v: &[Vec3A], visc: f32, eps: f32, a: &mut [Vec3A]) {
         a.par_iter_mut().enumerate().for_each(|(i, ai)| {
@@ -408,25 +408,18 @@ impl Stage for Dfsph {
         let rho0 = ctx.scene.rest_density_kg_m3;
         let h = ctx.scene.support_m();
         let dt = ctx.dt_s;
-        let visc = 10.0 * self.kinematic_viscosity_m2_s;
+        let visc = crate::sph::solver::laplacian_viscosity_constant(self.kinematic_viscosity_m2_s);
         let min_neighbours = (0.6 * lattice_neighbourhood(h, ctx.scene.spacing_m).len() as f32) as usize;
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
         let [lava, boundary, _] = ctx.store.phases_mut();
         let bx = boundary.vec3(attrs::POSITION.name)?;
         let bv = boundary.f32(attrs::VOLUME.name)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
-        let pin = crate::wcsph::pinned(lava, self.solid_lava)?;
-        let [c0, c1, c2, c3, c4, c5, kap, kap_v] = lava.columns_mut([
-            FluidColumns::NAMES[0],
-            FluidColumns::NAMES[1],
-            FluidColumns::NAMES[2],
-            FluidColumns::NAMES[3],
-            FluidColumns::NAMES[4],
-            FluidColumns::NAMES[5],
-            KAPPA.name,
-            KAPPA_V.name,
-        ])?;
-        let FluidColumns { x, v, m, rho, p, a } = FluidColumns::from_columns([c0, c1, c2, c3, c4, c5])?;
+        let pin = crate::sph::solver::pinned(lava, self.solid_lava)?;
+        let [w0, w1, w2] = FluidColumns::WRITES;
+        let (reads, [c0, c1, c2, kap, kap_v]) =
+            lava.columns_split(FluidColumns::READS, [w0, w1, w2, KAPPA.name, KAPPA_V.name])?;
+        let FluidColumns { x, v, m, rho, p, a } = FluidColumns::from_columns(reads, [c0, c1, c2])?;
         let kind_err = || StageError::Failed("dfsph kappa column of an unexpected type".into());
         let kappa = kap.as_f32_mut().ok_or_else(kind_err)?;
         let kappa_v = kap_v.as_f32_mut().ok_or_else(kind_err)?;
@@ -449,7 +442,7 @@ impl Stage for Dfsph {
                 None => Walls::Own(mode.own_pressure_factor().unwrap_or(1.0)),
             };
             let rho: &[f32] = sys.rho;
-            let (err_mean, err_max) = crate::wcsph::fluid_compression(rho, rho0, sys.pinned.as_deref());
+            let (err_mean, err_max) = crate::sph::solver::fluid_compression(rho, rho0, sys.pinned.as_deref());
             let (alpha, full) = sys.factors(min_neighbours);
             let mut vs = v.to_vec();
             // 1. Divergence-free solver on the velocity the step starts with.
@@ -498,7 +491,7 @@ impl Stage for Dfsph {
                     sys.density_rate(v, b);
                     b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0);
                     // b_i = rho*_i - rho0: the relative error is b_i / rho0.
-                    let (mean, max) = crate::wcsph::fluid_compression_by(b.len(), sys.pinned.as_deref(), |i| {
+                    let (mean, max) = crate::sph::solver::fluid_compression_by(b.len(), sys.pinned.as_deref(), |i| {
                         f64::from(b[i]) / f64::from(rho0)
                     });
                     b.par_iter_mut().for_each(|bi| *bi /= dt * dt);
@@ -529,6 +522,7 @@ impl Stage for Dfsph {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "dfsph",
+        table2: Table2Column::None,
         summary: "DFSPH (Bender and Koschier 2017): divergence-free and constant-density solvers with warm starts (eq 2, 7)",
         params: &[
             ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean predicted compression to reach" },

@@ -20,7 +20,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::{map_reduce, update_chunks2};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{
     ParamProblem, ParticleStore, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
 };
@@ -123,9 +123,10 @@ impl Stage for StateTransition {
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let lava = ctx.store.phase_mut(Phase::Lava);
-        let [tc, st, k] = lava.columns_mut([attrs::TEMPERATURE.name, attrs::STATE.name, attrs::CONDUCTIVITY.name])?;
+        let ([tc], [st, k]) =
+            lava.columns_split([attrs::TEMPERATURE.name], [attrs::STATE.name, attrs::CONDUCTIVITY.name])?;
         let kind = || StageError::Failed("temperature, state or conductivity column of an unexpected type".into());
-        let t: &[f32] = tc.as_f32_mut().ok_or_else(kind)?;
+        let t: &[f32] = tc.as_f32().ok_or_else(kind)?;
         let st = st.as_u8_mut().ok_or_else(kind)?;
         let k = k.as_f32_mut().ok_or_else(kind)?;
         let this = &*self;
@@ -175,6 +176,7 @@ impl Stage for StateTransition {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "state_transition",
+        table2: Table2Column::HeatTransition,
         summary: "fluid/solid lava with hysteresis and interpolated conductivity, smoke flag (Algorithm 1)",
         params: &[
             ParamInfo { name: "solidify_k", unit: "K", default: None, doc: "fluid turns solid at or below" },

@@ -5,7 +5,7 @@
 //! Accesses: reads `<phase>.position`.
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParticleStore, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn lava() -> Phase {
@@ -95,6 +95,7 @@ impl Stage for FrontPosition {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "front_position",
+        table2: Table2Column::None,
         summary: "largest coordinate of a phase along an axis, logged as front_<axis>_m every output frame",
         params: &[
             ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "phase to track" },

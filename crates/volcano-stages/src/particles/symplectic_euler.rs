@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
 
 fn lava() -> Phase {
@@ -61,7 +61,8 @@ impl Stage for SymplecticEuler {
         let dt = ctx.dt_s;
         let p = ctx.store.phase_mut(self.phase);
         let state = if self.skip_solid { Some(p.u8(attrs::STATE.name)?.to_vec()) } else { None };
-        let [x, v, a] = p.columns_mut([attrs::POSITION.name, attrs::VELOCITY.name, attrs::ACCELERATION.name])?;
+        let ([a], [x, v]) =
+            p.columns_split([attrs::ACCELERATION.name], [attrs::POSITION.name, attrs::VELOCITY.name])?;
         let (x, v, a) = (
             x.as_vec3_mut().ok_or(StageError::Failed("position is not vec3".into()))?,
             v.as_vec3_mut().ok_or(StageError::Failed("velocity is not vec3".into()))?,
@@ -82,6 +83,7 @@ impl Stage for SymplecticEuler {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "symplectic_euler",
+        table2: Table2Column::None,
         summary: "semi-implicit Euler: v += a dt, x += v dt",
         params: &[
             ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" },

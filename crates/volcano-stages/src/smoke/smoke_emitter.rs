@@ -25,7 +25,7 @@
 use glam::Vec3A;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn alpha() -> f32 {
@@ -166,6 +166,7 @@ impl Stage for SmokeEmitter {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "smoke_emitter",
+        table2: Table2Column::None,
         summary: "smoke from hot fluid lava in a cylinder around its velocity (eq 10-11), rate-limited and capped",
         params: &[
             ParamInfo { name: "radius_m", unit: "m", default: Some("spacing"), doc: "cylinder radius R" },

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{Grid, NeighborList};
-use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo, Table2Column};
 use volcano_core::{Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 /// How boundary volumes are computed.
@@ -86,6 +86,7 @@ impl Stage for BoundaryVolume {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "boundary_volume",
+        table2: Table2Column::None,
         summary: "boundary particle volumes (lattice spacing^3 or Akinci 2012 1 / sum W) for the boundary term of eq 7",
         params: &[ParamInfo {
             name: "method",

@@ -35,7 +35,7 @@ use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
 use volcano_core::solve::{Integration, implicit_checks, pcg};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 fn yes() -> bool {
@@ -255,6 +255,7 @@ impl Stage for Viscosity {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "viscosity",
+        table2: Table2Column::None,
         summary: "viscous force with per-particle viscosity (Morris 1997 form of eq 2), explicit or implicit",
         params: &[
             ParamInfo { name: "method", unit: "", default: Some("\"explicit\""), doc: "explicit (limit checked) or implicit (backward Euler, conjugate gradients)" },

@@ -47,7 +47,7 @@ use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
 use volcano_core::solve::{Integration, implicit_checks, pcg};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 /// Discretisation of the Laplacian where k varies.
@@ -580,6 +580,7 @@ impl Stage for Heat {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "heat",
+        table2: Table2Column::HeatTransition,
         summary: "heat conduction lava-lava and lava-mountain (eq 4-5), explicit or implicit (conjugate gradients)",
         params: &[
             ParamInfo { name: "method", unit: "", default: Some("\"explicit\""), doc: "explicit (forward Euler, limit checked) or implicit (backward Euler)" },

@@ -10,7 +10,8 @@
 use std::path::{Path, PathBuf};
 use std::sync::atomic::AtomicBool;
 
-use volcano_core::{Phase, RunError, StageError, attrs};
+use volcano_core::run::{Event, Frame, Sink, SinkError};
+use volcano_core::{Phase, Pipeline, RunError, StageError, StepRecord, attrs};
 use volcano_io::charts::{self, SpeedPoint, StabilityPoint};
 use volcano_io::sweep::{Axis, Combination, SweepSpec, combination, expand, show, sweep_spec, write_csv};
 
@@ -293,7 +294,8 @@ impl Judge<'_> {
         // NaN is caught by the solvers' density-error reports and the scene's speed limit; the per-stage finite
         // scan (`check_finite` in the scene) stays the scene's choice, so timings compare with other tools.
         let opts = RunOptions { out_dir: dir, threads: self.threads, force: true, ..Default::default() };
-        let result = crate::run(&input, &opts, interrupt);
+        let mut measured = Measured::default();
+        let result = crate::run_with(&input, &opts, interrupt, &mut [&mut measured]);
         let mut run = SweepRun {
             combination: c,
             status: Status::Stable,
@@ -343,7 +345,7 @@ impl Judge<'_> {
             }
             Err(e) => return Err(SweepFailure::Run { label: run.combination.label, source: Box::new(e) }),
         }
-        self.measure(&mut run)?;
+        measured.apply(&mut run);
         if run.status == Status::Stable {
             if let Some(max) = run.density_error_max.filter(|m| *m > self.spec.max_density_error) {
                 run.status = Status::Unstable;
@@ -364,52 +366,68 @@ impl Judge<'_> {
         }
         Ok(run)
     }
+}
 
-    /// Reads the solver's iterations and density errors per step, and the front per frame, from the log.
-    fn measure(&self, run: &mut SweepRun) -> Result<(), SweepFailure> {
-        let read = |topic| {
-            volcano_io::read_json(&run.log_path, topic)
-                .map_err(|e| SweepFailure::Run { label: run.combination.label.clone(), source: Box::new(e.into()) })
-        };
-        let steps = read(volcano_io::run_log::TOPIC_STEPS)?;
-        let (mut it, mut it_n, mut mean, mut n, mut max, mut peak) = (0.0, 0usize, 0.0, 0usize, 0.0f64, 0.0f64);
-        if run.wall_s.is_nan() {
-            // A run that stopped early has no total: the sum of its logged steps.
-            run.wall_s = steps.iter().filter_map(|s| s["wall_s"].as_f64()).sum();
-        }
-        for s in &steps {
-            let Some(stages) = s["stages"].as_array() else { continue };
-            for st in stages.iter().filter(|st| st["counters"]["density_error_mean"].is_number()) {
-                let m = st["counters"]["density_error_mean"].as_f64().unwrap_or(0.0);
-                mean += m;
-                peak = peak.max(m);
-                max = max.max(st["counters"]["density_error_max"].as_f64().unwrap_or(0.0));
-                n += 1;
-                if let Some(i) = st["iterations"].as_f64() {
-                    it += i;
-                    it_n += 1;
-                }
+/// What a sweep judges a run by, recorded in memory as the run goes (a sink of the run loop): the solver's
+/// iterations and density errors per step, the steps' wall time and the front per frame.
+#[derive(Debug, Default)]
+struct Measured {
+    iterations: f64,
+    iterations_n: usize,
+    mean: f64,
+    n: usize,
+    max: f64,
+    peak: f64,
+    wall_s: f64,
+    simulated_s: f64,
+    fronts: Vec<(f64, f64)>,
+    front_key: Option<String>,
+}
+
+impl Sink for Measured {
+    fn on_step(&mut self, _p: &Pipeline, rec: &StepRecord) -> Result<(), SinkError> {
+        self.wall_s += rec.wall_s;
+        for st in &rec.stages {
+            let Some(&m) = st.report.counters.get("density_error_mean") else { continue };
+            self.mean += m;
+            self.peak = self.peak.max(m);
+            self.max = self.max.max(st.report.counters.get("density_error_max").copied().unwrap_or(0.0));
+            self.n += 1;
+            if let Some(i) = st.report.iterations {
+                self.iterations += f64::from(i);
+                self.iterations_n += 1;
             }
-            if let Some(t) = s["time_s"].as_f64() {
-                run.simulated_s = run.simulated_s.max(t);
-            }
         }
-        if n > 0 {
-            run.density_error_mean = Some(mean / n as f64);
-            run.density_error_max = Some(max);
-            run.density_error_mean_peak = Some(peak);
-        }
-        if it_n > 0 {
-            run.iterations_mean = Some(it / it_n as f64);
-        }
-        for f in read(volcano_io::run_log::TOPIC_STATS)? {
-            let front = f["extra"].as_object().and_then(|m| m.iter().find(|(k, _)| k.starts_with("front_")));
-            if let (Some(t), Some((k, v))) = (f["time_s"].as_f64(), front) {
-                run.fronts.push((t, v.as_f64().unwrap_or(f64::NAN)));
-                run.front_key.get_or_insert_with(|| k.clone());
-            }
+        self.simulated_s = self.simulated_s.max(rec.time_s);
+        Ok(())
+    }
+
+    fn on_frame(&mut self, _p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        if let Some((k, v)) = frame.stats.extra.iter().find(|(k, _)| k.starts_with("front_")) {
+            self.fronts.push((frame.stats.time_s, *v));
+            self.front_key.get_or_insert_with(|| k.clone());
         }
         Ok(())
+    }
+}
+
+impl Measured {
+    fn apply(self, run: &mut SweepRun) {
+        if run.wall_s.is_nan() {
+            // A run that stopped early has no total: the sum of its steps.
+            run.wall_s = self.wall_s;
+        }
+        run.simulated_s = run.simulated_s.max(self.simulated_s);
+        if self.n > 0 {
+            run.density_error_mean = Some(self.mean / self.n as f64);
+            run.density_error_max = Some(self.max);
+            run.density_error_mean_peak = Some(self.peak);
+        }
+        if self.iterations_n > 0 {
+            run.iterations_mean = Some(self.iterations / self.iterations_n as f64);
+        }
+        run.fronts = self.fronts;
+        run.front_key = self.front_key;
     }
 }
 

@@ -34,7 +34,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::reduce::{max_f64, sum_f64};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
 };
@@ -239,6 +239,7 @@ impl Stage for Collision {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "collision",
+        table2: Table2Column::None,
         summary: "fluid-rigid collision with mountain and solid lava: position correction and eq 6 (Ihmsen 2010)",
         params: &[
             ParamInfo { name: "contact", unit: "", default: Some("\"plane\""), doc: "plane (a sampled wall is flat) or particles (|x_i - x_b| < r0, the paper's)" },

@@ -5,7 +5,7 @@
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn smoke() -> Phase {
@@ -63,6 +63,7 @@ impl Stage for Lifetime {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "lifetime",
+        table2: Table2Column::None,
         summary: "ages particles and deletes those past their lifetime (smoke, section 4.3)",
         params: &[
             ParamInfo { name: "phase", unit: "", default: Some("\"smoke\""), doc: "lava or smoke" },

@@ -23,10 +23,10 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::map_reduce;
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
-use crate::collision::{COLLISION_ACCELERATION, CONTACT_NORMAL};
+use crate::lava::collision::{COLLISION_ACCELERATION, CONTACT_NORMAL};
 
 /// `type = "friction"`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -113,6 +113,7 @@ impl Stage for Friction {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "friction",
+        table2: Table2Column::None,
         summary: "ground friction against the normal load from the collision force (eq 8-9), never reversing",
         params: &[ParamInfo { name: "lambda", unit: "1", default: None, doc: "friction factor of eq 9" }],
         example: "lambda = 0.5",

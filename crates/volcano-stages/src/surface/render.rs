@@ -20,13 +20,13 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{
     Artifact, ArtifactData, ColorMap, Image, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
     StepContext, attrs,
 };
 
-use crate::surface_extraction::SURFACE_RESOURCE;
+use crate::surface::surface_extraction::SURFACE_RESOURCE;
 
 /// How the lava is drawn.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -258,6 +258,8 @@ impl Stage for Render {
         if self.mountain {
             a.push(Access::read(Phase::Boundary, attrs::POSITION));
             a.push(Access::read(Phase::Boundary, attrs::NORMAL));
+            // The rock glows where the mountain is hot, when the scene has a mountain temperature.
+            a.push(Access::read_if_present(Phase::Boundary, attrs::TEMPERATURE));
         }
         match self.lava {
             LavaDraw::Surface => a.push(Access::read_resource(SURFACE_RESOURCE)),
@@ -603,6 +605,7 @@ fn raster_triangle(t: &Tri, y0: f32, rows: usize, w: usize, mut f: impl FnMut(us
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "render",
+        table2: Table2Column::None,
         summary: "per frame: a PNG of the lava surface in temperature colours, the mountain and the smoke",
         params: &[
             ParamInfo { name: "eye_m", unit: "m", default: Some("above a domain corner"), doc: "camera position" },

@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, NeighborList, Neighbors};
-use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 /// What to do with a particle outside the domain.
@@ -141,6 +141,7 @@ impl Stage for NeighborSearch {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "neighbor_search",
+        table2: Table2Column::None,
         summary: "uniform-grid neighbour search (counting sort, cell = support) and CSR neighbour lists per phase pair",
         params: &[
             ParamInfo { name: "pairs", unit: "", default: Some("[[\"lava\", \"lava\"], [\"lava\", \"boundary\"]]"), doc: "(query, grid) phase pairs" },

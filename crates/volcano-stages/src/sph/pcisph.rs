@@ -19,7 +19,7 @@
 //!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
 //!   expanded surface particles cancel compressed ones and stops too early.
 //! * Boundary particles (Akinci et al. 2012's wall volumes) push with the wall pressure of `wall_pressure`
-//!   (see [`crate::wall_pressure`]): by default the fluid pressure extrapolated to the wall with its hydrostatic
+//!   (see [`crate::sph::wall_pressure`]): by default the fluid pressure extrapolated to the wall with its hydrostatic
 //!   part (Adami et al. 2012), recomputed every iteration from the current pressures. Measured alternatives:
 //!   mirroring p_i (`mirrored`, the default before) drove a convection cell in the hydrostatic tank (pressure
 //!   profile 5.3 % too steep) and put the peer dam break's front 4.4 % of the tank behind SPlisHSPlasH's; the
@@ -38,7 +38,7 @@
 //! ends a step above `max_density_error` (or NaN) stops as unstable.
 //!
 //! * With `solid_lava`, solid lava (Algorithm 1) keeps its position in the prediction: it is in the density sums
-//!   and pushes with its own pressure, a rigid boundary for the fluid (see `wcsph::pinned`).
+//!   and pushes with its own pressure, a rigid boundary for the fluid (see `sph::solver::pinned`).
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
@@ -49,11 +49,11 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::wall_pressure::{ExtrapolatedWalls, WallPressure};
-use crate::wcsph::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
+use crate::sph::solver::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
+use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 fn tol() -> f32 {
     0.001
@@ -158,13 +158,13 @@ impl Stage for Pcisph {
         let rho0 = ctx.scene.rest_density_kg_m3;
         let h = ctx.scene.support_m();
         let dt = ctx.dt_s;
-        let visc = 10.0 * self.kinematic_viscosity_m2_s;
+        let visc = crate::sph::solver::laplacian_viscosity_constant(self.kinematic_viscosity_m2_s);
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
         let [lava, boundary, _] = ctx.store.phases_mut();
         let bx = boundary.vec3(attrs::POSITION.name)?;
         let bv = boundary.f32(attrs::VOLUME.name)?;
         let bnd = (!bx.is_empty()).then_some((bx, bv));
-        let pin = crate::wcsph::pinned(lava, self.solid_lava)?;
+        let pin = crate::sph::solver::pinned(lava, self.solid_lava)?;
         let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let n = x.len();
         if n == 0 {
@@ -205,8 +205,9 @@ impl Stage for Pcisph {
                     if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
                 })
                 .collect();
-            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, walls mirroring p_i and rho_i. The gradients are taken at
-            // the step's positions, so they are computed once (m_j grad W_ij per fluid pair; the walls' sum
+            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, and for the walls -rho0 V_b (p_i / rho_i^2 + p_b /
+            // rho0^2) grad W_ib with p_b from `wall_pressure` (extrapolated from the fluid by default, p_i when mirrored,
+            // 0 when one-sided). The gradients are taken at the step's positions, so they are computed once (m_j grad W_ij per fluid pair; the walls' sum
             // sum_b rho0 V_b grad W_ib per particle) and read by every iteration.
             let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
             let own = self.wall_pressure.own_pressure_factor();
@@ -269,7 +270,7 @@ impl Stage for Pcisph {
                     *xi = x[i] + vs * dt;
                 });
                 density(&k, &xs, m, nb, bnd, rho0, rho)?;
-                let (mean, max) = crate::wcsph::fluid_compression(rho, rho0, pin.as_deref());
+                let (mean, max) = crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref());
                 let converged = mean <= f64::from(self.tolerance) && max <= f64::from(self.max_tolerance);
                 if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
                     break (mean, max);
@@ -312,6 +313,7 @@ impl Stage for Pcisph {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "pcisph",
+        table2: Table2Column::None,
         summary: "PCISPH (Solenthaler and Pajarola 2009): predict-correct pressure iterations to a compression tolerance (eq 7)",
         params: &[
             ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean compression to reach" },

@@ -3,7 +3,7 @@
 //! computed in the same loop, interpolated linearly to the surface vertices; the mean of a triangle's three
 //! vertices is its temperature. Vertices are coloured by a temperature colour map like Fig. 5 (configurable).
 //! Each vertex also carries the solid share of the same average, so the fluid and the solid lava surfaces are
-//! told apart (a triangle is solid when its vertices' mean share is above 1/2). See [`crate::marching_cubes`].
+//! told apart (a triangle is solid when its vertices' mean share is above 1/2). See [`crate::surface::marching_cubes`].
 //!
 //! Frame stage: runs after the last step of every output frame. The mesh goes to the driver (a binary PLY per
 //! frame, `<out>/<stage name>/NNNNN.ply`) and to the resource `surface` for the `render` stage.
@@ -16,13 +16,13 @@
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{
     Artifact, ArtifactData, ColorMap, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
     StepContext, attrs,
 };
 
-use crate::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
+use crate::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
 
 /// The resource holding the latest frame's surface (`Arc<Mesh>`).
 pub const SURFACE_RESOURCE: &str = "surface";
@@ -141,6 +141,7 @@ impl Stage for SurfaceExtraction {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "surface_extraction",
+        table2: Table2Column::Surface,
         summary: "per frame: marching cubes over the lava with eq 12 temperatures and a colour map (sec. 5.1)",
         params: &[
             ParamInfo { name: "particle_radius_m", unit: "m", default: Some("spacing / 2"), doc: "particle radius" },

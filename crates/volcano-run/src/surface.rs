@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use volcano_core::{ColorMap, EdgeReport, attrs};
-use volcano_stages::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
+use volcano_stages::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
 
 /// What `volcano surface` did.
 #[derive(Debug, Clone)]

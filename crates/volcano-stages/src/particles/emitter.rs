@@ -12,7 +12,7 @@
 
 use glam::Vec3A;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 fn lava() -> Phase {
@@ -235,6 +235,7 @@ impl Stage for Emitter {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "emitter",
+        table2: Table2Column::None,
         summary: "nozzle emitting layers of particles at the scene spacing on a schedule of pulses",
         params: &[
             ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" },

@@ -3,7 +3,7 @@
 //! Accesses: accumulates `<phase>.acceleration`.
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
 
 fn lava() -> Phase {
@@ -48,6 +48,7 @@ impl Stage for Gravity {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "gravity",
+        table2: Table2Column::None,
         summary: "adds the scene gravity to a phase's acceleration (body force of eq 2)",
         params: &[ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" }],
         example: "phase = \"lava\"",

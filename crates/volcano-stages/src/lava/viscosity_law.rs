@@ -18,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::update_reduce;
-use volcano_core::stage::{Access, ParamInfo, StageInfo};
+use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 /// Which viscosity the lava gets.
@@ -227,9 +227,9 @@ impl Stage for ViscosityLaw {
             ViscosityModel::Seeton => {
                 let (g, q, y) = self.law().map_err(|k| StageError::Failed(format!("viscosity_law: no `{k}`")))?;
                 let table = self.table.get_or_insert_with(|| SeetonTable::new(g, q, y, lo, hi));
-                let [tc, mc] = lava.columns_mut([attrs::TEMPERATURE.name, attrs::VISCOSITY.name])?;
+                let ([tc], [mc]) = lava.columns_split([attrs::TEMPERATURE.name], [attrs::VISCOSITY.name])?;
                 let kind = || StageError::Failed("temperature or viscosity is not f32".into());
-                let t: &[f32] = tc.as_f32_mut().ok_or_else(kind)?;
+                let t: &[f32] = tc.as_f32().ok_or_else(kind)?;
                 let mu = mc.as_f32_mut().ok_or_else(kind)?;
                 update_reduce(
                     mu,
@@ -257,6 +257,7 @@ impl Stage for ViscosityLaw {
 volcano_core::inventory::submit! {
     StageInfo {
         type_name: "viscosity_law",
+        table2: Table2Column::None,
         summary: "dynamic viscosity from temperature, Seeton's law (eq 3), or a constant",
         params: &[
             ParamInfo { name: "model", unit: "", default: Some("\"seeton\""), doc: "seeton (eq 3) or constant" },

@@ -1,0 +1,298 @@
+//! A built pipeline: scene, initial particles, stages in schedule order, and the step loop.
+//!
+//! The pipeline (not each stage) times every stage, zeroes accumulated attributes at the start of a step,
+//! optionally scans the columns a stage wrote for non-finite values and blames that stage, and applies queued
+//! emission and deletion at the step boundary.
+//!
+//! The code is split by concern: [`build`] (validation, initial particles, schedule, allocation, overlap checks),
+//! [`step`] (the time step policy, stepping and frame stages) and [`state`] (checkpoint state and the state hash).
+
+mod build;
+mod state;
+mod step;
+
+pub use build::{example_stage, providers_of};
+pub use state::{RunState, SavedPhase, StageState};
+
+use std::sync::Arc;
+
+use rand_pcg::Pcg64Mcg;
+use serde::Serialize;
+use thiserror::Error;
+
+use crate::access::{AccessGuard, Undeclared};
+use crate::attr::{AttrDef, attrs};
+use crate::block::Block;
+use crate::phase::Phase;
+use crate::scene::{SceneConfig, SceneProblem};
+use crate::schedule::{Schedule, ScheduleError};
+use crate::stage::{ParamProblem, Resources, SetupContext, Stage, StageError, StageReport};
+use crate::stats::SceneStats;
+use crate::store::{Changes, ParticleStore, StoreError};
+
+/// A stage with its pipeline-level settings.
+#[derive(Debug)]
+pub struct StageEntry {
+    /// Unique name in the pipeline (defaults to the type name).
+    pub name: String,
+    /// Stages this one must run after, besides data dependencies.
+    pub after: Vec<String>,
+    pub stage: Box<dyn Stage>,
+}
+
+impl StageEntry {
+    pub fn type_name(&self) -> &'static str {
+        self.stage.typetag_name()
+    }
+}
+
+/// Everything a pipeline file describes, already deserialized.
+#[derive(Debug)]
+pub struct PipelineSpec {
+    pub scene: SceneConfig,
+    pub blocks: Vec<Box<dyn Block>>,
+    pub stages: Vec<StageEntry>,
+}
+
+/// Why a pipeline could not be built. Indices refer to file order of `[[block]]` and `[[stage]]`.
+#[derive(Debug, Error)]
+pub enum BuildError {
+    #[error("scene.{}: {} (value {})", .0.key, .0.message, .0.value)]
+    Scene(SceneProblem),
+    #[error("block {index}: {}: {} (value {})", .problem.key, .problem.message, .problem.value)]
+    Block { index: usize, problem: ParamProblem },
+    #[error("block {index}: particle at {position:?} m lies outside the domain {min:?}..{max:?} m")]
+    OutsideDomain { index: usize, position: [f32; 3], min: [f32; 3], max: [f32; 3] },
+    #[error("blocks {first} and {second} overlap: {what}")]
+    Overlap { first: usize, second: usize, what: String },
+    #[error("stage `{stage}`: {}: {} (value {})", .problem.key, .problem.message, .problem.value)]
+    StageParam { stage: String, index: usize, problem: ParamProblem },
+    #[error(transparent)]
+    Schedule(#[from] ScheduleError),
+    #[error("stage `{stage}`: {source}")]
+    Store { stage: String, source: StoreError },
+    #[error("stage `{stage}` failed to prepare: {source}")]
+    Prepare { stage: String, source: StageError },
+    #[error("cannot start {threads} worker threads: {message}")]
+    Threads { threads: usize, message: String },
+}
+
+/// Why a run stopped early.
+#[derive(Debug, Error)]
+pub enum RunError {
+    #[error("stage `{stage}` failed at step {step} (t = {time_s:.6} s): {source}")]
+    Stage { stage: String, step: u64, time_s: f64, source: StageError },
+    #[error(
+        "non-finite value after stage `{stage}` at step {step}: {phase}.{attribute} of particle id {particle_id} (row {index}) is {value}"
+    )]
+    NonFinite {
+        stage: String,
+        step: u64,
+        phase: Phase,
+        attribute: String,
+        particle_id: u32,
+        index: usize,
+        value: String,
+    },
+    #[error(
+        "unstable at step {step} (t = {time_s:.6} s): {quantity} = {value} exceeds scene.max_speed_m_s = {limit} after stage `{stage}`, which last wrote the velocity; reduce the time step (or the CFL number) or raise the limit"
+    )]
+    Unstable { stage: String, step: u64, time_s: f64, quantity: String, value: f64, limit: f64 },
+    #[error("{source} (step {step}, t = {time_s:.6} s)")]
+    Undeclared { step: u64, time_s: f64, source: Undeclared },
+    #[error("applying emission/deletion after step {step}: {source}")]
+    Changes { step: u64, source: StoreError },
+}
+
+/// Why a saved state could not be restored into a pipeline.
+#[derive(Debug, Error)]
+pub enum RestoreFailure {
+    #[error(transparent)]
+    Store(#[from] crate::store::RestoreError),
+    #[error("the checkpoint has no state for stage `{0}` (it was saved by another pipeline)")]
+    MissingStage(String),
+    #[error("the checkpoint has state for stage `{0}`, which this pipeline does not have")]
+    UnknownStage(String),
+    #[error("stage `{stage}`: {source}")]
+    Stage { stage: String, source: StageError },
+}
+
+/// Timing and report of one stage in one step.
+#[derive(Clone, Debug, Serialize)]
+pub struct StageTiming {
+    pub name: String,
+    pub wall_s: f64,
+    #[serde(flatten)]
+    pub report: StageReport,
+}
+
+/// What happened in one step.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepRecord {
+    pub step: u64,
+    /// Simulated time at the end of the step, s.
+    pub time_s: f64,
+    pub dt_s: f32,
+    pub wall_s: f64,
+    pub inserted: usize,
+    pub removed: usize,
+    pub stages: Vec<StageTiming>,
+}
+
+/// What the frame stages produced at one output frame.
+#[derive(Clone, Debug)]
+pub struct FrameRecord {
+    pub time_s: f64,
+    pub step: u64,
+    pub stages: Vec<StageTiming>,
+    pub artifacts: Vec<crate::artifact::Artifact>,
+}
+
+#[derive(Debug)]
+struct Slot {
+    entry: StageEntry,
+    /// Written or accumulated attributes, scanned by the finite check.
+    written: Vec<(Phase, AttrDef)>,
+    rng: Pcg64Mcg,
+    /// The stage's declared accesses, armed on the store and the resources while it prepares and runs.
+    guard: Arc<AccessGuard>,
+}
+
+impl Slot {
+    /// Runs `f` with the stage's access guard armed on the store and the resources (disarmed again even when
+    /// `f` panics); a lookup outside the declarations, swallowed by the stage or not, is the error.
+    fn guarded<T>(
+        &mut self,
+        store: &mut ParticleStore,
+        resources: &mut Resources,
+        f: impl FnOnce(&mut Self, &mut ParticleStore, &mut Resources) -> T,
+    ) -> Result<T, Undeclared> {
+        store.set_guard(Some(&self.guard));
+        resources.set_guard(Some(&self.guard));
+        let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(self, store, resources)));
+        store.set_guard(None);
+        resources.set_guard(None);
+        let out = out.unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        match self.guard.take_violation() {
+            Some(v) => Err(v),
+            None => Ok(out),
+        }
+    }
+
+    /// The stage's `prepare`, guarded, in the pipeline's thread pool.
+    fn prepare(
+        &mut self,
+        store: &mut ParticleStore,
+        resources: &mut Resources,
+        scene: &SceneConfig,
+        pool: &rayon::ThreadPool,
+    ) -> Result<(), StageError> {
+        self.guarded(store, resources, |slot, store, resources| {
+            let mut ctx = SetupContext { store, resources, scene };
+            pool.install(|| slot.entry.stage.prepare(&mut ctx))
+        })
+        .map_err(StageError::Undeclared)?
+    }
+}
+
+/// A runnable pipeline.
+#[derive(Debug)]
+pub struct Pipeline {
+    scene: SceneConfig,
+    store: ParticleStore,
+    changes: Changes,
+    resources: Resources,
+    slots: Vec<Slot>,
+    schedule: Schedule,
+    pool: rayon::ThreadPool,
+    time_s: f64,
+    step: u64,
+    /// Force the finite check on (in addition to `scene.check_finite`).
+    pub check_finite: bool,
+    /// A time the next steps must land on exactly (the next output frame), s.
+    pub stop_at_s: Option<f64>,
+    /// The stage running now (so a caller that catches a panic can name it).
+    current: Option<usize>,
+}
+
+/// FNV-1a 64, streamed.
+struct Fnv(u64);
+
+impl Fnv {
+    fn write(&mut self, bytes: &[u8]) {
+        self.0 = bytes.iter().fold(self.0, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3));
+    }
+}
+
+/// FNV-1a, to derive each stage's random stream from the seed and its name.
+fn name_hash(name: &str) -> u64 {
+    let mut h = Fnv(0xcbf2_9ce4_8422_2325);
+    h.write(name.as_bytes());
+    h.0
+}
+
+impl Pipeline {
+    pub fn scene(&self) -> &SceneConfig {
+        &self.scene
+    }
+    pub fn store(&self) -> &ParticleStore {
+        &self.store
+    }
+    pub fn store_mut(&mut self) -> &mut ParticleStore {
+        &mut self.store
+    }
+    pub fn schedule(&self) -> &Schedule {
+        &self.schedule
+    }
+    pub fn time_s(&self) -> f64 {
+        self.time_s
+    }
+    pub fn step_index(&self) -> u64 {
+        self.step
+    }
+    pub fn threads(&self) -> usize {
+        self.pool.current_num_threads()
+    }
+    pub fn resources(&self) -> &Resources {
+        &self.resources
+    }
+
+    /// The name of the stage that is running (set during [`Pipeline::step`]; after a panic it names the stage
+    /// that panicked).
+    pub fn current_stage(&self) -> Option<&str> {
+        self.current.map(|i| self.slots[i].entry.name.as_str())
+    }
+
+    /// Stage names in execution order.
+    pub fn stage_names(&self) -> Vec<&str> {
+        self.schedule.order.iter().map(|&i| self.slots[i].entry.name.as_str()).collect()
+    }
+
+    /// The stage entries in file order.
+    pub fn stages(&self) -> impl Iterator<Item = &StageEntry> {
+        self.slots.iter().map(|s| &s.entry)
+    }
+
+    /// True once the simulated time has reached the scene's end time.
+    pub fn finished(&self) -> bool {
+        self.time_s >= self.scene.end_time_s - 1e-12
+    }
+
+    /// Fastest moving particle of the phases that move (lava, smoke), m/s.
+    pub fn max_speed(&self) -> f32 {
+        [Phase::Lava, Phase::Smoke]
+            .iter()
+            .filter_map(|&ph| self.store.phase(ph).vec3(attrs::VELOCITY.name).ok())
+            .flat_map(|v| v.iter().map(|x| x.length()))
+            .fold(0.0f32, f32::max)
+    }
+
+    /// Scene statistics of the current state, with the statistics the stages contribute.
+    pub fn stats(&self) -> SceneStats {
+        let mut s = SceneStats::compute(&self.store, &self.scene, self.time_s, self.step);
+        for slot in &self.slots {
+            s.extra.extend(slot.entry.stage.frame_stats(&self.store, &self.scene));
+        }
+        s
+    }
+}

@@ -1,0 +1,229 @@
+//! Stepping: the time step policy, one step of every stage in schedule order (timed, checked for non-finite
+//! values and for speed), a single stage for benchmarks, and the frame stages of an output frame.
+
+use std::time::Instant;
+
+use super::{FrameRecord, Pipeline, RunError, Slot, StageTiming, StepRecord};
+use crate::attr::attrs;
+use crate::phase::Phase;
+use crate::scene::{SceneConfig, TimeStepPolicy};
+use crate::stage::{Cadence, Resources, StageError, StageReport, StepContext, Target};
+use crate::store::{Changes, ParticleStore};
+
+impl Pipeline {
+    /// The time step of the next step from the scene's policy, shortened so that no step passes the end time
+    /// or [`Pipeline::stop_at_s`] (output frames land on their times exactly). When the stop is less than two
+    /// steps away, the remaining interval is split evenly instead of leaving a sliver of a step. Returns the
+    /// step and, when it lands on a stop, that time (the clock is set to it exactly).
+    pub fn next_dt(&self) -> (f32, Option<f64>) {
+        let dt = match self.scene.time_step {
+            TimeStepPolicy::Fixed { dt_s } => dt_s,
+            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
+                let v = self.max_speed();
+                let dt = if v > 0.0 { cfl * self.scene.spacing_m / v } else { max_dt_s };
+                dt.clamp(min_dt_s, max_dt_s)
+            }
+        };
+        let stop = self.stop_at_s.map_or(self.scene.end_time_s, |t| t.min(self.scene.end_time_s));
+        let left = stop - self.time_s;
+        let d = f64::from(dt);
+        if left <= 0.0 {
+            (dt, None)
+        } else if left <= d * (1.0 + 1e-6) {
+            (left as f32, Some(stop))
+        } else if left < 2.0 * d {
+            ((left / 2.0) as f32, None)
+        } else {
+            (dt, None)
+        }
+    }
+
+    /// Runs the one stage named `name` on the current state, with the next step's dt, without advancing the
+    /// clock or applying emissions and deletions: per-stage benchmarks and diagnostics. Accumulated columns are
+    /// not zeroed first.
+    pub fn run_stage(&mut self, name: &str) -> Result<StageReport, RunError> {
+        let (dt_s, _) = self.next_dt();
+        let Pipeline { slots, store, changes, resources, scene, pool, time_s, step, .. } = self;
+        let Some(slot) = slots.iter_mut().find(|s| s.entry.name == name) else {
+            return Err(RunError::Stage {
+                stage: name.to_string(),
+                step: *step,
+                time_s: *time_s,
+                source: StageError::Failed(format!("no stage named `{name}` in this pipeline")),
+            });
+        };
+        let env = Env { store, changes, resources, scene, pool, dt_s, time_s: *time_s, step: *step };
+        let report = run_slot(slot, env, &mut Vec::new());
+        *changes = Changes::default();
+        report
+    }
+
+    /// Runs one step: zeroes the accumulated columns, runs every step stage in schedule order (timed; written
+    /// columns checked for non-finite values when asked), checks the speed limit, applies the queued emission and
+    /// deletion, advances the clock and reorders the moving phases on the scene's cadence.
+    pub fn step(&mut self) -> Result<StepRecord, RunError> {
+        let (dt_s, lands_on) = self.next_dt();
+        let t0 = Instant::now();
+        for target in &self.schedule.accumulated {
+            if let Target::Attr { phase, attr } = target
+                && let Ok(c) = self.store.phase_mut(*phase).column_mut(attr.name)
+            {
+                c.fill_default(attr);
+            }
+        }
+        let check = self.check_finite || self.scene.check_finite;
+        let mut timings = Vec::with_capacity(self.slots.len());
+        let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
+        let mut artifacts = Vec::new();
+        for &i in &schedule.order {
+            let slot = &mut slots[i];
+            if slot.entry.stage.cadence() != Cadence::Step {
+                continue;
+            }
+            *current = Some(i);
+            let start = Instant::now();
+            let env = Env { store, changes, resources, scene, pool, dt_s, time_s: *time_s, step: *step };
+            let report = run_slot(slot, env, &mut artifacts)?;
+            let wall_s = start.elapsed().as_secs_f64();
+            if check {
+                for (phase, attr) in &slot.written {
+                    let p = store.phase(*phase);
+                    if let Ok(col) = p.column(attr.name)
+                        && let Some((index, value)) = pool.install(|| col.first_non_finite())
+                    {
+                        return Err(RunError::NonFinite {
+                            stage: slot.entry.name.clone(),
+                            step: *step,
+                            phase: *phase,
+                            attribute: attr.name.to_string(),
+                            particle_id: p.ids()[index],
+                            index,
+                            value,
+                        });
+                    }
+                }
+            }
+            timings.push(StageTiming { name: slot.entry.name.clone(), wall_s, report });
+        }
+        *current = None;
+        if let Some(limit) = scene.max_speed_m_s {
+            let v = max_speed_nan(store);
+            if v.is_nan() || v > limit {
+                let stage = schedule
+                    .order
+                    .iter()
+                    .rev()
+                    .map(|&k| &slots[k])
+                    .find(|s| s.written.iter().any(|(ph, a)| *ph != Phase::Boundary && a.name == attrs::VELOCITY.name))
+                    .map_or_else(|| "(none)".to_string(), |s| s.entry.name.clone());
+                return Err(RunError::Unstable {
+                    stage,
+                    step: *step,
+                    time_s: *time_s,
+                    quantity: "max speed (m/s)".into(),
+                    value: f64::from(v),
+                    limit: f64::from(limit),
+                });
+            }
+        }
+        let (removed, inserted) =
+            store.apply_changes(changes).map_err(|source| RunError::Changes { step: *step, source })?;
+        *time_s = lands_on.unwrap_or(*time_s + f64::from(dt_s));
+        *step += 1;
+        let every = u64::from(scene.reorder_every_steps);
+        if every > 0 && *step % every == 0 {
+            let (origin, cell) = (scene.domain().min, scene.support_m());
+            pool.install(|| {
+                for ph in [Phase::Lava, Phase::Smoke] {
+                    crate::reorder::reorder_by_cell(store.phase_mut(ph), origin, cell);
+                }
+            });
+        }
+        Ok(StepRecord {
+            step: *step,
+            time_s: *time_s,
+            dt_s,
+            wall_s: t0.elapsed().as_secs_f64(),
+            inserted,
+            removed,
+            stages: timings,
+        })
+    }
+
+    /// Runs the frame stages ([`Cadence::Frame`]: surface extraction, rendering) once, in schedule order, on the
+    /// current state, and returns their timings and artifacts. The driver calls it at every output frame. Frame
+    /// stages only read particles (they may write resources for each other); emissions they queue are dropped.
+    pub fn frame(&mut self) -> Result<FrameRecord, RunError> {
+        let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
+        let mut artifacts = Vec::new();
+        let mut stages = Vec::new();
+        for &i in &schedule.order {
+            let slot = &mut slots[i];
+            if slot.entry.stage.cadence() != Cadence::Frame {
+                continue;
+            }
+            *current = Some(i);
+            let start = Instant::now();
+            let first = artifacts.len();
+            let env = Env { store, changes, resources, scene, pool, dt_s: 0.0, time_s: *time_s, step: *step };
+            let report = run_slot(slot, env, &mut artifacts)?;
+            for a in &mut artifacts[first..] {
+                a.stage.clone_from(&slot.entry.name);
+            }
+            stages.push(StageTiming { name: slot.entry.name.clone(), wall_s: start.elapsed().as_secs_f64(), report });
+        }
+        *current = None;
+        *changes = Changes::default();
+        Ok(FrameRecord { time_s: *time_s, step: *step, stages, artifacts })
+    }
+
+    /// Whether any stage runs per output frame.
+    pub fn has_frame_stages(&self) -> bool {
+        self.slots.iter().any(|s| s.entry.stage.cadence() == Cadence::Frame)
+    }
+}
+
+/// What a stage runs against, borrowed from the pipeline.
+struct Env<'a> {
+    store: &'a mut ParticleStore,
+    changes: &'a mut Changes,
+    resources: &'a mut Resources,
+    scene: &'a SceneConfig,
+    pool: &'a rayon::ThreadPool,
+    dt_s: f32,
+    time_s: f64,
+    step: u64,
+}
+
+/// Runs one stage in the pipeline's thread pool with its access guard armed; an error names the stage, step and
+/// time.
+fn run_slot(
+    slot: &mut Slot,
+    env: Env<'_>,
+    artifacts: &mut Vec<crate::artifact::Artifact>,
+) -> Result<StageReport, RunError> {
+    let Env { store, changes, resources, scene, pool, dt_s, time_s, step } = env;
+    let ran = slot.guarded(store, resources, |slot, store, resources| {
+        let rng = &mut slot.rng;
+        let mut ctx = StepContext { store, changes, resources, scene, dt_s, time_s, step, rng, artifacts };
+        pool.install(|| slot.entry.stage.run(&mut ctx))
+    });
+    match ran {
+        Err(source) => Err(RunError::Undeclared { step, time_s, source }),
+        Ok(Err(source)) => Err(RunError::Stage { stage: slot.entry.name.clone(), step, time_s, source }),
+        Ok(Ok(report)) => Ok(report),
+    }
+}
+
+/// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
+fn max_speed_nan(store: &ParticleStore) -> f32 {
+    use rayon::prelude::*;
+    let nan_max = |a: f32, b: f32| {
+        if a.is_nan() || b.is_nan() { f32::NAN } else { a.max(b) }
+    };
+    [Phase::Lava, Phase::Smoke]
+        .iter()
+        .filter_map(|&ph| store.phase(ph).vec3(attrs::VELOCITY.name).ok())
+        .map(|v| v.par_iter().map(|x| x.length()).reduce(|| 0.0, nan_max))
+        .fold(0.0, nan_max)
+}

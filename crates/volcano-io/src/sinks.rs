@@ -1,0 +1,202 @@
+//! The run's outputs as [`Sink`]s of the core's run loop ([`volcano_core::run`]): the MCAP log, the frame files
+//! (meshes, images, and an MP4 per rendering stage when ffmpeg is present) and the checkpoints. Give them to the
+//! loop in this order: [`FrameFilesSink`] first (it adds its files to the frame's Table 2 row), then [`LogSink`],
+//! then [`CheckpointSink`] (its events reach the log).
+
+use std::path::{Path, PathBuf};
+
+use volcano_core::run::{Event, EventKind, Frame, FrameCause, Sink, SinkError};
+use volcano_core::{ArtifactData, Pipeline, StepRecord};
+
+use crate::checkpoint::{CheckpointError, CheckpointMeta, write_checkpoint};
+use crate::frame_files::write_artifact;
+use crate::pipeline_file::PipelineSource;
+use crate::run_log::{LogError, RunLog};
+
+/// The MCAP run log: steps, statistics, particles, the Table 2 rows and every event.
+#[derive(Debug)]
+pub struct LogSink {
+    log: RunLog,
+}
+
+impl LogSink {
+    pub fn new(log: RunLog) -> Self {
+        LogSink { log }
+    }
+    pub fn path(&self) -> &Path {
+        self.log.path()
+    }
+}
+
+impl Sink for LogSink {
+    fn on_step(&mut self, _p: &Pipeline, rec: &StepRecord) -> Result<(), SinkError> {
+        self.log.log_step(rec).map_err(SinkError::new)
+    }
+
+    fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        let log = |e: LogError| SinkError::new(e);
+        self.log.log_stats(frame.index, &frame.stats).map_err(log)?;
+        self.log.log_particles(p.time_s(), p.store()).map_err(log)?;
+        let row = serde_json::to_value(&frame.row)
+            .map_err(|e| LogError::Format { path: self.log.path().to_path_buf(), message: e.to_string() })
+            .map_err(log)?;
+        self.log.log_frame(p.time_s(), &row).map_err(log)
+    }
+
+    fn on_event(&mut self, e: &Event) -> Result<(), SinkError> {
+        self.log.log_event(e.time_s, e.step, e.kind.name(), &e.message).map_err(SinkError::new)
+    }
+
+    fn close(&mut self) -> Result<(), SinkError> {
+        self.log.finish().map_err(SinkError::new)
+    }
+}
+
+/// The frame stages' artifacts as files, `<out>/<stage>/<frame:05>.ply|png`, and at the end an MP4 per stage that
+/// rendered images (`<out>/<stage>.mp4`, when ffmpeg is on the PATH; a failing ffmpeg is a warning, the frames
+/// stay).
+#[derive(Debug)]
+pub struct FrameFilesSink {
+    out_dir: PathBuf,
+    /// Stages that wrote images, for the videos.
+    image_stages: std::collections::BTreeSet<String>,
+    /// Frames per second of the videos: real time at the output cadence.
+    fps: f64,
+    pub videos: Vec<PathBuf>,
+}
+
+impl FrameFilesSink {
+    pub fn new(out_dir: &Path, output_every_s: f64) -> Self {
+        FrameFilesSink {
+            out_dir: out_dir.to_path_buf(),
+            image_stages: Default::default(),
+            fps: 1.0 / output_every_s,
+            videos: Vec::new(),
+        }
+    }
+}
+
+impl Sink for FrameFilesSink {
+    fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        let Some(rec) = &frame.record else { return Ok(()) };
+        for a in &rec.artifacts {
+            if matches!(a.data, ArtifactData::Image(_)) {
+                self.image_stages.insert(a.stage.clone());
+            }
+            let path = write_artifact(&self.out_dir, frame.index, p.time_s(), a).map_err(SinkError::new)?;
+            frame.row.files.push(path.display().to_string());
+        }
+        Ok(())
+    }
+
+    fn on_end(&mut self, p: &Pipeline, events: &mut Vec<Event>) -> Result<(), SinkError> {
+        for stage in &self.image_stages {
+            let (kind, message) = match encode_video(&self.out_dir, stage, self.fps) {
+                Ok(Some(v)) => {
+                    let m = v.display().to_string();
+                    self.videos.push(v);
+                    (EventKind::Video, m)
+                }
+                Ok(None) => continue,
+                Err(message) => (EventKind::Warning, message),
+            };
+            events.push(Event { time_s: p.time_s(), step: p.step_index(), kind, message });
+        }
+        Ok(())
+    }
+}
+
+/// Encodes `<out>/<stage>/*.png` as `<out>/<stage>.mp4` (H.264, `fps` frames per second) when `ffmpeg` is on the
+/// PATH; `Ok(None)` without ffmpeg, `Err` (a warning, the frames stay) when it fails.
+fn encode_video(out_dir: &Path, stage: &str, fps: f64) -> Result<Option<PathBuf>, String> {
+    let found = std::process::Command::new("ffmpeg")
+        .arg("-version")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !found {
+        return Ok(None);
+    }
+    let video = out_dir.join(format!("{stage}.mp4"));
+    let pattern = out_dir.join(stage).join("*.png");
+    let out = std::process::Command::new("ffmpeg")
+        .args(["-y", "-loglevel", "error", "-framerate", &format!("{fps}"), "-pattern_type", "glob", "-i"])
+        .arg(&pattern)
+        .args(["-c:v", "libx264", "-pix_fmt", "yuv420p", "-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"])
+        .arg(&video)
+        .output()
+        .map_err(|e| format!("running ffmpeg for {}: {e}", video.display()))?;
+    if out.status.success() && video.is_file() {
+        Ok(Some(video))
+    } else {
+        Err(format!(
+            "ffmpeg could not encode {} (the PNG frames are kept): {}",
+            video.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+/// Checkpoints at the first output frame at or after every multiple of `every_s` simulated seconds, as
+/// `<out>/checkpoints/step-NNNNNNNN.ckpt` (none at the end time: the run is complete there).
+#[derive(Debug)]
+pub struct CheckpointSink {
+    dir: PathBuf,
+    every_s: f64,
+    source: PipelineSource,
+    next_k: Option<u64>,
+    /// Checkpoints written, in order.
+    pub written: Vec<PathBuf>,
+}
+
+impl CheckpointSink {
+    pub fn new(out_dir: &Path, every_s: f64, source: &PipelineSource) -> Self {
+        CheckpointSink {
+            dir: out_dir.join("checkpoints"),
+            every_s,
+            source: source.clone(),
+            next_k: None,
+            written: Vec::new(),
+        }
+    }
+}
+
+impl Sink for CheckpointSink {
+    fn on_start(&mut self, p: &Pipeline) -> Result<(), SinkError> {
+        self.next_k = Some((p.time_s() / self.every_s + 1e-9).floor() as u64 + 1);
+        Ok(())
+    }
+
+    fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, events: &mut Vec<Event>) -> Result<(), SinkError> {
+        let t = self.every_s;
+        let Some(next_k) = self.next_k.as_mut() else { return Ok(()) };
+        if frame.cause != FrameCause::Output || p.finished() || p.time_s() < *next_k as f64 * t - 1e-9 * t {
+            return Ok(());
+        }
+        let path = self.dir.join(format!("step-{:08}.ckpt", p.step_index()));
+        let meta = CheckpointMeta {
+            pipeline_file: self.source.file.clone(),
+            pipeline_text: self.source.text.clone(),
+            threads: p.threads(),
+            frames_written: frame.frames_written,
+            next_frame: frame.next_frame,
+            state_hash: p.state_hash(),
+        };
+        std::fs::create_dir_all(&self.dir)
+            .map_err(|source| CheckpointError::Io { path: self.dir.clone(), source })
+            .and_then(|()| write_checkpoint(&path, &meta, p))
+            .map_err(SinkError::new)?;
+        events.push(Event {
+            time_s: p.time_s(),
+            step: p.step_index(),
+            kind: EventKind::Checkpoint,
+            message: path.display().to_string(),
+        });
+        self.written.push(path);
+        while *next_k as f64 * t <= p.time_s() + 1e-9 * t {
+            *next_k += 1;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,400 @@
+//! Volcano's run driver as a library: wires pipeline files (volcano-io), the stages and the core's run loop
+//! ([`volcano_core::run`]) with the run's sinks (the MCAP log, frame files and checkpoints of volcano-io).
+//! `volcano run` is [`run`], `volcano resume` is [`resume`], `volcano sweep` is [`sweep::sweep`]; the CLI only
+//! parses arguments, shows progress and prints. Tests and benches get a full run with outputs from here.
+
+pub mod compare;
+pub mod surface;
+pub mod sweep;
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::AtomicBool;
+
+use volcano_core::run::{Resume, RunStop, Sink};
+use volcano_core::{Pipeline, RunError};
+use volcano_io::checkpoint::CheckpointError;
+use volcano_io::frame_files::FrameFileError;
+use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSource};
+use volcano_io::run_log::{LogError, RunLog, RunMeta};
+use volcano_io::sinks::{CheckpointSink, FrameFilesSink, LogSink};
+
+pub use volcano_core::run::StageTotal;
+
+/// The pipeline `volcano run` uses without a file.
+pub const DEFAULT_PIPELINE: &str = include_str!("../../../pipelines/eruption_small.toml");
+/// The name it has in messages and logs.
+pub const DEFAULT_PIPELINE_NAME: &str = "<embedded default: pipelines/eruption_small.toml>";
+
+/// Links every stage crate, so all stage types are registered. Returns the number of stage types.
+pub fn link_stages() -> usize {
+    volcano_stages::link()
+}
+
+/// Where a pipeline comes from.
+#[derive(Debug, Clone)]
+pub enum PipelineInput {
+    File(PathBuf),
+    Text { name: String, text: String },
+}
+
+impl PipelineInput {
+    pub fn default_pipeline() -> Self {
+        PipelineInput::Text { name: DEFAULT_PIPELINE_NAME.into(), text: DEFAULT_PIPELINE.into() }
+    }
+
+    /// Output folder name: the file stem, or `default`.
+    pub fn stem(&self) -> String {
+        match self {
+            PipelineInput::File(p) => p.file_stem().map_or("run".into(), |s| s.to_string_lossy().into_owned()),
+            PipelineInput::Text { .. } => "default".into(),
+        }
+    }
+
+    /// Parses the pipeline.
+    pub fn load(&self) -> Result<LoadedPipeline, PipelineFileError> {
+        link_stages();
+        match self {
+            PipelineInput::File(p) => volcano_io::load(p),
+            PipelineInput::Text { name, text } => volcano_io::parse(name, text),
+        }
+    }
+}
+
+/// Options of `volcano run`.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    pub out_dir: PathBuf,
+    pub threads: Option<usize>,
+    pub force: bool,
+    pub check_finite: bool,
+    /// Stop after this many steps (used to smoke-test every pipeline file).
+    pub max_steps: Option<u64>,
+    /// Write a checkpoint at the first output frame at or after every multiple of this simulated time, s.
+    pub checkpoint_every_s: Option<f64>,
+}
+
+/// What a run produced.
+#[derive(Debug)]
+pub struct RunOutcome {
+    pub log_path: PathBuf,
+    pub steps: u64,
+    pub time_s: f64,
+    pub frames: u64,
+    pub wall_s: f64,
+    pub stages: Vec<StageTotal>,
+    /// Per frame stage (surface extraction, rendering) its total over all output frames.
+    pub frame_stages: Vec<StageTotal>,
+    /// [`Pipeline::state_hash`] at the end: equal for equal runs (same pipeline, seed and thread count).
+    pub state_hash: u64,
+    /// Checkpoints written, in order.
+    pub checkpoints: Vec<PathBuf>,
+    /// MP4 videos of the rendered frames (when ffmpeg is on the PATH), one per rendering stage.
+    pub videos: Vec<PathBuf>,
+    pub pipeline: Pipeline,
+}
+
+/// Why `volcano run` failed. Every variant after the log was opened leaves a finished log behind.
+#[derive(Debug, thiserror::Error)]
+pub enum RunFailure {
+    #[error(transparent)]
+    Pipeline(#[from] PipelineFileError),
+    #[error("output folder {0} already holds a run (run.mcap); pass --force to overwrite it")]
+    OutputExists(PathBuf),
+    #[error("cannot create output folder {path}: {source}")]
+    OutputDir { path: PathBuf, source: std::io::Error },
+    #[error(transparent)]
+    Log(#[from] LogError),
+    #[error("{source}\n  the run log up to step {step} is in {log}", log = .log_path.display())]
+    Run { source: RunError, step: u64, log_path: PathBuf },
+    #[error("stage `{stage}` panicked at step {step}: {message} (a bug: please report it); the run log is complete in {}", .log_path.display())]
+    Panic { stage: String, step: u64, message: String, log_path: PathBuf },
+    #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
+    Interrupted { step: u64, time_s: f64, log_path: PathBuf },
+    #[error("{source}; the run log is complete in {}", .log_path.display())]
+    FrameFile { source: volcano_io::frame_files::FrameFileError, log_path: PathBuf },
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("checkpoint {}: {message}", .path.display())]
+    Restore { path: PathBuf, message: String },
+    #[error("{message}; the run log is complete in {}", .log_path.display())]
+    Sink { message: String, log_path: PathBuf },
+}
+
+impl RunFailure {
+    /// The driver's failure for a stopped run loop, with the log's path in its message.
+    fn stopped(e: RunStop, log_path: PathBuf) -> Self {
+        match e {
+            RunStop::Run { source, step } => RunFailure::Run { source, step, log_path },
+            RunStop::Panic { stage, step, message } => RunFailure::Panic { stage, step, message, log_path },
+            RunStop::Interrupted { step, time_s } => RunFailure::Interrupted { step, time_s, log_path },
+            RunStop::Sink(s) => match s.source.downcast::<FrameFileError>() {
+                Ok(f) => RunFailure::FrameFile { source: *f, log_path },
+                Err(b) => match b.downcast::<CheckpointError>() {
+                    Ok(c) => RunFailure::Checkpoint(*c),
+                    Err(b) => match b.downcast::<LogError>() {
+                        Ok(l) => RunFailure::Log(*l),
+                        Err(b) => RunFailure::Sink { message: b.to_string(), log_path },
+                    },
+                },
+            },
+        }
+    }
+}
+
+/// Builds a pipeline from its input (for `check`, `graph` and tests).
+pub fn build(input: &PipelineInput, threads: Option<usize>) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+    input.load()?.build(threads)
+}
+
+/// Runs a pipeline to its end time, writing `run.mcap`, the frame files and the checkpoints into the output folder.
+pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
+    run_with(input, opts, interrupt, &mut [])
+}
+
+/// [`run`] that also reports to `extra` sinks (a progress bar, in-memory records), after the run's own.
+pub fn run_with(
+    input: &PipelineInput,
+    opts: &RunOptions,
+    interrupt: &AtomicBool,
+    extra: &mut [&mut dyn Sink],
+) -> Result<RunOutcome, RunFailure> {
+    let (pipeline, source) = build(input, opts.threads)?;
+    drive(pipeline, &source, opts, interrupt, None, extra)
+}
+
+/// Continues a run from a checkpoint written by `run` with `checkpoint_every_s`: rebuilds the pipeline from the
+/// text saved in it, restores the particles, the stages' state and the clock, checks the state hash, and runs to
+/// the end time, writing a new `run.mcap` into the output folder. With the same thread count (the checkpoint's,
+/// unless `opts.threads` overrides it) the end state equals the uninterrupted run's bit for bit.
+pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
+    resume_with(checkpoint, opts, interrupt, &mut [])
+}
+
+/// [`resume`] that also reports to `extra` sinks.
+pub fn resume_with(
+    checkpoint: &Path,
+    opts: &RunOptions,
+    interrupt: &AtomicBool,
+    extra: &mut [&mut dyn Sink],
+) -> Result<RunOutcome, RunFailure> {
+    let c = volcano_io::read_checkpoint(checkpoint)?;
+    let input = PipelineInput::Text { name: c.meta.pipeline_file.clone(), text: c.meta.pipeline_text.clone() };
+    let (mut pipeline, source) = build(&input, opts.threads.or(Some(c.meta.threads)))?;
+    let restore_err = |message: String| RunFailure::Restore { path: checkpoint.to_path_buf(), message };
+    pipeline.restore(c.state, c.phases).map_err(|e| restore_err(e.to_string()))?;
+    let hash = pipeline.state_hash();
+    if hash != c.meta.state_hash {
+        return Err(restore_err(format!(
+            "the restored state hashes to {hash:#018x}, the checkpoint says {:#018x} (a corrupt file?)",
+            c.meta.state_hash
+        )));
+    }
+    let from = Resume {
+        from: checkpoint.display().to_string(),
+        frames_written: c.meta.frames_written,
+        next_frame: c.meta.next_frame,
+    };
+    drive(pipeline, &source, opts, interrupt, Some(from), extra)
+}
+
+/// `run` and `resume`: the output folder, the run's sinks (frame files, log, checkpoints, then `extra`) and the
+/// core's run loop; every exit leaves a finished log.
+fn drive(
+    mut pipeline: Pipeline,
+    source: &PipelineSource,
+    opts: &RunOptions,
+    interrupt: &AtomicBool,
+    resume: Option<Resume>,
+    extra: &mut [&mut dyn Sink],
+) -> Result<RunOutcome, RunFailure> {
+    let log_path = opts.out_dir.join("run.mcap");
+    if log_path.exists() && !opts.force {
+        return Err(RunFailure::OutputExists(opts.out_dir.clone()));
+    }
+    std::fs::create_dir_all(&opts.out_dir)
+        .map_err(|source| RunFailure::OutputDir { path: opts.out_dir.clone(), source })?;
+    let meta = RunMeta {
+        pipeline_file: source.file.clone(),
+        pipeline_text: source.text.clone(),
+        seed: pipeline.scene().seed,
+        threads: pipeline.threads(),
+    };
+    let mut log = LogSink::new(RunLog::create(&log_path, &meta)?);
+    let mut files = FrameFilesSink::new(&opts.out_dir, pipeline.scene().output_every_s);
+    let mut checkpoints =
+        opts.checkpoint_every_s.filter(|t| *t > 0.0).map(|t| CheckpointSink::new(&opts.out_dir, t, source));
+    let loop_opts = volcano_core::run::RunOptions { check_finite: opts.check_finite, max_steps: opts.max_steps };
+    let summary = {
+        let mut sinks: Vec<&mut dyn Sink> = vec![&mut files, &mut log];
+        if let Some(c) = checkpoints.as_mut() {
+            sinks.push(c);
+        }
+        sinks.extend(extra.iter_mut().map(|s| &mut **s as &mut dyn Sink));
+        volcano_core::run::run(&mut pipeline, &loop_opts, resume.as_ref(), interrupt, &mut sinks)
+    }
+    .map_err(|e| RunFailure::stopped(e, log_path.clone()))?;
+    Ok(RunOutcome {
+        log_path,
+        steps: summary.steps,
+        time_s: summary.time_s,
+        frames: summary.frames,
+        wall_s: summary.wall_s,
+        stages: summary.stages,
+        frame_stages: summary.frame_stages,
+        state_hash: summary.state_hash,
+        checkpoints: checkpoints.map(|c| c.written).unwrap_or_default(),
+        videos: files.videos,
+        pipeline,
+    })
+}
+
+/// The table of time per stage printed after a run: total, share and per step.
+pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
+    let total: f64 = stages.iter().map(|s| s.total_s).sum();
+    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(5).max(5);
+    let mut out = format!("{:<width$}  {:>10}  {:>7}  {:>12}\n", "stage", "total s", "share", "ms/step");
+    for s in stages {
+        out += &format!(
+            "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
+            s.name,
+            s.total_s,
+            if total > 0.0 { 100.0 * s.total_s / total } else { 0.0 },
+            if steps > 0 { 1000.0 * s.total_s / steps as f64 } else { 0.0 }
+        );
+    }
+    out += &format!(
+        "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
+        "all",
+        total,
+        100.0,
+        if steps > 0 { 1000.0 * total / steps as f64 } else { 0.0 }
+    );
+    out
+}
+
+/// The table of the frame stages after a run: total and per output frame.
+pub fn frame_stage_table(stages: &[StageTotal], frames: u64) -> String {
+    if stages.is_empty() {
+        return String::new();
+    }
+    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(11).max(11);
+    let mut out = format!("{:<width$}  {:>10}  {:>12}\n", "frame stage", "total s", "ms/frame");
+    for s in stages {
+        let per = if frames > 0 { 1000.0 * s.total_s / frames as f64 } else { 0.0 };
+        out += &format!("{:<width$}  {:>10.4}  {per:>12.2}\n", s.name, s.total_s);
+    }
+    out
+}
+
+/// `volcano check`: stages in order with their dependencies.
+pub fn describe(p: &Pipeline) -> String {
+    let names: Vec<String> = p.stages().map(|s| s.name.clone()).collect();
+    let types: Vec<&str> = p.stages().map(|s| s.type_name()).collect();
+    let sched = p.schedule();
+    let mut out = String::new();
+    for ph in volcano_core::Phase::ALL {
+        let st = p.store().phase(ph);
+        if st.is_empty() && st.defs().is_empty() {
+            continue;
+        }
+        let attrs: Vec<String> = st.defs().iter().map(|d| format!("{} [{}]", d.name, d.unit)).collect();
+        out += &format!("{ph}: {} particles; attributes: {}\n", st.len(), attrs.join(", "));
+    }
+    out += &format!("{} stages in order:\n", names.len());
+    for (k, &i) in sched.order.iter().enumerate() {
+        out += &format!("{:>3}. {} (type {}, wave {})\n", k + 1, names[i], types[i], sched.waves[i]);
+        for (a, b, reasons) in &sched.edges {
+            if *b == i {
+                let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
+                out += &format!("       after {}: {}\n", names[*a], r.join("; "));
+            }
+        }
+    }
+    for w in &sched.warnings {
+        out += &format!("warning: {}\n", w.0);
+    }
+    out
+}
+
+/// `volcano graph`: the stage graph in Graphviz DOT.
+pub fn dot(p: &Pipeline) -> String {
+    let mut out = String::from("digraph pipeline {\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n");
+    for (i, s) in p.stages().enumerate() {
+        out += &format!("  s{i} [label=\"{}\\n({})\"];\n", s.name, s.type_name());
+    }
+    for (a, b, reasons) in &p.schedule().edges {
+        let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
+        out += &format!("  s{a} -> s{b} [label=\"{}\"];\n", r.join("\\n").replace('"', "'"));
+    }
+    out += "}\n";
+    out
+}
+
+/// `volcano stages`: every stage type with its parameters, defaults and units.
+pub fn stage_catalogue() -> String {
+    link_stages();
+    let mut out = String::new();
+    for info in volcano_core::stage::stage_infos() {
+        out += &format!("{}\n    {}\n", info.type_name, info.summary);
+        for p in info.params {
+            let unit = if p.unit.is_empty() { String::new() } else { format!(" [{}]", p.unit) };
+            let default = p.default.map_or("required".to_string(), |d| format!("default {d}"));
+            out += &format!("    {}{unit}: {} ({default})\n", p.name, p.doc);
+        }
+        if let Some(s) = volcano_core::pipeline::example_stage(info) {
+            let acc: Vec<String> =
+                s.accesses().iter().map(|a| format!("{} {}", a.mode.name(), a.target.label())).collect();
+            out += &format!("    accesses (example): {}\n", acc.join(", "));
+        }
+    }
+    out
+}
+
+/// The output folder used when `--out` is not given.
+/// `volcano resume`'s output folder: `resume-<checkpoint stem>` in the run folder that holds `checkpoints/`.
+pub fn default_resume_dir(checkpoint: &Path) -> PathBuf {
+    let stem = checkpoint.file_stem().map_or("checkpoint".into(), |s| s.to_string_lossy().into_owned());
+    let dir = checkpoint.parent().unwrap_or(Path::new("."));
+    let run_dir = if dir.file_name().is_some_and(|n| n == "checkpoints") { dir.parent().unwrap_or(dir) } else { dir };
+    run_dir.join(format!("resume-{stem}"))
+}
+
+pub fn default_out_dir(input: &PipelineInput) -> PathBuf {
+    Path::new("out").join(input.stem())
+}
+
+/// `volcano inspect`: channels, message counts, metadata and a per-stage time table.
+pub fn inspection_text(r: &volcano_io::Inspection) -> String {
+    let mut out = String::new();
+    if let Some(f) = r.metadata.get("pipeline_file") {
+        out += &format!(
+            "pipeline: {f}  seed {}  threads {}  volcano {}\n",
+            r.metadata.get("seed").map_or("?", String::as_str),
+            r.metadata.get("threads").map_or("?", String::as_str),
+            r.metadata.get("volcano_version").map_or("?", String::as_str)
+        );
+    }
+    out += &format!("{:<32} {:<10} {:<22} {:>9}\n", "channel", "encoding", "schema", "messages");
+    for c in &r.channels {
+        out += &format!("{:<32} {:<10} {:<22} {:>9}\n", c.topic, c.encoding, c.schema, c.messages);
+    }
+    let totals: Vec<StageTotal> =
+        r.stages.iter().map(|s| StageTotal { name: s.name.clone(), total_s: s.total_s }).collect();
+    out += &format!("\n{} steps\n", r.steps);
+    out += &stage_table(&totals, r.steps);
+    for e in &r.events {
+        out += &format!(
+            "event: {} at step {}: {}\n",
+            e["kind"].as_str().unwrap_or("?"),
+            e["step"],
+            e["message"].as_str().unwrap_or("")
+        );
+    }
+    out
+}
+
+/// Names of every registered stage type, sorted.
+pub fn stage_type_names() -> Vec<&'static str> {
+    link_stages();
+    volcano_core::stage::stage_infos().iter().map(|i| i.type_name).collect()
+}
