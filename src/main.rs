@@ -103,6 +103,9 @@ enum Command {
         /// Only the type names, one per line.
         #[arg(long)]
         names: bool,
+        /// The README's stage table (Markdown).
+        #[arg(long)]
+        markdown: bool,
     },
     /// Print a run log's channels, message counts and per-stage time table.
     Inspect { log: PathBuf },
@@ -247,9 +250,11 @@ fn real_main() -> anyhow::Result<ExitCode> {
             print!("{}", volcano_run::dot(&p));
             Ok(ExitCode::SUCCESS)
         }
-        Command::Stages { names } => {
+        Command::Stages { names, markdown } => {
             volcano_run::link_stages();
-            if names {
+            if markdown {
+                print!("{}", volcano_run::stage_table_markdown());
+            } else if names {
                 for i in volcano_core_infos() {
                     println!("{i}");
                 }

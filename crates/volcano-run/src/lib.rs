@@ -393,6 +393,26 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
     out
 }
 
+/// The README's stage table in Markdown, generated from the registered [`volcano_core::StageInfo`]s: type,
+/// what it computes (the summary, with its equations) and its parameters with units. The
+/// README holds it between `<!-- stages:begin -->` and `<!-- stages:end -->`; a test fails when it is stale.
+pub fn stage_table_markdown() -> String {
+    link_stages();
+    let mut out = String::from("| type | what it does | parameters |\n| --- | --- | --- |\n");
+    for info in volcano_core::stage::stage_infos() {
+        let params: Vec<String> = info
+            .params
+            .iter()
+            .map(|p| match p.unit {
+                "" | "1" => format!("`{}`", p.name),
+                u => format!("`{}` [{u}]", p.name),
+            })
+            .collect();
+        out += &format!("| `{}` | {} | {} |\n", info.type_name, info.summary.replace('|', "\\|"), params.join(", "));
+    }
+    out
+}
+
 /// Names of every registered stage type, sorted.
 pub fn stage_type_names() -> Vec<&'static str> {
     link_stages();
