@@ -16,7 +16,7 @@ fn the_readme_stage_table_is_the_generated_one() {
     assert!(end >= body, "the end marker comes after the begin marker");
     let table = volcano_run::stage_table_markdown();
     assert!(table.lines().count() >= 2 + 20, "every stage type is in the table:\n{table}");
-    if &text[body..end] != table {
+    if text[body..end] != table {
         if std::env::var_os("VOLCANO_BLESS").is_some() {
             std::fs::write(&path, format!("{}{table}{}", &text[..body], &text[end..])).expect("write README.md");
         } else {
