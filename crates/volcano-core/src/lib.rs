@@ -32,12 +32,13 @@ pub use pipeline::{
 };
 pub use scene::SceneConfig;
 pub use stage::{
-    Access, Cadence, Mode, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport, StepContext,
-    Table2Column,
+    Access, Cadence, Mode, ParamDefault, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport,
+    StepContext, Table2Column,
 };
 pub use stats::SceneStats;
 pub use store::{Changes, ParticleStore, PhaseStore, RestoreError, StoreError};
 
-/// Re-exported so stage crates register with the same inventory and typetag versions.
 pub use inventory;
 pub use typetag;
+/// Re-exported so stage crates register with the same inventory and typetag versions.
+pub use volcano_derive::stage_params;

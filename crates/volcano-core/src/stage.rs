@@ -304,15 +304,60 @@ pub struct StageInfo {
     pub example: &'static str,
 }
 
-/// One parameter of a stage type.
+/// One parameter of a stage type. Declared once, on the stage's field, with `#[stage_params]` and
+/// `#[param(unit = ..., default = ...)]` (see `volcano-derive`): the serde default and this description come from
+/// the same declaration.
 #[derive(Debug)]
 pub struct ParamInfo {
     pub name: &'static str,
     /// SI unit, `"1"` when dimensionless, `""` for names and flags.
     pub unit: &'static str,
-    /// Default as TOML text; `None` when the parameter is required.
-    pub default: Option<&'static str>,
+    pub default: ParamDefault,
+    /// The field's doc comment.
     pub doc: &'static str,
+}
+
+/// The default of a parameter.
+#[derive(Debug, Clone, Copy)]
+pub enum ParamDefault {
+    /// The pipeline file must set it.
+    Required,
+    /// The default value as TOML text (serialized from the value serde fills in).
+    Value(fn() -> String),
+}
+
+impl ParamDefault {
+    /// The default as TOML text; `None` when the parameter is required.
+    pub fn text(&self) -> Option<String> {
+        match self {
+            ParamDefault::Required => None,
+            ParamDefault::Value(f) => Some(f()),
+        }
+    }
+}
+
+/// A value as TOML text (`50000.0`, `"lava"`, `[0.0, 1.0]`); `unset` for a value TOML cannot hold (an empty
+/// option).
+pub fn toml_text<T: Serialize>(value: &T) -> String {
+    /// Floats that are `f32` values are written as the shortest `f32` text (`0.001`, not the widened
+    /// `0.0010000000474974513`).
+    fn shorten(v: &mut toml::Value) {
+        match v {
+            toml::Value::Float(f) if f64::from(*f as f32) == *f => {
+                *f = format!("{}", *f as f32).parse().unwrap_or(*f);
+            }
+            toml::Value::Array(a) => a.iter_mut().for_each(shorten),
+            toml::Value::Table(t) => t.iter_mut().for_each(|(_, v)| shorten(v)),
+            _ => {}
+        }
+    }
+    match toml::Value::try_from(value) {
+        Ok(mut v) => {
+            shorten(&mut v);
+            v.to_string()
+        }
+        Err(_) => "unset".to_string(),
+    }
 }
 
 inventory::collect!(StageInfo);

@@ -338,7 +338,7 @@ pub fn stage_catalogue() -> String {
         out += &format!("{}\n    {}\n", info.type_name, info.summary);
         for p in info.params {
             let unit = if p.unit.is_empty() { String::new() } else { format!(" [{}]", p.unit) };
-            let default = p.default.map_or("required".to_string(), |d| format!("default {d}"));
+            let default = p.default.text().map_or("required".to_string(), |d| format!("default {d}"));
             out += &format!("    {}{unit}: {} ({default})\n", p.name, p.doc);
         }
         if let Some(s) = volcano_core::pipeline::example_stage(info) {

@@ -75,6 +75,30 @@ mod tests {
         }
     }
 
+    /// Every documented default is valid TOML that the stage accepts for its key: the text `volcano stages`
+    /// prints can be pasted into a pipeline file.
+    #[test]
+    fn documented_defaults_are_accepted_values() {
+        for info in volcano_core::stage::stage_infos() {
+            for p in info.params {
+                let Some(text) = p.default.text() else { continue };
+                if text == "unset" {
+                    continue;
+                }
+                let example: String = info
+                    .example
+                    .lines()
+                    .filter(|l| l.split('=').next().map(str::trim) != Some(p.name))
+                    .map(|l| format!("{l}\n"))
+                    .collect();
+                let toml = format!("type = \"{}\"\n{example}{} = {text}", info.type_name, p.name);
+                if let Err(e) = toml::from_str::<Box<dyn volcano_core::Stage>>(&toml) {
+                    panic!("{}.{}: default {text} is not accepted: {e}", info.type_name, p.name);
+                }
+            }
+        }
+    }
+
     /// Every `#[typetag::serde(name = "...")]` in this crate's sources has a StageInfo, and every StageInfo's
     /// example deserializes into its own type.
     #[test]

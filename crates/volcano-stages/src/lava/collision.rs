@@ -34,7 +34,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::reduce::{max_f64, sum_f64};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
 };
@@ -45,10 +45,6 @@ pub const CONTACT_NORMAL: AttrDef =
 /// Collision force per mass of eq 8, m/s^2.
 pub const COLLISION_ACCELERATION: AttrDef =
     AttrDef::scratch("collision_acceleration", AttrKind::Vec3, "m/s^2", "collision force per mass F_col / m (eq 8)");
-
-fn one() -> f32 {
-    1.0
-}
 
 /// When a fluid particle touches a mountain particle.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -63,25 +59,22 @@ pub enum Contact {
 }
 
 /// `type = "collision"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Collision {
     /// How contact with the mountain is detected.
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub contact: Contact,
     /// epsilon of eq 6: the share of the tangential velocity kept, 1.
-    #[serde(default = "one")]
+    #[param(unit = "1", default = 1.0)]
     pub epsilon: f32,
     /// The mountain (boundary particles) is an obstacle.
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub mountain: bool,
     /// Solid lava is an obstacle too (reads `lava.state`).
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub solid_lava: bool,
-}
-
-fn yes() -> bool {
-    true
 }
 
 #[typetag::serde(name = "collision")]
@@ -241,12 +234,7 @@ volcano_core::inventory::submit! {
         type_name: "collision",
         table2: Table2Column::None,
         summary: "fluid-rigid collision with mountain and solid lava: position correction and eq 6 (Ihmsen 2010)",
-        params: &[
-            ParamInfo { name: "contact", unit: "", default: Some("\"plane\""), doc: "plane (a sampled wall is flat) or particles (|x_i - x_b| < r0, the paper's)" },
-            ParamInfo { name: "epsilon", unit: "1", default: Some("1"), doc: "share of the tangential velocity kept (eq 6)" },
-            ParamInfo { name: "mountain", unit: "", default: Some("true"), doc: "the mountain (boundary particles) is an obstacle" },
-            ParamInfo { name: "solid_lava", unit: "", default: Some("false"), doc: "solid lava is an obstacle too (reads lava.state)" },
-        ],
+        params: Collision::PARAMS,
         example: "epsilon = 0.9",
     }
 }

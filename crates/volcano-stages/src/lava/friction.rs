@@ -23,16 +23,18 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::map_reduce;
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 use crate::lava::collision::{COLLISION_ACCELERATION, CONTACT_NORMAL};
 
 /// `type = "friction"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Friction {
     /// lambda of eq 9, the friction factor, 1.
+    #[param(unit = "1")]
     pub lambda: f32,
 }
 
@@ -115,7 +117,7 @@ volcano_core::inventory::submit! {
         type_name: "friction",
         table2: Table2Column::None,
         summary: "ground friction against the normal load from the collision force (eq 8-9), never reversing",
-        params: &[ParamInfo { name: "lambda", unit: "1", default: None, doc: "friction factor of eq 9" }],
+        params: Friction::PARAMS,
         example: "lambda = 0.5",
     }
 }

@@ -47,7 +47,7 @@ use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
 use volcano_core::solve::{Integration, implicit_checks, pcg};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 /// Discretisation of the Laplacian where k varies.
@@ -69,38 +69,32 @@ pub enum MountainHeat {
     Insulated,
 }
 
-fn rock_k() -> f32 {
-    1e-6
-}
-fn tol_k() -> f32 {
-    1e-4
-}
-fn max_it() -> u32 {
-    500
-}
-
 /// `type = "heat"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Heat {
-    #[serde(default)]
+    /// explicit (forward Euler, limit checked) or implicit (backward Euler)
+    #[param(unit = "", default)]
     pub method: Integration,
-    #[serde(default)]
+    /// harmonic pair diffusivity, or paper (eq 5 as printed: Laplacian of k T)
+    #[param(unit = "", default)]
     pub form: HeatForm,
-    #[serde(default)]
+    /// fixed, evolving or insulated mountain temperature
+    #[param(unit = "", default)]
     pub mountain: MountainHeat,
     /// One thermal diffusivity for all lava, m^2/s; without it the stage reads `lava.conductivity` (written by
     /// `state_transition`).
-    #[serde(default)]
+    #[param(unit = "m^2/s", default)]
     pub conductivity_m2_s: Option<f32>,
     /// Thermal diffusivity of the mountain rock, m^2/s (basalt rock about 1e-6).
-    #[serde(default = "rock_k")]
+    #[param(unit = "m^2/s", default = 1e-6)]
     pub mountain_conductivity_m2_s: f32,
     /// Implicit: largest temperature correction left when the iteration stops, K.
-    #[serde(default = "tol_k")]
+    #[param(unit = "K", default = 1e-4)]
     pub tolerance_k: f32,
     /// Implicit: conjugate-gradient iterations at most (more is reported as unstable).
-    #[serde(default = "max_it")]
+    #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
     /// Mountain-mountain lists (static) and the boundary count they were built for.
     #[serde(skip)]
@@ -582,15 +576,7 @@ volcano_core::inventory::submit! {
         type_name: "heat",
         table2: Table2Column::HeatTransition,
         summary: "heat conduction lava-lava and lava-mountain (eq 4-5), explicit or implicit (conjugate gradients)",
-        params: &[
-            ParamInfo { name: "method", unit: "", default: Some("\"explicit\""), doc: "explicit (forward Euler, limit checked) or implicit (backward Euler)" },
-            ParamInfo { name: "form", unit: "", default: Some("\"harmonic\""), doc: "harmonic pair diffusivity, or paper (eq 5 as printed: Laplacian of k T)" },
-            ParamInfo { name: "mountain", unit: "", default: Some("\"fixed\""), doc: "fixed, evolving or insulated mountain temperature" },
-            ParamInfo { name: "conductivity_m2_s", unit: "m^2/s", default: Some("none"), doc: "one lava diffusivity; without it lava.conductivity is read" },
-            ParamInfo { name: "mountain_conductivity_m2_s", unit: "m^2/s", default: Some("1e-6"), doc: "diffusivity of the mountain rock" },
-            ParamInfo { name: "tolerance_k", unit: "K", default: Some("1e-4"), doc: "implicit: largest temperature correction left" },
-            ParamInfo { name: "max_iterations", unit: "1", default: Some("500"), doc: "implicit: conjugate-gradient iterations at most" },
-        ],
+        params: Heat::PARAMS,
         example: "method = \"explicit\"\nconductivity_m2_s = 1e-4",
     }
 }

@@ -20,25 +20,30 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::{map_reduce, update_chunks2};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     ParamProblem, ParticleStore, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
 };
 
 /// `type = "state_transition"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StateTransition {
     /// T_solidify: fluid lava at or below it turns solid, K.
+    #[param(unit = "K")]
     pub solidify_k: f32,
     /// T_melt: solid lava at or above it turns fluid, K (> solidify_k).
+    #[param(unit = "K")]
     pub melt_k: f32,
     /// T_smoke: fluid lava at or above it may emit smoke, K.
-    #[serde(default)]
+    #[param(unit = "K", default)]
     pub smoke_k: Option<f32>,
     /// Thermal diffusivity of fluid lava (at or above T_melt), m^2/s.
+    #[param(unit = "m^2/s")]
     pub liquid_conductivity_m2_s: f32,
     /// Thermal diffusivity of solid lava (at or below T_solidify), m^2/s.
+    #[param(unit = "m^2/s")]
     pub solid_conductivity_m2_s: f32,
 }
 
@@ -178,13 +183,7 @@ volcano_core::inventory::submit! {
         type_name: "state_transition",
         table2: Table2Column::HeatTransition,
         summary: "fluid/solid lava with hysteresis and interpolated conductivity, smoke flag (Algorithm 1)",
-        params: &[
-            ParamInfo { name: "solidify_k", unit: "K", default: None, doc: "fluid turns solid at or below" },
-            ParamInfo { name: "melt_k", unit: "K", default: None, doc: "solid turns fluid at or above (> solidify_k)" },
-            ParamInfo { name: "smoke_k", unit: "K", default: Some("none"), doc: "fluid at or above flags smoke" },
-            ParamInfo { name: "liquid_conductivity_m2_s", unit: "m^2/s", default: None, doc: "k at or above T_melt" },
-            ParamInfo { name: "solid_conductivity_m2_s", unit: "m^2/s", default: None, doc: "k at or below T_solidify" },
-        ],
+        params: StateTransition::PARAMS,
         example: "solidify_k = 1100.0\nmelt_k = 1250.0\nsmoke_k = 1350.0\nliquid_conductivity_m2_s = 1e-4\nsolid_conductivity_m2_s = 5e-5",
     }
 }

@@ -35,37 +35,29 @@ use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
 use volcano_core::solve::{Integration, implicit_checks, pcg};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-fn yes() -> bool {
-    true
-}
-fn tol() -> f32 {
-    1e-5
-}
-fn max_it() -> u32 {
-    500
-}
-
 /// `type = "viscosity"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Viscosity {
-    #[serde(default)]
+    /// explicit (limit checked) or implicit (backward Euler, conjugate gradients)
+    #[param(unit = "", default)]
     pub method: Integration,
     /// One dynamic viscosity for all lava, Pa*s; without it the stage reads `lava.viscosity`
     /// (`viscosity_law`).
-    #[serde(default)]
+    #[param(unit = "Pa*s", default)]
     pub viscosity_pa_s: Option<f32>,
     /// No-slip walls (boundary particles at rest).
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub walls: bool,
     /// Implicit: largest velocity correction left when the iteration stops, m/s.
-    #[serde(default = "tol")]
+    #[param(unit = "m/s", default = 1e-5)]
     pub tolerance_m_s: f32,
     /// Implicit: conjugate-gradient iterations at most.
-    #[serde(default = "max_it")]
+    #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
 }
 
@@ -257,13 +249,7 @@ volcano_core::inventory::submit! {
         type_name: "viscosity",
         table2: Table2Column::None,
         summary: "viscous force with per-particle viscosity (Morris 1997 form of eq 2), explicit or implicit",
-        params: &[
-            ParamInfo { name: "method", unit: "", default: Some("\"explicit\""), doc: "explicit (limit checked) or implicit (backward Euler, conjugate gradients)" },
-            ParamInfo { name: "viscosity_pa_s", unit: "Pa*s", default: Some("none"), doc: "one viscosity; without it lava.viscosity is read" },
-            ParamInfo { name: "walls", unit: "", default: Some("true"), doc: "no-slip walls (boundary particles at rest)" },
-            ParamInfo { name: "tolerance_m_s", unit: "m/s", default: Some("1e-5"), doc: "implicit: largest velocity correction left" },
-            ParamInfo { name: "max_iterations", unit: "1", default: Some("500"), doc: "implicit: conjugate-gradient iterations at most" },
-        ],
+        params: Viscosity::PARAMS,
         example: "method = \"implicit\"\nviscosity_pa_s = 100.0",
     }
 }

@@ -18,7 +18,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::reduce::update_reduce;
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 /// Which viscosity the lava gets.
@@ -50,38 +50,34 @@ impl ViscosityPreset {
     }
 }
 
-fn min_mu() -> f32 {
-    1e-3
-}
-fn max_mu() -> f32 {
-    1e7
-}
-
 /// `type = "viscosity_law"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ViscosityLaw {
-    #[serde(default)]
+    /// seeton (eq 3) or constant
+    #[param(unit = "", default)]
     pub model: ViscosityModel,
     /// Parameter set of eq 3; `gamma`, `q`, `y` override single values.
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub preset: Option<ViscosityPreset>,
     /// Additive constant gamma of eq 3, Pa*s (0.6-0.9 in Seeton's data).
-    #[serde(default)]
+    #[param(unit = "Pa*s", default)]
     pub gamma: Option<f32>,
     /// q of eq 3, 1.
-    #[serde(default)]
+    #[param(unit = "1", default)]
     pub q: Option<f32>,
     /// y of eq 3, 1.
-    #[serde(default)]
+    #[param(unit = "1", default)]
     pub y: Option<f32>,
     /// The viscosity of the constant model, Pa*s.
-    #[serde(default)]
+    #[param(unit = "Pa*s", default)]
     pub viscosity_pa_s: Option<f32>,
     /// Clamp of the law, Pa*s.
-    #[serde(default = "min_mu")]
+    #[param(unit = "Pa*s", default = 1e-3)]
     pub min_pa_s: f32,
-    #[serde(default = "max_mu")]
+    /// upper clamp
+    #[param(unit = "Pa*s", default = 1e7)]
     pub max_pa_s: f32,
     /// Eq 3 tabulated for these parameters (built on the first step).
     #[serde(skip)]
@@ -259,16 +255,7 @@ volcano_core::inventory::submit! {
         type_name: "viscosity_law",
         table2: Table2Column::None,
         summary: "dynamic viscosity from temperature, Seeton's law (eq 3), or a constant",
-        params: &[
-            ParamInfo { name: "model", unit: "", default: Some("\"seeton\""), doc: "seeton (eq 3) or constant" },
-            ParamInfo { name: "preset", unit: "", default: Some("none"), doc: "basalt (fitted to Etna 2003 melt data) or artistic" },
-            ParamInfo { name: "gamma", unit: "Pa*s", default: Some("preset"), doc: "additive constant of eq 3" },
-            ParamInfo { name: "q", unit: "1", default: Some("preset"), doc: "q of eq 3" },
-            ParamInfo { name: "y", unit: "1", default: Some("preset"), doc: "y of eq 3 (log10 T coefficient)" },
-            ParamInfo { name: "viscosity_pa_s", unit: "Pa*s", default: Some("none"), doc: "constant model's viscosity" },
-            ParamInfo { name: "min_pa_s", unit: "Pa*s", default: Some("1e-3"), doc: "lower clamp" },
-            ParamInfo { name: "max_pa_s", unit: "Pa*s", default: Some("1e7"), doc: "upper clamp" },
-        ],
+        params: ViscosityLaw::PARAMS,
         example: "preset = \"basalt\"",
     }
 }

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{Grid, NeighborList};
-use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo, Table2Column};
+use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 /// How boundary volumes are computed.
@@ -28,10 +28,12 @@ pub enum VolumeMethod {
 }
 
 /// `type = "boundary_volume"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoundaryVolume {
-    #[serde(default)]
+    /// "lattice" (spacing^3, multi-layer walls) or "akinci" (1 / sum W, one irregular layer)
+    #[param(unit = "", default)]
     pub method: VolumeMethod,
     #[serde(skip)]
     computed_for: Option<usize>,
@@ -88,12 +90,7 @@ volcano_core::inventory::submit! {
         type_name: "boundary_volume",
         table2: Table2Column::None,
         summary: "boundary particle volumes (lattice spacing^3 or Akinci 2012 1 / sum W) for the boundary term of eq 7",
-        params: &[ParamInfo {
-            name: "method",
-            unit: "",
-            default: Some("\"lattice\""),
-            doc: "\"lattice\" (spacing^3, multi-layer walls) or \"akinci\" (1 / sum W, one irregular layer)",
-        }],
+        params: BoundaryVolume::PARAMS,
         example: "method = \"lattice\"",
     }
 }

@@ -12,38 +12,37 @@
 
 use glam::Vec3A;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
-fn lava() -> Phase {
-    Phase::Lava
-}
-fn always() -> Vec<[f64; 2]> {
-    vec![[0.0, f64::MAX]]
-}
-
 /// `type = "emitter"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Emitter {
-    #[serde(default = "lava")]
+    /// lava or smoke
+    #[param(unit = "", default = Phase::Lava)]
     pub phase: Phase,
     /// Centre of the nozzle disc, m.
+    #[param(unit = "m")]
     pub center_m: [f32; 3],
     /// Jet direction (normalised here).
+    #[param(unit = "1")]
     pub direction: [f32; 3],
     /// Nozzle radius, m.
+    #[param(unit = "m")]
     pub radius_m: f32,
     /// Jet speed, m/s.
+    #[param(unit = "m/s")]
     pub speed_m_s: f32,
     /// Emission pulses as [start_s, stop_s] pairs, s.
-    #[serde(default = "always")]
+    #[param(unit = "s", default = vec![[0.0, f64::MAX]])]
     pub pulses_s: Vec<[f64; 2]>,
     /// Temperature of emitted particles, K.
-    #[serde(default)]
+    #[param(unit = "K", default)]
     pub temperature_k: Option<f32>,
     /// Place a layer only where it does not overlap particles of the phase.
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub clearance: bool,
     /// Layers emitted so far in the current pulse and that pulse's index (hidden state, checkpointed through
     /// `save_state`).
@@ -237,16 +236,7 @@ volcano_core::inventory::submit! {
         type_name: "emitter",
         table2: Table2Column::None,
         summary: "nozzle emitting layers of particles at the scene spacing on a schedule of pulses",
-        params: &[
-            ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" },
-            ParamInfo { name: "center_m", unit: "m", default: None, doc: "centre of the nozzle disc" },
-            ParamInfo { name: "direction", unit: "1", default: None, doc: "jet direction" },
-            ParamInfo { name: "radius_m", unit: "m", default: None, doc: "nozzle radius" },
-            ParamInfo { name: "speed_m_s", unit: "m/s", default: None, doc: "jet speed" },
-            ParamInfo { name: "pulses_s", unit: "s", default: Some("[[0, inf]]"), doc: "[start_s, stop_s] pulses" },
-            ParamInfo { name: "temperature_k", unit: "K", default: Some("none"), doc: "temperature of emitted particles" },
-            ParamInfo { name: "clearance", unit: "", default: Some("false"), doc: "skip layers that would overlap" },
-        ],
+        params: Emitter::PARAMS,
         example: "center_m = [0.0, 0.0, 0.0]\ndirection = [0.0, 1.0, 0.0]\nradius_m = 0.05\nspeed_m_s = 1.0",
     }
 }

@@ -5,15 +5,8 @@
 //! Accesses: reads `<phase>.position`.
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParticleStore, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
-
-fn lava() -> Phase {
-    Phase::Lava
-}
-fn x_axis() -> Axis {
-    Axis::X
-}
 
 /// A coordinate axis.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -25,16 +18,19 @@ pub enum Axis {
 }
 
 /// `type = "front_position"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FrontPosition {
-    #[serde(default = "lava")]
+    /// phase to track
+    #[param(unit = "", default = Phase::Lava)]
     pub phase: Phase,
-    #[serde(default = "x_axis")]
+    /// x, y or z
+    #[param(unit = "", default = Axis::X)]
     pub axis: Axis,
     /// Track along this direction instead of an axis (normalised; a slope's downhill direction, say): the
     /// statistic is then `front_m`, the largest x . d.
-    #[serde(default)]
+    #[param(unit = "1", default)]
     pub direction: Option<[f32; 3]>,
 }
 
@@ -97,11 +93,7 @@ volcano_core::inventory::submit! {
         type_name: "front_position",
         table2: Table2Column::None,
         summary: "largest coordinate of a phase along an axis, logged as front_<axis>_m every output frame",
-        params: &[
-            ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "phase to track" },
-            ParamInfo { name: "axis", unit: "", default: Some("\"x\""), doc: "x, y or z" },
-            ParamInfo { name: "direction", unit: "1", default: Some("none"), doc: "track along this direction (stat front_m)" },
-        ],
+        params: FrontPosition::PARAMS,
         example: "axis = \"x\"",
     }
 }

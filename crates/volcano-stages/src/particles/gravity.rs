@@ -3,19 +3,16 @@
 //! Accesses: accumulates `<phase>.acceleration`.
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
 
-fn lava() -> Phase {
-    Phase::Lava
-}
-
 /// `type = "gravity"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Gravity {
     /// Phase that falls (lava or smoke).
-    #[serde(default = "lava")]
+    #[param(unit = "", default = Phase::Lava)]
     pub phase: Phase,
 }
 
@@ -50,7 +47,7 @@ volcano_core::inventory::submit! {
         type_name: "gravity",
         table2: Table2Column::None,
         summary: "adds the scene gravity to a phase's acceleration (body force of eq 2)",
-        params: &[ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" }],
+        params: Gravity::PARAMS,
         example: "phase = \"lava\"",
     }
 }

@@ -5,20 +5,19 @@
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
-fn smoke() -> Phase {
-    Phase::Smoke
-}
-
 /// `type = "lifetime"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Lifetime {
-    #[serde(default = "smoke")]
+    /// lava or smoke
+    #[param(unit = "", default = Phase::Smoke)]
     pub phase: Phase,
     /// Particles older than this are deleted, s.
+    #[param(unit = "s")]
     pub max_lifetime_s: f32,
 }
 
@@ -65,10 +64,7 @@ volcano_core::inventory::submit! {
         type_name: "lifetime",
         table2: Table2Column::None,
         summary: "ages particles and deletes those past their lifetime (smoke, section 4.3)",
-        params: &[
-            ParamInfo { name: "phase", unit: "", default: Some("\"smoke\""), doc: "lava or smoke" },
-            ParamInfo { name: "max_lifetime_s", unit: "s", default: None, doc: "particles older than this are deleted" },
-        ],
+        params: Lifetime::PARAMS,
         example: "max_lifetime_s = 2.0",
     }
 }

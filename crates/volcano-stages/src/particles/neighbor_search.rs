@@ -7,7 +7,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, NeighborList, Neighbors};
-use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo, Table2Column};
+use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 /// What to do with a particle outside the domain.
@@ -21,18 +21,16 @@ pub enum Outside {
     Remove,
 }
 
-fn default_pairs() -> Vec<[Phase; 2]> {
-    vec![[Phase::Lava, Phase::Lava], [Phase::Lava, Phase::Boundary]]
-}
-
 /// `type = "neighbor_search"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct NeighborSearch {
     /// (query, grid) phase pairs, e.g. [["lava", "lava"], ["lava", "boundary"]].
-    #[serde(default = "default_pairs")]
+    #[param(unit = "", default = vec![[Phase::Lava, Phase::Lava], [Phase::Lava, Phase::Boundary]])]
     pub pairs: Vec<[Phase; 2]>,
-    #[serde(default)]
+    /// particles outside the domain: "error" or "remove"
+    #[param(unit = "", default)]
     pub outside: Outside,
     /// Grids per phase with the particle count they were built for.
     #[serde(skip)]
@@ -143,10 +141,7 @@ volcano_core::inventory::submit! {
         type_name: "neighbor_search",
         table2: Table2Column::None,
         summary: "uniform-grid neighbour search (counting sort, cell = support) and CSR neighbour lists per phase pair",
-        params: &[
-            ParamInfo { name: "pairs", unit: "", default: Some("[[\"lava\", \"lava\"], [\"lava\", \"boundary\"]]"), doc: "(query, grid) phase pairs" },
-            ParamInfo { name: "outside", unit: "", default: Some("\"error\""), doc: "particles outside the domain: \"error\" or \"remove\"" },
-        ],
+        params: NeighborSearch::PARAMS,
         example: "",
     }
 }

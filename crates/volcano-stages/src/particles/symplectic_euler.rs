@@ -5,22 +5,19 @@
 
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{Phase, Stage, StageError, StageReport, StepContext, attrs};
 
-fn lava() -> Phase {
-    Phase::Lava
-}
-
 /// `type = "symplectic_euler"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SymplecticEuler {
     /// Phase to integrate (lava or smoke; boundary particles never move).
-    #[serde(default = "lava")]
+    #[param(unit = "", default = Phase::Lava)]
     pub phase: Phase,
     /// Keep solid lava in place (reads `lava.state`).
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub skip_solid: bool,
 }
 
@@ -85,10 +82,7 @@ volcano_core::inventory::submit! {
         type_name: "symplectic_euler",
         table2: Table2Column::None,
         summary: "semi-implicit Euler: v += a dt, x += v dt",
-        params: &[
-            ParamInfo { name: "phase", unit: "", default: Some("\"lava\""), doc: "lava or smoke" },
-            ParamInfo { name: "skip_solid", unit: "", default: Some("false"), doc: "solid lava stays in place" },
-        ],
+        params: SymplecticEuler::PARAMS,
         example: "phase = \"lava\"",
     }
 }

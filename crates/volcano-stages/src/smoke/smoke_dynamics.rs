@@ -27,37 +27,25 @@ use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{NEIGHBORS, Neighbors};
 use volcano_core::reduce::sum_f64;
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-fn air() -> f32 {
-    1.2
-}
-fn stiffness() -> f32 {
-    5.0
-}
-fn buoyancy() -> f32 {
-    2.0
-}
-fn confinement() -> f32 {
-    0.3
-}
-
 /// `type = "smoke_dynamics"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SmokeDynamics {
     /// Rest density of smoke, kg/m^3.
-    #[serde(default = "air")]
+    #[param(unit = "kg/m^3", default = 1.2)]
     pub rest_density_kg_m3: f32,
     /// B of the gas pressure p = B max(rho / rho0 - 1, 0), Pa.
-    #[serde(default = "stiffness")]
+    #[param(unit = "Pa", default = 5.0)]
     pub stiffness_pa: f32,
     /// Net buoyant acceleration against gravity, m/s^2.
-    #[serde(default = "buoyancy")]
+    #[param(unit = "m/s^2", default = 2.0)]
     pub buoyancy_m_s2: f32,
     /// epsilon of the vorticity confinement (0 switches it off), 1.
-    #[serde(default = "confinement")]
+    #[param(unit = "1", default = 0.3)]
     pub vorticity_epsilon: f32,
 }
 
@@ -176,12 +164,7 @@ volcano_core::inventory::submit! {
         type_name: "smoke_dynamics",
         table2: Table2Column::None,
         summary: "smoke SPH: density, gas pressure, buoyancy and vorticity confinement, no viscosity (sec 4.3)",
-        params: &[
-            ParamInfo { name: "rest_density_kg_m3", unit: "kg/m^3", default: Some("1.2"), doc: "rest density of smoke" },
-            ParamInfo { name: "stiffness_pa", unit: "Pa", default: Some("5"), doc: "B of p = B max(rho / rho0 - 1, 0)" },
-            ParamInfo { name: "buoyancy_m_s2", unit: "m/s^2", default: Some("2"), doc: "net lift against gravity" },
-            ParamInfo { name: "vorticity_epsilon", unit: "1", default: Some("0.3"), doc: "vorticity confinement strength (0: off)" },
-        ],
+        params: SmokeDynamics::PARAMS,
         example: "buoyancy_m_s2 = 2.0",
     }
 }

@@ -25,52 +25,34 @@
 use glam::Vec3A;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
-fn alpha() -> f32 {
-    0.5
-}
-fn one() -> f32 {
-    1.0
-}
-fn buoyancy() -> f32 {
-    2.0
-}
-fn rate() -> f32 {
-    20.0
-}
-fn cap() -> usize {
-    200_000
-}
-fn air() -> f32 {
-    1.2
-}
-
 /// `type = "smoke_emitter"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SmokeEmitter {
     /// Cylinder radius R, m (default: the scene spacing).
-    #[serde(default)]
+    #[param(unit = "m", default)]
     pub radius_m: Option<f32>,
     /// alpha of eq 11, 1.
-    #[serde(default = "alpha")]
+    #[param(unit = "1", default = 0.5)]
     pub alpha: f32,
     /// c of eq 11: the radial offset's share of the initial velocity, 1/s.
-    #[serde(default = "one")]
+    #[param(unit = "1/s", default = 1.0)]
     pub spread_1_s: f32,
     /// Buoyant acceleration F_buo / m_s of eq 11, against gravity, m/s^2.
-    #[serde(default = "buoyancy")]
+    #[param(unit = "m/s^2", default = 2.0)]
     pub buoyancy_m_s2: f32,
     /// Mean smoke particles per second emitted by each hot lava particle, 1/s.
-    #[serde(default = "rate")]
+    #[param(unit = "1/s", default = 20.0)]
     pub rate_hz: f32,
     /// Smoke particles at most (the global cap).
-    #[serde(default = "cap")]
+    #[param(unit = "1", default = 200_000)]
     pub max_smoke: usize,
     /// Smoke particle mass = this x spacing^3, kg/m^3.
-    #[serde(default = "air")]
+    #[param(unit = "kg/m^3", default = 1.2)]
     pub smoke_density_kg_m3: f32,
 }
 
@@ -168,15 +150,7 @@ volcano_core::inventory::submit! {
         type_name: "smoke_emitter",
         table2: Table2Column::None,
         summary: "smoke from hot fluid lava in a cylinder around its velocity (eq 10-11), rate-limited and capped",
-        params: &[
-            ParamInfo { name: "radius_m", unit: "m", default: Some("spacing"), doc: "cylinder radius R" },
-            ParamInfo { name: "alpha", unit: "1", default: Some("0.5"), doc: "alpha of eq 11" },
-            ParamInfo { name: "spread_1_s", unit: "1/s", default: Some("1"), doc: "radial offset's share of the velocity (eq 11)" },
-            ParamInfo { name: "buoyancy_m_s2", unit: "m/s^2", default: Some("2"), doc: "buoyant acceleration F_buo / m_s, against gravity" },
-            ParamInfo { name: "rate_hz", unit: "1/s", default: Some("20"), doc: "smoke particles per second per hot lava particle" },
-            ParamInfo { name: "max_smoke", unit: "1", default: Some("200000"), doc: "smoke particles at most" },
-            ParamInfo { name: "smoke_density_kg_m3", unit: "kg/m^3", default: Some("1.2"), doc: "smoke mass = this x spacing^3" },
-        ],
+        params: SmokeEmitter::PARAMS,
         example: "rate_hz = 20.0\nalpha = 0.5",
     }
 }

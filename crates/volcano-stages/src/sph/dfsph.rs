@@ -55,7 +55,7 @@ use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::sum_f64;
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
     with_kernel,
@@ -73,63 +73,46 @@ pub const KAPPA_V: AttrDef =
     AttrDef::state("dfsph_kappa_v", AttrKind::F32, "m^2/s^2", "DFSPH divergence-free stiffness (warm start)")
         .exported(false);
 
-fn tol() -> f32 {
-    0.001
-}
-fn max_tol() -> f32 {
-    0.01
-}
-fn one() -> u32 {
-    1
-}
-fn two() -> u32 {
-    2
-}
-fn hundred() -> u32 {
-    100
-}
-fn half() -> f32 {
-    0.5
-}
-fn yes() -> bool {
-    true
-}
-
 /// `type = "dfsph"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Dfsph {
     /// Mean predicted compression to reach in the constant-density solver, 1 (0.001 = 0.1 %).
-    #[serde(default = "tol")]
+    #[param(unit = "1", default = 0.001)]
     pub tolerance: f32,
     /// Largest predicted compression of any particle to reach, 1.
-    #[serde(default = "max_tol")]
+    #[param(unit = "1", default = 0.01)]
     pub max_tolerance: f32,
-    #[serde(default = "two")]
+    /// constant-density iterations at least
+    #[param(unit = "1", default = 2)]
     pub min_iterations: u32,
-    #[serde(default = "hundred")]
+    /// constant-density iterations at most
+    #[param(unit = "1", default = 100)]
     pub max_iterations: u32,
     /// Run the divergence-free solver.
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub divergence_free: bool,
     /// Mean positive density rate times dt / rho0 to reach in the divergence-free solver, 1.
-    #[serde(default = "tol")]
+    #[param(unit = "1", default = 0.001)]
     pub divergence_tolerance: f32,
-    #[serde(default = "one")]
+    /// divergence iterations at least
+    #[param(unit = "1", default = 1)]
     pub divergence_min_iterations: u32,
-    #[serde(default = "hundred")]
+    /// divergence iterations at most
+    #[param(unit = "1", default = 100)]
     pub divergence_max_iterations: u32,
     /// Physical kinematic viscosity nu (the Laplacian form of `wcsph`), m^2/s.
-    #[serde(default)]
+    #[param(unit = "m^2/s", default)]
     pub kinematic_viscosity_m2_s: f32,
     /// Stop as unstable when a step starts with a compression above this.
-    #[serde(default = "half")]
+    #[param(unit = "1", default = 0.5)]
     pub max_density_error: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub solid_lava: bool,
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
 }
 
@@ -524,20 +507,7 @@ volcano_core::inventory::submit! {
         type_name: "dfsph",
         table2: Table2Column::None,
         summary: "DFSPH (Bender and Koschier 2017): divergence-free and constant-density solvers with warm starts (eq 2, 7)",
-        params: &[
-            ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean predicted compression to reach" },
-            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.01"), doc: "largest predicted compression to reach" },
-            ParamInfo { name: "min_iterations", unit: "1", default: Some("2"), doc: "constant-density iterations at least" },
-            ParamInfo { name: "max_iterations", unit: "1", default: Some("100"), doc: "constant-density iterations at most" },
-            ParamInfo { name: "divergence_free", unit: "", default: Some("true"), doc: "run the divergence-free solver" },
-            ParamInfo { name: "divergence_tolerance", unit: "1", default: Some("0.001"), doc: "mean density rate x dt / rho0 to reach" },
-            ParamInfo { name: "divergence_min_iterations", unit: "1", default: Some("1"), doc: "divergence iterations at least" },
-            ParamInfo { name: "divergence_max_iterations", unit: "1", default: Some("100"), doc: "divergence iterations at most" },
-            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
-            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
-            ParamInfo { name: "solid_lava", unit: "", default: Some("false"), doc: "solid lava is pinned and acts as a rigid boundary (reads lava.state)" },
-            ParamInfo { name: "wall_pressure", unit: "", default: Some("extrapolated"), doc: "wall pressure: extrapolated (Adami 2012), mirrored or one_sided" },
-        ],
+        params: Dfsph::PARAMS,
         example: "tolerance = 0.001",
     }
 }

@@ -49,64 +49,47 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
-use volcano_core::stage::{Access, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
-fn tol() -> f32 {
-    0.001
-}
-fn max_tol() -> f32 {
-    0.05
-}
-fn three() -> u32 {
-    3
-}
-fn hundred() -> u32 {
-    100
-}
-fn half() -> f32 {
-    0.5
-}
-
 /// `type = "pcisph"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Pcisph {
     /// Mean compression (positive relative density error) to reach, 1 (0.001 = 0.1 %).
-    #[serde(default = "tol")]
+    #[param(unit = "1", default = 0.001)]
     pub tolerance: f32,
     /// Largest compression of any particle to reach, 1. The default 5 % only stops single particles from being
     /// crushed: at 1 % the iterations kept pumping one particle pressed into a corner at the dam break's impact
     /// until it was shot out at 20 m/s (coarse dam break, dt = 1 ms).
-    #[serde(default = "max_tol")]
+    #[param(unit = "1", default = 0.05)]
     pub max_tolerance: f32,
-    #[serde(default = "three")]
+    /// iterations at least
+    #[param(unit = "1", default = 3)]
     pub min_iterations: u32,
-    #[serde(default = "hundred")]
+    /// iterations at most
+    #[param(unit = "1", default = 100)]
     pub max_iterations: u32,
     /// Physical kinematic viscosity nu (the Laplacian form of `wcsph`), m^2/s.
-    #[serde(default)]
+    #[param(unit = "m^2/s", default)]
     pub kinematic_viscosity_m2_s: f32,
     /// Stop as unstable when a step ends with a compression above this.
-    #[serde(default = "half")]
+    #[param(unit = "1", default = 0.5)]
     pub max_density_error: f32,
     /// Start each step's iterations from the last step's pressure instead of zero. The correction is signed
     /// (an expanded particle loses pressure), so a warm start that pushes too hard is taken back.
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub warm_start: bool,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub solid_lava: bool,
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
-    #[serde(default)]
+    #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
-}
-
-fn yes() -> bool {
-    true
 }
 
 /// The best iterate of a step, for the divergence guard: its error score (mean / tolerance + max /
@@ -315,17 +298,7 @@ volcano_core::inventory::submit! {
         type_name: "pcisph",
         table2: Table2Column::None,
         summary: "PCISPH (Solenthaler and Pajarola 2009): predict-correct pressure iterations to a compression tolerance (eq 7)",
-        params: &[
-            ParamInfo { name: "tolerance", unit: "1", default: Some("0.001"), doc: "mean compression to reach" },
-            ParamInfo { name: "max_tolerance", unit: "1", default: Some("0.05"), doc: "largest compression to reach" },
-            ParamInfo { name: "min_iterations", unit: "1", default: Some("3"), doc: "iterations at least" },
-            ParamInfo { name: "max_iterations", unit: "1", default: Some("100"), doc: "iterations at most" },
-            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
-            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
-            ParamInfo { name: "warm_start", unit: "", default: Some("true"), doc: "start from the last step's pressure" },
-            ParamInfo { name: "solid_lava", unit: "", default: Some("false"), doc: "solid lava is pinned and acts as a rigid boundary (reads lava.state)" },
-            ParamInfo { name: "wall_pressure", unit: "", default: Some("extrapolated"), doc: "wall pressure: extrapolated (Adami 2012), mirrored or one_sided" },
-        ],
+        params: Pcisph::PARAMS,
         example: "tolerance = 0.001",
     }
 }

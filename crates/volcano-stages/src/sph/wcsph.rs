@@ -31,45 +31,33 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
 use volcano_core::neighbors::{NEIGHBORS, Neighbors};
-use volcano_core::stage::{Access, ParamInfo, SetupContext, StageInfo, Table2Column};
+use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
     FluidColumns, compression, density, density_report, laplacian_viscosity_constant, solver_reads, wall_density,
 };
 
-fn stiffness() -> f32 {
-    50_000.0
-}
-fn seven() -> f32 {
-    7.0
-}
-fn alpha() -> f32 {
-    0.02
-}
-fn half() -> f32 {
-    0.5
-}
-
 /// `type = "wcsph"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Wcsph {
     /// Tait stiffness B, Pa.
-    #[serde(default = "stiffness")]
+    #[param(unit = "Pa", default = 50_000.0)]
     pub stiffness_pa: f32,
     /// Tait exponent gamma.
-    #[serde(default = "seven")]
+    #[param(unit = "1", default = 7.0)]
     pub exponent: f32,
     /// Monaghan artificial viscosity alpha (dimensionless); 0 disables it.
-    #[serde(default = "alpha")]
+    #[param(unit = "1", default = 0.02)]
     pub viscosity_alpha: f32,
     /// Physical kinematic viscosity nu of the standard SPH Laplacian form (Monaghan 2005):
     /// a_i += 2 (d + 2) nu sum_j (m_j / rho_j) (v_ij . x_ij) / (|x_ij|^2 + 0.01 h^2) grad W_ij, m^2/s; 0 disables it.
-    #[serde(default)]
+    #[param(unit = "m^2/s", default)]
     pub kinematic_viscosity_m2_s: f32,
     /// Stop as unstable when the largest relative compression exceeds this (0.5 = 50 %).
-    #[serde(default = "half")]
+    #[param(unit = "1", default = 0.5)]
     pub max_density_error: f32,
     /// Density of each boundary particle from its wall neighbours alone (static), kg/m^3.
     #[serde(skip)]
@@ -228,13 +216,7 @@ volcano_core::inventory::submit! {
         type_name: "wcsph",
         table2: Table2Column::None,
         summary: "weakly compressible SPH: density (eq 7), Tait pressure, pressure force (eq 2), artificial viscosity",
-        params: &[
-            ParamInfo { name: "stiffness_pa", unit: "Pa", default: Some("50000"), doc: "Tait stiffness B" },
-            ParamInfo { name: "exponent", unit: "1", default: Some("7"), doc: "Tait exponent gamma" },
-            ParamInfo { name: "viscosity_alpha", unit: "1", default: Some("0.02"), doc: "Monaghan artificial viscosity alpha" },
-            ParamInfo { name: "max_density_error", unit: "1", default: Some("0.5"), doc: "stop as unstable above this compression" },
-            ParamInfo { name: "kinematic_viscosity_m2_s", unit: "m^2/s", default: Some("0"), doc: "physical viscosity nu (Laplacian form)" },
-        ],
+        params: Wcsph::PARAMS,
         example: "stiffness_pa = 50000.0",
     }
 }

@@ -20,7 +20,7 @@ use std::sync::Arc;
 use glam::Vec3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, Cadence, StageInfo, Table2Column};
 use volcano_core::{
     Artifact, ArtifactData, ColorMap, Image, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
     StepContext, attrs,
@@ -39,92 +39,64 @@ pub enum LavaDraw {
     None,
 }
 
-fn width() -> u32 {
-    960
-}
-fn height() -> u32 {
-    540
-}
-fn fov() -> f32 {
-    40.0
-}
-fn two() -> u32 {
-    2
-}
-fn yes() -> bool {
-    true
-}
-fn surface() -> LavaDraw {
-    LavaDraw::Surface
-}
-fn glow_start() -> f32 {
-    950.0
-}
-fn glow_full() -> f32 {
-    1300.0
-}
-fn smoke_life() -> f32 {
-    2.0
-}
-fn smoke_opacity() -> f32 {
-    0.07
-}
-fn rock() -> [u8; 3] {
-    [112, 102, 94]
-}
-
 /// `type = "render"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Render {
     /// Camera position, m (default: looking at the domain centre from above one corner).
-    #[serde(default)]
+    #[param(unit = "m", default)]
     pub eye_m: Option<[f32; 3]>,
     /// Point the camera looks at, m (default: the domain centre).
-    #[serde(default)]
+    #[param(unit = "m", default)]
     pub look_at_m: Option<[f32; 3]>,
     /// Up direction (default: against gravity, or +y without gravity).
-    #[serde(default)]
+    #[param(unit = "1", default)]
     pub up: Option<[f32; 3]>,
     /// Vertical field of view, degrees.
-    #[serde(default = "fov")]
+    #[param(unit = "deg", default = 40.0)]
     pub fov_deg: f32,
-    #[serde(default = "width")]
+    /// image width
+    #[param(unit = "px", default = 960)]
     pub width_px: u32,
-    #[serde(default = "height")]
+    /// image height
+    #[param(unit = "px", default = 540)]
     pub height_px: u32,
     /// Samples per pixel along each axis (anti-aliasing).
-    #[serde(default = "two")]
+    #[param(unit = "1", default = 2)]
     pub supersample: u32,
     /// Direction towards the sun (default: from above, behind the camera's left shoulder).
-    #[serde(default)]
+    #[param(unit = "1", default)]
     pub sun_direction: Option<[f32; 3]>,
-    #[serde(default = "surface")]
+    /// surface, particles or none
+    #[param(unit = "", default = LavaDraw::Surface)]
     pub lava: LavaDraw,
     /// Colour the lava particles by temperature (`lava = "particles"`; reads `lava.temperature`).
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub temperature: bool,
-    #[serde(default = "yes")]
+    /// draw boundary particles
+    #[param(unit = "", default = true)]
     pub mountain: bool,
-    #[serde(default = "yes")]
+    /// draw smoke particles
+    #[param(unit = "", default = true)]
     pub smoke: bool,
     /// Rock colour of the mountain (sRGB).
-    #[serde(default = "rock")]
+    #[param(unit = "sRGB", default = [112, 102, 94])]
     pub mountain_color: [u8; 3],
     /// Lava starts to glow at this temperature, K.
-    #[serde(default = "glow_start")]
+    #[param(unit = "K", default = 950.0)]
     pub glow_start_k: f32,
     /// Lava at or above this temperature emits its full colour, K.
-    #[serde(default = "glow_full")]
+    #[param(unit = "K", default = 1300.0)]
     pub glow_full_k: f32,
     /// Colour map of lava particles and of hot rock (default: the lava map).
-    #[serde(default = "ColorMap::lava")]
+    #[param(unit = "K, sRGB", default = ColorMap::lava())]
     pub color_map: ColorMap,
     /// Smoke fades out over this age, s (the smoke lifetime).
-    #[serde(default = "smoke_life")]
+    #[param(unit = "s", default = 2.0)]
     pub smoke_lifetime_s: f32,
     /// Opacity of one fresh smoke particle.
-    #[serde(default = "smoke_opacity")]
+    #[param(unit = "1", default = 0.07)]
     pub smoke_opacity: f32,
 }
 
@@ -607,26 +579,7 @@ volcano_core::inventory::submit! {
         type_name: "render",
         table2: Table2Column::None,
         summary: "per frame: a PNG of the lava surface in temperature colours, the mountain and the smoke",
-        params: &[
-            ParamInfo { name: "eye_m", unit: "m", default: Some("above a domain corner"), doc: "camera position" },
-            ParamInfo { name: "look_at_m", unit: "m", default: Some("domain centre"), doc: "camera target" },
-            ParamInfo { name: "up", unit: "1", default: Some("against gravity"), doc: "camera up" },
-            ParamInfo { name: "fov_deg", unit: "deg", default: Some("40.0"), doc: "vertical field of view" },
-            ParamInfo { name: "width_px", unit: "px", default: Some("960"), doc: "image width" },
-            ParamInfo { name: "height_px", unit: "px", default: Some("540"), doc: "image height" },
-            ParamInfo { name: "supersample", unit: "1", default: Some("2"), doc: "samples per pixel per axis" },
-            ParamInfo { name: "sun_direction", unit: "1", default: Some("upper left"), doc: "towards the sun" },
-            ParamInfo { name: "lava", unit: "", default: Some("\"surface\""), doc: "surface, particles or none" },
-            ParamInfo { name: "temperature", unit: "", default: Some("true"), doc: "colour lava particles by T" },
-            ParamInfo { name: "mountain", unit: "", default: Some("true"), doc: "draw boundary particles" },
-            ParamInfo { name: "smoke", unit: "", default: Some("true"), doc: "draw smoke particles" },
-            ParamInfo { name: "mountain_color", unit: "sRGB", default: Some("[112, 102, 94]"), doc: "rock colour" },
-            ParamInfo { name: "glow_start_k", unit: "K", default: Some("950.0"), doc: "lava starts to glow" },
-            ParamInfo { name: "glow_full_k", unit: "K", default: Some("1300.0"), doc: "lava fully emissive" },
-            ParamInfo { name: "color_map", unit: "K, sRGB", default: Some("lava"), doc: "for particles and hot rock" },
-            ParamInfo { name: "smoke_lifetime_s", unit: "s", default: Some("2.0"), doc: "smoke fades over it" },
-            ParamInfo { name: "smoke_opacity", unit: "1", default: Some("0.07"), doc: "one fresh smoke particle" },
-        ],
+        params: Render::PARAMS,
         example: "lava = \"particles\"\ntemperature = false\nsmoke = false\nwidth_px = 64\nheight_px = 48",
     }
 }

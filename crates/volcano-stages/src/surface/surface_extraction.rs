@@ -16,7 +16,7 @@
 use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, Cadence, ParamInfo, StageInfo, Table2Column};
+use volcano_core::stage::{Access, Cadence, StageInfo, Table2Column};
 use volcano_core::{
     Artifact, ArtifactData, ColorMap, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
     StepContext, attrs,
@@ -27,46 +27,34 @@ use crate::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
 /// The resource holding the latest frame's surface (`Arc<Mesh>`).
 pub const SURFACE_RESOURCE: &str = "surface";
 
-fn two() -> f32 {
-    2.0
-}
-fn half() -> f32 {
-    0.5
-}
-fn iso() -> f32 {
-    0.6
-}
-fn yes() -> bool {
-    true
-}
-
 /// `type = "surface_extraction"`.
+#[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SurfaceExtraction {
     /// Particle radius, m (default: half the scene spacing).
-    #[serde(default)]
+    #[param(unit = "m", default)]
     pub particle_radius_m: Option<f32>,
     /// Smoothing length in particle radii; the kernel support is twice it.
-    #[serde(default = "two")]
+    #[param(unit = "1", default = 2.0)]
     pub smoothing_length_radii: f32,
     /// Marching-cubes cell size in particle radii (0.5 is splashsurf's recommendation; 1.0 is 8x cheaper).
-    #[serde(default = "half")]
+    #[param(unit = "1", default = 0.5)]
     pub cube_size_radii: f32,
     /// Iso value of the particle volume fraction.
-    #[serde(default = "iso")]
+    #[param(unit = "1", default = 0.6)]
     pub iso_threshold: f32,
     /// Carry eq 12's temperature (reads `lava.temperature`).
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub temperature: bool,
     /// Carry the solid share (reads `lava.state`).
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub state: bool,
     /// Colour map stops as [[temperature_k, [r, g, b]], ...], ascending (default: the lava map of Fig. 5).
-    #[serde(default = "ColorMap::lava")]
+    #[param(unit = "K, sRGB", default = ColorMap::lava())]
     pub color_map: ColorMap,
     /// Hand the mesh to the driver to write as PLY (false: only for `render`).
-    #[serde(default = "yes")]
+    #[param(unit = "", default = true)]
     pub write_mesh: bool,
 }
 
@@ -143,16 +131,7 @@ volcano_core::inventory::submit! {
         type_name: "surface_extraction",
         table2: Table2Column::Surface,
         summary: "per frame: marching cubes over the lava with eq 12 temperatures and a colour map (sec. 5.1)",
-        params: &[
-            ParamInfo { name: "particle_radius_m", unit: "m", default: Some("spacing / 2"), doc: "particle radius" },
-            ParamInfo { name: "smoothing_length_radii", unit: "1", default: Some("2.0"), doc: "kernel support / 2" },
-            ParamInfo { name: "cube_size_radii", unit: "1", default: Some("0.5"), doc: "cell edge" },
-            ParamInfo { name: "iso_threshold", unit: "1", default: Some("0.6"), doc: "iso value of the volume fraction" },
-            ParamInfo { name: "temperature", unit: "", default: Some("true"), doc: "carry eq 12's temperature" },
-            ParamInfo { name: "state", unit: "", default: Some("true"), doc: "carry the solid share" },
-            ParamInfo { name: "color_map", unit: "K, sRGB", default: Some("lava (Fig. 5)"), doc: "[[T, [r, g, b]], ...]" },
-            ParamInfo { name: "write_mesh", unit: "", default: Some("true"), doc: "write a PLY mesh per frame" },
-        ],
+        params: SurfaceExtraction::PARAMS,
         example: "cube_size_radii = 1.0",
     }
 }
