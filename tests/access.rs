@@ -11,7 +11,8 @@ use volcano_core::{Phase, RunError, Stage, StageError, StageReport, StepContext,
 #[serde(deny_unknown_fields)]
 struct TestSneak {
     /// `read` (lava.mass, undeclared), `write` (lava.velocity, declared read), `swallowed` (lava.mass with `.ok()`),
-    /// `resource` (an undeclared resource), `declared` (only what it declared).
+    /// `resource` (an undeclared resource), `stats` (lava.mass in its frame statistics), `declared` (only what it
+    /// declared).
     what: String,
 }
 
@@ -19,6 +20,10 @@ struct TestSneak {
 impl Stage for TestSneak {
     fn accesses(&self) -> Vec<Access> {
         vec![Access::read(Phase::Lava, attrs::POSITION), Access::read(Phase::Lava, attrs::VELOCITY)]
+    }
+    fn frame_stats(&self, store: &volcano_core::ParticleStore, _: &volcano_core::SceneConfig) -> Vec<(String, f64)> {
+        let mass = if self.what == "stats" { store.phase(Phase::Lava).f32(attrs::MASS.name).ok() } else { None };
+        vec![("sneaked".into(), mass.map_or(0.0, |m| f64::from(m.iter().sum::<f32>())))]
     }
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let lava = ctx.store.phase_mut(Phase::Lava);
@@ -128,4 +133,23 @@ fn the_store_is_unguarded_outside_stages() {
     p.step().expect("step");
     // The driver, logs and tests read any column between steps.
     assert_eq!(p.store().phase(Phase::Lava).f32(attrs::MASS.name).expect("mass").len(), 64);
+}
+
+#[test]
+fn frame_statistics_are_guarded_too() {
+    volcano_stages::link();
+    let build = |what: &str| {
+        let text = PIPELINE.replace("WHAT", what);
+        volcano_io::parse("access.toml", &text).and_then(|l| l.build(Some(1))).expect("builds").0
+    };
+    let mut p = build("stats");
+    p.step().expect("its steps stay within the declarations");
+    match p.stats() {
+        Err(RunError::Undeclared { source, .. }) => {
+            assert_eq!((source.stage.as_str(), source.target.as_str()), ("sneaky", "lava.mass"))
+        }
+        other => panic!("expected an undeclared-access error, got {other:?}"),
+    }
+    let mut p = build("declared");
+    assert_eq!(p.stats().expect("stats").extra["sneaked"], 0.0);
 }

@@ -320,8 +320,8 @@ mountain = "insulated"
     }
     eprintln!("remelted {remelted} block particles (melt events {melted}), {held} held solid in the band");
     // The frame statistics carry the same three counts.
-    let stats = p.stats();
     let band = t.iter().filter(|v| f64::from(**v) > T_SOLIDIFY && f64::from(**v) < T_MELT).count() as f64;
+    let stats = p.stats().expect("statistics");
     assert_eq!(stats.extra["lava_intermediate"], band);
     assert_eq!(stats.extra["lava_fluid"] + stats.extra["lava_intermediate"] + stats.extra["lava_solid"], 4000.0);
     assert!(remelted >= 100 && melted >= remelted as f64, "a real remelting: {remelted}");

@@ -394,7 +394,7 @@ impl Run<'_, '_> {
         } else {
             None
         };
-        let stats = p.stats();
+        let stats = p.stats().map_err(|source| RunStop::Run { source, step: p.step_index() })?;
         let row = self.book.row(p, index, &stats, record.as_ref());
         let mut frame = Frame { index, cause, frames_written, next_frame, record, stats, row };
         let mut events = Vec::new();

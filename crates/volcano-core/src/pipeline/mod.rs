@@ -287,12 +287,17 @@ impl Pipeline {
             .fold(0.0f32, f32::max)
     }
 
-    /// Scene statistics of the current state, with the statistics the stages contribute.
-    pub fn stats(&self) -> SceneStats {
+    /// Scene statistics of the current state, with the statistics the stages contribute (each stage's
+    /// `frame_stats` with its access guard armed, like its steps).
+    pub fn stats(&mut self) -> Result<SceneStats, RunError> {
         let mut s = SceneStats::compute(&self.store, &self.scene, self.time_s, self.step);
-        for slot in &self.slots {
-            s.extra.extend(slot.entry.stage.frame_stats(&self.store, &self.scene));
+        let Pipeline { slots, store, resources, scene, time_s, step, .. } = self;
+        for slot in slots.iter_mut() {
+            let extra = slot
+                .guarded(store, resources, |slot, store, _| slot.entry.stage.frame_stats(store, scene))
+                .map_err(|source| RunError::Undeclared { step: *step, time_s: *time_s, source })?;
+            s.extra.extend(extra);
         }
-        s
+        Ok(s)
     }
 }

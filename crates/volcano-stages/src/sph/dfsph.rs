@@ -61,7 +61,7 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::sph::solver::{FluidColumns, density_report, iterative_checks, solver_reads};
+use crate::sph::solver::{FluidColumns, density_report, iterative_checks};
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
@@ -346,19 +346,7 @@ fn solve(
 #[typetag::serde(name = "dfsph")]
 impl Stage for Dfsph {
     fn accesses(&self) -> Vec<Access> {
-        let mut v = solver_reads();
-        v.extend([
-            Access::read(Phase::Lava, attrs::ACCELERATION),
-            Access::write(Phase::Lava, attrs::DENSITY),
-            Access::write(Phase::Lava, attrs::PRESSURE),
-            Access::write(Phase::Lava, attrs::ACCELERATION),
-            Access::write(Phase::Lava, KAPPA),
-            Access::write(Phase::Lava, KAPPA_V),
-        ]);
-        if self.solid_lava {
-            v.push(Access::read(Phase::Lava, attrs::STATE));
-        }
-        v
+        crate::sph::solver::iterative_solver_accesses(self.solid_lava, &[KAPPA, KAPPA_V])
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {

@@ -52,7 +52,7 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::sph::solver::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity, solver_reads};
+use crate::sph::solver::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity};
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 /// `type = "pcisph"`.
@@ -113,17 +113,7 @@ pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f3
 #[typetag::serde(name = "pcisph")]
 impl Stage for Pcisph {
     fn accesses(&self) -> Vec<Access> {
-        let mut v = solver_reads();
-        v.extend([
-            Access::read(Phase::Lava, attrs::ACCELERATION),
-            Access::write(Phase::Lava, attrs::DENSITY),
-            Access::write(Phase::Lava, attrs::PRESSURE),
-            Access::write(Phase::Lava, attrs::ACCELERATION),
-        ]);
-        if self.solid_lava {
-            v.push(Access::read(Phase::Lava, attrs::STATE));
-        }
-        v
+        crate::sph::solver::iterative_solver_accesses(self.solid_lava, &[])
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {

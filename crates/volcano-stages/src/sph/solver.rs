@@ -223,6 +223,24 @@ pub fn solver_reads() -> Vec<Access> {
     ]
 }
 
+/// The accesses of an iterative (incompressible) solver, PCISPH or DFSPH: [`solver_reads`], the other forces'
+/// acceleration (read for the prediction), density, pressure and the acceleration written, `lava.state` when
+/// solid lava is pinned, and the solver's own columns.
+pub fn iterative_solver_accesses(solid_lava: bool, own: &[volcano_core::AttrDef]) -> Vec<Access> {
+    let mut v = solver_reads();
+    v.extend([
+        Access::read(Phase::Lava, attrs::ACCELERATION),
+        Access::write(Phase::Lava, attrs::DENSITY),
+        Access::write(Phase::Lava, attrs::PRESSURE),
+        Access::write(Phase::Lava, attrs::ACCELERATION),
+    ]);
+    v.extend(own.iter().map(|&a| Access::write(Phase::Lava, a)));
+    if solid_lava {
+        v.push(Access::read(Phase::Lava, attrs::STATE));
+    }
+    v
+}
+
 /// Solid lava (Algorithm 1) held in place: per particle whether it is pinned, when `solid_lava` is on (the
 /// solvers then read `lava.state`). A pinned particle keeps its position in the solver's prediction and gets no
 /// velocity change, but it is in every density sum and its own pressure pushes the fluid: solid lava acts as a
