@@ -68,6 +68,10 @@ enum Command {
     /// Run a pipeline (the embedded default when no file is given) and write run.mcap to the output folder.
     Run {
         file: Option<PathBuf>,
+        /// Override a key of the pipeline: `solver=dfsph`, `dt=1e-3`, `scene.spacing_m=0.02`, `STAGE.KEY=VALUE`
+        /// (the keys of `sweep`; repeatable). The log and checkpoints keep the resulting pipeline.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         #[command(flatten)]
         args: RunArgs,
     },
@@ -193,9 +197,14 @@ fn error_text(e: &anyhow::Error) -> String {
 fn real_main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
-        Command::Run { file, args } => {
+        Command::Run { file, sets, args } => {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
             let opts = args.options(volcano_run::default_out_dir(&input))?;
+            let settings = sets
+                .iter()
+                .map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg))
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let input = volcano_run::with_settings(&input, &settings)?;
             let interrupt = interrupt_flag()?;
             let mut progress = Progress::new(!args.quiet);
             report(volcano_run::run_with(&input, &opts, &interrupt, &mut [&mut progress]))

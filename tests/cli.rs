@@ -140,6 +140,47 @@ fn run_writes_the_log_refuses_to_overwrite_and_inspect_reads_it() {
     assert!(text.contains("event: finished"), "{text}");
 }
 
+/// `run --set` overrides keys of the file (one file serves every size); the log keeps the resulting pipeline; a
+/// key that applies to nothing, or a bad value, is refused before anything is written.
+#[test]
+fn run_set_overrides_keys_and_refuses_what_does_not_apply() {
+    let dir = temp_dir("cli-set");
+    let b = repo().join("pipelines/ballistic.toml");
+    let b = b.to_str().expect("path");
+    let args = ["run", b, "--quiet", "--out", "o", "--set", "scene.end_time_s=0.04", "--set", "scene.spacing_m=0.04"];
+    let out = volcano().args(args).current_dir(&dir).output().expect("run");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("to t = 0.0400 s"), "{text}");
+    let log = dir.join("o/run.mcap");
+    let meta = volcano_io::inspect(&log).expect("log").metadata;
+    assert_eq!(meta["pipeline_file"], format!("{b} [scene.end_time_s=0.04 scene.spacing_m=0.04]"));
+    assert!(meta["pipeline_text"].contains("spacing_m = 0.04"), "{}", meta["pipeline_text"]);
+    // 0.2 m / 0.04 m = 5 particles per axis instead of 10.
+    let p = volcano_run::build(
+        &volcano_run::PipelineInput::Text { name: "t".into(), text: meta["pipeline_text"].clone() },
+        Some(1),
+    )
+    .expect("the logged pipeline builds")
+    .0;
+    assert_eq!(p.store().phase(volcano_core::Phase::Lava).len(), 125);
+    let before = std::fs::read(&log).expect("log");
+    for (set, needle) in [
+        ("wcsph.stiffness_pa=3", "--set wcsph.stiffness_pa=3: no stage of this pipeline takes it"),
+        ("scene.spacing_m=abc", "spacing"),
+        ("nokey", "expected KEY=VALUE"),
+    ] {
+        let out = volcano()
+            .args(["run", b, "--quiet", "--out", "o", "--force", "--set", set])
+            .current_dir(&dir)
+            .output()
+            .expect("run");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success() && err.contains(needle), "{set}: {err}");
+    }
+    assert_eq!(std::fs::read(&log).expect("log"), before, "a refused run writes nothing");
+}
+
 #[cfg(unix)]
 #[test]
 fn ctrl_c_stops_the_run_with_a_finished_log() {

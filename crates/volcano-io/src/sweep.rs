@@ -102,6 +102,19 @@ pub fn parse_set(arg: &str) -> Result<Axis, String> {
     Ok(Axis { key: key.to_string(), values })
 }
 
+/// One `--set KEY=VALUE` of `volcano run`: a single value (arrays and inline tables as TOML, `[0.0, 1.0]`).
+pub fn parse_setting(arg: &str) -> Result<(String, toml::Value), String> {
+    let (key, value) = arg.split_once('=').ok_or_else(|| format!("--set {arg}: expected KEY=VALUE"))?;
+    let (key, value) = (key.trim(), value.trim());
+    if key.is_empty() || OPTIONS.contains(&key) {
+        return Err(format!("--set {arg}: `{key}` is not a pipeline key"));
+    }
+    if value.is_empty() {
+        return Err(format!("--set {arg}: an empty value"));
+    }
+    Ok((key.to_string(), parse_value(value)))
+}
+
 fn parse_value(text: &str) -> toml::Value {
     toml::from_str::<toml::Table>(&format!("v = {text}"))
         .ok()

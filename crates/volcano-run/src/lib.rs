@@ -118,6 +118,8 @@ pub enum RunFailure {
     Restore { path: PathBuf, message: String },
     #[error("{message}; the run log is complete in {}", .log_path.display())]
     Sink { message: String, log_path: PathBuf },
+    #[error("{file}: {message}")]
+    Settings { file: String, message: String },
 }
 
 impl RunFailure {
@@ -139,6 +141,27 @@ impl RunFailure {
             },
         }
     }
+}
+
+/// The pipeline with `settings` applied (`volcano run --set KEY=VALUE`, the keys of a sweep: `solver`, `dt`,
+/// `scene.KEY`, `STAGE.KEY`), so one file serves every size or variant. The base file must load as it is (its
+/// errors name its own lines); every setting must apply to it. The result is named `FILE [KEY=VALUE ...]`, and
+/// its text (what the log and checkpoints keep) is the file with the settings in.
+pub fn with_settings(input: &PipelineInput, settings: &[(String, toml::Value)]) -> Result<PipelineInput, RunFailure> {
+    if settings.is_empty() {
+        return Ok(input.clone());
+    }
+    let base = input.load()?;
+    let (file, text) = (base.source.file, base.source.text);
+    let c = volcano_io::sweep::combination(&text, settings)
+        .map_err(|message| RunFailure::Settings { file: file.clone(), message })?;
+    if let Some((k, v)) = settings.iter().find(|(k, _)| !c.settings.iter().any(|(a, _)| a == k)) {
+        return Err(RunFailure::Settings {
+            file,
+            message: format!("--set {k}={}: no stage of this pipeline takes it", volcano_io::sweep::show(v)),
+        });
+    }
+    Ok(PipelineInput::Text { name: format!("{file} [{}]", c.label), text: c.text })
 }
 
 /// Builds a pipeline from its input (for `check`, `graph` and tests).
