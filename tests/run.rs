@@ -299,3 +299,25 @@ fn a_panicking_stage_is_named_and_the_log_is_finished_with_the_reason() {
         other => panic!("{other:?}"),
     }
 }
+
+/// The static mountain's grid is built once, in the setup before the first step (timed per stage and reported
+/// apart from the steps): the first step builds only the moving lava's grid, and a restore rebuilds the setup.
+#[test]
+fn the_static_boundary_grid_is_setup_not_step_time() {
+    let text = std::fs::read_to_string(repo().join("pipelines/dam_break.toml")).expect("dam break");
+    let input = PipelineInput::Text { name: "dam_break.toml".into(), text };
+    let (mut p, _) = volcano_run::build(&input, Some(1)).expect("builds");
+    let setup: Vec<&str> = p.setup_timings().iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(setup, p.stage_names(), "every stage's prepare is timed, in schedule order");
+    assert!(p.setup_timings().iter().all(|t| t.wall_s.is_finite() && t.wall_s >= 0.0));
+    for _ in 0..3 {
+        let rec = p.step().expect("step");
+        let ns = rec.stages.iter().find(|s| s.name == "neighbor_search").expect("neighbour search");
+        assert_eq!(ns.report.counters["grids_built"], 1.0, "only the lava's grid is built in a step");
+    }
+    let dir = temp_dir("setup-apart");
+    let opts = RunOptions { out_dir: dir.join("o"), threads: Some(1), max_steps: Some(2), ..Default::default() };
+    let o = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect("runs");
+    assert_eq!(o.setup.len(), o.pipeline.stage_names().len());
+    assert!(volcano_run::setup_table(&o.setup).starts_with("setup before the first step: "));
+}

@@ -210,6 +210,8 @@ pub struct RunSummary {
     /// Per step stage and per frame stage, their totals in first-run order.
     pub stages: Vec<StageTotal>,
     pub frame_stages: Vec<StageTotal>,
+    /// The one-off setup before the first step (each stage's `prepare`: static grids, volumes), per stage.
+    pub setup: Vec<StageTotal>,
 }
 
 /// Why a run stopped before its end time. Every sink was told and closed.
@@ -305,7 +307,12 @@ impl Run<'_, '_> {
             Some(r) => format!("resumed from {} at t = {t0} s, step {step0}; ", r.from),
             None => String::new(),
         };
-        let message = format!("{resumed}{} particles, stages: {}", p.store().len(), p.stage_names().join(", "));
+        let setup_s: f64 = p.setup_timings().iter().map(|t| t.wall_s).sum();
+        let message = format!(
+            "{resumed}{} particles, stages: {}; setup {setup_s:.3} s",
+            p.store().len(),
+            p.stage_names().join(", ")
+        );
         self.broadcast(&[Event { time_s: t0, step: step0, kind: EventKind::Started, message }])?;
         self.start = Instant::now();
         let every = p.scene().output_every_s;
@@ -369,6 +376,7 @@ impl Run<'_, '_> {
             state_hash,
             stages: std::mem::take(&mut self.book.step_totals),
             frame_stages: std::mem::take(&mut self.book.frame_totals),
+            setup: p.setup_timings().iter().map(|t| StageTotal { name: t.name.clone(), total_s: t.wall_s }).collect(),
         })
     }
 

@@ -84,6 +84,8 @@ pub struct RunOutcome {
     pub stages: Vec<StageTotal>,
     /// Per frame stage (surface extraction, rendering) its total over all output frames.
     pub frame_stages: Vec<StageTotal>,
+    /// The one-off setup before the first step, per stage (static grids, volumes): not in the per-step table.
+    pub setup: Vec<StageTotal>,
     /// [`Pipeline::state_hash`] at the end: equal for equal runs (same pipeline, seed and thread count).
     pub state_hash: u64,
     /// Checkpoints written, in order.
@@ -264,6 +266,7 @@ fn drive(
         wall_s: summary.wall_s,
         stages: summary.stages,
         frame_stages: summary.frame_stages,
+        setup: summary.setup,
         state_hash: summary.state_hash,
         checkpoints: checkpoints.map(|c| c.written).unwrap_or_default(),
         videos: files.videos,
@@ -293,6 +296,15 @@ pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
         if steps > 0 { 1000.0 * total / steps as f64 } else { 0.0 }
     );
     out
+}
+
+/// The one-off setup after a run's table (only the stages whose `prepare` took at least a millisecond).
+pub fn setup_table(setup: &[StageTotal]) -> String {
+    let total: f64 = setup.iter().map(|s| s.total_s).sum();
+    let shown: Vec<String> =
+        setup.iter().filter(|s| s.total_s >= 1e-3).map(|s| format!("{} {:.3} s", s.name, s.total_s)).collect();
+    let detail = if shown.is_empty() { String::new() } else { format!(" ({})", shown.join(", ")) };
+    format!("setup before the first step: {total:.3} s{detail}\n")
 }
 
 /// The table of the frame stages after a run: total and per output frame.

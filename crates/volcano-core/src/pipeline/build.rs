@@ -146,12 +146,14 @@ impl Pipeline {
             check_finite: false,
             stop_at_s: None,
             current: None,
+            setup: Vec::new(),
         };
-        let Pipeline { slots, store, resources, scene, pool, schedule, .. } = &mut p;
+        let Pipeline { slots, store, resources, scene, pool, schedule, setup, .. } = &mut p;
         for &i in &schedule.order {
-            slots[i]
+            let t = slots[i]
                 .prepare(store, resources, scene, pool)
                 .map_err(|source| BuildError::Prepare { stage: slots[i].entry.name.clone(), source })?;
+            setup.push(t);
         }
         Ok(p)
     }

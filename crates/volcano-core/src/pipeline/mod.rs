@@ -179,19 +179,22 @@ impl Slot {
         }
     }
 
-    /// The stage's `prepare`, guarded, in the pipeline's thread pool.
+    /// The stage's `prepare`, guarded, in the pipeline's thread pool; returns its timing.
     fn prepare(
         &mut self,
         store: &mut ParticleStore,
         resources: &mut Resources,
         scene: &SceneConfig,
         pool: &rayon::ThreadPool,
-    ) -> Result<(), StageError> {
+    ) -> Result<StageTiming, StageError> {
+        let start = std::time::Instant::now();
         self.guarded(store, resources, |slot, store, resources| {
             let mut ctx = SetupContext { store, resources, scene };
             pool.install(|| slot.entry.stage.prepare(&mut ctx))
         })
-        .map_err(StageError::Undeclared)?
+        .map_err(StageError::Undeclared)??;
+        let wall_s = start.elapsed().as_secs_f64();
+        Ok(StageTiming { name: self.entry.name.clone(), wall_s, report: StageReport::default() })
     }
 }
 
@@ -213,6 +216,8 @@ pub struct Pipeline {
     pub stop_at_s: Option<f64>,
     /// The stage running now (so a caller that catches a panic can name it).
     current: Option<usize>,
+    /// Each stage's `prepare` (static grids, volumes, caches), timed: the one-off setup, kept apart from the steps.
+    setup: Vec<StageTiming>,
 }
 
 /// FNV-1a 64, streamed.
@@ -255,6 +260,12 @@ impl Pipeline {
     }
     pub fn resources(&self) -> &Resources {
         &self.resources
+    }
+
+    /// The wall time of each stage's `prepare` (in schedule order) when the pipeline was built or last restored:
+    /// the one-off setup (a static mountain's grid and volumes), which is not part of any step.
+    pub fn setup_timings(&self) -> &[StageTiming] {
+        &self.setup
     }
 
     /// The name of the stage that is running (set during [`Pipeline::step`]; after a panic it names the stage

@@ -90,11 +90,13 @@ impl Pipeline {
             self.store.phase_mut(saved.phase).restore(saved.ids, saved.next_id, saved.columns)?;
         }
         self.changes = Changes::default();
-        let Pipeline { slots, store, resources, scene, pool, schedule, .. } = self;
+        let Pipeline { slots, store, resources, scene, pool, schedule, setup, .. } = self;
+        setup.clear();
         for &i in &schedule.order {
-            slots[i]
+            let t = slots[i]
                 .prepare(store, resources, scene, pool)
                 .map_err(|source| RestoreFailure::Stage { stage: slots[i].entry.name.clone(), source })?;
+            setup.push(t);
         }
         for s in state.stages {
             let slot = self.slots.iter_mut().find(|slot| slot.entry.name == s.name).expect("checked above");

@@ -1,6 +1,7 @@
 //! Neighbour search: rebuilds the uniform grid of every phase it is asked about (cell = kernel support) and
 //! the neighbour lists of each requested (query, grid) phase pair, every step. Static boundary grids are built
-//! once and reused while the boundary count does not change. Particles outside the domain are an error, or are
+//! once, before the first step (`prepare`: setup, not step time), and reused while the boundary count does not
+//! change; the `grids_built` counter says how many grids a step built. Particles outside the domain are an error, or are
 //! deleted with `outside = "remove"` (left out of this step's lists and removed at the step boundary).
 //!
 //! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
@@ -46,6 +47,27 @@ impl NeighborSearch {
     }
 }
 
+/// The grid of one phase (cell = support); the static boundary's with the mask that lets far-away queries skip
+/// it at once (it is reused for many steps).
+fn grid(ph: Phase, x: &[glam::Vec3A], skip: Option<&[bool]>, scene: &SceneConfig) -> Result<Grid, StageError> {
+    let h = scene.support_m();
+    let mut g = Grid::build(x, skip, &scene.domain(), h).map_err(|e| match e {
+        NeighborError::OutsideDomain { index, position, min, max } => StageError::Escaped {
+            phase: ph,
+            index,
+            position,
+            min,
+            max,
+            hint: " (set outside = \"remove\" to delete such particles)".into(),
+        },
+        e => StageError::Failed(format!("{ph}: {e}")),
+    })?;
+    if ph == Phase::Boundary {
+        g.compute_near_mask(h);
+    }
+    Ok(g)
+}
+
 #[typetag::serde(name = "neighbor_search")]
 impl Stage for NeighborSearch {
     fn accesses(&self) -> Vec<Access> {
@@ -75,8 +97,16 @@ impl Stage for NeighborSearch {
         p
     }
 
+    /// Builds the static boundary grid once, before the first step (so its cost shows as setup, not in the
+    /// first step), and the (empty) neighbour resource.
     fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
         ctx.resources.insert(NEIGHBORS, Neighbors::new(ctx.scene.support_m()));
+        self.grids.clear();
+        if self.phases().contains(&Phase::Boundary) {
+            let x = ctx.store.phase(Phase::Boundary).vec3(attrs::POSITION.name)?;
+            let g = grid(Phase::Boundary, x, None, ctx.scene)?;
+            self.grids.push((Phase::Boundary, x.len(), g));
+        }
         Ok(())
     }
 
@@ -84,6 +114,7 @@ impl Stage for NeighborSearch {
         let h = ctx.scene.support_m();
         let domain = ctx.scene.domain();
         let mut removed = 0usize;
+        let mut built = 0usize;
         let mut skips: Vec<(Phase, Option<Vec<bool>>)> = Vec::new();
         for ph in self.phases() {
             let x = ctx.store.phase(ph).vec3(attrs::POSITION.name)?;
@@ -101,21 +132,8 @@ impl Stage for NeighborSearch {
             // sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
             let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
             if !reuse {
-                let mut g = Grid::build(x, skip.as_deref(), &domain, h).map_err(|e| match e {
-                    NeighborError::OutsideDomain { index, position, min, max } => StageError::Escaped {
-                        phase: ph,
-                        index,
-                        position,
-                        min,
-                        max,
-                        hint: " (set outside = \"remove\" to delete such particles)".into(),
-                    },
-                    e => StageError::Failed(format!("{ph}: {e}")),
-                })?;
-                if ph == Phase::Boundary {
-                    // Reused for many steps: worth a mask that lets far-away queries skip the grid at once.
-                    g.compute_near_mask(h);
-                }
+                built += 1;
+                let g = grid(ph, x, skip.as_deref(), ctx.scene)?;
                 self.grids.retain(|(p, _, _)| *p != ph);
                 self.grids.push((ph, x.len(), g));
             }
@@ -132,7 +150,10 @@ impl Stage for NeighborSearch {
             pairs += list.pairs();
             nb.insert(q, g, list);
         }
-        Ok(StageReport::default().counter("pairs", pairs as f64).counter("removed_outside", removed as f64))
+        Ok(StageReport::default()
+            .counter("pairs", pairs as f64)
+            .counter("removed_outside", removed as f64)
+            .counter("grids_built", built as f64))
     }
 }
 
