@@ -77,3 +77,64 @@ fn ply_and_vtk_carry_the_logged_particles() {
         other => panic!("a missing frame must be an error: {other:?}"),
     }
 }
+
+/// A phase that does not change (the tray of the smoke plume) is logged once, at the first frame; every frame
+/// still exports it whole from that snapshot. A phase that moves is logged at every frame.
+#[test]
+fn a_static_phase_is_logged_once_and_every_frame_exports_it() {
+    let text = std::fs::read_to_string(repo().join("pipelines/smoke_plume.toml")).expect("read").replacen(
+        "end_time_s = 3.0",
+        "end_time_s = 0.1",
+        1,
+    );
+    let out = temp_dir("export-static");
+    let o = run_text("smoke_plume.toml", &text, &out).expect("run");
+    let meta = volcano_io::run_log::read_metadata(&o.log_path).expect("metadata");
+    assert_eq!(meta["particles"], "on_change");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats").len();
+    assert!(frames >= 3, "{frames} frames");
+    let count =
+        |phase: &str| volcano_io::read_json(&o.log_path, &format!("/volcano/particles/{phase}")).expect("points").len();
+    assert_eq!(count("boundary"), 1);
+    assert_eq!(count("lava"), frames);
+    let last = frames - 1;
+    let files = export_frame(&o.log_path, last, Format::Ply, &out.join("ply")).expect("export");
+    let b = out.join("ply").join(format!("boundary_frame{last:04}.ply"));
+    assert!(files.contains(&b), "{files:?}");
+    let (_, n, _) = read_ply(&b);
+    assert_eq!(n, o.pipeline.store().phase(Phase::Boundary).len());
+}
+
+/// A phase that empties after it was logged gets an empty snapshot, so a later frame exports no stale particles;
+/// an unchanged phase is not written again.
+#[test]
+fn a_phase_that_empties_exports_nothing_at_later_frames() {
+    use volcano_core::{ParticleStore, SceneStats, attrs};
+    let dir = temp_dir("export-empty");
+    let path = dir.join("run.mcap");
+    let meta = volcano_io::RunMeta { pipeline_file: "t".into(), pipeline_text: String::new(), seed: 0, threads: 1 };
+    let mut log = volcano_io::RunLog::create(&path, &meta).expect("log");
+    let mut store = ParticleStore::new();
+    let smoke = store.phase_mut(Phase::Smoke);
+    smoke.ensure(&attrs::POSITION).expect("position");
+    smoke.push_default(5);
+    for (frame, keep) in [(0u64, true), (1, true), (2, false), (3, false)] {
+        if !keep {
+            let n = store.phase(Phase::Smoke).len();
+            store.phase_mut(Phase::Smoke).retain_mask(&vec![false; n]);
+        }
+        let t = 0.1 * frame as f64;
+        log.log_stats(frame, &SceneStats { time_s: t, step: frame, ..Default::default() }).expect("stats");
+        log.log_particles(t, &store).expect("particles");
+    }
+    log.finish().expect("finish");
+    let snaps = volcano_io::read_json(&path, "/volcano/particles/smoke").expect("points");
+    assert_eq!(snaps.len(), 2, "written at frame 0 and when it emptied at frame 2");
+    assert_eq!(snaps[1]["data"], "");
+    let files = export_frame(&path, 1, Format::Ply, &dir.join("f1")).expect("frame 1 has the smoke");
+    assert_eq!(read_ply(&files[0]).1, 5);
+    match export_frame(&path, 3, Format::Ply, &dir.join("f3")) {
+        Err(ExportError::NoParticles { .. }) => {}
+        other => panic!("frame 3 has no particles: {other:?}"),
+    }
+}

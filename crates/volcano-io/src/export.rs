@@ -1,4 +1,5 @@
-//! Particle snapshots out of a run log, for other tools: frame N of every phase logged at it as a binary PLY
+//! Particle snapshots out of a run log, for other tools: frame N of every phase (its latest snapshot at or before
+//! the frame: a phase is logged when it changes) as a binary PLY
 //! (little endian: opens in Blender, ParaView, MeshLab, CloudCompare) or a legacy VTK file (ParaView, VisIt),
 //! with the position, the particle id and every exported attribute (vectors as `name_x`, `name_y`, `name_z` in
 //! PLY, as VTK vectors in VTK). Frames are the run's output frames, numbered from 0 (t = 0) like the statistics.
@@ -173,11 +174,22 @@ pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) ->
     let t_ns = (time_s.max(0.0) * 1e9).round() as u64;
     std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
     let mut written = Vec::new();
+    // Logs that write a phase when it changed (`particles = on_change`): its state at frame N is its latest
+    // snapshot at or before N (an empty one: no file). Older logs have a snapshot at every frame.
+    let on_change = crate::run_log::read_metadata(log)?.get("particles").is_some_and(|v| v == "on_change");
     for phase in ["lava", "boundary", "smoke"] {
         let msgs = read_json(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
-        let Some(msg) = msgs.iter().find(|m| timestamp_ns(m).is_some_and(|t| t.abs_diff(t_ns) <= 1)) else {
+        let at = |m: &&serde_json::Value| match timestamp_ns(m) {
+            Some(t) if on_change => t <= t_ns + 1,
+            Some(t) => t.abs_diff(t_ns) <= 1,
+            None => false,
+        };
+        let Some(msg) = msgs.iter().rev().find(at) else {
             continue;
         };
+        if msg["data"].as_str().is_some_and(str::is_empty) {
+            continue;
+        }
         let snap = parse(log, phase, msg)?;
         let (path, bytes) = match format {
             Format::Ply => (out_dir.join(format!("{phase}_frame{frame:04}.ply")), ply(&snap)),

@@ -2,7 +2,10 @@
 //! * `/volcano/steps` (JSON): per step the wall time and report of every stage;
 //! * `/volcano/stats` (JSON): per output frame the scene statistics;
 //! * `/volcano/particles/<phase>` (JSON, `foxglove.PointCloud`): particle snapshots at the output cadence with
-//!   position and every exported attribute the scene has, so Foxglove shows them in 3D;
+//!   position and every exported attribute the scene has, so Foxglove shows them in 3D; a phase is logged only
+//!   when its particles changed since its last snapshot (a static mountain once, at the first frame; a phase that
+//!   empties gets an empty snapshot), so a frame's state is each phase's latest snapshot at or before it
+//!   (metadata `particles = on_change`);
 //! * `/volcano/frames` (JSON): per output frame the paper's Table 2 columns (lava fluid / solid / total,
 //!   mountain and smoke counts; heat + transition, simulation and surface extraction wall time since the
 //!   previous frame), the frame stages' timings and reports, and the files written;
@@ -72,6 +75,8 @@ pub struct RunLog {
     ch_frames: u16,
     points_schema: u16,
     ch_points: BTreeMap<Phase, u16>,
+    /// Per phase the hash of its last snapshot (phases are logged when they change).
+    last_points: BTreeMap<Phase, u64>,
     seq: u32,
 }
 
@@ -79,6 +84,20 @@ impl std::fmt::Debug for RunLog {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("RunLog").field("path", &self.path).field("open", &self.writer.is_some()).finish()
     }
+}
+
+/// A 64-bit hash of a packed snapshot (its stride and bytes, eight at a time), to tell whether it changed.
+fn packed_hash(stride: usize, data: &[u8]) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64 ^ (stride as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    let mut chunks = data.chunks_exact(8);
+    for c in &mut chunks {
+        let w = u64::from_le_bytes(c.try_into().unwrap_or([0; 8]));
+        h = (h ^ w).wrapping_mul(0x100_0000_01b3).rotate_left(29);
+    }
+    for &b in chunks.remainder() {
+        h = (h ^ u64::from(b)).wrapping_mul(0x100_0000_01b3);
+    }
+    h ^ data.len() as u64
 }
 
 fn ns(time_s: f64) -> u64 {
@@ -113,6 +132,8 @@ impl RunLog {
         m.insert("seed".to_string(), meta.seed.to_string());
         m.insert("threads".to_string(), meta.threads.to_string());
         m.insert("volcano_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
+        // Snapshots are written when a phase's particles changed since its last one (see `log_particles`).
+        m.insert("particles".to_string(), "on_change".to_string());
         w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: m }).map_err(mcap_err)?;
         Ok(RunLog {
             path: path.into(),
@@ -123,6 +144,7 @@ impl RunLog {
             ch_frames,
             points_schema,
             ch_points: BTreeMap::new(),
+            last_points: BTreeMap::new(),
             seq: 0,
         })
     }
@@ -179,13 +201,18 @@ impl RunLog {
 
     /// Particle snapshots of every non-empty phase as `foxglove.PointCloud`: position as x, y, z, the id, then
     /// every exported attribute (vectors as `name_x`, `name_y`, `name_z`).
+    ///
+    /// A phase is written only when its packed particles (ids, positions, exported attributes) differ from its
+    /// last snapshot in this log (compared by a 64-bit hash of the bytes): a static mountain is written once, at
+    /// the first frame. A phase that was never written and is empty is skipped; one that empties later gets an
+    /// empty snapshot, so the latest snapshot at or before a frame is always that frame's state.
     pub fn log_particles(&mut self, time_s: f64, store: &ParticleStore) -> Result<(), LogError> {
         for phase in Phase::ALL {
             let p = store.phase(phase);
             let Ok(x) = p.vec3(attrs::POSITION.name) else {
                 continue;
             };
-            if p.is_empty() {
+            if p.is_empty() && !self.last_points.contains_key(&phase) {
                 continue;
             }
             let mut fields = vec![
@@ -243,6 +270,11 @@ impl RunLog {
                     }
                 }
             }
+            let hash = packed_hash(stride, &data);
+            if self.last_points.get(&phase) == Some(&hash) {
+                continue;
+            }
+            self.last_points.insert(phase, hash);
             let t = ns(time_s);
             let msg = json!({
                 "timestamp": {"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000},
@@ -336,6 +368,32 @@ pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Log
 }
 
 /// Reads a log's summary, metadata, per-stage totals and events.
+/// The metadata records of a log (its `pipeline` record: file, text, seed, threads, version, static phases).
+pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    let summary = mcap::Summary::read(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })?;
+    let summary = summary.ok_or_else(|| LogError::Format {
+        path: path.into(),
+        message: "no summary section: the log was not finished".into(),
+    })?;
+    Ok(metadata_of(&bytes, &summary))
+}
+
+fn metadata_of(bytes: &[u8], summary: &mcap::Summary) -> BTreeMap<String, String> {
+    let mut metadata = BTreeMap::new();
+    for idx in &summary.metadata_indexes {
+        let start = idx.offset as usize;
+        let end = start + idx.length as usize;
+        if let Some(rec) = bytes.get(start..end)
+            && rec.len() > 9
+            && let Ok(mcap::records::Record::Metadata(m)) = mcap::read::parse_record(rec[0], &rec[9..])
+        {
+            metadata.extend(m.metadata);
+        }
+    }
+    metadata
+}
+
 pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
     let mcap_err = |source| LogError::Mcap { path: path.into(), source };
@@ -355,17 +413,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
         })
         .collect();
     channels.sort_by(|a, b| a.topic.cmp(&b.topic));
-    let mut metadata = BTreeMap::new();
-    for idx in &summary.metadata_indexes {
-        let start = idx.offset as usize;
-        let end = start + idx.length as usize;
-        if let Some(rec) = bytes.get(start..end)
-            && rec.len() > 9
-            && let Ok(mcap::records::Record::Metadata(m)) = mcap::read::parse_record(rec[0], &rec[9..])
-        {
-            metadata.extend(m.metadata);
-        }
-    }
+    let metadata = metadata_of(&bytes, &summary);
     let mut stages: Vec<StageTime> = Vec::new();
     let mut steps = 0;
     for rec in read_json(path, TOPIC_STEPS)? {
