@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use volcano_core::run::{Event, EventKind, Frame, Sink, SinkError};
 use volcano_core::{Pipeline, StepRecord};
+use volcano_io::sinks::CheckpointCadence;
 use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
 #[derive(Parser)]
@@ -36,10 +37,11 @@ struct RunArgs {
     /// Stop after this many steps.
     #[arg(long)]
     max_steps: Option<u64>,
-    /// Write a checkpoint into <out>/checkpoints at the first output frame at or after every multiple of this
-    /// simulated time (s).
-    #[arg(long, value_name = "SECONDS")]
-    checkpoint_every: Option<f64>,
+    /// Write a checkpoint into <out>/checkpoints: a plain number is simulated seconds (at the first output frame
+    /// at or after every multiple of it: 0.5), a number with a unit is wall-clock time (at the first output frame
+    /// after every interval: 90s, 30min, 2h).
+    #[arg(long, value_name = "T")]
+    checkpoint_every: Option<String>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -47,18 +49,23 @@ struct RunArgs {
 
 impl RunArgs {
     fn options(&self, default_out: PathBuf) -> anyhow::Result<RunOptions> {
-        if let Some(t) = self.checkpoint_every
-            && !(t.is_finite() && t > 0.0)
-        {
-            anyhow::bail!("--checkpoint-every must be a positive number of seconds, not {t}");
-        }
+        let cadence = match &self.checkpoint_every {
+            Some(t) => Some(CheckpointCadence::parse(t).map_err(anyhow::Error::msg)?),
+            None => None,
+        };
+        let (checkpoint_every_s, checkpoint_every_wall_s) = match cadence {
+            Some(CheckpointCadence::Simulated(t)) => (Some(t), None),
+            Some(CheckpointCadence::Wall(t)) => (None, Some(t)),
+            None => (None, None),
+        };
         Ok(RunOptions {
             out_dir: self.out.clone().unwrap_or(default_out),
             threads: self.threads,
             force: self.force,
             check_finite: self.check_finite,
             max_steps: self.max_steps,
-            checkpoint_every_s: self.checkpoint_every,
+            checkpoint_every_s,
+            checkpoint_every_wall_s,
         })
     }
 }
@@ -332,9 +339,10 @@ impl Sink for Progress {
             return Ok(());
         }
         let b = indicatif::ProgressBar::new((p.scene().end_time_s * 1000.0).ceil() as u64);
-        let style = indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% {msg}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> ");
+        let style =
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% ETA {eta} {msg}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                .progress_chars("=> ");
         b.set_style(style);
         self.bar = Some(b);
         self.start = std::time::Instant::now();

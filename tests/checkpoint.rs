@@ -76,6 +76,41 @@ fn a_resumed_fountain_equals_the_uninterrupted_run() {
     every_resume_matches(&reference, "fountain");
 }
 
+/// Checkpoints on a wall-clock cadence (`--checkpoint-every 30min`) land on output frames too and resume bit
+/// for bit. With an interval shorter than any frame, every output frame but the last gets one.
+#[test]
+fn wall_clock_checkpoints_land_on_frames_and_resume_bit_for_bit() {
+    let text = std::fs::read_to_string(repo().join("pipelines/fountain.toml")).expect("read");
+    let input = PipelineInput::Text { name: "fountain.toml".into(), text };
+    let opts = RunOptions { checkpoint_every_wall_s: Some(1e-9), ..options(&temp_dir("ckpt-wall"), None) };
+    let reference = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect("run");
+    assert_eq!(
+        reference.checkpoints.len() as u64,
+        reference.frames - 2,
+        "every output frame but the first and the last"
+    );
+    every_resume_matches(&reference, "wall");
+    assert_eq!(
+        volcano_io::sinks::CheckpointCadence::parse("30min"),
+        Ok(volcano_io::sinks::CheckpointCadence::Wall(1800.0))
+    );
+    assert_eq!(
+        volcano_io::sinks::CheckpointCadence::parse("2h"),
+        Ok(volcano_io::sinks::CheckpointCadence::Wall(7200.0))
+    );
+    assert_eq!(
+        volcano_io::sinks::CheckpointCadence::parse("90s"),
+        Ok(volcano_io::sinks::CheckpointCadence::Wall(90.0))
+    );
+    assert_eq!(
+        volcano_io::sinks::CheckpointCadence::parse("0.5"),
+        Ok(volcano_io::sinks::CheckpointCadence::Simulated(0.5))
+    );
+    for bad in ["0", "-1s", "abc", "10 days", ""] {
+        assert!(volcano_io::sinks::CheckpointCadence::parse(bad).is_err(), "{bad}");
+    }
+}
+
 /// The same pipeline, seed and thread count give the same state hash, run after run; the hash of each solver is
 /// pinned in `tests/golden/state_hashes.txt`. A change that alters the numerics changes these on purpose: rerun
 /// with `VOLCANO_BLESS=1` to write the new hashes, and say why in the commit.

@@ -240,7 +240,7 @@ fn resume_from_the_cli_prints_the_uninterrupted_hash() {
     let bad = volcano().args(["run", "pipelines/fountain.toml", "--checkpoint-every=0"]).current_dir(repo()).output();
     let bad = bad.expect("run");
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("--checkpoint-every must be a positive"));
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("--checkpoint-every 0: must be positive"));
 }
 
 /// `volcano surface` meshes a particle file like splashsurf would (same parameters), carries the temperature

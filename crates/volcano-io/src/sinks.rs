@@ -138,40 +138,103 @@ fn encode_video(out_dir: &Path, stage: &str, fps: f64) -> Result<Option<PathBuf>
     }
 }
 
-/// Checkpoints at the first output frame at or after every multiple of `every_s` simulated seconds, as
-/// `<out>/checkpoints/step-NNNNNNNN.ckpt` (none at the end time: the run is complete there).
+/// How often a run writes checkpoints.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum CheckpointCadence {
+    /// At the first output frame at or after every multiple of this simulated time, s (the same frames in every
+    /// run of the pipeline).
+    Simulated(f64),
+    /// At the first output frame after every this much wall-clock time, s (for long runs under a time limit).
+    Wall(f64),
+}
+
+impl CheckpointCadence {
+    /// `--checkpoint-every`: a plain number is simulated seconds (`0.5`); with a unit it is wall-clock time
+    /// (`90s`, `30min`, `2h`).
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let t = text.trim();
+        let (number, scale) = match t {
+            _ if t.ends_with("min") => (&t[..t.len() - 3], Some(60.0)),
+            _ if t.ends_with('h') => (&t[..t.len() - 1], Some(3600.0)),
+            _ if t.ends_with('s') => (&t[..t.len() - 1], Some(1.0)),
+            _ => (t, None),
+        };
+        let v: f64 = number.trim().parse().map_err(|_| {
+            format!("--checkpoint-every {text}: expected simulated seconds (0.5) or a wall time (90s, 30min, 2h)")
+        })?;
+        if !(v.is_finite() && v > 0.0) {
+            return Err(format!("--checkpoint-every {text}: must be positive"));
+        }
+        Ok(match scale {
+            None => CheckpointCadence::Simulated(v),
+            Some(k) => CheckpointCadence::Wall(v * k),
+        })
+    }
+}
+
+/// Checkpoints on a [`CheckpointCadence`], as `<out>/checkpoints/step-NNNNNNNN.ckpt` (none at the end time: the
+/// run is complete there).
 #[derive(Debug)]
 pub struct CheckpointSink {
     dir: PathBuf,
-    every_s: f64,
+    cadence: CheckpointCadence,
     source: PipelineSource,
+    /// Simulated cadence: the index k of the next multiple due. Wall cadence: the start and the next due time.
     next_k: Option<u64>,
+    wall: Option<(std::time::Instant, f64)>,
     /// Checkpoints written, in order.
     pub written: Vec<PathBuf>,
 }
 
 impl CheckpointSink {
-    pub fn new(out_dir: &Path, every_s: f64, source: &PipelineSource) -> Self {
+    pub fn new(out_dir: &Path, cadence: CheckpointCadence, source: &PipelineSource) -> Self {
         CheckpointSink {
             dir: out_dir.join("checkpoints"),
-            every_s,
+            cadence,
             source: source.clone(),
             next_k: None,
+            wall: None,
             written: Vec::new(),
+        }
+    }
+
+    /// Whether a checkpoint is due at this output frame (and advances the cadence when it is).
+    fn due(&mut self, p: &Pipeline) -> bool {
+        match self.cadence {
+            CheckpointCadence::Simulated(t) => {
+                let Some(next_k) = self.next_k.as_mut() else { return false };
+                if p.time_s() < *next_k as f64 * t - 1e-9 * t {
+                    return false;
+                }
+                while *next_k as f64 * t <= p.time_s() + 1e-9 * t {
+                    *next_k += 1;
+                }
+                true
+            }
+            CheckpointCadence::Wall(every) => {
+                let Some((start, next)) = self.wall.as_mut() else { return false };
+                let elapsed = start.elapsed().as_secs_f64();
+                if elapsed < *next {
+                    return false;
+                }
+                *next = elapsed + every;
+                true
+            }
         }
     }
 }
 
 impl Sink for CheckpointSink {
     fn on_start(&mut self, p: &Pipeline) -> Result<(), SinkError> {
-        self.next_k = Some((p.time_s() / self.every_s + 1e-9).floor() as u64 + 1);
+        match self.cadence {
+            CheckpointCadence::Simulated(t) => self.next_k = Some((p.time_s() / t + 1e-9).floor() as u64 + 1),
+            CheckpointCadence::Wall(every) => self.wall = Some((std::time::Instant::now(), every)),
+        }
         Ok(())
     }
 
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, events: &mut Vec<Event>) -> Result<(), SinkError> {
-        let t = self.every_s;
-        let Some(next_k) = self.next_k.as_mut() else { return Ok(()) };
-        if frame.cause != FrameCause::Output || p.finished() || p.time_s() < *next_k as f64 * t - 1e-9 * t {
+        if frame.cause != FrameCause::Output || p.finished() || !self.due(p) {
             return Ok(());
         }
         let path = self.dir.join(format!("step-{:08}.ckpt", p.step_index()));
@@ -194,9 +257,6 @@ impl Sink for CheckpointSink {
             message: path.display().to_string(),
         });
         self.written.push(path);
-        while *next_k as f64 * t <= p.time_s() + 1e-9 * t {
-            *next_k += 1;
-        }
         Ok(())
     }
 }

@@ -16,7 +16,7 @@ use volcano_io::checkpoint::CheckpointError;
 use volcano_io::frame_files::FrameFileError;
 use volcano_io::pipeline_file::{LoadedPipeline, PipelineFileError, PipelineSource};
 use volcano_io::run_log::{LogError, RunLog, RunMeta};
-use volcano_io::sinks::{CheckpointSink, FrameFilesSink, LogSink};
+use volcano_io::sinks::{CheckpointCadence, CheckpointSink, FrameFilesSink, LogSink};
 
 pub use volcano_core::run::StageTotal;
 
@@ -71,6 +71,9 @@ pub struct RunOptions {
     pub max_steps: Option<u64>,
     /// Write a checkpoint at the first output frame at or after every multiple of this simulated time, s.
     pub checkpoint_every_s: Option<f64>,
+    /// Instead, at the first output frame after every this much wall-clock time, s (long runs under a time
+    /// limit); it takes precedence over `checkpoint_every_s`.
+    pub checkpoint_every_wall_s: Option<f64>,
 }
 
 /// What a run produced.
@@ -246,8 +249,13 @@ fn drive(
     };
     let mut log = LogSink::new(RunLog::create(&log_path, &meta)?);
     let mut files = FrameFilesSink::new(&opts.out_dir, pipeline.scene().output_every_s);
-    let mut checkpoints =
-        opts.checkpoint_every_s.filter(|t| *t > 0.0).map(|t| CheckpointSink::new(&opts.out_dir, t, source));
+    let cadence =
+        match (opts.checkpoint_every_wall_s.filter(|t| *t > 0.0), opts.checkpoint_every_s.filter(|t| *t > 0.0)) {
+            (Some(w), _) => Some(CheckpointCadence::Wall(w)),
+            (None, Some(t)) => Some(CheckpointCadence::Simulated(t)),
+            (None, None) => None,
+        };
+    let mut checkpoints = cadence.map(|c| CheckpointSink::new(&opts.out_dir, c, source));
     let loop_opts = volcano_core::run::RunOptions { check_finite: opts.check_finite, max_steps: opts.max_steps };
     let summary = {
         let mut sinks: Vec<&mut dyn Sink> = vec![&mut files, &mut log];
