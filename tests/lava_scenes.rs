@@ -124,3 +124,36 @@ fn smoke_plume_rises_and_expires() {
     assert!(mean_y > 0.3, "the smoke rises above the tray: mean height {mean_y} m");
     assert!(removed > 0 && age.iter().all(|&a| a <= 2.0 + 1e-6), "smoke older than 2 s is deleted");
 }
+
+/// `lava_block_scale.toml` (the scene for measuring cost at a size): the block on the summit slumps and flows
+/// down the flanks, and cools against the rock: a flowing, cooling lava, not a uniformly falling block.
+#[test]
+fn the_lava_block_on_the_summit_flows_down_and_cools() {
+    let text = std::fs::read_to_string(repo().join("pipelines/lava_block_scale.toml")).expect("read");
+    let text = text.replacen("end_time_s = 2.0", "end_time_s = 0.6", 1);
+    let o = run_text("lava_block_scale.toml", &text, &temp_dir("lava-block")).expect("run");
+    let lava = o.pipeline.store().phase(Phase::Lava);
+    let (x, t) = (lava.vec3("position").expect("x"), lava.f32("temperature").expect("T"));
+    let radius = x.iter().map(|p| (p.x * p.x + p.z * p.z).sqrt()).fold(0.0f32, f32::max);
+    let lowest = x.iter().map(|p| p.y).fold(f32::INFINITY, f32::min);
+    let mean_t = t.iter().map(|&v| f64::from(v)).sum::<f64>() / t.len() as f64;
+    let coldest = t.iter().copied().fold(f32::INFINITY, f32::min);
+    // Height above the hill h(r) = exp(-r^2 / (2 * 0.7^2)) m: the lava runs on the rock, it does not fly.
+    let above =
+        x.iter().map(|p| p.y - (-(p.x * p.x + p.z * p.z) / (2.0 * 0.49)).exp()).fold(f32::NEG_INFINITY, f32::max);
+    eprintln!(
+        "{} lava: radius {radius:.3} m, lowest {lowest:.3} m, highest above the rock {above:.3} m, mean T {mean_t:.1} K, \
+         coldest {coldest:.1} K",
+        x.len()
+    );
+    // Measured at 0.6 s: radius 1.01 m (0.42 at the start, what a falling block keeps), lowest 0.43 m (1.03 at
+    // the start; the hill is 0.36 m high at r = 1 m), at most 0.18 m above the rock (the block was 0.33 m above
+    // the summit), mean 1356 K and coldest 1188 K (1450 K at the start, the rock at 600 K).
+    assert!(radius > 0.8, "the lava spreads over the flanks: radius {radius} m");
+    assert!(lowest < 0.6, "the lava runs down: lowest {lowest} m");
+    assert!(above < 0.25, "a sheet on the rock, no spray: {above} m above it");
+    assert!(
+        (1200.0..1420.0).contains(&mean_t) && coldest < 1300.0,
+        "it cools against the rock: {mean_t} K, {coldest} K"
+    );
+}
