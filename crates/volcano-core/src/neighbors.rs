@@ -353,27 +353,34 @@ impl NeighborList {
     /// [`Self::transpose`] restricted to the grid particles that some query has as a neighbour: row k of the
     /// result belongs to grid particle `active[k]` (ascending), with its queries in query order. Returns the
     /// lists and `active`. For a large static set of which only a band takes part (walls near the fluid).
+    ///
+    /// Cost by what moves: when the grid set is much larger than the pairs (a 3M-particle mountain under a small
+    /// flow), the active rows come from sorting the pairs' grid indices (O(pairs log pairs)) instead of arrays
+    /// over the whole grid set (O(grid rows)); both give the same lists.
     pub fn transpose_active(&self, grid_rows: usize) -> (NeighborList, Vec<u32>) {
-        let mut count = vec![0u32; grid_rows];
-        for &j in &self.indices {
-            count[j as usize] += 1;
-        }
-        let active: Vec<u32> = (0..grid_rows as u32).filter(|&j| count[j as usize] > 0).collect();
-        let mut row_of = vec![u32::MAX; grid_rows];
+        let pairs = self.indices.len();
+        let (active, len): (Vec<u32>, Vec<u32>) = if grid_rows > 8 * pairs.max(1) {
+            let mut all = self.indices.clone();
+            all.par_sort_unstable();
+            all.chunk_by(|a, b| a == b).map(|run| (run[0], run.len() as u32)).unzip()
+        } else {
+            let mut count = vec![0u32; grid_rows];
+            for &j in &self.indices {
+                count[j as usize] += 1;
+            }
+            (0..grid_rows as u32).filter(|&j| count[j as usize] > 0).map(|j| (j, count[j as usize])).unzip()
+        };
         let mut start = Vec::with_capacity(active.len());
-        let mut len = Vec::with_capacity(active.len());
         let mut at = 0u32;
-        for (k, &j) in active.iter().enumerate() {
-            row_of[j as usize] = k as u32;
+        for &l in &len {
             start.push(at);
-            len.push(count[j as usize]);
-            at += count[j as usize];
+            at += l;
         }
         let mut fill = start.clone();
         let mut indices = vec![0u32; at as usize];
         for i in 0..self.rows() {
             for &j in self.of(i) {
-                let k = row_of[j as usize] as usize;
+                let k = active.binary_search(&j).unwrap_or_else(|_| unreachable!("every neighbour is active"));
                 indices[fill[k] as usize] = i as u32;
                 fill[k] += 1;
             }
@@ -544,6 +551,8 @@ mod tests {
         assert_eq!(a.rows(), 2);
         assert_eq!(a.of(0), t.of(1));
         assert_eq!(a.of(1), t.of(3));
+        // A grid set far larger than the pairs takes the sorting path: the same lists.
+        assert_eq!(l.transpose_active(1000), (a, active));
     }
 
     #[test]

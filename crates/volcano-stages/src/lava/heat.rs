@@ -111,8 +111,9 @@ struct Conduction<'a> {
     lb: Option<(&'a NeighborList, PairData<f32>)>,
     /// Mountain rows when it evolves: mountain-lava (the transpose of `lb`) and mountain-mountain pairs.
     rows_b: Option<(NeighborList, PairData<f32>, &'a NeighborList, PairData<f32>)>,
-    /// u of a fixed mountain (None when it evolves: then it is part of the unknowns).
-    fixed_u: Option<Vec<f64>>,
+    /// A fixed mountain's temperatures and the scale s_b of u = s_b T (None when it evolves: then it is part of
+    /// the unknowns). Read only at the lava's mountain neighbours: no per-step work over the whole mountain.
+    fixed_u: Option<(&'a [f32], f64)>,
     mass: Vec<f64>,
     s: Vec<f64>,
 }
@@ -135,8 +136,8 @@ impl Conduction<'_> {
             }
             if let Some((lb, c_lb)) = &self.lb {
                 for (&b, &c) in lb.of(i).iter().zip(c_lb.row(i)) {
-                    let ub = match &self.fixed_u {
-                        Some(f) => fixed_scale * f[b as usize],
+                    let ub = match self.fixed_u {
+                        Some((tb, scale)) => fixed_scale * (scale * f64::from(tb[b as usize])),
                         None => u[n + b as usize],
                     };
                     acc += f64::from(c) * (ub - ui);
@@ -483,7 +484,7 @@ impl Stage for Heat {
             let (lb, rows_b, fixed_u, t_rock) = if with_rock {
                 let bx = boundary.vec3(attrs::POSITION.name)?;
                 let bv = boundary.f32(attrs::VOLUME.name)?;
-                let tb = boundary.f32(attrs::TEMPERATURE.name)?.to_vec();
+                let tb = boundary.f32(attrs::TEMPERATURE.name)?;
                 let lb = nb.require(Phase::Lava, Phase::Boundary)?;
                 let c_ib = |i: usize, b: usize| {
                     m[i] * bv[b] * w.diffusion_weight((x[i] - bx[b]).length()) * this.pair_k(k_lava[i], kb)
@@ -499,10 +500,9 @@ impl Stage for Heat {
                     });
                     mass.extend(bv.iter().map(|&v| f64::from(rho0 * v)));
                     s.extend(std::iter::repeat_n(this.scale(kb), bx.len()));
-                    (Some((lb, c_lb)), Some((bl, c_bl, bb, c_bb)), None, tb)
+                    (Some((lb, c_lb)), Some((bl, c_bl, bb, c_bb)), None, tb.to_vec())
                 } else {
-                    let fu = tb.iter().map(|&t| this.scale(kb) * f64::from(t)).collect();
-                    (Some((lb, c_lb)), None, Some(fu), tb)
+                    (Some((lb, c_lb)), None, Some((tb, this.scale(kb))), Vec::new())
                 }
             } else {
                 (None, None, None, Vec::new())
@@ -559,6 +559,8 @@ impl Stage for Heat {
                 (0..nu).map(|i| u[i][0] / op.s[i]).collect()
             }
         };
+        let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);
+        drop(op);
         let [lava, boundary, _] = ctx.store.phases_mut();
         let t = lava.f32_mut(attrs::TEMPERATURE.name)?;
         t.par_iter_mut().zip(&t_new[..n]).for_each(|(t, v)| *t = *v as f32);
@@ -566,7 +568,6 @@ impl Stage for Heat {
             let tb = boundary.f32_mut(attrs::TEMPERATURE.name)?;
             tb.par_iter_mut().zip(&t_new[n..]).for_each(|(t, v)| *t = *v as f32);
         }
-        let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);
         Ok(report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat))
     }
 }

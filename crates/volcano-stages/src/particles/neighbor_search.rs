@@ -118,7 +118,11 @@ impl Stage for NeighborSearch {
         let mut skips: Vec<(Phase, Option<Vec<bool>>)> = Vec::new();
         for ph in self.phases() {
             let x = ctx.store.phase(ph).vec3(attrs::POSITION.name)?;
-            let skip = if self.outside == Outside::Remove {
+            // Static boundary grids are kept while the boundary count does not change (the boundary was inside
+            // the domain when its grid was built, so it needs no check either: cost by what moves); moving phases
+            // are sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
+            let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
+            let skip = if self.outside == Outside::Remove && !reuse {
                 let out: Vec<bool> = x.iter().map(|p| !domain.contains(*p)).collect();
                 for (i, _) in out.iter().enumerate().filter(|(_, o)| **o) {
                     ctx.changes.remove(ph, i);
@@ -128,9 +132,6 @@ impl Stage for NeighborSearch {
             } else {
                 None
             };
-            // Static boundary grids are kept while the boundary count does not change; moving phases are
-            // sorted into a fresh grid every step (kept in the stage to reuse its allocations' owner).
-            let reuse = ph == Phase::Boundary && self.grids.iter().any(|(p, n, _)| *p == ph && *n == x.len());
             if !reuse {
                 built += 1;
                 let g = grid(ph, x, skip.as_deref(), ctx.scene)?;

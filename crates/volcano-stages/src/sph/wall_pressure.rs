@@ -142,23 +142,20 @@ impl ExtrapolatedWalls {
             }
         });
         let hydrostatic_pa = per_slot.iter().map(|w| w.1).collect();
-        let mut slot_of = vec![u32::MAX; bx.len()];
-        for (k, &b) in active.iter().enumerate() {
-            slot_of[b as usize] = k as u32;
-        }
-        // Every boundary neighbour of a fluid particle has that particle around it, so it has a slot.
-        let slot = PairData::build(lb, |_, b| slot_of[b as usize]);
+        // Every boundary neighbour of a fluid particle has that particle around it, so it has a slot (found in the
+        // ascending `active` by bisection: no array over the whole boundary, whose cost would not follow the flow).
+        let slot = PairData::build(lb, |_, b| active.binary_search(&b).map_or(u32::MAX, |k| k as u32));
         // The pair gradients and, in the same pass, i's share W_bi / sum_f W_bf of each wall's pressure.
         let (grad, own_share) = PairData::build_rows(lb, |i, row| {
             let mut share = Vec3A::ZERO;
             let own = !pinned.is_some_and(|p| p[i]);
-            for (o, &b) in row.iter_mut().zip(lb.of(i)) {
+            for ((o, &b), &sl) in row.iter_mut().zip(lb.of(i)).zip(slot.row(i)) {
                 let b = b as usize;
                 let d = x[i] - bx[b];
                 let r = d.length();
                 *o = d * (k.grad_factor(r) * rho0 * bv[b]);
                 if own {
-                    share += *o * (k.w(r) * per_slot[slot_of[b] as usize].0);
+                    share += *o * (k.w(r) * per_slot[sl as usize].0);
                 }
             }
             share
