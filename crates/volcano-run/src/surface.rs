@@ -4,7 +4,6 @@
 use std::path::Path;
 use std::time::Instant;
 
-use anyhow::Context;
 use volcano_core::{ColorMap, EdgeReport, attrs};
 use volcano_stages::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
 
@@ -51,6 +50,19 @@ impl std::fmt::Display for SurfaceRun {
     }
 }
 
+/// Why `volcano surface` failed.
+#[derive(Debug, thiserror::Error)]
+pub enum SurfaceError {
+    #[error("{key} = {value}: {message}")]
+    Param { key: &'static str, value: String, message: String },
+    #[error(transparent)]
+    Read(#[from] volcano_io::particle_file::ParticleFileError),
+    #[error("starting {threads} worker threads: {message}")]
+    Threads { threads: usize, message: String },
+    #[error(transparent)]
+    Write(#[from] volcano_io::frame_files::FrameFileError),
+}
+
 /// Reads `input`, reconstructs its surface with `params` on `threads` (all cores when None) and writes the mesh
 /// to `out`; with `check`, also reports the mesh's edge topology.
 pub fn surface_file(
@@ -59,9 +71,9 @@ pub fn surface_file(
     params: &SurfaceParams,
     threads: Option<usize>,
     check: bool,
-) -> anyhow::Result<SurfaceRun> {
+) -> Result<SurfaceRun, SurfaceError> {
     if let Some((key, value, message)) = params.problems().into_iter().next() {
-        anyhow::bail!("{key} = {value}: {message}");
+        return Err(SurfaceError::Param { key, value: value.to_string(), message: message.to_string() });
     }
     let t0 = Instant::now();
     let points = volcano_io::particle_file::read_ply_points(input)?;
@@ -72,7 +84,7 @@ pub fn surface_file(
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads.unwrap_or(0))
         .build()
-        .context("starting the worker threads")?;
+        .map_err(|e| SurfaceError::Threads { threads: threads.unwrap_or(0), message: e.to_string() })?;
     let t1 = Instant::now();
     let mut mesh = pool.install(|| {
         reconstruct(
