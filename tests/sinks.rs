@@ -6,7 +6,7 @@ mod common;
 
 use std::sync::atomic::AtomicBool;
 
-use volcano_core::run::{Event, Frame, FrameCause, RunOptions, RunStop, Sink, SinkError};
+use volcano_core::run::{Event, Frame, FrameCause, LoopOptions, RunStop, Sink, SinkError};
 use volcano_core::{Pipeline, StepRecord};
 use volcano_run::PipelineInput;
 
@@ -84,7 +84,7 @@ fn a_run_tells_every_sink_in_order_and_closes_it() {
     let mut p = pipeline(BALLISTIC);
     let (mut a, mut b) = (Recorder::default(), Recorder::default());
     let s =
-        volcano_core::run::run(&mut p, &RunOptions::default(), None, &AtomicBool::new(false), &mut [&mut a, &mut b])
+        volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut a, &mut b])
             .expect("runs");
     assert_eq!(s.frames, 5);
     assert_eq!(s.state_hash, p.state_hash());
@@ -110,7 +110,7 @@ fn a_failing_sink_stops_the_run_and_every_sink_is_still_told_and_closed() {
     let mut other = Recorder::default();
     let e = volcano_core::run::run(
         &mut p,
-        &RunOptions::default(),
+        &LoopOptions::default(),
         None,
         &AtomicBool::new(false),
         &mut [&mut failing, &mut other],
@@ -129,7 +129,7 @@ fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
     let text = format!("{BALLISTIC}\n[[stage]]\ntype = \"test_fail\"\nat_step = 3\n");
     let mut p = pipeline(&text);
     let mut r = Recorder::default();
-    let e = volcano_core::run::run(&mut p, &RunOptions::default(), None, &AtomicBool::new(false), &mut [&mut r])
+    let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut r])
         .expect_err("the stage fails");
     assert!(matches!(e, RunStop::Run { step: 3, .. }), "{e}");
     assert!(e.to_string().contains("deliberate failure"), "{e}");
@@ -141,7 +141,7 @@ fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
 fn an_interrupt_writes_the_last_state_as_a_frame() {
     let mut p = pipeline(BALLISTIC);
     let mut r = Recorder::default();
-    let e = volcano_core::run::run(&mut p, &RunOptions::default(), None, &AtomicBool::new(true), &mut [&mut r])
+    let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(true), &mut [&mut r])
         .expect_err("interrupted");
     assert!(matches!(e, RunStop::Interrupted { step: 0, .. }), "{e}");
     assert!(r.calls.iter().any(|c| c.contains(&format!("{:?}", FrameCause::Interrupt))), "{:?}", r.calls);

@@ -173,9 +173,9 @@ pub trait Sink {
     }
 }
 
-/// Options of the run loop.
+/// Options of the run loop (the driver's `volcano_run::RunOptions` adds the output folder and cadences).
 #[derive(Clone, Debug, Default)]
-pub struct RunOptions {
+pub struct LoopOptions {
     /// Scan written columns for non-finite values after every stage (in addition to `scene.check_finite`).
     pub check_finite: bool,
     /// Stop after this many steps.
@@ -232,7 +232,7 @@ pub enum RunStop {
 /// with [`RunStop::Interrupted`].
 pub fn run(
     p: &mut Pipeline,
-    opts: &RunOptions,
+    opts: &LoopOptions,
     resume: Option<&Resume>,
     interrupt: &AtomicBool,
     sinks: &mut [&mut dyn Sink],
@@ -287,7 +287,7 @@ impl Run<'_, '_> {
     fn steps(
         &mut self,
         p: &mut Pipeline,
-        opts: &RunOptions,
+        opts: &LoopOptions,
         resume: Option<&Resume>,
         interrupt: &AtomicBool,
     ) -> Result<RunSummary, RunStop> {

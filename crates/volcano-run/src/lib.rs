@@ -256,7 +256,7 @@ fn drive(
             (None, None) => None,
         };
     let mut checkpoints = cadence.map(|c| CheckpointSink::new(&opts.out_dir, c, source));
-    let loop_opts = volcano_core::run::RunOptions { check_finite: opts.check_finite, max_steps: opts.max_steps };
+    let loop_opts = volcano_core::run::LoopOptions { check_finite: opts.check_finite, max_steps: opts.max_steps };
     let summary = {
         let mut sinks: Vec<&mut dyn Sink> = vec![&mut files, &mut log];
         if let Some(c) = checkpoints.as_mut() {
