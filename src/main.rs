@@ -42,6 +42,13 @@ struct RunArgs {
     /// after every interval: 90s, 30min, 2h).
     #[arg(long, value_name = "T")]
     checkpoint_every: Option<String>,
+    /// Particle snapshots in the log every N output frames (0: none; statistics and Table 2 rows stay every
+    /// frame).
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    snapshot_every: u64,
+    /// Log every K-th particle of each phase in the snapshots.
+    #[arg(long, value_name = "K", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
+    snapshot_stride: u64,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -66,6 +73,10 @@ impl RunArgs {
             max_steps: self.max_steps,
             checkpoint_every_s,
             checkpoint_every_wall_s,
+            snapshots: volcano_io::run_log::Snapshots {
+                every_frames: self.snapshot_every,
+                stride: usize::try_from(self.snapshot_stride).unwrap_or(usize::MAX),
+            },
         })
     }
 }

@@ -112,7 +112,13 @@ fn a_phase_that_empties_exports_nothing_at_later_frames() {
     use volcano_core::{ParticleStore, SceneStats, attrs};
     let dir = temp_dir("export-empty");
     let path = dir.join("run.mcap");
-    let meta = volcano_io::RunMeta { pipeline_file: "t".into(), pipeline_text: String::new(), seed: 0, threads: 1 };
+    let meta = volcano_io::RunMeta {
+        pipeline_file: "t".into(),
+        pipeline_text: String::new(),
+        seed: 0,
+        threads: 1,
+        snapshots: Default::default(),
+    };
     let mut log = volcano_io::RunLog::create(&path, &meta).expect("log");
     let mut store = ParticleStore::new();
     let smoke = store.phase_mut(Phase::Smoke);
@@ -137,4 +143,36 @@ fn a_phase_that_empties_exports_nothing_at_later_frames() {
         Err(ExportError::NoParticles { .. }) => {}
         other => panic!("frame 3 has no particles: {other:?}"),
     }
+}
+
+/// Snapshots with their own cadence and stride: every second frame, every third particle; the statistics stay
+/// every frame; a frame without a snapshot is refused by export naming the cadence; with snapshots off the log
+/// has no particles at all.
+#[test]
+fn snapshots_have_their_own_cadence_and_stride() {
+    use volcano_io::run_log::Snapshots;
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
+    let input = volcano_run::PipelineInput::Text { name: "ballistic.toml".into(), text };
+    let run = |name: &str, snapshots: Snapshots| {
+        let opts =
+            volcano_run::RunOptions { out_dir: temp_dir(name), threads: Some(1), snapshots, ..Default::default() };
+        volcano_run::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run")
+    };
+    let o = run("snap-cadence", Snapshots { every_frames: 2, stride: 3 });
+    let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let snaps = volcano_io::read_json(&o.log_path, "/volcano/particles/lava").expect("points");
+    assert_eq!(stats.len() as u64, o.frames);
+    assert_eq!(snaps.len() as u64, o.frames.div_ceil(2), "every second frame (the lava moves every frame)");
+    let n = o.pipeline.store().phase(Phase::Lava).len();
+    let dir = temp_dir("snap-cadence-export");
+    let files = export_frame(&o.log_path, 2, Format::Ply, &dir).expect("frame 2 has a snapshot");
+    assert_eq!(read_ply(&files[0]).1, n.div_ceil(3), "every third particle");
+    match export_frame(&o.log_path, 1, Format::Ply, &dir) {
+        Err(e @ ExportError::NotASnapshotFrame { .. }) => assert!(e.to_string().contains("every 2 frames"), "{e}"),
+        other => panic!("frame 1 has no snapshot: {other:?}"),
+    }
+    let off = run("snap-off", Snapshots { every_frames: 0, stride: 1 });
+    let counts = channel_counts(&off.log_path);
+    assert!(!counts.keys().any(|k| k.starts_with("/volcano/particles/")), "{counts:?}");
+    assert_eq!(counts["/volcano/stats"], off.frames);
 }

@@ -18,6 +18,8 @@ pub enum ExportError {
     Log(#[from] LogError),
     #[error("{log}: frame {frame} does not exist; the log has frames 0 to {last}")]
     NoFrame { log: PathBuf, frame: usize, last: usize },
+    #[error("{log}: frame {frame} has no particle snapshot: the run logged them {}", if *.every == 0 { "never (snapshots off)".to_string() } else { format!("every {} frames", .every) })]
+    NotASnapshotFrame { log: PathBuf, frame: usize, every: u64 },
     #[error("{log}: no particle snapshot at frame {frame} (t = {time_s} s)")]
     NoParticles { log: PathBuf, frame: usize, time_s: f64 },
     #[error("{log}: malformed particle snapshot: {message}")]
@@ -176,7 +178,12 @@ pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) ->
     let mut written = Vec::new();
     // Logs that write a phase when it changed (`particles = on_change`): its state at frame N is its latest
     // snapshot at or before N (an empty one: no file). Older logs have a snapshot at every frame.
-    let on_change = crate::run_log::read_metadata(log)?.get("particles").is_some_and(|v| v == "on_change");
+    let meta = crate::run_log::read_metadata(log)?;
+    let on_change = meta.get("particles").is_some_and(|v| v == "on_change");
+    let every: u64 = meta.get("snapshot_every_frames").and_then(|v| v.parse().ok()).unwrap_or(1);
+    if !(crate::run_log::Snapshots { every_frames: every, stride: 1 }).at(frame as u64) {
+        return Err(ExportError::NotASnapshotFrame { log: log.into(), frame, every });
+    }
     for phase in ["lava", "boundary", "smoke"] {
         let msgs = read_json(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
         let at = |m: &&serde_json::Value| match timestamp_ns(m) {

@@ -45,6 +45,29 @@ pub struct RunMeta {
     pub pipeline_text: String,
     pub seed: u64,
     pub threads: usize,
+    /// Which frames carry particle snapshots, and which particles.
+    pub snapshots: Snapshots,
+}
+
+/// The particle snapshots of a log: at every `every_frames`-th output frame (0: none; statistics and Table 2
+/// rows are logged every frame regardless), every `stride`-th particle of each phase.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Snapshots {
+    pub every_frames: u64,
+    pub stride: usize,
+}
+
+impl Default for Snapshots {
+    fn default() -> Self {
+        Snapshots { every_frames: 1, stride: 1 }
+    }
+}
+
+impl Snapshots {
+    /// Whether output frame `frame` carries a snapshot.
+    pub fn at(&self, frame: u64) -> bool {
+        self.every_frames > 0 && frame.is_multiple_of(self.every_frames)
+    }
 }
 
 pub const TOPIC_STEPS: &str = "/volcano/steps";
@@ -77,6 +100,8 @@ pub struct RunLog {
     ch_points: BTreeMap<Phase, u16>,
     /// Per phase the hash of its last snapshot (phases are logged when they change).
     last_points: BTreeMap<Phase, u64>,
+    /// Every `stride`-th particle is written.
+    stride: usize,
     seq: u32,
 }
 
@@ -134,6 +159,8 @@ impl RunLog {
         m.insert("volcano_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
         // Snapshots are written when a phase's particles changed since its last one (see `log_particles`).
         m.insert("particles".to_string(), "on_change".to_string());
+        m.insert("snapshot_every_frames".to_string(), meta.snapshots.every_frames.to_string());
+        m.insert("snapshot_stride".to_string(), meta.snapshots.stride.to_string());
         w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: m }).map_err(mcap_err)?;
         Ok(RunLog {
             path: path.into(),
@@ -145,6 +172,7 @@ impl RunLog {
             points_schema,
             ch_points: BTreeMap::new(),
             last_points: BTreeMap::new(),
+            stride: meta.snapshots.stride.max(1),
             seq: 0,
         })
     }
@@ -251,8 +279,8 @@ impl RunLog {
                 }
                 cols.push(col);
             }
-            let mut data = Vec::with_capacity(stride * p.len());
-            for i in 0..p.len() {
+            let mut data = Vec::with_capacity(stride * p.len().div_ceil(self.stride));
+            for i in (0..p.len()).step_by(self.stride) {
                 for c in x[i].to_array() {
                     data.extend_from_slice(&c.to_le_bytes());
                 }

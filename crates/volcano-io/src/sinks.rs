@@ -17,11 +17,13 @@ use crate::run_log::{LogError, RunLog};
 #[derive(Debug)]
 pub struct LogSink {
     log: RunLog,
+    snapshots: crate::run_log::Snapshots,
 }
 
 impl LogSink {
-    pub fn new(log: RunLog) -> Self {
-        LogSink { log }
+    /// A sink over `log`, with particle snapshots at the frames `snapshots` names.
+    pub fn new(log: RunLog, snapshots: crate::run_log::Snapshots) -> Self {
+        LogSink { log, snapshots }
     }
     pub fn path(&self) -> &Path {
         self.log.path()
@@ -36,7 +38,9 @@ impl Sink for LogSink {
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
         let log = |e: LogError| SinkError::new(e);
         self.log.log_stats(frame.index, &frame.stats).map_err(log)?;
-        self.log.log_particles(p.time_s(), p.store()).map_err(log)?;
+        if self.snapshots.at(frame.index) {
+            self.log.log_particles(p.time_s(), p.store()).map_err(log)?;
+        }
         let row = serde_json::to_value(&frame.row)
             .map_err(|e| LogError::Format { path: self.log.path().to_path_buf(), message: e.to_string() })
             .map_err(log)?;

@@ -74,6 +74,8 @@ pub struct RunOptions {
     /// Instead, at the first output frame after every this much wall-clock time, s (long runs under a time
     /// limit); it takes precedence over `checkpoint_every_s`.
     pub checkpoint_every_wall_s: Option<f64>,
+    /// Particle snapshots in the log: every how many output frames (0: none) and every how many particles.
+    pub snapshots: volcano_io::run_log::Snapshots,
 }
 
 /// What a run produced.
@@ -246,8 +248,9 @@ fn drive(
         pipeline_text: source.text.clone(),
         seed: pipeline.scene().seed,
         threads: pipeline.threads(),
+        snapshots: opts.snapshots,
     };
-    let mut log = LogSink::new(RunLog::create(&log_path, &meta)?);
+    let mut log = LogSink::new(RunLog::create(&log_path, &meta)?, opts.snapshots);
     let mut files = FrameFilesSink::new(&opts.out_dir, pipeline.scene().output_every_s);
     let cadence =
         match (opts.checkpoint_every_wall_s.filter(|t| *t > 0.0), opts.checkpoint_every_s.filter(|t| *t > 0.0)) {
