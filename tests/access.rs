@@ -2,6 +2,9 @@
 //! the step with an error naming the stage and the column, also when it swallows the lookup's error; a stage
 //! that stays within its declarations runs as before.
 
+mod common;
+
+use common::{SMALL_BLOCK, SMALL_SCENE};
 use serde::{Deserialize, Serialize};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{Phase, RunError, Stage, StageError, StageReport, StepContext, attrs};
@@ -53,34 +56,17 @@ volcano_core::inventory::submit! {
     StageInfo { type_name: "test_sneak", table2: Table2Column::None, summary: "test only: looks up what it did not declare", params: &[], example: "what = \"declared\"" }
 }
 
-const PIPELINE: &str = r#"[scene]
-domain_min_m = [0.0, 0.0, 0.0]
-domain_max_m = [1.0, 1.0, 1.0]
-spacing_m = 0.1
-end_time_s = 0.1
-output_every_s = 0.05
-time_step = { policy = "fixed", dt_s = 0.01 }
-
-[[block]]
-type = "fluid_box"
-min_m = [0.2, 0.2, 0.2]
-max_m = [0.6, 0.6, 0.6]
-
-[[stage]]
-type = "gravity"
-
-[[stage]]
-type = "test_sneak"
-name = "sneaky"
-what = "WHAT"
-
-[[stage]]
-type = "symplectic_euler"
-"#;
+/// The small scene with `test_sneak` (named `sneaky`, looking up `what`) between gravity and integration.
+fn pipeline(what: &str) -> String {
+    format!(
+        "{SMALL_SCENE}{SMALL_BLOCK}\n[[stage]]\ntype = \"gravity\"\n\n[[stage]]\ntype = \"test_sneak\"\nname = \"sneaky\"\n\
+         what = \"{what}\"\n\n[[stage]]\ntype = \"symplectic_euler\"\n"
+    )
+}
 
 fn step_with(what: &str) -> Result<(), RunError> {
     volcano_stages::link();
-    let text = PIPELINE.replace("WHAT", what);
+    let text = pipeline(what);
     let (mut p, _) = volcano_io::parse("access.toml", &text).and_then(|l| l.build(Some(1))).expect("builds");
     p.step().map(|_| ())
 }
@@ -128,7 +114,7 @@ fn a_stage_within_its_declarations_runs() {
 #[test]
 fn the_store_is_unguarded_outside_stages() {
     volcano_stages::link();
-    let text = PIPELINE.replace("WHAT", "declared");
+    let text = pipeline("declared");
     let (mut p, _) = volcano_io::parse("access.toml", &text).and_then(|l| l.build(Some(1))).expect("builds");
     p.step().expect("step");
     // The driver, logs and tests read any column between steps.
@@ -139,7 +125,7 @@ fn the_store_is_unguarded_outside_stages() {
 fn frame_statistics_are_guarded_too() {
     volcano_stages::link();
     let build = |what: &str| {
-        let text = PIPELINE.replace("WHAT", what);
+        let text = pipeline(what);
         volcano_io::parse("access.toml", &text).and_then(|l| l.build(Some(1))).expect("builds").0
     };
     let mut p = build("stats");

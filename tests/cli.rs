@@ -11,37 +11,16 @@ fn volcano() -> Command {
     Command::new(env!("CARGO_BIN_EXE_volcano"))
 }
 
-/// Stage names declared in the stage crate's sources (`#[typetag::serde(name = "...")]`).
-fn names_in_sources() -> Vec<String> {
-    let mut names = Vec::new();
-    let mut files = Vec::new();
-    let mut dirs = vec![repo().join("crates/volcano-stages/src")];
-    while let Some(dir) = dirs.pop() {
-        for entry in std::fs::read_dir(dir).expect("src") {
-            let path = entry.expect("entry").path();
-            if path.is_dir() { dirs.push(path) } else { files.push(path) }
-        }
-    }
-    for file in files {
-        let text = std::fs::read_to_string(file).expect("read");
-        for line in text.lines() {
-            if let Some(rest) = line.trim().strip_prefix("#[typetag::serde(name = \"") {
-                names.push(rest.split('"').next().expect("name").to_string());
-            }
-        }
-    }
-    names.sort();
-    names
-}
-
 /// The typetag trap: a stage crate the binary never names is dropped by the linker. The binary must list
-/// every stage type the sources declare.
+/// every stage type the stage crate registers (which are exactly those its sources declare: the crate's own
+/// test `every_stage_in_the_sources_is_registered` reads them); the test-only stages of this binary aside.
 #[test]
 fn every_stage_type_is_registered_in_the_binary() {
     let out = volcano().args(["stages", "--names"]).output().expect("run");
     assert!(out.status.success());
     let listed: Vec<String> = String::from_utf8_lossy(&out.stdout).lines().map(str::to_string).collect();
-    let expected = names_in_sources();
+    let expected: Vec<String> =
+        volcano_run::stage_type_names().into_iter().filter(|n| !n.starts_with("test_")).map(str::to_string).collect();
     assert!(expected.len() >= 2);
     assert_eq!(listed, expected);
 }

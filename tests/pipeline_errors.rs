@@ -4,29 +4,9 @@
 use volcano_io::pipeline_file::{ErrorKind, PipelineFileError};
 use volcano_run::PipelineInput;
 
-const SCENE: &str = r#"[scene]
-domain_min_m = [0.0, 0.0, 0.0]
-domain_max_m = [1.0, 1.0, 1.0]
-spacing_m = 0.1
-end_time_s = 0.1
-output_every_s = 0.05
-time_step = { policy = "fixed", dt_s = 0.01 }
-"#;
+mod common;
 
-const BLOCK: &str = r#"
-[[block]]
-type = "fluid_box"
-min_m = [0.2, 0.2, 0.2]
-max_m = [0.6, 0.6, 0.6]
-"#;
-
-const STAGES: &str = r#"
-[[stage]]
-type = "gravity"
-
-[[stage]]
-type = "symplectic_euler"
-"#;
+use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES};
 
 fn error(text: &str) -> PipelineFileError {
     let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };

@@ -4,32 +4,18 @@
 
 mod common;
 
+use common::{SMALL_BLOCK, SMALL_SCENE, SMALL_STAGES};
+
 use std::sync::atomic::AtomicBool;
 
 use volcano_core::run::{Event, Frame, FrameCause, LoopOptions, RunStop, Sink, SinkError};
 use volcano_core::{Pipeline, StepRecord};
 use volcano_run::PipelineInput;
 
-const BALLISTIC: &str = r#"[scene]
-domain_min_m = [-0.5, -0.5, -0.5]
-domain_max_m = [3.5, 2.5, 0.5]
-spacing_m = 0.05
-end_time_s = 0.1
-output_every_s = 0.025
-time_step = { policy = "fixed", dt_s = 0.01 }
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, -0.1]
-max_m = [0.2, 0.2, 0.1]
-velocity_m_s = [3.0, 3.0, 0.0]
-
-[[stage]]
-type = "gravity"
-
-[[stage]]
-type = "symplectic_euler"
-"#;
+/// The small scene of the pipeline-error tests: frames every 0.05 s to 0.1 s, steps of 0.01 s.
+fn small() -> String {
+    format!("{SMALL_SCENE}{SMALL_BLOCK}{SMALL_STAGES}")
+}
 
 /// Records what it is told, as short strings.
 #[derive(Default)]
@@ -81,23 +67,23 @@ fn pipeline(text: &str) -> Pipeline {
 
 #[test]
 fn a_run_tells_every_sink_in_order_and_closes_it() {
-    let mut p = pipeline(BALLISTIC);
+    let mut p = pipeline(&small());
     let (mut a, mut b) = (Recorder::default(), Recorder::default());
     let s =
         volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut a, &mut b])
             .expect("runs");
-    assert_eq!(s.frames, 5);
+    assert_eq!(s.frames, 3);
     assert_eq!(s.state_hash, p.state_hash());
     let c = &a.calls;
     assert_eq!(c[..3], ["start 0", "event started", "frame 0 Start t=0.000"], "{c:?}");
     assert_eq!(c[c.len() - 3..], ["end", "event finished", "close"], "{c:?}");
-    // Between the frames, the steps in order; the steps are shortened to land on every frame time.
+    // Between the frames, the steps in order, landing on every frame time.
     let middle = &c[3..c.len() - 3];
     let steps: Vec<&String> = middle.iter().filter(|x| x.starts_with("step")).collect();
     assert_eq!(steps.len() as u64, s.steps);
     assert!(steps.iter().enumerate().all(|(k, x)| **x == format!("step {}", k + 1)), "{c:?}");
     let frames: Vec<&String> = middle.iter().filter(|x| x.starts_with("frame")).collect();
-    let want: Vec<String> = (1..5).map(|k| format!("frame {k} Output t={:.3}", 0.025 * k as f64)).collect();
+    let want: Vec<String> = (1..3).map(|k| format!("frame {k} Output t={:.3}", 0.05 * k as f64)).collect();
     assert_eq!(frames, want.iter().collect::<Vec<_>>(), "{c:?}");
     assert!(!middle[0].starts_with("frame") && middle.last().is_some_and(|x| x.starts_with("frame")), "{c:?}");
     assert_eq!(a.calls, b.calls, "every sink is told the same");
@@ -105,7 +91,7 @@ fn a_run_tells_every_sink_in_order_and_closes_it() {
 
 #[test]
 fn a_failing_sink_stops_the_run_and_every_sink_is_still_told_and_closed() {
-    let mut p = pipeline(BALLISTIC);
+    let mut p = pipeline(&small());
     let mut failing = Recorder { fail_at_frame: Some(2), ..Default::default() };
     let mut other = Recorder::default();
     let e = volcano_core::run::run(
@@ -126,7 +112,7 @@ fn a_failing_sink_stops_the_run_and_every_sink_is_still_told_and_closed() {
 
 #[test]
 fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
-    let text = format!("{BALLISTIC}\n[[stage]]\ntype = \"test_fail\"\nat_step = 3\n");
+    let text = format!("{}\n[[stage]]\ntype = \"test_fail\"\nat_step = 3\n", small());
     let mut p = pipeline(&text);
     let mut r = Recorder::default();
     let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut r])
@@ -139,7 +125,7 @@ fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
 
 #[test]
 fn an_interrupt_writes_the_last_state_as_a_frame() {
-    let mut p = pipeline(BALLISTIC);
+    let mut p = pipeline(&small());
     let mut r = Recorder::default();
     let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(true), &mut [&mut r])
         .expect_err("interrupted");

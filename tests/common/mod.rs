@@ -267,3 +267,30 @@ impl Stage for TestPanic {
 volcano_core::inventory::submit! {
     StageInfo { type_name: "test_panic", table2: Table2Column::None, summary: "test only: panics at a step", params: &[], example: "at_step = 1" }
 }
+
+/// A small scene: a 1 m box, 0.1 m spacing, 0.1 s at a fixed 0.01 s step.
+pub const SMALL_SCENE: &str = r#"[scene]
+domain_min_m = [0.0, 0.0, 0.0]
+domain_max_m = [1.0, 1.0, 1.0]
+spacing_m = 0.1
+end_time_s = 0.1
+output_every_s = 0.05
+time_step = { policy = "fixed", dt_s = 0.01 }
+"#;
+
+/// A 0.4 m cube of lava in it (64 particles).
+pub const SMALL_BLOCK: &str = r#"
+[[block]]
+type = "fluid_box"
+min_m = [0.2, 0.2, 0.2]
+max_m = [0.6, 0.6, 0.6]
+"#;
+
+/// Gravity and integration.
+pub const SMALL_STAGES: &str = r#"
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "symplectic_euler"
+"#;

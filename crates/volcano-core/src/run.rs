@@ -337,15 +337,7 @@ impl Run<'_, '_> {
             }
             let next_output = next_k as f64 * every;
             p.stop_at_s = Some(next_output);
-            let stepped = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| p.step()));
-            let rec = match stepped {
-                Ok(Ok(r)) => r,
-                Ok(Err(source)) => return Err(RunStop::Run { source, step: p.step_index() }),
-                Err(panic) => {
-                    let stage = p.current_stage().unwrap_or("(between stages)").to_string();
-                    return Err(RunStop::Panic { stage, step: p.step_index(), message: panic_text(&*panic) });
-                }
-            };
+            let rec = caught(p, "(between stages)", Pipeline::step)?;
             steps += 1;
             self.book.add_step(&rec);
             for s in self.sinks.iter_mut() {
@@ -389,19 +381,7 @@ impl Run<'_, '_> {
         frames_written: u64,
         next_frame: u64,
     ) -> Result<(), RunStop> {
-        let record = if p.has_frame_stages() {
-            let ran = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| p.frame()));
-            match ran {
-                Ok(Ok(r)) => Some(r),
-                Ok(Err(source)) => return Err(RunStop::Run { source, step: p.step_index() }),
-                Err(panic) => {
-                    let stage = p.current_stage().unwrap_or("(frame)").to_string();
-                    return Err(RunStop::Panic { stage, step: p.step_index(), message: panic_text(&*panic) });
-                }
-            }
-        } else {
-            None
-        };
+        let record = if p.has_frame_stages() { Some(caught(p, "(frame)", Pipeline::frame)?) } else { None };
         let stats = p.stats().map_err(|source| RunStop::Run { source, step: p.step_index() })?;
         let row = self.book.row(p, index, &stats, record.as_ref());
         let mut frame = Frame { index, cause, frames_written, next_frame, record, stats, row };
@@ -490,6 +470,23 @@ fn add_total(totals: &mut Vec<StageTotal>, name: &str, s: f64) {
     match totals.iter_mut().find(|t| t.name == name) {
         Some(t) => t.total_s += s,
         None => totals.push(StageTotal { name: name.to_string(), total_s: s }),
+    }
+}
+
+/// Runs `f` on the pipeline (a step or the frame stages) with panics caught: a stage error or a panic (named by
+/// the stage that ran, or `outside` between stages) becomes the run's stop.
+fn caught<T>(
+    p: &mut Pipeline,
+    outside: &str,
+    f: impl FnOnce(&mut Pipeline) -> Result<T, RunError>,
+) -> Result<T, RunStop> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| f(p))) {
+        Ok(Ok(r)) => Ok(r),
+        Ok(Err(source)) => Err(RunStop::Run { source, step: p.step_index() }),
+        Err(panic) => {
+            let stage = p.current_stage().unwrap_or(outside).to_string();
+            Err(RunStop::Panic { stage, step: p.step_index(), message: panic_text(&*panic) })
+        }
     }
 }
 

@@ -99,8 +99,8 @@ mod tests {
         }
     }
 
-    /// Every `#[typetag::serde(name = "...")]` in this crate's sources has a StageInfo, and every StageInfo's
-    /// example deserializes into its own type.
+    /// Every `#[typetag::serde(name = "...")]` in this crate's sources has a StageInfo, every StageInfo's
+    /// example deserializes into its own type, and the registry has no other type.
     #[test]
     fn every_stage_in_the_sources_is_registered() {
         let mut files = Vec::new();
@@ -131,5 +131,9 @@ mod tests {
                 .unwrap_or_else(|| panic!("example of `{n}` does not deserialize"));
             assert_eq!(stage.typetag_name(), *n);
         }
+        // And the registry holds nothing else: the sources' names are the registered ones.
+        names.sort();
+        let registered: Vec<&str> = volcano_core::stage::stage_infos().iter().map(|i| i.type_name).collect();
+        assert_eq!(names, registered);
     }
 }
