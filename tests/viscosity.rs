@@ -21,6 +21,44 @@ const END_S: f64 = 2.0 * H * H / NU;
 /// along x by a body force; viscosity, gravity and integration only. A pure shear flow compresses nothing, so
 /// no pressure solver is needed and the particles stay in their layers.
 fn channel(dt: f64, end_s: f64, viscosity: &str) -> Pipeline {
+    channel_with(dt, end_s, viscosity, false)
+}
+
+/// The channel; with `solid_lid` its upper plate is three layers of solid lava (a slab at 500 K above the
+/// fluid at 1400 K, made solid by `state_transition`, held still by the integrator) instead of boundary
+/// particles.
+fn channel_with(dt: f64, end_s: f64, viscosity: &str, solid_lid: bool) -> Pipeline {
+    let lid = if solid_lid {
+        format!(
+            r#"
+[[block]]
+type = "fluid_box"
+min_m = [0.0, {H}, 0.0]
+max_m = [0.6, {top}, 0.6]
+temperature_k = 500.0
+
+[[stage]]
+type = "state_transition"
+solidify_k = 1000.0
+melt_k = 1150.0
+liquid_conductivity_m2_s = 1e-6
+solid_conductivity_m2_s = 1e-6
+"#,
+            top = H + 3.0 * SPACING
+        )
+    } else {
+        format!(
+            r#"
+[[block]]
+type = "boundary_plane"
+point_m = [0.3, {H}, 0.3]
+normal = [0.0, -1.0, 0.0]
+size_m = 0.8
+"#
+        )
+    };
+    let fluid_t = if solid_lid { "temperature_k = 1400.0" } else { "" };
+    let integrate = if solid_lid { "skip_solid = true" } else { "" };
     let text = format!(
         r#"
 [scene]
@@ -36,18 +74,14 @@ time_step = {{ policy = "fixed", dt_s = {dt} }}
 type = "fluid_box"
 min_m = [0.0, 0.0, 0.0]
 max_m = [0.6, {H}, 0.6]
+{fluid_t}
 
 [[block]]
 type = "boundary_plane"
 point_m = [0.3, 0.0, 0.3]
 normal = [0.0, 1.0, 0.0]
 size_m = 0.8
-
-[[block]]
-type = "boundary_plane"
-point_m = [0.3, {H}, 0.3]
-normal = [0.0, -1.0, 0.0]
-size_m = 0.8
+{lid}
 
 [[stage]]
 type = "neighbor_search"
@@ -65,6 +99,7 @@ viscosity_pa_s = {MU}
 
 [[stage]]
 type = "symplectic_euler"
+{integrate}
 "#
     );
     let input = PipelineInput::Text { name: "channel.toml".into(), text };
@@ -95,6 +130,9 @@ fn profile_error(p: &Pipeline) -> f64 {
     let x_mean = x.iter().map(|p| f64::from(p.x)).sum::<f64>() / x.len() as f64;
     let mut layers = [(0.0f64, 0usize); 8];
     for (p, v) in x.iter().zip(v) {
+        if f64::from(p.y) > H {
+            continue; // a solid lid
+        }
         let central = (f64::from(p.x) - x_mean).abs() < 0.05 && (f64::from(p.z) - 0.3).abs() < 0.05;
         if central {
             let k = (f64::from(p.y) / SPACING).floor() as usize;
@@ -161,4 +199,36 @@ fn explicit_viscosity_fails_where_implicit_carries_on() {
         iterations.iter().max().expect("steps")
     );
     assert!(err < 0.03, "implicit Poiseuille profile off by {err}");
+}
+
+/// Solid lava is a no-slip wall at rest (`solid_lava` in the viscosity): with the channel's upper plate made
+/// of three layers of solid lava instead of boundary particles, the implicit solve reaches the same Poiseuille
+/// profile (the pair coefficient of a solid neighbour equals a lattice wall particle's, C_ij = m_i m_j (mu_i +
+/// mu_j) G / (2 rho0^2) = m_i V_b mu G / rho0 with V_b = m / rho0 and one viscosity). Band: 3 %, the boundary
+/// plates' band above. Without `solid_lava` the solid lid is an unknown of the solve: it is pulled along
+/// within every step (and only stopped by the integrator after it), so the fluid under it runs faster than
+/// Poiseuille's. Measured: 2.0 % with `solid_lava`, 49 % without (the test asks for over twice the first).
+#[test]
+fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
+    let dt = 2e-3;
+    let mut errors = Vec::new();
+    for solid in [true, false] {
+        let mut p = channel_with(
+            dt,
+            END_S,
+            &format!("method = \"implicit\"\ntolerance_m_s = 1e-6\nsolid_lava = {solid}"),
+            true,
+        );
+        run_to_end(&mut p).expect("run");
+        let lava = p.store().phase(Phase::Lava);
+        let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
+        let lid_speed =
+            x.iter().zip(v).filter(|(p, _)| f64::from(p.y) > H).map(|(_, v)| v.length()).fold(0.0f32, f32::max);
+        assert_eq!(lid_speed, 0.0, "the solid lid must stay still");
+        let err = profile_error(&p);
+        eprintln!("Poiseuille under a solid lid, solid_lava = {solid}: max deviation {:.2} %", 100.0 * err);
+        errors.push(err);
+    }
+    assert!(errors[0] < 0.03, "Poiseuille profile under a solid lid off by {}", errors[0]);
+    assert!(errors[1] > 2.0 * errors[0], "without solid_lava the lid should drag the flow: {errors:?}");
 }

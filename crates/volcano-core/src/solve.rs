@@ -7,7 +7,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::reduce::{map_reduce, max_f64};
+use crate::reduce::map_reduce;
 use crate::stage::ParamProblem;
 
 /// Time integration of a diffusion-like term (heat conduction, viscosity): `method = "explicit"` (forward
@@ -62,6 +62,11 @@ fn dots<const D: usize>(a: &[[f64; D]], b: &[[f64; D]]) -> [f64; D] {
 
 /// Solves `apply(x) = b` from the initial `x`, until every row's preconditioned residual |r_i| / A_ii is at
 /// most `tol[i]` (in the unknown's units), or `max_it` iterations. `inv_diag[i]` = 1 / A_ii.
+///
+/// Besides the matrix application, an iteration makes three passes over the vectors: p . Ap; the update of
+/// x and r fused with r . z and the convergence measure (z = r / A_ii is never stored); and p = z + beta p.
+/// The unfused form made seven, and at 10^5-10^6 rows, where a vector no longer fits in cache, the passes
+/// cost about as much as the matrix application.
 pub fn pcg<const D: usize>(
     mut apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]),
     b: &[[f64; D]],
@@ -74,45 +79,54 @@ pub fn pcg<const D: usize>(
     let mut r = vec![[0.0; D]; n];
     apply(x, &mut r);
     r.par_iter_mut().zip(b).for_each(|(r, b)| *r = std::array::from_fn(|c| b[c] - r[c]));
-    let error = |r: &[[f64; D]]| {
-        max_f64(n, |i| r[i].iter().fold(0.0f64, |m, v| m.max(v.abs())) * inv_diag[i] / tol[i]).max(0.0)
+    // (r . z per component, max_i |r_i| / A_ii / tol_i) of the current residual.
+    let measure = |acc: ([f64; D], f64), i: usize, r: &[f64; D]| {
+        let (mut rz, mut e) = acc;
+        let mut m = 0.0f64;
+        for c in 0..D {
+            rz[c] += r[c] * (r[c] * inv_diag[i]);
+            m = m.max(r[c].abs());
+        }
+        e = e.max(m * inv_diag[i] / tol[i]);
+        (rz, e)
     };
-    let precondition = |r: &[[f64; D]], z: &mut [[f64; D]]| {
-        z.par_iter_mut().enumerate().for_each(|(i, z)| *z = r[i].map(|v| v * inv_diag[i]));
-    };
-    let mut z = vec![[0.0; D]; n];
-    precondition(&r, &mut z);
-    let mut p = z.clone();
-    let mut rz = dots(&r, &z);
+    let combine = |a: ([f64; D], f64), b: ([f64; D], f64)| (std::array::from_fn(|c| a.0[c] + b.0[c]), a.1.max(b.1));
+    let (mut rz, mut e) = map_reduce(n, || ([0.0; D], 0.0f64), |acc, i| measure(acc, i, &r[i]), combine);
+    let mut p: Vec<[f64; D]> = (0..n).into_par_iter().map(|i| r[i].map(|v| v * inv_diag[i])).collect();
     let mut ap = vec![[0.0; D]; n];
     let mut it = 0;
-    let mut e = error(&r);
     while e > 1.0 && it < max_it {
         apply(&p, &mut ap);
         let pap = dots(&p, &ap);
         // A component that has converged exactly (rz = 0) takes no step.
         let alpha: [f64; D] = std::array::from_fn(|c| if pap[c] > 0.0 { rz[c] / pap[c] } else { 0.0 });
-        x.par_iter_mut().zip(&p).for_each(|(x, p)| {
-            for c in 0..D {
-                x[c] += alpha[c] * p[c];
-            }
-        });
-        r.par_iter_mut().zip(&ap).for_each(|(r, ap)| {
-            for c in 0..D {
-                r[c] -= alpha[c] * ap[c];
-            }
-        });
-        precondition(&r, &mut z);
-        let rz_new = dots(&r, &z);
+        let (rz_new, e_new) = crate::reduce::update_chunks2(
+            x,
+            &mut r,
+            ([0.0; D], 0.0f64),
+            |first, xs, rs| {
+                let mut acc = ([0.0; D], 0.0f64);
+                for (k, (x, r)) in xs.iter_mut().zip(rs.iter_mut()).enumerate() {
+                    let i = first + k;
+                    for c in 0..D {
+                        x[c] += alpha[c] * p[i][c];
+                        r[c] -= alpha[c] * ap[i][c];
+                    }
+                    acc = measure(acc, i, r);
+                }
+                acc
+            },
+            combine,
+        );
         let beta: [f64; D] = std::array::from_fn(|c| if rz[c] > 0.0 { rz_new[c] / rz[c] } else { 0.0 });
         rz = rz_new;
-        p.par_iter_mut().zip(&z).for_each(|(p, z)| {
+        p.par_iter_mut().zip(&r).zip(inv_diag).for_each(|((p, r), &inv)| {
             for c in 0..D {
-                p[c] = z[c] + beta[c] * p[c];
+                p[c] = r[c] * inv + beta[c] * p[c];
             }
         });
         it += 1;
-        e = error(&r);
+        e = e_new;
     }
     PcgOutcome { iterations: it, error: e }
 }

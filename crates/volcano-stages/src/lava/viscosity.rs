@@ -23,10 +23,22 @@
 //!   v* = v + dt a with the forces accumulated before it (so it runs after them, and before the pressure
 //!   solver) and adds (v' - v*) / dt to the acceleration. Unconditionally stable: highly viscous, cooling lava
 //!   at the time step of the pressure solver.
+//!   Warm start (default): the iteration starts from v* plus the last step's viscous velocity change v' - v*
+//!   (a stored, checkpointed column). In a viscous flow that change is nearly the same from step to step (it
+//!   cancels most of dt g), so the start is close to the answer. Measured over `eruption.toml`'s first 4 s
+//!   (2000 steps): 15.4 iterations per step from v*, 13.5 warm-started, 12.7 with `solid_lava` alone, 11.3
+//!   with both.
+//!
+//! With `solid_lava`, solid lava (Algorithm 1) is rigid and at rest, as the integrator (`skip_solid`) keeps
+//! it: a no-slip wall for the fluid with the coefficient C_ij of the pair (the solid particle's own viscosity
+//! enters through mu_j), and no unknown of its own. Without it, solid lava at the law's cap (`max_pa_s`) is in
+//! the solve as a very viscous fluid: it drags its fluid neighbours the same way but makes the system
+//! stiffer and is moved by the flow it should stop.
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `lava.viscosity` (unless `viscosity_pa_s` is
-//! set), `boundary.position` and `boundary.volume` (with walls), the resource `neighbors`; accumulates
-//! `lava.acceleration` (explicit) or reads and rewrites it (implicit).
+//! set), `boundary.position` and `boundary.volume` (with walls), `lava.state` (with `solid_lava`), the resource
+//! `neighbors`; accumulates `lava.acceleration` (explicit) or reads and rewrites it (implicit), and rewrites
+//! `lava.viscous_velocity_change` (implicit with the warm start).
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -36,7 +48,19 @@ use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
 use volcano_core::solve::{Integration, implicit_checks, pcg};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
-use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
+use volcano_core::{
+    AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
+    with_kernel,
+};
+
+/// The implicit solve's last velocity change v' - v* per particle, its warm start.
+pub const VISCOUS_DV: AttrDef = AttrDef::state(
+    "viscous_velocity_change",
+    AttrKind::Vec3,
+    "m/s",
+    "the implicit viscosity's last velocity change (warm start)",
+)
+.exported(false);
 
 /// `type = "viscosity"`.
 #[volcano_core::stage_params]
@@ -59,21 +83,36 @@ pub struct Viscosity {
     /// Implicit: conjugate-gradient iterations at most.
     #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
+    /// Implicit: start from v* plus the last step's viscous velocity change (a stored, checkpointed column)
+    /// instead of v*.
+    #[param(unit = "", default = true)]
+    pub warm_start: bool,
+    /// Solid lava is rigid and at rest: a no-slip wall for the fluid, not an unknown (reads `lava.state`).
+    #[param(unit = "", default)]
+    pub solid_lava: bool,
 }
 
 /// The symmetric coefficients of one step.
 struct Coefficients<'a> {
     ll: &'a NeighborList,
     c_ll: PairData<f32>,
-    /// sum_b C_ib per particle (walls at rest only add to the diagonal).
+    /// sum_b C_ib per particle (walls at rest, and solid lava with `solid_lava`, only add to the diagonal).
     c_wall: Vec<f64>,
+    /// Rows without an unknown (solid lava with `solid_lava`): no force, no coupling.
+    pinned: Option<&'a [bool]>,
 }
 
 impl Coefficients<'_> {
-    /// out_i = sum_j C_ij (v_j - v_i) - sum_b C_ib v_i, N.
-    fn force(&self, v: &[[f64; 3]], out: &mut [[f64; 3]]) {
+    /// out_i = diag_i v_i - (sum_j C_ij (v_j - v_i) - sum_b C_ib v_i): with diag = m / dt the implicit
+    /// system's matrix, with diag = 0 minus the viscous force (N). One pass over the neighbour lists.
+    fn apply(&self, diag: &[f64], v: &[[f64; 3]], out: &mut [[f64; 3]]) {
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
             let vi = v[i];
+            let d = diag.get(i).copied().unwrap_or(0.0);
+            if self.pinned.is_some_and(|p| p[i]) {
+                *o = vi.map(|v| d * v);
+                return;
+            }
             let mut acc = [0.0f64; 3];
             for (&j, &c) in self.ll.of(i).iter().zip(self.c_ll.row(i)) {
                 let vj = v[j as usize];
@@ -81,7 +120,8 @@ impl Coefficients<'_> {
                     acc[k] += f64::from(c) * (vj[k] - vi[k]);
                 }
             }
-            *o = std::array::from_fn(|k| acc[k] - self.c_wall[i] * vi[k]);
+            let dw = d + self.c_wall[i];
+            *o = std::array::from_fn(|k| dw * vi[k] - acc[k]);
         });
     }
 
@@ -107,10 +147,18 @@ impl Stage for Viscosity {
             Integration::Explicit => v.push(Access::accumulate(Phase::Lava, attrs::ACCELERATION)),
             // The implicit form starts from v* = v + dt a, so it reads (after) every force accumulated before
             // it and then rewrites the sum. The read comes first: it is what orders it after the accumulators.
-            Integration::Implicit => v.extend([
-                Access::read(Phase::Lava, attrs::ACCELERATION),
-                Access::write(Phase::Lava, attrs::ACCELERATION),
-            ]),
+            Integration::Implicit => {
+                v.extend([
+                    Access::read(Phase::Lava, attrs::ACCELERATION),
+                    Access::write(Phase::Lava, attrs::ACCELERATION),
+                ]);
+                if self.warm_start {
+                    v.push(Access::write(Phase::Lava, VISCOUS_DV));
+                }
+            }
+        }
+        if self.solid_lava {
+            v.push(Access::read(Phase::Lava, attrs::STATE));
         }
         if self.viscosity_pa_s.is_none() {
             v.push(Access::read(Phase::Lava, attrs::VISCOSITY));
@@ -155,15 +203,38 @@ impl Stage for Viscosity {
         let v0: Vec<[f64; 3]> =
             lava.vec3(attrs::VELOCITY.name)?.iter().map(|v| [v.x, v.y, v.z].map(f64::from)).collect();
         let walls = self.walls && !boundary.is_empty();
+        let pinned: Option<Vec<bool>> = if self.solid_lava {
+            Some(lava.u8(attrs::STATE.name)?.par_iter().map(|&s| attrs::is_solid(s)).collect())
+        } else {
+            None
+        };
+        let is_pinned = |i: usize| pinned.as_ref().is_some_and(|p| p[i]);
         let co = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
-            let c_ll = PairData::build(ll, |i, j| {
-                let j = j as usize;
+            let coefficient = |i: usize, j: usize| {
                 let r = (x[i] - x[j]).length();
                 m[i] * m[j] * (mu[i] + mu[j]) * k.diffusion_weight(r) / (2.0 * rho0 * rho0)
+            };
+            // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
+            // (a wall at rest), the solid side nothing.
+            let c_ll = PairData::build(ll, |i, j| {
+                let j = j as usize;
+                if is_pinned(i) || is_pinned(j) { 0.0 } else { coefficient(i, j) }
             });
-            let c_wall = if walls {
+            let c_solid: Vec<f64> = match &pinned {
+                Some(p) => (0..n)
+                    .into_par_iter()
+                    .map(|i| {
+                        if p[i] {
+                            return 0.0;
+                        }
+                        ll.of(i).iter().filter(|&&j| p[j as usize]).map(|&j| f64::from(coefficient(i, j as usize))).sum()
+                    })
+                    .collect(),
+                None => Vec::new(),
+            };
+            let mut c_wall: Vec<f64> = if walls {
                 let bx = boundary.vec3(attrs::POSITION.name)?;
                 let bv = boundary.f32(attrs::VOLUME.name)?;
                 let lb = nb.require(Phase::Lava, Phase::Boundary)?;
@@ -183,7 +254,10 @@ impl Stage for Viscosity {
             } else {
                 vec![0.0; n]
             };
-            Coefficients { ll, c_ll, c_wall }
+            if let Some(p) = &pinned {
+                c_wall.par_iter_mut().enumerate().for_each(|(i, c)| *c = if p[i] { 0.0 } else { *c + c_solid[i] });
+            }
+            Coefficients { ll, c_ll, c_wall, pinned: pinned.as_deref() }
         });
         let sums = co.row_sums();
         let rate_max = max_f64(n, |i| sums[i] / f64::from(m[i]));
@@ -202,8 +276,8 @@ impl Stage for Viscosity {
                     });
                 }
                 let mut f = vec![[0.0; 3]; n];
-                co.force(&v0, &mut f);
-                f.par_iter().zip(m).map(|(f, &m)| f.map(|v| dt * v / f64::from(m))).collect()
+                co.apply(&[], &v0, &mut f);
+                f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
             }
             Integration::Implicit => {
                 // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
@@ -214,14 +288,16 @@ impl Stage for Viscosity {
                 let diag: Vec<f64> = m.iter().map(|&m| f64::from(m) / dt).collect();
                 let inv: Vec<f64> = (0..n).map(|i| 1.0 / (diag[i] + sums[i])).collect();
                 let b: Vec<[f64; 3]> = (0..n).map(|i| v_star[i].map(|v| diag[i] * v)).collect();
-                let mut f = vec![[0.0; 3]; n];
-                let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| {
-                    co.force(v, &mut f);
-                    out.par_iter_mut().enumerate().for_each(|(i, o)| {
-                        *o = std::array::from_fn(|k| diag[i] * v[i][k] - f[i][k]);
-                    });
-                };
+                let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out);
                 let mut v = v_star.clone();
+                if self.warm_start {
+                    let last = lava.vec3(VISCOUS_DV.name)?;
+                    v.par_iter_mut().enumerate().for_each(|(i, v)| {
+                        if !is_pinned(i) {
+                            *v = std::array::from_fn(|k| v[k] + f64::from(last[i][k]));
+                        }
+                    });
+                }
                 let tol = vec![f64::from(self.tolerance_m_s); n];
                 let out = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations);
                 report.iterations = Some(out.iterations);
@@ -238,6 +314,10 @@ impl Stage for Viscosity {
             }
         };
         let inv_dt = (1.0 / dt) as f32;
+        if self.method == Integration::Implicit && self.warm_start {
+            let last = ctx.store.phase_mut(Phase::Lava).vec3_mut(VISCOUS_DV.name)?;
+            last.par_iter_mut().zip(&dv).for_each(|(l, d)| *l = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32));
+        }
         let a = ctx.store.phase_mut(Phase::Lava).vec3_mut(attrs::ACCELERATION.name)?;
         a.par_iter_mut().zip(&dv).for_each(|(a, d)| *a += Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32) * inv_dt);
         Ok(report)
