@@ -359,30 +359,34 @@ impl NeighborList {
     /// over the whole grid set (O(grid rows)); both give the same lists.
     pub fn transpose_active(&self, grid_rows: usize) -> (NeighborList, Vec<u32>) {
         let pairs = self.indices.len();
-        let (active, len): (Vec<u32>, Vec<u32>) = if grid_rows > 8 * pairs.max(1) {
-            let mut all = self.indices.clone();
-            all.par_sort_unstable();
-            all.chunk_by(|a, b| a == b).map(|run| (run[0], run.len() as u32)).unzip()
-        } else {
-            let mut count = vec![0u32; grid_rows];
-            for &j in &self.indices {
-                count[j as usize] += 1;
-            }
-            (0..grid_rows as u32).filter(|&j| count[j as usize] > 0).map(|j| (j, count[j as usize])).unzip()
-        };
-        let mut start = Vec::with_capacity(active.len());
-        let mut at = 0u32;
-        for &l in &len {
-            start.push(at);
-            at += l;
+        if grid_rows <= 8 * pairs.max(1) {
+            // Dense: the full transpose, its empty rows dropped. (A serial binary search of the active rows per
+            // pair, as before, took 1.9 s for 17M pairs into a 3M-particle mountain on 2 cores; this 0.21 s.)
+            let t = self.transpose(grid_rows);
+            let active: Vec<u32> = (0..grid_rows as u32).filter(|&j| t.len[j as usize] > 0).collect();
+            let start = active.iter().map(|&j| t.start[j as usize]).collect();
+            let len = active.iter().map(|&j| t.len[j as usize]).collect();
+            return (NeighborList { start, len, indices: t.indices }, active);
         }
-        let mut fill = start.clone();
-        let mut indices = vec![0u32; at as usize];
-        for i in 0..self.rows() {
-            for &j in self.of(i) {
-                let k = active.binary_search(&j).unwrap_or_else(|_| unreachable!("every neighbour is active"));
-                indices[fill[k] as usize] = i as u32;
-                fill[k] += 1;
+        // Sparse: sort the pairs as (grid particle, query) keys; a grid particle's queries come out in query
+        // order, as in the dense transpose.
+        let mut keys: Vec<u64> = (0..self.rows())
+            .into_par_iter()
+            .flat_map_iter(|i| self.of(i).iter().map(move |&j| (u64::from(j) << 32) | i as u64))
+            .collect();
+        keys.par_sort_unstable();
+        let indices: Vec<u32> = keys.par_iter().map(|&k| k as u32).collect();
+        let mut active = Vec::new();
+        let mut start = Vec::new();
+        let mut len: Vec<u32> = Vec::new();
+        for (at, k) in keys.iter().enumerate() {
+            let j = (k >> 32) as u32;
+            if active.last() == Some(&j) {
+                *len.last_mut().unwrap_or_else(|| unreachable!("a row per active particle")) += 1;
+            } else {
+                active.push(j);
+                start.push(at as u32);
+                len.push(1);
             }
         }
         (NeighborList { start, len, indices }, active)
