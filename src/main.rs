@@ -116,8 +116,14 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
-    /// Validate a pipeline and print its stages in order with their dependencies.
-    Check { file: PathBuf },
+    /// Validate a pipeline and print its particles, the estimated peak memory of a run and its stages in order
+    /// with their dependencies.
+    Check {
+        file: PathBuf,
+        /// Override a key of the pipeline, as `run --set` does (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+    },
     /// Print the stage graph in Graphviz DOT.
     Graph { file: PathBuf },
     /// List every stage type with its parameters, defaults and units.
@@ -212,17 +218,22 @@ fn error_text(e: &anyhow::Error) -> String {
     text
 }
 
+/// The pipeline with `--set KEY=VALUE` overrides applied.
+fn settings_applied(input: &PipelineInput, sets: &[String]) -> anyhow::Result<PipelineInput> {
+    let settings = sets
+        .iter()
+        .map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    Ok(volcano_run::with_settings(input, &settings)?)
+}
+
 fn real_main() -> anyhow::Result<ExitCode> {
     let cli = Cli::parse();
     match cli.command {
         Command::Run { file, sets, args } => {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
             let opts = args.options(volcano_run::default_out_dir(&input))?;
-            let settings = sets
-                .iter()
-                .map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg))
-                .collect::<anyhow::Result<Vec<_>>>()?;
-            let input = volcano_run::with_settings(&input, &settings)?;
+            let input = settings_applied(&input, &sets)?;
             let interrupt = interrupt_flag()?;
             let mut progress = Progress::new(!args.quiet);
             report(volcano_run::run_with(&input, &opts, &interrupt, &mut [&mut progress]))
@@ -266,8 +277,9 @@ fn real_main() -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Check { file } => {
-            let (p, _) = volcano_run::build(&PipelineInput::File(file.clone()), None)?;
+        Command::Check { file, sets } => {
+            let input = settings_applied(&PipelineInput::File(file.clone()), &sets)?;
+            let (p, _) = volcano_run::build(&input, None)?;
             println!("{}: ok", file.display());
             print!("{}", volcano_run::describe(&p));
             Ok(ExitCode::SUCCESS)
@@ -346,6 +358,7 @@ impl Progress {
 
 impl Sink for Progress {
     fn on_start(&mut self, p: &Pipeline) -> Result<(), SinkError> {
+        println!("{}", p.memory_estimate().summary());
         if !self.enabled {
             return Ok(());
         }

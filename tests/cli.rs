@@ -79,6 +79,30 @@ fn check_and_graph_describe_the_default_pipeline() {
     assert!(dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"), "{dot}");
 }
 
+/// `volcano check --set` builds the overridden pipeline and prints its particles and the estimated peak memory
+/// of a run (the lava block at half the spacing has about 8x the lava).
+#[test]
+fn check_takes_settings_and_prints_the_memory_estimate() {
+    let path = repo().join("pipelines/lava_block_scale.toml");
+    let lava = |sets: &[&str]| {
+        let mut cmd = volcano();
+        cmd.arg("check").arg(&path);
+        for s in sets {
+            cmd.arg("--set").arg(s);
+        }
+        let out = cmd.output().expect("check");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let text = String::from_utf8_lossy(&out.stdout).to_string();
+        assert!(text.contains("estimated peak memory") && text.contains("largest scratch"), "{text}");
+        let line = text.lines().find(|l| l.starts_with("lava: ")).expect("lava line").to_string();
+        line.split_whitespace().nth(1).expect("count").parse::<u64>().expect("number")
+    };
+    let coarse = lava(&[]);
+    let fine = lava(&["scene.spacing_m=0.02"]);
+    // 15 x 7 x 15 lattice points at 4 cm, 30 x 15 x 30 at 2 cm.
+    assert_eq!((coarse, fine), (1575, 13500), "--set applies");
+}
+
 /// `volcano run` without a file runs the embedded default (the small eruption) and writes out/default/run.mcap
 /// and the first frame's mesh and image.
 #[test]

@@ -58,6 +58,17 @@ fn the_fountain_count_follows_rate_and_lifetime() {
     let inserted: u64 = steps.iter().map(|s| s["inserted"].as_u64().expect("inserted")).sum();
     let removed: u64 = steps.iter().map(|s| s["removed"].as_u64().expect("removed")).sum();
     assert_eq!(inserted as f64, per_layer * (20.0 + 10.0), "20 layers in the first pulse, 10 in the second");
+    // The memory estimate's peak count bounds what the emitter emits over the run, by one layer per pulse
+    // (it counts a pulse's last layer as emitted; lifetimes are not counted, so it is the total, not the
+    // 169 alive at once), and its smoke columns are that count times the bytes of the phase's columns.
+    let (fresh, _) = volcano_run::build(&input, Some(2)).expect("build");
+    let est = fresh.memory_estimate();
+    let peak = est.peak[Phase::Smoke.index()];
+    assert!(inserted <= peak && peak <= inserted + 2 * per_layer as u64, "estimated {peak}, emitted {inserted}");
+    let smoke = o.pipeline.store().phase(Phase::Smoke);
+    let per_particle: u64 = 4 + smoke.defs().iter().map(|d| volcano_core::memory::kind_bytes(d.kind)).sum::<u64>();
+    let columns = est.items.iter().find(|i| i.what == "smoke columns").expect("smoke columns");
+    assert_eq!(columns.bytes, per_particle * peak);
     let smoke = o.pipeline.store().phase(Phase::Smoke);
     assert_eq!(smoke.len() as u64, inserted - removed);
     assert_eq!(u64::from(smoke.next_id()), inserted);

@@ -8,6 +8,7 @@ pub mod attr;
 pub mod block;
 pub mod column;
 pub mod kernel;
+pub mod memory;
 pub mod neighbors;
 pub mod phase;
 pub mod pipeline;

@@ -309,9 +309,10 @@ impl Run<'_, '_> {
         };
         let setup_s: f64 = p.setup_timings().iter().map(|t| t.wall_s).sum();
         let message = format!(
-            "{resumed}{} particles, stages: {}; setup {setup_s:.3} s",
+            "{resumed}{} particles, stages: {}; setup {setup_s:.3} s; {}",
             p.store().len(),
-            p.stage_names().join(", ")
+            p.stage_names().join(", "),
+            p.memory_estimate().summary()
         );
         self.broadcast(&[Event { time_s: t0, step: step0, kind: EventKind::Started, message }])?;
         self.start = Instant::now();

@@ -277,6 +277,17 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
     fn frame_stats(&self, _store: &ParticleStore, _scene: &SceneConfig) -> Vec<(String, f64)> {
         Vec::new()
     }
+
+    /// The most particles this stage adds to a phase over the whole run (emitters), for the memory estimate.
+    fn max_inserted(&self, _scene: &SceneConfig) -> Option<(crate::Phase, u64)> {
+        None
+    }
+
+    /// This stage's memory at the estimate's peak counts (see [`crate::memory`]): what it keeps between steps
+    /// (`resident`) and its largest scratch within a step, beyond the store's columns.
+    fn memory(&self, _m: &crate::memory::MemoryInputs<'_>) -> Vec<crate::memory::MemoryItem> {
+        Vec::new()
+    }
 }
 
 /// Which column of the paper's Table 2 (per output frame) a stage type's wall time counts in.

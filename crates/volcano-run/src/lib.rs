@@ -346,6 +346,7 @@ pub fn describe(p: &Pipeline) -> String {
         let attrs: Vec<String> = st.defs().iter().map(|d| format!("{} [{}]", d.name, d.unit)).collect();
         out += &format!("{ph}: {} particles; attributes: {}\n", st.len(), attrs.join(", "));
     }
+    out += &format!("{}\n", p.memory_estimate().summary());
     out += &format!("{} stages in order:\n", names.len());
     for (k, &i) in sched.order.iter().enumerate() {
         out += &format!("{:>3}. {} (type {}, wave {})\n", k + 1, names[i], types[i], sched.waves[i]);

@@ -284,6 +284,48 @@ impl Pipeline {
         self.slots.iter().map(|s| &s.entry)
     }
 
+    /// The estimated peak memory of the run (see [`crate::memory`]): the store's columns at the peak counts
+    /// (the particles now plus what every emitter can add) and each stage's own estimate.
+    pub fn memory_estimate(&self) -> crate::memory::MemoryEstimate {
+        use crate::memory::{MemoryInputs, MemoryItem};
+        let mut peak = Phase::ALL.map(|ph| self.store.phase(ph).len() as u64);
+        for s in &self.slots {
+            if let Some((ph, n)) = s.entry.stage.max_inserted(&self.scene) {
+                peak[ph.index()] = peak[ph.index()].saturating_add(n);
+            }
+        }
+        let full = crate::kernel::lattice_neighbourhood(self.scene.support_m(), self.scene.spacing_m).len() as u64;
+        let boundary_extent =
+            self.store.phase(Phase::Boundary).vec3(attrs::POSITION.name).ok().filter(|x| !x.is_empty()).map_or(
+                [0.0; 3],
+                |x| {
+                    let (lo, hi) =
+                        x.iter().fold((glam::Vec3A::splat(f32::MAX), glam::Vec3A::splat(f32::MIN)), |(lo, hi), p| {
+                            (lo.min(*p), hi.max(*p))
+                        });
+                    (hi - lo).to_array()
+                },
+            );
+        let inputs = MemoryInputs { scene: &self.scene, peak, full_neighbourhood: full, boundary_extent };
+        let mut items: Vec<MemoryItem> = Phase::ALL
+            .iter()
+            .filter(|&&ph| peak[ph.index()] > 0)
+            .map(|&ph| {
+                // Ids (u32) and every allocated column.
+                let per: u64 =
+                    4 + self.store.phase(ph).defs().iter().map(|d| crate::memory::kind_bytes(d.kind)).sum::<u64>();
+                MemoryItem { what: format!("{} columns", ph.name()), bytes: per * peak[ph.index()], resident: true }
+            })
+            .collect();
+        for s in &self.slots {
+            items.extend(s.entry.stage.memory(&inputs).into_iter().map(|mut i| {
+                i.what = format!("{} {}", s.entry.name, i.what);
+                i
+            }));
+        }
+        crate::memory::MemoryEstimate { peak, items }
+    }
+
     /// True once the simulated time has reached the scene's end time.
     pub fn finished(&self) -> bool {
         self.time_s >= self.scene.end_time_s - 1e-12

@@ -44,6 +44,7 @@ use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
+use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
 use volcano_core::solve::{Integration, implicit_checks, pcg};
@@ -418,6 +419,30 @@ impl Stage for Heat {
             });
         }
         v
+    }
+
+    /// The operator's coefficients (4 bytes a pair) and the solve's vectors (about 17 f64 per unknown); an
+    /// evolving mountain adds its rock as unknowns, with its static lists kept between steps.
+    fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
+        let (n, nb) = (m.count(Phase::Lava), m.count(Phase::Boundary));
+        let walls = self.uses_mountain() && nb > 0;
+        let evolving = walls && self.mountain == MountainHeat::Evolving;
+        if self.method == Integration::Explicit && !evolving {
+            return vec![MemoryItem::scratch("scratch", 8 * n)];
+        }
+        let lb = if walls { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
+        let mut pairs = m.pairs(Phase::Lava, Phase::Lava) + lb;
+        let mut unknowns = n;
+        let mut items = Vec::new();
+        if evolving {
+            let bb = m.pairs(Phase::Boundary, Phase::Boundary);
+            items.push(MemoryItem::resident("rock lists", list_bytes(nb, bb, 4)));
+            // The transposed wall pairs with their coefficients, and the rock's own.
+            pairs += 2 * lb + bb;
+            unknowns += nb;
+        }
+        items.push(MemoryItem::scratch("solve", 4 * pairs + 8 * n + 17 * 8 * unknowns));
+        items
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {

@@ -44,6 +44,7 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
+use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
 use volcano_core::solve::{Integration, implicit_checks, pcg};
@@ -168,6 +169,13 @@ impl Stage for Viscosity {
             v.push(Access::read(Phase::Boundary, attrs::VOLUME));
         }
         v
+    }
+
+    /// The pair coefficients (4 bytes a pair, 8 a row) and the solve's vectors: 33 f64 per particle in all
+    /// (velocities, right-hand side, CG vectors, diagonal, tolerances, the correction).
+    fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
+        let n = m.count(Phase::Lava);
+        vec![MemoryItem::scratch("solve", list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4) + 33 * 8 * n)]
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {

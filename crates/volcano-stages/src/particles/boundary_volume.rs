@@ -14,6 +14,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::Kernel;
+use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NeighborList};
 use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
@@ -82,6 +83,16 @@ impl Stage for BoundaryVolume {
             return Ok(StageReport::default().counter("recomputed", 1.0));
         }
         Ok(StageReport::default())
+    }
+
+    /// Akinci's volumes: a copy of the positions, a grid and the wall's own lists while they are computed.
+    fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
+        if self.method == VolumeMethod::Lattice {
+            return Vec::new();
+        }
+        let n = m.count(Phase::Boundary);
+        let bytes = 16 * n + m.grid(Phase::Boundary) + list_bytes(n, m.pairs(Phase::Boundary, Phase::Boundary), 4);
+        vec![MemoryItem::scratch("wall lists", bytes)]
     }
 }
 

@@ -114,6 +114,34 @@ impl Stage for Emitter {
         v
     }
 
+    /// Every layer of every pulse within the run: (stop - start) * speed / spacing layers a pulse (one more
+    /// for the first), each of the disc's lattice points.
+    fn max_inserted(&self, scene: &SceneConfig) -> Option<(Phase, u64)> {
+        let spacing = scene.spacing_m;
+        if !(spacing > 0.0 && self.speed_m_s.is_finite() && self.radius_m.is_finite()) {
+            return None;
+        }
+        // The disc's lattice points row by row (as `layer_offsets` places them, without allocating them).
+        let m = (self.radius_m / spacing).floor().min(1e7) as i64;
+        let r2 = f64::from(self.radius_m * self.radius_m) * (1.0 + 1e-5);
+        let per_layer: f64 = (-m..=m)
+            .map(|i| {
+                let u = i as f64 * f64::from(spacing);
+                let half = ((r2 - u * u).max(0.0).sqrt() / f64::from(spacing)).floor().min(m as f64);
+                2.0 * half + 1.0
+            })
+            .sum();
+        let layers: f64 = self
+            .pulses_s
+            .iter()
+            .map(|&[start, stop]| {
+                let d = stop.min(scene.end_time_s) - start.max(0.0);
+                if d >= 0.0 { (d * f64::from(self.speed_m_s) / f64::from(spacing)).floor() + 1.0 } else { 0.0 }
+            })
+            .sum();
+        Some((self.phase, (per_layer * layers).min(u64::MAX as f64) as u64))
+    }
+
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {

@@ -7,6 +7,7 @@
 //! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
 
 use serde::{Deserialize, Serialize};
+use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, NeighborList, Neighbors};
 use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
@@ -155,6 +156,20 @@ impl Stage for NeighborSearch {
             .counter("pairs", pairs as f64)
             .counter("removed_outside", removed as f64)
             .counter("grids_built", built as f64))
+    }
+
+    /// The grid of every phase it searches and the lists of every pair (kept between steps); within a step
+    /// the largest list exists twice (the new one is built before it replaces the old) and a symmetric build
+    /// holds its half lists.
+    fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
+        let mut items: Vec<MemoryItem> =
+            self.phases().iter().map(|&ph| MemoryItem::resident(&format!("{} grid", ph.name()), m.grid(ph))).collect();
+        let lists: Vec<(bool, u64)> =
+            self.pairs.iter().map(|&[q, g]| (q == g, list_bytes(m.count(q), m.pairs(q, g), 4))).collect();
+        items.push(MemoryItem::resident("neighbour lists", lists.iter().map(|l| l.1).sum()));
+        let rebuild = lists.iter().map(|&(sym, b)| if sym { b + b / 2 } else { b }).max().unwrap_or(0);
+        items.push(MemoryItem::scratch("list rebuild", rebuild));
+        items
     }
 }
 

@@ -77,6 +77,11 @@ impl Stage for SmokeEmitter {
         ]
     }
 
+    /// At most `max_smoke` smoke particles at a time (expired ones are removed, so this bounds the count).
+    fn max_inserted(&self, _scene: &SceneConfig) -> Option<(Phase, u64)> {
+        Some((Phase::Smoke, self.max_smoke as u64))
+    }
+
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         let mut bad = |ok: bool, key: &'static str, value: f32, message: &str| {

@@ -349,6 +349,12 @@ impl Stage for Dfsph {
         crate::sph::solver::iterative_solver_accesses(self.solid_lava, &[KAPPA, KAPPA_V])
     }
 
+    /// Per particle: the other forces, factors, stiffnesses, source terms and the wall sums (112 bytes); see
+    /// [`iterative_solver_memory`].
+    fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
+        crate::sph::solver::iterative_solver_memory(m, 112)
+    }
+
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = iterative_checks(
             self.tolerance,

@@ -116,6 +116,12 @@ impl Stage for Pcisph {
         crate::sph::solver::iterative_solver_accesses(self.solid_lava, &[])
     }
 
+    /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
+    /// (128 bytes); see [`iterative_solver_memory`].
+    fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
+        crate::sph::solver::iterative_solver_memory(m, 128)
+    }
+
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
         iterative_checks(
             self.tolerance,

@@ -274,6 +274,20 @@ pub fn density_report(
         .counter("density_error_max", max))
 }
 
+/// The memory estimate of an iterative pressure solver (PCISPH, DFSPH): `per_particle` bytes of vectors per
+/// lava particle, the fluid gradients m_j grad W_ij kept for the step (16 bytes a fluid pair), and the wall
+/// extrapolation's transposed lists and weights (16 bytes a wall pair, with the sort's keys).
+pub fn iterative_solver_memory(
+    m: &volcano_core::memory::MemoryInputs<'_>,
+    per_particle: u64,
+) -> Vec<volcano_core::memory::MemoryItem> {
+    let n = m.count(Phase::Lava);
+    let pairs = m.pairs(Phase::Lava, Phase::Lava);
+    let walls = if m.count(Phase::Boundary) > 0 { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
+    let bytes = volcano_core::memory::list_bytes(n, pairs, 16) + per_particle * n + 16 * walls;
+    vec![volcano_core::memory::MemoryItem::scratch("solve", bytes)]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -85,6 +85,18 @@ impl Stage for Wcsph {
         v
     }
 
+    /// The walls' own density (kept), the transposed wall lists over the whole boundary and 48 bytes of
+    /// vectors per lava particle.
+    fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
+        use volcano_core::memory::{MemoryItem, list_bytes};
+        let (n, nb) = (m.count(Phase::Lava), m.count(Phase::Boundary));
+        let walls = if nb > 0 { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
+        vec![
+            MemoryItem::resident("wall density", 4 * nb),
+            MemoryItem::scratch("pressure forces", list_bytes(nb, walls, 4) + 12 * nb + 48 * n),
+        ]
+    }
+
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         let mut bad = |ok: bool, key: &'static str, v: f32, m: &str| {

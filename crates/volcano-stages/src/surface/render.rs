@@ -254,6 +254,18 @@ impl Stage for Render {
         Cadence::Frame
     }
 
+    /// The splats (32 bytes, and 4 in the strip bins, for every mountain and smoke particle at most), the
+    /// projected triangles of the mesh (60 bytes a vertex, at most 2 faces each) and the image (samples of 20
+    /// bytes in the strips in flight, 3 bytes a pixel).
+    fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
+        let splats = m.count(Phase::Boundary) + m.count(Phase::Smoke) + m.count(Phase::Lava);
+        let (w, h) = (u64::from(self.width_px), u64::from(self.height_px));
+        let ss = u64::from(self.supersample.max(1));
+        let image = 3 * w * h + 20 * w * ss * 8 * ss * 4;
+        let mesh = 40 * m.count(Phase::Lava);
+        vec![volcano_core::memory::MemoryItem::scratch("frame", 36 * splats + mesh + image)]
+    }
+
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         let mut bad = |ok: bool, key: &'static str, value: String, message: &str| {

@@ -88,6 +88,24 @@ impl Stage for SurfaceExtraction {
         Cadence::Frame
     }
 
+    /// The mesh (kept as a resource for `render` until the next frame) and the extraction's (particle, block)
+    /// pairs and volumes. Vertices scale with the lava's surface: measured 20 per lava particle in
+    /// `eruption.toml` at 4 s (3.7k lava, cubes of a quarter spacing), taken to fall as n^(-1/3) for a larger
+    /// flow of the same shape and as cube^-2; each vertex 29 bytes (position, temperature, solid share, key,
+    /// boundary flag) and two triangles of 12.
+    fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
+        use volcano_core::memory::MemoryItem;
+        let n = m.count(Phase::Lava);
+        if n == 0 {
+            return Vec::new();
+        }
+        let p = self.params(m.scene);
+        let per_quarter = (m.scene.spacing_m / (4.0 * p.cube_m())).powi(2);
+        let vertices = 20.0 * f64::from(per_quarter) * (3745.0 / n as f64).cbrt() * n as f64;
+        let mesh = (vertices * (29.0 + 2.0 * 12.0)) as u64;
+        vec![MemoryItem::resident("mesh", mesh), MemoryItem::scratch("extraction", mesh + 8 * 8 * n + 4 * n)]
+    }
+
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p: Vec<ParamProblem> = self
             .params(scene)

@@ -1,0 +1,154 @@
+//! The estimated peak memory of a run, printed by `volcano check` and `volcano run` before the run allocates
+//! its emitted particles, neighbour lists and solver scratch.
+//!
+//! The peak is the sum of what lives through the whole run (the store's columns at the peak particle counts,
+//! the neighbour lists and grids of `neighbor_search`, and what stages keep between steps) plus the largest
+//! scratch of any one stage (a stage's scratch is freed before the next stage runs). The peak counts are the
+//! particles the blocks made plus what every emitter can add ([`crate::Stage::max_inserted`]). Pair counts
+//! follow from the lattice: a particle inside a phase has the full lattice neighbourhood within the kernel's
+//! support (26 for a support of two spacings), a lava particle on a wall half as many wall particles (the
+//! eruption's thin flow lies on the mountain; a thick block on the ground has fewer: then the estimate is
+//! high).
+
+use crate::phase::Phase;
+use crate::scene::SceneConfig;
+
+/// Bytes of one item of an estimate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MemoryItem {
+    /// What it is: `"lava columns"`, `"neighbour lists"`, `"viscosity solve"`.
+    pub what: String,
+    pub bytes: u64,
+    /// Lives through the run (else: stage scratch, of which only the largest counts).
+    pub resident: bool,
+}
+
+impl MemoryItem {
+    /// Kept between steps (lists, grids, caches).
+    pub fn resident(what: &str, bytes: u64) -> Self {
+        MemoryItem { what: what.to_string(), bytes, resident: true }
+    }
+
+    /// Allocated and freed within one call of the stage.
+    pub fn scratch(what: &str, bytes: u64) -> Self {
+        MemoryItem { what: what.to_string(), bytes, resident: false }
+    }
+}
+
+/// What the stages' estimates depend on.
+#[derive(Clone, Copy, Debug)]
+pub struct MemoryInputs<'a> {
+    pub scene: &'a SceneConfig,
+    /// Peak particle count per phase (index [`Phase::index`]).
+    pub peak: [u64; 3],
+    /// Neighbours of a particle inside its phase: the lattice neighbourhood within the kernel's support.
+    pub full_neighbourhood: u64,
+    /// The box the boundary particles span (they do not move), m.
+    pub boundary_extent: [f32; 3],
+}
+
+impl MemoryInputs<'_> {
+    pub fn count(&self, phase: Phase) -> u64 {
+        self.peak[phase.index()]
+    }
+
+    /// Estimated pairs of `a`'s particles with `b`'s (see the module documentation).
+    pub fn pairs(&self, a: Phase, b: Phase) -> u64 {
+        if a == b {
+            self.count(a) * self.full_neighbourhood
+        } else if b == Phase::Boundary {
+            self.count(a) * self.full_neighbourhood.div_ceil(2)
+        } else {
+            // Lava among smoke and the like: both present only where they meet.
+            self.count(a).min(self.count(b)) * self.full_neighbourhood.div_ceil(2)
+        }
+    }
+
+    /// Bytes of the grid of a phase at its peak count: the boundary's over the box it spans; a moving phase's
+    /// at 2 cells of half the support per particle (1 for a block at rest, up to 8 for a spread flow).
+    pub fn grid(&self, phase: Phase) -> u64 {
+        let n = self.count(phase);
+        if phase == Phase::Boundary {
+            return grid_bytes(self.scene, n, self.boundary_extent);
+        }
+        if n == 0 { 0 } else { 2 * n * 9 + n * GRID_BYTES_PER_PARTICLE }
+    }
+}
+
+/// A grid's bytes per particle: sorted rows, sorted positions, ranks and the cells of the build.
+const GRID_BYTES_PER_PARTICLE: u64 = 4 + 16 + 4 + 4;
+
+/// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the
+/// kernel's support, with the build's transient: cells of half the support while that takes at most 8 cells
+/// per particle, else of the support, as the grid chooses them (9 bytes a cell: its start, the build's copy
+/// of it and the near mask).
+pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> u64 {
+    if n == 0 {
+        return 0;
+    }
+    let h = f64::from(scene.support_m());
+    let cells = |c: f64| extent.iter().map(|&e| (f64::from(e.max(0.0)) / c).floor() as u64 + 1).product::<u64>();
+    let half = cells(0.5 * h);
+    let cells = if half <= (8 * n).max(1 << 16) { half } else { cells(h) };
+    cells * 9 + n * GRID_BYTES_PER_PARTICLE
+}
+
+/// A run's estimate: its items and the peak they add up to.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MemoryEstimate {
+    /// The peak particle counts it assumes, per phase (index [`Phase::index`]).
+    pub peak: [u64; 3],
+    pub items: Vec<MemoryItem>,
+}
+
+/// What the process holds beside its data (binary, thread stacks, allocator): 12-20 MB measured for small
+/// runs.
+pub const BASE_BYTES: u64 = 16 << 20;
+
+impl MemoryEstimate {
+    /// The estimated peak: the process base, every resident item and the largest scratch.
+    pub fn peak_bytes(&self) -> u64 {
+        let resident: u64 = self.items.iter().filter(|i| i.resident).map(|i| i.bytes).sum();
+        let scratch = self.items.iter().filter(|i| !i.resident).map(|i| i.bytes).max().unwrap_or(0);
+        BASE_BYTES + resident + scratch
+    }
+
+    /// The largest stage scratch.
+    pub fn largest_scratch(&self) -> Option<&MemoryItem> {
+        self.items.iter().filter(|i| !i.resident).max_by_key(|i| i.bytes)
+    }
+
+    /// One line for the CLI: `estimated peak memory 1.52 GiB (lava columns 312 MiB, ..., largest scratch:
+    /// pcisph solve 640 MiB)`.
+    pub fn summary(&self) -> String {
+        let mib = |b: u64| (b as f64 / f64::from(1u32 << 20)).round();
+        let mut parts: Vec<String> = self
+            .items
+            .iter()
+            .filter(|i| i.resident && i.bytes >= 1 << 20)
+            .map(|i| format!("{} {} MiB", i.what, mib(i.bytes)))
+            .collect();
+        if let Some(s) = self.largest_scratch() {
+            parts.push(format!("largest scratch: {} {} MiB", s.what, mib(s.bytes)));
+        }
+        format!(
+            "estimated peak memory {:.2} GiB ({})",
+            self.peak_bytes() as f64 / f64::from(1u32 << 30),
+            parts.join(", ")
+        )
+    }
+}
+
+/// Bytes of a row-indexed list with `rows` rows and `pairs` entries of `entry` bytes (start and length per row).
+pub fn list_bytes(rows: u64, pairs: u64, entry: u64) -> u64 {
+    rows * 8 + pairs * entry
+}
+
+/// Bytes of one element of a column.
+pub fn kind_bytes(kind: crate::attr::AttrKind) -> u64 {
+    match kind {
+        crate::attr::AttrKind::F32 | crate::attr::AttrKind::U32 => 4,
+        crate::attr::AttrKind::Vec3 => 16,
+        crate::attr::AttrKind::U8 => 1,
+    }
+}
