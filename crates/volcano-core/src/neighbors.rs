@@ -615,22 +615,45 @@ impl<T: Copy + Default + Send + Sync> PairData<T> {
     /// `f(i, row)` fills row `i` (its pairs in `list.of(i)` order) and returns a per-row value, collected in
     /// row order: one pass over the pairs can yield both the pair data and a row sum (say, the density).
     pub fn build_rows<R: Send>(list: &NeighborList, f: impl Fn(usize, &mut [T]) -> R + Sync) -> (Self, Vec<R>) {
+        let mut data = PairData { offs: Vec::new(), data: Vec::new() };
+        let per_row = data.rebuild_rows(list, f);
+        (data, per_row)
+    }
+
+    /// [`PairData::build_rows`] into this storage, reusing its allocation: for a stage that keeps its pair data
+    /// between steps. `f` must write every value of its row (the storage holds the last step's values).
+    ///
+    /// Measured on the 2-core VM (lava block, 398k lava, 11.2M pairs): a fresh 16-byte-a-pair array took
+    /// 150-240 ms to allocate and fill with zeros before the pass wrote it, more than the pass itself; reused,
+    /// only the pass remains.
+    pub fn rebuild_rows<R: Send>(&mut self, list: &NeighborList, f: impl Fn(usize, &mut [T]) -> R + Sync) -> Vec<R> {
         let n = list.rows();
-        let mut offs = Vec::with_capacity(n + 1);
-        offs.push(0);
+        self.offs.clear();
+        self.offs.reserve(n + 1);
+        self.offs.push(0);
         for i in 0..n {
-            offs.push(offs[i] + list.len[i] as usize);
+            let next = self.offs[i] + list.len[i] as usize;
+            self.offs.push(next);
         }
-        let mut data = vec![T::default(); offs[n]];
+        // Only growth is written here; every kept value is overwritten by `f`.
+        self.data.resize(self.offs[n], T::default());
         let mut rows: Vec<&mut [T]> = Vec::with_capacity(n);
-        let mut rest = data.as_mut_slice();
+        let mut rest = self.data.as_mut_slice();
         for i in 0..n {
             let (row, tail) = rest.split_at_mut(list.len[i] as usize);
             rows.push(row);
             rest = tail;
         }
-        let per_row: Vec<R> = rows.into_par_iter().enumerate().with_min_len(64).map(|(i, row)| f(i, row)).collect();
-        (PairData { offs, data }, per_row)
+        rows.into_par_iter().enumerate().with_min_len(64).map(|(i, row)| f(i, row)).collect()
+    }
+
+    /// [`PairData::build`] into this storage, reusing its allocation.
+    pub fn rebuild(&mut self, list: &NeighborList, f: impl Fn(usize, u32) -> T + Sync) {
+        self.rebuild_rows(list, |i, row| {
+            for (o, &j) in row.iter_mut().zip(list.of(i)) {
+                *o = f(i, j);
+            }
+        });
     }
 
     /// The values of row `i`'s pairs.

@@ -100,6 +100,10 @@ pub struct Heat {
     /// Mountain-mountain lists (static) and the boundary count they were built for.
     #[serde(skip)]
     rock: Option<(usize, NeighborList)>,
+    /// The lava-lava and lava-mountain coefficients of the implicit step, kept so that their allocations are
+    /// reused (not state; see `PairData::rebuild_rows`).
+    #[serde(skip)]
+    coefficients: (PairData<f32>, PairData<f32>),
 }
 
 /// The linear operator of one step: symmetric pair coefficients C over the unknowns (lava, then the mountain
@@ -431,9 +435,10 @@ impl Stage for Heat {
             return vec![MemoryItem::scratch("scratch", 8 * n)];
         }
         let lb = if walls { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
-        let mut pairs = m.pairs(Phase::Lava, Phase::Lava) + lb;
-        let mut unknowns = n;
-        let mut items = Vec::new();
+        // The lava's coefficients with lava and mountain: their storage is kept between steps.
+        let kept = list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4) + list_bytes(n, lb, 4);
+        let mut items = vec![MemoryItem::resident("pair coefficients", kept)];
+        let (mut pairs, mut unknowns) = (0, n);
         if evolving {
             let bb = m.pairs(Phase::Boundary, Phase::Boundary);
             items.push(MemoryItem::resident("rock lists", list_bytes(nb, bb, 4)));
@@ -495,12 +500,13 @@ impl Stage for Heat {
                 .map_err(|e| StageError::Failed(format!("mountain neighbour grid: {e}")))?;
             self.rock = Some((boundary.len(), NeighborList::build(bx, None, &grid, h, true)));
         }
+        let (mut c_ll, mut c_lb) = std::mem::take(&mut self.coefficients);
         let this = &*self;
         let t_lava = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
         let (op, t_rock) = with_kernel!(ctx.scene.kernel, K => {
             let w = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
-            let c_ll = PairData::build(ll, |i, j| {
+            c_ll.rebuild(ll, |i, j| {
                 let j = j as usize;
                 m[i] * m[j] / rho0 * w.diffusion_weight((x[i] - x[j]).length()) * this.pair_k(k_lava[i], k_lava[j])
             });
@@ -514,7 +520,7 @@ impl Stage for Heat {
                 let c_ib = |i: usize, b: usize| {
                     m[i] * bv[b] * w.diffusion_weight((x[i] - bx[b]).length()) * this.pair_k(k_lava[i], kb)
                 };
-                let c_lb = PairData::build(lb, |i, b| c_ib(i, b as usize));
+                c_lb.rebuild(lb, |i, b| c_ib(i, b as usize));
                 if evolving {
                     let bl = lb.transpose(bx.len());
                     let c_bl = PairData::build(&bl, |b, i| c_ib(i as usize, b));
@@ -585,7 +591,8 @@ impl Stage for Heat {
             }
         };
         let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);
-        drop(op);
+        let Conduction { c_ll, lb, .. } = op;
+        self.coefficients = (c_ll, lb.map(|(_, c)| c).unwrap_or_default());
         let [lava, boundary, _] = ctx.store.phases_mut();
         let t = lava.f32_mut(attrs::TEMPERATURE.name)?;
         t.par_iter_mut().zip(&t_new[..n]).for_each(|(t, v)| *t = *v as f32);

@@ -91,6 +91,9 @@ pub struct Viscosity {
     /// Solid lava is rigid and at rest: a no-slip wall for the fluid, not an unknown (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
+    /// The pair coefficients of the step, kept so that their allocation is reused (not state).
+    #[serde(skip)]
+    c_ll: PairData<f32>,
 }
 
 /// The symmetric coefficients of one step.
@@ -171,11 +174,15 @@ impl Stage for Viscosity {
         v
     }
 
-    /// The pair coefficients (4 bytes a pair, 8 a row) and the solve's vectors: 33 f64 per particle in all
-    /// (velocities, right-hand side, CG vectors, diagonal, tolerances, the correction).
+    /// The pair coefficients (4 bytes a pair, 8 a row; their storage is kept between steps) and the solve's
+    /// vectors: 33 f64 per particle in all (velocities, right-hand side, CG vectors, diagonal, tolerances, the
+    /// correction).
     fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
         let n = m.count(Phase::Lava);
-        vec![MemoryItem::scratch("solve", list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4) + 33 * 8 * n)]
+        vec![
+            MemoryItem::resident("pair coefficients", list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4)),
+            MemoryItem::scratch("solve", 33 * 8 * n),
+        ]
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -226,7 +233,8 @@ impl Stage for Viscosity {
             };
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
             // (a wall at rest), the solid side nothing.
-            let c_ll = PairData::build(ll, |i, j| {
+            let mut c_ll = std::mem::take(&mut self.c_ll);
+            c_ll.rebuild(ll, |i, j| {
                 let j = j as usize;
                 if is_pinned(i) || is_pinned(j) { 0.0 } else { coefficient(i, j) }
             });
@@ -322,6 +330,7 @@ impl Stage for Viscosity {
             }
         };
         let inv_dt = (1.0 / dt) as f32;
+        self.c_ll = co.c_ll;
         if self.method == Integration::Implicit && self.warm_start {
             let last = ctx.store.phase_mut(Phase::Lava).vec3_mut(VISCOUS_DV.name)?;
             last.par_iter_mut().zip(&dv).for_each(|(l, d)| *l = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32));

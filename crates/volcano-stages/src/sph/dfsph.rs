@@ -350,9 +350,9 @@ impl Stage for Dfsph {
     }
 
     /// Per particle: the other forces, factors, stiffnesses, source terms and the wall sums (112 bytes); see
-    /// [`iterative_solver_memory`].
+    /// [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 112)
+        crate::sph::solver::iterative_solver_memory(m, 112, 4, false)
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {

@@ -90,6 +90,11 @@ pub struct Pcisph {
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
     #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
+    /// The fluid pairs' m_j grad W_ij of the step, kept so that its allocation is reused (not state). (Four
+    /// bytes a pair, m_j (dW/dr) / r times x_ij where read, as `dfsph` keeps them, changed the rounding enough
+    /// that the mirrored-wall tank's convection cell, `tests/sph.rs`, came out at 0.14 m/s instead of 0.23.)
+    #[serde(skip)]
+    gl: PairData<Vec3A>,
 }
 
 /// The best iterate of a step, for the divergence guard: its error score (mean / tolerance + max /
@@ -117,9 +122,9 @@ impl Stage for Pcisph {
     }
 
     /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
-    /// (128 bytes); see [`iterative_solver_memory`].
+    /// (128 bytes); see [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 128)
+        crate::sph::solver::iterative_solver_memory(m, 128, 16, true)
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -156,6 +161,9 @@ impl Stage for Pcisph {
             // Non-pressure acceleration: what the force stages accumulated, plus the viscosity of this stage.
             let mut a_np: Vec<Vec3A> = a.to_vec();
             let warm = self.warm_start;
+            // The warm start's first pressure acceleration divides by the density at the step's positions.
+            // (Dividing by the density the last step predicted, its checkpointed last iterate, saves this pass
+            // but was measured to lose 2 of casa_basic's 1008 lava particles out of the domain by 1.5 s.)
             if visc > 0.0 || warm {
                 density(&k, x, m, nb, bnd, rho0, rho)?;
             }
@@ -163,42 +171,45 @@ impl Stage for Pcisph {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
             }
             let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
-            // Per particle: the factor of its own neighbourhood, capped at the prototype's (see the module doc).
-            let deltas: Vec<f32> = (0..n)
-                .into_par_iter()
-                .map(|i| {
-                    let mut g_f = Vec3A::ZERO;
-                    let mut g_b = Vec3A::ZERO;
-                    let mut s_f = 0.0f32;
-                    for &j in ll.of(i) {
-                        let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
-                        g_f += gj;
-                        s_f += gj.length_squared();
-                    }
-                    if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
-                        for &b in lb.of(i) {
-                            g_b += k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize]);
-                        }
-                    }
-                    let denom = 2.0 * dt * dt * ((g_f + g_b).length_squared() + s_f);
-                    if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
-                })
-                .collect();
             // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, and for the walls -rho0 V_b (p_i / rho_i^2 + p_b /
-            // rho0^2) grad W_ib with p_b from `wall_pressure` (extrapolated from the fluid by default, p_i when mirrored,
-            // 0 when one-sided). The gradients are taken at the step's positions, so they are computed once (m_j grad W_ij per fluid pair; the walls' sum
-            // sum_b rho0 V_b grad W_ib per particle) and read by every iteration.
-            let gl = PairData::build(ll, |i, j| k.grad(x[i] - x[j as usize]) * m[j as usize]);
+            // rho0^2) grad W_ib with p_b from `wall_pressure` (extrapolated from the fluid by default, p_i when
+            // mirrored, 0 when one-sided). The gradients are taken at the step's positions, so they are computed
+            // once (m_j grad W_ij per fluid pair; the walls' sum sum_b rho0 V_b grad W_ib per particle) and read by
+            // every iteration; the same pass sums what each particle's factor needs.
+            let mut gl = std::mem::take(&mut self.gl);
+            let fluid_sums = gl.rebuild_rows(ll, |i, row| {
+                let (mut g_f, mut s_f) = (Vec3A::ZERO, 0.0f32);
+                for (o, &j) in row.iter_mut().zip(ll.of(i)) {
+                    let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
+                    *o = gj;
+                    g_f += gj;
+                    s_f += gj.length_squared();
+                }
+                (g_f, s_f)
+            });
             let own = self.wall_pressure.own_pressure_factor();
             let g = ctx.scene.gravity_m_s2;
             let walls = ExtrapolatedWalls::for_mode(self.wall_pressure, &k, x, bnd, lb, g, rho0, pin.as_deref());
-            let gb: Vec<Vec3A> = match (lb, bnd, own) {
-                (Some(lb), Some((bx, bv)), Some(_)) => (0..n)
+            let gb: Vec<Vec3A> = match (lb, bnd) {
+                (Some(lb), Some((bx, bv))) => (0..n)
                     .into_par_iter()
                     .map(|i| lb.of(i).iter().map(|&b| k.grad(x[i] - bx[b as usize]) * (rho0 * bv[b as usize])).sum())
                     .collect(),
                 _ => Vec::new(),
             };
+            // Per particle: the factor of its own neighbourhood, capped at the prototype's (see the module doc).
+            let deltas: Vec<f32> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let (g_f, s_f) = fluid_sums[i];
+                    let g_b = gb.get(i).copied().unwrap_or(Vec3A::ZERO);
+                    let denom = 2.0 * dt * dt * ((g_f + g_b).length_squared() + s_f);
+                    if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }
+                })
+                .collect();
+            drop(fluid_sums);
+            // The walls' own-pressure term only for the mirrored and one-sided forms.
+            let gb = if own.is_some() { gb } else { Vec::new() };
             // p_b / rho0^2 per wall slot (extrapolated walls only).
             let mut pb = vec![0.0f32; walls.as_ref().map_or(0, |w| w.walls())];
             let c_own = own.unwrap_or(0.0);
@@ -277,6 +288,7 @@ impl Stage for Pcisph {
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
+            self.gl = gl;
             (it, mean, max, diverged)
         });
         let report = density_report(mean, max, self.max_density_error, Some(iterations), || {

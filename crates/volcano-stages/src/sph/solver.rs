@@ -275,17 +275,25 @@ pub fn density_report(
 }
 
 /// The memory estimate of an iterative pressure solver (PCISPH, DFSPH): `per_particle` bytes of vectors per
-/// lava particle, the fluid gradients m_j grad W_ij kept for the step (16 bytes a fluid pair), and the wall
-/// extrapolation's transposed lists and weights (16 bytes a wall pair, with the sort's keys).
+/// lava particle, the fluid pairs' gradient data of the step (`pair_bytes` a pair and 8 a row: resident when
+/// the stage keeps their storage between steps, `keeps_pairs`), and the wall extrapolation's transposed lists
+/// and weights (16 bytes a wall pair, with the sort's keys).
 pub fn iterative_solver_memory(
     m: &volcano_core::memory::MemoryInputs<'_>,
     per_particle: u64,
+    pair_bytes: u64,
+    keeps_pairs: bool,
 ) -> Vec<volcano_core::memory::MemoryItem> {
+    use volcano_core::memory::{MemoryItem, list_bytes};
     let n = m.count(Phase::Lava);
-    let pairs = m.pairs(Phase::Lava, Phase::Lava);
+    let pairs = list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), pair_bytes);
     let walls = if m.count(Phase::Boundary) > 0 { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
-    let bytes = volcano_core::memory::list_bytes(n, pairs, 16) + per_particle * n + 16 * walls;
-    vec![volcano_core::memory::MemoryItem::scratch("solve", bytes)]
+    let step = per_particle * n + 16 * walls;
+    if keeps_pairs {
+        vec![MemoryItem::resident("pair gradients", pairs), MemoryItem::scratch("solve", step)]
+    } else {
+        vec![MemoryItem::scratch("solve", pairs + step)]
+    }
 }
 
 #[cfg(test)]

@@ -88,11 +88,13 @@ impl Stage for SurfaceExtraction {
         Cadence::Frame
     }
 
-    /// The mesh (kept as a resource for `render` until the next frame) and the extraction's (particle, block)
-    /// pairs and volumes. Vertices scale with the lava's surface: measured 20 per lava particle in
-    /// `eruption.toml` at 4 s (3.7k lava, cubes of a quarter spacing), taken to fall as n^(-1/3) for a larger
-    /// flow of the same shape and as cube^-2; each vertex 29 bytes (position, temperature, solid share, key,
-    /// boundary flag) and two triangles of 12.
+    /// The mesh (kept as a resource for `render` until the next frame) and the extraction's scratch. Vertices
+    /// scale with the lava's surface: measured 20 per lava particle in `eruption.toml` at 4 s (3.7k lava,
+    /// cubes of a quarter spacing), taken to fall as n^(-1/3) for a larger flow of the same shape and as
+    /// cube^-2, with two triangles each. The mesh keeps 29 bytes a vertex (position, temperature, solid share,
+    /// key, boundary flag) and 12 a triangle; the extraction peaks at 95 bytes a triangle (the blocks' meshes,
+    /// their merge and the (particle, block) pairs: 616 MB of peak RSS for 6.16M triangles from 1.32M
+    /// particles, the README's surface table).
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         use volcano_core::memory::MemoryItem;
         let n = m.count(Phase::Lava);
@@ -102,8 +104,9 @@ impl Stage for SurfaceExtraction {
         let p = self.params(m.scene);
         let per_quarter = (m.scene.spacing_m / (4.0 * p.cube_m())).powi(2);
         let vertices = 20.0 * f64::from(per_quarter) * (3745.0 / n as f64).cbrt() * n as f64;
-        let mesh = (vertices * (29.0 + 2.0 * 12.0)) as u64;
-        vec![MemoryItem::resident("mesh", mesh), MemoryItem::scratch("extraction", mesh + 8 * 8 * n + 4 * n)]
+        let triangles = 2.0 * vertices;
+        let mesh = (vertices * 29.0 + triangles * 12.0) as u64;
+        vec![MemoryItem::resident("mesh", mesh), MemoryItem::scratch("extraction", (95.0 * triangles) as u64)]
     }
 
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
