@@ -218,11 +218,7 @@ impl Stage for Viscosity {
         let v0: Vec<[f64; 3]> =
             lava.vec3(attrs::VELOCITY.name)?.iter().map(|v| [v.x, v.y, v.z].map(f64::from)).collect();
         let walls = self.walls && !boundary.is_empty();
-        let pinned: Option<Vec<bool>> = if self.solid_lava {
-            Some(lava.u8(attrs::STATE.name)?.par_iter().map(|&s| attrs::is_solid(s)).collect())
-        } else {
-            None
-        };
+        let pinned = crate::sph::solver::pinned(lava, self.solid_lava)?;
         let is_pinned = |i: usize| pinned.as_ref().is_some_and(|p| p[i]);
         let co = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
