@@ -93,8 +93,9 @@ fn a_static_phase_is_logged_once_and_every_frame_exports_it() {
     assert_eq!(meta["particles"], "on_change");
     let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats").len();
     assert!(frames >= 3, "{frames} frames");
-    let count =
-        |phase: &str| volcano_io::read_json(&o.log_path, &format!("/volcano/particles/{phase}")).expect("points").len();
+    let count = |phase: &str| {
+        volcano_io::read_points(&o.log_path, &format!("/volcano/particles/{phase}")).expect("points").len()
+    };
     assert_eq!(count("boundary"), 1);
     assert_eq!(count("lava"), frames);
     let last = frames - 1;
@@ -134,9 +135,9 @@ fn a_phase_that_empties_exports_nothing_at_later_frames() {
         log.log_particles(t, &store).expect("particles");
     }
     log.finish().expect("finish");
-    let snaps = volcano_io::read_json(&path, "/volcano/particles/smoke").expect("points");
+    let snaps = volcano_io::read_points(&path, "/volcano/particles/smoke").expect("points");
     assert_eq!(snaps.len(), 2, "written at frame 0 and when it emptied at frame 2");
-    assert_eq!(snaps[1]["data"], "");
+    assert!(snaps[1].is_empty());
     let files = export_frame(&path, 1, Format::Ply, &dir.join("f1")).expect("frame 1 has the smoke");
     assert_eq!(read_ply(&files[0]).1, 5);
     match export_frame(&path, 3, Format::Ply, &dir.join("f3")) {
@@ -160,7 +161,7 @@ fn snapshots_have_their_own_cadence_and_stride() {
     };
     let o = run("snap-cadence", Snapshots { every_frames: 2, stride: 3 });
     let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
-    let snaps = volcano_io::read_json(&o.log_path, "/volcano/particles/lava").expect("points");
+    let snaps = volcano_io::read_points(&o.log_path, "/volcano/particles/lava").expect("points");
     assert_eq!(stats.len() as u64, o.frames);
     assert_eq!(snaps.len() as u64, o.frames.div_ceil(2), "every second frame (the lava moves every frame)");
     let n = o.pipeline.store().phase(Phase::Lava).len();

@@ -87,15 +87,26 @@ fn the_log_has_every_channel_with_schemas_and_the_frames_land_on_output_times() 
     assert_eq!(insp.metadata["seed"], "3");
     assert_eq!(insp.steps, 500);
     // The point cloud carries x, y, z, id and the exported attributes, in Foxglove's layout.
-    let pc = volcano_io::read_json(&o.log_path, "/volcano/particles/lava").expect("points");
-    let fields: Vec<&str> =
-        pc[0]["fields"].as_array().expect("fields").iter().map(|f| f["name"].as_str().expect("name")).collect();
+    // Binary protobuf snapshots with Foxglove's descriptor as the schema.
+    assert_eq!(insp.metadata["particles_encoding"], "protobuf");
+    let ch = insp.channels.iter().find(|c| c.topic == "/volcano/particles/lava").expect("lava channel");
+    assert_eq!(ch.schema, "foxglove.PointCloud");
+    let pc = volcano_io::read_points(&o.log_path, "/volcano/particles/lava").expect("points");
+    let fields: Vec<&str> = pc[0].fields.iter().map(|f| f.name.as_str()).collect();
     assert_eq!(&fields[..4], ["x", "y", "z", "id"]);
     assert!(fields.contains(&"velocity_x") && fields.contains(&"mass"));
     assert!(!fields.contains(&"acceleration_x"), "scratch is not exported");
-    use base64::Engine;
-    let data = base64::engine::general_purpose::STANDARD.decode(pc[0]["data"].as_str().expect("data")).expect("b64");
-    assert_eq!(data.len() as u64, 8 * pc[0]["point_stride"].as_u64().expect("stride"));
+    assert_eq!(pc[0].len(), 8);
+    assert_eq!(pc[0].time_ns, 0);
+    // The last snapshot (t = 0.5 s) holds the final state bit for bit: the store's ids and positions.
+    let last = pc.last().expect("snapshots");
+    assert_eq!(last.time_ns, 500_000_000);
+    let lava = o.pipeline.store().phase(Phase::Lava);
+    let x = lava.vec3("position").expect("x");
+    for (i, (&id, xi)) in lava.ids().iter().zip(x).enumerate() {
+        assert_eq!(last.u32_at(i, 12), id);
+        assert_eq!([last.f32_at(i, 0), last.f32_at(i, 4), last.f32_at(i, 8)], xi.to_array());
+    }
 }
 
 fn poisoned(check_scene: bool) -> String {

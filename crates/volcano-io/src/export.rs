@@ -6,11 +6,11 @@
 
 use std::path::{Path, PathBuf};
 
-use base64::Engine;
-use serde_json::Value;
 use thiserror::Error;
 
-use crate::run_log::{LogError, TOPIC_PARTICLES, TOPIC_STATS, read_json};
+use crate::run_log::{
+    FLOAT32, LogError, PointSnapshot, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32, read_json, read_points,
+};
 
 #[derive(Debug, Error)]
 pub enum ExportError {
@@ -22,8 +22,6 @@ pub enum ExportError {
     NotASnapshotFrame { log: PathBuf, frame: usize, every: u64 },
     #[error("{log}: no particle snapshot at frame {frame} (t = {time_s} s)")]
     NoParticles { log: PathBuf, frame: usize, time_s: f64 },
-    #[error("{log}: malformed particle snapshot: {message}")]
-    Format { log: PathBuf, message: String },
     #[error("writing {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
 }
@@ -35,77 +33,20 @@ pub enum Format {
     Vtk,
 }
 
-/// One field of a snapshot: name, byte offset in a point, foxglove numeric type (1 u8, 5 u32, 7 f32).
-#[derive(Debug, Clone)]
-struct Field {
-    name: String,
-    offset: usize,
-    kind: u64,
-}
-
-/// One phase's snapshot: packed little-endian points.
+/// One phase's snapshot.
 struct Snapshot {
     phase: String,
-    stride: usize,
-    fields: Vec<Field>,
-    data: Vec<u8>,
-}
-
-impl Snapshot {
-    fn count(&self) -> usize {
-        self.data.len() / self.stride.max(1)
-    }
-
-    fn f32_at(&self, i: usize, offset: usize) -> f32 {
-        let o = i * self.stride + offset;
-        f32::from_le_bytes([self.data[o], self.data[o + 1], self.data[o + 2], self.data[o + 3]])
-    }
-
-    fn u32_at(&self, i: usize, offset: usize) -> u32 {
-        let o = i * self.stride + offset;
-        u32::from_le_bytes([self.data[o], self.data[o + 1], self.data[o + 2], self.data[o + 3]])
-    }
-}
-
-fn parse(log: &Path, phase: &str, msg: &Value) -> Result<Snapshot, ExportError> {
-    let bad = |message: &str| ExportError::Format { log: log.into(), message: format!("{phase}: {message}") };
-    let stride = msg["point_stride"].as_u64().ok_or_else(|| bad("no point_stride"))? as usize;
-    let fields = msg["fields"]
-        .as_array()
-        .ok_or_else(|| bad("no fields"))?
-        .iter()
-        .map(|f| {
-            Some(Field {
-                name: f["name"].as_str()?.to_string(),
-                offset: f["offset"].as_u64()? as usize,
-                kind: f["type"].as_u64()?,
-            })
-        })
-        .collect::<Option<Vec<_>>>()
-        .ok_or_else(|| bad("a field without name, offset or type"))?;
-    let data = base64::engine::general_purpose::STANDARD
-        .decode(msg["data"].as_str().ok_or_else(|| bad("no data"))?)
-        .map_err(|e| bad(&e.to_string()))?;
-    if stride == 0 || data.len() % stride != 0 {
-        return Err(bad("data is not a whole number of points"));
-    }
-    if let Some(f) = fields.iter().find(|f| !matches!(f.kind, 1 | 5 | 7)) {
-        return Err(bad(&format!("field {} has numeric type {}", f.name, f.kind)));
-    }
-    Ok(Snapshot { phase: phase.to_string(), stride, fields, data })
-}
-
-fn timestamp_ns(msg: &Value) -> Option<u64> {
-    Some(msg["timestamp"]["sec"].as_u64()? * 1_000_000_000 + msg["timestamp"]["nsec"].as_u64()?)
+    points: PointSnapshot,
 }
 
 fn ply(s: &Snapshot) -> Vec<u8> {
     let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment Volcano particles: {}\n", s.phase);
-    header += &format!("element vertex {}\n", s.count());
-    for f in &s.fields {
+    let p = &s.points;
+    header += &format!("element vertex {}\n", p.len());
+    for f in &p.fields {
         let ty = match f.kind {
-            1 => "uchar",
-            5 => "uint",
+            UINT8 => "uchar",
+            UINT32 => "uint",
             _ => "float",
         };
         header += &format!("property {ty} {}\n", f.name);
@@ -113,14 +54,15 @@ fn ply(s: &Snapshot) -> Vec<u8> {
     header += "end_header\n";
     // The snapshot's points are packed in field order without padding: exactly PLY's binary vertex layout.
     let mut out = header.into_bytes();
-    out.extend_from_slice(&s.data);
+    out.extend_from_slice(&p.data);
     out
 }
 
-fn vtk(s: &Snapshot) -> String {
-    let n = s.count();
-    let off = |name: &str| s.fields.iter().find(|f| f.name == name).map(|f| f.offset);
-    let mut out = format!("# vtk DataFile Version 3.0\nVolcano particles: {}\nASCII\nDATASET POLYDATA\n", s.phase);
+fn vtk(snap: &Snapshot) -> String {
+    let s = &snap.points;
+    let n = s.len();
+    let off = |name: &str| s.field(name).map(|f| f.offset);
+    let mut out = format!("# vtk DataFile Version 3.0\nVolcano particles: {}\nASCII\nDATASET POLYDATA\n", snap.phase);
     out += &format!("POINTS {n} float\n");
     let (ox, oy, oz) = (off("x").unwrap_or(0), off("y").unwrap_or(4), off("z").unwrap_or(8));
     for i in 0..n {
@@ -151,12 +93,12 @@ fn vtk(s: &Snapshot) -> String {
             k += 3;
             continue;
         }
-        let ty = if f.kind == 7 { "float" } else { "int" };
+        let ty = if f.kind == FLOAT32 { "float" } else { "int" };
         out += &format!("SCALARS {} {ty} 1\nLOOKUP_TABLE default\n", f.name);
         for i in 0..n {
             match f.kind {
-                7 => out += &format!("{}\n", s.f32_at(i, f.offset)),
-                5 => out += &format!("{}\n", s.u32_at(i, f.offset)),
+                FLOAT32 => out += &format!("{}\n", s.f32_at(i, f.offset)),
+                UINT32 => out += &format!("{}\n", s.u32_at(i, f.offset)),
                 _ => out += &format!("{}\n", s.data[i * s.stride + f.offset]),
             }
         }
@@ -185,19 +127,15 @@ pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) ->
         return Err(ExportError::NotASnapshotFrame { log: log.into(), frame, every });
     }
     for phase in ["lava", "boundary", "smoke"] {
-        let msgs = read_json(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
-        let at = |m: &&serde_json::Value| match timestamp_ns(m) {
-            Some(t) if on_change => t <= t_ns + 1,
-            Some(t) => t.abs_diff(t_ns) <= 1,
-            None => false,
-        };
-        let Some(msg) = msgs.iter().rev().find(at) else {
+        let snaps = read_points(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
+        let at = |m: &PointSnapshot| if on_change { m.time_ns <= t_ns + 1 } else { m.time_ns.abs_diff(t_ns) <= 1 };
+        let Some(points) = snaps.into_iter().rev().find(at) else {
             continue;
         };
-        if msg["data"].as_str().is_some_and(str::is_empty) {
+        if points.is_empty() {
             continue;
         }
-        let snap = parse(log, phase, msg)?;
+        let snap = Snapshot { phase: phase.to_string(), points };
         let (path, bytes) = match format {
             Format::Ply => (out_dir.join(format!("{phase}_frame{frame:04}.ply")), ply(&snap)),
             Format::Vtk => (out_dir.join(format!("{phase}_frame{frame:04}.vtk")), vtk(&snap).into_bytes()),

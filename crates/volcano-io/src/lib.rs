@@ -15,4 +15,4 @@ pub mod sweep;
 
 pub use checkpoint::{Checkpoint, CheckpointError, CheckpointMeta, read_checkpoint, write_checkpoint};
 pub use pipeline_file::{ErrorKind, LoadedPipeline, PipelineFileError, PipelineSource, load, parse};
-pub use run_log::{Inspection, LogError, RunLog, RunMeta, inspect, read_json};
+pub use run_log::{Inspection, LogError, PointField, PointSnapshot, RunLog, RunMeta, inspect, read_json, read_points};

@@ -1,7 +1,8 @@
 //! The MCAP run log. One file per run with:
 //! * `/volcano/steps` (JSON): per step the wall time and report of every stage;
 //! * `/volcano/stats` (JSON): per output frame the scene statistics;
-//! * `/volcano/particles/<phase>` (JSON, `foxglove.PointCloud`): particle snapshots at the output cadence with
+//! * `/volcano/particles/<phase>` (protobuf `foxglove.PointCloud`, with its descriptor as the schema): particle
+//!   snapshots at the snapshot cadence (every `snapshot_every_frames`-th frame, every `snapshot_stride`-th particle) with
 //!   position and every exported attribute the scene has, so Foxglove shows them in 3D; a phase is logged only
 //!   when its particles changed since its last snapshot (a static mountain once, at the first frame; a phase that
 //!   empties gets an empty snapshot), so a frame's state is each phase's latest snapshot at or before it
@@ -13,7 +14,8 @@
 //!   warnings and checkpoints written;
 //! * metadata `pipeline`: the pipeline file name and text, seed, threads and Volcano version.
 //!
-//! Every channel has a JSON Schema. Message log times are simulated time in ns. The file is finished (summary,
+//! Every JSON channel has a JSON Schema; the particle channels carry Foxglove's protobuf descriptor set (what
+//! Foxglove, the Python `mcap-protobuf-support` decoder and [`read_points`] read). Message log times are simulated time in ns. The file is finished (summary,
 //! footer) by [`RunLog::finish`] or on drop, so it is complete after an error, a NaN or Ctrl-C.
 
 use std::collections::BTreeMap;
@@ -21,7 +23,9 @@ use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
-use base64::Engine;
+use foxglove::schemas::packed_element_field::NumericType;
+use foxglove::schemas::{PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3};
+use foxglove::{Decode, Encode};
 use serde_json::json;
 use thiserror::Error;
 use volcano_core::pipeline::StepRecord;
@@ -81,12 +85,11 @@ const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","pro
 const EVENT_SCHEMA: &str = r#"{"title":"volcano.Event","type":"object","properties":{"time_s":{"type":"number"},"step":{"type":"integer"},"kind":{"type":"string","enum":["started","finished","error","interrupted","warning","checkpoint","video"]},"message":{"type":"string"}},"required":["kind","message"]}"#;
 /// The Table 2 row lives with its schema in the core's run loop.
 const FRAME_SCHEMA: &str = volcano_core::run::FrameRow::SCHEMA;
-const POINTCLOUD_SCHEMA: &str = r#"{"title":"foxglove.PointCloud","description":"A collection of N-dimensional points, which may contain additional fields with information like normals, intensity, etc.","type":"object","properties":{"timestamp":{"type":"object","title":"time","properties":{"sec":{"type":"integer","minimum":0},"nsec":{"type":"integer","minimum":0,"maximum":999999999}}},"frame_id":{"type":"string"},"pose":{"title":"foxglove.Pose","type":"object","properties":{"position":{"title":"foxglove.Vector3","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},"orientation":{"title":"foxglove.Quaternion","type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}}},"point_stride":{"type":"integer","minimum":0},"fields":{"type":"array","items":{"title":"foxglove.PackedElementField","type":"object","properties":{"name":{"type":"string"},"offset":{"type":"integer","minimum":0},"type":{"title":"foxglove.NumericType","oneOf":[{"title":"UNKNOWN","const":0},{"title":"UINT8","const":1},{"title":"INT8","const":2},{"title":"UINT16","const":3},{"title":"INT16","const":4},{"title":"UINT32","const":5},{"title":"INT32","const":6},{"title":"FLOAT32","const":7},{"title":"FLOAT64","const":8}]}}}},"data":{"type":"string","contentEncoding":"base64"}}}"#;
 
-/// Foxglove NumericType values.
-const UINT8: u32 = 1;
-const UINT32: u32 = 5;
-const FLOAT32: u32 = 7;
+/// The Foxglove numeric types a snapshot's fields use.
+pub const UINT8: u32 = NumericType::Uint8 as u32;
+pub const UINT32: u32 = NumericType::Uint32 as u32;
+pub const FLOAT32: u32 = NumericType::Float32 as u32;
 
 /// An open run log.
 pub struct RunLog {
@@ -144,8 +147,11 @@ impl RunLog {
         let s_steps = w.add_schema("volcano.Step", "jsonschema", STEP_SCHEMA.as_bytes()).map_err(mcap_err)?;
         let s_stats = w.add_schema("volcano.SceneStats", "jsonschema", STATS_SCHEMA.as_bytes()).map_err(mcap_err)?;
         let s_events = w.add_schema("volcano.Event", "jsonschema", EVENT_SCHEMA.as_bytes()).map_err(mcap_err)?;
-        let points_schema =
-            w.add_schema("foxglove.PointCloud", "jsonschema", POINTCLOUD_SCHEMA.as_bytes()).map_err(mcap_err)?;
+        let pc = PointCloud::get_schema().ok_or_else(|| LogError::Format {
+            path: path.into(),
+            message: "foxglove.PointCloud has no schema".into(),
+        })?;
+        let points_schema = w.add_schema(&pc.name, &pc.encoding, &pc.data).map_err(mcap_err)?;
         let ch_steps = w.add_channel(s_steps, TOPIC_STEPS, "json", &none).map_err(mcap_err)?;
         let ch_stats = w.add_channel(s_stats, TOPIC_STATS, "json", &none).map_err(mcap_err)?;
         let ch_events = w.add_channel(s_events, TOPIC_EVENTS, "json", &none).map_err(mcap_err)?;
@@ -159,6 +165,7 @@ impl RunLog {
         m.insert("volcano_version".to_string(), env!("CARGO_PKG_VERSION").to_string());
         // Snapshots are written when a phase's particles changed since its last one (see `log_particles`).
         m.insert("particles".to_string(), "on_change".to_string());
+        m.insert("particles_encoding".to_string(), PointCloud::get_message_encoding());
         m.insert("snapshot_every_frames".to_string(), meta.snapshots.every_frames.to_string());
         m.insert("snapshot_stride".to_string(), meta.snapshots.stride.to_string());
         w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: m }).map_err(mcap_err)?;
@@ -243,12 +250,13 @@ impl RunLog {
             if p.is_empty() && !self.last_points.contains_key(&phase) {
                 continue;
             }
-            let mut fields = vec![
-                json!({"name": "x", "offset": 0, "type": FLOAT32}),
-                json!({"name": "y", "offset": 4, "type": FLOAT32}),
-                json!({"name": "z", "offset": 8, "type": FLOAT32}),
-                json!({"name": "id", "offset": 12, "type": UINT32}),
-            ];
+            let field = |name: &str, offset: usize, kind: u32| PackedElementField {
+                name: name.to_string(),
+                offset: offset as u32,
+                r#type: kind as i32,
+            };
+            let mut fields =
+                vec![field("x", 0, FLOAT32), field("y", 4, FLOAT32), field("z", 8, FLOAT32), field("id", 12, UINT32)];
             let mut stride = 16usize;
             let mut cols: Vec<&Column> = Vec::new();
             for (def, col) in p.columns() {
@@ -257,22 +265,20 @@ impl RunLog {
                 }
                 match col {
                     Column::F32(_) => {
-                        fields.push(json!({"name": def.name, "offset": stride, "type": FLOAT32}));
+                        fields.push(field(def.name, stride, FLOAT32));
                         stride += 4;
                     }
                     Column::U32(_) => {
-                        fields.push(json!({"name": def.name, "offset": stride, "type": UINT32}));
+                        fields.push(field(def.name, stride, UINT32));
                         stride += 4;
                     }
                     Column::U8(_) => {
-                        fields.push(json!({"name": def.name, "offset": stride, "type": UINT8}));
+                        fields.push(field(def.name, stride, UINT8));
                         stride += 1;
                     }
                     Column::Vec3(_) => {
                         for (k, c) in ["x", "y", "z"].iter().enumerate() {
-                            fields.push(
-                                json!({"name": format!("{}_{c}", def.name), "offset": stride + 4 * k, "type": FLOAT32}),
-                            );
+                            fields.push(field(&format!("{}_{c}", def.name), stride + 4 * k, FLOAT32));
                         }
                         stride += 12;
                     }
@@ -304,14 +310,22 @@ impl RunLog {
             }
             self.last_points.insert(phase, hash);
             let t = ns(time_s);
-            let msg = json!({
-                "timestamp": {"sec": t / 1_000_000_000, "nsec": t % 1_000_000_000},
-                "frame_id": "world",
-                "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
-                "point_stride": stride,
-                "fields": fields,
-                "data": base64::engine::general_purpose::STANDARD.encode(&data),
-            });
+            let msg = PointCloud {
+                timestamp: Some(Timestamp::new(
+                    (t / 1_000_000_000).min(u64::from(u32::MAX)) as u32,
+                    (t % 1_000_000_000) as u32,
+                )),
+                frame_id: "world".into(),
+                pose: Some(Pose {
+                    position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+                    orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+                }),
+                point_stride: stride as u32,
+                fields,
+                data: data.into(),
+            };
+            let mut bytes = Vec::with_capacity(msg.encoded_len().unwrap_or(0));
+            msg.encode(&mut bytes).map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
             let ch = match self.ch_points.get(&phase) {
                 Some(&c) => c,
                 None => {
@@ -323,13 +337,13 @@ impl RunLog {
                         .as_mut()
                         .ok_or_else(|| LogError::Format { path, message: "log already finished".into() })?;
                     let c = w
-                        .add_channel(schema, &topic, "json", &BTreeMap::new())
+                        .add_channel(schema, &topic, &PointCloud::get_message_encoding(), &BTreeMap::new())
                         .map_err(|source| LogError::Mcap { path: self.path.clone(), source })?;
                     self.ch_points.insert(phase, c);
                     c
                 }
             };
-            self.write_json(ch, time_s, &msg)?;
+            self.write(ch, time_s, &bytes)?;
         }
         Ok(())
     }
@@ -391,6 +405,135 @@ pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Log
                     .map_err(|e| LogError::Format { path: path.into(), message: e.to_string() })?,
             );
         }
+    }
+    Ok(out)
+}
+
+/// One field of a particle snapshot: its name, byte offset within a point and Foxglove numeric type
+/// ([`UINT8`], [`UINT32`] or [`FLOAT32`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct PointField {
+    pub name: String,
+    pub offset: usize,
+    pub kind: u32,
+}
+
+/// One particle snapshot (`foxglove.PointCloud`) of a log: simulated time, and packed little-endian points of
+/// `stride` bytes laid out by `fields`.
+#[derive(Debug, Clone)]
+pub struct PointSnapshot {
+    pub time_ns: u64,
+    pub stride: usize,
+    pub fields: Vec<PointField>,
+    pub data: Vec<u8>,
+}
+
+impl PointSnapshot {
+    /// The number of points.
+    pub fn len(&self) -> usize {
+        self.data.len() / self.stride.max(1)
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.data.is_empty()
+    }
+
+    pub fn field(&self, name: &str) -> Option<&PointField> {
+        self.fields.iter().find(|f| f.name == name)
+    }
+
+    /// The `f32` at byte `offset` of point `i`.
+    pub fn f32_at(&self, i: usize, offset: usize) -> f32 {
+        let o = i * self.stride + offset;
+        f32::from_le_bytes([self.data[o], self.data[o + 1], self.data[o + 2], self.data[o + 3]])
+    }
+
+    /// The `u32` at byte `offset` of point `i`.
+    pub fn u32_at(&self, i: usize, offset: usize) -> u32 {
+        let o = i * self.stride + offset;
+        u32::from_le_bytes([self.data[o], self.data[o + 1], self.data[o + 2], self.data[o + 3]])
+    }
+
+    /// Checks what a reader relies on: a stride, whole points, known field types, fields inside a point.
+    fn validate(self) -> Result<Self, String> {
+        if self.stride == 0 && !self.data.is_empty() {
+            return Err("point_stride is 0".into());
+        }
+        if self.stride > 0 && !self.data.len().is_multiple_of(self.stride) {
+            return Err(format!("{} bytes are not a whole number of {}-byte points", self.data.len(), self.stride));
+        }
+        for f in &self.fields {
+            let size = match f.kind {
+                UINT8 => 1,
+                UINT32 | FLOAT32 => 4,
+                k => return Err(format!("field {} has numeric type {k}", f.name)),
+            };
+            if f.offset + size > self.stride {
+                return Err(format!("field {} at byte {} overruns the {}-byte point", f.name, f.offset, self.stride));
+            }
+        }
+        Ok(self)
+    }
+
+    /// A snapshot from its protobuf encoding.
+    fn from_protobuf(bytes: &[u8]) -> Result<Self, String> {
+        let pc = PointCloud::decode(bytes).map_err(|e| e.to_string())?;
+        let time_ns = pc.timestamp.map_or(0, |t| t.total_nanos());
+        let fields = pc
+            .fields
+            .iter()
+            .map(|f| PointField { name: f.name.clone(), offset: f.offset as usize, kind: f.r#type.max(0) as u32 })
+            .collect();
+        PointSnapshot { time_ns, stride: pc.point_stride as usize, fields, data: pc.data.to_vec() }.validate()
+    }
+
+    /// A snapshot from the JSON encoding of logs before protobuf snapshots (base64 data).
+    fn from_json(bytes: &[u8]) -> Result<Self, String> {
+        use base64::Engine;
+        let msg: serde_json::Value = serde_json::from_slice(bytes).map_err(|e| e.to_string())?;
+        let time_ns =
+            (|| Some(msg["timestamp"]["sec"].as_u64()? * 1_000_000_000 + msg["timestamp"]["nsec"].as_u64()?))()
+                .ok_or("no timestamp")?;
+        let stride = msg["point_stride"].as_u64().ok_or("no point_stride")? as usize;
+        let fields = msg["fields"]
+            .as_array()
+            .ok_or("no fields")?
+            .iter()
+            .map(|f| {
+                Some(PointField {
+                    name: f["name"].as_str()?.to_string(),
+                    offset: f["offset"].as_u64()? as usize,
+                    kind: u32::try_from(f["type"].as_u64()?).ok()?,
+                })
+            })
+            .collect::<Option<Vec<_>>>()
+            .ok_or("a field without name, offset or type")?;
+        let data = base64::engine::general_purpose::STANDARD
+            .decode(msg["data"].as_str().ok_or("no data")?)
+            .map_err(|e| e.to_string())?;
+        PointSnapshot { time_ns, stride, fields, data }.validate()
+    }
+}
+
+/// Every particle snapshot of `topic` (`/volcano/particles/<phase>`) in a log, in order; protobuf (this
+/// version's logs) or JSON (older logs), as the channel says.
+pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    let mut out = Vec::new();
+    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })? {
+        let m = m.map_err(|source| LogError::Mcap { path: path.into(), source })?;
+        if m.channel.topic != topic {
+            continue;
+        }
+        let snap = match m.channel.message_encoding.as_str() {
+            "protobuf" => PointSnapshot::from_protobuf(&m.data),
+            "json" => PointSnapshot::from_json(&m.data),
+            other => Err(format!("message encoding {other:?}")),
+        };
+        out.push(snap.map_err(|e| LogError::Format {
+            path: path.into(),
+            message: format!("{topic}, message {}: {e}", m.sequence),
+        })?);
     }
     Ok(out)
 }
@@ -460,4 +603,86 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
     }
     let events = read_json(path, TOPIC_EVENTS)?;
     Ok(Inspection { channels, metadata, stages, steps, events })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn log_with(path: &Path, encoding: &str, messages: &[Vec<u8>]) {
+        let mut w = mcap::Writer::new(BufWriter::new(File::create(path).expect("create"))).expect("writer");
+        let schema = w.add_schema("foxglove.PointCloud", "jsonschema", b"{}").expect("schema");
+        let ch = w.add_channel(schema, "/volcano/particles/lava", encoding, &BTreeMap::new()).expect("channel");
+        for (k, data) in messages.iter().enumerate() {
+            let header =
+                mcap::records::MessageHeader { channel_id: ch, sequence: k as u32, log_time: 0, publish_time: 0 };
+            w.write_to_known_channel(&header, data).expect("write");
+        }
+        w.finish().expect("finish");
+    }
+
+    /// Logs written before protobuf snapshots (JSON with base64 data) still read, point for point.
+    #[test]
+    fn json_snapshots_of_older_logs_read_back() {
+        let dir = std::env::temp_dir().join(format!("volcano-runlog-json-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("old.mcap");
+        let mut data = Vec::new();
+        for (x, id) in [(1.5f32, 7u32), (-2.0, 9)] {
+            for c in [x, 0.0, 0.25] {
+                data.extend_from_slice(&c.to_le_bytes());
+            }
+            data.extend_from_slice(&id.to_le_bytes());
+        }
+        use base64::Engine;
+        let msg = json!({
+            "timestamp": {"sec": 1, "nsec": 500},
+            "point_stride": 16,
+            "fields": [
+                {"name": "x", "offset": 0, "type": 7}, {"name": "y", "offset": 4, "type": 7},
+                {"name": "z", "offset": 8, "type": 7}, {"name": "id", "offset": 12, "type": 5}
+            ],
+            "data": base64::engine::general_purpose::STANDARD.encode(&data),
+        });
+        log_with(&path, "json", &[serde_json::to_vec(&msg).expect("json")]);
+        let snaps = read_points(&path, "/volcano/particles/lava").expect("read");
+        assert_eq!(snaps.len(), 1);
+        let s = &snaps[0];
+        assert_eq!((s.time_ns, s.stride, s.len()), (1_000_000_500, 16, 2));
+        assert_eq!((s.f32_at(0, 0), s.u32_at(0, 12), s.f32_at(1, 0), s.u32_at(1, 12)), (1.5, 7, -2.0, 9));
+    }
+
+    /// A snapshot that is not what it says (a truncated message, a field past the point's end) is an error
+    /// naming the topic and message, not a panic or a read out of bounds.
+    #[test]
+    fn malformed_snapshots_are_errors_naming_topic_and_message() {
+        let dir = std::env::temp_dir().join(format!("volcano-runlog-bad-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let good = PointCloud {
+            point_stride: 4,
+            fields: vec![PackedElementField { name: "x".into(), offset: 0, r#type: FLOAT32 as i32 }],
+            data: vec![0u8; 8].into(),
+            ..Default::default()
+        };
+        let mut bytes = Vec::new();
+        good.encode(&mut bytes).expect("encode");
+        let over = PointCloud {
+            fields: vec![PackedElementField { name: "y".into(), offset: 2, r#type: FLOAT32 as i32 }],
+            ..good.clone()
+        };
+        let mut over_bytes = Vec::new();
+        over.encode(&mut over_bytes).expect("encode");
+        for (name, msg, expect) in [
+            ("truncated", bytes[..bytes.len() - 3].to_vec(), "message 0"),
+            ("overrun", over_bytes, "field y at byte 2 overruns the 4-byte point"),
+        ] {
+            let path = dir.join(format!("{name}.mcap"));
+            log_with(&path, "protobuf", &[msg]);
+            let e = read_points(&path, "/volcano/particles/lava").expect_err(name).to_string();
+            assert!(e.contains("/volcano/particles/lava") && e.contains(expect), "{name}: {e}");
+        }
+        let path = dir.join("good.mcap");
+        log_with(&path, "protobuf", &[bytes]);
+        assert_eq!(read_points(&path, "/volcano/particles/lava").expect("good")[0].len(), 2);
+    }
 }
