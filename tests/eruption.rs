@@ -185,3 +185,76 @@ fn a_scene_without_surfaces_renders_its_particles() {
     let water = img.pixels().filter(|p| p[0] < 90 && p[2] > 60 && p[2] > p[0] + 50).count();
     assert!(water > 500, "{water} water pixels");
 }
+
+/// The render keeps the mountain's depth and visible surfels between frames while the camera and the mountain
+/// do not change, and only recolours them: a frame from the kept layer is byte for byte the frame a fresh render
+/// stage draws (the hot rock's glow included), and moving a mountain particle rebuilds the layer.
+#[test]
+fn the_kept_mountain_layer_draws_the_same_frame_as_a_fresh_render() {
+    use volcano_core::ArtifactData;
+    let text = r#"
+[scene]
+domain_min_m = [-1.2, -0.2, -1.2]
+domain_max_m = [1.2, 1.5, 1.2]
+spacing_m = 0.03
+end_time_s = 0.1
+output_every_s = 0.1
+time_step = { policy = "fixed", dt_s = 0.01 }
+
+[[block]]
+type = "boundary_heightfield"
+min_m = [-1.0, -1.0]
+max_m = [1.0, 1.0]
+height = { shape = "gaussian", centre_m = [0.0, 0.0], peak_m = 0.8, sigma_m = 0.5, crater_depth_m = 0.2, crater_sigma_m = 0.12 }
+layers = 2
+temperature_k = 600.0
+
+[[stage]]
+type = "render"
+lava = "none"
+smoke = false
+width_px = 160
+height_px = 96
+eye_m = [1.8, 1.4, 2.1]
+look_at_m = [0.0, 0.3, 0.0]
+"#;
+    let build = || volcano_io::parse("layer.toml", text).and_then(|l| l.build(Some(2))).expect("builds").0;
+    let render = |p: &mut volcano_core::Pipeline| {
+        let f = p.frame().expect("frame");
+        let built = f.stages[0].report.counters["mountain_layer_built"];
+        let seen = f.stages[0].report.counters["mountain_seen"];
+        match &f.artifacts[0].data {
+            ArtifactData::Image(img) => (img.rgb.clone(), built, seen),
+            other => panic!("not an image: {other:?}"),
+        }
+    };
+    // Heat the rock within 0.25 m of the crater: it glows in the colour map.
+    let heat = |p: &mut volcano_core::Pipeline| {
+        let b = p.store_mut().phase_mut(Phase::Boundary);
+        let x: Vec<f32> = b.vec3("position").expect("x").iter().map(|x| x.x * x.x + x.z * x.z).collect();
+        let t = b.f32_mut("temperature").expect("t");
+        for (t, r2) in t.iter_mut().zip(x) {
+            if r2 < 0.0625 {
+                *t = 1400.0;
+            }
+        }
+    };
+    let mut kept = build();
+    let (cold, built, seen) = render(&mut kept);
+    assert_eq!(built, 1.0);
+    let n = kept.store().phase(Phase::Boundary).len() as f64;
+    assert!(seen > 0.05 * n && seen < 0.6 * n, "{seen} of {n} surfels seen");
+    heat(&mut kept);
+    let (hot, built, _) = render(&mut kept);
+    assert_eq!(built, 0.0, "same camera, same mountain: the layer is kept");
+    let mut fresh = build();
+    heat(&mut fresh);
+    let (hot_fresh, built, _) = render(&mut fresh);
+    assert_eq!(built, 1.0);
+    assert!(hot == hot_fresh, "the kept layer draws the fresh render's frame");
+    let changed = cold.chunks(3).zip(hot.chunks(3)).filter(|(a, b)| a != b).count();
+    assert!(changed > 100, "the hot rock shows: {changed} pixels changed");
+    let b = kept.store_mut().phase_mut(Phase::Boundary);
+    b.vec3_mut("position").expect("x")[0].y += 0.01;
+    assert_eq!(render(&mut kept).1, 1.0, "a moved mountain particle rebuilds the layer");
+}
