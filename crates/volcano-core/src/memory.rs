@@ -79,18 +79,21 @@ impl MemoryInputs<'_> {
 const GRID_BYTES_PER_PARTICLE: u64 = 4 + 16 + 4 + 4;
 
 /// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the
-/// kernel's support, with the build's transient: cells of half the support while that takes at most 8 cells
-/// per particle, else of the support, as the grid chooses them (9 bytes a cell: its start, the build's copy
-/// of it and the near mask).
+/// kernel's support, with the build's transient, in the layout the grid chooses: dense cells (9 bytes a cell:
+/// its start, the build's copy of it and the near mask) of half the support or of the support while they take
+/// at most 8 cells a particle, else only the occupied cells (at most one a particle: 8 bytes, and 32 for its
+/// row in the hash table at most half full) with the sort's 24 bytes a particle.
 pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> u64 {
     if n == 0 {
         return 0;
     }
     let h = f64::from(scene.support_m());
-    let cells = |c: f64| extent.iter().map(|&e| (f64::from(e.max(0.0)) / c).floor() as u64 + 1).product::<u64>();
-    let half = cells(0.5 * h);
-    let cells = if half <= (8 * n).max(1 << 16) { half } else { cells(h) };
-    cells * 9 + n * GRID_BYTES_PER_PARTICLE
+    let cells = |c: f64| {
+        extent.iter().map(|&e| (f64::from(e.max(0.0)) / c).floor() as u64 + 1).fold(1u64, |a, d| a.saturating_mul(d))
+    };
+    let (share, dense) = crate::neighbors::layout(cells(0.5 * h), cells(h), n);
+    let cell_bytes = if dense { cells(f64::from(share) * h) * 9 } else { n * (8 + 32 + 24) };
+    cell_bytes + n * GRID_BYTES_PER_PARTICLE
 }
 
 /// A run's estimate: its items and the peak they add up to.

@@ -2,6 +2,12 @@
 //! indices into cell order (one dense array of cell starts over the particles' bounding box, no hash map per
 //! cell), and compact neighbour lists (CSR) for each query set against each grid, within a phase and across
 //! phases. Deterministic: lists are built in particle order, neighbours in cell order.
+//!
+//! Where the particles fill too little of their bounding box for a dense array (more than 8 cells a particle
+//! even with cells of the full radius: a tall, thin smoke plume, a few particles far from the rest), the grid
+//! keeps only its occupied cells: the particles sorted by (cell, row) and a hash table from each occupied row
+//! of cells to its cells, so memory and build time follow the particle count, never the volume. Both layouts
+//! give the same particle order and the same candidates, in the same order.
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -27,8 +33,8 @@ pub struct Grid {
     cell_m: f32,
     inv_cell: f32,
     dims: [i32; 3],
-    /// `cell_start[c]..cell_start[c + 1]` indexes `sorted` for cell c.
-    cell_start: Vec<u32>,
+    /// Where each cell's particles are in `sorted`.
+    cells: Cells,
     /// Particle rows in cell order (rows skipped by the build are absent).
     sorted: Vec<u32>,
     /// Their positions, in the same order, so candidate loops stream contiguous memory.
@@ -41,6 +47,106 @@ pub struct Grid {
 }
 
 const MAX_CELLS: u64 = 1 << 28;
+/// Cells per axis at most (a sparse grid's cell keys then fit 63 bits).
+const MAX_DIM: u64 = 1 << 21;
+
+/// The cells of a grid.
+#[derive(Debug, Clone)]
+enum Cells {
+    /// `start[c]..start[c + 1]` indexes `sorted` for cell c, over every cell of the bounding box.
+    Dense(Vec<u32>),
+    /// Only the occupied cells.
+    Sparse(SparseCells),
+}
+
+impl Default for Cells {
+    fn default() -> Self {
+        Cells::Dense(Vec::new())
+    }
+}
+
+/// The occupied cells of a sparse grid, in cell order (x fastest, then y, then z, as the dense index).
+#[derive(Debug, Clone, Default)]
+struct SparseCells {
+    /// Per occupied cell its x; `start[k]..start[k + 1]` indexes `sorted` for occupied cell k.
+    x: Vec<i32>,
+    start: Vec<u32>,
+    /// Open addressing by row key (y + ny z): (key, first occupied cell of the row, one past its last);
+    /// `u64::MAX` marks an empty slot. At most half full.
+    rows: Vec<(u64, u32, u32)>,
+}
+
+impl SparseCells {
+    fn slot(key: u64, len: usize) -> usize {
+        (key.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 20) as usize & (len - 1)
+    }
+
+    /// Builds the cells from the particles' cell keys in sorted order (`keys[k]`: key of `sorted[k]`).
+    fn new(keys: &[u64], nx: u64) -> Self {
+        let mut x = Vec::new();
+        let mut start = Vec::new();
+        let mut row_of = Vec::new();
+        for (k, &key) in keys.iter().enumerate() {
+            if k == 0 || key != keys[k - 1] {
+                x.push((key % nx) as i32);
+                start.push(k as u32);
+                row_of.push(key / nx);
+            }
+        }
+        start.push(keys.len() as u32);
+        let n_rows = row_of.iter().enumerate().filter(|(k, r)| *k == 0 || row_of[k - 1] != **r).count();
+        let len = (2 * n_rows).next_power_of_two().max(2);
+        let mut rows = vec![(u64::MAX, 0u32, 0u32); len];
+        let mut k = 0;
+        while k < row_of.len() {
+            let mut e = k + 1;
+            while e < row_of.len() && row_of[e] == row_of[k] {
+                e += 1;
+            }
+            let mut s = Self::slot(row_of[k], len);
+            while rows[s].0 != u64::MAX {
+                s = (s + 1) & (len - 1);
+            }
+            rows[s] = (row_of[k], k as u32, e as u32);
+            k = e;
+        }
+        SparseCells { x, start, rows }
+    }
+
+    /// The range of `sorted` holding cells x0..=x1 of row `row`.
+    #[inline]
+    fn range(&self, row: u64, x0: i32, x1: i32) -> (usize, usize) {
+        let len = self.rows.len();
+        let mut s = Self::slot(row, len);
+        loop {
+            let (key, a, b) = self.rows[s];
+            if key == row {
+                let xs = &self.x[a as usize..b as usize];
+                let ia = a as usize + xs.partition_point(|&c| c < x0);
+                let ib = a as usize + xs.partition_point(|&c| c <= x1);
+                return (self.start[ia] as usize, self.start[ib] as usize);
+            }
+            if key == u64::MAX {
+                return (0, 0);
+            }
+            s = (s + 1) & (len - 1);
+        }
+    }
+
+    fn bytes(&self) -> usize {
+        self.x.len() * 4 + self.start.len() * 4 + self.rows.len() * 16
+    }
+}
+
+/// How a grid over `n` particles lays out its cells, from the cell counts of its bounding box at half and at
+/// the full radius: (cell edge as a share of the radius, dense).
+pub(crate) fn layout(cells_half: u64, cells_full: u64, n: u64) -> (f32, bool) {
+    // Cells of half the search radius visit about half as many candidates as cells of the radius; use them
+    // when the dense cell array stays within a budget of 8 cells per particle; past that, dense cells of the
+    // radius while they fit the same budget, else only the occupied cells.
+    let budget = (8 * n).clamp(1 << 16, MAX_CELLS);
+    if cells_half <= budget { (0.5, true) } else { (1.0, cells_full <= budget) }
+}
 
 impl Grid {
     /// Sorts `positions` into cells for queries of radius up to `radius_m` (cells of radius/2 where memory allows,
@@ -79,32 +185,60 @@ impl Grid {
             let inv = 1.0 / c;
             [0, 1, 2].map(|a| (ext[a] * inv).floor() as u64 + 1)
         };
-        let count_cells = |c: f32| dims_for(c).iter().product::<u64>();
-        // Cells of half the search radius visit about half as many candidates as cells of the radius; use them
-        // when the dense cell array stays within a budget of 8 cells per particle (sparse scenes keep full cells).
+        let count_cells = |c: f32| dims_for(c).iter().fold(1u64, |a, &d| a.saturating_mul(d));
         let n_in = positions.len() as u64;
-        let cell_m = if count_cells(radius_m * 0.5) <= (8 * n_in).max(1 << 16) { radius_m * 0.5 } else { radius_m };
+        let (share, dense) = layout(count_cells(radius_m * 0.5), count_cells(radius_m), n_in);
+        Self::build_as(positions, skip, origin, ext, radius_m * share, dense)
+    }
+
+    /// [`Grid::build`] with the cell edge and layout given (the particles already checked and bounded).
+    fn build_as(
+        positions: &[Vec3A],
+        skip: Option<&[bool]>,
+        origin: Vec3A,
+        ext: Vec3A,
+        cell_m: f32,
+        dense: bool,
+    ) -> Result<Grid, NeighborError> {
+        let skipped = |i: usize| skip.is_some_and(|s| s[i]);
         let inv_cell = 1.0 / cell_m;
-        let cells = count_cells(cell_m);
-        if cells > MAX_CELLS {
+        let dims_u = [0, 1, 2].map(|a| (ext[a] * inv_cell).floor() as u64 + 1);
+        let cells = dims_u.iter().fold(1u64, |a, &d| a.saturating_mul(d));
+        if (dense && cells > MAX_CELLS) || dims_u.iter().any(|&d| d > MAX_DIM) {
             return Err(NeighborError::TooManyCells { cells, cell_m, extent: ext.to_array() });
         }
-        let dims = dims_for(cell_m).map(|d| d as i32);
+        let dims = dims_u.map(|d| d as i32);
         let mut g = Grid {
             origin,
             cell_m,
             inv_cell,
             dims,
-            cell_start: Vec::new(),
+            cells: Cells::default(),
             sorted: Vec::new(),
             sorted_pos: Vec::new(),
             rank: Vec::new(),
             near: None,
         };
+        if !dense {
+            // Sparse: sort (cell key, row) pairs, which orders rows within a cell as the counting sort does.
+            let mut kv: Vec<(u64, u32)> = positions
+                .par_iter()
+                .enumerate()
+                .filter(|(i, _)| !skipped(*i))
+                .map(|(i, p)| (g.cell_key(*p), i as u32))
+                .collect();
+            kv.par_sort_unstable();
+            let keys: Vec<u64> = kv.iter().map(|k| k.0).collect();
+            let sorted: Vec<u32> = kv.iter().map(|k| k.1).collect();
+            drop(kv);
+            g.cells = Cells::Sparse(SparseCells::new(&keys, dims_u[0]));
+            g.finish(positions, sorted);
+            return Ok(g);
+        }
         let cell_of: Vec<u32> = positions
             .par_iter()
             .enumerate()
-            .map(|(i, p)| if skipped(i) { u32::MAX } else { g.cell_index(*p) })
+            .map(|(i, p)| if skipped(i) { u32::MAX } else { g.cell_key(*p) as u32 })
             .collect();
         // Counting sort: count, prefix sum, scatter in row order (deterministic order within a cell).
         let mut start = vec![0u32; cells as usize + 1];
@@ -124,14 +258,32 @@ impl Grid {
                 fill[c as usize] += 1;
             }
         }
-        g.sorted_pos = sorted.par_iter().map(|&i| positions[i as usize]).collect();
-        g.rank = vec![u32::MAX; positions.len()];
-        for (k, &i) in sorted.iter().enumerate() {
-            g.rank[i as usize] = k as u32;
-        }
-        g.cell_start = start;
-        g.sorted = sorted;
+        g.cells = Cells::Dense(start);
+        g.finish(positions, sorted);
         Ok(g)
+    }
+
+    /// Stores the particles in cell order with their positions and ranks.
+    fn finish(&mut self, positions: &[Vec3A], sorted: Vec<u32>) {
+        self.sorted_pos = sorted.par_iter().map(|&i| positions[i as usize]).collect();
+        self.rank = vec![u32::MAX; positions.len()];
+        for (k, &i) in sorted.iter().enumerate() {
+            self.rank[i as usize] = k as u32;
+        }
+        self.sorted = sorted;
+    }
+
+    /// Whether the grid keeps only its occupied cells.
+    pub fn is_sparse(&self) -> bool {
+        matches!(self.cells, Cells::Sparse(_))
+    }
+
+    /// Bytes of the cell index (the dense starts or the sparse cells and rows).
+    pub fn cell_bytes(&self) -> usize {
+        match &self.cells {
+            Cells::Dense(s) => s.len() * 4,
+            Cells::Sparse(s) => s.bytes(),
+        }
     }
 
     fn coords(&self, p: Vec3A) -> [i32; 3] {
@@ -139,10 +291,12 @@ impl Grid {
         [c.x as i32, c.y as i32, c.z as i32]
     }
 
-    fn cell_index(&self, p: Vec3A) -> u32 {
+    /// The linear index of `p`'s cell, x fastest (clamped into the grid).
+    fn cell_key(&self, p: Vec3A) -> u64 {
         let c = self.coords(p);
-        let c = [0, 1, 2].map(|a| c[a].clamp(0, self.dims[a] - 1));
-        (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as u32
+        let c = [0, 1, 2].map(|a| c[a].clamp(0, self.dims[a] - 1) as u64);
+        let [nx, ny, _] = self.dims.map(|d| d as u64);
+        c[0] + nx * (c[1] + ny * c[2])
     }
 
     /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells),
@@ -150,12 +304,16 @@ impl Grid {
     /// (static boundaries).
     pub fn compute_near_mask(&mut self, radius: f32) {
         let [nx, ny, nz] = self.dims.map(|d| d as usize);
+        // A sparse grid has no dense cells to mark (its queries far from particles find empty rows at once).
+        let Cells::Dense(start) = &self.cells else {
+            return;
+        };
         if nx * ny * nz == 0 {
             return;
         }
         let k = (radius * self.inv_cell).ceil() as usize;
         let idx = |x: usize, y: usize, z: usize| x + nx * (y + ny * z);
-        let mut m: Vec<bool> = (0..nx * ny * nz).map(|c| self.cell_start[c + 1] > self.cell_start[c]).collect();
+        let mut m: Vec<bool> = (0..nx * ny * nz).map(|c| start[c + 1] > start[c]).collect();
         let dims = [nx, ny, nz];
         for axis in 0..3 {
             let src = m.clone();
@@ -262,14 +420,19 @@ impl Grid {
                 if dy * dy + dz * dz >= rc2 {
                     continue;
                 }
-                let row = self.dims[0] * (y + self.dims[1] * z);
                 // Cells x0..=x1 of this row are contiguous in `sorted`; a forward scan of its own row starts
                 // right after the particle.
+                let (a, b) = match &self.cells {
+                    Cells::Dense(start) => {
+                        let row = (self.dims[0] * (y + self.dims[1] * z)) as usize;
+                        (start[row + x0 as usize] as usize, start[row + x1 as usize + 1] as usize)
+                    }
+                    Cells::Sparse(sp) => sp.range(y as u64 + self.dims[1] as u64 * z as u64, x0, x1),
+                };
                 let a = match forward_of {
                     Some(k) if z == cz && y == cy => k + 1,
-                    _ => self.cell_start[(row + x0) as usize] as usize,
+                    _ => a,
                 };
-                let b = self.cell_start[(row + x1 + 1) as usize] as usize;
                 if a >= b {
                     continue;
                 }
@@ -494,6 +657,83 @@ impl NeighborList {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Points in a few dense clusters and a scatter between them, in [-1, 1]^3.
+    fn clustered(n: usize, seed: u64) -> Vec<Vec3A> {
+        let mut state = seed;
+        let mut next = move || {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            ((state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        };
+        let centres = [Vec3A::new(-0.7, -0.6, -0.7), Vec3A::new(0.6, 0.7, 0.5), Vec3A::new(0.1, -0.2, 0.3)];
+        (0..n)
+            .map(|i| match i % 5 {
+                4 => Vec3A::new(next(), next(), next()) * 0.99,
+                k => centres[k % 3] + Vec3A::new(next(), next(), next()) * 0.08,
+            })
+            .collect()
+    }
+
+    fn candidates(g: &Grid, p: Vec3A, r: f32) -> Vec<u32> {
+        let mut v = Vec::new();
+        g.for_each_candidate(p, r, |j, _| v.push(j));
+        v
+    }
+
+    /// The sparse layout holds the same particles in the same order and answers every query (plain and
+    /// forward) with the same candidates in the same order as the dense one, so results do not depend on it.
+    #[test]
+    fn sparse_cells_give_the_dense_candidates_in_the_same_order() {
+        let x = clustered(3000, 7);
+        let (lo, hi) =
+            x.iter().fold((Vec3A::splat(f32::MAX), Vec3A::splat(f32::MIN)), |(a, b), p| (a.min(*p), b.max(*p)));
+        for cell in [0.05f32, 0.1] {
+            let dense = Grid::build_as(&x, None, lo, hi - lo, cell, true).expect("dense");
+            let sparse = Grid::build_as(&x, None, lo, hi - lo, cell, false).expect("sparse");
+            assert!(sparse.is_sparse() && !dense.is_sparse());
+            assert_eq!(dense.sorted, sparse.sorted);
+            assert!(sparse.cell_bytes() < dense.cell_bytes(), "{} vs {}", sparse.cell_bytes(), dense.cell_bytes());
+            let mut total = 0;
+            for (k, &p) in dense.sorted_pos.iter().enumerate().step_by(7) {
+                let (a, b) = (candidates(&dense, p, cell), candidates(&sparse, p, cell));
+                assert_eq!(a, b, "query {k}");
+                total += a.len();
+                let (mut fa, mut fb) = (Vec::new(), Vec::new());
+                dense.for_each_forward_candidate(k, p, cell, |j, _| fa.push(j));
+                sparse.for_each_forward_candidate(k, p, cell, |j, _| fb.push(j));
+                assert_eq!(fa, fb, "forward query {k}");
+            }
+            // Queries off the particles, outside the bounding box included.
+            for q in clustered(400, 11) {
+                assert_eq!(candidates(&dense, q * 1.2, cell), candidates(&sparse, q * 1.2, cell));
+            }
+            assert!(total > 10_000, "the clusters have neighbours: {total}");
+        }
+    }
+
+    /// Two clusters at opposite corners of a 200 m domain with a 2 cm radius: a dense array would need about
+    /// 10^12 cells (refused before); the grid keeps only the occupied cells, within a few bytes per particle, and
+    /// finds exactly the neighbours a brute-force search finds.
+    #[test]
+    fn far_apart_clusters_cost_memory_by_particle() {
+        let domain = Aabb { min: Vec3A::splat(-100.0), max: Vec3A::splat(100.0) };
+        let x: Vec<Vec3A> = clustered(2000, 3)
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| p * 0.05 + if i % 2 == 0 { Vec3A::splat(-99.0) } else { Vec3A::splat(99.0) })
+            .collect();
+        let r = 0.02;
+        let g = Grid::build(&x, None, &domain, r).expect("a sparse grid");
+        assert!(g.is_sparse());
+        assert!(g.cell_bytes() < 64 * x.len(), "{} bytes of cells for {} particles", g.cell_bytes(), x.len());
+        for (i, &p) in x.iter().enumerate().step_by(13) {
+            let mut found: Vec<u32> =
+                candidates(&g, p, r).into_iter().filter(|&j| x[j as usize].distance(p) < r).collect();
+            found.sort_unstable();
+            let brute: Vec<u32> = (0..x.len() as u32).filter(|&j| x[j as usize].distance(p) < r).collect();
+            assert_eq!(found, brute, "particle {i}");
+        }
+    }
 
     fn domain() -> Aabb {
         Aabb { min: Vec3A::splat(-1.0), max: Vec3A::splat(1.0) }
