@@ -167,3 +167,35 @@ fn vertex_temperatures_follow_a_gradient() {
     let tt = m.triangle_temperature_k(0).expect("temperature");
     assert!(tt.is_finite());
 }
+
+/// A cube of fluid with a bubble inside: the blocks deep in the fluid are told by their inner pass alone and
+/// skipped, the blocks around the bubble are not, so the mesh is two closed surfaces (Euler characteristic 4),
+/// the bubble's facing inwards, and the enclosed volume is the particles' (cube minus bubble, 2 %, the sphere's
+/// band). The cube spans 7 blocks of 32 cells a side, so most of its blocks are interior.
+#[test]
+fn a_bubble_deep_in_the_fluid_keeps_its_surface() {
+    let s = 0.02f32;
+    let (c, rb) = (Vec3A::new(0.403, 0.391, 0.412), 0.1f32);
+    let mut x = Vec::new();
+    for i in 0..56 {
+        for j in 0..56 {
+            for k in 0..56 {
+                let p = Vec3A::new(i as f32, j as f32, k as f32) * s;
+                if p.distance(c) > rb {
+                    x.push(p);
+                }
+            }
+        }
+    }
+    let params = SurfaceParams::with_radius(0.5 * s);
+    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params);
+    assert_eq!(check_closed_manifold(&m), 4, "two closed surfaces of genus 0: the cube's and the bubble's");
+    let cv = Vec3::from(c);
+    let inner: Vec<usize> = (0..m.positions.len()).filter(|&v| m.positions[v].distance(cv) < 2.0 * rb).collect();
+    assert!(inner.len() > 500, "{} vertices on the bubble", inner.len());
+    // The bubble's normals point out of the fluid: into the bubble.
+    assert!(inner.iter().all(|&v| (m.positions[v] - cv).dot(m.normals[v]) < 0.0));
+    let (vol, _) = volume_area(&m);
+    let v_particles = x.len() as f64 * f64::from(s).powi(3);
+    assert!((vol / v_particles - 1.0).abs() < 0.02, "volume {vol} m^3 against {v_particles} m^3 of particles");
+}

@@ -15,6 +15,13 @@
 //! so a shared vertex gets bitwise the same value and the mesh has no cracks; vertices on block faces are
 //! merged by their global edge key, interior ones are numbered directly.
 //!
+//! Each block sums in two passes: first every particle's contributions within 0.7 of its support radius, then
+//! the rest. Weights are never negative, so a block whose every vertex passes the threshold after the first
+//! pass lies inside the fluid and is done (no surface) without the second, which is two thirds of the work: at
+//! 1.35M particles of `wave_block` the reconstruction took 9.1 s instead of 12.1 s, with the same triangles.
+//! The split is a test on each sample's own distance, so a shared vertex still gets the same sum from both
+//! blocks.
+//!
 //! The case table is derived, not typed in: for each of the 256 corner configurations the crossing edges of
 //! every cube face are joined into oriented segments (on an ambiguous face the inside corners are kept apart;
 //! the rule depends on the face alone, so the two cubes that share a face agree), the segments chain into
@@ -282,29 +289,51 @@ struct Accumulators<'a> {
     vf: f32,
 }
 
-/// Adds one particle (at `g`, block-local cell units) to the vertices of its support: row by row, the x range
-/// inside the sphere is solved for and widened to whole 4-sample chunks of the padded row, so the loop has no
-/// scalar tail; samples outside the support get weight 0.
+/// The share of the support radius inside which a particle's contributions are summed first (the inner
+/// pass): in a filled lattice they make at least 80 % of the field everywhere (65 % at 0.6, 32 % at 0.5), so
+/// inside the fluid they alone pass the iso threshold and a block inside the fluid is told without its outer
+/// pass.
+const INNER: f32 = 0.7;
+
+/// The part of each particle's support a pass adds: the samples nearer than [`INNER`] times the support, or
+/// the others. Each sample's contribution goes into exactly one pass (the same test, `q < INNER`, on the same
+/// `q`), so a vertex's sum is the same on both sides of a block face.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Part {
+    Inner,
+    Outer,
+}
+
+/// Adds one particle (at `g`, block-local cell units) to the vertices of its support, the `part` of them:
+/// row by row, the x range inside the sphere is solved for and widened to whole 4-sample chunks of the padded
+/// row, so the loop has no scalar tail; samples outside the part get weight 0. The inner part's rows and
+/// chunks are those of the inner sphere widened by a hundredth of a cell (the lane test decides); the outer
+/// part skips the chunks that lie a hundredth of a cell inside a row's inner chord (all their lanes are
+/// inner, so they would add exact zeros).
 #[inline(always)]
-fn splat<const T: bool, const S: bool>(g: Vec3A, h: f32, len: [usize; 3], a: Accumulators<'_>) {
+fn splat<const T: bool, const S: bool>(g: Vec3A, h: f32, len: [usize; 3], a: Accumulators<'_>, part: Part) {
+    const MARGIN: f32 = 0.01;
     let h2 = h * h;
     let inv_h = 1.0 / h;
-    let z0 = ceil_i(g.z - h).max(0);
-    let z1 = floor_i(g.z + h).min(len[2] as i32 - 1);
+    let h_in = INNER * h;
+    let reach = if part == Part::Inner { h_in + MARGIN } else { h };
+    let z0 = ceil_i(g.z - reach).max(0);
+    let z1 = floor_i(g.z + reach).min(len[2] as i32 - 1);
     let Accumulators { w, wt, ws, t, s, vf } = a;
     let lanes = Vec4::new(0.0, 1.0, 2.0, 3.0);
-    // The x range of the whole support within the block, in whole 4-sample chunks: the same for every row, a
+    let q_in = Vec4::splat(INNER);
+    // The x range of the whole part within the block, in whole 4-sample chunks: the same for every row, a
     // trip count the branch predictor learns (samples outside a row's chord get weight 0).
-    let x0 = ceil_i(g.x - h).max(0);
-    let x1 = floor_i(g.x + h).min(len[0] as i32 - 1);
+    let x0 = ceil_i(g.x - reach).max(0);
+    let x1 = floor_i(g.x + reach).min(len[0] as i32 - 1);
     if x1 < x0 {
         return;
     }
     let (c0, c1) = ((x0 as usize) & !3, ((x1 as usize) + 4) & !3);
     for z in z0..=z1 {
         let dz = z as f32 - g.z;
-        // The disc of the support in this layer.
-        let half_z = (h2 - dz * dz).max(0.0).sqrt();
+        // The disc of the part in this layer.
+        let half_z = (reach * reach - dz * dz).max(0.0).sqrt();
         let y0 = ceil_i(g.y - half_z).max(0);
         let y1 = floor_i(g.y + half_z).min(len[1] as i32 - 1);
         for y in y0..=y1 {
@@ -314,6 +343,14 @@ fn splat<const T: bool, const S: bool>(g: Vec3A, h: f32, len: [usize; 3], a: Acc
             if left <= 0.0 {
                 continue;
             }
+            // The outer part skips the chunks within this row's inner chord (shrunk by the margin).
+            let (skip_a, skip_b) = match part {
+                Part::Outer if r2yz < h_in * h_in => {
+                    let half = (h_in * h_in - r2yz).sqrt() - MARGIN;
+                    (g.x - half, g.x + half)
+                }
+                _ => (f32::MAX, f32::MIN),
+            };
             let row = z as usize * LS + y as usize * RS;
             // Monaghan's cubic spline without its constant (applied in the threshold), branch-free:
             // 2 (1 - q)^3 - 8 (1/2 - q)^3 with both powers clamped at 0.
@@ -323,12 +360,20 @@ fn splat<const T: bool, const S: bool>(g: Vec3A, h: f32, len: [usize; 3], a: Acc
                 let q = (dx * dx + r2).sqrt();
                 let a = (Vec4::ONE - q).max(Vec4::ZERO);
                 let b = (Vec4::splat(0.5) - q).max(Vec4::ZERO);
-                vf * (2.0 * a * a * a - 8.0 * b * b * b)
+                let k = vf * (2.0 * a * a * a - 8.0 * b * b * b);
+                let inner = q.cmplt(q_in);
+                match part {
+                    Part::Inner => Vec4::select(inner, k, Vec4::ZERO),
+                    Part::Outer => Vec4::select(inner, Vec4::ZERO, k),
+                }
             };
             let add = |arr: &mut [f32], i: usize, k: Vec4| {
                 (Vec4::from_slice(&arr[i..i + 4]) + k).write_to_slice(&mut arr[i..i + 4]);
             };
             for c in (c0..c1).step_by(4) {
+                if c as f32 >= skip_a && (c + 3) as f32 <= skip_b {
+                    continue;
+                }
                 let k = kernel(c);
                 let i = row + c;
                 add(w, i, k);
@@ -476,20 +521,32 @@ fn block_mesh(
         ws.fill(0.0);
     }
     let base_f = Vec3A::new(base[0] as f32, base[1] as f32, base[2] as f32);
-    for j in members {
-        // The particle in block-local cell units.
-        let g = (input.positions[j] - grid.origin) / grid.cube - base_f;
-        let vf = volume_factor[j];
-        let t = input.temperature_k.map_or(0.0, |t| t[j]);
-        let s = input.solid.map_or(0.0, |s| if s[j] { 1.0 } else { 0.0 });
-        let acc = Accumulators { w, wt, ws, t, s, vf };
-        match (with_t, with_s) {
-            (true, true) => splat::<true, true>(g, h_cells, len, acc),
-            (true, false) => splat::<true, false>(g, h_cells, len, acc),
-            (false, true) => splat::<false, true>(g, h_cells, len, acc),
-            (false, false) => splat::<false, false>(g, h_cells, len, acc),
+    let members: Vec<usize> = members.collect();
+    let pass = |part: Part, w: &mut [f32], wt: &mut [f32], ws: &mut [f32]| {
+        for &j in &members {
+            // The particle in block-local cell units.
+            let g = (input.positions[j] - grid.origin) / grid.cube - base_f;
+            let vf = volume_factor[j];
+            let t = input.temperature_k.map_or(0.0, |t| t[j]);
+            let s = input.solid.map_or(0.0, |s| if s[j] { 1.0 } else { 0.0 });
+            let acc = Accumulators { w, wt, ws, t, s, vf };
+            match (with_t, with_s) {
+                (true, true) => splat::<true, true>(g, h_cells, len, acc, part),
+                (true, false) => splat::<true, false>(g, h_cells, len, acc, part),
+                (false, true) => splat::<false, true>(g, h_cells, len, acc, part),
+                (false, false) => splat::<false, false>(g, h_cells, len, acc, part),
+            }
         }
+    };
+    pass(Part::Inner, w, wt, ws);
+    // The outer contributions only add (every weight is >= 0): a block whose every vertex already passes the
+    // threshold lies inside the fluid and has no surface.
+    let all_inside =
+        (0..len[2]).all(|z| (0..len[1]).all(|y| w[vidx(0, y, z)..vidx(len[0], y, z)].iter().all(|&v| v >= threshold)));
+    if all_inside {
+        return BlockMesh::default();
     }
+    pass(Part::Outer, w, wt, ws);
 
     // Inside flags per vertex; a block with all vertices on one side has no surface.
     let inside = &mut scratch.inside;
