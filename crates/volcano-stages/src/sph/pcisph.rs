@@ -44,7 +44,7 @@
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
 //! writes `lava.density`, `lava.pressure` and `lava.acceleration` (adding the pressure part).
 
-use glam::Vec3A;
+use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, lattice_neighbourhood};
@@ -90,11 +90,13 @@ pub struct Pcisph {
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
     #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
-    /// The fluid pairs' m_j grad W_ij of the step, kept so that its allocation is reused (not state). (Four
-    /// bytes a pair, m_j (dW/dr) / r times x_ij where read, as `dfsph` keeps them, changed the rounding enough
-    /// that the mirrored-wall tank's convection cell, `tests/sph.rs`, came out at 0.14 m/s instead of 0.23.)
+    /// The fluid pairs' m_j grad W_ij of the step, kept so that its allocation is reused (not state): the
+    /// same three floats as computed, packed in 12 bytes instead of the 16 of a `Vec3A` and widened where read
+    /// (bit for bit the same sums). (Four bytes a pair, m_j (dW/dr) / r times x_ij where read, as `dfsph` keeps
+    /// them, changed the rounding enough that the mirrored-wall tank's convection cell, `tests/sph.rs`, came out
+    /// at 0.14 m/s instead of 0.23.)
     #[serde(skip)]
-    gl: PairData<Vec3A>,
+    gl: PairData<Vec3>,
 }
 
 /// The best iterate of a step, for the divergence guard: its error score (mean / tolerance + max /
@@ -124,7 +126,7 @@ impl Stage for Pcisph {
     /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
     /// (128 bytes); see [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 128, 16, true)
+        crate::sph::solver::iterative_solver_memory(m, 128, 12, true)
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -181,7 +183,7 @@ impl Stage for Pcisph {
                 let (mut g_f, mut s_f) = (Vec3A::ZERO, 0.0f32);
                 for (o, &j) in row.iter_mut().zip(ll.of(i)) {
                     let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
-                    *o = gj;
+                    *o = Vec3::from(gj);
                     g_f += gj;
                     s_f += gj.length_squared();
                 }
@@ -223,7 +225,7 @@ impl Stage for Pcisph {
                     let pi = p_rho2[i];
                     let mut acc = Vec3A::ZERO;
                     for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
-                        acc -= *g * (pi + p_rho2[j as usize]);
+                        acc -= Vec3A::from(*g) * (pi + p_rho2[j as usize]);
                     }
                     *api = match &walls {
                         Some(w) => acc - w.term(i, pi, pb),
