@@ -64,36 +64,61 @@ impl MemoryInputs<'_> {
         }
     }
 
-    /// Bytes of the grid of a phase at its peak count: the boundary's over the box it spans; a moving phase's
-    /// at 2 cells of half the support per particle (1 for a block at rest, up to 8 for a spread flow).
-    pub fn grid(&self, phase: Phase) -> u64 {
+    /// Bytes the grid of a phase keeps at its peak count, and bytes its build needs on top while it runs: the
+    /// boundary's over the box it spans; a moving phase's at 2 cells of half the support per particle (1 for a
+    /// block at rest, up to 8 for a spread flow).
+    pub fn grid(&self, phase: Phase) -> GridBytes {
         let n = self.count(phase);
         if phase == Phase::Boundary {
             return grid_bytes(self.scene, n, self.boundary_extent);
         }
-        if n == 0 { 0 } else { 2 * n * 9 + n * GRID_BYTES_PER_PARTICLE }
+        dense_grid(2 * n, n)
     }
 }
 
-/// A grid's bytes per particle: sorted rows, sorted positions, ranks and the cells of the build.
-const GRID_BYTES_PER_PARTICLE: u64 = 4 + 16 + 4 + 4;
+/// A grid's bytes: what it keeps, and what its build holds on top while it runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct GridBytes {
+    pub kept: u64,
+    pub build: u64,
+}
+
+impl GridBytes {
+    /// Both: the peak of a grid that is built and dropped within one stage.
+    pub fn total(&self) -> u64 {
+        self.kept + self.build
+    }
+}
+
+/// A dense grid of `cells` cells and `n` particles: kept, a start (4 bytes) and a near-mask flag (1) per cell
+/// and the sorted rows, their positions and ranks (24) per particle; the build's cell of each particle (4)
+/// and its copy of the starts (4 a cell).
+fn dense_grid(cells: u64, n: u64) -> GridBytes {
+    if n == 0 {
+        return GridBytes::default();
+    }
+    GridBytes { kept: 5 * cells + 24 * n, build: 4 * cells + 4 * n }
+}
 
 /// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the
-/// kernel's support, with the build's transient, in the layout the grid chooses: dense cells (9 bytes a cell:
-/// its start, the build's copy of it and the near mask) of half the support or of the support while they take
-/// at most 8 cells a particle, else only the occupied cells (at most one a particle: 8 bytes, and 32 for its
-/// row in the hash table at most half full) with the sort's 24 bytes a particle.
-pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> u64 {
+/// kernel's support, in the layout the grid chooses: dense cells (see [`dense_grid`]) of half the support or of
+/// the support while they take at most 8 cells a particle, else only the occupied cells (kept: at most one a
+/// particle, 8 bytes, and 32 for its row in the hash table at most half full; the build: its sort's 24 bytes a
+/// particle).
+pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     if n == 0 {
-        return 0;
+        return GridBytes::default();
     }
     let h = f64::from(scene.support_m());
     let cells = |c: f64| {
         extent.iter().map(|&e| (f64::from(e.max(0.0)) / c).floor() as u64 + 1).fold(1u64, |a, d| a.saturating_mul(d))
     };
     let (share, dense) = crate::neighbors::layout(cells(0.5 * h), cells(h), n);
-    let cell_bytes = if dense { cells(f64::from(share) * h) * 9 } else { n * (8 + 32 + 24) };
-    cell_bytes + n * GRID_BYTES_PER_PARTICLE
+    if dense {
+        dense_grid(cells(f64::from(share) * h), n)
+    } else {
+        GridBytes { kept: (8 + 32 + 24) * n, build: 24 * n }
+    }
 }
 
 /// A run's estimate: its items and the peak they add up to.

@@ -91,7 +91,8 @@ impl Stage for BoundaryVolume {
             return Vec::new();
         }
         let n = m.count(Phase::Boundary);
-        let bytes = 16 * n + m.grid(Phase::Boundary) + list_bytes(n, m.pairs(Phase::Boundary, Phase::Boundary), 4);
+        let bytes =
+            16 * n + m.grid(Phase::Boundary).total() + list_bytes(n, m.pairs(Phase::Boundary, Phase::Boundary), 4);
         vec![MemoryItem::scratch("wall lists", bytes)]
     }
 }

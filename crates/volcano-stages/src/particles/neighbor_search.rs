@@ -159,16 +159,19 @@ impl Stage for NeighborSearch {
     }
 
     /// The grid of every phase it searches and the lists of every pair (kept between steps); within a step
-    /// the largest list exists twice (the new one is built before it replaces the old) and a symmetric build
-    /// holds its half lists.
+    /// a grid's build holds its transient (freed before the lists are built), the largest list exists twice
+    /// (the new one is built before it replaces the old) and a symmetric build holds its half lists.
     fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
+        let grids: Vec<(Phase, volcano_core::memory::GridBytes)> =
+            self.phases().iter().map(|&ph| (ph, m.grid(ph))).collect();
         let mut items: Vec<MemoryItem> =
-            self.phases().iter().map(|&ph| MemoryItem::resident(&format!("{} grid", ph.name()), m.grid(ph))).collect();
+            grids.iter().map(|(ph, g)| MemoryItem::resident(&format!("{} grid", ph.name()), g.kept)).collect();
         let lists: Vec<(bool, u64)> =
             self.pairs.iter().map(|&[q, g]| (q == g, list_bytes(m.count(q), m.pairs(q, g), 4))).collect();
         items.push(MemoryItem::resident("neighbour lists", lists.iter().map(|l| l.1).sum()));
         let rebuild = lists.iter().map(|&(sym, b)| if sym { b + b / 2 } else { b }).max().unwrap_or(0);
-        items.push(MemoryItem::scratch("list rebuild", rebuild));
+        let build = grids.iter().map(|(_, g)| g.build).max().unwrap_or(0);
+        items.push(MemoryItem::scratch("list rebuild", rebuild.max(build)));
         items
     }
 }
