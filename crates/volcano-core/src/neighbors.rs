@@ -83,32 +83,29 @@ impl SparseCells {
 
     /// Builds the cells from the particles' cell keys in sorted order (`keys[k]`: key of `sorted[k]`).
     fn new(keys: &[u64], nx: u64) -> Self {
-        let mut x = Vec::new();
-        let mut start = Vec::new();
-        let mut row_of = Vec::new();
+        let (mut x, mut start) = (Vec::new(), Vec::new());
+        // Per occupied row: its key and first occupied cell (the next row's first ends it).
+        let mut row_first: Vec<(u64, u32)> = Vec::new();
         for (k, &key) in keys.iter().enumerate() {
             if k == 0 || key != keys[k - 1] {
+                let row = key / nx;
+                if row_first.last().is_none_or(|r| r.0 != row) {
+                    row_first.push((row, x.len() as u32));
+                }
                 x.push((key % nx) as i32);
                 start.push(k as u32);
-                row_of.push(key / nx);
             }
         }
         start.push(keys.len() as u32);
-        let n_rows = row_of.iter().enumerate().filter(|(k, r)| *k == 0 || row_of[k - 1] != **r).count();
-        let len = (2 * n_rows).next_power_of_two().max(2);
+        let len = (2 * row_first.len()).next_power_of_two().max(2);
         let mut rows = vec![(u64::MAX, 0u32, 0u32); len];
-        let mut k = 0;
-        while k < row_of.len() {
-            let mut e = k + 1;
-            while e < row_of.len() && row_of[e] == row_of[k] {
-                e += 1;
-            }
-            let mut s = Self::slot(row_of[k], len);
+        for (r, &(row, first)) in row_first.iter().enumerate() {
+            let end = row_first.get(r + 1).map_or(x.len() as u32, |next| next.1);
+            let mut s = Self::slot(row, len);
             while rows[s].0 != u64::MAX {
                 s = (s + 1) & (len - 1);
             }
-            rows[s] = (row_of[k], k as u32, e as u32);
-            k = e;
+            rows[s] = (row, first, end);
         }
         SparseCells { x, start, rows }
     }

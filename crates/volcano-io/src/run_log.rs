@@ -395,15 +395,25 @@ pub struct Inspection {
 
 /// Every JSON message of `topic` in a log, in order.
 pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, LogError> {
+    read_topic(path, topic, |m| serde_json::from_slice(&m.data).map_err(|e| e.to_string()))
+}
+
+/// Every message of `topic` in a log, in order, as `decode` makes it; a message it refuses is an error naming
+/// the topic and the message's sequence number.
+fn read_topic<T>(
+    path: &Path,
+    topic: &str,
+    decode: impl Fn(&mcap::Message<'_>) -> Result<T, String>,
+) -> Result<Vec<T>, LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
     let mut out = Vec::new();
     for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })? {
         let m = m.map_err(|source| LogError::Mcap { path: path.into(), source })?;
         if m.channel.topic == topic {
-            out.push(
-                serde_json::from_slice(&m.data)
-                    .map_err(|e| LogError::Format { path: path.into(), message: e.to_string() })?,
-            );
+            out.push(decode(&m).map_err(|e| LogError::Format {
+                path: path.into(),
+                message: format!("{topic}, message {}: {e}", m.sequence),
+            })?);
         }
     }
     Ok(out)
@@ -518,24 +528,11 @@ impl PointSnapshot {
 /// Every particle snapshot of `topic` (`/volcano/particles/<phase>`) in a log, in order; protobuf (this
 /// version's logs) or JSON (older logs), as the channel says.
 pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogError> {
-    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
-    let mut out = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })? {
-        let m = m.map_err(|source| LogError::Mcap { path: path.into(), source })?;
-        if m.channel.topic != topic {
-            continue;
-        }
-        let snap = match m.channel.message_encoding.as_str() {
-            "protobuf" => PointSnapshot::from_protobuf(&m.data),
-            "json" => PointSnapshot::from_json(&m.data),
-            other => Err(format!("message encoding {other:?}")),
-        };
-        out.push(snap.map_err(|e| LogError::Format {
-            path: path.into(),
-            message: format!("{topic}, message {}: {e}", m.sequence),
-        })?);
-    }
-    Ok(out)
+    read_topic(path, topic, |m| match m.channel.message_encoding.as_str() {
+        "protobuf" => PointSnapshot::from_protobuf(&m.data),
+        "json" => PointSnapshot::from_json(&m.data),
+        other => Err(format!("message encoding {other:?}")),
+    })
 }
 
 /// Reads a log's summary, metadata, per-stage totals and events.

@@ -465,8 +465,7 @@ pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Mesh {
         .par_iter()
         .map_init(Scratch::new, |scratch, &(a, b)| {
             let block = (pairs[a] >> 32) as usize;
-            let members = pairs[a..b].iter().map(|p| (*p & 0xffff_ffff) as usize);
-            block_mesh(input, &volume_factor, &grid, h_cells, threshold, block, members, scratch, table)
+            block_mesh(input, &volume_factor, &grid, h_cells, threshold, block, &pairs[a..b], scratch, table)
         })
         .collect();
     merge(blocks)
@@ -500,7 +499,7 @@ fn block_mesh(
     h_cells: f32,
     threshold: f32,
     block: usize,
-    members: impl Iterator<Item = usize>,
+    members: &[u64],
     scratch: &mut Scratch,
     table: &[Vec<[u8; 3]>],
 ) -> BlockMesh {
@@ -521,9 +520,8 @@ fn block_mesh(
         ws.fill(0.0);
     }
     let base_f = Vec3A::new(base[0] as f32, base[1] as f32, base[2] as f32);
-    let members: Vec<usize> = members.collect();
     let pass = |part: Part, w: &mut [f32], wt: &mut [f32], ws: &mut [f32]| {
-        for &j in &members {
+        for j in members.iter().map(|p| (*p & 0xffff_ffff) as usize) {
             // The particle in block-local cell units.
             let g = (input.positions[j] - grid.origin) / grid.cube - base_f;
             let vf = volume_factor[j];

@@ -393,8 +393,8 @@ impl Stage for Render {
 
     /// The mountain layer (8 bytes a sample, 4 a mountain particle seen: kept), the splats (36 bytes with their
     /// bin entry for every lava and smoke particle at most; 44 bytes a mountain particle while its layer is
-    /// built), the projected triangles of the mesh (40 bytes a lava
-    /// particle) and the image (samples of 20 bytes in the strips in flight, 3 bytes a pixel).
+    /// built), the projected triangles of the mesh (40 bytes a lava particle) and the image (samples of 20 bytes
+    /// in the strips in flight, 3 bytes a pixel).
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         use volcano_core::memory::MemoryItem;
         let (w, h) = (u64::from(self.width_px), u64::from(self.height_px));
