@@ -555,7 +555,7 @@ impl NeighborList {
     /// Lists of a set against its own grid: each pair is found once by scanning only the cells after a particle
     /// in grid order (about half the candidates), then written into both rows. Rows keep a deterministic order:
     /// a row's own forward neighbours in scan order, then the rows that found it, in row order.
-    fn build_symmetric(positions: &[Vec3A], grid: &Grid, radius: f32) -> NeighborList {
+    fn rebuild_symmetric(&mut self, positions: &[Vec3A], grid: &Grid, radius: f32) {
         let r2 = radius * radius;
         let n = positions.len();
         let half = gather_chunks(positions, 20, |i, p, idx| {
@@ -569,27 +569,31 @@ impl NeighborList {
             }
         });
         // Row sizes: own forward pairs plus the times the row was found by others.
-        let mut len = vec![0u32; n];
-        let mut row = 0usize;
-        for (counts, idx) in &half {
-            let mut at = 0usize;
-            for &c in counts {
-                len[row] += c;
-                for &j in &idx[at..at + c as usize] {
-                    len[j as usize] += 1;
+        let NeighborList { start, len, indices } = self;
+        len.clear();
+        len.extend(half.iter().flat_map(|(counts, _)| counts.iter().copied()));
+        // The found-by counts and, below, the found-by entries, each in parallel over disjoint ranges of target
+        // rows: every part reads all the half lists in row order and handles only its own targets, so each row
+        // gets its finders in row order whatever the number of parts (the same lists as a serial pass; at 970k
+        // particles and 16M half pairs the two serial passes took 35 + 85 ms of a 300 ms search on 2 cores).
+        let parts = target_parts(n);
+        split_by_rows(len, &parts).into_par_iter().for_each(|(lo, seg)| {
+            for_each_half_pair(&half, |_, j| {
+                if let Some(l) = (j as usize).checked_sub(lo).and_then(|k| seg.get_mut(k)) {
+                    *l += 1;
                 }
-                at += c as usize;
-                row += 1;
-            }
-        }
-        let mut start = Vec::with_capacity(n);
+            });
+        });
+        start.clear();
         let mut total = 0u32;
-        for &l in &len {
+        for &l in len.iter() {
             start.push(total);
             total += l;
         }
         let mut fill = start.clone();
-        let mut indices = vec![0u32; total as usize];
+        // Every entry is written below; the kept allocation spares the page faults of a fresh one.
+        indices.clear();
+        indices.resize(total as usize, 0);
         // Own forward neighbours first, for every row, so that each row's order does not depend on others.
         let mut row = 0usize;
         for (counts, idx) in &half {
@@ -603,27 +607,43 @@ impl NeighborList {
                 row += 1;
             }
         }
-        let mut row = 0u32;
-        for (counts, idx) in &half {
-            let mut at = 0usize;
-            for &c in counts {
-                for &j in &idx[at..at + c as usize] {
-                    indices[fill[j as usize] as usize] = row;
-                    fill[j as usize] += 1;
-                }
-                at += c as usize;
-                row += 1;
-            }
+        // The entries of target rows lo..hi lie in indices[start[lo]..start[hi]]: disjoint per part.
+        let mut slots: Vec<(usize, usize, &mut [u32], &mut [u32])> = Vec::with_capacity(parts.len());
+        let (mut fill_rest, mut idx_rest) = (fill.as_mut_slice(), indices.as_mut_slice());
+        for (k, &lo) in parts.iter().enumerate() {
+            let hi = parts.get(k + 1).copied().unwrap_or(n);
+            let base = start.get(lo).copied().unwrap_or(total) as usize;
+            let end = start.get(hi).copied().unwrap_or(total) as usize;
+            let (f, fr) = std::mem::take(&mut fill_rest).split_at_mut(hi - lo);
+            let (d, dr) = std::mem::take(&mut idx_rest).split_at_mut(end - base);
+            slots.push((lo, base, f, d));
+            (fill_rest, idx_rest) = (fr, dr);
         }
-        NeighborList { start, len, indices }
+        slots.into_par_iter().for_each(|(lo, base, fill, out)| {
+            for_each_half_pair(&half, |row, j| {
+                if let Some(f) = (j as usize).checked_sub(lo).and_then(|k| fill.get_mut(k)) {
+                    out[*f as usize - base] = row as u32;
+                    *f += 1;
+                }
+            });
+        });
     }
 
     /// For every query position, the grid particles strictly within `radius` (excluding the query itself when
     /// `same_set`); `radius` must not exceed the grid's build radius. Rows with `skip[i]` get no neighbours.
     /// Rows are processed in order in parallel chunks and concatenated in order (deterministic).
     pub fn build(queries: &[Vec3A], skip: Option<&[bool]>, grid: &Grid, radius: f32, same_set: bool) -> NeighborList {
+        let mut list = NeighborList::default();
+        list.rebuild(queries, skip, grid, radius, same_set);
+        list
+    }
+
+    /// [`Self::build`] into this list's storage, reusing its allocations (the same lists as a fresh build): for
+    /// lists rebuilt every step. Measured at 970k fluid particles (32M pairs, 2-core VM): writing a fresh 128 MB
+    /// index array cost about 100 ms a step in page faults alone, more than the copy itself.
+    pub fn rebuild(&mut self, queries: &[Vec3A], skip: Option<&[bool]>, grid: &Grid, radius: f32, same_set: bool) {
         if same_set && grid.rank.len() == queries.len() {
-            return Self::build_symmetric(queries, grid, radius);
+            return self.rebuild_symmetric(queries, grid, radius);
         }
         let r2 = radius * radius;
         let parts = gather_chunks(queries, 40, |i, p, idx| {
@@ -636,18 +656,22 @@ impl NeighborList {
             }
         });
         let n = queries.len();
-        let mut list = NeighborList { start: Vec::with_capacity(n), len: Vec::with_capacity(n), indices: Vec::new() };
-        list.indices.reserve(parts.iter().map(|p| p.1.len()).sum());
+        let NeighborList { start, len, indices } = self;
+        start.clear();
+        len.clear();
+        indices.clear();
+        start.reserve(n);
+        len.reserve(n);
+        indices.reserve(parts.iter().map(|p| p.1.len()).sum());
         for (counts, idx) in parts {
-            let mut at = list.indices.len() as u32;
+            let mut at = indices.len() as u32;
             for c in counts {
-                list.start.push(at);
-                list.len.push(c);
+                start.push(at);
+                len.push(c);
                 at += c;
             }
-            list.indices.extend_from_slice(&idx);
+            indices.extend_from_slice(&idx);
         }
-        list
     }
 }
 
@@ -777,6 +801,42 @@ mod tests {
         assert!(Grid::build(&x, Some(&[false, true]), &domain(), 0.1).is_ok());
     }
 
+    /// The symmetric build's found-by passes run in parallel over ranges of target rows, one per thread: with 1,
+    /// 2, 3 and 5 threads (1 to 5 parts of 300k clustered rows) the lists are identical, every pair is in both rows, each
+    /// row's found-by part is in row order, and a rebuild into the old storage gives the same lists.
+    #[test]
+    fn symmetric_lists_do_not_depend_on_the_thread_count() {
+        // Rows interleave the clusters (i % 5), so every part's targets lie all over the set.
+        let pts = clustered(300_000, 11);
+        let r = 0.006;
+        let g = Grid::build(&pts, None, &domain(), r).expect("grid");
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+            pool.install(|| (target_parts(pts.len()).len(), NeighborList::build(&pts, None, &g, r, true)))
+        };
+        let (parts, one) = on(1);
+        assert_eq!(parts, 1);
+        for threads in [2, 3, 5] {
+            let (parts, l) = on(threads);
+            assert_eq!(parts, threads);
+            assert!(l == one, "lists on {threads} threads differ from 1 thread's");
+        }
+        assert!(one.pairs() > 5 * pts.len(), "{} pairs", one.pairs());
+        for i in (0..pts.len()).step_by(97) {
+            let row = one.of(i);
+            for &j in row {
+                assert!(one.of(j as usize).contains(&(i as u32)), "pair ({i}, {j}) in one row only");
+            }
+            // Found by others: the entries after the own forward ones, in row order.
+            let found: Vec<u32> = row.iter().copied().filter(|&j| g.rank[j as usize] < g.rank[i]).collect();
+            assert!(found.windows(2).all(|w| w[0] < w[1]), "row {i}'s finders out of row order: {found:?}");
+        }
+        let mut again = one.clone();
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(2).build().expect("pool");
+        pool.install(|| again.rebuild(&pts, None, &g, r, true));
+        assert!(again == one, "a rebuild in the old storage differs");
+    }
+
     #[test]
     fn transpose_reverses_every_pair() {
         let l = NeighborList::from_rows(&[vec![1, 3], vec![], vec![1]]);
@@ -801,6 +861,42 @@ mod tests {
         let g = Grid::build(&[], None, &domain(), 0.1).expect("grid");
         let l = NeighborList::build(&[Vec3A::ZERO], None, &g, 0.1, false);
         assert_eq!(l.of(0), &[] as &[u32]);
+    }
+}
+
+/// First rows of the parts that split `n` target rows for the parallel passes of the symmetric build: one per
+/// thread, at most 8 (each part reads every half pair once), at least 64k rows each.
+fn target_parts(n: usize) -> Vec<usize> {
+    let parts = rayon::current_num_threads().clamp(1, 8).min(n.div_ceil(1 << 16)).max(1);
+    (0..parts).map(|k| k * n / parts).collect()
+}
+
+/// `v` split at the rows of `parts` (first rows, ascending), each piece with its first row.
+fn split_by_rows<'a>(v: &'a mut [u32], parts: &[usize]) -> Vec<(usize, &'a mut [u32])> {
+    let n = v.len();
+    let mut out = Vec::with_capacity(parts.len());
+    let mut rest = v;
+    for (k, &lo) in parts.iter().enumerate() {
+        let hi = parts.get(k + 1).copied().unwrap_or(n);
+        let (a, b) = std::mem::take(&mut rest).split_at_mut(hi - lo);
+        out.push((lo, a));
+        rest = b;
+    }
+    out
+}
+
+/// Calls `f(row, j)` for every half pair of [`gather_chunks`]' output, in row order.
+fn for_each_half_pair(half: &[(Vec<u32>, Vec<u32>)], mut f: impl FnMut(usize, u32)) {
+    let mut row = 0usize;
+    for (counts, idx) in half {
+        let mut at = 0usize;
+        for &c in counts {
+            for &j in &idx[at..at + c as usize] {
+                f(row, j);
+            }
+            at += c as usize;
+            row += 1;
+        }
     }
 }
 
@@ -914,6 +1010,12 @@ pub struct Neighbors {
 impl Neighbors {
     pub fn new(radius_m: f32) -> Self {
         Neighbors { radius_m, lists: Vec::new() }
+    }
+
+    /// Takes the lists of (query, grid) out (to rebuild them in their own storage), leaving none.
+    pub fn take(&mut self, query: crate::Phase, grid: crate::Phase) -> Option<NeighborList> {
+        let at = self.lists.iter().position(|(k, _)| *k == (query, grid))?;
+        Some(self.lists.swap_remove(at).1)
     }
 
     pub fn insert(&mut self, query: crate::Phase, grid: crate::Phase, list: NeighborList) {

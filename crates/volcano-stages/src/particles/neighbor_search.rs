@@ -8,7 +8,7 @@
 
 use serde::{Deserialize, Serialize};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
-use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, NeighborList, Neighbors};
+use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, Neighbors};
 use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
@@ -148,7 +148,9 @@ impl Stage for NeighborSearch {
             let qx = ctx.store.phase(q).vec3(attrs::POSITION.name)?;
             let (_, _, grid) = self.grids.iter().find(|(p, _, _)| *p == g).expect("grid of every phase built");
             let skip = skips.iter().find(|(p, _)| *p == q).and_then(|(_, s)| s.as_deref());
-            let list = NeighborList::build(qx, skip, grid, h, q == g);
+            // Rebuilt in last step's storage: the same lists, without a fresh allocation's page faults.
+            let mut list = nb.take(q, g).unwrap_or_default();
+            list.rebuild(qx, skip, grid, h, q == g);
             pairs += list.pairs();
             nb.insert(q, g, list);
         }
@@ -159,8 +161,9 @@ impl Stage for NeighborSearch {
     }
 
     /// The grid of every phase it searches and the lists of every pair (kept between steps); within a step
-    /// a grid's build holds its transient (freed before the lists are built), the largest list exists twice
-    /// (the new one is built before it replaces the old) and a symmetric build holds its half lists.
+    /// a grid's build holds its transient (freed before the lists are built), and a list is rebuilt in its
+    /// own storage: a symmetric build holds its half lists, any other its per-chunk pieces before they are
+    /// copied in (the whole list again).
     fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
         let grids: Vec<(Phase, volcano_core::memory::GridBytes)> =
             self.phases().iter().map(|&ph| (ph, m.grid(ph))).collect();
@@ -169,7 +172,7 @@ impl Stage for NeighborSearch {
         let lists: Vec<(bool, u64)> =
             self.pairs.iter().map(|&[q, g]| (q == g, list_bytes(m.count(q), m.pairs(q, g), 4))).collect();
         items.push(MemoryItem::resident("neighbour lists", lists.iter().map(|l| l.1).sum()));
-        let rebuild = lists.iter().map(|&(sym, b)| if sym { b + b / 2 } else { b }).max().unwrap_or(0);
+        let rebuild = lists.iter().map(|&(sym, b)| if sym { b / 2 } else { b }).max().unwrap_or(0);
         let build = grids.iter().map(|(_, g)| g.build).max().unwrap_or(0);
         items.push(MemoryItem::scratch("list rebuild", rebuild.max(build)));
         items
