@@ -114,6 +114,10 @@ pub struct Dfsph {
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
     #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
+    /// The fluid pairs' m_j (dW/dr) / r of the last step, kept so that each step rebuilds them in the same
+    /// storage (a fresh 4-byte-a-pair array at 32M pairs cost about 100 ms a step in page faults).
+    #[serde(skip)]
+    gl: PairData<f32>,
 }
 
 /// What one Jacobi sweep needs: the lists, with the weighted kernel gradients of every fluid pair computed once
@@ -127,9 +131,12 @@ struct System<'a> {
     lb: Option<&'a NeighborList>,
     /// m_j (dW/dr)(r_ij) / r_ij per pair: m_j grad W_ij = (x_i - x_j) times it. Four bytes a pair instead of a
     /// gradient's sixteen: the sweeps read the positions (cache-resident) and this stream.
-    gl: PairData<f32>,
+    gl: &'a PairData<f32>,
     /// sum_b rho0 V_b grad W_ib per particle (zero without walls).
     gb: Vec<Vec3A>,
+    /// Per particle, from the pass that stores `gl`: sum_j m_j grad W_ij over the fluid pairs and
+    /// sum_j |m_j grad W_ij|^2, the DFSPH factor's two sums (one pass over the pairs less than a separate one).
+    grad_sums: Vec<(Vec3A, f32)>,
     dt: f32,
     /// Solid lava held in place (no velocity change), when the stage's `solid_lava` is on.
     pinned: Option<Vec<bool>>,
@@ -159,17 +166,23 @@ impl<'a> System<'a> {
         walls: Option<(&[Vec3A], &[f32])>,
         rho0: f32,
         dt: f32,
+        gl: &'a mut PairData<f32>,
     ) -> Self {
-        let (gl, fluid) = PairData::build_rows(ll, |i, row| {
+        let fluid = gl.rebuild_rows(ll, |i, row| {
             let mut r = m[i] * k.w0();
+            let (mut sum, mut sum2) = (Vec3A::ZERO, 0.0f32);
             for (o, &j) in row.iter_mut().zip(ll.of(i)) {
                 let j = j as usize;
                 let xij = x[i] - x[j];
                 let d = xij.length();
                 r += m[j] * k.w(d);
-                *o = k.grad_factor(d) * m[j];
+                let f = k.grad_factor(d) * m[j];
+                *o = f;
+                let g = xij * f;
+                sum += g;
+                sum2 += g.length_squared();
             }
-            r
+            (r, (sum, sum2))
         });
         let wall: Vec<(f32, Vec3A)> = match (lb, walls) {
             (Some(lb), Some((bx, bv))) => (0..x.len())
@@ -188,9 +201,10 @@ impl<'a> System<'a> {
                 .collect(),
             _ => vec![(0.0, Vec3A::ZERO); x.len()],
         };
-        rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i] + wall[i].0);
+        rho.par_iter_mut().enumerate().for_each(|(i, r)| *r = fluid[i].0 + wall[i].0);
         let gb = wall.into_iter().map(|(_, g)| g).collect();
-        System { rho, x, ll, lb, gl, gb, dt, pinned: None, walls: Walls::Own(1.0), rho0 }
+        let grad_sums = fluid.into_iter().map(|(_, s)| s).collect();
+        System { rho, x, ll, lb, gl, gb, grad_sums, dt, pinned: None, walls: Walls::Own(1.0), rho0 }
     }
 
     /// Extrapolated walls: their pressures (over rho0^2) from the fluid's total stiffness `kappa` (p_f = kappa_f
@@ -267,13 +281,7 @@ impl<'a> System<'a> {
         (0..self.rho.len())
             .into_par_iter()
             .map(|i| {
-                let mut sum = Vec3A::ZERO;
-                let mut sum2 = 0.0f32;
-                for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
-                    let g = (self.x[i] - self.x[j as usize]) * *f;
-                    sum += g;
-                    sum2 += g.length_squared();
-                }
+                let (mut sum, sum2) = self.grad_sums[i];
                 sum += self.gb[i];
                 let count = self.ll.of(i).len() + self.lb.map_or(0, |lb| lb.of(i).len());
                 // Walls that answer i's own push (extrapolated: i's share of their pressure, p_i = kappa_i rho_i;
@@ -410,7 +418,7 @@ impl Stage for Dfsph {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
-            let mut sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt);
+            let mut sys = System::new(&k, x, m, rho, ll, lb, bnd, rho0, dt, &mut self.gl);
             sys.pinned = pin;
             let mode = self.wall_pressure;
             let g = ctx.scene.gravity_m_s2;
