@@ -5,6 +5,7 @@ use std::collections::BTreeSet;
 
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
+use rayon::prelude::*;
 
 use super::{BuildError, Pipeline, PipelineSpec, Slot, name_hash};
 use crate::access::AccessGuard;
@@ -186,32 +187,38 @@ fn check_overlaps(
         return Ok(());
     }
     let r = 0.5 * scene.spacing_m * 0.999;
-    let cell = |p: glam::Vec3A| ((p / r).floor()).as_ivec3().to_array();
-    let mut grid: std::collections::HashMap<[i32; 3], Vec<usize>> = std::collections::HashMap::new();
-    for (k, p) in bx.iter().enumerate() {
-        grid.entry(cell(*p)).or_default().push(k);
-    }
-    let block_of = |phase: Phase, k: usize| ranges.iter().position(|(ph, rg)| *ph == phase && rg.contains(&k));
-    for (k, p) in fx.iter().enumerate() {
-        let c = cell(*p);
-        for dx in -1..=1 {
-            for dy in -1..=1 {
-                for dz in -1..=1 {
-                    for &b in grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]).into_iter().flatten() {
-                        if p.distance(bx[b]) < r {
-                            return Err(BuildError::Overlap {
-                                first: block_of(Phase::Lava, k).unwrap_or(0),
-                                second: block_of(Phase::Boundary, b).unwrap_or(0),
-                                what: format!(
-                                    "fluid particle at {:?} m is within half a spacing of a boundary particle",
-                                    p.to_array()
-                                ),
-                            });
-                        }
-                    }
-                }
-            }
+    // The neighbour grid of the boundary (every block particle lies in the domain: checked before), queried
+    // in parallel; the first fluid particle in row order that is too close is reported. (A hash map of cells
+    // with a vector each took 1-2 s of serial setup at 970k fluid and 453k boundary particles.)
+    let grid = crate::neighbors::Grid::build(bx, None, &scene.domain(), r).map_err(|e| BuildError::Overlap {
+        first: 0,
+        second: 0,
+        what: format!("the boundary particles could not be sorted into a grid: {e}"),
+    })?;
+    let (lo, hi) = (
+        bx.iter().fold(glam::Vec3A::splat(f32::MAX), |a, p| a.min(*p)) - glam::Vec3A::splat(r),
+        bx.iter().fold(glam::Vec3A::splat(f32::MIN), |a, p| a.max(*p)) + glam::Vec3A::splat(r),
+    );
+    let hit = (0..fx.len()).into_par_iter().find_map_first(|k| {
+        let p = fx[k];
+        if !(p.cmpge(lo).all() && p.cmple(hi).all()) {
+            return None;
         }
+        let mut near = None;
+        grid.for_each_candidate(p, r, |b, xb| {
+            if near.is_none() && p.distance(xb) < r {
+                near = Some(b as usize);
+            }
+        });
+        near.map(|b| (k, b))
+    });
+    if let Some((k, b)) = hit {
+        let block_of = |phase: Phase, k: usize| ranges.iter().position(|(ph, rg)| *ph == phase && rg.contains(&k));
+        return Err(BuildError::Overlap {
+            first: block_of(Phase::Lava, k).unwrap_or(0),
+            second: block_of(Phase::Boundary, b).unwrap_or(0),
+            what: format!("fluid particle at {:?} m is within half a spacing of a boundary particle", fx[k].to_array()),
+        });
     }
     Ok(())
 }
