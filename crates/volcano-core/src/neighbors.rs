@@ -577,7 +577,9 @@ impl NeighborList {
         // gets its finders in row order whatever the number of parts (the same lists as a serial pass; at 970k
         // particles and 16M half pairs the two serial passes took 35 + 85 ms of a 300 ms search on 2 cores).
         let parts = target_parts(n);
-        split_by_rows(len, &parts).into_par_iter().for_each(|(lo, seg)| {
+        let row_lens = || part_ranges(&parts, n).map(|(lo, hi)| hi - lo);
+        let segs: Vec<(usize, &mut [u32])> = parts.iter().copied().zip(split_at_lengths(len, row_lens())).collect();
+        segs.into_par_iter().for_each(|(lo, seg)| {
             for_each_half_pair(&half, |_, j| {
                 if let Some(l) = (j as usize).checked_sub(lo).and_then(|k| seg.get_mut(k)) {
                     *l += 1;
@@ -608,17 +610,18 @@ impl NeighborList {
             }
         }
         // The entries of target rows lo..hi lie in indices[start[lo]..start[hi]]: disjoint per part.
-        let mut slots: Vec<(usize, usize, &mut [u32], &mut [u32])> = Vec::with_capacity(parts.len());
-        let (mut fill_rest, mut idx_rest) = (fill.as_mut_slice(), indices.as_mut_slice());
-        for (k, &lo) in parts.iter().enumerate() {
-            let hi = parts.get(k + 1).copied().unwrap_or(n);
-            let base = start.get(lo).copied().unwrap_or(total) as usize;
-            let end = start.get(hi).copied().unwrap_or(total) as usize;
-            let (f, fr) = std::mem::take(&mut fill_rest).split_at_mut(hi - lo);
-            let (d, dr) = std::mem::take(&mut idx_rest).split_at_mut(end - base);
-            slots.push((lo, base, f, d));
-            (fill_rest, idx_rest) = (fr, dr);
-        }
+        let entry_lens = part_ranges(&parts, n).map(|(lo, hi)| {
+            let at = |row: usize| start.get(row).copied().unwrap_or(total) as usize;
+            at(hi) - at(lo)
+        });
+        let bases = parts.iter().map(|&lo| start.get(lo).copied().unwrap_or(total) as usize);
+        let slots: Vec<(usize, usize, &mut [u32], &mut [u32])> = parts
+            .iter()
+            .copied()
+            .zip(bases)
+            .zip(split_at_lengths(&mut fill, row_lens()).into_iter().zip(split_at_lengths(indices, entry_lens)))
+            .map(|((lo, base), (f, d))| (lo, base, f, d))
+            .collect();
         slots.into_par_iter().for_each(|(lo, base, fill, out)| {
             for_each_half_pair(&half, |row, j| {
                 if let Some(f) = (j as usize).checked_sub(lo).and_then(|k| fill.get_mut(k)) {
@@ -871,18 +874,21 @@ fn target_parts(n: usize) -> Vec<usize> {
     (0..parts).map(|k| k * n / parts).collect()
 }
 
-/// `v` split at the rows of `parts` (first rows, ascending), each piece with its first row.
-fn split_by_rows<'a>(v: &'a mut [u32], parts: &[usize]) -> Vec<(usize, &'a mut [u32])> {
-    let n = v.len();
-    let mut out = Vec::with_capacity(parts.len());
+/// The (first, end) rows of each part of [`target_parts`] over `n` rows.
+fn part_ranges(parts: &[usize], n: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
+    parts.iter().enumerate().map(move |(k, &lo)| (lo, parts.get(k + 1).copied().unwrap_or(n)))
+}
+
+/// `v` split into consecutive pieces of the given lengths (which must not exceed it in sum).
+fn split_at_lengths<T>(v: &mut [T], lens: impl IntoIterator<Item = usize>) -> Vec<&mut [T]> {
     let mut rest = v;
-    for (k, &lo) in parts.iter().enumerate() {
-        let hi = parts.get(k + 1).copied().unwrap_or(n);
-        let (a, b) = std::mem::take(&mut rest).split_at_mut(hi - lo);
-        out.push((lo, a));
-        rest = b;
-    }
-    out
+    lens.into_iter()
+        .map(|l| {
+            let (a, b) = std::mem::take(&mut rest).split_at_mut(l);
+            rest = b;
+            a
+        })
+        .collect()
 }
 
 /// Calls `f(row, j)` for every half pair of [`gather_chunks`]' output, in row order.

@@ -5,12 +5,12 @@ use std::collections::BTreeSet;
 
 use rand::SeedableRng;
 use rand_pcg::Pcg64Mcg;
-use rayon::prelude::*;
 
 use super::{BuildError, Pipeline, PipelineSpec, Slot, name_hash};
 use crate::access::AccessGuard;
 use crate::attr::attrs;
 use crate::block::Block;
+use crate::neighbors::{Grid, NeighborList};
 use crate::phase::Phase;
 use crate::scene::SceneConfig;
 use crate::schedule::{self, StageNode};
@@ -187,31 +187,17 @@ fn check_overlaps(
         return Ok(());
     }
     let r = 0.5 * scene.spacing_m * 0.999;
-    // The neighbour grid of the boundary (every block particle lies in the domain: checked before), queried
-    // in parallel; the first fluid particle in row order that is too close is reported. (A hash map of cells
-    // with a vector each took 1-2 s of serial setup at 970k fluid and 453k boundary particles.)
-    let grid = crate::neighbors::Grid::build(bx, None, &scene.domain(), r).map_err(|e| BuildError::Overlap {
+    // The neighbour lists of the fluid in the boundary's grid within half a spacing (every block particle lies
+    // in the domain: checked before), built in parallel; the first fluid particle in row order with one is
+    // reported. (A hash map of cells with a vector each took 1-2 s of serial setup at 970k fluid and 453k
+    // boundary particles.)
+    let grid = Grid::build(bx, None, &scene.domain(), r).map_err(|e| BuildError::Overlap {
         first: 0,
         second: 0,
         what: format!("the boundary particles could not be sorted into a grid: {e}"),
     })?;
-    let (lo, hi) = (
-        bx.iter().fold(glam::Vec3A::splat(f32::MAX), |a, p| a.min(*p)) - glam::Vec3A::splat(r),
-        bx.iter().fold(glam::Vec3A::splat(f32::MIN), |a, p| a.max(*p)) + glam::Vec3A::splat(r),
-    );
-    let hit = (0..fx.len()).into_par_iter().find_map_first(|k| {
-        let p = fx[k];
-        if !(p.cmpge(lo).all() && p.cmple(hi).all()) {
-            return None;
-        }
-        let mut near = None;
-        grid.for_each_candidate(p, r, |b, xb| {
-            if near.is_none() && p.distance(xb) < r {
-                near = Some(b as usize);
-            }
-        });
-        near.map(|b| (k, b))
-    });
+    let near = NeighborList::build(fx, None, &grid, r, false);
+    let hit = (0..fx.len()).find_map(|k| near.of(k).first().map(|&b| (k, b as usize)));
     if let Some((k, b)) = hit {
         let block_of = |phase: Phase, k: usize| ranges.iter().position(|(ph, rg)| *ph == phase && rg.contains(&k));
         return Err(BuildError::Overlap {
