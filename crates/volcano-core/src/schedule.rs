@@ -70,8 +70,32 @@ pub enum ScheduleError {
     UnknownAfter { stage: String, missing: String, known: String },
     #[error("two stages are named `{name}`: give one of them another `name = \"...\"`")]
     DuplicateName { name: String },
+    #[error(
+        "stage name {name:?} {problem}: a name is also a folder of the output, so it takes 1 to {MAX_NAME_LEN} letters, digits, `_` or `-`"
+    )]
+    BadName { name: String, problem: &'static str },
+    #[error("stage `{stage}`: `after` names the stage itself")]
+    AfterItself { stage: String },
     #[error("stage `{stage}` reads {target}, which no block initialises and no stage writes{}", providers_hint(.providers))]
     MissingInput { stage: String, target: String, providers: Vec<String> },
+}
+
+/// The longest stage name.
+pub const MAX_NAME_LEN: usize = 64;
+
+/// Why `name` cannot name a stage, if it cannot: stage names become folders and file names of the run's output
+/// (`<out>/<stage>/00001.png`, `<out>/<stage>.mp4`), so they are identifiers: never empty, absolute, `..`, a
+/// path separator or a control character.
+pub fn name_problem(name: &str) -> Option<&'static str> {
+    if name.is_empty() {
+        Some("is empty")
+    } else if name.len() > MAX_NAME_LEN {
+        Some("is too long")
+    } else if !name.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-') {
+        Some("has a character other than a letter, digit, `_` or `-`")
+    } else {
+        None
+    }
 }
 
 fn providers_hint(p: &[String]) -> String {
@@ -106,6 +130,12 @@ pub fn build(
 ) -> Result<Schedule, ScheduleError> {
     let mut names = BTreeMap::new();
     for (i, n) in nodes.iter().enumerate() {
+        if let Some(problem) = name_problem(&n.name) {
+            return Err(ScheduleError::BadName { name: n.name.clone(), problem });
+        }
+        if n.after.contains(&n.name) {
+            return Err(ScheduleError::AfterItself { stage: n.name.clone() });
+        }
         if names.insert(n.name.as_str(), i).is_some() {
             return Err(ScheduleError::DuplicateName { name: n.name.clone() });
         }

@@ -41,6 +41,10 @@ pub struct CheckpointMeta {
 #[derive(Serialize, Deserialize)]
 struct Header {
     meta: CheckpointMeta,
+    /// FNV-1a of `meta.pipeline_text`: a checkpoint whose stored pipeline was edited is refused (the state hash
+    /// covers only the particles and the stages' state). Absent in checkpoints of before 2026-12-21.
+    #[serde(default)]
+    pipeline_text_hash: Option<u64>,
     state: RunState,
     phases: Vec<PhaseToc>,
 }
@@ -90,7 +94,12 @@ pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline)
             .collect();
         phases.push(PhaseToc { phase: saved.phase, len: saved.ids.len(), next_id: saved.next_id, ids, columns });
     }
-    let header = Header { meta: meta.clone(), state: pipeline.run_state(), phases };
+    let header = Header {
+        meta: meta.clone(),
+        pipeline_text_hash: Some(text_hash(&meta.pipeline_text)),
+        state: pipeline.run_state(),
+        phases,
+    };
     let json = serde_json::to_vec(&header).map_err(|e| CheckpointError::Format {
         path: path.to_path_buf(),
         message: format!("cannot encode the header: {e}"),
@@ -107,6 +116,11 @@ pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline)
     std::fs::rename(&tmp, path).map_err(io)
 }
 
+/// FNV-1a, 64 bits.
+fn text_hash(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
 /// Reads a checkpoint written by [`write_checkpoint`].
 pub fn read_checkpoint(path: &Path) -> Result<Checkpoint, CheckpointError> {
     let bytes = std::fs::read(path).map_err(|source| CheckpointError::Io { path: path.to_path_buf(), source })?;
@@ -118,6 +132,9 @@ pub fn read_checkpoint(path: &Path) -> Result<Checkpoint, CheckpointError> {
     let len = u64::from_le_bytes(len.try_into().map_err(|_| bad("truncated header length".into()))?) as usize;
     let (json, data) = rest.split_at_checked(len).ok_or_else(|| bad(format!("truncated header ({len} bytes)")))?;
     let header: Header = serde_json::from_slice(json).map_err(|e| bad(format!("header: {e}")))?;
+    if header.pipeline_text_hash.is_some_and(|h| h != text_hash(&header.meta.pipeline_text)) {
+        return Err(bad("the stored pipeline text does not match its hash (was it edited?)".into()));
+    }
     let slice = |[a, b]: [u64; 2], what: &str| -> Result<&[u8], CheckpointError> {
         data.get(a as usize..b as usize).ok_or_else(|| bad(format!("{what}: bytes {a}..{b} beyond the file's end")))
     };

@@ -15,6 +15,18 @@ pub enum FrameFileError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("encoding {path}: {message}")]
     Encode { path: PathBuf, message: String },
+    #[error("stage name {name:?} {problem}: refused as a path in {}", .out_dir.display())]
+    Outside { name: String, problem: &'static str, out_dir: PathBuf },
+}
+
+/// `<out_dir>/<stage><suffix>`, refused unless the stage name is an identifier
+/// ([`volcano_core::schedule::name_problem`]): every file a run writes for a stage stays inside its output folder,
+/// whatever a pipeline (or a checkpoint's stored pipeline) names its stages.
+pub fn stage_path(out_dir: &Path, stage: &str, suffix: &str) -> Result<PathBuf, FrameFileError> {
+    match volcano_core::schedule::name_problem(stage) {
+        Some(problem) => Err(FrameFileError::Outside { name: stage.into(), problem, out_dir: out_dir.to_path_buf() }),
+        None => Ok(out_dir.join(format!("{stage}{suffix}"))),
+    }
 }
 
 /// The PLY bytes of a mesh. Vertex properties: x y z nx ny nz (float), red green blue (uchar), and
@@ -105,7 +117,7 @@ pub fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), FrameFileError> {
 
 /// Writes an artifact of output frame `frame` as `<out_dir>/<stage>/<frame:05>.ply|png`; returns the path.
 pub fn write_artifact(out_dir: &Path, frame: u64, time_s: f64, a: &Artifact) -> Result<PathBuf, FrameFileError> {
-    let dir = out_dir.join(&a.stage);
+    let dir = stage_path(out_dir, &a.stage, "")?;
     match &a.data {
         ArtifactData::Mesh(m) => {
             let path = dir.join(format!("{frame:05}.ply"));

@@ -216,6 +216,8 @@ impl PipelineSource {
                     ScheduleError::Ambiguity { second, .. } => (Some(second.clone()), None),
                     ScheduleError::UnknownAfter { stage, .. } => (Some(stage.clone()), Some("after")),
                     ScheduleError::DuplicateName { name } => (Some(name.clone()), None),
+                    ScheduleError::BadName { name, .. } => (Some(name.clone()), Some("name")),
+                    ScheduleError::AfterItself { stage } => (Some(stage.clone()), Some("after")),
                     ScheduleError::MissingInput { stage, .. } => (Some(stage.clone()), None),
                 };
                 let index = match &s {

@@ -122,8 +122,8 @@ fn encode_video(out_dir: &Path, stage: &str, fps: f64) -> Result<Option<PathBuf>
     if !found {
         return Ok(None);
     }
-    let video = out_dir.join(format!("{stage}.mp4"));
-    let pattern = out_dir.join(stage).join("*.png");
+    let path = |suffix| crate::frame_files::stage_path(out_dir, stage, suffix).map_err(|e| e.to_string());
+    let (video, pattern) = (path(".mp4")?, path("")?.join("*.png"));
     let out = std::process::Command::new("ffmpeg")
         .args(["-y", "-loglevel", "error", "-framerate", &format!("{fps}"), "-pattern_type", "glob", "-i"])
         .arg(&pattern)

@@ -75,7 +75,8 @@ impl Combination {
     pub fn folder(&self) -> String {
         let s: String =
             self.label.chars().map(|c| if c.is_ascii_alphanumeric() || "-_.=".contains(c) { c } else { '_' }).collect();
-        if s.is_empty() { "base".into() } else { s }
+        // Never `.` or `..` (a label always holds `=`, but the folder must stay inside the sweep's whatever it is).
+        if s.bytes().all(|b| b == b'.') { "base".into() } else { s }
     }
 }
 

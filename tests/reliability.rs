@@ -1,0 +1,113 @@
+//! Hostile input and faults (issue 15): nothing written outside `--out`, every refusal naming file, line and
+//! key, and runs stopped by signals or faults leaving complete outputs.
+
+use std::path::Path;
+
+use volcano_core::schedule::ScheduleError;
+use volcano_io::pipeline_file::ErrorKind;
+use volcano_run::{PipelineInput, RunFailure, RunOptions};
+
+mod common;
+
+use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, temp_dir};
+
+fn load_error(text: &str) -> volcano_io::pipeline_file::PipelineFileError {
+    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
+    match input.load().and_then(|l| l.build(Some(1))) {
+        Ok(_) => panic!("expected an error for:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+fn line_of(text: &str, needle: &str) -> usize {
+    text[..text.find(needle).expect("needle")].matches('\n').count() + 1
+}
+
+/// Names that would put a frame stage's folder (or its MP4) outside the output folder, or that no file system
+/// takes, are refused when the file loads, on the `name` line.
+#[test]
+fn hostile_stage_names_are_refused_on_their_line() {
+    let names = [
+        "/tmp/volcano-escaped-absolute",
+        "../../escaped",
+        "..",
+        ".",
+        "",
+        "a/b",
+        "a\\\\b",
+        "nul\\u0000byte",
+        "new\\nline",
+        "with space",
+        "ü",
+    ];
+    for name in names {
+        let text = format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"gravity\"\nname = \"{name}\"\n");
+        let e = load_error(&text);
+        assert!(matches!(e.kind, ErrorKind::Schedule(ScheduleError::BadName { .. })), "{name}: {e}");
+        assert_eq!(e.line, line_of(&text, "name = "), "{name}: {e}");
+        let m = e.to_string();
+        assert!(m.starts_with(&format!("test.toml:{}:", e.line)) && m.contains("stage name \""), "{name}: {m}");
+    }
+    let long = "x".repeat(volcano_core::schedule::MAX_NAME_LEN + 1);
+    let e = load_error(&format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"gravity\"\nname = \"{long}\"\n"));
+    assert!(e.to_string().contains("too long"), "{e}");
+}
+
+#[test]
+fn a_stage_after_itself_is_refused() {
+    let text = format!("{SCENE}{BLOCK}{STAGES}").replace(
+        "type = \"symplectic_euler\"",
+        "type = \"symplectic_euler\"\nafter = [\"gravity\", \"symplectic_euler\"]",
+    );
+    let e = load_error(&text);
+    assert!(matches!(e.kind, ErrorKind::Schedule(ScheduleError::AfterItself { .. })), "{e}");
+    assert_eq!(e.line, line_of(&text, "after = "), "{e}");
+}
+
+/// The frame files refuse a stage name that is not an identifier even when a pipeline was built without the
+/// loader (a library user's own spec).
+#[test]
+fn frame_files_stay_inside_the_output_folder() {
+    let out = Path::new("/tmp/some-out");
+    for bad in ["../x", "/abs", "", "a/b", ".."] {
+        assert!(volcano_io::frame_files::stage_path(out, bad, ".mp4").is_err(), "{bad}");
+    }
+    assert_eq!(volcano_io::frame_files::stage_path(out, "render-2_b", ".mp4").ok(), Some(out.join("render-2_b.mp4")));
+}
+
+/// `volcano resume` rebuilds the run from the pipeline text stored in the checkpoint: a checkpoint whose text
+/// was changed (here to name a stage `../../escaped`) is refused before anything is written, by the text's hash
+/// (and, were the hash forged too, by the loader's name check above).
+#[test]
+fn a_checkpoint_with_a_hostile_stored_pipeline_is_refused() {
+    let dir = temp_dir("hostile-checkpoint");
+    let text = format!("{SCENE}{BLOCK}{STAGES}")
+        .replace("type = \"symplectic_euler\"", "type = \"symplectic_euler\"\nname = \"stepper_one\"");
+    let input = PipelineInput::Text { name: "test.toml".into(), text };
+    let opts =
+        RunOptions { out_dir: dir.join("run"), threads: Some(1), checkpoint_every_s: Some(0.05), ..Default::default() };
+    let o = volcano_run::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run");
+    let ckpt = o.checkpoints.first().expect("a checkpoint").clone();
+    let bytes = std::fs::read(&ckpt).expect("read");
+    let tampered = tamper_header(&bytes, "stepper_one", "../../escaped");
+    let bad = dir.join("tampered.ckpt");
+    std::fs::write(&bad, tampered).expect("write");
+    let out = dir.join("resumed");
+    let ropts = RunOptions { out_dir: out.clone(), threads: Some(1), ..Default::default() };
+    let e = volcano_run::resume(&bad, &ropts, &std::sync::atomic::AtomicBool::new(false)).expect_err("refused");
+    assert!(matches!(e, RunFailure::Checkpoint(_)) && e.to_string().contains("was it edited"), "{e}");
+    assert!(!out.exists(), "nothing written for a refused checkpoint");
+    assert!(!dir.join("..").join("escaped").exists());
+}
+
+/// The checkpoint's bytes with `from` replaced by `to` in its JSON header (the header length fixed up).
+fn tamper_header(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
+    let magic = b"VOLCANO-CHECKPOINT 1\n".len();
+    let len = u64::from_le_bytes(bytes[magic..magic + 8].try_into().expect("len")) as usize;
+    let header = std::str::from_utf8(&bytes[magic + 8..magic + 8 + len]).expect("utf8").replace(from, to);
+    let mut out = bytes[..magic].to_vec();
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(&bytes[magic + 8 + len..]);
+    out
+}
