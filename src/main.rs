@@ -3,11 +3,11 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicI32, Ordering};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use volcano_core::run::{Event, EventKind, Frame, Sink, SinkError};
+use volcano_core::run::{Event, EventKind, Frame, Interrupt, Sink, SinkError};
 use volcano_core::{Pipeline, StepRecord};
 use volcano_io::sinks::CheckpointCadence;
 use volcano_run::{PipelineInput, RunFailure, RunOptions};
@@ -49,6 +49,10 @@ struct RunArgs {
     /// Log every K-th particle of each phase in the snapshots.
     #[arg(long, value_name = "K", default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..))]
     snapshot_stride: u64,
+    /// On SIGTERM, SIGINT or SIGHUP also write a checkpoint of the last state into <out>/checkpoints before
+    /// stopping (what a batch job needs before its time limit); `volcano resume` continues from it.
+    #[arg(long)]
+    checkpoint_on_term: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -77,6 +81,7 @@ impl RunArgs {
                 every_frames: self.snapshot_every,
                 stride: usize::try_from(self.snapshot_stride).unwrap_or(usize::MAX),
             },
+            checkpoint_on_interrupt: self.checkpoint_on_term,
         })
     }
 }
@@ -234,15 +239,15 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
             let opts = args.options(volcano_run::default_out_dir(&input))?;
             let input = settings_applied(&input, &sets)?;
-            let interrupt = interrupt_flag()?;
+            let signals = Signals::watch()?;
             let mut progress = Progress::new(!args.quiet);
-            report(volcano_run::run_with(&input, &opts, &interrupt, &mut [&mut progress]))
+            report(volcano_run::run_with(&input, &opts, &signals.interrupt, &mut [&mut progress]), &signals)
         }
         Command::Resume { checkpoint, args } => {
             let opts = args.options(volcano_run::default_resume_dir(&checkpoint))?;
-            let interrupt = interrupt_flag()?;
+            let signals = Signals::watch()?;
             let mut progress = Progress::new(!args.quiet);
-            report(volcano_run::resume_with(&checkpoint, &opts, &interrupt, &mut [&mut progress]))
+            report(volcano_run::resume_with(&checkpoint, &opts, &signals.interrupt, &mut [&mut progress]), &signals)
         }
         Command::Sweep { file, sets, out, threads, force } => {
             let sets = sets
@@ -252,8 +257,8 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let input = PipelineInput::File(file);
             let out_dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", input.stem())));
             let opts = volcano_run::sweep::SweepOptions { out_dir, threads, force, sets };
-            let interrupt = interrupt_flag()?;
-            let o = volcano_run::sweep::sweep(&input, &opts, &interrupt, &mut |r, i, n| {
+            let signals = Signals::watch()?;
+            let o = volcano_run::sweep::sweep(&input, &opts, &signals.interrupt, &mut |r, i, n| {
                 eprintln!(
                     "[{i}/{n}] {}: {} ({} steps, {:.2} s wall){}",
                     r.combination.label,
@@ -266,7 +271,14 @@ fn real_main() -> anyhow::Result<ExitCode> {
                         format!(": {}", r.reason.lines().next().unwrap_or(""))
                     }
                 );
-            })?;
+            });
+            let o = match o {
+                Err(e @ volcano_run::sweep::SweepFailure::Interrupted { .. }) => {
+                    eprintln!("{e}");
+                    return Ok(signals.exit_code());
+                }
+                other => other?,
+            };
             print!("{}", volcano_run::sweep::results_table(&o));
             println!("results: {}", o.results_csv.display());
             if let Some(p) = &o.stability_csv {
@@ -339,7 +351,6 @@ fn real_main() -> anyhow::Result<ExitCode> {
     }
 }
 
-/// A flag Ctrl-C sets; the run loop stops at the next step and finishes the log.
 /// The run's progress on the terminal: a bar with the simulated time and steps per second, the paper's Table 2
 /// row per output frame (scenes with frame stages), and warnings on stderr.
 struct Progress {
@@ -431,15 +442,55 @@ impl Sink for Progress {
     }
 }
 
-fn interrupt_flag() -> anyhow::Result<Arc<AtomicBool>> {
-    let interrupt = Arc::new(AtomicBool::new(false));
-    let flag = interrupt.clone();
-    ctrlc::set_handler(move || flag.store(true, Ordering::SeqCst)).context("installing the Ctrl-C handler")?;
-    Ok(interrupt)
+/// SIGINT (Ctrl-C), SIGTERM (`timeout`, Slurm, `docker stop`) and SIGHUP (a closed terminal) stop the run at the
+/// next step like the end of the run would: the last state written as a frame, the log finished with the signal
+/// named in its last event. A second signal ends the process at once (a step can take seconds at scale); its log
+/// then has no summary, and `volcano recover` rewrites it with one.
+struct Signals {
+    interrupt: Arc<Interrupt>,
+    /// The first signal's number (0: none).
+    first: Arc<AtomicI32>,
 }
 
-/// Prints a finished run's summary and stage table; Ctrl-C exits with 130, other failures as errors.
-fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>) -> anyhow::Result<ExitCode> {
+impl Signals {
+    fn watch() -> anyhow::Result<Self> {
+        use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+        let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP])
+            .context("installing the handlers of SIGINT, SIGTERM and SIGHUP")?;
+        let (interrupt, first) = (Arc::new(Interrupt::new()), Arc::new(AtomicI32::new(0)));
+        let (i, f) = (interrupt.clone(), first.clone());
+        std::thread::spawn(move || {
+            for sig in signals.forever() {
+                let name = match sig {
+                    SIGINT => "SIGINT (Ctrl-C)",
+                    SIGTERM => "SIGTERM",
+                    SIGHUP => "SIGHUP",
+                    _ => "a signal",
+                };
+                if f.compare_exchange(0, sig, Ordering::SeqCst, Ordering::SeqCst).is_err() {
+                    eprintln!("{name} again: quitting now (`volcano recover` finishes the log)");
+                    std::process::exit(128 + sig);
+                }
+                eprintln!("{name}: stopping after this step (again to quit now)");
+                i.request(name);
+            }
+        });
+        Ok(Signals { interrupt, first })
+    }
+
+    /// 128 + the first signal's number, the shell's convention (130 for Ctrl-C, 143 for SIGTERM, 129 for SIGHUP).
+    fn exit_code(&self) -> ExitCode {
+        let sig = match self.first.load(Ordering::SeqCst) {
+            0 => signal_hook::consts::SIGINT,
+            s => s,
+        };
+        ExitCode::from(u8::try_from(128 + sig).unwrap_or(1))
+    }
+}
+
+/// Prints a finished run's summary and stage table; a signal exits with 128 + its number, other failures as
+/// errors.
+fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>, signals: &Signals) -> anyhow::Result<ExitCode> {
     match outcome {
         Ok(o) => {
             println!(
@@ -465,7 +516,7 @@ fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>) -> anyhow::Resul
         }
         Err(e @ RunFailure::Interrupted { .. }) => {
             eprintln!("{e}");
-            Ok(ExitCode::from(130))
+            Ok(signals.exit_code())
         }
         Err(e) => Err(e.into()),
     }

@@ -6,7 +6,6 @@
 mod common;
 
 use std::path::Path;
-use std::sync::atomic::AtomicBool;
 
 use common::*;
 use volcano_run::{PipelineInput, RunFailure, RunOptions, RunOutcome};
@@ -17,7 +16,7 @@ fn options(out: &Path, checkpoint_every_s: Option<f64>) -> RunOptions {
 
 fn run(name: &str, text: &str, out: &Path, every: Option<f64>) -> RunOutcome {
     let input = PipelineInput::Text { name: name.into(), text: text.into() };
-    volcano_run::run(&input, &options(out, every), &AtomicBool::new(false)).expect("run")
+    volcano_run::run(&input, &options(out, every), &volcano_core::run::Interrupt::new()).expect("run")
 }
 
 /// The coarse dam break (1000 particles) for 0.3 s with `solver` in place of WCSPH.
@@ -42,7 +41,8 @@ fn every_resume_matches(reference: &RunOutcome, label: &str) {
     assert!(reference.checkpoints.len() >= 2, "{label}: checkpoints {:?}", reference.checkpoints);
     for (k, ckpt) in reference.checkpoints.iter().enumerate() {
         let out = temp_dir(&format!("resume-{label}-{k}"));
-        let resumed = volcano_run::resume(ckpt, &options(&out, None), &AtomicBool::new(false)).expect("resume");
+        let resumed =
+            volcano_run::resume(ckpt, &options(&out, None), &volcano_core::run::Interrupt::new()).expect("resume");
         assert!((resumed.time_s - reference.time_s).abs() < 1e-12);
         assert_eq!(
             resumed.state_hash,
@@ -83,7 +83,7 @@ fn wall_clock_checkpoints_land_on_frames_and_resume_bit_for_bit() {
     let text = std::fs::read_to_string(repo().join("pipelines/fountain.toml")).expect("read");
     let input = PipelineInput::Text { name: "fountain.toml".into(), text };
     let opts = RunOptions { checkpoint_every_wall_s: Some(1e-9), ..options(&temp_dir("ckpt-wall"), None) };
-    let reference = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect("run");
+    let reference = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run");
     assert_eq!(
         reference.checkpoints.len() as u64,
         reference.frames - 2,
@@ -154,7 +154,7 @@ fn a_damaged_checkpoint_is_refused() {
 
     let truncated = dir.join("truncated.ckpt");
     std::fs::write(&truncated, &bytes[..bytes.len() - 100]).expect("write");
-    let e = volcano_run::resume(&truncated, &options(&dir.join("a"), None), &AtomicBool::new(false))
+    let e = volcano_run::resume(&truncated, &options(&dir.join("a"), None), &volcano_core::run::Interrupt::new())
         .expect_err("truncated");
     assert!(matches!(e, RunFailure::Checkpoint(_)), "{e}");
     assert!(e.to_string().contains("truncated.ckpt") && e.to_string().contains("beyond the file's end"), "{e}");
@@ -164,13 +164,14 @@ fn a_damaged_checkpoint_is_refused() {
     flipped[last] ^= 0x40;
     let path = dir.join("flipped.ckpt");
     std::fs::write(&path, &flipped).expect("write");
-    let e = volcano_run::resume(&path, &options(&dir.join("b"), None), &AtomicBool::new(false)).expect_err("flipped");
+    let e = volcano_run::resume(&path, &options(&dir.join("b"), None), &volcano_core::run::Interrupt::new())
+        .expect_err("flipped");
     assert!(matches!(e, RunFailure::Restore { .. }), "{e}");
     assert!(e.to_string().contains("flipped.ckpt") && e.to_string().contains("hashes to"), "{e}");
 
     let garbage = dir.join("garbage.ckpt");
     std::fs::write(&garbage, b"hello").expect("write");
-    let e =
-        volcano_run::resume(&garbage, &options(&dir.join("c"), None), &AtomicBool::new(false)).expect_err("garbage");
+    let e = volcano_run::resume(&garbage, &options(&dir.join("c"), None), &volcano_core::run::Interrupt::new())
+        .expect_err("garbage");
     assert!(e.to_string().contains("not a Volcano checkpoint"), "{e}");
 }

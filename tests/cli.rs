@@ -184,10 +184,10 @@ fn run_set_overrides_keys_and_refuses_what_does_not_apply() {
     assert_eq!(std::fs::read(&log).expect("log"), before, "a refused run writes nothing");
 }
 
+/// Starts a long run, sends `signal` once it is stepping, and returns its output, log path and folder.
 #[cfg(unix)]
-#[test]
-fn ctrl_c_stops_the_run_with_a_finished_log() {
-    let dir = temp_dir("cli-int");
+fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Output, std::path::PathBuf) {
+    let dir = temp_dir(name);
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
         .expect("read")
         .replace("end_time_s = 0.8", "end_time_s = 100000.0")
@@ -195,12 +195,13 @@ fn ctrl_c_stops_the_run_with_a_finished_log() {
     std::fs::write(dir.join("long.toml"), text).expect("write");
     let child = volcano()
         .args(["run", "long.toml", "--quiet", "--out", "o"])
+        .args(extra)
         .current_dir(&dir)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
         .expect("spawn");
-    // Wait until the log exists (the run has started), then interrupt.
+    // Wait until the log exists (the run has started), then signal.
     let log = dir.join("o/run.mcap");
     for _ in 0..200 {
         if log.exists() {
@@ -209,14 +210,42 @@ fn ctrl_c_stops_the_run_with_a_finished_log() {
         std::thread::sleep(std::time::Duration::from_millis(25));
     }
     std::thread::sleep(std::time::Duration::from_millis(300));
-    let kill = Command::new("kill").args(["-INT", &child.id().to_string()]).status().expect("kill");
+    let kill = Command::new("kill").args([signal, &child.id().to_string()]).status().expect("kill");
     assert!(kill.success());
-    let out = child.wait_with_output().expect("wait");
-    assert_eq!(out.status.code(), Some(130), "{}", String::from_utf8_lossy(&out.stderr));
-    let counts = channel_counts(&log);
-    assert!(counts["/volcano/steps"] > 0);
-    let ev = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_EVENTS).expect("events");
-    assert_eq!(ev.last().expect("event")["kind"], "interrupted");
+    (child.wait_with_output().expect("wait"), log)
+}
+
+/// Ctrl-C, SIGTERM (what `timeout`, Slurm and `docker stop` send) and SIGHUP all stop the run at the next step
+/// with a finished log whose last event names the signal, and exit with 128 + the signal's number.
+#[cfg(unix)]
+#[test]
+fn signals_stop_the_run_with_a_finished_log() {
+    for (signal, code, name) in [("-INT", 130, "SIGINT (Ctrl-C)"), ("-TERM", 143, "SIGTERM"), ("-HUP", 129, "SIGHUP")] {
+        let (out, log) = signalled_run(&format!("cli-sig{signal}"), signal, &[]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{signal}: {err}");
+        assert!(err.contains(&format!("stopped by {name}")), "{signal}: {err}");
+        let counts = channel_counts(&log);
+        assert!(counts["/volcano/steps"] > 0);
+        let ev = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+        let last = ev.last().expect("event");
+        assert_eq!(last["kind"], "interrupted", "{signal}");
+        assert_eq!(last["message"], format!("stopped by {name}"), "{signal}");
+    }
+}
+
+/// `--checkpoint-on-term`: SIGTERM writes a checkpoint of the last state, which `volcano resume` takes.
+#[cfg(unix)]
+#[test]
+fn sigterm_with_checkpoint_on_term_leaves_a_resumable_checkpoint() {
+    let (out, log) = signalled_run("cli-term-ckpt", "-TERM", &["--checkpoint-on-term"]);
+    assert_eq!(out.status.code(), Some(143), "{}", String::from_utf8_lossy(&out.stderr));
+    let dir = log.parent().expect("dir").join("checkpoints");
+    let ckpts: Vec<_> = std::fs::read_dir(&dir).expect("checkpoints").flatten().map(|e| e.path()).collect();
+    assert_eq!(ckpts.len(), 1, "{ckpts:?}");
+    let resumed =
+        volcano().args(["resume"]).arg(&ckpts[0]).args(["--quiet", "--max-steps", "3"]).output().expect("resume");
+    assert!(resumed.status.success(), "{}", String::from_utf8_lossy(&resumed.stderr));
 }
 
 /// `volcano run --checkpoint-every` then `volcano resume`: both print the same state hash, and the resumed run

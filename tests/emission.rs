@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::sync::atomic::AtomicBool;
-
 use common::*;
 use volcano_core::Phase;
 use volcano_run::{PipelineInput, RunOptions};
@@ -19,7 +17,7 @@ fn the_fountain_count_follows_rate_and_lifetime() {
         check_finite: true,
         ..Default::default()
     };
-    let o = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect("run");
+    let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run");
     // Nozzle radius 0.1 m at spacing 0.05 m: 13 lattice points per layer; a layer every spacing / speed =
     // 0.025 s, so 40 layers/s; a particle lives 0.31 s: the layers of (t - 0.31, t], 13 of them = 169 particles
     // alive on the plateau. (0.31 keeps every expiry off the frame times, where f32 ages would be ambiguous.)

@@ -157,7 +157,7 @@ fn snapshots_have_their_own_cadence_and_stride() {
     let run = |name: &str, snapshots: Snapshots| {
         let opts =
             volcano_run::RunOptions { out_dir: temp_dir(name), threads: Some(1), snapshots, ..Default::default() };
-        volcano_run::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run")
+        volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run")
     };
     let o = run("snap-cadence", Snapshots { every_frames: 2, stride: 3 });
     let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");

@@ -86,7 +86,7 @@ fn a_checkpoint_with_a_hostile_stored_pipeline_is_refused() {
     let input = PipelineInput::Text { name: "test.toml".into(), text };
     let opts =
         RunOptions { out_dir: dir.join("run"), threads: Some(1), checkpoint_every_s: Some(0.05), ..Default::default() };
-    let o = volcano_run::run(&input, &opts, &std::sync::atomic::AtomicBool::new(false)).expect("run");
+    let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run");
     let ckpt = o.checkpoints.first().expect("a checkpoint").clone();
     let bytes = std::fs::read(&ckpt).expect("read");
     let tampered = tamper_header(&bytes, "stepper_one", "../../escaped");
@@ -94,7 +94,7 @@ fn a_checkpoint_with_a_hostile_stored_pipeline_is_refused() {
     std::fs::write(&bad, tampered).expect("write");
     let out = dir.join("resumed");
     let ropts = RunOptions { out_dir: out.clone(), threads: Some(1), ..Default::default() };
-    let e = volcano_run::resume(&bad, &ropts, &std::sync::atomic::AtomicBool::new(false)).expect_err("refused");
+    let e = volcano_run::resume(&bad, &ropts, &volcano_core::run::Interrupt::new()).expect_err("refused");
     assert!(matches!(e, RunFailure::Checkpoint(_)) && e.to_string().contains("was it edited"), "{e}");
     assert!(!out.exists(), "nothing written for a refused checkpoint");
     assert!(!dir.join("..").join("escaped").exists());
@@ -110,4 +110,64 @@ fn tamper_header(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
     out.extend_from_slice(header.as_bytes());
     out.extend_from_slice(&bytes[magic + 8 + len..]);
     out
+}
+
+/// Requests a stop (as the CLI's signal thread does on SIGTERM) after a given step.
+struct StopAfter<'a> {
+    step: u64,
+    interrupt: &'a volcano_core::run::Interrupt,
+}
+
+impl volcano_core::run::Sink for StopAfter<'_> {
+    fn on_step(
+        &mut self,
+        p: &volcano_core::Pipeline,
+        _rec: &volcano_core::StepRecord,
+    ) -> Result<(), volcano_core::run::SinkError> {
+        if p.step_index() == self.step {
+            self.interrupt.request("SIGTERM");
+        }
+        Ok(())
+    }
+}
+
+/// `--checkpoint-on-term`: a run stopped between output frames writes a checkpoint of its last state, and the
+/// run resumed from it ends in the uninterrupted run's state, bit for bit, with the same output frame numbers.
+#[test]
+fn a_checkpoint_at_an_interrupt_resumes_to_the_uninterrupted_state() {
+    let dir = temp_dir("interrupt-checkpoint");
+    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.1");
+    assert!(text.contains("end_time_s = 0.1"));
+    let input = PipelineInput::Text { name: "dam.toml".into(), text };
+    let opts = |out: &str, on_interrupt| RunOptions {
+        out_dir: dir.join(out),
+        threads: Some(2),
+        checkpoint_on_interrupt: on_interrupt,
+        ..Default::default()
+    };
+    let none = volcano_core::run::Interrupt::new();
+    let whole = volcano_run::run(&input, &opts("whole", false), &none).expect("uninterrupted");
+    let interrupt = volcano_core::run::Interrupt::new();
+    let mut stop = StopAfter { step: whole.steps / 2 + 1, interrupt: &interrupt };
+    let e = volcano_run::run_with(&input, &opts("stopped", true), &interrupt, &mut [&mut stop]).expect_err("stopped");
+    let RunFailure::Interrupted { cause, step, .. } = &e else { panic!("{e}") };
+    assert_eq!((cause.as_str(), *step), ("SIGTERM", whole.steps / 2 + 1), "{e}");
+    let events = volcano_io::read_json(&dir.join("stopped/run.mcap"), volcano_io::run_log::TOPIC_EVENTS).expect("log");
+    let last = events.last().expect("events");
+    assert_eq!((last["kind"].as_str(), last["message"].as_str()), (Some("interrupted"), Some("stopped by SIGTERM")));
+    let ckpt = dir.join(format!("stopped/checkpoints/step-{:08}.ckpt", whole.steps / 2 + 1));
+    let resumed = volcano_run::resume(&ckpt, &opts("resumed", false), &none).expect("resume");
+    assert_eq!(resumed.state_hash, whole.state_hash, "resumed from the interrupt checkpoint");
+    let frames = |run: &str| -> Vec<u64> {
+        volcano_io::read_json(&dir.join(run).join("run.mcap"), volcano_io::run_log::TOPIC_FRAMES)
+            .expect("frames")
+            .iter()
+            .filter_map(|f| f["frame"].as_u64())
+            .collect()
+    };
+    let (all, after) = (frames("whole"), frames("resumed"));
+    assert!(after.len() >= 2 && all.ends_with(&after[1..]), "frame numbers: {all:?} vs resumed {after:?}");
 }

@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::sync::atomic::AtomicBool;
-
 use common::*;
 use volcano_core::{Phase, RunError};
 use volcano_run::{PipelineInput, RunFailure, RunOptions};
@@ -178,7 +176,7 @@ fn an_existing_run_is_not_overwritten_without_force() {
     let before = std::fs::read(out.join("run.mcap")).expect("log");
     let input = PipelineInput::Text { name: "fixed.toml".into(), text: FIXED.into() };
     let opts = RunOptions { out_dir: out.clone(), threads: Some(1), force: false, ..Default::default() };
-    let e = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect_err("refuses");
+    let e = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect_err("refuses");
     assert!(matches!(e, RunFailure::OutputExists(_)));
     assert_eq!(std::fs::read(out.join("run.mcap")).expect("log"), before, "the earlier output is intact");
 }
@@ -231,7 +229,7 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
             check_finite: true,
             ..Default::default()
         };
-        let o = volcano_run::run(&input, &opts, &AtomicBool::new(false))
+        let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
             .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
         assert_eq!(o.steps, 5, "{}", path.display());
         assert!(!o.pipeline.store().is_empty(), "{} has particles", path.display());
@@ -328,7 +326,7 @@ fn the_static_boundary_grid_is_setup_not_step_time() {
     }
     let dir = temp_dir("setup-apart");
     let opts = RunOptions { out_dir: dir.join("o"), threads: Some(1), max_steps: Some(2), ..Default::default() };
-    let o = volcano_run::run(&input, &opts, &AtomicBool::new(false)).expect("runs");
+    let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("runs");
     assert_eq!(o.setup.len(), o.pipeline.stage_names().len());
     assert!(volcano_run::setup_table(&o.setup).starts_with("setup before the first step: "));
 }

@@ -6,8 +6,6 @@ mod common;
 
 use common::{SMALL_BLOCK, SMALL_SCENE, SMALL_STAGES};
 
-use std::sync::atomic::AtomicBool;
-
 use volcano_core::run::{Event, Frame, FrameCause, LoopOptions, RunStop, Sink, SinkError};
 use volcano_core::{Pipeline, StepRecord};
 use volcano_run::PipelineInput;
@@ -69,9 +67,14 @@ fn pipeline(text: &str) -> Pipeline {
 fn a_run_tells_every_sink_in_order_and_closes_it() {
     let mut p = pipeline(&small());
     let (mut a, mut b) = (Recorder::default(), Recorder::default());
-    let s =
-        volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut a, &mut b])
-            .expect("runs");
+    let s = volcano_core::run::run(
+        &mut p,
+        &LoopOptions::default(),
+        None,
+        &volcano_core::run::Interrupt::new(),
+        &mut [&mut a, &mut b],
+    )
+    .expect("runs");
     assert_eq!(s.frames, 3);
     assert_eq!(s.state_hash, p.state_hash());
     let c = &a.calls;
@@ -98,7 +101,7 @@ fn a_failing_sink_stops_the_run_and_every_sink_is_still_told_and_closed() {
         &mut p,
         &LoopOptions::default(),
         None,
-        &AtomicBool::new(false),
+        &volcano_core::run::Interrupt::new(),
         &mut [&mut failing, &mut other],
     )
     .expect_err("the sink fails");
@@ -115,8 +118,14 @@ fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
     let text = format!("{}\n[[stage]]\ntype = \"test_fail\"\nat_step = 3\n", small());
     let mut p = pipeline(&text);
     let mut r = Recorder::default();
-    let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(false), &mut [&mut r])
-        .expect_err("the stage fails");
+    let e = volcano_core::run::run(
+        &mut p,
+        &LoopOptions::default(),
+        None,
+        &volcano_core::run::Interrupt::new(),
+        &mut [&mut r],
+    )
+    .expect_err("the stage fails");
     assert!(matches!(e, RunStop::Run { step: 3, .. }), "{e}");
     assert!(e.to_string().contains("deliberate failure"), "{e}");
     assert_eq!(r.calls.iter().rev().take(2).map(String::as_str).collect::<Vec<_>>(), ["close", "event error"]);
@@ -127,8 +136,14 @@ fn a_failing_stage_is_an_error_event_and_the_sinks_are_closed() {
 fn an_interrupt_writes_the_last_state_as_a_frame() {
     let mut p = pipeline(&small());
     let mut r = Recorder::default();
-    let e = volcano_core::run::run(&mut p, &LoopOptions::default(), None, &AtomicBool::new(true), &mut [&mut r])
-        .expect_err("interrupted");
+    let e = volcano_core::run::run(
+        &mut p,
+        &LoopOptions::default(),
+        None,
+        &volcano_core::run::Interrupt::requested("a test"),
+        &mut [&mut r],
+    )
+    .expect_err("interrupted");
     assert!(matches!(e, RunStop::Interrupted { step: 0, .. }), "{e}");
     assert!(r.calls.iter().any(|c| c.contains(&format!("{:?}", FrameCause::Interrupt))), "{:?}", r.calls);
     assert_eq!(r.calls.iter().rev().take(2).map(String::as_str).collect::<Vec<_>>(), ["close", "event interrupted"]);

@@ -3,8 +3,6 @@
 
 mod common;
 
-use std::sync::atomic::AtomicBool;
-
 use common::*;
 use volcano_io::sweep::parse_set;
 use volcano_run::PipelineInput;
@@ -37,8 +35,10 @@ fn the_sweep_writes_results_stability_and_charts() {
     let out = temp_dir("sweep-out");
     let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: false, sets: vec![] };
     let mut seen = 0;
-    let o = sweep(&PipelineInput::File(path.clone()), &opts, &AtomicBool::new(false), &mut |_, _, _| seen += 1)
-        .expect("sweep");
+    let o = sweep(&PipelineInput::File(path.clone()), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {
+        seen += 1
+    })
+    .expect("sweep");
     // The reference (WCSPH at 4e-4 s) is not in the grid: 1 + 2 x 2 runs, plus one bisection for WCSPH.
     assert_eq!(o.runs.len(), 6);
     assert_eq!(seen, 6);
@@ -101,7 +101,8 @@ fn the_sweep_writes_results_stability_and_charts() {
     }
 
     // A second sweep into the same folder is refused without force; nothing is overwritten.
-    let e = sweep(&PipelineInput::File(path), &opts, &AtomicBool::new(false), &mut |_, _, _| {}).expect_err("exists");
+    let e = sweep(&PipelineInput::File(path), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {})
+        .expect_err("exists");
     assert!(matches!(e, SweepFailure::OutputExists(_)), "{e}");
     assert_eq!(std::fs::read_to_string(&o.results_csv).expect("csv"), csv);
 }
@@ -113,7 +114,7 @@ fn bad_sweep_settings_are_refused_before_anything_runs() {
     let run = |sets: Vec<&str>| {
         let sets = sets.into_iter().map(|s| parse_set(s).expect("parse")).collect();
         let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: true, sets };
-        sweep(&PipelineInput::File(path.clone()), &opts, &AtomicBool::new(false), &mut |_, _, _| {})
+        sweep(&PipelineInput::File(path.clone()), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {})
             .expect_err("refused")
             .to_string()
     };
@@ -129,7 +130,8 @@ fn bad_sweep_settings_are_refused_before_anything_runs() {
     let text = tiny().replace("refine_dt = 1", "refine_dt = \"once\"");
     let bad = write_tiny("sweep-bad-file", &text);
     let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: true, sets: vec![] };
-    let e = sweep(&PipelineInput::File(bad), &opts, &AtomicBool::new(false), &mut |_, _, _| {}).expect_err("bad");
+    let e = sweep(&PipelineInput::File(bad), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {})
+        .expect_err("bad");
     let line = text[..text.find("refine_dt").expect("key")].matches('\n').count() + 1;
     assert!(
         e.to_string().contains(&format!("tiny_comparison.toml:{line}:")) && e.to_string().contains("refine_dt"),

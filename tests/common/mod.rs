@@ -3,7 +3,6 @@
 #![allow(dead_code)]
 
 use std::path::PathBuf;
-use std::sync::atomic::AtomicBool;
 
 use serde::{Deserialize, Serialize};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
@@ -227,7 +226,7 @@ pub fn temp_dir(name: &str) -> PathBuf {
 pub fn run_text(name: &str, text: &str, out: &std::path::Path) -> Result<RunOutcome, RunFailure> {
     let input = PipelineInput::Text { name: name.into(), text: text.into() };
     let opts = RunOptions { out_dir: out.into(), threads: Some(2), force: true, ..Default::default() };
-    volcano_run::run(&input, &opts, &AtomicBool::new(false))
+    volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
 }
 
 /// Topic -> message count, read with the mcap crate from the summary section (which exists only in a

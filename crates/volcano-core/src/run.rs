@@ -7,6 +7,7 @@
 //! not drift); steps are shortened to land on it ([`Pipeline::stop_at_s`]).
 
 use std::collections::BTreeMap;
+use std::sync::OnceLock;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Instant;
 
@@ -189,6 +190,9 @@ pub struct Resume {
     pub from: String,
     pub frames_written: u64,
     pub next_frame: u64,
+    /// The checkpoint was written at an interrupt (between output frames): its state was logged as an interrupt
+    /// frame numbered `frames_written`, not as the last output frame.
+    pub at_interrupt: bool,
 }
 
 /// Per-stage total wall time of a run.
@@ -196,6 +200,45 @@ pub struct Resume {
 pub struct StageTotal {
     pub name: String,
     pub total_s: f64,
+}
+
+/// A request to stop a run before its next step, with what asked for it (`SIGTERM`, `Ctrl-C`, a GUI's stop
+/// button). Any thread may set it (the CLI's signal thread does); the run loop polls it before every step, writes
+/// the last state as a frame and stops with [`RunStop::Interrupted`], which carries the cause, as does the log's
+/// last event. The first cause requested is the one kept.
+#[derive(Debug, Default)]
+pub struct Interrupt {
+    requested: AtomicBool,
+    cause: OnceLock<String>,
+}
+
+impl Interrupt {
+    /// Not requested.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Already requested (a run that stops before its first step).
+    pub fn requested(cause: &str) -> Self {
+        let i = Self::default();
+        i.request(cause);
+        i
+    }
+
+    /// Asks the run to stop; `cause` names what asked (`SIGTERM`).
+    pub fn request(&self, cause: &str) {
+        let _ = self.cause.set(cause.to_string());
+        self.requested.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_requested(&self) -> bool {
+        self.requested.load(Ordering::SeqCst)
+    }
+
+    /// What asked for the stop (`"interrupt"` if nothing was named).
+    pub fn cause(&self) -> &str {
+        self.cause.get().map_or("interrupt", String::as_str)
+    }
 }
 
 /// What a finished run measured.
@@ -221,20 +264,20 @@ pub enum RunStop {
     Run { source: RunError, step: u64 },
     #[error("stage `{stage}` panicked at step {step}: {message} (a bug: please report it)")]
     Panic { stage: String, step: u64, message: String },
-    #[error("interrupted at step {step} (t = {time_s:.4} s)")]
-    Interrupted { step: u64, time_s: f64 },
+    #[error("stopped by {cause} at step {step} (t = {time_s:.4} s)")]
+    Interrupted { step: u64, time_s: f64, cause: String },
     #[error(transparent)]
     Sink(SinkError),
 }
 
 /// Steps `p` to its end time (or `opts.max_steps`), writing frames and reporting to `sinks` in order. `interrupt`
-/// is polled before every step (a signal handler sets it): the last state is written as a frame and the run stops
-/// with [`RunStop::Interrupted`].
+/// is polled before every step (a signal thread sets it): the last state is written as a frame (cause
+/// [`FrameCause::Interrupt`]) and the run stops with [`RunStop::Interrupted`].
 pub fn run(
     p: &mut Pipeline,
     opts: &LoopOptions,
     resume: Option<&Resume>,
-    interrupt: &AtomicBool,
+    interrupt: &Interrupt,
     sinks: &mut [&mut dyn Sink],
 ) -> Result<RunSummary, RunStop> {
     let mut r = Run { sinks, book: Book::new(p), start: Instant::now() };
@@ -244,7 +287,7 @@ pub fn run(
             // Tell every sink (a failing sink may fail again: the first error is the one reported).
             let message = match &e {
                 RunStop::Panic { stage, message, .. } => format!("stage `{stage}` panicked: {message}"),
-                RunStop::Interrupted { .. } => "interrupted by the user (Ctrl-C)".into(),
+                RunStop::Interrupted { cause, .. } => format!("stopped by {cause}"),
                 other => other.to_string(),
             };
             let kind = if matches!(e, RunStop::Interrupted { .. }) { EventKind::Interrupted } else { EventKind::Error };
@@ -289,7 +332,7 @@ impl Run<'_, '_> {
         p: &mut Pipeline,
         opts: &LoopOptions,
         resume: Option<&Resume>,
-        interrupt: &AtomicBool,
+        interrupt: &Interrupt,
     ) -> Result<RunSummary, RunStop> {
         p.check_finite |= opts.check_finite;
         let (t0, step0) = (p.time_s(), p.step_index());
@@ -320,7 +363,7 @@ impl Run<'_, '_> {
         // A resumed log starts with the checkpoint's frame again, under its number.
         let (mut frames, mut next_k) = match resume {
             Some(r) => {
-                let index = r.frames_written.saturating_sub(1);
+                let index = if r.at_interrupt { r.frames_written } else { r.frames_written.saturating_sub(1) };
                 self.frame(p, index, FrameCause::Start, r.frames_written, r.next_frame)?;
                 (r.frames_written, r.next_frame)
             }
@@ -331,10 +374,10 @@ impl Run<'_, '_> {
         };
         let mut steps = 0u64;
         while !p.finished() && opts.max_steps.is_none_or(|m| steps < m) {
-            if interrupt.load(Ordering::SeqCst) {
+            if interrupt.is_requested() {
                 let (step, time_s) = (p.step_index(), p.time_s());
                 self.frame(p, frames, FrameCause::Interrupt, frames, next_k)?;
-                return Err(RunStop::Interrupted { step, time_s });
+                return Err(RunStop::Interrupted { step, time_s, cause: interrupt.cause().to_string() });
             }
             let next_output = next_k as f64 * every;
             p.stop_at_s = Some(next_output);

@@ -36,6 +36,9 @@ pub struct CheckpointMeta {
     pub next_frame: u64,
     /// [`Pipeline::state_hash`] at the checkpoint; checked after restoring.
     pub state_hash: u64,
+    /// Written at an interrupt (between output frames) rather than at an output frame.
+    #[serde(default)]
+    pub at_interrupt: bool,
 }
 
 #[derive(Serialize, Deserialize)]

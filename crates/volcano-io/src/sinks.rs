@@ -177,11 +177,12 @@ impl CheckpointCadence {
 }
 
 /// Checkpoints on a [`CheckpointCadence`], as `<out>/checkpoints/step-NNNNNNNN.ckpt` (none at the end time: the
-/// run is complete there).
+/// run is complete there), and optionally one of the last state when the run is interrupted.
 #[derive(Debug)]
 pub struct CheckpointSink {
     dir: PathBuf,
-    cadence: CheckpointCadence,
+    cadence: Option<CheckpointCadence>,
+    on_interrupt: bool,
     source: PipelineSource,
     /// Simulated cadence: the index k of the next multiple due. Wall cadence: the start and the next due time.
     next_k: Option<u64>,
@@ -191,10 +192,16 @@ pub struct CheckpointSink {
 }
 
 impl CheckpointSink {
-    pub fn new(out_dir: &Path, cadence: CheckpointCadence, source: &PipelineSource) -> Self {
+    pub fn new(
+        out_dir: &Path,
+        cadence: Option<CheckpointCadence>,
+        on_interrupt: bool,
+        source: &PipelineSource,
+    ) -> Self {
         CheckpointSink {
             dir: out_dir.join("checkpoints"),
             cadence,
+            on_interrupt,
             source: source.clone(),
             next_k: None,
             wall: None,
@@ -205,7 +212,8 @@ impl CheckpointSink {
     /// Whether a checkpoint is due at this output frame (and advances the cadence when it is).
     fn due(&mut self, p: &Pipeline) -> bool {
         match self.cadence {
-            CheckpointCadence::Simulated(t) => {
+            None => false,
+            Some(CheckpointCadence::Simulated(t)) => {
                 let Some(next_k) = self.next_k.as_mut() else { return false };
                 if p.time_s() < *next_k as f64 * t - 1e-9 * t {
                     return false;
@@ -215,7 +223,7 @@ impl CheckpointSink {
                 }
                 true
             }
-            CheckpointCadence::Wall(every) => {
+            Some(CheckpointCadence::Wall(every)) => {
                 let Some((start, next)) = self.wall.as_mut() else { return false };
                 let elapsed = start.elapsed().as_secs_f64();
                 if elapsed < *next {
@@ -231,14 +239,21 @@ impl CheckpointSink {
 impl Sink for CheckpointSink {
     fn on_start(&mut self, p: &Pipeline) -> Result<(), SinkError> {
         match self.cadence {
-            CheckpointCadence::Simulated(t) => self.next_k = Some((p.time_s() / t + 1e-9).floor() as u64 + 1),
-            CheckpointCadence::Wall(every) => self.wall = Some((std::time::Instant::now(), every)),
+            Some(CheckpointCadence::Simulated(t)) => self.next_k = Some((p.time_s() / t + 1e-9).floor() as u64 + 1),
+            Some(CheckpointCadence::Wall(every)) => self.wall = Some((std::time::Instant::now(), every)),
+            None => {}
         }
         Ok(())
     }
 
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, events: &mut Vec<Event>) -> Result<(), SinkError> {
-        if frame.cause != FrameCause::Output || p.finished() || !self.due(p) {
+        let at_interrupt = frame.cause == FrameCause::Interrupt;
+        let wanted = match frame.cause {
+            FrameCause::Interrupt => self.on_interrupt,
+            FrameCause::Output => !p.finished() && self.due(p),
+            FrameCause::Start => false,
+        };
+        if !wanted {
             return Ok(());
         }
         let path = self.dir.join(format!("step-{:08}.ckpt", p.step_index()));
@@ -249,6 +264,7 @@ impl Sink for CheckpointSink {
             frames_written: frame.frames_written,
             next_frame: frame.next_frame,
             state_hash: p.state_hash(),
+            at_interrupt,
         };
         std::fs::create_dir_all(&self.dir)
             .map_err(|source| CheckpointError::Io { path: self.dir.clone(), source })

@@ -8,9 +8,8 @@ pub mod surface;
 pub mod sweep;
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
 
-use volcano_core::run::{Resume, RunStop, Sink};
+use volcano_core::run::{Interrupt, Resume, RunStop, Sink};
 use volcano_core::{Pipeline, RunError};
 use volcano_io::checkpoint::CheckpointError;
 use volcano_io::frame_files::FrameFileError;
@@ -76,6 +75,9 @@ pub struct RunOptions {
     pub checkpoint_every_wall_s: Option<f64>,
     /// Particle snapshots in the log: every how many output frames (0: none) and every how many particles.
     pub snapshots: volcano_io::run_log::Snapshots,
+    /// Also write a checkpoint of the last state when the run is interrupted (`--checkpoint-on-term`: a batch
+    /// job's SIGTERM before its time limit), resumable like any other.
+    pub checkpoint_on_interrupt: bool,
 }
 
 /// What a run produced.
@@ -115,8 +117,8 @@ pub enum RunFailure {
     Run { source: RunError, step: u64, log_path: PathBuf },
     #[error("stage `{stage}` panicked at step {step}: {message} (a bug: please report it); the run log is complete in {}", .log_path.display())]
     Panic { stage: String, step: u64, message: String, log_path: PathBuf },
-    #[error("interrupted at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
-    Interrupted { step: u64, time_s: f64, log_path: PathBuf },
+    #[error("stopped by {cause} at step {step} (t = {time_s:.4} s); the run log is complete in {}", .log_path.display())]
+    Interrupted { step: u64, time_s: f64, cause: String, log_path: PathBuf },
     #[error("{source}; the run log is complete in {}", .log_path.display())]
     FrameFile { source: volcano_io::frame_files::FrameFileError, log_path: PathBuf },
     #[error(transparent)]
@@ -135,7 +137,7 @@ impl RunFailure {
         match e {
             RunStop::Run { source, step } => RunFailure::Run { source, step, log_path },
             RunStop::Panic { stage, step, message } => RunFailure::Panic { stage, step, message, log_path },
-            RunStop::Interrupted { step, time_s } => RunFailure::Interrupted { step, time_s, log_path },
+            RunStop::Interrupted { step, time_s, cause } => RunFailure::Interrupted { step, time_s, cause, log_path },
             RunStop::Sink(s) => match s.source.downcast::<FrameFileError>() {
                 Ok(f) => RunFailure::FrameFile { source: *f, log_path },
                 Err(b) => match b.downcast::<CheckpointError>() {
@@ -177,7 +179,7 @@ pub fn build(input: &PipelineInput, threads: Option<usize>) -> Result<(Pipeline,
 }
 
 /// Runs a pipeline to its end time, writing `run.mcap`, the frame files and the checkpoints into the output folder.
-pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
+pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &Interrupt) -> Result<RunOutcome, RunFailure> {
     run_with(input, opts, interrupt, &mut [])
 }
 
@@ -185,7 +187,7 @@ pub fn run(input: &PipelineInput, opts: &RunOptions, interrupt: &AtomicBool) -> 
 pub fn run_with(
     input: &PipelineInput,
     opts: &RunOptions,
-    interrupt: &AtomicBool,
+    interrupt: &Interrupt,
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
     let (pipeline, source) = build(input, opts.threads)?;
@@ -196,7 +198,7 @@ pub fn run_with(
 /// text saved in it, restores the particles, the stages' state and the clock, checks the state hash, and runs to
 /// the end time, writing a new `run.mcap` into the output folder. With the same thread count (the checkpoint's,
 /// unless `opts.threads` overrides it) the end state equals the uninterrupted run's bit for bit.
-pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &AtomicBool) -> Result<RunOutcome, RunFailure> {
+pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &Interrupt) -> Result<RunOutcome, RunFailure> {
     resume_with(checkpoint, opts, interrupt, &mut [])
 }
 
@@ -204,7 +206,7 @@ pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &AtomicBool) -> R
 pub fn resume_with(
     checkpoint: &Path,
     opts: &RunOptions,
-    interrupt: &AtomicBool,
+    interrupt: &Interrupt,
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
     let c = volcano_io::read_checkpoint(checkpoint)?;
@@ -223,6 +225,7 @@ pub fn resume_with(
         from: checkpoint.display().to_string(),
         frames_written: c.meta.frames_written,
         next_frame: c.meta.next_frame,
+        at_interrupt: c.meta.at_interrupt,
     };
     drive(pipeline, &source, opts, interrupt, Some(from), extra)
 }
@@ -233,7 +236,7 @@ fn drive(
     mut pipeline: Pipeline,
     source: &PipelineSource,
     opts: &RunOptions,
-    interrupt: &AtomicBool,
+    interrupt: &Interrupt,
     resume: Option<Resume>,
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
@@ -258,7 +261,8 @@ fn drive(
             (None, Some(t)) => Some(CheckpointCadence::Simulated(t)),
             (None, None) => None,
         };
-    let mut checkpoints = cadence.map(|c| CheckpointSink::new(&opts.out_dir, c, source));
+    let mut checkpoints = (cadence.is_some() || opts.checkpoint_on_interrupt)
+        .then(|| CheckpointSink::new(&opts.out_dir, cadence, opts.checkpoint_on_interrupt, source));
     let loop_opts = volcano_core::run::LoopOptions { check_finite: opts.check_finite, max_steps: opts.max_steps };
     let summary = {
         let mut sinks: Vec<&mut dyn Sink> = vec![&mut files, &mut log];

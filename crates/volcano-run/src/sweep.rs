@@ -8,7 +8,6 @@
 //! bounding box (grown by one spacing). Unstable runs are results, not crashes: they are tabled and charted.
 
 use std::path::{Path, PathBuf};
-use std::sync::atomic::AtomicBool;
 
 use volcano_core::run::{Event, Frame, Sink, SinkError};
 use volcano_core::{Phase, Pipeline, RunError, StageError, StepRecord, attrs};
@@ -135,7 +134,7 @@ pub enum SweepFailure {
 pub fn sweep(
     input: &PipelineInput,
     opts: &SweepOptions,
-    interrupt: &AtomicBool,
+    interrupt: &volcano_core::run::Interrupt,
     on_run: &mut dyn FnMut(&SweepRun, usize, usize),
 ) -> Result<SweepOutcome, SweepFailure> {
     let base = input.load()?;
@@ -285,7 +284,7 @@ impl Judge<'_> {
     fn run(
         &self,
         c: Combination,
-        interrupt: &AtomicBool,
+        interrupt: &volcano_core::run::Interrupt,
         csv: &Path,
         so_far: &[SweepRun],
     ) -> Result<SweepRun, SweepFailure> {
