@@ -140,8 +140,12 @@ enum Command {
         #[arg(long)]
         markdown: bool,
     },
-    /// Print a run log's channels, message counts and per-stage time table.
+    /// Print a run log's channels, message counts and per-stage time table (a log cut short by a kill or a full
+    /// disk from its complete chunks).
     Inspect { log: PathBuf },
+    /// Rewrite a run log that was cut short (killed, a full disk: no summary) as a finished one with everything
+    /// of its complete chunks and a last event saying so; a finished log is left as it is.
+    Recover { log: PathBuf },
     /// Write output frame N's particles of a run log as PLY (binary) or VTK files, one per phase.
     Export {
         log: PathBuf,
@@ -320,6 +324,7 @@ fn real_main() -> anyhow::Result<ExitCode> {
                 "vtk" => volcano_io::export::Format::Vtk,
                 other => anyhow::bail!("--format {other}: use ply or vtk"),
             };
+            warn_if_cut_short(&log);
             let dir = out.unwrap_or_else(|| log.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf));
             for p in volcano_io::export::export_frame(&log, frame, format, &dir)? {
                 println!("{}", p.display());
@@ -338,8 +343,22 @@ fn real_main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
         Command::Compare { logs, stats, out, title } => {
+            logs.iter().for_each(|l| warn_if_cut_short(l));
             for p in volcano_run::compare::compare(&logs, &stats, &out, &title)? {
                 println!("{}", p.display());
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Recover { log } => {
+            match volcano_io::run_log::recover(&log)? {
+                volcano_io::run_log::Recovery::AlreadyFinished => {
+                    println!("{}: finished; nothing to do", log.display())
+                }
+                volcano_io::run_log::Recovery::Rewritten { messages, last_step } => println!(
+                    "{}: rewritten with a summary: {messages} messages{}",
+                    log.display(),
+                    last_step.map_or(String::new(), |k| format!(", up to step {k}"))
+                ),
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -519,6 +538,13 @@ fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>, signals: &Signal
             Ok(signals.exit_code())
         }
         Err(e) => Err(e.into()),
+    }
+}
+
+/// A warning on stderr when a log was cut short (it is then read up to its last complete chunk).
+fn warn_if_cut_short(log: &Path) {
+    if let Ok(Some(why)) = volcano_io::run_log::log_cut_short(log) {
+        eprintln!("warning: {}: {why}", log.display());
     }
 }
 

@@ -171,3 +171,57 @@ fn a_checkpoint_at_an_interrupt_resumes_to_the_uninterrupted_state() {
     let (all, after) = (frames("whole"), frames("resumed"));
     assert!(after.len() >= 2 && all.ends_with(&after[1..]), "frame numbers: {all:?} vs resumed {after:?}");
 }
+
+/// A log cut short (a kill or a full disk mid-run: no summary, a partial last chunk) is read up to its last
+/// complete chunk by `inspect`, the JSON readers and `export`, which say it was cut short; `recover` rewrites it as
+/// a finished log with every message of those chunks and a last event that says why.
+#[test]
+fn a_log_cut_short_is_read_and_recovered_from_its_complete_chunks() {
+    let dir = temp_dir("cut-short");
+    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.2");
+    let o = common::run_text("dam.toml", &text, &dir.join("run")).expect("run");
+    let log = o.log_path.clone();
+    let whole = std::fs::read(&log).expect("log");
+    let full = volcano_io::inspect(&log).expect("inspect");
+    assert!(full.cut_short.is_none());
+    let frames_full = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_FRAMES).expect("frames").len();
+    assert!(frames_full >= 10, "{frames_full} frames");
+    // Cut the file in the middle of its data (as a SIGKILL would: the summary and the last chunk's end missing).
+    std::fs::write(&log, &whole[..whole.len() / 2]).expect("truncate");
+    let cut = volcano_io::inspect(&log).expect("a log cut short is read");
+    assert!(cut.cut_short.as_deref().is_some_and(|w| w.contains("cut short")), "{:?}", cut.cut_short);
+    assert!(cut.steps > 0 && cut.steps < full.steps, "{} of {} steps", cut.steps, full.steps);
+    assert_eq!(cut.metadata.get("pipeline_file"), full.metadata.get("pipeline_file"));
+    let frames_cut = volcano_io::read_json(&log, volcano_io::run_log::TOPIC_FRAMES).expect("frames");
+    assert!(!frames_cut.is_empty() && frames_cut.len() < frames_full, "{} of {frames_full}", frames_cut.len());
+    // Every frame ends a chunk: the steps read are those up to a logged frame.
+    let last_frame_step = frames_cut.last().and_then(|f| f["step"].as_u64()).expect("step");
+    assert!(cut.steps >= last_frame_step, "{} steps read, last frame at step {last_frame_step}", cut.steps);
+    let export = dir.join("export");
+    std::fs::create_dir_all(&export).expect("dir");
+    assert!(
+        !volcano_io::export::export_frame(&log, 1, volcano_io::export::Format::Vtk, &export)
+            .expect("export")
+            .is_empty()
+    );
+
+    let messages: u64 = cut.channels.iter().map(|c| c.messages).sum();
+    match volcano_io::run_log::recover(&log).expect("recover") {
+        volcano_io::run_log::Recovery::Rewritten { messages: m, last_step } => {
+            assert_eq!(m, messages);
+            assert_eq!(last_step, Some(cut.steps));
+        }
+        other => panic!("{other:?}"),
+    }
+    let counts = common::channel_counts(&log);
+    assert_eq!(counts["/volcano/steps"], cut.steps, "the recovered log has a summary with every step");
+    let again = volcano_io::inspect(&log).expect("inspect");
+    assert!(again.cut_short.is_none());
+    let last = again.events.last().expect("events");
+    assert_eq!(last["kind"], "error");
+    assert!(last["message"].as_str().is_some_and(|m| m.contains("cut short")), "{last}");
+    assert_eq!(volcano_io::run_log::recover(&log).expect("again"), volcano_io::run_log::Recovery::AlreadyFinished);
+}

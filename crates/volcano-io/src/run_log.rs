@@ -348,6 +348,15 @@ impl RunLog {
         Ok(())
     }
 
+    /// Ends the current chunk and flushes it to the file, so a run killed later loses at most what came after
+    /// (the log sink does it at every output frame; `volcano recover` reads up to the last complete chunk).
+    pub fn flush(&mut self) -> Result<(), LogError> {
+        match self.writer.as_mut() {
+            Some(w) => w.flush().map_err(|source| LogError::Mcap { path: self.path.clone(), source }),
+            None => Ok(()),
+        }
+    }
+
     /// Writes the summary and footer and closes the file. Idempotent.
     pub fn finish(&mut self) -> Result<(), LogError> {
         if let Some(mut w) = self.writer.take() {
@@ -391,6 +400,8 @@ pub struct Inspection {
     pub stages: Vec<StageTime>,
     pub steps: u64,
     pub events: Vec<serde_json::Value>,
+    /// Why the log is not finished, when it is not (it was then read up to its last complete chunk).
+    pub cut_short: Option<String>,
 }
 
 /// Every JSON message of `topic` in a log, in order.
@@ -406,9 +417,18 @@ fn read_topic<T>(
     decode: impl Fn(&mcap::Message<'_>) -> Result<T, String>,
 ) -> Result<Vec<T>, LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    let short = cut_short(&bytes).is_some();
     let mut out = Vec::new();
-    for m in mcap::MessageStream::new(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })? {
-        let m = m.map_err(|source| LogError::Mcap { path: path.into(), source })?;
+    let options = if short { mcap::read::Options::IgnoreEndMagic.into() } else { Default::default() };
+    let stream = mcap::MessageStream::new_with_options(&bytes, options)
+        .map_err(|source| LogError::Mcap { path: path.into(), source })?;
+    for m in stream {
+        let m = match m {
+            Ok(m) => m,
+            // A log cut short ends in a partial chunk: what came before it is the log.
+            Err(_) if short => break,
+            Err(source) => return Err(LogError::Mcap { path: path.into(), source }),
+        };
         if m.channel.topic == topic {
             out.push(decode(&m).map_err(|e| LogError::Format {
                 path: path.into(),
@@ -535,16 +555,146 @@ pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogEr
     })
 }
 
-/// Reads a log's summary, metadata, per-stage totals and events.
+/// Why a log is not a finished one (summary, footer and end magic), if it is not: a run killed (SIGKILL, out of
+/// memory) or stopped by a full disk leaves its complete chunks and a partial one. Every reader here then reads
+/// the complete chunks.
+fn cut_short(bytes: &[u8]) -> Option<String> {
+    match mcap::Summary::read(bytes) {
+        Ok(Some(_)) => None,
+        _ => Some(
+            "it was cut short (no summary: the run was killed or its disk filled); read up to its last complete \
+             chunk (`volcano recover` rewrites it with a summary)"
+                .into(),
+        ),
+    }
+}
+
+/// Whether the log at `path` was cut short, and how it is read then (`None`: finished).
+pub fn log_cut_short(path: &Path) -> Result<Option<String>, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    Ok(cut_short(&bytes))
+}
+
+/// The records of a log cut short, up to its last complete chunk: channels with their message counts, and the
+/// metadata.
+struct Scanned<'a> {
+    schemas: BTreeMap<u16, (mcap::records::SchemaHeader, std::borrow::Cow<'a, [u8]>)>,
+    channels: BTreeMap<u16, mcap::records::Channel>,
+    counts: BTreeMap<u16, u64>,
+    metadata: BTreeMap<String, String>,
+    messages: Vec<(mcap::records::MessageHeader, std::borrow::Cow<'a, [u8]>)>,
+}
+
+fn scan(bytes: &[u8], keep_messages: bool) -> Result<Scanned<'_>, mcap::McapError> {
+    let mut s = Scanned {
+        schemas: BTreeMap::new(),
+        channels: BTreeMap::new(),
+        counts: BTreeMap::new(),
+        metadata: BTreeMap::new(),
+        messages: Vec::new(),
+    };
+    for rec in mcap::read::ChunkFlattener::new_with_options(bytes, mcap::read::Options::IgnoreEndMagic.into())? {
+        let Ok(rec) = rec else { break };
+        match rec {
+            mcap::records::Record::Schema { header, data } => {
+                s.schemas.insert(header.id, (header, data));
+            }
+            mcap::records::Record::Channel(c) => {
+                s.channels.insert(c.id, c);
+            }
+            mcap::records::Record::Metadata(m) => s.metadata.extend(m.metadata),
+            mcap::records::Record::Message { header, data } => {
+                *s.counts.entry(header.channel_id).or_default() += 1;
+                if keep_messages {
+                    s.messages.push((header, data));
+                }
+            }
+            _ => {}
+        }
+    }
+    Ok(s)
+}
+
 /// The metadata records of a log (its `pipeline` record: file, text, seed, threads, version, static phases).
 pub fn read_metadata(path: &Path) -> Result<BTreeMap<String, String>, LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
-    let summary = mcap::Summary::read(&bytes).map_err(|source| LogError::Mcap { path: path.into(), source })?;
-    let summary = summary.ok_or_else(|| LogError::Format {
-        path: path.into(),
-        message: "no summary section: the log was not finished".into(),
-    })?;
-    Ok(metadata_of(&bytes, &summary))
+    match mcap::Summary::read(&bytes) {
+        Ok(Some(summary)) => Ok(metadata_of(&bytes, &summary)),
+        _ => Ok(scan(&bytes, false).map_err(|source| LogError::Mcap { path: path.into(), source })?.metadata),
+    }
+}
+
+/// What [`recover`] did.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Recovery {
+    /// The log was finished: nothing to do.
+    AlreadyFinished,
+    /// Rewritten with a summary: the messages of its complete chunks, and an `error` event saying so.
+    Rewritten { messages: u64, last_step: Option<u64> },
+}
+
+/// `volcano recover`: rewrites a log that was cut short (see [`log_cut_short`]) as a finished one with the
+/// messages of its complete chunks, its schemas, channels and metadata, and a last `error` event that says the
+/// run was cut short. The new file is written beside it and renamed over it only when complete.
+pub fn recover(path: &Path) -> Result<Recovery, LogError> {
+    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    if cut_short(&bytes).is_none() {
+        return Ok(Recovery::AlreadyFinished);
+    }
+    let mcap_err = |source| LogError::Mcap { path: path.into(), source };
+    let s = scan(&bytes, true).map_err(mcap_err)?;
+    let tmp = path.with_extension("mcap.recover");
+    let file = File::create(&tmp).map_err(|source| LogError::Io { path: tmp.clone(), source })?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Lz4))
+        .profile("")
+        .library(concat!("volcano ", env!("CARGO_PKG_VERSION"), " (recovered)"))
+        .create(BufWriter::new(file))
+        .map_err(mcap_err)?;
+    let mut schema_ids = BTreeMap::new();
+    for (id, (header, data)) in &s.schemas {
+        schema_ids.insert(*id, w.add_schema(&header.name, &header.encoding, data).map_err(mcap_err)?);
+    }
+    let mut channel_ids = BTreeMap::new();
+    for (id, c) in &s.channels {
+        let schema = schema_ids.get(&c.schema_id).copied().unwrap_or(0);
+        channel_ids.insert(*id, w.add_channel(schema, &c.topic, &c.message_encoding, &c.metadata).map_err(mcap_err)?);
+    }
+    if !s.metadata.is_empty() {
+        w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: s.metadata.clone() })
+            .map_err(mcap_err)?;
+    }
+    let (mut last, mut seq, mut last_step) = ((0u64, 0.0f64), 0u32, None);
+    let steps_channel = s.channels.iter().find(|(_, c)| c.topic == TOPIC_STEPS).map(|(id, _)| *id);
+    for (header, data) in &s.messages {
+        let Some(&channel_id) = channel_ids.get(&header.channel_id) else { continue };
+        if Some(header.channel_id) == steps_channel
+            && let Ok(v) = serde_json::from_slice::<serde_json::Value>(data)
+        {
+            last_step = v["step"].as_u64().or(last_step);
+            last.1 = v["time_s"].as_f64().unwrap_or(last.1);
+        }
+        last.0 = last.0.max(header.log_time);
+        seq = seq.max(header.sequence);
+        w.write_to_known_channel(&mcap::records::MessageHeader { channel_id, ..*header }, data).map_err(mcap_err)?;
+    }
+    if let Some((&old, _)) = s.channels.iter().find(|(_, c)| c.topic == TOPIC_EVENTS)
+        && let Some(&channel_id) = channel_ids.get(&old)
+    {
+        let step = last_step.map_or("its first step".into(), |k| format!("step {k}"));
+        let v = json!({"time_s": last.1, "step": last_step.unwrap_or(0), "kind": "error",
+            "message": format!("the run was cut short after {step} (killed, or its disk filled); this log was recovered from its complete chunks by `volcano recover`")});
+        let header =
+            mcap::records::MessageHeader { channel_id, sequence: seq + 1, log_time: last.0, publish_time: last.0 };
+        w.write_to_known_channel(&header, v.to_string().as_bytes()).map_err(mcap_err)?;
+    }
+    w.finish().map_err(mcap_err)?;
+    {
+        use std::io::Write;
+        w.into_inner().flush().map_err(|source| LogError::Io { path: tmp.clone(), source })?;
+    }
+    std::fs::rename(&tmp, path).map_err(|source| LogError::Io { path: path.into(), source })?;
+    Ok(Recovery::Rewritten { messages: s.messages.len() as u64, last_step })
 }
 
 fn metadata_of(bytes: &[u8], summary: &mcap::Summary) -> BTreeMap<String, String> {
@@ -562,26 +712,43 @@ fn metadata_of(bytes: &[u8], summary: &mcap::Summary) -> BTreeMap<String, String
     metadata
 }
 
+/// Reads a log's channels, metadata, per-stage totals and events; a log cut short from its complete chunks
+/// (and [`Inspection::cut_short`] says so).
 pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
     let mcap_err = |source| LogError::Mcap { path: path.into(), source };
-    let summary = mcap::Summary::read(&bytes).map_err(mcap_err)?.ok_or_else(|| LogError::Format {
-        path: path.into(),
-        message: "no summary section: the log was not finished".into(),
-    })?;
-    let counts = summary.stats.as_ref().map(|s| s.channel_message_counts.clone()).unwrap_or_default();
-    let mut channels: Vec<ChannelInfo> = summary
-        .channels
-        .values()
-        .map(|c| ChannelInfo {
-            topic: c.topic.clone(),
-            encoding: c.message_encoding.clone(),
-            schema: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
-            messages: counts.get(&c.id).copied().unwrap_or(0),
-        })
-        .collect();
+    let cut = cut_short(&bytes);
+    let (mut channels, metadata): (Vec<ChannelInfo>, _) = match mcap::Summary::read(&bytes) {
+        Ok(Some(summary)) => {
+            let counts = summary.stats.as_ref().map(|s| s.channel_message_counts.clone()).unwrap_or_default();
+            let channels = summary
+                .channels
+                .values()
+                .map(|c| ChannelInfo {
+                    topic: c.topic.clone(),
+                    encoding: c.message_encoding.clone(),
+                    schema: c.schema.as_ref().map(|s| s.name.clone()).unwrap_or_default(),
+                    messages: counts.get(&c.id).copied().unwrap_or(0),
+                })
+                .collect();
+            (channels, metadata_of(&bytes, &summary))
+        }
+        _ => {
+            let s = scan(&bytes, false).map_err(mcap_err)?;
+            let channels = s
+                .channels
+                .values()
+                .map(|c| ChannelInfo {
+                    topic: c.topic.clone(),
+                    encoding: c.message_encoding.clone(),
+                    schema: s.schemas.get(&c.schema_id).map(|(h, _)| h.name.clone()).unwrap_or_default(),
+                    messages: s.counts.get(&c.id).copied().unwrap_or(0),
+                })
+                .collect();
+            (channels, s.metadata)
+        }
+    };
     channels.sort_by(|a, b| a.topic.cmp(&b.topic));
-    let metadata = metadata_of(&bytes, &summary);
     let mut stages: Vec<StageTime> = Vec::new();
     let mut steps = 0;
     for rec in read_json(path, TOPIC_STEPS)? {
@@ -599,7 +766,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
         }
     }
     let events = read_json(path, TOPIC_EVENTS)?;
-    Ok(Inspection { channels, metadata, stages, steps, events })
+    Ok(Inspection { channels, metadata, stages, steps, events, cut_short: cut })
 }
 
 #[cfg(test)]

@@ -44,7 +44,9 @@ impl Sink for LogSink {
         let row = serde_json::to_value(&frame.row)
             .map_err(|e| LogError::Format { path: self.log.path().to_path_buf(), message: e.to_string() })
             .map_err(log)?;
-        self.log.log_frame(p.time_s(), &row).map_err(log)
+        self.log.log_frame(p.time_s(), &row).map_err(log)?;
+        // Every output frame ends a chunk on disk: a run killed later loses at most the steps since.
+        self.log.flush().map_err(log)
     }
 
     fn on_event(&mut self, e: &Event) -> Result<(), SinkError> {

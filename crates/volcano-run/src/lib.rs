@@ -417,6 +417,9 @@ pub fn default_out_dir(input: &PipelineInput) -> PathBuf {
 /// `volcano inspect`: channels, message counts, metadata and a per-stage time table.
 pub fn inspection_text(r: &volcano_io::Inspection) -> String {
     let mut out = String::new();
+    if let Some(why) = &r.cut_short {
+        out += &format!("warning: this log is not finished: {why}\n");
+    }
     if let Some(f) = r.metadata.get("pipeline_file") {
         out += &format!(
             "pipeline: {f}  seed {}  threads {}  volcano {}\n",
