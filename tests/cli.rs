@@ -190,8 +190,11 @@ fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Out
     let dir = temp_dir(name);
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
         .expect("read")
-        .replace("end_time_s = 0.8", "end_time_s = 100000.0")
-        .replace("domain_min_m = [-0.5, -0.5, -0.5]", "domain_min_m = [-1e9, -1e9, -1e9]");
+        .replace("end_time_s = 0.8", "end_time_s = 10000.0")
+        // At rest without gravity: the block stays in the domain however long the run.
+        .replace("gravity_m_s2 = [0.0, -9.81, 0.0]", "gravity_m_s2 = [0.0, 0.0, 0.0]")
+        .replace("velocity_m_s = [3.0, 3.0, 0.0]", "velocity_m_s = [0.0, 0.0, 0.0]");
+    assert!(text.contains("gravity_m_s2 = [0.0, 0.0, 0.0]") && text.contains("velocity_m_s = [0.0, 0.0, 0.0]"));
     std::fs::write(dir.join("long.toml"), text).expect("write");
     let child = volcano()
         .args(["run", "long.toml", "--quiet", "--out", "o"])

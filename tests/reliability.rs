@@ -225,3 +225,120 @@ fn a_log_cut_short_is_read_and_recovered_from_its_complete_chunks() {
     assert!(last["message"].as_str().is_some_and(|m| m.contains("cut short")), "{last}");
     assert_eq!(volcano_io::run_log::recover(&log).expect("again"), volcano_io::run_log::Recovery::AlreadyFinished);
 }
+
+/// Values that stall the clock or flood the log are refused on their line: an output interval below the
+/// smallest step (1e-30 s stalled time at 1e-28 s with a snapshot every step), a fixed step above the output
+/// interval (clamped silently before), a million frames, a billion fixed steps, and a domain so far from the
+/// origin in spacings that f32 positions no longer resolve a spacing.
+#[test]
+fn scene_values_that_stall_the_clock_or_flood_the_log_are_refused() {
+    let base = format!("{SCENE}{BLOCK}{STAGES}");
+    let cfl = base.replace(
+        "time_step = { policy = \"fixed\", dt_s = 0.01 }",
+        "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-5, max_dt_s = 0.01 }",
+    );
+    let cases: Vec<(String, &str, &str)> = vec![
+        (cfl.replace("output_every_s = 0.05", "output_every_s = 1e-30"), "output_every_s", "min_dt_s"),
+        (base.replace("output_every_s = 0.05", "output_every_s = 0.001"), "output_every_s", "dt_s"),
+        (base.replace("end_time_s = 0.1", "end_time_s = 1e5"), "output_every_s", "output frames"),
+        (
+            base.replace("end_time_s = 0.1", "end_time_s = 1e5")
+                .replace("output_every_s = 0.05", "output_every_s = 1.0")
+                .replace("dt_s = 0.01", "dt_s = 1e-5"),
+            "time_step",
+            "steps",
+        ),
+        (base.replace("domain_max_m = [1.0, 1.0, 1.0]", "domain_max_m = [1e6, 1.0, 1.0]"), "spacing_m", "origin"),
+    ];
+    for (text, key, needle) in cases {
+        let e = load_error(&text);
+        assert!(matches!(e.kind, ErrorKind::OutOfRange { .. }), "{key}: {e}");
+        let m = e.to_string();
+        assert!(m.contains(needle), "{key}: {m}");
+        assert_eq!(e.line, line_of(&text, key), "{key}: {m}");
+    }
+    // The edges are accepted: an interval equal to the fixed step.
+    let ok = base.replace("output_every_s = 0.05", "output_every_s = 0.01");
+    PipelineInput::Text { name: "ok.toml".into(), text: ok }.load().and_then(|l| l.build(Some(1))).expect("valid");
+}
+
+/// A run whose lava all left the domain (deleted with `outside = "remove"`) stops with a named error instead
+/// of simulating nothing to its end and exiting 0; a scene that means it says so.
+#[test]
+fn a_run_whose_lava_is_all_deleted_stops_unless_the_scene_allows_it() {
+    let text = format!("{SCENE}may_lose_all_lava = false\n{BLOCK}\n[[stage]]\ntype = \"neighbor_search\"\npairs = [[\"lava\", \"lava\"]]\noutside = \"remove\"\n{STAGES}")
+        .replace("end_time_s = 0.1", "end_time_s = 1.0");
+    let dir = temp_dir("fluid-gone");
+    let e = common::run_text("fall.toml", &text, &dir.join("a")).expect_err("all lava deleted");
+    let RunFailure::Run { source: volcano_core::RunError::FluidGone { deleted, time_s, .. }, .. } = &e else {
+        panic!("{e}")
+    };
+    // The block's top (0.6 m) falls out of the floor (0 m) at sqrt(2 0.6 / 9.81) = 0.35 s.
+    assert!(*deleted > 0 && (0.3..0.45).contains(time_s), "{e}");
+    assert!(e.to_string().contains("may_lose_all_lava"), "{e}");
+    let events = volcano_io::read_json(&dir.join("a/run.mcap"), volcano_io::run_log::TOPIC_EVENTS).expect("log");
+    assert_eq!(events.last().expect("event")["kind"], "error");
+    let allowed = text.replace("may_lose_all_lava = false", "may_lose_all_lava = true");
+    let o = common::run_text("fall.toml", &allowed, &dir.join("b")).expect("allowed");
+    assert!((o.time_s - 1.0).abs() < 1e-9);
+}
+
+/// `--force` removes exactly the files the run would write (its log, its frame stages' frames and videos, its
+/// checkpoints) before it starts, so no stale frame of an earlier, longer run is mixed into this one; anything
+/// else in the folder stays. Without `--force` a folder holding any of them is refused, whatever is missing.
+#[test]
+fn force_replaces_only_the_runs_own_outputs() {
+    let dir = temp_dir("force-clears");
+    let text = |end: &str| {
+        format!(
+            "{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"render\"\nname = \"frames\"\nlava = \"particles\"\nmountain = false\nsmoke = false\ntemperature = false\nwidth_px = 32\nheight_px = 24\nsupersample = 1\n"
+        )
+        .replace("end_time_s = 0.1", end)
+    };
+    let run = |end: &str, force: bool| {
+        let input = PipelineInput::Text { name: "r.toml".into(), text: text(end) };
+        let opts = RunOptions {
+            out_dir: dir.clone(),
+            threads: Some(1),
+            force,
+            checkpoint_every_s: Some(0.05),
+            ..Default::default()
+        };
+        volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
+    };
+    run("end_time_s = 0.2", false).expect("long run");
+    let frames = |d: &Path| -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(d.join("frames"))
+            .expect("frames")
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(frames(&dir).len(), 5, "{:?}", frames(&dir));
+    std::fs::write(dir.join("frames/notes.txt"), "mine").expect("user file");
+    std::fs::write(dir.join("keep.txt"), "mine").expect("user file");
+    // A folder holding only frames (the log removed) is still refused without --force.
+    std::fs::remove_file(dir.join("run.mcap")).expect("rm");
+    let e = run("end_time_s = 0.1", false).expect_err("refused");
+    assert!(matches!(e, RunFailure::OutputExists { .. }) && e.to_string().contains("--force"), "{e}");
+    let o = run("end_time_s = 0.1", true).expect("forced");
+    assert_eq!(frames(&dir), ["00000.png", "00001.png", "00002.png", "notes.txt"]);
+    assert_eq!(o.checkpoints.len(), 1);
+    let ckpts = std::fs::read_dir(dir.join("checkpoints")).expect("checkpoints").count();
+    assert_eq!(ckpts, 1, "the longer run's later checkpoints are gone");
+    assert!(dir.join("keep.txt").is_file());
+}
+
+/// A frame file that cannot be written whole (here the rename fails; a full disk fails the write the same way)
+/// is an error naming it, and leaves no temporary file.
+#[test]
+fn a_failed_frame_write_leaves_no_temporary_file() {
+    let dir = temp_dir("failed-write");
+    let target = dir.join("00001.png");
+    std::fs::create_dir_all(target.join("occupied")).expect("a folder where the file should go");
+    let e = volcano_io::frame_files::write_whole(&target, b"png bytes").expect_err("cannot replace a folder");
+    assert!(e.to_string().contains("00001.png"), "{e}");
+    assert!(!dir.join("00001.tmp").exists(), "the temporary file is removed");
+}

@@ -177,7 +177,7 @@ fn an_existing_run_is_not_overwritten_without_force() {
     let input = PipelineInput::Text { name: "fixed.toml".into(), text: FIXED.into() };
     let opts = RunOptions { out_dir: out.clone(), threads: Some(1), force: false, ..Default::default() };
     let e = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect_err("refuses");
-    assert!(matches!(e, RunFailure::OutputExists(_)));
+    assert!(matches!(e, RunFailure::OutputExists { .. }));
     assert_eq!(std::fs::read(out.join("run.mcap")).expect("log"), before, "the earlier output is intact");
 }
 

@@ -90,7 +90,20 @@ pub struct SceneConfig {
     /// stops as unstable, naming the stage that last wrote the velocity, m/s.
     #[serde(default)]
     pub max_speed_m_s: Option<f32>,
+    /// A run whose lava particles are all deleted (out of the domain, end of lifetime) stops with an error,
+    /// unless this is set.
+    #[serde(default)]
+    pub may_lose_all_lava: bool,
 }
+
+/// The most output frames a scene may ask for (end_time_s / output_every_s): a million frames of statistics
+/// alone fill gigabytes of log.
+pub const MAX_FRAMES: f64 = 1e6;
+/// The most steps a fixed time step may give.
+pub const MAX_STEPS: f64 = 1e9;
+/// How far from the origin, in spacings, the domain may reach: an f32 position there is rounded to 2^-23 of
+/// its value, 6 % of a spacing at 10^6 spacings.
+pub const MAX_SPACINGS_FROM_ORIGIN: f32 = 1e6;
 
 /// A scene value out of range: the `[scene]` key, its value and why.
 #[derive(Clone, Debug, PartialEq)]
@@ -168,6 +181,56 @@ impl SceneConfig {
         );
         if let Some(v) = self.max_speed_m_s {
             check(pos(v.into()), "max_speed_m_s", v.to_string(), "must be a finite speed > 0");
+        }
+        // The smallest step the policy may take: the output cadence may not force a shorter one (an interval of
+        // 1e-30 s stalled the clock at 1e-28 s with a snapshot every step).
+        let floor = match self.time_step {
+            TimeStepPolicy::Fixed { dt_s } => dt_s,
+            TimeStepPolicy::Cfl { min_dt_s, .. } => min_dt_s,
+        };
+        if pos(self.output_every_s) && pos(floor.into()) {
+            check(
+                self.output_every_s >= f64::from(floor) * (1.0 - 1e-6),
+                "output_every_s",
+                self.output_every_s.to_string(),
+                &format!(
+                    "must be at least the {} ({floor} s): output frames land on their times by shortening steps",
+                    if matches!(self.time_step, TimeStepPolicy::Fixed { .. }) {
+                        "fixed time step time_step.dt_s"
+                    } else {
+                        "smallest time step time_step.min_dt_s"
+                    }
+                ),
+            );
+            check(
+                self.end_time_s / self.output_every_s <= MAX_FRAMES,
+                "output_every_s",
+                self.output_every_s.to_string(),
+                &format!("gives more than {MAX_FRAMES:.0} output frames up to end_time_s = {} s", self.end_time_s),
+            );
+        }
+        if let TimeStepPolicy::Fixed { dt_s } = self.time_step
+            && pos(dt_s.into())
+        {
+            check(
+                self.end_time_s / f64::from(dt_s) <= MAX_STEPS,
+                "time_step.dt_s",
+                dt_s.to_string(),
+                &format!("gives more than {MAX_STEPS:.0} steps up to end_time_s = {} s", self.end_time_s),
+            );
+        }
+        if pos(self.spacing_m.into()) && finite {
+            let far = self.domain_min_m.iter().chain(&self.domain_max_m).fold(0.0f32, |a, v| a.max(v.abs()));
+            check(
+                far / self.spacing_m <= MAX_SPACINGS_FROM_ORIGIN,
+                "spacing_m",
+                format!("{} (the domain reaches {far} m from the origin)", self.spacing_m),
+                &format!(
+                    "is too fine for the domain: positions are f32, and beyond {MAX_SPACINGS_FROM_ORIGIN:.0} spacings \
+                     from the origin they are rounded by more than 6 % of a spacing (move the domain's origin to the \
+                     scene)"
+                ),
+            );
         }
         match self.time_step {
             TimeStepPolicy::Fixed { dt_s } => {

@@ -108,15 +108,29 @@ pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline)
         message: format!("cannot encode the header: {e}"),
     })?;
     let tmp = path.with_extension("tmp");
-    {
-        let mut f = std::io::BufWriter::new(std::fs::File::create(&tmp).map_err(io)?);
-        f.write_all(MAGIC).map_err(io)?;
-        f.write_all(&(json.len() as u64).to_le_bytes()).map_err(io)?;
-        f.write_all(&json).map_err(io)?;
-        f.write_all(&data).map_err(io)?;
-        f.flush().map_err(io)?;
-    }
-    std::fs::rename(&tmp, path).map_err(io)
+    let written = std::fs::File::create(&tmp).and_then(|f| {
+        let mut f = std::io::BufWriter::new(f);
+        f.write_all(MAGIC)?;
+        f.write_all(&(json.len() as u64).to_le_bytes())?;
+        f.write_all(&json)?;
+        f.write_all(&data)?;
+        f.flush()?;
+        drop(f);
+        std::fs::rename(&tmp, path)
+    });
+    // A failed write (a full disk) leaves no temporary file behind.
+    written.map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        io(e)
+    })
+}
+
+/// Whether `name` is a checkpoint file [`write_checkpoint`] writes into a run's `checkpoints/` folder
+/// (`step-NNNNNNNN.ckpt`) or its temporary file.
+pub fn is_checkpoint_file(name: &str) -> bool {
+    name.strip_prefix("step-")
+        .and_then(|r| r.split_once('.'))
+        .is_some_and(|(n, ext)| n.len() >= 8 && n.bytes().all(|b| b.is_ascii_digit()) && matches!(ext, "ckpt" | "tmp"))
 }
 
 /// FNV-1a, 64 bits.

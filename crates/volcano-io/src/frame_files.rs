@@ -104,15 +104,26 @@ pub fn image_png(image: &Image) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-/// Writes `bytes` to `path` whole: to `path.tmp` first, then renamed.
+/// Writes `bytes` to `path` whole: to `path.tmp` first, then renamed; a failed write (a full disk) removes
+/// its temporary file.
 pub fn write_whole(path: &Path, bytes: &[u8]) -> Result<(), FrameFileError> {
     let io = |source| FrameFileError::Io { path: path.to_path_buf(), source };
     if let Some(dir) = path.parent() {
         std::fs::create_dir_all(dir).map_err(io)?;
     }
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(io)?;
-    std::fs::rename(&tmp, path).map_err(io)
+    std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path)).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        io(e)
+    })
+}
+
+/// Whether `name` is one of the frame files [`write_artifact`] writes (`NNNNN.ply`, `NNNNN.png`) or their
+/// temporary files.
+pub fn is_frame_file(name: &str) -> bool {
+    name.split_once('.').is_some_and(|(stem, ext)| {
+        stem.len() == 5 && stem.bytes().all(|b| b.is_ascii_digit()) && matches!(ext, "ply" | "png" | "tmp")
+    })
 }
 
 /// Writes an artifact of output frame `frame` as `<out_dir>/<stage>/<frame:05>.ply|png`; returns the path.

@@ -144,6 +144,38 @@ fn encode_video(out_dir: &Path, stage: &str, fps: f64) -> Result<Option<PathBuf>
     }
 }
 
+/// The files a run into `out_dir` would write that are there already: its log (`run.mcap`), the frame files
+/// and videos of its frame stages (`<stage>/NNNNN.ply|png`, `<stage>.mp4`) and its checkpoints
+/// (`checkpoints/step-NNNNNNNN.ckpt`), with their temporary files. Nothing else in the folder is listed: `--force`
+/// removes exactly these before a run, so no stale frame of an earlier run is mixed into this one's video.
+pub fn existing_outputs(out_dir: &Path, frame_stages: &[&str]) -> Vec<PathBuf> {
+    let mut out: Vec<PathBuf> =
+        ["run.mcap", "run.mcap.recover"].iter().map(|f| out_dir.join(f)).filter(|p| p.is_file()).collect();
+    let listed = |dir: &Path, keep: &dyn Fn(&str) -> bool| -> Vec<PathBuf> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .filter(|e| e.file_type().is_ok_and(|t| t.is_file()) && e.file_name().to_str().is_some_and(keep))
+            .map(|e| e.path())
+            .collect();
+        v.sort();
+        v
+    };
+    for stage in frame_stages {
+        if let Ok(dir) = crate::frame_files::stage_path(out_dir, stage, "") {
+            out.extend(listed(&dir, &crate::frame_files::is_frame_file));
+        }
+        if let Ok(video) = crate::frame_files::stage_path(out_dir, stage, ".mp4")
+            && video.is_file()
+        {
+            out.push(video);
+        }
+    }
+    out.extend(listed(&out_dir.join("checkpoints"), &crate::checkpoint::is_checkpoint_file));
+    out
+}
+
 /// How often a run writes checkpoints.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum CheckpointCadence {

@@ -107,8 +107,8 @@ pub struct RunOutcome {
 pub enum RunFailure {
     #[error(transparent)]
     Pipeline(#[from] PipelineFileError),
-    #[error("output folder {0} already holds a run (run.mcap); pass --force to overwrite it")]
-    OutputExists(PathBuf),
+    #[error("output folder {} already holds {count} file(s) this run would write ({}); pass --force to replace them (only those are removed)", .dir.display(), .first.display())]
+    OutputExists { dir: PathBuf, first: PathBuf, count: usize },
     #[error("cannot create output folder {path}: {source}")]
     OutputDir { path: PathBuf, source: std::io::Error },
     #[error(transparent)]
@@ -241,8 +241,24 @@ fn drive(
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
     let log_path = opts.out_dir.join("run.mcap");
-    if log_path.exists() && !opts.force {
-        return Err(RunFailure::OutputExists(opts.out_dir.clone()));
+    // The files this run would write that are there already: refused, or with --force removed (only those).
+    let frame_stages: Vec<&str> = pipeline
+        .stages()
+        .filter(|s| s.stage.cadence() == volcano_core::stage::Cadence::Frame)
+        .map(|s| s.name.as_str())
+        .collect();
+    let existing = volcano_io::sinks::existing_outputs(&opts.out_dir, &frame_stages);
+    if let Some(first) = existing.first()
+        && !opts.force
+    {
+        return Err(RunFailure::OutputExists {
+            dir: opts.out_dir.clone(),
+            first: first.clone(),
+            count: existing.len(),
+        });
+    }
+    for f in &existing {
+        std::fs::remove_file(f).map_err(|source| RunFailure::OutputDir { path: f.clone(), source })?;
     }
     std::fs::create_dir_all(&opts.out_dir)
         .map_err(|source| RunFailure::OutputDir { path: opts.out_dir.clone(), source })?;

@@ -102,6 +102,10 @@ pub enum RunError {
     Undeclared { step: u64, time_s: f64, source: Undeclared },
     #[error("applying emission/deletion after step {step}: {source}")]
     Changes { step: u64, source: StoreError },
+    #[error(
+        "every lava particle is gone after step {step} (t = {time_s:.6} s): the last {deleted} were deleted (left the domain, or their lifetime ended); the run would go on simulating nothing. Enlarge the domain, or set scene.may_lose_all_lava = true if the scene means it"
+    )]
+    FluidGone { step: u64, time_s: f64, deleted: usize },
 }
 
 /// Why a saved state could not be restored into a pipeline.

@@ -13,15 +13,17 @@ use crate::store::{Changes, ParticleStore};
 impl Pipeline {
     /// The time step of the next step from the scene's policy, shortened so that no step passes the end time
     /// or [`Pipeline::stop_at_s`] (output frames land on their times exactly). When the stop is less than two
-    /// steps away, the remaining interval is split evenly instead of leaving a sliver of a step. Returns the
+    /// steps away, the remaining interval is split evenly instead of leaving a sliver of a step, unless the
+    /// halves would be shorter than the CFL policy's `min_dt_s` (then it is one step of at most twice it): with an
+    /// output interval of at least `min_dt_s` (checked at load) no stop forces a step below it. Returns the
     /// step and, when it lands on a stop, that time (the clock is set to it exactly).
     pub fn next_dt(&self) -> (f32, Option<f64>) {
-        let dt = match self.scene.time_step {
-            TimeStepPolicy::Fixed { dt_s } => dt_s,
+        let (dt, floor) = match self.scene.time_step {
+            TimeStepPolicy::Fixed { dt_s } => (dt_s, 0.0),
             TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
                 let v = self.max_speed();
                 let dt = if v > 0.0 { cfl * self.scene.spacing_m / v } else { max_dt_s };
-                dt.clamp(min_dt_s, max_dt_s)
+                (dt.clamp(min_dt_s, max_dt_s), f64::from(min_dt_s))
             }
         };
         let stop = self.stop_at_s.map_or(self.scene.end_time_s, |t| t.min(self.scene.end_time_s));
@@ -29,7 +31,7 @@ impl Pipeline {
         let d = f64::from(dt);
         if left <= 0.0 {
             (dt, None)
-        } else if left <= d * (1.0 + 1e-6) {
+        } else if left <= d * (1.0 + 1e-6) || (left < 2.0 * d && left < 2.0 * floor) {
             (left as f32, Some(stop))
         } else if left < 2.0 * d {
             ((left / 2.0) as f32, None)
@@ -126,8 +128,12 @@ impl Pipeline {
                 });
             }
         }
+        let lava_before = store.phase(Phase::Lava).len();
         let (removed, inserted) =
             store.apply_changes(changes).map_err(|source| RunError::Changes { step: *step, source })?;
+        if lava_before > 0 && store.phase(Phase::Lava).is_empty() && !scene.may_lose_all_lava {
+            return Err(RunError::FluidGone { step: *step, time_s: *time_s, deleted: lava_before });
+        }
         *time_s = lands_on.unwrap_or(*time_s + f64::from(dt_s));
         *step += 1;
         let every = u64::from(scene.reorder_every_steps);
