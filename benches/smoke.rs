@@ -45,7 +45,7 @@ solid_conductivity_m2_s = 1e-4
 [[stage]]
 type = "smoke_emitter"
 rate_hz = 20.0
-max_smoke = 100000000
+max_smoke = 1000000
 
 [[stage]]
 type = "smoke_dynamics"

@@ -53,6 +53,10 @@ struct RunArgs {
     /// stopping (what a batch job needs before its time limit); `volcano resume` continues from it.
     #[arg(long)]
     checkpoint_on_term: bool,
+    /// Refuse the run before it allocates when its estimated peak memory exceeds this (512M, 8G, off; default:
+    /// 80 % of the memory available now).
+    #[arg(long, value_name = "SIZE", value_parser = volcano_run::parse_memory_limit)]
+    memory_limit: Option<u64>,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -82,6 +86,7 @@ impl RunArgs {
                 stride: usize::try_from(self.snapshot_stride).unwrap_or(usize::MAX),
             },
             checkpoint_on_interrupt: self.checkpoint_on_term,
+            memory_limit_bytes: self.memory_limit,
         })
     }
 }
@@ -128,6 +133,9 @@ enum Command {
         /// Override a key of the pipeline, as `run --set` does (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
+        /// The memory budget, as `run --memory-limit` (default: 80 % of the memory available now).
+        #[arg(long, value_name = "SIZE", value_parser = volcano_run::parse_memory_limit)]
+        memory_limit: Option<u64>,
     },
     /// Print the stage graph in Graphviz DOT.
     Graph { file: PathBuf },
@@ -293,9 +301,9 @@ fn real_main() -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Check { file, sets } => {
+        Command::Check { file, sets, memory_limit } => {
             let input = settings_applied(&PipelineInput::File(file.clone()), &sets)?;
-            let (p, _) = volcano_run::build(&input, None)?;
+            let (p, _) = volcano_run::build_within(&input, None, memory_limit)?;
             println!("{}: ok", file.display());
             print!("{}", volcano_run::describe(&p));
             Ok(ExitCode::SUCCESS)

@@ -342,3 +342,59 @@ fn a_failed_frame_write_leaves_no_temporary_file() {
     assert!(e.to_string().contains("00001.png"), "{e}");
     assert!(!dir.join("00001.tmp").exists(), "the temporary file is removed");
 }
+
+fn build_within(
+    text: &str,
+    limit: Option<u64>,
+) -> Result<volcano_core::Pipeline, volcano_io::pipeline_file::PipelineFileError> {
+    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
+    volcano_run::build_within(&input, Some(1), limit).map(|(p, _)| p)
+}
+
+/// Budgets before allocating: a spacing that would make hundreds of GiB (the dam break at 2e-4 m made `check`
+/// allocate 16 GB and be OOM-killed), one beyond the u32 particle ids (1e-5 m aborted on a 128 TB allocation),
+/// one beyond f32 positions (1e-30 m panicked) and an emitter with a 100 m nozzle are refused before anything is
+/// allocated, naming the block or stage, the estimate and the budget.
+#[test]
+fn runs_beyond_the_memory_budget_are_refused_before_allocating() {
+    let dam = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml")).expect("read");
+    let gib = 1u64 << 30;
+    let e = build_within(&dam.replace("spacing_m = 0.01", "spacing_m = 2e-4"), Some(16 * gib)).expect_err("refused");
+    let m = e.to_string();
+    assert!(
+        matches!(e.kind, ErrorKind::Memory { .. }) && m.contains("over the memory budget of about 16.00 GiB"),
+        "{m}"
+    );
+    assert!(m.starts_with("test.toml:") && m.contains("--memory-limit"), "{m}");
+    let e = build_within(&dam.replace("spacing_m = 0.01", "spacing_m = 1e-5"), Some(u64::MAX)).expect_err("ids");
+    let m = e.to_string();
+    assert!(m.contains("block 0") && m.contains("2^32 particle ids"), "{m}");
+    assert_eq!(e.line, line_of(&dam, "[[block]]"), "{m}");
+    let e = build_within(&dam.replace("spacing_m = 0.01", "spacing_m = 1e-30"), None).expect_err("f32");
+    assert!(matches!(e.kind, ErrorKind::OutOfRange { .. }) && e.to_string().contains("spacing_m"), "{e}");
+    // The dam break itself fits in 1 GiB.
+    build_within(&dam, Some(gib)).expect("the dam break fits");
+
+    let eruption = std::fs::read_to_string(common::repo().join("pipelines/eruption_small.toml")).expect("read");
+    let wide = eruption.replace("radius_m = 0.1\nspeed_m_s = 1.5", "radius_m = 100.0\nspeed_m_s = 1.5");
+    assert_ne!(wide, eruption);
+    let e = build_within(&wide, Some(16 * gib)).expect_err("a 100 m nozzle");
+    let m = e.to_string();
+    assert!(m.contains("stage `emitter`") && m.contains("can emit"), "{m}");
+    assert_eq!(e.line, line_of(&wide, "type = \"emitter\"") - 1, "{m}");
+}
+
+/// The smoke emitter is bounded by `max_smoke` at run time whatever its rate (4e9 per second grew to 4 GB).
+#[test]
+fn the_smoke_emitter_stays_within_its_cap_at_any_rate() {
+    let eruption = std::fs::read_to_string(common::repo().join("pipelines/eruption_small.toml")).expect("read");
+    let text = eruption.replace("rate_hz = 2.0", "rate_hz = 4e9").replace("max_smoke = 20000", "max_smoke = 500");
+    assert!(text.contains("rate_hz = 4e9") && text.contains("max_smoke = 500"));
+    let mut p = build_within(&text, Some(1 << 30)).expect("builds");
+    assert!(p.memory_estimate().peak[volcano_core::Phase::Smoke.index()] <= 500);
+    for _ in 0..60 {
+        p.step().expect("step");
+        assert!(p.store().phase(volcano_core::Phase::Smoke).len() <= 500);
+    }
+    assert!(!p.store().phase(volcano_core::Phase::Smoke).is_empty(), "the emitter ran");
+}

@@ -20,6 +20,9 @@ pub trait Block: std::fmt::Debug + Send + Sync {
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem>;
     /// Appends its particles to the store (columns of [`Block::initialises`] are allocated by the caller).
     fn generate(&self, scene: &SceneConfig, store: &mut ParticleStore) -> Result<std::ops::Range<usize>, StoreError>;
+    /// How many particles [`Block::generate`] makes at most, computed without allocating (f64: a hostile spacing
+    /// must give a large number, not an overflow), so that the memory budget is checked before anything is.
+    fn max_particles(&self, scene: &SceneConfig) -> f64;
     /// The region the block fills with fluid (for overlap checks), if it is a fluid block.
     fn fluid_region(&self) -> Option<Aabb> {
         None
@@ -31,6 +34,11 @@ fn zero3() -> [f32; 3] {
 }
 fn two() -> u32 {
     2
+}
+
+/// [`lattice_count`] as f64, without the cast to usize (which saturates or overflows a product).
+fn lattice_count_f64(len: f32, spacing: f32) -> f64 {
+    (f64::from(len) / f64::from(spacing) + 1e-4).floor().max(0.0)
 }
 
 /// Number of lattice points that fit in `[0, len]` at `spacing`, sampled at cell centres.
@@ -148,6 +156,10 @@ impl Block for FluidBox {
         Ok(range)
     }
 
+    fn max_particles(&self, scene: &SceneConfig) -> f64 {
+        (0..3).map(|a| lattice_count_f64(self.max_m[a] - self.min_m[a], scene.spacing_m)).product()
+    }
+
     fn fluid_region(&self) -> Option<Aabb> {
         Some(Aabb { min: self.min_m.into(), max: self.max_m.into() })
     }
@@ -256,6 +268,12 @@ impl Block for BoundaryBox {
         }
         push_boundary(store, &pts, self.temperature_k)
     }
+
+    fn max_particles(&self, scene: &SceneConfig) -> f64 {
+        let n = [0, 1, 2].map(|a| lattice_count_f64(self.max_m[a] - self.min_m[a], scene.spacing_m));
+        let l = 2.0 * f64::from(self.layers);
+        n.iter().map(|k| k + l).product::<f64>() - n.iter().product::<f64>()
+    }
 }
 
 /// A square patch of a plane sampled with boundary particles, `layers` deep behind the plane, normal pointing
@@ -318,6 +336,10 @@ impl Block for BoundaryPlane {
             }
         }
         push_boundary(store, &pts, self.temperature_k)
+    }
+
+    fn max_particles(&self, scene: &SceneConfig) -> f64 {
+        lattice_count_f64(self.size_m, scene.spacing_m).powi(2) * f64::from(self.layers)
     }
 }
 
@@ -484,6 +506,24 @@ impl Block for BoundaryHeightfield {
             }
         }
         push_boundary(store, &pts, self.temperature_k)
+    }
+
+    /// Every column holds `layers / n_y + 1` lattice heights at most; `1 / n_y` is bounded by the steepest
+    /// slope, sampled on a coarse grid (64 x 64 columns) of the patch with a margin of 2.
+    fn max_particles(&self, scene: &SceneConfig) -> f64 {
+        let s = scene.spacing_m;
+        let columns =
+            lattice_count_f64(self.max_m[0] - self.min_m[0], s) * lattice_count_f64(self.max_m[1] - self.min_m[1], s);
+        let steepest = (0..64)
+            .flat_map(|i| (0..64).map(move |k| (i, k)))
+            .map(|(i, k)| {
+                let x = self.min_m[0] + (self.max_m[0] - self.min_m[0]) * (i as f32 + 0.5) / 64.0;
+                let z = self.min_m[1] + (self.max_m[1] - self.min_m[1]) * (k as f32 + 0.5) / 64.0;
+                let (_, g) = self.height.eval(x, z);
+                f64::from((1.0 + g[0] * g[0] + g[1] * g[1]).sqrt())
+            })
+            .fold(1.0f64, f64::max);
+        columns * (f64::from(self.layers) * 2.0 * steepest + 1.0)
     }
 }
 

@@ -42,6 +42,8 @@ pub enum ErrorKind {
     Schedule(ScheduleError),
     /// Setting up a stage or the store failed.
     Setup { message: String },
+    /// The run's estimated memory exceeds the budget (checked before anything is allocated).
+    Memory { message: String },
 }
 
 impl fmt::Display for ErrorKind {
@@ -71,7 +73,7 @@ impl fmt::Display for ErrorKind {
             ErrorKind::OutOfRange { key, value, message } => write!(f, "`{key}` = {value}: {message}"),
             ErrorKind::OutsideDomain { message } | ErrorKind::Overlap { message } => f.write_str(message),
             ErrorKind::Schedule(e) => write!(f, "{e}"),
-            ErrorKind::Setup { message } => f.write_str(message),
+            ErrorKind::Setup { message } | ErrorKind::Memory { message } => f.write_str(message),
         }
     }
 }
@@ -238,6 +240,14 @@ impl PipelineSource {
             }
             BuildError::Store { stage, source } => self.setup_err(stage, source.to_string()),
             BuildError::Prepare { stage, source } => self.setup_err(stage, source.to_string()),
+            e @ BuildError::Memory { block, stage, .. } => {
+                let kind = ErrorKind::Memory { message: e.to_string() };
+                match (block, stage) {
+                    (Some(i), _) => self.block_err(i, None, kind),
+                    (None, Some(k)) => self.stage_err(k, None, kind),
+                    (None, None) => self.err_at(Some(self.scene.key("spacing_m")), Some("scene".into()), kind),
+                }
+            }
             e @ BuildError::Threads { .. } => self.err_at(
                 Some(self.scene.key("threads")),
                 Some("scene".into()),
@@ -257,8 +267,18 @@ pub struct LoadedPipeline {
 impl LoadedPipeline {
     /// Builds the pipeline; errors are located in the file.
     pub fn build(self, threads: Option<usize>) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+        self.build_within(threads, None)
+    }
+
+    /// [`LoadedPipeline::build`] refused before allocating when the estimated peak memory exceeds
+    /// `limit_bytes` (see [`Pipeline::build_within`]).
+    pub fn build_within(
+        self,
+        threads: Option<usize>,
+        limit_bytes: Option<u64>,
+    ) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
         let LoadedPipeline { spec, source } = self;
-        match Pipeline::build(spec, threads) {
+        match Pipeline::build_within(spec, threads, limit_bytes) {
             Ok(p) => Ok((p, source)),
             Err(e) => Err(source.locate(e)),
         }

@@ -75,6 +75,9 @@ pub struct RunOptions {
     pub checkpoint_every_wall_s: Option<f64>,
     /// Particle snapshots in the log: every how many output frames (0: none) and every how many particles.
     pub snapshots: volcano_io::run_log::Snapshots,
+    /// Refuse the run before allocating when its estimated peak memory exceeds this many bytes (`None`: the
+    /// default budget, [`default_memory_limit`]; `Some(u64::MAX)`: none).
+    pub memory_limit_bytes: Option<u64>,
     /// Also write a checkpoint of the last state when the run is interrupted (`--checkpoint-on-term`: a batch
     /// job's SIGTERM before its time limit), resumable like any other.
     pub checkpoint_on_interrupt: bool,
@@ -173,9 +176,57 @@ pub fn with_settings(input: &PipelineInput, settings: &[(String, toml::Value)]) 
     Ok(PipelineInput::Text { name: format!("{file} [{}]", c.label), text: c.text })
 }
 
-/// Builds a pipeline from its input (for `check`, `graph` and tests).
+/// Builds a pipeline from its input (for `check`, `graph` and tests), within the default memory budget.
 pub fn build(input: &PipelineInput, threads: Option<usize>) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
-    input.load()?.build(threads)
+    build_within(input, threads, None)
+}
+
+/// [`build`] within a memory budget (`None`: [`default_memory_limit`]): refused, naming the largest block or
+/// stage, before anything is allocated when the estimated peak exceeds it.
+pub fn build_within(
+    input: &PipelineInput,
+    threads: Option<usize>,
+    limit_bytes: Option<u64>,
+) -> Result<(Pipeline, PipelineSource), PipelineFileError> {
+    input.load()?.build_within(threads, limit_bytes.or_else(default_memory_limit))
+}
+
+/// The default memory budget: 80 % of the memory the machine has available now (`MemAvailable` of
+/// /proc/meminfo), so a mistyped spacing is refused instead of taking the machine down; `None` where the
+/// machine does not say.
+pub fn default_memory_limit() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib: u64 = text
+        .lines()
+        .find_map(|l| l.strip_prefix("MemAvailable:"))?
+        .trim()
+        .trim_end_matches("kB")
+        .trim()
+        .parse()
+        .ok()?;
+    Some(kib.saturating_mul(1024) / 10 * 8)
+}
+
+/// `--memory-limit`: bytes with an optional unit (`512M`, `8G`, `2.5GiB`, `1T`; powers of 1024), or `off`.
+pub fn parse_memory_limit(text: &str) -> Result<u64, String> {
+    let t = text.trim();
+    if t.eq_ignore_ascii_case("off") || t.eq_ignore_ascii_case("none") {
+        return Ok(u64::MAX);
+    }
+    let lower = t.to_ascii_lowercase();
+    let digits = lower.trim_end_matches(|c: char| c.is_ascii_alphabetic());
+    let scale = match lower[digits.len()..].trim_end_matches('b').trim_end_matches('i') {
+        "" => 1.0,
+        "k" => 1024.0,
+        "m" => 1024.0f64.powi(2),
+        "g" => 1024.0f64.powi(3),
+        "t" => 1024.0f64.powi(4),
+        _ => return Err(format!("--memory-limit {text}: expected bytes with an optional unit (512M, 8G) or `off`")),
+    };
+    match digits.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() && v > 0.0 => Ok((v * scale).min(u64::MAX as f64) as u64),
+        _ => Err(format!("--memory-limit {text}: expected a positive size (512M, 8G) or `off`")),
+    }
 }
 
 /// Runs a pipeline to its end time, writing `run.mcap`, the frame files and the checkpoints into the output folder.
@@ -190,7 +241,7 @@ pub fn run_with(
     interrupt: &Interrupt,
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
-    let (pipeline, source) = build(input, opts.threads)?;
+    let (pipeline, source) = build_within(input, opts.threads, opts.memory_limit_bytes)?;
     drive(pipeline, &source, opts, interrupt, None, extra)
 }
 
@@ -211,7 +262,7 @@ pub fn resume_with(
 ) -> Result<RunOutcome, RunFailure> {
     let c = volcano_io::read_checkpoint(checkpoint)?;
     let input = PipelineInput::Text { name: c.meta.pipeline_file.clone(), text: c.meta.pipeline_text.clone() };
-    let (mut pipeline, source) = build(&input, opts.threads.or(Some(c.meta.threads)))?;
+    let (mut pipeline, source) = build_within(&input, opts.threads.or(Some(c.meta.threads)), opts.memory_limit_bytes)?;
     let restore_err = |message: String| RunFailure::Restore { path: checkpoint.to_path_buf(), message };
     pipeline.restore(c.state, c.phases).map_err(|e| restore_err(e.to_string()))?;
     let hash = pipeline.state_hash();

@@ -17,6 +17,85 @@ use crate::schedule::{self, StageNode};
 use crate::stage::{Mode, Resources, Stage, Target};
 use crate::store::{Changes, ParticleStore};
 
+/// The run's estimated peak memory before anything is allocated (the blocks' particle counts from
+/// [`Block::max_particles`], the columns the blocks and stages declare, every stage's estimate), refused over
+/// `limit_bytes`. Particle counts beyond the u32 ids are refused whatever the budget.
+fn check_budget(
+    scene: &SceneConfig,
+    blocks: &[Box<dyn Block>],
+    stages: &[super::StageEntry],
+    limit_bytes: Option<u64>,
+) -> Result<(), BuildError> {
+    let mut counts = [0.0f64; 3];
+    let mut block_bytes: Vec<(usize, f64)> = Vec::new();
+    let mut defs: [std::collections::BTreeMap<&str, crate::attr::AttrKind>; 3] = Default::default();
+    for b in blocks {
+        let (ph, d) = b.initialises();
+        defs[ph.index()].extend(d.iter().map(|d| (d.name, d.kind)));
+    }
+    for s in stages {
+        for a in s.stage.accesses() {
+            if let Target::Attr { phase, attr } = a.target {
+                defs[phase.index()].insert(attr.name, attr.kind);
+            }
+        }
+    }
+    let per_particle =
+        Phase::ALL.map(|ph| 4 + defs[ph.index()].values().map(|&k| crate::memory::kind_bytes(k)).sum::<u64>());
+    for (index, b) in blocks.iter().enumerate() {
+        let ph = b.initialises().0;
+        let n = b.max_particles(scene);
+        counts[ph.index()] += n;
+        block_bytes.push((index, n * per_particle[ph.index()] as f64));
+    }
+    let ids = f64::from(u32::MAX);
+    let limit = limit_bytes.unwrap_or(u64::MAX);
+    let largest_block = block_bytes.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
+    let too_many = counts.iter().any(|&c| c >= ids || c.is_nan());
+    let particles = counts.map(|c| c.min(ids) as u64);
+    let est = super::estimate(
+        scene,
+        &stages.iter().collect::<Vec<_>>(),
+        particles,
+        per_particle,
+        (scene.domain().max - scene.domain().min).to_array(),
+    );
+    let bytes = if too_many { u64::MAX } else { est.peak_bytes() };
+    if bytes <= limit && !too_many {
+        return Ok(());
+    }
+    // The cause: the particle source (a block, or a stage that emits) whose particles take the most bytes; the
+    // stages' lists and solves grow with those particles.
+    let emitted = stages
+        .iter()
+        .enumerate()
+        .filter_map(|(k, s)| {
+            s.stage.max_inserted(scene).map(|(ph, n)| (k, ph, n as f64 * per_particle[ph.index()] as f64))
+        })
+        .max_by(|a, b| a.2.total_cmp(&b.2));
+    let gib = |b: f64| b / f64::from(1u32 << 30);
+    let (source, block, stage) = match (largest_block, emitted) {
+        (Some((i, b)), e) if e.is_none_or(|e| e.2 <= b) => {
+            let ph = blocks[i].initialises().0;
+            let n = b / per_particle[ph.index()] as f64;
+            (format!("block {i} makes {n:.3e} {ph} particles, {:.2} GiB of columns", gib(b)), Some(i), None)
+        }
+        (_, Some((k, ph, b))) => {
+            let n = b / per_particle[ph.index()] as f64;
+            let what =
+                format!("stage `{}` can emit {n:.3e} {ph} particles, {:.2} GiB of columns", stages[k].name, gib(b));
+            (what, None, Some(k))
+        }
+        _ => ("the scene's particles".into(), None, None),
+    };
+    let largest = match est.items.iter().max_by_key(|i| i.bytes) {
+        Some(i) if !too_many => format!("{source}; the largest item: {} {:.2} GiB", i.what, gib(i.bytes as f64)),
+        _ => source,
+    };
+    let largest = if too_many { format!("{largest}; more than the 2^32 particle ids of a phase") } else { largest };
+    Err(BuildError::Memory { estimate_bytes: bytes, limit_bytes: limit, largest, block, stage })
+}
+
 /// Stage types (from their registered examples) that write or accumulate `target`.
 pub fn providers_of(target: &Target) -> Vec<String> {
     crate::stage::stage_infos()
@@ -39,6 +118,16 @@ impl Pipeline {
     /// Validates the spec, generates the initial particles, builds the schedule, allocates columns and
     /// prepares every stage. `threads` overrides `scene.threads` when given.
     pub fn build(spec: PipelineSpec, threads: Option<usize>) -> Result<Self, BuildError> {
+        Self::build_within(spec, threads, None)
+    }
+
+    /// [`Pipeline::build`] that first estimates the run's peak memory from the blocks' and emitters' particle
+    /// counts, without allocating them, and refuses with [`BuildError::Memory`] when it exceeds `limit_bytes`.
+    pub fn build_within(
+        spec: PipelineSpec,
+        threads: Option<usize>,
+        limit_bytes: Option<u64>,
+    ) -> Result<Self, BuildError> {
         let PipelineSpec { scene, blocks, stages } = spec;
         if let Some(p) = scene.validate().into_iter().next() {
             return Err(BuildError::Scene(p));
@@ -53,6 +142,8 @@ impl Pipeline {
                 return Err(BuildError::StageParam { stage: s.name.clone(), index, problem });
             }
         }
+
+        check_budget(&scene, &blocks, &stages, limit_bytes)?;
 
         // Initial particles.
         let mut store = ParticleStore::new();

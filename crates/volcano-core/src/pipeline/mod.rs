@@ -75,6 +75,22 @@ pub enum BuildError {
     Prepare { stage: String, source: StageError },
     #[error("cannot start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
+    /// The estimate before anything is allocated exceeds the budget; `block` or `stage` (indices) is the
+    /// largest contributor.
+    #[error(
+        "the run would need {}, over the memory budget of {} ({largest}); use a coarser scene.spacing_m or smaller blocks and emitters, or raise the budget with --memory-limit",
+        gib_text(*.estimate_bytes), gib_text(*.limit_bytes)
+    )]
+    Memory { estimate_bytes: u64, limit_bytes: u64, largest: String, block: Option<usize>, stage: Option<usize> },
+}
+
+/// `about 3.12 GiB`, or what u64::MAX stands for (a count beyond any machine).
+fn gib_text(bytes: u64) -> String {
+    if bytes == u64::MAX {
+        "more than any machine has".into()
+    } else {
+        format!("about {:.2} GiB", bytes as f64 / 1073741824.0)
+    }
 }
 
 /// Why a run stopped early.
@@ -233,6 +249,43 @@ impl Fnv {
     }
 }
 
+/// The estimate of a run of `stages` that starts with `particles` per phase of `per_particle` bytes each (ids
+/// and columns) and a boundary spanning `boundary_extent`: the peak counts add what every emitter can insert.
+/// The built pipeline's [`Pipeline::memory_estimate`] and the budget checked before a build allocates use it.
+pub(crate) fn estimate(
+    scene: &SceneConfig,
+    stages: &[&StageEntry],
+    particles: [u64; 3],
+    per_particle: [u64; 3],
+    boundary_extent: [f32; 3],
+) -> crate::memory::MemoryEstimate {
+    use crate::memory::{MemoryInputs, MemoryItem};
+    let mut peak = particles;
+    for s in stages {
+        if let Some((ph, n)) = s.stage.max_inserted(scene) {
+            peak[ph.index()] = peak[ph.index()].saturating_add(n);
+        }
+    }
+    let full = crate::kernel::lattice_neighbourhood(scene.support_m(), scene.spacing_m).len() as u64;
+    let inputs = MemoryInputs { scene, peak, full_neighbourhood: full, boundary_extent };
+    let mut items: Vec<MemoryItem> = Phase::ALL
+        .iter()
+        .filter(|&&ph| peak[ph.index()] > 0)
+        .map(|&ph| MemoryItem {
+            what: format!("{} columns", ph.name()),
+            bytes: per_particle[ph.index()].saturating_mul(peak[ph.index()]),
+            resident: true,
+        })
+        .collect();
+    for s in stages {
+        items.extend(s.stage.memory(&inputs).into_iter().map(|mut i| {
+            i.what = format!("{} {}", s.name, i.what);
+            i
+        }));
+    }
+    crate::memory::MemoryEstimate { peak, items }
+}
+
 /// FNV-1a, to derive each stage's random stream from the seed and its name.
 fn name_hash(name: &str) -> u64 {
     let mut h = Fnv(0xcbf2_9ce4_8422_2325);
@@ -291,14 +344,6 @@ impl Pipeline {
     /// The estimated peak memory of the run (see [`crate::memory`]): the store's columns at the peak counts
     /// (the particles now plus what every emitter can add) and each stage's own estimate.
     pub fn memory_estimate(&self) -> crate::memory::MemoryEstimate {
-        use crate::memory::{MemoryInputs, MemoryItem};
-        let mut peak = Phase::ALL.map(|ph| self.store.phase(ph).len() as u64);
-        for s in &self.slots {
-            if let Some((ph, n)) = s.entry.stage.max_inserted(&self.scene) {
-                peak[ph.index()] = peak[ph.index()].saturating_add(n);
-            }
-        }
-        let full = crate::kernel::lattice_neighbourhood(self.scene.support_m(), self.scene.spacing_m).len() as u64;
         let boundary_extent =
             self.store.phase(Phase::Boundary).vec3(attrs::POSITION.name).ok().filter(|x| !x.is_empty()).map_or(
                 [0.0; 3],
@@ -310,24 +355,12 @@ impl Pipeline {
                     (hi - lo).to_array()
                 },
             );
-        let inputs = MemoryInputs { scene: &self.scene, peak, full_neighbourhood: full, boundary_extent };
-        let mut items: Vec<MemoryItem> = Phase::ALL
-            .iter()
-            .filter(|&&ph| peak[ph.index()] > 0)
-            .map(|&ph| {
-                // Ids (u32) and every allocated column.
-                let per: u64 =
-                    4 + self.store.phase(ph).defs().iter().map(|d| crate::memory::kind_bytes(d.kind)).sum::<u64>();
-                MemoryItem { what: format!("{} columns", ph.name()), bytes: per * peak[ph.index()], resident: true }
-            })
-            .collect();
-        for s in &self.slots {
-            items.extend(s.entry.stage.memory(&inputs).into_iter().map(|mut i| {
-                i.what = format!("{} {}", s.entry.name, i.what);
-                i
-            }));
-        }
-        crate::memory::MemoryEstimate { peak, items }
+        let particles = Phase::ALL.map(|ph| self.store.phase(ph).len() as u64);
+        // Ids (u32) and every allocated column.
+        let per_particle = Phase::ALL
+            .map(|ph| 4 + self.store.phase(ph).defs().iter().map(|d| crate::memory::kind_bytes(d.kind)).sum::<u64>());
+        let entries: Vec<&StageEntry> = self.stages().collect();
+        estimate(&self.scene, &entries, particles, per_particle, boundary_extent)
     }
 
     /// True once the simulated time has reached the scene's end time.
