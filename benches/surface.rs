@@ -14,10 +14,10 @@ fn surface(c: &mut Criterion) {
         g.sample_size(10);
         let with_t = SurfaceInput { positions: &x, temperature_k: Some(&t), solid: None };
         let without = SurfaceInput { positions: &x, temperature_k: None, solid: None };
-        let m = reconstruct(&with_t, &params);
+        let m = reconstruct(&with_t, &params).expect("extent");
         eprintln!("surface_{label}: {} particles -> {} triangles", x.len(), m.triangles.len());
-        g.bench_function("with_temperature", |b| b.iter(|| reconstruct(&with_t, &params)));
-        g.bench_function("without_temperature", |b| b.iter(|| reconstruct(&without, &params)));
+        g.bench_function("with_temperature", |b| b.iter(|| reconstruct(&with_t, &params).expect("extent")));
+        g.bench_function("without_temperature", |b| b.iter(|| reconstruct(&without, &params).expect("extent")));
         g.finish();
     }
 }

@@ -398,3 +398,47 @@ fn the_smoke_emitter_stays_within_its_cap_at_any_rate() {
     }
     assert!(!p.store().phase(volcano_core::Phase::Smoke).is_empty(), "the emitter ran");
 }
+
+/// Far-away or huge coordinates are a named error in the neighbour grid, the surface reconstruction and
+/// `volcano surface` (a PLY vertex at 1e30 m panicked with a clamp of min > max, once per thread).
+#[test]
+fn far_away_coordinates_are_named_errors_not_panics() {
+    use glam::Vec3A;
+    use volcano_stages::surface::marching_cubes::{SurfaceInput, SurfaceParams, reconstruct};
+    let sets = [
+        vec![Vec3A::ZERO, Vec3A::new(0.01, 0.0, 0.0), Vec3A::new(1e30, 0.0, 0.0)],
+        vec![Vec3A::ZERO, Vec3A::splat(3e38), Vec3A::splat(-3e38)],
+    ];
+    let everywhere = volcano_core::scene::Aabb { min: Vec3A::splat(f32::MIN), max: Vec3A::splat(f32::MAX) };
+    let params = SurfaceParams {
+        particle_radius_m: 0.005,
+        smoothing_length_radii: 2.0,
+        cube_size_radii: 0.5,
+        iso_threshold: 0.6,
+    };
+    for x in &sets {
+        let e = volcano_core::neighbors::Grid::build(x, None, &everywhere, 0.02).expect_err("too far apart");
+        assert!(e.to_string().contains("cells"), "{e}");
+        let input = SurfaceInput { positions: x, temperature_k: None, solid: None };
+        let e = reconstruct(&input, &params).expect_err("too far apart");
+        assert!(e.to_string().contains("too far apart"), "{e}");
+    }
+    let dir = temp_dir("far-ply");
+    let ply = dir.join("far.ply");
+    std::fs::write(
+        &ply,
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\nend_header\n0 0 0\n0.01 0 0\n1e30 0 0\n",
+    )
+    .expect("write");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_volcano"))
+        .args(["surface"])
+        .arg(&ply)
+        .args(["--particle-radius", "0.005", "--out"])
+        .arg(dir.join("mesh.ply"))
+        .output()
+        .expect("run");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("far.ply") && err.contains("too far apart") && !err.contains("panicked"), "{err}");
+    assert!(!dir.join("mesh.ply").exists());
+}

@@ -80,7 +80,7 @@ fn sphere_mesh_is_closed_manifold_with_the_particle_volume() {
     // Off the grid's alignment on purpose.
     let x = sphere(Vec3A::new(0.013, -0.021, 0.007), 10.0 * s, s);
     let params = SurfaceParams::with_radius(0.5 * s);
-    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params);
+    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params).expect("extent");
     assert!(m.triangles.len() > 1000);
     let euler = check_closed_manifold(&m);
     assert_eq!(euler, 2, "one closed surface of genus 0");
@@ -112,7 +112,8 @@ fn sphere_topology_holds_wherever_it_sits_on_the_grid() {
     {
         let x = sphere(*c, 6.5 * s, s);
         let params = SurfaceParams::with_radius(0.5 * s);
-        let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params);
+        let m =
+            reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params).expect("extent");
         assert_eq!(check_closed_manifold(&m), 2, "offset {k}");
         let (vol, _) = volume_area(&m);
         let v_particles = x.len() as f64 * f64::from(s).powi(3);
@@ -141,7 +142,8 @@ fn vertex_temperatures_follow_a_gradient() {
     // The half with x above the middle is solid.
     let solid: Vec<bool> = x.iter().map(|p| p.x > 0.5 * (n - 1) as f32 * s).collect();
     let params = SurfaceParams::with_radius(0.5 * s);
-    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: Some(&t), solid: Some(&solid) }, &params);
+    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: Some(&t), solid: Some(&solid) }, &params)
+        .expect("extent");
     assert_eq!(check_closed_manifold(&m), 2);
     let (mut worst_side, mut worst_end) = (0.0f32, 0.0f32);
     for (v, p) in m.positions.iter().enumerate() {
@@ -188,7 +190,7 @@ fn a_bubble_deep_in_the_fluid_keeps_its_surface() {
         }
     }
     let params = SurfaceParams::with_radius(0.5 * s);
-    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params);
+    let m = reconstruct(&SurfaceInput { positions: &x, temperature_k: None, solid: None }, &params).expect("extent");
     assert_eq!(check_closed_manifold(&m), 4, "two closed surfaces of genus 0: the cube's and the bubble's");
     let cv = Vec3::from(c);
     let inner: Vec<usize> = (0..m.positions.len()).filter(|&v| m.positions[v].distance(cv) < 2.0 * rb).collect();

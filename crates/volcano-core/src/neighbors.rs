@@ -21,7 +21,7 @@ pub enum NeighborError {
     #[error("particle at row {index} is at {position:?} m, outside the domain {min:?}..{max:?} m")]
     OutsideDomain { index: usize, position: [f32; 3], min: [f32; 3], max: [f32; 3] },
     #[error(
-        "the grid would need {cells} cells (cell {cell_m} m over {extent:?} m); raise the spacing or shrink the domain"
+        "the grid would need {cells} cells (cell {cell_m} m over {extent:?} m: particles that far apart); raise the spacing or shrink the domain"
     )]
     TooManyCells { cells: u64, cell_m: f32, extent: [f32; 3] },
 }
@@ -180,7 +180,8 @@ impl Grid {
         // differently, and a mismatch put particles past the cell array).
         let dims_for = |c: f32| {
             let inv = 1.0 / c;
-            [0, 1, 2].map(|a| (ext[a] * inv).floor() as u64 + 1)
+            // Saturating: particles 1e30 m apart give u64::MAX cells (refused below), not a wrapped 0.
+            [0, 1, 2].map(|a| ((ext[a] * inv).floor() as u64).saturating_add(1))
         };
         let count_cells = |c: f32| dims_for(c).iter().fold(1u64, |a, &d| a.saturating_mul(d));
         let n_in = positions.len() as u64;
@@ -199,9 +200,9 @@ impl Grid {
     ) -> Result<Grid, NeighborError> {
         let skipped = |i: usize| skip.is_some_and(|s| s[i]);
         let inv_cell = 1.0 / cell_m;
-        let dims_u = [0, 1, 2].map(|a| (ext[a] * inv_cell).floor() as u64 + 1);
+        let dims_u = [0, 1, 2].map(|a| ((ext[a] * inv_cell).floor() as u64).saturating_add(1));
         let cells = dims_u.iter().fold(1u64, |a, &d| a.saturating_mul(d));
-        if (dense && cells > MAX_CELLS) || dims_u.iter().any(|&d| d > MAX_DIM) {
+        if (dense && cells > MAX_CELLS) || dims_u.iter().any(|&d| d > MAX_DIM) || !ext.is_finite() {
             return Err(NeighborError::TooManyCells { cells, cell_m, extent: ext.to_array() });
         }
         let dims = dims_u.map(|d| d as i32);

@@ -61,6 +61,8 @@ pub enum SurfaceError {
     Threads { threads: usize, message: String },
     #[error(transparent)]
     Write(#[from] volcano_io::frame_files::FrameFileError),
+    #[error("{file}: {source}")]
+    Extent { file: String, source: volcano_stages::surface::marching_cubes::ExtentError },
 }
 
 /// Reads `input`, reconstructs its surface with `params` on `threads` (all cores when None) and writes the mesh
@@ -86,16 +88,18 @@ pub fn surface_file(
         .build()
         .map_err(|e| SurfaceError::Threads { threads: threads.unwrap_or(0), message: e.to_string() })?;
     let t1 = Instant::now();
-    let mut mesh = pool.install(|| {
-        reconstruct(
-            &SurfaceInput {
-                positions: &points.positions,
-                temperature_k: temperature.map(Vec::as_slice),
-                solid: solid.as_deref(),
-            },
-            params,
-        )
-    });
+    let mut mesh = pool
+        .install(|| {
+            reconstruct(
+                &SurfaceInput {
+                    positions: &points.positions,
+                    temperature_k: temperature.map(Vec::as_slice),
+                    solid: solid.as_deref(),
+                },
+                params,
+            )
+        })
+        .map_err(|source| SurfaceError::Extent { file: input.display().to_string(), source })?;
     mesh.color_by(&ColorMap::lava());
     let reconstruct_s = t1.elapsed().as_secs_f64();
     let t2 = Instant::now();

@@ -401,10 +401,10 @@ struct McGrid {
 
 /// Reconstructs the surface of `input` (positions, normals, temperature, solid fraction and triangles; colours
 /// are left to the caller). An empty input gives an empty mesh.
-pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Mesh {
+pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Result<Mesh, ExtentError> {
     let x = input.positions;
     if x.is_empty() {
-        return Mesh::default();
+        return Ok(Mesh::default());
     }
     let h = params.support_m();
     let cube = params.cube_m();
@@ -419,7 +419,13 @@ pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Mesh {
     let i0 = ((lo - Vec3A::splat(h)) / cube).floor() - Vec3A::ONE;
     let i1 = ((hi + Vec3A::splat(h)) / cube).ceil() + Vec3A::ONE;
     let origin = i0 * cube;
-    let cells = (i1 - i0).to_array().map(|c| c.max(1.0) as usize);
+    // Block ids are 32 bits and cell indices f32-exact: particles 1e30 m apart (a bad file) are an error.
+    let span = (i1 - i0).to_array();
+    let blocks: f64 = span.iter().map(|&c| (f64::from(c) / B as f64).ceil().max(1.0)).product();
+    if !span.iter().all(|c| c.is_finite() && *c <= MAX_CELLS_PER_AXIS) || blocks > f64::from(u32::MAX) {
+        return Err(ExtentError { lo: lo.to_array(), hi: hi.to_array(), cube_m: cube });
+    }
+    let cells = span.map(|c| c.max(1.0) as usize);
     let grid = McGrid { origin, cube, n: cells.map(|c| c + 1), nb: cells.map(|c| c.div_ceil(B)) };
 
     // (block, particle) pairs for every block a particle's support reaches, sorted by block then particle.
@@ -468,7 +474,21 @@ pub fn reconstruct(input: &SurfaceInput<'_>, params: &SurfaceParams) -> Mesh {
             block_mesh(input, &volume_factor, &grid, h_cells, threshold, block, &pairs[a..b], scratch, table)
         })
         .collect();
-    merge(blocks)
+    Ok(merge(blocks))
+}
+
+/// The most marching-cubes cells along an axis (2^22: cell indices stay exact in f32).
+const MAX_CELLS_PER_AXIS: f32 = 4_194_304.0;
+
+/// Particles spread too far for one marching-cubes grid.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error(
+    "the particles span {lo:?} .. {hi:?} m: too far apart for a surface with {cube_m} m cubes (at most 4194304 a side); a particle far away (a bad coordinate?) or a cube too small"
+)]
+pub struct ExtentError {
+    pub lo: [f32; 3],
+    pub hi: [f32; 3],
+    pub cube_m: f32,
 }
 
 /// Each particle's volume relative to (2 r)^3: rho_0 / rho_j with rho_j the SPH density of the particles

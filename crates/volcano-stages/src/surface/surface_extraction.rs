@@ -133,7 +133,7 @@ impl Stage for SurfaceExtraction {
             None
         };
         let input = SurfaceInput { positions, temperature_k, solid: solid.as_deref() };
-        let mut mesh: Mesh = reconstruct(&input, &params);
+        let mut mesh: Mesh = reconstruct(&input, &params).map_err(|e| StageError::Failed(e.to_string()))?;
         mesh.color_by(&self.color_map);
         let report = StageReport::default()
             .counter("vertices", mesh.positions.len() as f64)
