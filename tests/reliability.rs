@@ -442,3 +442,26 @@ fn far_away_coordinates_are_named_errors_not_panics() {
     assert!(err.contains("far.ply") && err.contains("too far apart") && !err.contains("panicked"), "{err}");
     assert!(!dir.join("mesh.ply").exists());
 }
+
+/// What the fuzzer (`tests/fuzz.rs`) found, pinned: a kernel support of 1e9 spacings hung the build in its
+/// neighbourhood count, an emitter speed of 1e30 m/s wrapped the memory estimate to 0.02 GiB and aborted on a
+/// 1.7 GB allocation, a block at 1e30 K panicked in the viscosity table, and a PLY header announcing 10^14
+/// vertices aborted on its allocation. Each is now a refusal on its line (or of its file).
+#[test]
+fn what_the_fuzzer_found_is_refused() {
+    let read = |f: &str| std::fs::read_to_string(common::repo().join("pipelines").join(f)).expect("read");
+    let cases = [
+        (read("dam_break.toml").replace("support_factor = 2.0", "support_factor = 1e9"), "support_factor"),
+        (read("fountain.toml").replace("speed_m_s = 2.0", "speed_m_s = 1e30"), "2^32 particle ids"),
+        (read("slope_dynamic.toml").replace("temperature_k = 500.0", "temperature_k = 1e30"), "temperature_k"),
+    ];
+    for (text, needle) in cases {
+        let e = build_within(&text, Some(1 << 30)).expect_err("refused");
+        assert!(e.line > 0 && e.to_string().contains(needle), "{e}");
+    }
+    let dir = temp_dir("huge-ply");
+    let ply = dir.join("huge.ply");
+    std::fs::write(&ply, "ply\nformat binary_little_endian 1.0\nelement vertex 99999999999999\nproperty float x\nproperty float y\nproperty float z\nend_header\n\0\0\0\0").expect("write");
+    let e = volcano_io::particle_file::read_ply_points(&ply).expect_err("refused");
+    assert!(e.to_string().contains("huge.ply") && e.to_string().contains("announced"), "{e}");
+}

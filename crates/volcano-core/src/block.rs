@@ -58,12 +58,12 @@ fn check_box(min: [f32; 3], max: [f32; 3], problems: &mut Vec<ParamProblem>) {
 
 fn check_temperature(t: Option<f32>, problems: &mut Vec<ParamProblem>) {
     if let Some(t) = t
-        && !(t.is_finite() && t > 0.0)
+        && !(t > 0.0 && t <= crate::scene::MAX_TEMPERATURE_K)
     {
         problems.push(ParamProblem {
             key: "temperature_k",
             value: t.to_string(),
-            message: "must be a finite temperature > 0 K".into(),
+            message: format!("must be a temperature in (0, {}] K", crate::scene::MAX_TEMPERATURE_K),
         });
     }
 }

@@ -136,9 +136,10 @@ pub const BASE_BYTES: u64 = 16 << 20;
 impl MemoryEstimate {
     /// The estimated peak: the process base, every resident item and the largest scratch.
     pub fn peak_bytes(&self) -> u64 {
-        let resident: u64 = self.items.iter().filter(|i| i.resident).map(|i| i.bytes).sum();
+        // Saturating: a hostile count gives u64::MAX (refused by any budget), not a wrapped small sum.
+        let resident = self.items.iter().filter(|i| i.resident).fold(0u64, |a, i| a.saturating_add(i.bytes));
         let scratch = self.items.iter().filter(|i| !i.resident).map(|i| i.bytes).max().unwrap_or(0);
-        BASE_BYTES + resident + scratch
+        BASE_BYTES.saturating_add(resident).saturating_add(scratch)
     }
 
     /// The largest stage scratch.

@@ -96,6 +96,12 @@ pub struct SceneConfig {
     pub may_lose_all_lava: bool,
 }
 
+/// The hottest temperature a block or emitter may set, K (lava erupts at 1300-1500 K; 10^4 K is plasma).
+pub const MAX_TEMPERATURE_K: f32 = 1e4;
+
+/// The largest kernel support in spacings (2 is the usual 4 particle radii).
+pub const MAX_SUPPORT_FACTOR: f32 = 4.0;
+
 /// The most output frames a scene may ask for (end_time_s / output_every_s): a million frames of statistics
 /// alone fill gigabytes of log.
 pub const MAX_FRAMES: f64 = 1e6;
@@ -143,10 +149,10 @@ impl SceneConfig {
         let pos = |x: f64| x.is_finite() && x > 0.0;
         check(pos(self.spacing_m.into()), "spacing_m", self.spacing_m.to_string(), "must be a finite number > 0");
         check(
-            self.support_factor.is_finite() && self.support_factor >= 1.0,
+            self.support_factor.is_finite() && (1.0..=MAX_SUPPORT_FACTOR).contains(&self.support_factor),
             "support_factor",
             self.support_factor.to_string(),
-            "must be a finite number >= 1",
+            "must be in 1..=4 (spacings): a particle's neighbours grow as its cube, 257 at 4 (1e9 hung the build)",
         );
         check(
             self.end_time_s.is_finite() && self.end_time_s >= 0.0,

@@ -97,17 +97,21 @@ pub fn read_ply_points(path: &Path) -> Result<Points, ParticleFileError> {
     let (Some(ix), Some(iy), Some(iz)) = (col("x"), col("y"), col("z")) else {
         return Err(bad("the vertices need x, y and z properties".into()));
     };
+    // No allocation before the count is checked against the bytes there are (a header announcing 10^14
+    // vertices aborted on its allocation): a binary vertex takes its stride, an ASCII one at least two bytes a
+    // value (a digit and a separator).
+    let stride: usize = props.iter().map(|p| p.1).sum();
+    let body_len = bytes.len() - body_start;
+    let least = if binary { stride } else { 2 * props.len() };
+    if n.checked_mul(least).is_none_or(|need| need > body_len) {
+        return Err(bad(format!(
+            "{n} vertices announced, but the {body_len} bytes after the header hold at most {}",
+            body_len / least.max(1)
+        )));
+    }
     let mut values: Vec<Vec<f32>> = vec![Vec::with_capacity(n); props.len()];
     if binary {
-        let stride: usize = props.iter().map(|p| p.1).sum();
         let body = &bytes[body_start..];
-        if body.len() < n * stride {
-            return Err(bad(format!(
-                "{n} vertices of {stride} bytes need {} bytes, the file has {}",
-                n * stride,
-                body.len()
-            )));
-        }
         for v in 0..n {
             let mut o = v * stride;
             for (k, p) in props.iter().enumerate() {

@@ -60,6 +60,8 @@ fn check_budget(
         per_particle,
         (scene.domain().max - scene.domain().min).to_array(),
     );
+    // An emitter's particles count against the ids too.
+    let too_many = too_many || est.peak.iter().any(|&p| p > u64::from(u32::MAX));
     let bytes = if too_many { u64::MAX } else { est.peak_bytes() };
     if bytes <= limit && !too_many {
         return Ok(());

@@ -249,6 +249,9 @@ impl Fnv {
     }
 }
 
+/// The largest particle count of a phase an estimate works with (2^36, beyond the 2^32 ids a phase can have).
+pub const MAX_ESTIMATED_PARTICLES: u64 = 1 << 36;
+
 /// The estimate of a run of `stages` that starts with `particles` per phase of `per_particle` bytes each (ids
 /// and columns) and a boundary spanning `boundary_extent`: the peak counts add what every emitter can insert.
 /// The built pipeline's [`Pipeline::memory_estimate`] and the budget checked before a build allocates use it.
@@ -266,6 +269,9 @@ pub(crate) fn estimate(
             peak[ph.index()] = peak[ph.index()].saturating_add(n);
         }
     }
+    // Counts beyond the u32 ids are refused anyway; capped here so that no stage's arithmetic (counts times
+    // bytes times neighbours) can overflow and wrap to a small estimate.
+    let peak = peak.map(|p| p.min(MAX_ESTIMATED_PARTICLES));
     let full = crate::kernel::lattice_neighbourhood(scene.support_m(), scene.spacing_m).len() as u64;
     let inputs = MemoryInputs { scene, peak, full_neighbourhood: full, boundary_extent };
     let mut items: Vec<MemoryItem> = Phase::ALL

@@ -124,8 +124,9 @@ impl SeetonTable {
         if u <= 0.0 {
             return self.mu[0];
         }
+        // `u as usize` saturates (1e30 K gives usize::MAX): compare without adding to it.
         let i = u as usize;
-        if i + 1 >= self.mu.len() {
+        if i >= self.mu.len() - 1 {
             let (g, q, y) = self.law;
             return seeton(t, g, q, y).clamp(self.clamp.0, self.clamp.1);
         }
@@ -298,6 +299,14 @@ mod tests {
 
     /// The table agrees with the law (in f64) and its clamp within 1e-5 over its range; beyond it the f32 law
     /// takes over, within 3e-5.
+    #[test]
+    fn the_table_takes_any_temperature() {
+        let table = SeetonTable::new(0.0, 1.5, 0.4, 1e-3, 1e7);
+        for t in [0.0, -1.0, 1e30, f32::MAX, f32::INFINITY] {
+            let _ = table.eval(t);
+        }
+    }
+
     #[test]
     fn table_matches_the_law() {
         for preset in [ViscosityPreset::Basalt, ViscosityPreset::Artistic] {

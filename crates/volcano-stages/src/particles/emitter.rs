@@ -176,7 +176,12 @@ impl Stage for Emitter {
             "every pulse must be [start_s, stop_s] with 0 <= start_s < stop_s",
         );
         if let Some(t) = self.temperature_k {
-            bad(t.is_finite() && t > 0.0, "temperature_k", t.to_string(), "must be a temperature > 0 K");
+            bad(
+                t > 0.0 && t <= volcano_core::scene::MAX_TEMPERATURE_K,
+                "temperature_k",
+                t.to_string(),
+                "must be a temperature in (0, 1e4] K",
+            );
         }
         let c = Vec3A::from_array(self.center_m);
         bad(
