@@ -428,7 +428,7 @@ impl Sink for Progress {
     }
 
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
-        if !self.enabled || !p.has_frame_stages() {
+        if !self.enabled || !p.has_frame_stages() || frame.repeat {
             return Ok(());
         }
         let mut text = String::new();

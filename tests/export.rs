@@ -72,7 +72,7 @@ fn ply_and_vtk_carry_the_logged_particles() {
     match export_frame(&o.log_path, last + 5, Format::Ply, &out) {
         Err(e @ ExportError::NoFrame { .. }) => {
             let msg = e.to_string();
-            assert!(msg.contains("run.mcap") && msg.contains(&format!("frames 0 to {last}")), "{msg}");
+            assert!(msg.contains("run.mcap") && msg.contains(&format!("last frame is {last}")), "{msg}");
         }
         other => panic!("a missing frame must be an error: {other:?}"),
     }

@@ -465,3 +465,70 @@ fn what_the_fuzzer_found_is_refused() {
     let e = volcano_io::particle_file::read_ply_points(&ply).expect_err("refused");
     assert!(e.to_string().contains("huge.ply") && e.to_string().contains("announced"), "{e}");
 }
+
+/// Requests a stop while output frame `index` is being written (a Ctrl-C during its surface extraction).
+struct StopDuringFrame<'a> {
+    index: u64,
+    interrupt: &'a volcano_core::run::Interrupt,
+}
+
+impl volcano_core::run::Sink for StopDuringFrame<'_> {
+    fn on_frame(
+        &mut self,
+        _p: &volcano_core::Pipeline,
+        frame: &mut volcano_core::run::Frame,
+        _events: &mut Vec<volcano_core::run::Event>,
+    ) -> Result<(), volcano_core::run::SinkError> {
+        if frame.index == self.index && frame.cause == volcano_core::run::FrameCause::Output {
+            self.interrupt.request("SIGINT (Ctrl-C)");
+        }
+        Ok(())
+    }
+}
+
+/// A stop during an output frame writes that frame once (not again as the interrupt's frame), its checkpoint
+/// resumes to the uninterrupted state, and frame N of the resumed run's log is frame N of the uninterrupted
+/// one, in the log and through `export --frame N`.
+#[test]
+fn a_stop_during_a_frame_writes_it_once_and_frame_numbers_hold_across_a_resume() {
+    let dir = temp_dir("stop-during-frame");
+    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.1");
+    let input = PipelineInput::Text { name: "dam.toml".into(), text };
+    let opts = |out: &str, on_interrupt| RunOptions {
+        out_dir: dir.join(out),
+        threads: Some(2),
+        checkpoint_on_interrupt: on_interrupt,
+        ..Default::default()
+    };
+    let none = volcano_core::run::Interrupt::new();
+    let whole = volcano_run::run(&input, &opts("whole", false), &none).expect("uninterrupted");
+    let interrupt = volcano_core::run::Interrupt::new();
+    let mut stop = StopDuringFrame { index: 2, interrupt: &interrupt };
+    volcano_run::run_with(&input, &opts("stopped", true), &interrupt, &mut [&mut stop]).expect_err("stopped");
+    let stats = |run: &str| -> Vec<serde_json::Value> {
+        volcano_io::read_json(&dir.join(run).join("run.mcap"), volcano_io::run_log::TOPIC_STATS).expect("stats")
+    };
+    let frames: Vec<u64> = stats("stopped").iter().filter_map(|f| f["frame"].as_u64()).collect();
+    assert_eq!(frames, [0, 1, 2], "frame 2 once, no repeat of its state");
+    let ckpt = std::fs::read_dir(dir.join("stopped/checkpoints")).expect("dir").flatten().next().expect("ckpt").path();
+    let resumed = volcano_run::resume(&ckpt, &opts("resumed", false), &none).expect("resume");
+    assert_eq!(resumed.state_hash, whole.state_hash);
+    let (a, b) = (stats("whole"), stats("resumed"));
+    assert_eq!(b.first().and_then(|f| f["frame"].as_u64()), Some(2), "the resumed log starts at frame 2");
+    for f in &b {
+        let n = f["frame"].as_u64().expect("n") as usize;
+        assert_eq!(f["time_s"], a[n]["time_s"], "frame {n}");
+    }
+    let n = a.len() - 2;
+    let export = |run: &str| {
+        let out = dir.join(format!("export-{run}"));
+        let files =
+            volcano_io::export::export_frame(&dir.join(run).join("run.mcap"), n, volcano_io::export::Format::Ply, &out)
+                .expect("export");
+        files.iter().map(|f| std::fs::read(f).expect("read")).collect::<Vec<_>>()
+    };
+    assert_eq!(export("whole"), export("resumed"), "export --frame {n} of either log");
+}

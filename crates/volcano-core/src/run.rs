@@ -129,6 +129,9 @@ pub struct Frame {
     pub record: Option<FrameRecord>,
     pub stats: SceneStats,
     pub row: FrameRow,
+    /// An interrupt frame with no step since the last frame: the same state again. The frame stages did not run;
+    /// sinks that write the state skip it (a checkpoint sink still takes it).
+    pub repeat: bool,
 }
 
 /// A sink's failure: it ends the run (after every sink was told and closed).
@@ -373,10 +376,13 @@ impl Run<'_, '_> {
             }
         };
         let mut steps = 0u64;
+        let mut last_frame_step = p.step_index();
         while !p.finished() && opts.max_steps.is_none_or(|m| steps < m) {
             if interrupt.is_requested() {
                 let (step, time_s) = (p.step_index(), p.time_s());
-                self.frame(p, frames, FrameCause::Interrupt, frames, next_k)?;
+                // A stop right after an output frame (a Ctrl-C during its surface) does not write it twice.
+                let repeat = step == last_frame_step;
+                self.frame_as(p, frames, FrameCause::Interrupt, frames, next_k, repeat)?;
                 return Err(RunStop::Interrupted { step, time_s, cause: interrupt.cause().to_string() });
             }
             let next_output = next_k as f64 * every;
@@ -394,6 +400,7 @@ impl Run<'_, '_> {
                     next_k += 1;
                 }
                 self.frame(p, index, FrameCause::Output, frames, next_k)?;
+                last_frame_step = p.step_index();
             }
         }
         let mut events = Vec::new();
@@ -425,10 +432,23 @@ impl Run<'_, '_> {
         frames_written: u64,
         next_frame: u64,
     ) -> Result<(), RunStop> {
-        let record = if p.has_frame_stages() { Some(caught(p, "(frame)", Pipeline::frame)?) } else { None };
+        self.frame_as(p, index, cause, frames_written, next_frame, false)
+    }
+
+    /// [`Run::frame`]; a `repeat` frame (the last frame's state again) runs no frame stage.
+    fn frame_as(
+        &mut self,
+        p: &mut Pipeline,
+        index: u64,
+        cause: FrameCause,
+        frames_written: u64,
+        next_frame: u64,
+        repeat: bool,
+    ) -> Result<(), RunStop> {
+        let record = if p.has_frame_stages() && !repeat { Some(caught(p, "(frame)", Pipeline::frame)?) } else { None };
         let stats = p.stats().map_err(|source| RunStop::Run { source, step: p.step_index() })?;
         let row = self.book.row(p, index, &stats, record.as_ref());
-        let mut frame = Frame { index, cause, frames_written, next_frame, record, stats, row };
+        let mut frame = Frame { index, cause, frames_written, next_frame, record, stats, row, repeat };
         let mut events = Vec::new();
         for s in self.sinks.iter_mut() {
             s.on_frame(p, &mut frame, &mut events).map_err(RunStop::Sink)?;

@@ -16,7 +16,7 @@ use crate::run_log::{
 pub enum ExportError {
     #[error(transparent)]
     Log(#[from] LogError),
-    #[error("{log}: frame {frame} does not exist; the log has frames 0 to {last}")]
+    #[error("{log}: frame {frame} does not exist; the log's last frame is {last}")]
     NoFrame { log: PathBuf, frame: usize, last: usize },
     #[error("{log}: frame {frame} has no particle snapshot: the run logged them {}", if *.every == 0 { "never (snapshots off)".to_string() } else { format!("every {} frames", .every) })]
     NotASnapshotFrame { log: PathBuf, frame: usize, every: u64 },
@@ -111,8 +111,17 @@ fn vtk(snap: &Snapshot) -> String {
 /// `<phase>_frame<NNNN>.ply` (or `.vtk`); returns the files written.
 pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
     let stats = read_json(log, TOPIC_STATS)?;
-    let Some(f) = stats.get(frame) else {
-        return Err(ExportError::NoFrame { log: log.into(), frame, last: stats.len().saturating_sub(1) });
+    // By frame number (a resumed run's log starts at the checkpoint's frame, under its number; the same
+    // numbers in every log of a run), by position in logs without numbers.
+    let numbered = |f: &serde_json::Value| f["frame"].as_u64();
+    let found = if stats.iter().all(|f| numbered(f).is_some()) {
+        stats.iter().rev().find(|f| numbered(f) == Some(frame as u64))
+    } else {
+        stats.get(frame)
+    };
+    let Some(f) = found else {
+        let last = stats.iter().enumerate().map(|(k, f)| numbered(f).map_or(k, |n| n as usize)).max().unwrap_or(0);
+        return Err(ExportError::NoFrame { log: log.into(), frame, last });
     };
     let time_s = f["time_s"].as_f64().unwrap_or(0.0);
     let t_ns = (time_s.max(0.0) * 1e9).round() as u64;

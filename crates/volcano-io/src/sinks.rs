@@ -36,6 +36,9 @@ impl Sink for LogSink {
     }
 
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        if frame.repeat {
+            return Ok(());
+        }
         let log = |e: LogError| SinkError::new(e);
         self.log.log_stats(frame.index, &frame.stats).map_err(log)?;
         if self.snapshots.at(frame.index) {
@@ -281,7 +284,8 @@ impl Sink for CheckpointSink {
     }
 
     fn on_frame(&mut self, p: &Pipeline, frame: &mut Frame, events: &mut Vec<Event>) -> Result<(), SinkError> {
-        let at_interrupt = frame.cause == FrameCause::Interrupt;
+        // A repeated frame's state is the last output frame's: resumed as from that frame.
+        let at_interrupt = frame.cause == FrameCause::Interrupt && !frame.repeat;
         let wanted = match frame.cause {
             FrameCause::Interrupt => self.on_interrupt,
             FrameCause::Output => !p.finished() && self.due(p),
