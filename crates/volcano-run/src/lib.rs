@@ -132,6 +132,13 @@ pub enum RunFailure {
     Sink { message: String, log_path: PathBuf },
     #[error("{file}: {message}")]
     Settings { file: String, message: String },
+    /// The run stopped with `message` and its log could not be finished either (the disk full): it is readable up
+    /// to its last complete chunk.
+    #[error(
+        "{message}\n  the run log could not be finished (a full disk?): it is read up to its last complete chunk, and `volcano recover {}` finishes it",
+        .log_path.display()
+    )]
+    LogUnfinished { message: String, log_path: PathBuf },
 }
 
 impl RunFailure {
@@ -339,7 +346,30 @@ fn drive(
         sinks.extend(extra.iter_mut().map(|s| &mut **s as &mut dyn Sink));
         volcano_core::run::run(&mut pipeline, &loop_opts, resume.as_ref(), interrupt, &mut sinks)
     }
-    .map_err(|e| RunFailure::stopped(e, log_path.clone()))?;
+    .map_err(|e| {
+        let failure = RunFailure::stopped(e, log_path.clone());
+        match volcano_io::run_log::log_cut_short(&log_path) {
+            // The message must not say the log is complete when finishing it failed too.
+            Ok(Some(_)) => {
+                // With its causes (the OS error of a full disk), each once.
+                let mut text = failure.to_string();
+                let mut cause = std::error::Error::source(&failure);
+                while let Some(c) = cause {
+                    if !text.contains(&c.to_string()) {
+                        text = format!("{text}: {c}");
+                    }
+                    cause = c.source();
+                }
+                let message = text
+                    .split_once("; the run log is complete in")
+                    .or_else(|| text.split_once("\n  the run log up to step"))
+                    .map_or(text.as_str(), |(head, _)| head)
+                    .to_string();
+                RunFailure::LogUnfinished { message, log_path: log_path.clone() }
+            }
+            _ => failure,
+        }
+    })?;
     Ok(RunOutcome {
         log_path,
         steps: summary.steps,
