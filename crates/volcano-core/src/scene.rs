@@ -167,16 +167,17 @@ impl SceneConfig {
             "must be a finite number > 0",
         );
         check(
-            pos(self.rest_density_kg_m3.into()),
+            (0.01..=1e5).contains(&self.rest_density_kg_m3),
             "rest_density_kg_m3",
             self.rest_density_kg_m3.to_string(),
-            "must be a finite number > 0",
+            "must be in 0.01..=1e5 kg/m^3 (air 1.2, water 1000, lava 2600)",
         );
         check(
-            self.gravity_m_s2.iter().all(|g| g.is_finite()),
+            self.gravity_m_s2.iter().all(|g| g.is_finite())
+                && glam::Vec3A::from_array(self.gravity_m_s2).length() <= 1000.0,
             "gravity_m_s2",
             format!("{:?}", self.gravity_m_s2),
-            "must be finite",
+            "must be finite and at most 1000 m/s^2 (100 g)",
         );
         let finite = self.domain_min_m.iter().chain(&self.domain_max_m).all(|v| v.is_finite());
         check(
@@ -243,7 +244,12 @@ impl SceneConfig {
                 check(pos(dt_s.into()), "time_step.dt_s", dt_s.to_string(), "must be a finite number > 0")
             }
             TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
-                check(pos(cfl.into()), "time_step.cfl", cfl.to_string(), "must be a finite number > 0");
+                check(
+                    pos(cfl.into()) && cfl <= 1.0,
+                    "time_step.cfl",
+                    cfl.to_string(),
+                    "must be in (0, 1]: beyond 1 a particle crosses more than a spacing in a step",
+                );
                 check(pos(min_dt_s.into()), "time_step.min_dt_s", min_dt_s.to_string(), "must be a finite number > 0");
                 check(
                     pos(max_dt_s.into()) && max_dt_s >= min_dt_s,
