@@ -208,6 +208,15 @@ fn a_log_cut_short_is_read_and_recovered_from_its_complete_chunks() {
             .is_empty()
     );
 
+    let charts = volcano_run::compare::compare(
+        std::slice::from_ref(&log),
+        &["mean_speed_m_s".to_string()],
+        &dir.join("compare"),
+        "cut short",
+    )
+    .expect("compare reads a log cut short");
+    assert!(!charts.is_empty());
+
     let messages: u64 = cut.channels.iter().map(|c| c.messages).sum();
     match volcano_io::run_log::recover(&log).expect("recover") {
         volcano_io::run_log::Recovery::Rewritten { messages: m, last_step } => {
