@@ -6,20 +6,7 @@ use volcano_run::PipelineInput;
 
 mod common;
 
-use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES};
-
-fn error(text: &str) -> PipelineFileError {
-    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
-    match input.load().and_then(|l| l.build(Some(1))) {
-        Ok(_) => panic!("expected an error for:\n{text}"),
-        Err(e) => e,
-    }
-}
-
-/// 1-based line of the first occurrence of `needle` in `text`.
-fn line_of(text: &str, needle: &str) -> usize {
-    text[..text.find(needle).expect("needle")].matches('\n').count() + 1
-}
+use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, line_of, pipeline_error as error};
 
 fn valid() -> String {
     format!("{SCENE}{BLOCK}{STAGES}")

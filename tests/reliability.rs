@@ -9,19 +9,9 @@ use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
 mod common;
 
-use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, temp_dir};
-
-fn load_error(text: &str) -> volcano_io::pipeline_file::PipelineFileError {
-    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
-    match input.load().and_then(|l| l.build(Some(1))) {
-        Ok(_) => panic!("expected an error for:\n{text}"),
-        Err(e) => e,
-    }
-}
-
-fn line_of(text: &str, needle: &str) -> usize {
-    text[..text.find(needle).expect("needle")].matches('\n').count() + 1
-}
+use common::{
+    SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, line_of, pipeline_error as load_error, temp_dir,
+};
 
 /// Names that would put a frame stage's folder (or its MP4) outside the output folder, or that no file system
 /// takes, are refused when the file loads, on the `name` line.
@@ -112,6 +102,21 @@ fn tamper_header(bytes: &[u8], from: &str, to: &str) -> Vec<u8> {
     out
 }
 
+/// The coarse dam break (1000 particles) for 0.1 s: 5 output frames.
+fn short_dam() -> PipelineInput {
+    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.1");
+    assert!(text.contains("end_time_s = 0.1") && text.contains("spacing_m = 0.02"));
+    PipelineInput::Text { name: "dam.toml".into(), text }
+}
+
+/// A run into `out` on 2 threads, with or without a checkpoint at an interrupt.
+fn interrupt_options(out: &Path, checkpoint_on_interrupt: bool) -> RunOptions {
+    RunOptions { out_dir: out.to_path_buf(), threads: Some(2), checkpoint_on_interrupt, ..Default::default() }
+}
+
 /// Requests a stop (as the CLI's signal thread does on SIGTERM) after a given step.
 struct StopAfter<'a> {
     step: u64,
@@ -136,18 +141,8 @@ impl volcano_core::run::Sink for StopAfter<'_> {
 #[test]
 fn a_checkpoint_at_an_interrupt_resumes_to_the_uninterrupted_state() {
     let dir = temp_dir("interrupt-checkpoint");
-    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
-        .expect("read")
-        .replace("spacing_m = 0.01", "spacing_m = 0.02")
-        .replace("end_time_s = 1.0", "end_time_s = 0.1");
-    assert!(text.contains("end_time_s = 0.1"));
-    let input = PipelineInput::Text { name: "dam.toml".into(), text };
-    let opts = |out: &str, on_interrupt| RunOptions {
-        out_dir: dir.join(out),
-        threads: Some(2),
-        checkpoint_on_interrupt: on_interrupt,
-        ..Default::default()
-    };
+    let input = short_dam();
+    let opts = |out: &str, on_interrupt| interrupt_options(&dir.join(out), on_interrupt);
     let none = volcano_core::run::Interrupt::new();
     let whole = volcano_run::run(&input, &opts("whole", false), &none).expect("uninterrupted");
     let interrupt = volcano_core::run::Interrupt::new();
@@ -501,17 +496,8 @@ impl volcano_core::run::Sink for StopDuringFrame<'_> {
 #[test]
 fn a_stop_during_a_frame_writes_it_once_and_frame_numbers_hold_across_a_resume() {
     let dir = temp_dir("stop-during-frame");
-    let text = std::fs::read_to_string(common::repo().join("pipelines/dam_break.toml"))
-        .expect("read")
-        .replace("spacing_m = 0.01", "spacing_m = 0.02")
-        .replace("end_time_s = 1.0", "end_time_s = 0.1");
-    let input = PipelineInput::Text { name: "dam.toml".into(), text };
-    let opts = |out: &str, on_interrupt| RunOptions {
-        out_dir: dir.join(out),
-        threads: Some(2),
-        checkpoint_on_interrupt: on_interrupt,
-        ..Default::default()
-    };
+    let input = short_dam();
+    let opts = |out: &str, on_interrupt| interrupt_options(&dir.join(out), on_interrupt);
     let none = volcano_core::run::Interrupt::new();
     let whole = volcano_run::run(&input, &opts("whole", false), &none).expect("uninterrupted");
     let interrupt = volcano_core::run::Interrupt::new();

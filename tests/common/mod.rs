@@ -267,6 +267,20 @@ volcano_core::inventory::submit! {
     StageInfo { type_name: "test_panic", table2: Table2Column::None, summary: "test only: panics at a step", params: &[], example: "at_step = 1" }
 }
 
+/// The error of building pipeline text named `test.toml` on one thread (the test fails if it builds).
+pub fn pipeline_error(text: &str) -> volcano_io::pipeline_file::PipelineFileError {
+    let input = PipelineInput::Text { name: "test.toml".into(), text: text.into() };
+    match input.load().and_then(|l| l.build(Some(1))) {
+        Ok(_) => panic!("expected an error for:\n{text}"),
+        Err(e) => e,
+    }
+}
+
+/// 1-based line of the first occurrence of `needle` in `text`.
+pub fn line_of(text: &str, needle: &str) -> usize {
+    text[..text.find(needle).expect("needle")].matches('\n').count() + 1
+}
+
 /// A small scene: a 1 m box, 0.1 m spacing, 0.1 s at a fixed 0.01 s step.
 pub const SMALL_SCENE: &str = r#"[scene]
 domain_min_m = [0.0, 0.0, 0.0]

@@ -367,11 +367,11 @@ impl Run<'_, '_> {
         let (mut frames, mut next_k) = match resume {
             Some(r) => {
                 let index = if r.at_interrupt { r.frames_written } else { r.frames_written.saturating_sub(1) };
-                self.frame(p, index, FrameCause::Start, r.frames_written, r.next_frame)?;
+                self.frame(p, index, FrameCause::Start, r.frames_written, r.next_frame, false)?;
                 (r.frames_written, r.next_frame)
             }
             None => {
-                self.frame(p, 0, FrameCause::Start, 1, 1)?;
+                self.frame(p, 0, FrameCause::Start, 1, 1, false)?;
                 (1, 1)
             }
         };
@@ -382,7 +382,7 @@ impl Run<'_, '_> {
                 let (step, time_s) = (p.step_index(), p.time_s());
                 // A stop right after an output frame (a Ctrl-C during its surface) does not write it twice.
                 let repeat = step == last_frame_step;
-                self.frame_as(p, frames, FrameCause::Interrupt, frames, next_k, repeat)?;
+                self.frame(p, frames, FrameCause::Interrupt, frames, next_k, repeat)?;
                 return Err(RunStop::Interrupted { step, time_s, cause: interrupt.cause().to_string() });
             }
             let next_output = next_k as f64 * every;
@@ -399,7 +399,7 @@ impl Run<'_, '_> {
                 while next_k as f64 * every <= p.time_s() + 1e-9 * every {
                     next_k += 1;
                 }
-                self.frame(p, index, FrameCause::Output, frames, next_k)?;
+                self.frame(p, index, FrameCause::Output, frames, next_k, false)?;
                 last_frame_step = p.step_index();
             }
         }
@@ -423,20 +423,9 @@ impl Run<'_, '_> {
         })
     }
 
-    /// Runs the frame stages, builds the Table 2 row and hands the frame to every sink.
+    /// Runs the frame stages, builds the Table 2 row and hands the frame to every sink; a `repeat` frame (the
+    /// last frame's state again) runs no frame stage.
     fn frame(
-        &mut self,
-        p: &mut Pipeline,
-        index: u64,
-        cause: FrameCause,
-        frames_written: u64,
-        next_frame: u64,
-    ) -> Result<(), RunStop> {
-        self.frame_as(p, index, cause, frames_written, next_frame, false)
-    }
-
-    /// [`Run::frame`]; a `repeat` frame (the last frame's state again) runs no frame stage.
-    fn frame_as(
         &mut self,
         p: &mut Pipeline,
         index: u64,
