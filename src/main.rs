@@ -216,23 +216,10 @@ fn main() -> ExitCode {
     match real_main() {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {}", error_text(&e));
+            eprintln!("error: {}", volcano_run::error_text(e.as_ref()));
             ExitCode::FAILURE
         }
     }
-}
-
-/// The error with its causes, each cause only if its text is not already part of the message (our error
-/// messages embed their source, so a plain chain would repeat it).
-fn error_text(e: &anyhow::Error) -> String {
-    let mut text = e.to_string();
-    for cause in e.chain().skip(1) {
-        let c = cause.to_string();
-        if !text.contains(&c) {
-            text = format!("{text}\n  caused by: {c}");
-        }
-    }
-    text
 }
 
 /// The pipeline with `--set KEY=VALUE` overrides applied.

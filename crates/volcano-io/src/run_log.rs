@@ -561,18 +561,27 @@ pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogEr
 fn cut_short(bytes: &[u8]) -> Option<String> {
     match mcap::Summary::read(bytes) {
         Ok(Some(_)) => None,
-        _ => Some(
-            "it was cut short (no summary: the run was killed or its disk filled); read up to its last complete \
-             chunk (`volcano recover` rewrites it with a summary)"
-                .into(),
-        ),
+        _ => Some(CUT_SHORT.into()),
     }
 }
 
-/// Whether the log at `path` was cut short, and how it is read then (`None`: finished).
+/// What the readers say of a log cut short.
+const CUT_SHORT: &str = "it was cut short (no summary: the run was killed or its disk filled); read up to its last \
+                         complete chunk (`volcano recover` rewrites it with a summary)";
+
+/// Whether the log at `path` was cut short, and how it is read then (`None`: finished). Reads only the file's
+/// last bytes: a finished log ends with the MCAP magic after its footer, one cut short does not (the readers,
+/// which have the whole file, also check its summary).
 pub fn log_cut_short(path: &Path) -> Result<Option<String>, LogError> {
-    let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
-    Ok(cut_short(&bytes))
+    use std::io::{Read, Seek, SeekFrom};
+    let io = |source| LogError::Io { path: path.into(), source };
+    let mut f = File::open(path).map_err(io)?;
+    let len = f.metadata().map_err(io)?.len();
+    let mut tail = vec![0u8; mcap::MAGIC.len()];
+    let ends_with_magic = len >= tail.len() as u64
+        && f.seek(SeekFrom::End(-(tail.len() as i64))).and_then(|_| f.read_exact(&mut tail)).is_ok()
+        && tail == mcap::MAGIC;
+    Ok((!ends_with_magic).then(|| CUT_SHORT.to_string()))
 }
 
 /// The records of a log cut short, up to its last complete chunk: channels with their message counts, and the

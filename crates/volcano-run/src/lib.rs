@@ -352,14 +352,7 @@ fn drive(
             // The message must not say the log is complete when finishing it failed too.
             Ok(Some(_)) => {
                 // With its causes (the OS error of a full disk), each once.
-                let mut text = failure.to_string();
-                let mut cause = std::error::Error::source(&failure);
-                while let Some(c) = cause {
-                    if !text.contains(&c.to_string()) {
-                        text = format!("{text}: {c}");
-                    }
-                    cause = c.source();
-                }
+                let text = error_text(&failure);
                 let message = text
                     .split_once("; the run log is complete in")
                     .or_else(|| text.split_once("\n  the run log up to step"))
@@ -384,6 +377,21 @@ fn drive(
         videos: files.videos,
         pipeline,
     })
+}
+
+/// An error with its causes, each cause only if its text is not already part of the message (our messages embed
+/// their source, so a plain chain would repeat it): what the CLI prints.
+pub fn error_text(e: &(dyn std::error::Error + 'static)) -> String {
+    let mut text = e.to_string();
+    let mut cause = e.source();
+    while let Some(c) = cause {
+        let c_text = c.to_string();
+        if !text.contains(&c_text) {
+            text = format!("{text}\n  caused by: {c_text}");
+        }
+        cause = c.source();
+    }
+    text
 }
 
 /// The table of time per stage printed after a run: total, share and per step.

@@ -26,8 +26,6 @@ fn check_budget(
     stages: &[super::StageEntry],
     limit_bytes: Option<u64>,
 ) -> Result<(), BuildError> {
-    let mut counts = [0.0f64; 3];
-    let mut block_bytes: Vec<(usize, f64)> = Vec::new();
     let mut defs: [std::collections::BTreeMap<&str, crate::attr::AttrKind>; 3] = Default::default();
     for b in blocks {
         let (ph, d) = b.initialises();
@@ -42,28 +40,26 @@ fn check_budget(
     }
     let per_particle =
         Phase::ALL.map(|ph| 4 + defs[ph.index()].values().map(|&k| crate::memory::kind_bytes(k)).sum::<u64>());
+    let mut particles = [0u64; 3];
+    let mut largest_block: Option<(usize, f64)> = None;
     for (index, b) in blocks.iter().enumerate() {
-        let ph = b.initialises().0;
+        let ph = b.initialises().0.index();
+        // f64 to u64 saturates: a hostile count stays huge (the estimate caps it beyond the ids).
         let n = b.max_particles(scene);
-        counts[ph.index()] += n;
-        block_bytes.push((index, n * per_particle[ph.index()] as f64));
+        particles[ph] = particles[ph].saturating_add(n as u64);
+        let bytes = n * per_particle[ph] as f64;
+        if largest_block.is_none_or(|(_, b)| bytes > b) {
+            largest_block = Some((index, bytes));
+        }
     }
-    let ids = f64::from(u32::MAX);
     let limit = limit_bytes.unwrap_or(u64::MAX);
-    let largest_block = block_bytes.iter().copied().max_by(|a, b| a.1.total_cmp(&b.1));
-    let too_many = counts.iter().any(|&c| c >= ids || c.is_nan());
-    let particles = counts.map(|c| c.min(ids) as u64);
-    let est = super::estimate(
-        scene,
-        &stages.iter().collect::<Vec<_>>(),
-        particles,
-        per_particle,
-        (scene.domain().max - scene.domain().min).to_array(),
-    );
-    // An emitter's particles count against the ids too.
-    let too_many = too_many || est.peak.iter().any(|&p| p > u64::from(u32::MAX));
+    let domain = scene.domain();
+    let entries: Vec<&super::StageEntry> = stages.iter().collect();
+    let est = super::estimate(scene, &entries, particles, per_particle, (domain.max - domain.min).to_array());
+    // Blocks' and emitters' particles count against the u32 ids of their phase.
+    let too_many = est.peak.iter().any(|&p| p > u64::from(u32::MAX));
     let bytes = if too_many { u64::MAX } else { est.peak_bytes() };
-    if bytes <= limit && !too_many {
+    if !too_many && bytes <= limit {
         return Ok(());
     }
     // The cause: the particle source (a block, or a stage that emits) whose particles take the most bytes; the
@@ -91,10 +87,10 @@ fn check_budget(
         _ => ("the scene's particles".into(), None, None),
     };
     let largest = match est.items.iter().max_by_key(|i| i.bytes) {
-        Some(i) if !too_many => format!("{source}; the largest item: {} {:.2} GiB", i.what, gib(i.bytes as f64)),
-        _ => source,
+        _ if too_many => format!("{source}; more than the 2^32 particle ids of a phase"),
+        Some(i) => format!("{source}; the largest item: {} {:.2} GiB", i.what, gib(i.bytes as f64)),
+        None => source,
     };
-    let largest = if too_many { format!("{largest}; more than the 2^32 particle ids of a phase") } else { largest };
     Err(BuildError::Memory { estimate_bytes: bytes, limit_bytes: limit, largest, block, stage })
 }
 
