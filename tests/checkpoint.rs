@@ -61,7 +61,8 @@ fn every_resume_matches(reference: &RunOutcome, label: &str) {
 /// particles; the CFL time step depends on the velocities. All of it must come back.
 #[test]
 fn a_resumed_dfsph_dam_break_equals_the_uninterrupted_run() {
-    let reference = run("dam_dfsph.toml", &dam_break("dfsph"), &temp_dir("ckpt-dfsph"), Some(0.1));
+    let dir = temp_dir("ckpt-dfsph");
+    let reference = run("dam_dfsph.toml", &dam_break("dfsph"), &dir, Some(0.1));
     every_resume_matches(&reference, "dfsph");
 }
 
@@ -70,7 +71,8 @@ fn a_resumed_dfsph_dam_break_equals_the_uninterrupted_run() {
 #[test]
 fn a_resumed_fountain_equals_the_uninterrupted_run() {
     let text = std::fs::read_to_string(repo().join("pipelines/fountain.toml")).expect("read");
-    let reference = run("fountain.toml", &text, &temp_dir("ckpt-fountain"), Some(0.4));
+    let dir = temp_dir("ckpt-fountain");
+    let reference = run("fountain.toml", &text, &dir, Some(0.4));
     // Checkpoints at 0.4 s (first pulse), 0.8 s (between pulses), 1.2 s (second pulse).
     assert_eq!(reference.checkpoints.len(), 3);
     every_resume_matches(&reference, "fountain");
@@ -82,7 +84,8 @@ fn a_resumed_fountain_equals_the_uninterrupted_run() {
 fn wall_clock_checkpoints_land_on_frames_and_resume_bit_for_bit() {
     let text = std::fs::read_to_string(repo().join("pipelines/fountain.toml")).expect("read");
     let input = PipelineInput::Text { name: "fountain.toml".into(), text };
-    let opts = RunOptions { checkpoint_every_wall_s: Some(1e-9), ..options(&temp_dir("ckpt-wall"), None) };
+    let dir = temp_dir("ckpt-wall");
+    let opts = RunOptions { checkpoint_every_wall_s: Some(1e-9), ..options(&dir, None) };
     let reference = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run");
     assert_eq!(
         reference.checkpoints.len() as u64,
@@ -147,7 +150,8 @@ fn golden_state_hashes_per_solver() {
 /// over the original run.
 #[test]
 fn a_damaged_checkpoint_is_refused() {
-    let reference = run("dam_wcsph.toml", &dam_break("wcsph"), &temp_dir("ckpt-damaged"), Some(0.1));
+    let reference_dir = temp_dir("ckpt-damaged");
+    let reference = run("dam_wcsph.toml", &dam_break("wcsph"), &reference_dir, Some(0.1));
     let ckpt = &reference.checkpoints[0];
     let bytes = std::fs::read(ckpt).expect("read");
     let dir = temp_dir("damaged");

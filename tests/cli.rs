@@ -186,7 +186,7 @@ fn run_set_overrides_keys_and_refuses_what_does_not_apply() {
 
 /// Starts a long run, sends `signal` once it is stepping, and returns its output, log path and folder.
 #[cfg(unix)]
-fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Output, std::path::PathBuf) {
+fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Output, std::path::PathBuf, TempDir) {
     let dir = temp_dir(name);
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml"))
         .expect("read")
@@ -215,7 +215,7 @@ fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Out
     std::thread::sleep(std::time::Duration::from_millis(300));
     let kill = Command::new("kill").args([signal, &child.id().to_string()]).status().expect("kill");
     assert!(kill.success());
-    (child.wait_with_output().expect("wait"), log)
+    (child.wait_with_output().expect("wait"), log, dir)
 }
 
 /// Ctrl-C, SIGTERM (what `timeout`, Slurm and `docker stop` send) and SIGHUP all stop the run at the next step
@@ -224,7 +224,7 @@ fn signalled_run(name: &str, signal: &str, extra: &[&str]) -> (std::process::Out
 #[test]
 fn signals_stop_the_run_with_a_finished_log() {
     for (signal, code, name) in [("-INT", 130, "SIGINT (Ctrl-C)"), ("-TERM", 143, "SIGTERM"), ("-HUP", 129, "SIGHUP")] {
-        let (out, log) = signalled_run(&format!("cli-sig{signal}"), signal, &[]);
+        let (out, log, _dir) = signalled_run(&format!("cli-sig{signal}"), signal, &[]);
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(code), "{signal}: {err}");
         assert!(err.contains(&format!("stopped by {name}")), "{signal}: {err}");
@@ -241,7 +241,7 @@ fn signals_stop_the_run_with_a_finished_log() {
 #[cfg(unix)]
 #[test]
 fn sigterm_with_checkpoint_on_term_leaves_a_resumable_checkpoint() {
-    let (out, log) = signalled_run("cli-term-ckpt", "-TERM", &["--checkpoint-on-term"]);
+    let (out, log, _dir) = signalled_run("cli-term-ckpt", "-TERM", &["--checkpoint-on-term"]);
     assert_eq!(out.status.code(), Some(143), "{}", String::from_utf8_lossy(&out.stderr));
     let dir = log.parent().expect("dir").join("checkpoints");
     let ckpts: Vec<_> = std::fs::read_dir(&dir).expect("checkpoints").flatten().map(|e| e.path()).collect();

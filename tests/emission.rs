@@ -10,8 +10,9 @@ use volcano_run::{PipelineInput, RunOptions};
 #[test]
 fn the_fountain_count_follows_rate_and_lifetime() {
     let input = PipelineInput::File(repo().join("pipelines/fountain.toml"));
+    let dir = temp_dir("fountain");
     let opts = RunOptions {
-        out_dir: temp_dir("fountain"),
+        out_dir: dir.to_path_buf(),
         threads: Some(2),
         force: true,
         check_finite: true,

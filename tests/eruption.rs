@@ -176,8 +176,12 @@ fn a_scene_without_surfaces_renders_its_particles() {
            width_px = 320\nheight_px = 180\n";
     let out = temp_dir("render-particles");
     let input = volcano_run::PipelineInput::Text { name: "dam_render.toml".into(), text };
-    let opts =
-        volcano_run::RunOptions { out_dir: out.clone(), threads: Some(2), max_steps: Some(3), ..Default::default() };
+    let opts = volcano_run::RunOptions {
+        out_dir: out.to_path_buf(),
+        threads: Some(2),
+        max_steps: Some(3),
+        ..Default::default()
+    };
     volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run");
     let img = image::open(out.join("render/00000.png")).expect("png").to_rgb8();
     assert_eq!(img.dimensions(), (320, 180));

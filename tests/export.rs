@@ -154,12 +154,13 @@ fn snapshots_have_their_own_cadence_and_stride() {
     use volcano_io::run_log::Snapshots;
     let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
     let input = volcano_run::PipelineInput::Text { name: "ballistic.toml".into(), text };
-    let run = |name: &str, snapshots: Snapshots| {
+    let run = |dir: &std::path::Path, snapshots: Snapshots| {
         let opts =
-            volcano_run::RunOptions { out_dir: temp_dir(name), threads: Some(1), snapshots, ..Default::default() };
+            volcano_run::RunOptions { out_dir: dir.to_path_buf(), threads: Some(1), snapshots, ..Default::default() };
         volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("run")
     };
-    let o = run("snap-cadence", Snapshots { every_frames: 2, stride: 3 });
+    let (cadence_dir, off_dir) = (temp_dir("snap-cadence"), temp_dir("snap-off"));
+    let o = run(&cadence_dir, Snapshots { every_frames: 2, stride: 3 });
     let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     let snaps = volcano_io::read_points(&o.log_path, "/volcano/particles/lava").expect("points");
     assert_eq!(stats.len() as u64, o.frames);
@@ -172,7 +173,7 @@ fn snapshots_have_their_own_cadence_and_stride() {
         Err(e @ ExportError::NotASnapshotFrame { .. }) => assert!(e.to_string().contains("every 2 frames"), "{e}"),
         other => panic!("frame 1 has no snapshot: {other:?}"),
     }
-    let off = run("snap-off", Snapshots { every_frames: 0, stride: 1 });
+    let off = run(&off_dir, Snapshots { every_frames: 0, stride: 1 });
     let counts = channel_counts(&off.log_path);
     assert!(!counts.keys().any(|k| k.starts_with("/volcano/particles/")), "{counts:?}");
     assert_eq!(counts["/volcano/stats"], off.frames);

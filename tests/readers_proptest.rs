@@ -68,8 +68,7 @@ proptest! {
         for c in [0.0f32, 0.0, 0.0, 0.01, 0.0, 0.0] {
             valid.extend_from_slice(&c.to_le_bytes());
         }
-        let dir = std::env::temp_dir().join(format!("volcano-prop-ply-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
+        let dir = common::temp_dir("prop-ply");
         let path = dir.join("m.ply");
         std::fs::write(&path, mutated(&valid, &e, cut, ins)).expect("write");
         if let Err(e) = volcano_io::particle_file::read_ply_points(&path) {
@@ -100,8 +99,7 @@ proptest! {
 
     #[test]
     fn the_checkpoint_reader_takes_mutated_checkpoints((e, cut, ins) in edits()) {
-        let dir = std::env::temp_dir().join(format!("volcano-prop-ckpt-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
+        let dir = common::temp_dir("prop-ckpt-case");
         let path = dir.join("m.ckpt");
         std::fs::write(&path, mutated(checkpoint_bytes(), &e, cut, ins)).expect("write");
         if let Err(e) = volcano_io::read_checkpoint(&path) {

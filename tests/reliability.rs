@@ -302,7 +302,7 @@ fn force_replaces_only_the_runs_own_outputs() {
     let run = |end: &str, force: bool| {
         let input = PipelineInput::Text { name: "r.toml".into(), text: text(end) };
         let opts = RunOptions {
-            out_dir: dir.clone(),
+            out_dir: dir.to_path_buf(),
             threads: Some(1),
             force,
             checkpoint_every_s: Some(0.05),

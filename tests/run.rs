@@ -175,7 +175,7 @@ fn an_existing_run_is_not_overwritten_without_force() {
     run_text("fixed.toml", FIXED, &out).expect("first run");
     let before = std::fs::read(out.join("run.mcap")).expect("log");
     let input = PipelineInput::Text { name: "fixed.toml".into(), text: FIXED.into() };
-    let opts = RunOptions { out_dir: out.clone(), threads: Some(1), force: false, ..Default::default() };
+    let opts = RunOptions { out_dir: out.to_path_buf(), threads: Some(1), force: false, ..Default::default() };
     let e = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect_err("refuses");
     assert!(matches!(e, RunFailure::OutputExists { .. }));
     assert_eq!(std::fs::read(out.join("run.mcap")).expect("log"), before, "the earlier output is intact");
@@ -222,7 +222,7 @@ fn every_pipeline_file_checks_and_runs_a_few_steps() {
         let input = PipelineInput::File(path.clone());
         let out = temp_dir(&format!("pipe-{}", input.stem()));
         let opts = RunOptions {
-            out_dir: out,
+            out_dir: out.to_path_buf(),
             threads: Some(2),
             force: true,
             max_steps: Some(5),
@@ -250,7 +250,8 @@ fn the_embedded_default_is_the_small_eruption_pipeline_file() {
 #[test]
 fn frames_land_on_output_times_without_sliver_steps() {
     let text = FIXED.replace("dt_s = 0.001", "dt_s = 0.003").replace("output_every_s = 0.1", "output_every_s = 0.01");
-    let o = run_text("uneven.toml", &text, &temp_dir("uneven")).expect("run");
+    let dir = temp_dir("uneven");
+    let o = run_text("uneven.toml", &text, &dir).expect("run");
     let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
     for s in &steps {
         let dt = s["dt_s"].as_f64().expect("dt");

@@ -225,8 +225,8 @@ fn an_unstable_time_step_is_detected_and_named() {
 /// CFL-limited 4e-4 s) the fronts agree within 3 % of the tank length at every frame (measured: PCISPH 1.1 %,
 /// DFSPH see its test), and the iterations are logged.
 fn front_agrees_with_wcsph(solver: &str) {
-    let reference =
-        run_text("dam_wcsph.toml", &coarse_dam_break(), &temp_dir(&format!("front-wcsph-{solver}"))).expect("wcsph");
+    let (dir_a, dir_b) = (temp_dir(&format!("front-wcsph-{solver}")), temp_dir(&format!("front-{solver}")));
+    let reference = run_text("dam_wcsph.toml", &coarse_dam_break(), &dir_a).expect("wcsph");
     let text = coarse_dam_break()
         .replace(
             "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-6, max_dt_s = 4e-4 }",
@@ -237,7 +237,7 @@ fn front_agrees_with_wcsph(solver: &str) {
             &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.001"),
         );
     assert!(text.contains(solver) && text.contains("dt_s = 0.001"));
-    let out = run_text(&format!("dam_{solver}.toml"), &text, &temp_dir(&format!("front-{solver}"))).expect(solver);
+    let out = run_text(&format!("dam_{solver}.toml"), &text, &dir_b).expect(solver);
     let fronts = |o: &volcano_run::RunOutcome| -> Vec<(f64, f64)> {
         volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
             .expect("stats")

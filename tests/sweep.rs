@@ -23,17 +23,19 @@ fn tiny() -> String {
     text
 }
 
-fn write_tiny(name: &str, text: &str) -> std::path::PathBuf {
-    let path = temp_dir(name).join("tiny_comparison.toml");
+/// The sweep file in its own folder (removed with the returned guard).
+fn write_tiny(name: &str, text: &str) -> (common::TempDir, std::path::PathBuf) {
+    let dir = temp_dir(name);
+    let path = dir.join("tiny_comparison.toml");
     std::fs::write(&path, text).expect("write");
-    path
+    (dir, path)
 }
 
 #[test]
 fn the_sweep_writes_results_stability_and_charts() {
-    let path = write_tiny("sweep-in", &tiny());
+    let (_in_dir, path) = write_tiny("sweep-in", &tiny());
     let out = temp_dir("sweep-out");
-    let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: false, sets: vec![] };
+    let opts = SweepOptions { out_dir: out.to_path_buf(), threads: Some(2), force: false, sets: vec![] };
     let mut seen = 0;
     let o = sweep(&PipelineInput::File(path.clone()), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {
         seen += 1
@@ -109,11 +111,11 @@ fn the_sweep_writes_results_stability_and_charts() {
 
 #[test]
 fn bad_sweep_settings_are_refused_before_anything_runs() {
-    let path = write_tiny("sweep-bad", &tiny());
+    let (_in_dir, path) = write_tiny("sweep-bad", &tiny());
     let out = temp_dir("sweep-bad-out");
     let run = |sets: Vec<&str>| {
         let sets = sets.into_iter().map(|s| parse_set(s).expect("parse")).collect();
-        let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: true, sets };
+        let opts = SweepOptions { out_dir: out.to_path_buf(), threads: Some(2), force: true, sets };
         sweep(&PipelineInput::File(path.clone()), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {})
             .expect_err("refused")
             .to_string()
@@ -128,8 +130,8 @@ fn bad_sweep_settings_are_refused_before_anything_runs() {
     assert!(!out.join("results.csv").exists(), "nothing ran");
     // A [sweep] table with a bad option names its line.
     let text = tiny().replace("refine_dt = 1", "refine_dt = \"once\"");
-    let bad = write_tiny("sweep-bad-file", &text);
-    let opts = SweepOptions { out_dir: out.clone(), threads: Some(2), force: true, sets: vec![] };
+    let (_bad_dir, bad) = write_tiny("sweep-bad-file", &text);
+    let opts = SweepOptions { out_dir: out.to_path_buf(), threads: Some(2), force: true, sets: vec![] };
     let e = sweep(&PipelineInput::File(bad), &opts, &volcano_core::run::Interrupt::new(), &mut |_, _, _| {})
         .expect_err("bad");
     let line = text[..text.find("refine_dt").expect("key")].matches('\n').count() + 1;

@@ -205,5 +205,6 @@ mod tests {
         assert!(e.contains("a.ply") && e.contains("line 10") && e.contains("`oops`"), "{e}");
         std::fs::write(&ascii, "not a ply").expect("write");
         assert!(read_ply_points(&ascii).is_err());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -823,6 +823,7 @@ mod tests {
         let s = &snaps[0];
         assert_eq!((s.time_ns, s.stride, s.len()), (1_000_000_500, 16, 2));
         assert_eq!((s.f32_at(0, 0), s.u32_at(0, 12), s.f32_at(1, 0), s.u32_at(1, 12)), (1.5, 7, -2.0, 9));
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// A snapshot that is not what it says (a truncated message, a field past the point's end) is an error
@@ -857,5 +858,6 @@ mod tests {
         let path = dir.join("good.mcap");
         log_with(&path, "protobuf", &[bytes]);
         assert_eq!(read_points(&path, "/volcano/particles/lava").expect("good")[0].len(), 2);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }
