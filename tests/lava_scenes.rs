@@ -157,3 +157,28 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
         "it cools against the rock: {mean_t} K, {coldest} K"
     );
 }
+
+/// PCISPH's correction time (`correction_time_s`): at small CFL steps the solver used to undo the compression
+/// left from earlier steps (lava squeezed between crust and rock) within each step, by a push that grows as
+/// 1 / dt and shrinks the next CFL step further. The lava block at 2 cm with CFL 0.1 (and steps of up to 9 ms,
+/// so that the CFL number, not the cap, sets them) blew up at 1.26 s that way: steps down to 0.1 ms, 31 m/s,
+/// pressures of 28 MPa. With the shipped 2 ms it runs its 1.5 s, and no step is faster than the fastest the lava
+/// can fall: from the block's top (1.33 m) to the foot of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: 3.0).
+#[test]
+fn pcisph_stays_stable_at_small_cfl_steps_with_a_correction_time() {
+    let text = std::fs::read_to_string(repo().join("pipelines/lava_block_scale.toml")).expect("read");
+    let text = text
+        .replacen("\nspacing_m = 0.04\n", "\nspacing_m = 0.02\n", 1)
+        .replacen("end_time_s = 2.0", "end_time_s = 1.5", 1)
+        .replacen("cfl = 0.4, min_dt_s = 1e-5, max_dt_s = 2e-3", "cfl = 0.1, min_dt_s = 1e-5, max_dt_s = 9e-3", 1);
+    assert!(
+        text.contains("cfl = 0.1") && text.contains("\nspacing_m = 0.02\n") && text.contains("correction_time_s = 2e-3")
+    );
+    let dir = temp_dir("pcisph-small-steps");
+    let o = run_text("lava_block_small_steps.toml", &text, &dir).expect("runs to its end");
+    assert!((o.time_s - 1.5).abs() < 1e-9);
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    let fastest = steps.iter().map(|s| 0.1 * 0.02 / s["dt_s"].as_f64().expect("dt")).fold(0.0f64, f64::max);
+    eprintln!("{} steps, fastest lava {fastest:.2} m/s", steps.len());
+    assert!(fastest < (2.0f64 * 9.81 * 1.33).sqrt(), "a step at {fastest} m/s");
+}

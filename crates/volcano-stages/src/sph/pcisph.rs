@@ -84,6 +84,17 @@ pub struct Pcisph {
     /// (an expanded particle loses pressure), so a warm start that pushes too hard is taken back.
     #[param(unit = "", default = true)]
     pub warm_start: bool,
+    /// Time over which the compression a step starts with is removed, s; 0: within the step (Solenthaler and
+    /// Pajarola). PCISPH predicts the end of the step and removes all of its compression there, so a
+    /// compression left from earlier steps (a particle squeezed between crust and rock) is undone by a velocity
+    /// of its displacement over dt, which the particle keeps: as the CFL step shrinks after a fast particle,
+    /// the push grows as 1 / dt and throws more particles (the lava block at 2 cm, CFL 0.2 or 0.1, blew up at
+    /// 1.4 / 1.26 s at 35 / 31 m/s with pressures of 3-28 MPa, 1000 times the hydrostatic; CFL 0.4 ran). With
+    /// a correction time tau > dt only the fraction dt / tau of that initial compression is removed per step
+    /// (the new compression of the step is removed whole), so the push stays bounded: with tau = 2 ms both
+    /// runs reach 1.5 s. Set it to the scene's largest time step; it changes nothing at steps of tau or more.
+    #[param(unit = "s", default)]
+    pub correction_time_s: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
@@ -130,14 +141,22 @@ impl Stage for Pcisph {
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
-        iterative_checks(
+        let mut p = iterative_checks(
             self.tolerance,
             self.max_tolerance,
             self.min_iterations,
             self.max_iterations,
             self.kinematic_viscosity_m2_s,
             self.max_density_error,
-        )
+        );
+        if !(self.correction_time_s.is_finite() && self.correction_time_s >= 0.0) {
+            p.push(ParamProblem {
+                key: "correction_time_s",
+                value: self.correction_time_s.to_string(),
+                message: "must be >= 0".into(),
+            });
+        }
+        p
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
@@ -166,9 +185,19 @@ impl Stage for Pcisph {
             // The warm start's first pressure acceleration divides by the density at the step's positions.
             // (Dividing by the density the last step predicted, its checkpointed last iterate, saves this pass
             // but was measured to lose 2 of casa_basic's 1008 lava particles out of the domain by 1.5 s.)
-            if visc > 0.0 || warm {
+            let relax = self.correction_time_s > dt;
+            if visc > 0.0 || warm || relax {
                 density(&k, x, m, nb, bnd, rho0, rho)?;
             }
+            // The compression the step starts with that this step leaves: all but dt / tau of it (see
+            // `correction_time_s`); the iterations drive the predicted density to rho0 plus it.
+            let kept: Vec<f32> = if relax {
+                let f = 1.0 - dt / self.correction_time_s;
+                rho.par_iter().map(|&r| (r - rho0).max(0.0) * f).collect()
+            } else {
+                Vec::new()
+            };
+            let kept_at = |i: usize| kept.get(i).copied().unwrap_or(0.0);
             if visc > 0.0 {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
             }
@@ -262,7 +291,13 @@ impl Stage for Pcisph {
                     *xi = x[i] + vs * dt;
                 });
                 density(&k, &xs, m, nb, bnd, rho0, rho)?;
-                let (mean, max) = crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref());
+                let (mean, max) = if relax {
+                    crate::sph::solver::fluid_compression_by(n, pin.as_deref(), |i| {
+                        f64::from(rho[i] - rho0 - kept[i]) / f64::from(rho0)
+                    })
+                } else {
+                    crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref())
+                };
                 let converged = mean <= f64::from(self.tolerance) && max <= f64::from(self.max_tolerance);
                 if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
                     break (mean, max);
@@ -286,10 +321,13 @@ impl Stage for Pcisph {
                 }
                 it += 1;
                 let rho_s: &[f32] = rho;
-                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + deltas[i] * (rho_s[i] - rho0)).max(0.0));
+                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
+            // Reported: the predicted compression itself, including what the correction time leaves.
+            let (mean, max) =
+                if relax { crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref()) } else { (mean, max) };
             self.gl = gl;
             (it, mean, max, diverged)
         });
