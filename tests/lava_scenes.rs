@@ -172,7 +172,9 @@ fn pcisph_stays_stable_at_small_cfl_steps_with_a_correction_time() {
         .replacen("end_time_s = 2.0", "end_time_s = 1.5", 1)
         .replacen("cfl = 0.4, min_dt_s = 1e-5, max_dt_s = 2e-3", "cfl = 0.1, min_dt_s = 1e-5, max_dt_s = 9e-3", 1);
     assert!(
-        text.contains("cfl = 0.1") && text.contains("\nspacing_m = 0.02\n") && text.contains("correction_time_s = 2e-3")
+        text.contains("cfl = 0.1")
+            && text.contains("\nspacing_m = 0.02\n")
+            && text.contains("correction_time_s = 2e-3")
     );
     let dir = temp_dir("pcisph-small-steps");
     let o = run_text("lava_block_small_steps.toml", &text, &dir).expect("runs to its end");
