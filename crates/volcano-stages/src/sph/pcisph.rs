@@ -34,8 +34,12 @@
 //!   stalls, or from the first iteration, cut the hydrostatic tank's slow settling iterations short, and the
 //!   tank blew up a few steps later.
 //!
-//! Reports iterations, the final mean compression as the residual, and `density_error_mean` / `_max`; a run that
-//! ends a step above `max_density_error` (or NaN) stops as unstable.
+//! Reports iterations, the final predicted mean compression as the residual (and `predicted_density_error` /
+//! `_max`), and the compression of the state the step starts from as `density_error_mean` / `_max`, measured as
+//! `wcsph` and `dfsph` measure theirs (the prediction is under the tolerances by construction, so comparing it
+//! with the others' states flattered PCISPH: on the dam break at 2 ms 0.098 % / 9.3 % predicted, 0.10 % / 24 %
+//! in the state). A step whose prediction ends above `max_density_error` (or NaN) stops the run as unstable (a
+//! state's single particle pressed into the rock by the collision stage is for the iterations to resolve).
 //!
 //! * With `solid_lava`, solid lava (Algorithm 1) keeps its position in the prediction: it is in the density sums
 //!   and pushes with its own pressure, a rigid boundary for the fluid (see `sph::solver::pinned`).
@@ -175,7 +179,7 @@ impl Stage for Pcisph {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let (iterations, mean, max, diverged) = with_kernel!(ctx.scene.kernel, K => {
+        let (iterations, mean, max, diverged, start) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
@@ -186,9 +190,10 @@ impl Stage for Pcisph {
             // (Dividing by the density the last step predicted, its checkpointed last iterate, saves this pass
             // but was measured to lose 2 of casa_basic's 1008 lava particles out of the domain by 1.5 s.)
             let relax = self.correction_time_s > dt;
-            if visc > 0.0 || warm || relax {
-                density(&k, x, m, nb, bnd, rho0, rho)?;
-            }
+            // The density of the state the step starts from: reported (as `wcsph` and `dfsph` report theirs),
+            // and read by the viscosity, the warm start and the correction time.
+            density(&k, x, m, nb, bnd, rho0, rho)?;
+            let start = crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref());
             // The compression the step starts with that this step leaves: all but dt / tau of it (see
             // `correction_time_s`); the iterations drive the predicted density to rho0 plus it.
             let kept: Vec<f32> = if relax {
@@ -329,15 +334,23 @@ impl Stage for Pcisph {
             let (mean, max) =
                 if relax { crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref()) } else { (mean, max) };
             self.gl = gl;
-            (it, mean, max, diverged)
+            (it, mean, max, diverged, start)
         });
+        // The step is judged by its prediction (what the iterations control); the compression of the state it
+        // starts from is what is reported, as the other solvers report theirs (see the module doc).
+        let (start_mean, start_max) = start;
         let report = density_report(mean, max, self.max_density_error, Some(iterations), || {
             format!(
                 "after {iterations} iterations: the time step is too large (lower the CFL number or max_dt_s) or \
                  max_iterations too small"
             )
         })?;
-        Ok(report.counter("diverged", if diverged { 1.0 } else { 0.0 }))
+        Ok(report
+            .counter("density_error_mean", start_mean)
+            .counter("density_error_max", start_max)
+            .counter("predicted_density_error", mean)
+            .counter("predicted_density_error_max", max)
+            .counter("diverged", if diverged { 1.0 } else { 0.0 }))
     }
 }
 
