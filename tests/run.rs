@@ -331,3 +331,31 @@ fn the_static_boundary_grid_is_setup_not_step_time() {
     assert_eq!(o.setup.len(), o.pipeline.stage_names().len());
     assert!(volcano_run::setup_table(&o.setup).starts_with("setup before the first step: "));
 }
+
+/// A speed over `scene.max_speed_m_s` stops the run naming the fastest particle (phase, id, position) and the
+/// speed this step's accelerations gave it, besides the last stage that wrote the velocity (which may only have
+/// carried it): the ballistic block leaves at 4.24 m/s, over a limit of 4, with only gravity, g dt of it.
+#[test]
+fn the_max_speed_error_names_the_fastest_particle_and_its_push() {
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
+    let line = "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-5, max_dt_s = 2e-3 }";
+    assert!(text.contains(line));
+    let text = text.replacen(line, &format!("{line}\nmax_speed_m_s = 4.0"), 1);
+    let dir = temp_dir("max-speed");
+    match run_text("fast.toml", &text, &dir) {
+        Err(RunFailure::Run { source: RunError::Unstable { stage, value, fastest, .. }, .. }) => {
+            assert_eq!(stage, "symplectic_euler");
+            assert!((value - 18f64.sqrt()).abs() < 0.05, "{value}");
+            assert!(fastest.starts_with("lava particle ") && fastest.contains(") m, "), "{fastest}");
+            // |a| dt = g dt: the CFL step at 4.24 m/s is 0.4 * spacing / v.
+            let push: f64 = fastest
+                .split(", ")
+                .last()
+                .and_then(|s| s.split(' ').next())
+                .and_then(|s| s.parse().ok())
+                .expect("the push in m/s");
+            assert!(push > 0.0 && push < 0.1, "{fastest}");
+        }
+        other => panic!("must stop at the speed limit: {:?}", other.map(|o| o.steps)),
+    }
+}

@@ -204,9 +204,14 @@ fn an_unstable_time_step_is_detected_and_named() {
                     assert_eq!(stage, "wcsph");
                     assert_eq!(quantity, "max density error");
                 }
-                RunError::Unstable { stage, quantity, .. } => {
+                RunError::Unstable { stage, quantity, fastest, .. } => {
                     assert_eq!(stage, "symplectic_euler");
                     assert!(quantity.contains("speed"));
+                    // The fastest particle is named with what this step's forces gave it.
+                    assert!(
+                        fastest.starts_with("lava particle ") && fastest.contains("m/s from this step's accelerations"),
+                        "{fastest}"
+                    );
                 }
                 other => panic!("not reported as unstable: {other}"),
             }

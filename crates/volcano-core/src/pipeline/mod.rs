@@ -111,9 +111,18 @@ pub enum RunError {
         value: String,
     },
     #[error(
-        "unstable at step {step} (t = {time_s:.6} s): {quantity} = {value} exceeds scene.max_speed_m_s = {limit} after stage `{stage}`, which last wrote the velocity; reduce the time step (or the CFL number) or raise the limit"
+        "unstable at step {step} (t = {time_s:.6} s): {quantity} = {value} exceeds scene.max_speed_m_s = {limit} at the end of the step: {fastest}; the last stage to write the velocity was `{stage}` (it may only have carried a speed that a force or pressure stage gave); reduce the time step (or the CFL number) or raise the limit"
     )]
-    Unstable { stage: String, step: u64, time_s: f64, quantity: String, value: f64, limit: f64 },
+    Unstable {
+        stage: String,
+        step: u64,
+        time_s: f64,
+        quantity: String,
+        value: f64,
+        limit: f64,
+        /// The fastest particle: phase, id, position and what this step's accelerations gave it.
+        fastest: String,
+    },
     #[error("{source} (step {step}, t = {time_s:.6} s)")]
     Undeclared { step: u64, time_s: f64, source: Undeclared },
     #[error("applying emission/deletion after step {step}: {source}")]

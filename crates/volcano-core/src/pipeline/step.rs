@@ -125,6 +125,7 @@ impl Pipeline {
                     quantity: "max speed (m/s)".into(),
                     value: f64::from(v),
                     limit: f64::from(limit),
+                    fastest: fastest_particle(store, dt_s),
                 });
             }
         }
@@ -222,6 +223,33 @@ fn run_slot(
 }
 
 /// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
+/// The fastest moving particle in words, for the max-speed error: its phase, id and position, and the speed
+/// this step's accumulated acceleration gave it (|a| dt), which tells a force or pressure spike from a speed
+/// carried over. A NaN speed counts as the fastest.
+fn fastest_particle(store: &ParticleStore, dt_s: f32) -> String {
+    let mut best: Option<(f32, Phase, usize)> = None;
+    for ph in [Phase::Lava, Phase::Smoke] {
+        let Ok(v) = store.phase(ph).vec3(attrs::VELOCITY.name) else { continue };
+        for (i, x) in v.iter().enumerate() {
+            let s = x.length();
+            let s = if s.is_nan() { f32::INFINITY } else { s };
+            if best.is_none_or(|(b, _, _)| s > b) {
+                best = Some((s, ph, i));
+            }
+        }
+    }
+    let Some((_, ph, i)) = best else { return "no moving particle".into() };
+    let p = store.phase(ph);
+    let mut text = format!("{} particle {}", ph.name(), p.ids()[i]);
+    if let Ok(x) = p.vec3(attrs::POSITION.name) {
+        text += &format!(" at ({:.4}, {:.4}, {:.4}) m", x[i].x, x[i].y, x[i].z);
+    }
+    if let Ok(a) = p.vec3(attrs::ACCELERATION.name) {
+        text += &format!(", {:.3} m/s from this step's accelerations (|a| dt)", a[i].length() * dt_s);
+    }
+    text
+}
+
 fn max_speed_nan(store: &ParticleStore) -> f32 {
     use rayon::prelude::*;
     let nan_max = |a: f32, b: f32| {
