@@ -222,7 +222,6 @@ fn run_slot(
     }
 }
 
-/// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
 /// The fastest moving particle in words, for the max-speed error: its phase, id and position, and the speed
 /// this step's accumulated acceleration gave it (|a| dt), which tells a force or pressure spike from a speed
 /// carried over. A NaN speed counts as the fastest.
@@ -250,6 +249,7 @@ fn fastest_particle(store: &ParticleStore, dt_s: f32) -> String {
     text
 }
 
+/// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
 fn max_speed_nan(store: &ParticleStore) -> f32 {
     use rayon::prelude::*;
     let nan_max = |a: f32, b: f32| {

@@ -296,13 +296,10 @@ impl Stage for Pcisph {
                     *xi = x[i] + vs * dt;
                 });
                 density(&k, &xs, m, nb, bnd, rho0, rho)?;
-                let (mean, max) = if relax {
-                    crate::sph::solver::fluid_compression_by(n, pin.as_deref(), |i| {
-                        f64::from(rho[i] - rho0 - kept[i]) / f64::from(rho0)
-                    })
-                } else {
-                    crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref())
-                };
+                // Against the step's target rho0 + kept (rho0 without a correction time: x - 0 is x).
+                let (mean, max) = crate::sph::solver::fluid_compression_by(n, pin.as_deref(), |i| {
+                    f64::from(rho[i] - kept_at(i)) / f64::from(rho0) - 1.0
+                });
                 let converged = mean <= f64::from(self.tolerance) && max <= f64::from(self.max_tolerance);
                 if !max.is_finite() || it >= self.min_iterations && converged || it >= self.max_iterations {
                     break (mean, max);
