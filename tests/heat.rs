@@ -172,6 +172,68 @@ fn explicit_and_implicit_agree_and_only_implicit_survives_large_steps() {
     assert!(max_error(&im) < 0.05, "implicit at large dt against erf: {}", max_error(&im));
 }
 
+/// `method = "auto"`: within the explicit limit bit for bit the explicit run; up to four limits in equal
+/// explicit substeps (2.5 limits: 3 substeps), within the erf band of the other tests and within 0.5 % of the
+/// step of an explicit run at the substeps' dt (measured 0.26 %; against erf 0.27 %, where the explicit run at
+/// the substeps' dt has 0.07 % and the implicit run at the same 2.5 limits 0.80 %: the bar's walls take the
+/// analytic temperature once a step, so a long step lags them); past four limits bit for bit the implicit run.
+/// Its counters say which it took.
+#[test]
+fn auto_heat_is_explicit_within_the_limit_in_substeps_up_to_four_and_implicit_past_them() {
+    let s = 0.01;
+    let mut probe = bar(s, 1e-3, 1e-3, "method = \"explicit\"");
+    let rec = probe.step().expect("step");
+    let limit = rec.stages.iter().find(|r| r.name == "heat").expect("heat").report.counters["explicit_dt_limit_s"];
+    let temperatures = |p: &Pipeline| p.store().phase(Phase::Lava).f32("temperature").expect("T").to_vec();
+    // Runs auto to its end; returns (steps, implicit steps, substeps of the last step).
+    let run_auto = |p: &mut Pipeline| {
+        let (mut steps, mut implicit, mut substeps) = (0u32, 0u32, 0.0);
+        while !p.finished() {
+            let rec = p.step().expect("step");
+            let c = &rec.stages.iter().find(|r| r.name == "heat").expect("heat").report.counters;
+            steps += 1;
+            implicit += c["implicit"] as u32;
+            substeps = c.get("explicit_substeps").copied().unwrap_or(0.0);
+        }
+        (steps, implicit, substeps)
+    };
+    let steps = 20.0;
+
+    let dt = 0.5 * limit;
+    let mut ex = bar(s, dt, steps * dt, "method = \"explicit\"");
+    run_to_end(&mut ex).expect("explicit");
+    let mut au = bar(s, dt, steps * dt, "method = \"auto\"");
+    let (_, implicit, substeps) = run_auto(&mut au);
+    assert_eq!((implicit, substeps), (0, 1.0), "auto within the limit: one explicit step each");
+    assert_eq!(temperatures(&au), temperatures(&ex), "auto within the limit is the explicit step");
+
+    let dt = 2.5 * limit;
+    let mut ex = bar(s, dt / 3.0, steps * dt, "method = \"explicit\"");
+    run_to_end(&mut ex).expect("explicit at the substeps' dt");
+    let mut au = bar(s, dt, steps * dt, "method = \"auto\"");
+    let (_, implicit, substeps) = run_auto(&mut au);
+    assert_eq!((implicit, substeps), (0, 3.0), "auto at 2.5 limits: three explicit substeps");
+    let diff =
+        temperatures(&au).iter().zip(temperatures(&ex)).map(|(a, b)| f64::from((a - b).abs())).fold(0.0, f64::max)
+            / (T_HOT - T_COLD);
+    eprintln!(
+        "heat auto in 3 substeps against explicit at dt / 3: max difference {diff:.2e} of the step; against erf \
+         {:.2e} and {:.2e}",
+        max_error(&au),
+        max_error(&ex)
+    );
+    assert!(diff < 0.005, "substeps differ from explicit at their dt by {diff} of the step");
+    assert!(max_error(&au) < 0.01, "auto in substeps against erf: {}", max_error(&au));
+
+    let dt = 10.0 * limit;
+    let mut im = bar(s, dt, steps * dt, "method = \"implicit\"");
+    run_to_end(&mut im).expect("implicit");
+    let mut au = bar(s, dt, steps * dt, "method = \"auto\"");
+    let (taken, implicit, _) = run_auto(&mut au);
+    assert!(taken >= 20 && implicit == taken, "auto past four limits must solve every step: {implicit} of {taken}");
+    assert_eq!(temperatures(&au), temperatures(&im), "auto past four limits is the implicit step");
+}
+
 /// A closed tank: hot lava inside an evolving, colder mountain (the tank walls). Nothing leaves, so the heat
 /// sum m T + rho0 V T over lava and mountain is conserved: to f32 round-off explicitly (each step rounds every
 /// temperature to 24 bits, a relative 6e-8, which random-walks over the steps), and to the solver tolerance

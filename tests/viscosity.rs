@@ -168,14 +168,18 @@ fn plane_poiseuille_flow_explicit() {
     assert!(err < 0.03, "explicit Poiseuille profile off by {err}");
 }
 
+/// The explicit viscosity's stability limit in the channel, from the stage's own report of one step.
+fn explicit_limit() -> f64 {
+    let mut probe = channel(1e-4, 1e-4, "method = \"explicit\"");
+    let rec = probe.step().expect("step");
+    rec.stages.iter().find(|r| r.name == "viscosity").expect("viscosity").report.counters["explicit_dt_limit_s"]
+}
+
 /// Past its limit the explicit form stops as unstable and names the limit; the implicit form runs the same
 /// flow at 10 times that limit and reaches the same steady profile.
 #[test]
 fn explicit_viscosity_fails_where_implicit_carries_on() {
-    let mut probe = channel(1e-4, 1e-4, "method = \"explicit\"");
-    let rec = probe.step().expect("step");
-    let limit =
-        rec.stages.iter().find(|r| r.name == "viscosity").expect("viscosity").report.counters["explicit_dt_limit_s"];
+    let limit = explicit_limit();
     eprintln!("viscosity: explicit limit {limit:.3e} s = {:.4} s^2 / nu", limit * NU / (SPACING * SPACING));
     let big = 10.0 * limit;
     let mut ex = channel(big, END_S, "method = \"explicit\"");
@@ -231,4 +235,25 @@ fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
     }
     assert!(errors[0] < 0.03, "Poiseuille profile under a solid lid off by {}", errors[0]);
     assert!(errors[1] > 2.0 * errors[0], "without solid_lava the lid should drag the flow: {errors:?}");
+}
+
+/// `method = "auto"` takes the explicit step within the explicit limit and the implicit one past it: bit for bit
+/// the velocities of the explicit run at half the limit and of the implicit run at ten times it, with its
+/// `implicit` counter saying which it took.
+#[test]
+fn auto_viscosity_is_explicit_within_the_limit_and_implicit_past_it() {
+    let limit = explicit_limit();
+    let velocities = |p: &Pipeline| p.store().phase(Phase::Lava).vec3("velocity").expect("v").to_vec();
+    for (dt, method, implicit) in [(0.5 * limit, "explicit", 0.0), (10.0 * limit, "implicit", 1.0)] {
+        let end = 20.0 * dt;
+        let mut reference = channel(dt, end, &format!("method = \"{method}\""));
+        run_to_end(&mut reference).expect("reference");
+        let mut auto = channel(dt, end, "method = \"auto\"");
+        while !auto.finished() {
+            let rec = auto.step().expect("auto step");
+            let report = &rec.stages.iter().find(|r| r.name == "viscosity").expect("viscosity").report;
+            assert_eq!(report.counters["implicit"], implicit, "auto at dt = {dt:.2e} s took the wrong integration");
+        }
+        assert_eq!(velocities(&auto), velocities(&reference), "auto at dt = {dt:.2e} s differs from {method}");
+    }
 }

@@ -11,13 +11,26 @@ use crate::reduce::map_reduce;
 use crate::stage::ParamProblem;
 
 /// Time integration of a diffusion-like term (heat conduction, viscosity): `method = "explicit"` (forward
-/// Euler, with its stability limit checked) or `"implicit"` (backward Euler, solved by [`pcg`]).
+/// Euler, with its stability limit checked), `"implicit"` (backward Euler, solved by [`pcg`]) or `"auto"`:
+/// forward Euler in every step whose dt is within that step's explicit limit (the bound under which the update
+/// is a convex combination of the old values: stable and free of overshoot), backward Euler in the others. Both
+/// are first order in dt; the explicit step is one pass over the pairs where the implicit one builds and solves
+/// a system (at 108k lava particles heat cost 8.5 against about 50 ms a step), and the choice depends only on the
+/// step's own state, so runs stay deterministic and restarts bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Integration {
     #[default]
     Explicit,
     Implicit,
+    Auto,
+}
+
+impl Integration {
+    /// Whether a step may solve the implicit system (implicit, or auto over the explicit limit).
+    pub fn may_solve(self) -> bool {
+        self != Integration::Explicit
+    }
 }
 
 /// The settings of an implicit solve: a positive tolerance (under `tol_key`), at least one iteration.

@@ -20,7 +20,7 @@
 //!   the equilibrium has equal k T, not equal T, so heat flows from fluid into solid at the same temperature.
 //!   Kept for reproducing the paper.
 //!
-//! Two time integrations (`method`):
+//! Time integration (`method`):
 //! * `explicit` (forward Euler): T_i += dt / M_i sum_j C_ij (u_j - u_i). Stable and free of overshoot while
 //!   dt s_i sum_j C_ij / M_i <= 1 for every particle (s_i = 1 or k_i; Gershgorin); the limit is reported every
 //!   step (`explicit_dt_limit_s`) and a step above it stops the run as unstable, naming the limit. With a
@@ -31,6 +31,12 @@
 //! * `implicit` (backward Euler): (M_i / (s_i dt)) u_i + sum_j C_ij (u_i - u_j) = M_i T_i / dt, a symmetric
 //!   positive definite system, solved matrix-free by Jacobi-preconditioned conjugate gradients in f64 until
 //!   every particle's temperature correction is under `tolerance_k`. Unconditionally stable.
+//! * `auto`: explicit, in as many equal substeps as the explicit limit asks (the fused pass measures the limit as
+//!   it goes; the coefficients, and so the limit, do not change within the step), up to `AUTO_MAX_SUBSTEPS`;
+//!   implicit past that. Forward Euler within its limit is a convex combination of the old temperatures (no
+//!   overshoot) and first order like backward Euler, with a smaller error at the substeps' dt; where the
+//!   step is within the limit the result is bit for bit `explicit`'s. Reports `explicit_substeps` and
+//!   `implicit` (1 when the step solved the system).
 //!
 //! The mountain (`mountain`): `fixed` temperature (it heats or cools the lava and never changes), `evolving`
 //! (its temperature is updated too, with mountain-mountain conduction through the rock, whose static neighbour
@@ -70,12 +76,18 @@ pub enum MountainHeat {
     Insulated,
 }
 
+/// `auto`'s largest number of explicit substeps in a step; past it the step is solved implicitly. An implicit
+/// step (coefficients, a few CG iterations) cost about six fused explicit passes at 108k lava particles (50
+/// against 8.5 ms a step, 2 ms steps at 1 cm; measured 2026-12-21).
+pub const AUTO_MAX_SUBSTEPS: u32 = 4;
+
 /// `type = "heat"`.
 #[volcano_core::stage_params]
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Heat {
-    /// explicit (forward Euler, limit checked) or implicit (backward Euler)
+    /// explicit (forward Euler, limit checked), implicit (backward Euler) or auto (explicit, in substeps within
+    /// the explicit limit, implicit past four of them)
     #[param(unit = "", default)]
     pub method: Integration,
     /// harmonic pair diffusivity, or paper (eq 5 as printed: Laplacian of k T)
@@ -219,6 +231,14 @@ impl Heat {
         }
     }
 
+    /// With `auto`, which integration the step took (`implicit` = 1 when it solved the system).
+    fn auto_counter(&self, report: StageReport, implicit: bool) -> StageReport {
+        match self.method {
+            Integration::Auto => report.counter("implicit", if implicit { 1.0 } else { 0.0 }),
+            _ => report,
+        }
+    }
+
     /// u = s T: s = 1 (harmonic) or k (paper).
     fn scale(&self, k: f32) -> f64 {
         match self.form {
@@ -231,7 +251,9 @@ impl Heat {
 impl Heat {
     /// The explicit step when only lava temperatures change (fixed or insulated mountain): one fused pass over
     /// each lava particle's pairs gives its flux, its row sum for the stability limit and its new temperature,
-    /// with no per-pair storage (the cost of a density pass plus the pair coefficients).
+    /// with no per-pair storage (the cost of a density pass plus the pair coefficients). Over the limit: an
+    /// error, or with `auto` equal substeps within it (a pass each), or past `AUTO_MAX_SUBSTEPS` nothing written
+    /// and `None` (the implicit step follows).
     fn explicit_lava_rows(
         &self,
         scene: &SceneConfig,
@@ -240,56 +262,80 @@ impl Heat {
         boundary: &volcano_core::PhaseStore,
         with_rock: bool,
         dt: f64,
-    ) -> Result<StageReport, StageError> {
+    ) -> Result<Option<StageReport>, StageError> {
         let (rho0, n) = (scene.rest_density_kg_m3, lava.len());
         let kc = self.conductivity_m2_s.unwrap_or(0.0);
         let kb = self.mountain_conductivity_m2_s;
-        let mut new_t = vec![0.0f32; n];
-        let (rate_max, heat, bad) = {
-            let x = lava.vec3(attrs::POSITION.name)?;
-            let m = lava.f32(attrs::MASS.name)?;
-            let t = lava.f32(attrs::TEMPERATURE.name)?;
-            let kcol = if self.conductivity_m2_s.is_some() { None } else { Some(lava.f32(attrs::CONDUCTIVITY.name)?) };
-            let rock = if with_rock {
-                Some((
-                    boundary.vec3(attrs::POSITION.name)?,
-                    boundary.f32(attrs::VOLUME.name)?,
-                    boundary.f32(attrs::TEMPERATURE.name)?,
-                    nb.require(Phase::Lava, Phase::Boundary)?,
-                ))
-            } else {
-                None
+        let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
+        let mut flux = vec![0.0f32; n];
+        let mut substeps = 1u32;
+        let mut k = 0u32;
+        let dt_limit = loop {
+            let (rate_max, bad) = {
+                let x = lava.vec3(attrs::POSITION.name)?;
+                let m = lava.f32(attrs::MASS.name)?;
+                let kcol =
+                    if self.conductivity_m2_s.is_some() { None } else { Some(lava.f32(attrs::CONDUCTIVITY.name)?) };
+                let rock = if with_rock {
+                    Some((
+                        boundary.vec3(attrs::POSITION.name)?,
+                        boundary.f32(attrs::VOLUME.name)?,
+                        boundary.f32(attrs::TEMPERATURE.name)?,
+                        nb.require(Phase::Lava, Phase::Boundary)?,
+                    ))
+                } else {
+                    None
+                };
+                let ll = nb.require(Phase::Lava, Phase::Lava)?;
+                let cols = LavaRows { x, m, t: &t_now, ll, rock, rho0, kb };
+                // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it
+                // all.
+                with_kernel!(scene.kernel, K => {
+                    let w = K::new(scene.support_m());
+                    match (self.form, kcol) {
+                        (HeatForm::Harmonic, Some(kc)) => cols.explicit(&w, &mut flux, |i| kc[i], harmonic, harmonic4, |_| 1.0),
+                        (HeatForm::Harmonic, None) => cols.explicit(&w, &mut flux, |_| kc, harmonic, harmonic4, |_| 1.0),
+                        (HeatForm::Paper, Some(kc)) => {
+                            cols.explicit(&w, &mut flux, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
+                        }
+                        (HeatForm::Paper, None) => cols.explicit(&w, &mut flux, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k),
+                    }
+                })
             };
-            let ll = nb.require(Phase::Lava, Phase::Lava)?;
-            let cols = LavaRows { x, m, t, ll, rock, rho0, kb };
-            // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it all.
-            with_kernel!(scene.kernel, K => {
-                let w = K::new(scene.support_m());
-                match (self.form, kcol) {
-                    (HeatForm::Harmonic, Some(kc)) => {
-                        cols.explicit(&w, &mut new_t, dt, |i| kc[i], harmonic, harmonic4, |_| 1.0)
-                    }
-                    (HeatForm::Harmonic, None) => {
-                        cols.explicit(&w, &mut new_t, dt, |_| kc, harmonic, harmonic4, |_| 1.0)
-                    }
-                    (HeatForm::Paper, Some(kc)) => {
-                        cols.explicit(&w, &mut new_t, dt, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
-                    }
-                    (HeatForm::Paper, None) => {
-                        cols.explicit(&w, &mut new_t, dt, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
-                    }
+            if let Some((i, k)) = bad {
+                return Err(bad_k(i, k));
+            }
+            let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
+            if k == 0 && dt > dt_limit {
+                // The coefficients do not change within the step, so neither does the limit: auto splits the
+                // step into equal explicit substeps within it, or leaves it to the implicit solve.
+                substeps = (dt / dt_limit).ceil() as u32;
+                if self.method != Integration::Auto {
+                    return Err(explicit_limit(dt, dt_limit));
                 }
-            })
+                if substeps > AUTO_MAX_SUBSTEPS {
+                    return Ok(None);
+                }
+            }
+            let h = dt / f64::from(substeps);
+            let m = lava.f32(attrs::MASS.name)?;
+            t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
+                *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
+            });
+            k += 1;
+            if k == substeps {
+                break dt_limit;
+            }
         };
-        if let Some((i, k)) = bad {
-            return Err(bad_k(i, k));
+        let m = lava.f32(attrs::MASS.name)?;
+        let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]));
+        lava.f32_mut(attrs::TEMPERATURE.name)?.copy_from_slice(&t_now);
+        let mut report =
+            StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        if self.method == Integration::Auto {
+            report = report.counter("explicit_substeps", f64::from(substeps));
         }
-        let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
-        if dt > dt_limit {
-            return Err(explicit_limit(dt, dt_limit));
-        }
-        lava.f32_mut(attrs::TEMPERATURE.name)?.copy_from_slice(&new_t);
-        Ok(StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat))
+        Ok(Some(self.auto_counter(report, false)))
     }
 }
 
@@ -308,21 +354,21 @@ struct LavaRows<'a> {
 }
 
 impl LavaRows<'_> {
-    /// New temperatures into `out`; returns (largest s_i sum_j C_ij / M_i, heat sum M T, first particle with
-    /// k <= 0 and its k). Pair terms in f32 (C_ij and u_j - u_i are exactly antisymmetric, so the exchange
-    /// conserves heat up to the rows' rounding), each row summed in f32 and applied in f64.
+    /// Each particle's M_i dT_i/dt = sum_j C_ij (u_j - u_i) into `out` (kg K / s); returns (largest
+    /// s_i sum_j C_ij / M_i, first particle with k <= 0 and its k). Pair terms in f32 (C_ij and u_j - u_i are
+    /// exactly antisymmetric, so the exchange conserves heat up to the rows' rounding), each row summed in f32
+    /// and applied in f64 by the caller.
     // The closures are the form's pair law, each inlined into the pair loop.
     #[allow(clippy::too_many_arguments)]
     fn explicit<K: Kernel>(
         &self,
         w: &K,
         out: &mut [f32],
-        dt: f64,
         k_of: impl Fn(usize) -> f32 + Sync,
         pair_k: impl Fn(f32, f32) -> f32 + Sync,
         pair_k4: impl Fn(Vec4, Vec4) -> Vec4 + Sync,
         scale: impl Fn(f32) -> f32 + Sync,
-    ) -> (f64, f64, Option<(usize, f32)>) {
+    ) -> (f64, Option<(usize, f32)>) {
         let LavaRows { x, m, t, ll, rock, rho0, kb } = *self;
         let (ub_scale, inv_rho0) = (scale(kb), 1.0 / rho0);
         // A neighbour in two loads: (x, y, z, u = s T) in 16 bytes, so that one SIMD subtraction gives both the
@@ -335,11 +381,11 @@ impl LavaRows<'_> {
             })
             .collect();
         let mk: Vec<[f32; 2]> = (0..x.len()).into_par_iter().map(|j| [m[j], k_of(j)]).collect();
-        type Acc = (f64, f64, Option<(usize, f32)>);
+        type Acc = (f64, Option<(usize, f32)>);
         update_reduce(
             out,
-            || (0.0f64, 0.0f64, None),
-            |(rm, hc, bad): Acc, i, out| {
+            || (0.0f64, None),
+            |(rm, bad): Acc, i, out| {
                 let (pi, [mi, ki]) = (xu[i], mk[i]);
                 let (xi, ui) = (x[i], pi.w);
                 // Four pairs at a time: the four neighbours' (x, y, z, u) transposed into lanes, the kernel, the
@@ -371,13 +417,11 @@ impl LavaRows<'_> {
                         sum += c;
                     }
                 }
-                let mi = f64::from(mi);
-                let tn = f64::from(t[i]) + dt * f64::from(flux) / mi;
-                *out = tn as f32;
+                *out = flux;
                 let bad = bad.or((!(ki.is_finite() && ki > 0.0)).then_some((i, ki)));
-                (rm.max(f64::from(scale(ki) * sum) / mi), hc + mi * tn, bad)
+                (rm.max(f64::from(scale(ki) * sum) / f64::from(mi)), bad)
             },
-            |a, b| (a.0.max(b.0), a.1 + b.1, a.2.or(b.2)),
+            |a, b| (a.0.max(b.0), a.1.or(b.1)),
         )
     }
 }
@@ -479,14 +523,18 @@ impl Stage for Heat {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let x = lava.vec3(attrs::POSITION.name)?;
-        let m = lava.f32(attrs::MASS.name)?;
         let kb = self.mountain_conductivity_m2_s;
         let with_rock = self.uses_mountain() && !boundary.is_empty();
         let evolving = with_rock && self.mountain == MountainHeat::Evolving;
-        if self.method == Integration::Explicit && !evolving {
-            return self.explicit_lava_rows(ctx.scene, nb, lava, boundary, with_rock, dt);
+        // Auto tries the fused explicit pass first: it measures the step's limit as it goes.
+        if self.method != Integration::Implicit
+            && !evolving
+            && let Some(report) = self.explicit_lava_rows(ctx.scene, nb, lava, boundary, with_rock, dt)?
+        {
+            return Ok(report);
         }
+        let x = lava.vec3(attrs::POSITION.name)?;
+        let m = lava.f32(attrs::MASS.name)?;
         let k_lava: Vec<f32> = match self.conductivity_m2_s {
             Some(k) => vec![k; n],
             None => lava.f32(attrs::CONDUCTIVITY.name)?.to_vec(),
@@ -549,16 +597,19 @@ impl Stage for Heat {
         let rate_max = max_f64(nu, |i| op.s[i] * sums[i] / op.mass[i]);
         let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
         let mut report = StageReport::default();
-        let t_new: Vec<f64> = match self.method {
-            Integration::Explicit => {
-                if dt > dt_limit {
-                    return Err(explicit_limit(dt, dt_limit));
-                }
-                let mut f = vec![0.0; nu];
-                op.flux(&u_old, 1.0, &mut f);
-                (0..nu).into_par_iter().map(|i| t_old[i] + dt * f[i] / op.mass[i]).collect()
-            }
-            Integration::Implicit => {
+        let explicit = match self.method {
+            Integration::Explicit if dt > dt_limit => return Err(explicit_limit(dt, dt_limit)),
+            Integration::Explicit => true,
+            Integration::Implicit => false,
+            // With lava rows alone the fused pass has already found this step over its limit.
+            Integration::Auto => evolving && dt <= dt_limit,
+        };
+        let t_new: Vec<f64> = if explicit {
+            let mut f = vec![0.0; nu];
+            op.flux(&u_old, 1.0, &mut f);
+            (0..nu).into_par_iter().map(|i| t_old[i] + dt * f[i] / op.mass[i]).collect()
+        } else {
+            {
                 let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
                 // b = M T / dt + the fixed mountain's flux into the lava.
                 let mut b = vec![0.0; nu];
@@ -600,7 +651,8 @@ impl Stage for Heat {
             let tb = boundary.f32_mut(attrs::TEMPERATURE.name)?;
             tb.par_iter_mut().zip(&t_new[n..]).for_each(|(t, v)| *t = *v as f32);
         }
-        Ok(report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat))
+        let report = report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        Ok(self.auto_counter(report, !explicit))
     }
 }
 
@@ -608,7 +660,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "heat",
         table2: Table2Column::HeatTransition,
-        summary: "heat conduction lava-lava and lava-mountain (eq 4-5), explicit or implicit (conjugate gradients)",
+        summary: "heat conduction lava-lava and lava-mountain (eq 4-5), explicit, implicit (conjugate gradients) or auto (explicit within its limit)",
         params: Heat::PARAMS,
         example: "method = \"explicit\"\nconductivity_m2_s = 1e-4",
     }

@@ -12,7 +12,7 @@
 //! neighbouring layers, so the discrete problem is a three-point stencil with v = 0 on that layer.
 //! Volumes are the rest volumes m / rho0, as in `heat`.
 //!
-//! Two time integrations (`method`):
+//! Time integration (`method`):
 //! * `explicit`: the force from the velocity the step starts with, accumulated into the acceleration. Stable
 //!   (and free of overshoot) while dt sum_j C_ij / m_i <= 1 for every particle; the limit is reported every
 //!   step (`explicit_dt_limit_s`) and a step above it stops the run as unstable, naming the limit.
@@ -28,6 +28,11 @@
 //!   cancels most of dt g), so the start is close to the answer. Measured over `eruption.toml`'s first 4 s
 //!   (2000 steps): 15.4 iterations per step from v*, 13.5 warm-started, 12.7 with `solid_lava` alone, 11.3
 //!   with both.
+//!
+//! * `auto`: explicit in the steps within the explicit limit, implicit in the others (the limit comes from the
+//!   coefficients, before either); the explicit steps also store their velocity change as the warm start.
+//!   Reports `implicit` (1 when the step solved the system). Lava as viscous as the paper's is over the limit in
+//!   every step (0.93 ms at 1 cm for 65 Pa*s, falling as h^2 / mu); `auto` suits scenes that heat and thin.
 //!
 //! With `solid_lava`, solid lava (Algorithm 1) is rigid and at rest, as the integrator (`skip_solid`) keeps
 //! it: a no-slip wall for the fluid with the coefficient C_ij of the pair (the solid particle's own viscosity
@@ -68,7 +73,8 @@ pub const VISCOUS_DV: AttrDef = AttrDef::state(
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Viscosity {
-    /// explicit (limit checked) or implicit (backward Euler, conjugate gradients)
+    /// explicit (limit checked), implicit (backward Euler, conjugate gradients) or auto (explicit in the steps
+    /// within the explicit limit, implicit in the others)
     #[param(unit = "", default)]
     pub method: Integration,
     /// One dynamic viscosity for all lava, Pa*s; without it the stage reads `lava.viscosity`
@@ -109,7 +115,12 @@ struct Coefficients<'a> {
 impl Coefficients<'_> {
     /// out_i = diag_i v_i - (sum_j C_ij (v_j - v_i) - sum_b C_ib v_i): with diag = m / dt the implicit
     /// system's matrix, with diag = 0 minus the viscous force (N). One pass over the neighbour lists.
+    ///
+    /// The pair sum is taken in f32 on an f32 copy of v (16 bytes a gathered neighbour instead of 24, four
+    /// lanes at a time), the diagonal in f64: the sum's relative rounding (1e-7) stays five orders under the
+    /// solve's stopping test (a velocity correction of 1e-5 m/s on velocities of order 1 m/s).
     fn apply(&self, diag: &[f64], v: &[[f64; 3]], out: &mut [[f64; 3]]) {
+        let v32: Vec<Vec3A> = v.par_iter().map(|v| Vec3A::new(v[0] as f32, v[1] as f32, v[2] as f32)).collect();
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
             let vi = v[i];
             let d = diag.get(i).copied().unwrap_or(0.0);
@@ -117,14 +128,13 @@ impl Coefficients<'_> {
                 *o = vi.map(|v| d * v);
                 return;
             }
-            let mut acc = [0.0f64; 3];
+            let vi32 = v32[i];
+            let mut acc = Vec3A::ZERO;
             for (&j, &c) in self.ll.of(i).iter().zip(self.c_ll.row(i)) {
-                let vj = v[j as usize];
-                for k in 0..3 {
-                    acc[k] += f64::from(c) * (vj[k] - vi[k]);
-                }
+                acc += (v32[j as usize] - vi32) * c;
             }
             let dw = d + self.c_wall[i];
+            let acc = [acc.x, acc.y, acc.z].map(f64::from);
             *o = std::array::from_fn(|k| dw * vi[k] - acc[k]);
         });
     }
@@ -151,7 +161,7 @@ impl Stage for Viscosity {
             Integration::Explicit => v.push(Access::accumulate(Phase::Lava, attrs::ACCELERATION)),
             // The implicit form starts from v* = v + dt a, so it reads (after) every force accumulated before
             // it and then rewrites the sum. The read comes first: it is what orders it after the accumulators.
-            Integration::Implicit => {
+            Integration::Implicit | Integration::Auto => {
                 v.extend([
                     Access::read(Phase::Lava, attrs::ACCELERATION),
                     Access::write(Phase::Lava, attrs::ACCELERATION),
@@ -275,8 +285,16 @@ impl Stage for Viscosity {
         let rate_max = max_f64(n, |i| sums[i] / f64::from(m[i]));
         let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
         let mut report = StageReport::default().counter("explicit_dt_limit_s", dt_limit);
-        let dv: Vec<[f64; 3]> = match self.method {
-            Integration::Explicit => {
+        let explicit = match self.method {
+            Integration::Explicit => true,
+            Integration::Implicit => false,
+            Integration::Auto => dt <= dt_limit,
+        };
+        if self.method == Integration::Auto {
+            report = report.counter("implicit", if explicit { 0.0 } else { 1.0 });
+        }
+        let dv: Vec<[f64; 3]> = if explicit {
+            {
                 if dt > dt_limit {
                     return Err(StageError::Unstable {
                         quantity: "viscosity time step".into(),
@@ -291,7 +309,8 @@ impl Stage for Viscosity {
                 co.apply(&[], &v0, &mut f);
                 f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
             }
-            Integration::Implicit => {
+        } else {
+            {
                 // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
                 // flow balances them exactly (splitting them off would leave dt L g at the walls).
                 let a = lava.vec3(attrs::ACCELERATION.name)?;
@@ -327,7 +346,7 @@ impl Stage for Viscosity {
         };
         let inv_dt = (1.0 / dt) as f32;
         self.c_ll = co.c_ll;
-        if self.method == Integration::Implicit && self.warm_start {
+        if self.method.may_solve() && self.warm_start {
             let last = ctx.store.phase_mut(Phase::Lava).vec3_mut(VISCOUS_DV.name)?;
             last.par_iter_mut().zip(&dv).for_each(|(l, d)| *l = Vec3A::new(d[0] as f32, d[1] as f32, d[2] as f32));
         }
@@ -341,7 +360,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "viscosity",
         table2: Table2Column::None,
-        summary: "viscous force with per-particle viscosity (Morris 1997 form of eq 2), explicit or implicit",
+        summary: "viscous force with per-particle viscosity (Morris 1997 form of eq 2), explicit, implicit or auto",
         params: Viscosity::PARAMS,
         example: "method = \"implicit\"\nviscosity_pa_s = 100.0",
     }
