@@ -42,7 +42,10 @@
 //! state's single particle pressed into the rock by the collision stage is for the iterations to resolve).
 //!
 //! * With `solid_lava`, solid lava (Algorithm 1) keeps its position in the prediction: it is in the density sums
-//!   and pushes with its own pressure, a rigid boundary for the fluid (see `sph::solver::pinned`).
+//!   and pushes with its own pressure, a rigid boundary for the fluid (see `sph::solver::pinned`); nothing
+//!   pushes it (its pressure acceleration is zero), and solid lava whose lava neighbours are all solid keeps
+//!   its step-start density through the iterations, since nothing around it moves (`sph::solver::inert`):
+//!   the same positions and velocities bit for bit, without the work on a crust that cannot change.
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
@@ -56,7 +59,9 @@ use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
-use crate::sph::solver::{FluidColumns, density, density_report, iterative_checks, laplacian_viscosity};
+use crate::sph::solver::{
+    FluidColumns, density, density_except, density_report, inert, iterative_checks, laplacian_viscosity,
+};
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 /// `type = "pcisph"`.
@@ -183,6 +188,8 @@ impl Stage for Pcisph {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
+            // Solid lava with only solid lava around it keeps its step-start density through the iterations.
+            let inert = pin.as_deref().map(|p| inert(p, ll));
             // Non-pressure acceleration: what the force stages accumulated, plus the viscosity of this stage.
             let mut a_np: Vec<Vec3A> = a.to_vec();
             let warm = self.warm_start;
@@ -256,6 +263,11 @@ impl Stage for Pcisph {
                 }
                 let pb: &[f32] = &pb;
                 a_p.par_iter_mut().enumerate().for_each(|(i, api)| {
+                    // Pinned solid lava does not move: its pressure pushes its neighbours, nothing pushes it.
+                    if pin.as_ref().is_some_and(|p| p[i]) {
+                        *api = Vec3A::ZERO;
+                        return;
+                    }
                     let pi = p_rho2[i];
                     let mut acc = Vec3A::ZERO;
                     for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
@@ -295,7 +307,7 @@ impl Stage for Pcisph {
                     let vs = v[i] + (a_np[i] + a_p[i]) * dt;
                     *xi = x[i] + vs * dt;
                 });
-                density(&k, &xs, m, nb, bnd, rho0, rho)?;
+                density_except(&k, &xs, m, nb, bnd, rho0, rho, inert.as_deref())?;
                 // Against the step's target rho0 + kept (rho0 without a correction time: x - 0 is x).
                 let (mean, max) = crate::sph::solver::fluid_compression_by(n, pin.as_deref(), |i| {
                     f64::from(rho[i] - kept_at(i)) / f64::from(rho0) - 1.0

@@ -87,12 +87,31 @@ pub fn density<K: Kernel>(
     rho0: f32,
     out: &mut [f32],
 ) -> Result<(), StageError> {
+    density_except(k, x, m, nb, boundary, rho0, out, None)
+}
+
+/// [`density`], leaving `out[i]` as it is for the rows with `skip[i]` (rows whose neighbourhood cannot have
+/// changed since it was computed).
+#[allow(clippy::too_many_arguments)]
+pub fn density_except<K: Kernel>(
+    k: &K,
+    x: &[Vec3A],
+    m: &[f32],
+    nb: &Neighbors,
+    boundary: Option<(&[Vec3A], &[f32])>,
+    rho0: f32,
+    out: &mut [f32],
+    skip: Option<&[bool]>,
+) -> Result<(), StageError> {
     let ll = nb.require(Phase::Lava, Phase::Lava)?;
     let lb = match boundary {
         Some(_) => Some(nb.require(Phase::Lava, Phase::Boundary)?),
         None => None,
     };
     out.par_iter_mut().enumerate().for_each(|(i, rho)| {
+        if skip.is_some_and(|s| s[i]) {
+            return;
+        }
         let xi = x[i];
         let mut r = m[i] * k.w0();
         for &j in ll.of(i) {
@@ -251,6 +270,12 @@ pub fn pinned(lava: &volcano_core::PhaseStore, solid_lava: bool) -> Result<Optio
     }
     let s = lava.u8(attrs::STATE.name)?;
     Ok(Some(s.par_iter().map(|&s| attrs::is_solid(s)).collect()))
+}
+
+/// The pinned particles whose fluid neighbours are all pinned too (inside a crust or a solid flow): nothing
+/// near them moves within a step, so their density at the step's predicted positions is the one at its start.
+pub fn inert(pinned: &[bool], ll: &NeighborList) -> Vec<bool> {
+    (0..pinned.len()).into_par_iter().map(|i| pinned[i] && ll.of(i).iter().all(|&j| pinned[j as usize])).collect()
 }
 
 /// A pressure solver's step report: the mean compression as residual, mean and max as counters. A maximum
