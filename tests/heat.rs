@@ -240,7 +240,9 @@ fn auto_heat_is_explicit_within_the_limit_in_substeps_up_to_four_and_implicit_pa
 /// implicitly. The temperatures also move towards each other (the lava cools, the rock warms).
 #[test]
 fn heat_is_conserved_in_a_closed_box() {
-    for method in ["explicit", "implicit"] {
+    // Auto at 50 ms steps: past the explicit limit, so the evolving mountain's operator takes explicit
+    // substeps.
+    for (method, dt) in [("explicit", 0.002), ("implicit", 0.002), ("auto", 0.05)] {
         let text = format!(
             r#"
 [scene]
@@ -250,7 +252,7 @@ spacing_m = 0.01
 gravity_m_s2 = [0.0, 0.0, 0.0]
 end_time_s = 0.5
 output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = 0.002 }}
+time_step = {{ policy = "fixed", dt_s = {dt} }}
 
 [[block]]
 type = "fluid_box"
@@ -292,13 +294,24 @@ tolerance_k = 1e-6
         };
         p.step().expect("first step (boundary volumes)");
         let (l0, b0) = heat(&p);
-        run_to_end(&mut p).expect("run");
+        let mut substeps = 0.0f64;
+        while !p.finished() {
+            let rec = p.step().expect("step");
+            let c = &rec.stages.iter().find(|r| r.name == "heat").expect("heat").report.counters;
+            substeps = substeps.max(c.get("explicit_substeps").copied().unwrap_or(0.0));
+        }
+        if method == "auto" {
+            assert!(substeps > 1.0 && substeps <= 4.0, "auto at 50 ms: {substeps} substeps");
+        }
         let (l1, b1) = heat(&p);
         let drift = ((l1 + b1) - (l0 + b0)).abs() / (l0 + b0);
-        eprintln!("closed box ({method}): heat moved {:.3e} kg K lava -> rock, relative drift {drift:.2e}", l0 - l1);
+        eprintln!(
+            "closed box ({method}, {substeps} substeps): heat moved {:.3e} kg K lava -> rock, relative drift {drift:.2e}",
+            l0 - l1
+        );
         assert!(l1 < l0 && b1 > b0, "the lava cools and the rock warms: {l0} -> {l1}, {b0} -> {b1}");
         assert!((l0 - l1) / l0 > 1e-3, "a real exchange: {} of the lava's heat", (l0 - l1) / l0);
-        // Measured: 4.9e-9 explicit, 1.6e-8 implicit (tolerance 1e-6 K against 800 K of contrast).
+        // Measured: 4.9e-9 explicit, 1.6e-8 implicit (tolerance 1e-6 K against 800 K of contrast), 9.9e-9 auto.
         assert!(drift < 2e-7, "{method}: heat drifts by {drift:e}");
     }
 }

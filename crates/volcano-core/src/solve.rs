@@ -13,7 +13,8 @@ use crate::stage::ParamProblem;
 /// Time integration of a diffusion-like term (heat conduction, viscosity): `method = "explicit"` (forward
 /// Euler, with its stability limit checked), `"implicit"` (backward Euler, solved by [`pcg`]) or `"auto"`:
 /// forward Euler in every step whose dt is within that step's explicit limit (the bound under which the update
-/// is a convex combination of the old values: stable and free of overshoot), backward Euler in the others. Both
+/// is a convex combination of the old values: stable and free of overshoot), backward Euler in the others (heat
+/// first splits a step of up to four limits into explicit substeps). Both
 /// are first order in dt; the explicit step is one pass over the pairs where the implicit one builds and solves
 /// a system (at 108k lava particles heat cost 8.5 against about 50 ms a step), and the choice depends only on the
 /// step's own state, so runs stay deterministic and restarts bit for bit.
@@ -30,6 +31,15 @@ impl Integration {
     /// Whether a step may solve the implicit system (implicit, or auto over the explicit limit).
     pub fn may_solve(self) -> bool {
         self != Integration::Explicit
+    }
+
+    /// With `auto`, the step's report says which integration it took (`implicit` = 1 when it solved the
+    /// system); the other methods' reports are left as they are.
+    pub fn report_choice(self, report: crate::StageReport, implicit: bool) -> crate::StageReport {
+        match self {
+            Integration::Auto => report.counter("implicit", if implicit { 1.0 } else { 0.0 }),
+            _ => report,
+        }
     }
 }
 

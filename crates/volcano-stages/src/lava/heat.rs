@@ -231,12 +231,27 @@ impl Heat {
         }
     }
 
-    /// With `auto`, which integration the step took (`implicit` = 1 when it solved the system).
-    fn auto_counter(&self, report: StageReport, implicit: bool) -> StageReport {
+    /// How a step of `dt` is taken against its explicit limit: `Some(n)`, n equal explicit substeps (one
+    /// within the limit); `None`, the implicit solve; an error for `explicit` over the limit.
+    fn plan(&self, dt: f64, dt_limit: f64) -> Result<Option<u32>, StageError> {
         match self.method {
-            Integration::Auto => report.counter("implicit", if implicit { 1.0 } else { 0.0 }),
-            _ => report,
+            Integration::Implicit => Ok(None),
+            Integration::Explicit if dt > dt_limit => Err(explicit_limit(dt, dt_limit)),
+            Integration::Explicit => Ok(Some(1)),
+            Integration::Auto => {
+                let n = ((dt / dt_limit).ceil() as u32).max(1);
+                Ok((n <= AUTO_MAX_SUBSTEPS).then_some(n))
+            }
         }
+    }
+
+    /// The report of an explicit step in `substeps` (with `auto`, their number and `implicit` = 0).
+    fn explicit_report(&self, report: StageReport, substeps: u32) -> StageReport {
+        let report = match self.method {
+            Integration::Auto => report.counter("explicit_substeps", f64::from(substeps)),
+            _ => report,
+        };
+        self.method.report_choice(report, false)
     }
 
     /// u = s T: s = 1 (harmonic) or k (paper).
@@ -306,15 +321,12 @@ impl Heat {
                 return Err(bad_k(i, k));
             }
             let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
-            if k == 0 && dt > dt_limit {
-                // The coefficients do not change within the step, so neither does the limit: auto splits the
-                // step into equal explicit substeps within it, or leaves it to the implicit solve.
-                substeps = (dt / dt_limit).ceil() as u32;
-                if self.method != Integration::Auto {
-                    return Err(explicit_limit(dt, dt_limit));
-                }
-                if substeps > AUTO_MAX_SUBSTEPS {
-                    return Ok(None);
+            // The coefficients do not change within the step, so neither does the limit: the first pass plans
+            // the step.
+            if k == 0 {
+                match self.plan(dt, dt_limit)? {
+                    Some(n) => substeps = n,
+                    None => return Ok(None),
                 }
             }
             let h = dt / f64::from(substeps);
@@ -330,12 +342,8 @@ impl Heat {
         let m = lava.f32(attrs::MASS.name)?;
         let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]));
         lava.f32_mut(attrs::TEMPERATURE.name)?.copy_from_slice(&t_now);
-        let mut report =
-            StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
-        if self.method == Integration::Auto {
-            report = report.counter("explicit_substeps", f64::from(substeps));
-        }
-        Ok(Some(self.auto_counter(report, false)))
+        let report = StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        Ok(Some(self.explicit_report(report, substeps)))
     }
 }
 
@@ -597,49 +605,52 @@ impl Stage for Heat {
         let rate_max = max_f64(nu, |i| op.s[i] * sums[i] / op.mass[i]);
         let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
         let mut report = StageReport::default();
-        let explicit = match self.method {
-            Integration::Explicit if dt > dt_limit => return Err(explicit_limit(dt, dt_limit)),
-            Integration::Explicit => true,
-            Integration::Implicit => false,
-            // With lava rows alone the fused pass has already found this step over its limit.
-            Integration::Auto => evolving && dt <= dt_limit,
+        let plan = match self.method {
+            // With lava rows alone the fused pass has already found this step past auto's substeps.
+            Integration::Auto if !evolving => None,
+            _ => self.plan(dt, dt_limit)?,
         };
-        let t_new: Vec<f64> = if explicit {
-            let mut f = vec![0.0; nu];
-            op.flux(&u_old, 1.0, &mut f);
-            (0..nu).into_par_iter().map(|i| t_old[i] + dt * f[i] / op.mass[i]).collect()
-        } else {
-            {
-                let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
-                // b = M T / dt + the fixed mountain's flux into the lava.
-                let mut b = vec![0.0; nu];
-                if op.fixed_u.is_some() {
-                    let zero = vec![0.0; nu];
-                    op.flux(&zero, 1.0, &mut b);
-                }
-                b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi += diag[i] * u_old[i]);
-                let precond: Vec<f64> = (0..nu).map(|i| 1.0 / (diag[i] + sums[i])).collect();
-                let mut scratch = vec![0.0; nu];
-                let apply = |u: &[[f64; 1]], out: &mut [[f64; 1]]| {
-                    let u: &[f64] = u.as_flattened();
-                    op.flux(u, 0.0, &mut scratch);
-                    out.par_iter_mut().enumerate().for_each(|(i, o)| o[0] = diag[i] * u[i] - scratch[i]);
-                };
-                let tol: Vec<f64> = (0..nu).map(|i| f64::from(self.tolerance_k) * op.s[i]).collect();
-                let b: Vec<[f64; 1]> = b.into_iter().map(|v| [v]).collect();
-                let mut u: Vec<[f64; 1]> = u_old.iter().map(|&v| [v]).collect();
-                let out = pcg(apply, &b, &mut u, &precond, &tol, self.max_iterations);
-                report.iterations = Some(out.iterations);
-                report.residual = Some(out.error);
-                if !out.converged() {
-                    return Err(StageError::Unstable {
-                        quantity: "heat solver correction (in units of tolerance_k)".into(),
-                        value: out.error,
-                        reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
-                    });
-                }
-                (0..nu).map(|i| u[i][0] / op.s[i]).collect()
+        let t_new: Vec<f64> = if let Some(substeps) = plan {
+            let h = dt / f64::from(substeps);
+            let (mut t, mut u, mut f) = (t_old.clone(), u_old.clone(), vec![0.0; nu]);
+            for _ in 0..substeps {
+                op.flux(&u, 1.0, &mut f);
+                t.par_iter_mut().zip(&mut u).enumerate().for_each(|(i, (t, u))| {
+                    *t += h * f[i] / op.mass[i];
+                    *u = op.s[i] * *t;
+                });
             }
+            t
+        } else {
+            let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
+            // b = M T / dt + the fixed mountain's flux into the lava.
+            let mut b = vec![0.0; nu];
+            if op.fixed_u.is_some() {
+                let zero = vec![0.0; nu];
+                op.flux(&zero, 1.0, &mut b);
+            }
+            b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi += diag[i] * u_old[i]);
+            let precond: Vec<f64> = (0..nu).map(|i| 1.0 / (diag[i] + sums[i])).collect();
+            let mut scratch = vec![0.0; nu];
+            let apply = |u: &[[f64; 1]], out: &mut [[f64; 1]]| {
+                let u: &[f64] = u.as_flattened();
+                op.flux(u, 0.0, &mut scratch);
+                out.par_iter_mut().enumerate().for_each(|(i, o)| o[0] = diag[i] * u[i] - scratch[i]);
+            };
+            let tol: Vec<f64> = (0..nu).map(|i| f64::from(self.tolerance_k) * op.s[i]).collect();
+            let b: Vec<[f64; 1]> = b.into_iter().map(|v| [v]).collect();
+            let mut u: Vec<[f64; 1]> = u_old.iter().map(|&v| [v]).collect();
+            let out = pcg(apply, &b, &mut u, &precond, &tol, self.max_iterations);
+            report.iterations = Some(out.iterations);
+            report.residual = Some(out.error);
+            if !out.converged() {
+                return Err(StageError::Unstable {
+                    quantity: "heat solver correction (in units of tolerance_k)".into(),
+                    value: out.error,
+                    reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
+                });
+            }
+            (0..nu).map(|i| u[i][0] / op.s[i]).collect()
         };
         let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);
         let Conduction { c_ll, lb, .. } = op;
@@ -652,7 +663,10 @@ impl Stage for Heat {
             tb.par_iter_mut().zip(&t_new[n..]).for_each(|(t, v)| *t = *v as f32);
         }
         let report = report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
-        Ok(self.auto_counter(report, !explicit))
+        Ok(match plan {
+            Some(substeps) => self.explicit_report(report, substeps),
+            None => self.method.report_choice(report, true),
+        })
     }
 }
 

@@ -118,9 +118,12 @@ impl Coefficients<'_> {
     ///
     /// The pair sum is taken in f32 on an f32 copy of v (16 bytes a gathered neighbour instead of 24, four
     /// lanes at a time), the diagonal in f64: the sum's relative rounding (1e-7) stays five orders under the
-    /// solve's stopping test (a velocity correction of 1e-5 m/s on velocities of order 1 m/s).
-    fn apply(&self, diag: &[f64], v: &[[f64; 3]], out: &mut [[f64; 3]]) {
-        let v32: Vec<Vec3A> = v.par_iter().map(|v| Vec3A::new(v[0] as f32, v[1] as f32, v[2] as f32)).collect();
+    /// solve's stopping test (a velocity correction of 1e-5 m/s on velocities of order 1 m/s). `v32` is the
+    /// caller's buffer for the copy, kept across a solve's iterations.
+    fn apply(&self, diag: &[f64], v: &[[f64; 3]], out: &mut [[f64; 3]], v32: &mut Vec<Vec3A>) {
+        v32.clear();
+        v32.par_extend(v.par_iter().map(|v| Vec3A::new(v[0] as f32, v[1] as f32, v[2] as f32)));
+        let v32: &[Vec3A] = v32;
         out.par_iter_mut().enumerate().for_each(|(i, o)| {
             let vi = v[i];
             let d = diag.get(i).copied().unwrap_or(0.0);
@@ -290,59 +293,54 @@ impl Stage for Viscosity {
             Integration::Implicit => false,
             Integration::Auto => dt <= dt_limit,
         };
-        if self.method == Integration::Auto {
-            report = report.counter("implicit", if explicit { 0.0 } else { 1.0 });
-        }
+        report = self.method.report_choice(report, !explicit);
         let dv: Vec<[f64; 3]> = if explicit {
-            {
-                if dt > dt_limit {
-                    return Err(StageError::Unstable {
-                        quantity: "viscosity time step".into(),
-                        value: dt,
-                        reason: format!(
-                            "explicit viscosity is stable up to dt = {dt_limit:.3e} s here; lower the time step or \
+            if dt > dt_limit {
+                return Err(StageError::Unstable {
+                    quantity: "viscosity time step".into(),
+                    value: dt,
+                    reason: format!(
+                        "explicit viscosity is stable up to dt = {dt_limit:.3e} s here; lower the time step or \
                              set method = \"implicit\""
-                        ),
-                    });
-                }
-                let mut f = vec![[0.0; 3]; n];
-                co.apply(&[], &v0, &mut f);
-                f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
+                    ),
+                });
             }
+            let mut f = vec![[0.0; 3]; n];
+            co.apply(&[], &v0, &mut f, &mut Vec::new());
+            f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
         } else {
-            {
-                // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
-                // flow balances them exactly (splitting them off would leave dt L g at the walls).
-                let a = lava.vec3(attrs::ACCELERATION.name)?;
-                let v_star: Vec<[f64; 3]> =
-                    (0..n).map(|i| std::array::from_fn(|k| v0[i][k] + dt * f64::from(a[i][k]))).collect();
-                let diag: Vec<f64> = m.iter().map(|&m| f64::from(m) / dt).collect();
-                let inv: Vec<f64> = (0..n).map(|i| 1.0 / (diag[i] + sums[i])).collect();
-                let b: Vec<[f64; 3]> = (0..n).map(|i| v_star[i].map(|v| diag[i] * v)).collect();
-                let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out);
-                let mut v = v_star.clone();
-                if self.warm_start {
-                    let last = lava.vec3(VISCOUS_DV.name)?;
-                    v.par_iter_mut().enumerate().for_each(|(i, v)| {
-                        if !is_pinned(i) {
-                            *v = std::array::from_fn(|k| v[k] + f64::from(last[i][k]));
-                        }
-                    });
-                }
-                let tol = vec![f64::from(self.tolerance_m_s); n];
-                let out = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations);
-                report.iterations = Some(out.iterations);
-                report.residual = Some(out.error);
-                if !out.converged() {
-                    return Err(StageError::Unstable {
-                        quantity: "viscosity solver correction (in units of tolerance_m_s)".into(),
-                        value: out.error,
-                        reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
-                    });
-                }
-                // The viscous part of the velocity change: v' - v*.
-                (0..n).map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
+            // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
+            // flow balances them exactly (splitting them off would leave dt L g at the walls).
+            let a = lava.vec3(attrs::ACCELERATION.name)?;
+            let v_star: Vec<[f64; 3]> =
+                (0..n).map(|i| std::array::from_fn(|k| v0[i][k] + dt * f64::from(a[i][k]))).collect();
+            let diag: Vec<f64> = m.iter().map(|&m| f64::from(m) / dt).collect();
+            let inv: Vec<f64> = (0..n).map(|i| 1.0 / (diag[i] + sums[i])).collect();
+            let b: Vec<[f64; 3]> = (0..n).map(|i| v_star[i].map(|v| diag[i] * v)).collect();
+            let mut v32 = Vec::with_capacity(n);
+            let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out, &mut v32);
+            let mut v = v_star.clone();
+            if self.warm_start {
+                let last = lava.vec3(VISCOUS_DV.name)?;
+                v.par_iter_mut().enumerate().for_each(|(i, v)| {
+                    if !is_pinned(i) {
+                        *v = std::array::from_fn(|k| v[k] + f64::from(last[i][k]));
+                    }
+                });
             }
+            let tol = vec![f64::from(self.tolerance_m_s); n];
+            let out = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations);
+            report.iterations = Some(out.iterations);
+            report.residual = Some(out.error);
+            if !out.converged() {
+                return Err(StageError::Unstable {
+                    quantity: "viscosity solver correction (in units of tolerance_m_s)".into(),
+                    value: out.error,
+                    reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
+                });
+            }
+            // The viscous part of the velocity change: v' - v*.
+            (0..n).map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
         };
         let inv_dt = (1.0 / dt) as f32;
         self.c_ll = co.c_ll;
