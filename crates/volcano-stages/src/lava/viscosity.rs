@@ -141,14 +141,6 @@ impl Coefficients<'_> {
             *o = std::array::from_fn(|k| dw * vi[k] - acc[k]);
         });
     }
-
-    /// sum_j C_ij + sum_b C_ib per particle.
-    fn row_sums(&self) -> Vec<f64> {
-        (0..self.c_wall.len())
-            .into_par_iter()
-            .map(|i| self.c_ll.row(i).iter().map(|&c| f64::from(c)).sum::<f64>() + self.c_wall[i])
-            .collect()
-    }
 }
 
 #[typetag::serde(name = "viscosity")]
@@ -229,11 +221,11 @@ impl Stage for Viscosity {
         let x = lava.vec3(attrs::POSITION.name)?;
         let m = lava.f32(attrs::MASS.name)?;
         let v0: Vec<[f64; 3]> =
-            lava.vec3(attrs::VELOCITY.name)?.iter().map(|v| [v.x, v.y, v.z].map(f64::from)).collect();
+            lava.vec3(attrs::VELOCITY.name)?.par_iter().map(|v| [v.x, v.y, v.z].map(f64::from)).collect();
         let walls = self.walls && !boundary.is_empty();
         let pinned = crate::sph::solver::pinned(lava, self.solid_lava)?;
         let is_pinned = |i: usize| pinned.as_ref().is_some_and(|p| p[i]);
-        let co = with_kernel!(ctx.scene.kernel, K => {
+        let (co, sums) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let coefficient = |i: usize, j: usize| {
@@ -241,24 +233,23 @@ impl Stage for Viscosity {
                 m[i] * m[j] * (mu[i] + mu[j]) * k.diffusion_weight(r) / (2.0 * rho0 * rho0)
             };
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
-            // (a wall at rest), the solid side nothing.
+            // (a wall at rest), the solid side nothing. One pass gives the pair coefficients, each row's sum
+            // over them and its sum over its solid neighbours.
             let mut c_ll = std::mem::take(&mut self.c_ll);
-            c_ll.rebuild(ll, |i, j| {
-                let j = j as usize;
-                if is_pinned(i) || is_pinned(j) { 0.0 } else { coefficient(i, j) }
+            let per_row = c_ll.rebuild_rows(ll, |i, row| {
+                let (mut sum, mut solid) = (0.0f64, 0.0f64);
+                let pinned_i = is_pinned(i);
+                for (o, &j) in row.iter_mut().zip(ll.of(i)) {
+                    let j = j as usize;
+                    let pinned_j = is_pinned(j);
+                    *o = if pinned_i || pinned_j { 0.0 } else { coefficient(i, j) };
+                    sum += f64::from(*o);
+                    if pinned_j && !pinned_i {
+                        solid += f64::from(coefficient(i, j));
+                    }
+                }
+                (sum, solid)
             });
-            let c_solid: Vec<f64> = match &pinned {
-                Some(p) => (0..n)
-                    .into_par_iter()
-                    .map(|i| {
-                        if p[i] {
-                            return 0.0;
-                        }
-                        ll.of(i).iter().filter(|&&j| p[j as usize]).map(|&j| f64::from(coefficient(i, j as usize))).sum()
-                    })
-                    .collect(),
-                None => Vec::new(),
-            };
             let mut c_wall: Vec<f64> = if walls {
                 let bx = boundary.vec3(attrs::POSITION.name)?;
                 let bv = boundary.f32(attrs::VOLUME.name)?;
@@ -280,11 +271,11 @@ impl Stage for Viscosity {
                 vec![0.0; n]
             };
             if let Some(p) = &pinned {
-                c_wall.par_iter_mut().enumerate().for_each(|(i, c)| *c = if p[i] { 0.0 } else { *c + c_solid[i] });
+                c_wall.par_iter_mut().enumerate().for_each(|(i, c)| *c = if p[i] { 0.0 } else { *c + per_row[i].1 });
             }
-            Coefficients { ll, c_ll, c_wall, pinned: pinned.as_deref() }
+            let sums: Vec<f64> = (0..n).into_par_iter().map(|i| per_row[i].0 + c_wall[i]).collect();
+            (Coefficients { ll, c_ll, c_wall, pinned: pinned.as_deref() }, sums)
         });
-        let sums = co.row_sums();
         let rate_max = max_f64(n, |i| sums[i] / f64::from(m[i]));
         let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
         let mut report = StageReport::default().counter("explicit_dt_limit_s", dt_limit);
@@ -313,10 +304,10 @@ impl Stage for Viscosity {
             // flow balances them exactly (splitting them off would leave dt L g at the walls).
             let a = lava.vec3(attrs::ACCELERATION.name)?;
             let v_star: Vec<[f64; 3]> =
-                (0..n).map(|i| std::array::from_fn(|k| v0[i][k] + dt * f64::from(a[i][k]))).collect();
-            let diag: Vec<f64> = m.iter().map(|&m| f64::from(m) / dt).collect();
-            let inv: Vec<f64> = (0..n).map(|i| 1.0 / (diag[i] + sums[i])).collect();
-            let b: Vec<[f64; 3]> = (0..n).map(|i| v_star[i].map(|v| diag[i] * v)).collect();
+                (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v0[i][k] + dt * f64::from(a[i][k]))).collect();
+            let diag: Vec<f64> = m.par_iter().map(|&m| f64::from(m) / dt).collect();
+            let inv: Vec<f64> = (0..n).into_par_iter().map(|i| 1.0 / (diag[i] + sums[i])).collect();
+            let b: Vec<[f64; 3]> = (0..n).into_par_iter().map(|i| v_star[i].map(|v| diag[i] * v)).collect();
             let mut v32 = Vec::with_capacity(n);
             let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out, &mut v32);
             let mut v = v_star.clone();
@@ -340,7 +331,7 @@ impl Stage for Viscosity {
                 });
             }
             // The viscous part of the velocity change: v' - v*.
-            (0..n).map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
+            (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
         };
         let inv_dt = (1.0 / dt) as f32;
         self.c_ll = co.c_ll;
