@@ -72,7 +72,7 @@ impl MemoryInputs<'_> {
         if phase == Phase::Boundary {
             return grid_bytes(self.scene, n, self.boundary_extent);
         }
-        dense_grid(2 * n, n)
+        dense_grid(2 * n, n, false)
     }
 }
 
@@ -90,21 +90,23 @@ impl GridBytes {
     }
 }
 
-/// A dense grid of `cells` cells and `n` particles: kept, a start (4 bytes) and a near-mask flag (1) per cell
-/// and the sorted rows, their positions and ranks (24) per particle; the build's cell of each particle (4)
-/// and its copy of the starts (4 a cell).
-fn dense_grid(cells: u64, n: u64) -> GridBytes {
+/// A dense grid of `cells` cells and `n` particles: kept, a start (4 bytes) per cell and the sorted rows and
+/// their positions (20) per particle, and for a moving phase the ranks (4 a particle), for the static boundary
+/// the near mask instead (a bit a cell); the build's cell of each particle (4) and its copy of the starts (4 a
+/// cell), and the boundary's mask two bytes a cell while it is dilated.
+fn dense_grid(cells: u64, n: u64, static_boundary: bool) -> GridBytes {
     if n == 0 {
         return GridBytes::default();
     }
-    GridBytes { kept: 5 * cells + 24 * n, build: 4 * cells + 4 * n }
+    let (mask, ranks, mask_build) = if static_boundary { (cells.div_ceil(8), 0, 2 * cells) } else { (0, 4 * n, 0) };
+    GridBytes { kept: 4 * cells + mask + 20 * n + ranks, build: 4 * cells + 4 * n + mask_build }
 }
 
 /// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the
 /// kernel's support, in the layout the grid chooses: dense cells (see [`dense_grid`]) of half the support or of
 /// the support while they take at most 8 cells a particle, else only the occupied cells (kept: at most one a
-/// particle, 8 bytes, and 32 for its row in the hash table at most half full; the build: its sort's 24 bytes a
-/// particle).
+/// particle, 8 bytes, and 32 for its row in the hash table at most half full, and 20 for the sorted row and
+/// position; the build: its sort's 24 bytes a particle).
 pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     if n == 0 {
         return GridBytes::default();
@@ -115,9 +117,9 @@ pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     };
     let (share, dense) = crate::neighbors::layout(cells(0.5 * h), cells(h), n);
     if dense {
-        dense_grid(cells(f64::from(share) * h), n)
+        dense_grid(cells(f64::from(share) * h), n, true)
     } else {
-        GridBytes { kept: (8 + 32 + 24) * n, build: 24 * n }
+        GridBytes { kept: (8 + 32 + 20) * n, build: 24 * n }
     }
 }
 

@@ -41,9 +41,9 @@ pub struct Grid {
     sorted_pos: Vec<Vec3A>,
     /// Per row of the input, its index in `sorted` (u32::MAX for skipped rows).
     rank: Vec<u32>,
-    /// Optional: per cell, whether any particle lies within the query radius of it (see
+    /// Optional: per cell, one bit, whether any particle lies within the query radius of it (see
     /// [`Grid::compute_near_mask`]); queries from cells without are answered at once.
-    near: Option<Vec<bool>>,
+    near: Option<Vec<u64>>,
 }
 
 const MAX_CELLS: u64 = 1 << 28;
@@ -331,7 +331,18 @@ impl Grid {
                 }
             }
         }
-        self.near = Some(m);
+        // One bit a cell (a byte each was 24 MiB of the paper-scale mountain's grid).
+        let mut bits = vec![0u64; m.len().div_ceil(64)];
+        for (c, _) in m.iter().enumerate().filter(|(_, hit)| **hit) {
+            bits[c / 64] |= 1 << (c % 64);
+        }
+        self.near = Some(bits);
+    }
+
+    /// Drops the per-row ranks, which only queries of the grid's own particles read ([`NeighborList::rebuild`]
+    /// with `same_set`): for a grid that only other phases query (the static boundary's, 4 bytes a particle).
+    pub fn forget_ranks(&mut self) {
+        self.rank = Vec::new();
     }
 
     /// False when the mask says no particle lies within the query radius of `p`'s cell.
@@ -343,7 +354,8 @@ impl Grid {
         if (0..3).any(|a| c[a] < 0 || c[a] >= self.dims[a]) {
             return true;
         }
-        m[(c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as usize]
+        let c = (c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2])) as usize;
+        m[c / 64] >> (c % 64) & 1 == 1
     }
 
     /// Cell edge, m.

@@ -64,7 +64,9 @@ fn grid(ph: Phase, x: &[glam::Vec3A], skip: Option<&[bool]>, scene: &SceneConfig
         e => StageError::Failed(format!("{ph}: {e}")),
     })?;
     if ph == Phase::Boundary {
+        // Static and queried only by the moving phases (never by its own particles, see `validate`).
         g.compute_near_mask(h);
+        g.forget_ranks();
     }
     Ok(g)
 }

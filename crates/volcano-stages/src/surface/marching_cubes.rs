@@ -698,7 +698,9 @@ fn merge(blocks: Vec<BlockMesh>) -> Mesh {
         triangles: Vec::with_capacity(nt),
         ..Default::default()
     };
-    for (b, &s) in blocks.iter().zip(&vstart) {
+    // Block by block, each freed once it is copied: the blocks and the mesh are never both whole in memory
+    // (the same vertex and triangle order as copying all vertices first: both follow the blocks' order).
+    for (b, &s) in blocks.into_iter().zip(&vstart) {
         for i in 0..b.positions.len() {
             if canonical[s + i] as usize == s + i {
                 mesh.positions.push(b.positions[i]);
@@ -710,8 +712,6 @@ fn merge(blocks: Vec<BlockMesh>) -> Mesh {
                 }
             }
         }
-    }
-    for (b, &s) in blocks.iter().zip(&vstart) {
         for t in &b.triangles {
             let m = t.map(|v| new_index[canonical[s + v as usize] as usize]);
             if m[0] != m[1] && m[1] != m[2] && m[0] != m[2] {
@@ -719,6 +719,7 @@ fn merge(blocks: Vec<BlockMesh>) -> Mesh {
             }
         }
     }
+    drop((canonical, new_index));
     let mut normals = vec![Vec3::ZERO; mesh.positions.len()];
     for t in &mesh.triangles {
         let [a, b, c] = t.map(|v| mesh.positions[v as usize]);

@@ -92,9 +92,13 @@ impl Stage for SurfaceExtraction {
     /// scale with the lava's surface: measured 20 per lava particle in `eruption.toml` at 4 s (3.7k lava,
     /// cubes of a quarter spacing), taken to fall as n^(-1/3) for a larger flow of the same shape and as
     /// cube^-2, with two triangles each. The mesh keeps 29 bytes a vertex (position, temperature, solid share,
-    /// key, boundary flag) and 12 a triangle; the extraction peaks at 95 bytes a triangle (the blocks' meshes,
-    /// their merge and the (particle, block) pairs: 616 MB of peak RSS for 6.16M triangles from 1.32M
-    /// particles, the README's surface table).
+    /// key, boundary flag) and 12 a triangle. The extraction holds 40 bytes a triangle on top of it (the
+    /// blocks' meshes, freed block by block as they are merged, and the (particle, block) pairs): measured as the
+    /// peak RSS of `volcano surface` right after the reconstruction, less the input, the process base and the
+    /// mesh, 224 MB for 6.38M triangles from the 1.38M-particle wave block (35 bytes a triangle; 267 MB, 42,
+    /// before the merge freed the blocks). The frame files' PLY of the mesh, written after the extraction, is 34
+    /// bytes a triangle (214.6 MB for the same mesh), under this. (95 bytes a triangle before 2026-12-21: the
+    /// whole `volcano surface` process, its PLY bytes included.)
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         use volcano_core::memory::MemoryItem;
         let n = m.count(Phase::Lava);
@@ -106,7 +110,7 @@ impl Stage for SurfaceExtraction {
         let vertices = 20.0 * f64::from(per_quarter) * (3745.0 / n as f64).cbrt() * n as f64;
         let triangles = 2.0 * vertices;
         let mesh = (vertices * 29.0 + triangles * 12.0) as u64;
-        vec![MemoryItem::resident("mesh", mesh), MemoryItem::scratch("extraction", (95.0 * triangles) as u64)]
+        vec![MemoryItem::resident("mesh", mesh), MemoryItem::scratch("extraction", (40.0 * triangles) as u64)]
     }
 
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
