@@ -190,9 +190,10 @@ fn a_scene_without_surfaces_renders_its_particles() {
     assert!(water > 500, "{water} water pixels");
 }
 
-/// The render keeps the mountain's depth and visible surfels between frames while the camera and the mountain
-/// do not change, and only recolours them: a frame from the kept layer is byte for byte the frame a fresh render
-/// stage draws (the hot rock's glow included), and moving a mountain particle rebuilds the layer.
+/// The render splats the mountain's depth and visible surfels before the first step (setup, not the first
+/// frame) and keeps them between frames while the camera and the mountain do not change, only recolouring them:
+/// a frame from the kept layer is byte for byte the frame of a layer splatted in that frame (the hot rock's glow
+/// included), and moving a mountain particle rebuilds the layer.
 #[test]
 fn the_kept_mountain_layer_draws_the_same_frame_as_a_fresh_render() {
     use volcano_core::ArtifactData;
@@ -243,22 +244,27 @@ look_at_m = [0.0, 0.3, 0.0]
             }
         }
     };
+    // Moves one mountain particle a little, so that the layer splatted at setup no longer fits.
+    let nudge = |p: &mut volcano_core::Pipeline| {
+        p.store_mut().phase_mut(Phase::Boundary).vec3_mut("position").expect("x")[0].y += 0.01;
+    };
     let mut kept = build();
     let (cold, built, seen) = render(&mut kept);
-    assert_eq!(built, 1.0);
+    assert_eq!(built, 0.0, "the layer was splatted at setup");
     let n = kept.store().phase(Phase::Boundary).len() as f64;
     assert!(seen > 0.05 * n && seen < 0.6 * n, "{seen} of {n} surfels seen");
+    nudge(&mut kept);
+    let (_, built, _) = render(&mut kept);
+    assert_eq!(built, 1.0, "a moved mountain particle rebuilds the layer");
     heat(&mut kept);
     let (hot, built, _) = render(&mut kept);
     assert_eq!(built, 0.0, "same camera, same mountain: the layer is kept");
     let mut fresh = build();
+    nudge(&mut fresh);
     heat(&mut fresh);
     let (hot_fresh, built, _) = render(&mut fresh);
     assert_eq!(built, 1.0);
-    assert!(hot == hot_fresh, "the kept layer draws the fresh render's frame");
+    assert!(hot == hot_fresh, "the kept layer draws the frame of a layer splatted in the frame");
     let changed = cold.chunks(3).zip(hot.chunks(3)).filter(|(a, b)| a != b).count();
     assert!(changed > 100, "the hot rock shows: {changed} pixels changed");
-    let b = kept.store_mut().phase_mut(Phase::Boundary);
-    b.vec3_mut("position").expect("x")[0].y += 0.01;
-    assert_eq!(render(&mut kept).1, 1.0, "a moved mountain particle rebuilds the layer");
 }

@@ -26,7 +26,7 @@ use std::sync::Arc;
 use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::stage::{Access, Cadence, StageInfo, Table2Column};
+use volcano_core::stage::{Access, Cadence, SetupContext, StageInfo, Table2Column};
 use volcano_core::{
     Artifact, ArtifactData, ColorMap, Image, Mesh, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport,
     StepContext, attrs,
@@ -309,6 +309,30 @@ fn smoothstep(a: f32, b: f32, t: f32) -> f32 {
 }
 
 impl Render {
+    /// The sample grid of a frame: (width, height, rows per strip), supersampled.
+    fn samples(&self) -> (u32, u32, u32) {
+        let ss = self.supersample;
+        // Rows of samples per strip: a multiple of the supersampling.
+        (self.width_px * ss, self.height_px * ss, 8 * ss)
+    }
+
+    /// Makes the kept mountain layer the one of this camera, sample grid and mountain, splatting it when the
+    /// kept one is of another (or none); returns whether it was built.
+    fn keep_layer(&mut self, cam: &Camera, x: &[Vec3A], n: &[Vec3A], spacing: f32, grid: (u32, u32, u32)) -> bool {
+        let (w, h, strip) = grid;
+        let (kx, kn) = rayon::join(|| points_hash(x), || points_hash(n));
+        let key = cam
+            .words()
+            .into_iter()
+            .chain([w, h, strip, spacing.to_bits()])
+            .fold(mix(kx, kn), |k, v| mix(k, u64::from(v)));
+        if self.layer.key == Some(key) {
+            return false;
+        }
+        self.layer = MountainLayer::build(key, cam, x, n, spacing, grid);
+        true
+    }
+
     fn camera(&self, scene: &SceneConfig, w: u32, h: u32) -> Camera {
         let d = scene.domain();
         let centre = Vec3::from((d.min + d.max) * 0.5);
@@ -391,6 +415,21 @@ impl Stage for Render {
         Cadence::Frame
     }
 
+    /// Splats the mountain's layer for the camera before the first step, with the other static builds (the
+    /// boundary's grid): a one-off cost of the run, reported as setup, not in its first frame (0.5-0.9 s of it
+    /// at the paper's 2.7M mountain particles and 1920 x 1080). A frame rebuilds it only when the mountain moved.
+    fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
+        let b = ctx.store.phase(Phase::Boundary);
+        if !self.mountain || b.is_empty() {
+            return Ok(());
+        }
+        let (w, h, strip) = self.samples();
+        let cam = self.camera(ctx.scene, w, h);
+        let (x, n) = (b.vec3(attrs::POSITION.name)?, b.vec3(attrs::NORMAL.name)?);
+        self.keep_layer(&cam, x, n, ctx.scene.spacing_m, (w, h, strip));
+        Ok(())
+    }
+
     /// The mountain layer (8 bytes a sample, 4 a mountain particle seen: kept), the splats (36 bytes with their
     /// bin entry for every lava and smoke particle at most; 44 bytes a mountain particle while its layer is
     /// built), the projected triangles of the mesh (40 bytes a lava particle) and the image (samples of 20 bytes
@@ -452,12 +491,10 @@ impl Stage for Render {
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let ss = self.supersample;
-        let (w, h) = (self.width_px * ss, self.height_px * ss);
+        let (w, h, strip) = self.samples();
         let cam = self.camera(ctx.scene, w, h);
         let sun = self.sun(&cam);
         let up = cam.world_up;
-        // Rows of samples per strip: a multiple of the supersampling.
-        let strip = 8 * ss;
         let spacing = ctx.scene.spacing_m;
         let store = &*ctx.store;
 
@@ -470,16 +507,7 @@ impl Stage for Render {
             let x = b.vec3(attrs::POSITION.name)?;
             let n = b.vec3(attrs::NORMAL.name)?;
             let t = b.f32(attrs::TEMPERATURE.name).ok();
-            let (kx, kn) = rayon::join(|| points_hash(x), || points_hash(n));
-            let key = cam
-                .words()
-                .into_iter()
-                .chain([w, h, strip, spacing.to_bits()])
-                .fold(mix(kx, kn), |k, v| mix(k, u64::from(v)));
-            if self.layer.key != Some(key) {
-                self.layer = MountainLayer::build(key, &cam, x, n, spacing, (w, h, strip));
-                built = true;
-            }
+            built = self.keep_layer(&cam, x, n, spacing, (w, h, strip));
             let rock = srgb_to_linear(self.mountain_color);
             let this = &*self;
             mountain = Some(
