@@ -48,6 +48,20 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
         (-2.0 * self.r_dw_dr(r) / (r * r + 0.01 * self.h() * self.h())).max(0.0)
     }
 
+    /// W for four distances at once, each lane the same bits as [`Kernel::w`] (SIMD where a kernel overrides it;
+    /// lane by lane otherwise).
+    #[inline]
+    fn w4(&self, r: glam::Vec4) -> glam::Vec4 {
+        glam::Vec4::new(self.w(r.x), self.w(r.y), self.w(r.z), self.w(r.w))
+    }
+
+    /// [`Kernel::grad_factor`] for four distances at once, each lane the same bits (SIMD where a kernel
+    /// overrides it; lane by lane otherwise).
+    #[inline]
+    fn grad_factor4(&self, r: glam::Vec4) -> glam::Vec4 {
+        glam::Vec4::new(self.grad_factor(r.x), self.grad_factor(r.y), self.grad_factor(r.z), self.grad_factor(r.w))
+    }
+
     /// r dW/dr for four distances at once (SIMD where a kernel overrides it; lane by lane otherwise).
     #[inline]
     fn r_dw_dr4(&self, r: glam::Vec4) -> glam::Vec4 {
@@ -60,6 +74,43 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
         let h2 = glam::Vec4::splat(0.01 * self.h() * self.h());
         (-2.0 * self.r_dw_dr4(r2.sqrt()) / (r2 + h2)).max(glam::Vec4::ZERO)
     }
+}
+
+/// `acc + sum_j mass(j) W(|xi - pos_j|)` over the neighbours `row`, as the plain loop
+/// `for j in row { acc += mass(j) * k.w((xi - pos[j]).length()) }` computes it, bit for bit: the distances
+/// and kernel values four at a time ([`Kernel::w4`], the same operations lane by lane), the products added one
+/// by one in row order. The density sum of the pressure solvers (eq 7).
+#[inline]
+pub fn kernel_sum<K: Kernel>(
+    k: &K,
+    xi: Vec3A,
+    pos: &[Vec3A],
+    row: &[u32],
+    mass: impl Fn(usize) -> f32,
+    mut acc: f32,
+) -> f32 {
+    use glam::Vec4;
+    let mut chunks = row.chunks_exact(4);
+    for c in &mut chunks {
+        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
+        let d = j.map(|j| xi - pos[j]);
+        let (dx, dy, dz) = (
+            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
+            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
+            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
+        );
+        // |d| as `Vec3A::length` takes it: sqrt((x^2 + y^2) + z^2).
+        let r = (dx * dx + dy * dy + dz * dz).sqrt();
+        let f = Vec4::from_array(j.map(&mass)) * k.w4(r);
+        acc += f.x;
+        acc += f.y;
+        acc += f.z;
+        acc += f.w;
+    }
+    for &j in chunks.remainder() {
+        acc += mass(j as usize) * k.w((xi - pos[j as usize]).length());
+    }
+    acc
 }
 
 /// The offsets of a particle's neighbours in a full cubic lattice of `spacing_m` within `support_m` (itself
@@ -108,6 +159,18 @@ impl Kernel for CubicSpline {
         }
     }
     #[inline]
+    fn w4(&self, r: glam::Vec4) -> glam::Vec4 {
+        use glam::Vec4;
+        // Both branches of `w`, each with its operations in its order, chosen per lane: the same bits.
+        let q = r * self.inv_h;
+        let sigma = Vec4::splat(self.sigma);
+        let inner = sigma * (Vec4::splat(6.0) * q * q * q - Vec4::splat(6.0) * q * q + Vec4::ONE);
+        let t = Vec4::ONE - q;
+        let outer = sigma * 2.0 * t * t * t;
+        let v = Vec4::select(q.cmple(Vec4::splat(0.5)), inner, outer);
+        Vec4::select(q.cmplt(Vec4::ONE), v, Vec4::ZERO)
+    }
+    #[inline]
     fn grad_factor(&self, r: f32) -> f32 {
         let q = r * self.inv_h;
         // dW/dr = sigma / h * dW/dq; divided by r = q h.
@@ -120,6 +183,18 @@ impl Kernel for CubicSpline {
         } else {
             0.0
         }
+    }
+    #[inline]
+    fn grad_factor4(&self, r: glam::Vec4) -> glam::Vec4 {
+        use glam::Vec4;
+        // Both branches of `grad_factor` with its operations in its order, chosen per lane: the same bits.
+        let q = r * self.inv_h;
+        let s = Vec4::splat(self.sigma * self.inv_h * self.inv_h);
+        let inner = s * (Vec4::splat(18.0) * q - Vec4::splat(12.0));
+        let t = Vec4::ONE - q;
+        let outer = -s * 6.0 * t * t / q;
+        let v = Vec4::select(q.cmple(Vec4::splat(0.5)), inner, outer);
+        Vec4::select(q.cmplt(Vec4::ONE), v, Vec4::ZERO)
     }
     #[inline]
     fn r_dw_dr(&self, r: f32) -> f32 {
@@ -171,6 +246,15 @@ impl Kernel for WendlandC2 {
         }
     }
     #[inline]
+    fn w4(&self, r: glam::Vec4) -> glam::Vec4 {
+        use glam::Vec4;
+        // The operations of `w` in its order, zero outside the support: the same bits.
+        let q = r * self.inv_h;
+        let t = Vec4::ONE - q;
+        let v = Vec4::splat(self.sigma) * t * t * t * t * (Vec4::ONE + 4.0 * q);
+        Vec4::select(q.cmplt(Vec4::ONE), v, Vec4::ZERO)
+    }
+    #[inline]
     fn grad_factor(&self, r: f32) -> f32 {
         let q = r * self.inv_h;
         if q < 1.0 {
@@ -180,6 +264,14 @@ impl Kernel for WendlandC2 {
         } else {
             0.0
         }
+    }
+    #[inline]
+    fn grad_factor4(&self, r: glam::Vec4) -> glam::Vec4 {
+        use glam::Vec4;
+        let q = r * self.inv_h;
+        let t = Vec4::ONE - q;
+        let v = Vec4::splat(-20.0 * self.sigma * self.inv_h * self.inv_h) * t * t * t;
+        Vec4::select(q.cmplt(Vec4::ONE), v, Vec4::ZERO)
     }
     #[inline]
     fn r_dw_dr(&self, r: f32) -> f32 {

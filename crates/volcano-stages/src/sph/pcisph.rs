@@ -130,6 +130,42 @@ struct Best {
     rho: Vec<f32>,
 }
 
+/// Fills `row` with m_j grad W_ij for i's neighbours `js` and returns (sum_j m_j grad W_ij, sum_j |m_j grad
+/// W_ij|^2), bit for bit as the plain loop over the pairs (`k.grad(xi - x_j) * m_j`, summed pair after pair):
+/// the distances and gradient factors four at a time ([`Kernel::grad_factor4`]), the sums in row order.
+fn gradient_row<K: Kernel>(k: &K, xi: Vec3A, x: &[Vec3A], m: &[f32], js: &[u32], row: &mut [Vec3]) -> (Vec3A, f32) {
+    use glam::Vec4;
+    let (mut g_f, mut s_f) = (Vec3A::ZERO, 0.0f32);
+    let mut out = row.chunks_exact_mut(4);
+    let mut idx = js.chunks_exact(4);
+    for (o, c) in (&mut out).zip(&mut idx) {
+        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
+        let d = j.map(|j| xi - x[j]);
+        let (dx, dy, dz) = (
+            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
+            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
+            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
+        );
+        let f = k.grad_factor4((dx * dx + dy * dy + dz * dz).sqrt());
+        let mj = Vec4::from_array(j.map(|j| m[j]));
+        let (gx, gy, gz) = (dx * f * mj, dy * f * mj, dz * f * mj);
+        let s = gx * gx + gy * gy + gz * gz;
+        for l in 0..4 {
+            let g = Vec3A::new(gx[l], gy[l], gz[l]);
+            o[l] = Vec3::from(g);
+            g_f += g;
+            s_f += s[l];
+        }
+    }
+    for (o, &j) in out.into_remainder().iter_mut().zip(idx.remainder()) {
+        let gj = k.grad(xi - x[j as usize]) * m[j as usize];
+        *o = Vec3::from(gj);
+        g_f += gj;
+        s_f += gj.length_squared();
+    }
+    (g_f, s_f)
+}
+
 /// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
 pub fn delta_unit_dt<K: Kernel>(k: &K, spacing: f32, mass: f32, rho0: f32) -> f32 {
     let sum: f32 = lattice_neighbourhood(k.h(), spacing).iter().map(|x| k.grad(*x).length_squared()).sum();
@@ -220,16 +256,7 @@ impl Stage for Pcisph {
             // once (m_j grad W_ij per fluid pair; the walls' sum sum_b rho0 V_b grad W_ib per particle) and read by
             // every iteration; the same pass sums what each particle's factor needs.
             let mut gl = std::mem::take(&mut self.gl);
-            let fluid_sums = gl.rebuild_rows(ll, |i, row| {
-                let (mut g_f, mut s_f) = (Vec3A::ZERO, 0.0f32);
-                for (o, &j) in row.iter_mut().zip(ll.of(i)) {
-                    let gj = k.grad(x[i] - x[j as usize]) * m[j as usize];
-                    *o = Vec3::from(gj);
-                    g_f += gj;
-                    s_f += gj.length_squared();
-                }
-                (g_f, s_f)
-            });
+            let fluid_sums = gl.rebuild_rows(ll, |i, row| gradient_row(&k, x[i], x, m, ll.of(i), row));
             let own = self.wall_pressure.own_pressure_factor();
             let g = ctx.scene.gravity_m_s2;
             let walls = ExtrapolatedWalls::for_mode(self.wall_pressure, &k, x, bnd, lb, g, rho0, pin.as_deref());

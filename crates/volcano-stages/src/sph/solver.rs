@@ -5,7 +5,7 @@
 
 use glam::Vec3A;
 use rayon::prelude::*;
-use volcano_core::kernel::Kernel;
+use volcano_core::kernel::{Kernel, kernel_sum};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors};
 use volcano_core::reduce::{max_f64, sum_f64};
 use volcano_core::stage::Access;
@@ -113,15 +113,11 @@ pub fn density_except<K: Kernel>(
             return;
         }
         let xi = x[i];
-        let mut r = m[i] * k.w0();
-        for &j in ll.of(i) {
-            r += m[j as usize] * k.w((xi - x[j as usize]).length());
-        }
-        if let (Some(lb), Some((bx, bv))) = (lb, boundary) {
-            for &b in lb.of(i) {
-                r += rho0 * bv[b as usize] * k.w((xi - bx[b as usize]).length());
-            }
-        }
+        let r = kernel_sum(k, xi, x, ll.of(i), |j| m[j], m[i] * k.w0());
+        let r = match (lb, boundary) {
+            (Some(lb), Some((bx, bv))) => kernel_sum(k, xi, bx, lb.of(i), |b| rho0 * bv[b], r),
+            _ => r,
+        };
         *rho = r;
     });
     Ok(())
