@@ -152,6 +152,59 @@ enum Walls {
     Own(f32),
 }
 
+/// Over i's fluid neighbours `js`: fills `row` with m_j (dW/dr) / r and returns (rho_i from the fluid, (sum_j
+/// m_j grad W_ij, sum_j |m_j grad W_ij|^2)), bit for bit as the plain loop over the pairs: the distances,
+/// kernel values and gradient factors four at a time ([`Kernel::w4`], [`Kernel::grad_factor4`]), every sum
+/// taken pair after pair in row order.
+#[allow(clippy::type_complexity)]
+fn density_row<K: Kernel>(
+    k: &K,
+    (xi, mi): (Vec3A, f32),
+    x: &[Vec3A],
+    m: &[f32],
+    js: &[u32],
+    row: &mut [f32],
+) -> (f32, (Vec3A, f32)) {
+    use glam::Vec4;
+    let mut r = mi * k.w0();
+    let (mut sum, mut sum2) = (Vec3A::ZERO, 0.0f32);
+    let mut out = row.chunks_exact_mut(4);
+    let mut idx = js.chunks_exact(4);
+    for (o, c) in (&mut out).zip(&mut idx) {
+        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
+        let d = j.map(|j| xi - x[j]);
+        let (dx, dy, dz) = (
+            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
+            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
+            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
+        );
+        let dist = (dx * dx + dy * dy + dz * dz).sqrt();
+        let mj = Vec4::from_array(j.map(|j| m[j]));
+        let w = mj * k.w4(dist);
+        let f = k.grad_factor4(dist) * mj;
+        let (gx, gy, gz) = (dx * f, dy * f, dz * f);
+        let s2 = gx * gx + gy * gy + gz * gz;
+        for l in 0..4 {
+            r += w[l];
+            o[l] = f[l];
+            sum += Vec3A::new(gx[l], gy[l], gz[l]);
+            sum2 += s2[l];
+        }
+    }
+    for (o, &j) in out.into_remainder().iter_mut().zip(idx.remainder()) {
+        let j = j as usize;
+        let xij = xi - x[j];
+        let d = xij.length();
+        r += m[j] * k.w(d);
+        let f = k.grad_factor(d) * m[j];
+        *o = f;
+        let g = xij * f;
+        sum += g;
+        sum2 += g.length_squared();
+    }
+    (r, (sum, sum2))
+}
+
 impl<'a> System<'a> {
     /// One pass over the pairs: the density (eq 7, fluid and walls) into `rho`, the fluid pairs' weighted
     /// gradients and the walls' gradient sum, each distance computed once.
@@ -168,22 +221,7 @@ impl<'a> System<'a> {
         dt: f32,
         gl: &'a mut PairData<f32>,
     ) -> Self {
-        let fluid = gl.rebuild_rows(ll, |i, row| {
-            let mut r = m[i] * k.w0();
-            let (mut sum, mut sum2) = (Vec3A::ZERO, 0.0f32);
-            for (o, &j) in row.iter_mut().zip(ll.of(i)) {
-                let j = j as usize;
-                let xij = x[i] - x[j];
-                let d = xij.length();
-                r += m[j] * k.w(d);
-                let f = k.grad_factor(d) * m[j];
-                *o = f;
-                let g = xij * f;
-                sum += g;
-                sum2 += g.length_squared();
-            }
-            (r, (sum, sum2))
-        });
+        let fluid = gl.rebuild_rows(ll, |i, row| density_row(k, (x[i], m[i]), x, m, ll.of(i), row));
         let wall: Vec<(f32, Vec3A)> = match (lb, walls) {
             (Some(lb), Some((bx, bv))) => (0..x.len())
                 .into_par_iter()
