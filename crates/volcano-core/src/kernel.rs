@@ -76,6 +76,32 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
     }
 }
 
+/// Four neighbours of a particle at once, structure of arrays: their rows, the offsets xi - x_j per axis and
+/// the distances, each lane the same bits as `(xi - x_j).length()` (sqrt((x^2 + y^2) + z^2), as `Vec3A` takes
+/// it). For the pair loops that evaluate kernels four at a time.
+#[derive(Debug, Clone, Copy)]
+pub struct Offsets4 {
+    pub j: [usize; 4],
+    pub dx: glam::Vec4,
+    pub dy: glam::Vec4,
+    pub dz: glam::Vec4,
+    pub r: glam::Vec4,
+}
+
+impl Offsets4 {
+    /// `js`: four neighbour rows into `pos`.
+    #[inline]
+    pub fn new(xi: Vec3A, pos: &[Vec3A], js: &[u32]) -> Self {
+        use glam::Vec4;
+        let j = [js[0] as usize, js[1] as usize, js[2] as usize, js[3] as usize];
+        let d = j.map(|j| xi - pos[j]);
+        let dx = Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x);
+        let dy = Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y);
+        let dz = Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z);
+        Offsets4 { j, dx, dy, dz, r: (dx * dx + dy * dy + dz * dz).sqrt() }
+    }
+}
+
 /// `acc + sum_j mass(j) W(|xi - pos_j|)` over the neighbours `row`, as the plain loop
 /// `for j in row { acc += mass(j) * k.w((xi - pos[j]).length()) }` computes it, bit for bit: the distances
 /// and kernel values four at a time ([`Kernel::w4`], the same operations lane by lane), the products added one
@@ -89,19 +115,10 @@ pub fn kernel_sum<K: Kernel>(
     mass: impl Fn(usize) -> f32,
     mut acc: f32,
 ) -> f32 {
-    use glam::Vec4;
     let mut chunks = row.chunks_exact(4);
     for c in &mut chunks {
-        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
-        let d = j.map(|j| xi - pos[j]);
-        let (dx, dy, dz) = (
-            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
-            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
-            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
-        );
-        // |d| as `Vec3A::length` takes it: sqrt((x^2 + y^2) + z^2).
-        let r = (dx * dx + dy * dy + dz * dz).sqrt();
-        let f = Vec4::from_array(j.map(&mass)) * k.w4(r);
+        let o = Offsets4::new(xi, pos, c);
+        let f = glam::Vec4::from_array(o.j.map(&mass)) * k.w4(o.r);
         acc += f.x;
         acc += f.y;
         acc += f.z;
@@ -387,6 +404,44 @@ mod tests {
     fn four_lane_kernels_match_the_scalar_ones() {
         four_lanes_match::<CubicSpline>();
         four_lanes_match::<WendlandC2>();
+    }
+
+    /// W and the gradient factor four at a time are the scalar values bit for bit (the solvers' state hashes
+    /// rest on it): at 0, at the branch point h / 2 and the support h exactly, past it, at NaN, and at a
+    /// thousand distances between; and the density sum over a row of jittered neighbours is the plain loop's.
+    fn four_lanes_are_the_scalar_bits<K: Kernel>() {
+        let k = K::new(0.04);
+        let mut r: Vec<f32> = vec![0.0, 0.02, 0.04, 0.0400001, 0.05, f32::NAN, 1e-9, 0.01999999, 0.02000001];
+        r.extend((0..1000).map(|i| 0.045 * i as f32 / 999.0));
+        for c in r.chunks(4).filter(|c| c.len() == 4) {
+            let v = glam::Vec4::from_slice(c);
+            let (w, g) = (k.w4(v), k.grad_factor4(v));
+            for l in 0..4 {
+                assert_eq!(w[l].to_bits(), k.w(c[l]).to_bits(), "W at r = {}", c[l]);
+                assert_eq!(g[l].to_bits(), k.grad_factor(c[l]).to_bits(), "grad factor at r = {}", c[l]);
+            }
+        }
+        let mut state = 7u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+        };
+        let pos: Vec<Vec3A> = (0..37).map(|_| Vec3A::new(next(), next(), next()) * 0.07).collect();
+        let mass: Vec<f32> = (0..37).map(|_| 1.0 + next()).collect();
+        let row: Vec<u32> = (1..37).collect();
+        for len in [0, 3, 4, 9, 36] {
+            let plain = row[..len]
+                .iter()
+                .fold(0.5f32, |acc, &j| acc + mass[j as usize] * k.w((pos[0] - pos[j as usize]).length()));
+            let four = kernel_sum(&k, pos[0], &pos, &row[..len], |j| mass[j], 0.5);
+            assert_eq!(four.to_bits(), plain.to_bits(), "{len} neighbours");
+        }
+    }
+
+    #[test]
+    fn four_lane_density_terms_are_the_scalar_bits() {
+        four_lanes_are_the_scalar_bits::<CubicSpline>();
+        four_lanes_are_the_scalar_bits::<WendlandC2>();
     }
 
     #[test]

@@ -52,7 +52,7 @@
 use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{Kernel, lattice_neighbourhood};
+use volcano_core::kernel::{Kernel, Offsets4, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::sum_f64;
 use volcano_core::stage::{Access, StageInfo, Table2Column};
@@ -171,14 +171,7 @@ fn density_row<K: Kernel>(
     let mut out = row.chunks_exact_mut(4);
     let mut idx = js.chunks_exact(4);
     for (o, c) in (&mut out).zip(&mut idx) {
-        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
-        let d = j.map(|j| xi - x[j]);
-        let (dx, dy, dz) = (
-            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
-            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
-            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
-        );
-        let dist = (dx * dx + dy * dy + dz * dz).sqrt();
+        let Offsets4 { j, dx, dy, dz, r: dist } = Offsets4::new(xi, x, c);
         let mj = Vec4::from_array(j.map(|j| m[j]));
         let w = mj * k.w4(dist);
         let f = k.grad_factor4(dist) * mj;

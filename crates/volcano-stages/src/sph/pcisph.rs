@@ -54,7 +54,7 @@
 use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{Kernel, lattice_neighbourhood};
+use volcano_core::kernel::{Kernel, Offsets4, lattice_neighbourhood};
 use volcano_core::neighbors::{NEIGHBORS, Neighbors, PairData};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
@@ -139,14 +139,8 @@ fn gradient_row<K: Kernel>(k: &K, xi: Vec3A, x: &[Vec3A], m: &[f32], js: &[u32],
     let mut out = row.chunks_exact_mut(4);
     let mut idx = js.chunks_exact(4);
     for (o, c) in (&mut out).zip(&mut idx) {
-        let j = [c[0] as usize, c[1] as usize, c[2] as usize, c[3] as usize];
-        let d = j.map(|j| xi - x[j]);
-        let (dx, dy, dz) = (
-            Vec4::new(d[0].x, d[1].x, d[2].x, d[3].x),
-            Vec4::new(d[0].y, d[1].y, d[2].y, d[3].y),
-            Vec4::new(d[0].z, d[1].z, d[2].z, d[3].z),
-        );
-        let f = k.grad_factor4((dx * dx + dy * dy + dz * dz).sqrt());
+        let Offsets4 { j, dx, dy, dz, r } = Offsets4::new(xi, x, c);
+        let f = k.grad_factor4(r);
         let mj = Vec4::from_array(j.map(|j| m[j]));
         let (gx, gy, gz) = (dx * f * mj, dy * f * mj, dz * f * mj);
         let s = gx * gx + gy * gy + gz * gz;
