@@ -118,10 +118,8 @@ impl Coefficients<'_> {
     ///
     /// The pair sum is taken in f32 on an f32 copy of v (16 bytes a gathered neighbour instead of 24, four
     /// lanes at a time), the diagonal in f64: the sum's relative rounding (1e-7) stays five orders under the
-    /// solve's stopping test (a velocity correction of 1e-5 m/s on velocities of order 1 m/s). It is summed as
-    /// sum_j C_ij v_j - v_i sum_j C_ij, the pairs in two interleaved partial sums (one multiply-add a pair, two
-    /// dependency chains instead of one: the stage 12-16 % faster on the cooled 1 cm block; the rounding stays
-    /// relative to |v|, as above). `v32` is the caller's buffer for the copy, kept across a solve's iterations.
+    /// solve's stopping test (a velocity correction of 1e-5 m/s on velocities of order 1 m/s). `v32` is the
+    /// caller's buffer for the copy, kept across a solve's iterations.
     fn apply(&self, diag: &[f64], v: &[[f64; 3]], out: &mut [[f64; 3]], v32: &mut Vec<Vec3A>) {
         v32.clear();
         v32.par_extend(v.par_iter().map(|v| Vec3A::new(v[0] as f32, v[1] as f32, v[2] as f32)));
@@ -134,18 +132,10 @@ impl Coefficients<'_> {
                 return;
             }
             let vi32 = v32[i];
-            let (js, cs) = (self.ll.of(i), self.c_ll.row(i));
-            let (mut even, mut odd, mut sum_c) = (Vec3A::ZERO, Vec3A::ZERO, 0.0f32);
-            for (j, c) in js.chunks_exact(2).zip(cs.chunks_exact(2)) {
-                even += v32[j[0] as usize] * c[0];
-                odd += v32[j[1] as usize] * c[1];
-                sum_c += c[0] + c[1];
+            let mut acc = Vec3A::ZERO;
+            for (&j, &c) in self.ll.of(i).iter().zip(self.c_ll.row(i)) {
+                acc += (v32[j as usize] - vi32) * c;
             }
-            if let (Some(&j), Some(&c), 1) = (js.last(), cs.last(), js.len() % 2) {
-                even += v32[j as usize] * c;
-                sum_c += c;
-            }
-            let acc = even + odd - vi32 * sum_c;
             let dw = d + self.c_wall[i];
             let acc = [acc.x, acc.y, acc.z].map(f64::from);
             *o = std::array::from_fn(|k| dw * vi[k] - acc[k]);
