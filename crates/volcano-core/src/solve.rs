@@ -14,8 +14,7 @@ use crate::stage::ParamProblem;
 /// Euler, with its stability limit checked), `"implicit"` (backward Euler, solved by [`pcg`]) or `"auto"`:
 /// forward Euler in every step whose dt is within that step's explicit limit (the bound under which the update
 /// is a convex combination of the old values: stable and free of overshoot), backward Euler in the others (heat
-/// first splits a step of up to four limits into explicit substeps). Both
-/// are first order in dt; the explicit step is one pass over the pairs where the implicit one builds and solves
+/// first splits a step of up to four limits into explicit substeps). Both are first order in dt; the explicit step is one pass over the pairs where the implicit one builds and solves
 /// a system (at 108k lava particles heat cost 8.5 against about 50 ms a step), and the choice depends only on the
 /// step's own state, so runs stay deterministic and restarts bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -66,6 +65,26 @@ pub struct PcgOutcome {
 impl PcgOutcome {
     pub fn converged(&self) -> bool {
         self.error <= 1.0
+    }
+
+    /// The solve's iterations and final error into the stage's `report`, or, when it did not converge, the
+    /// step's instability error naming the solver (`heat`, `viscosity`) and its tolerance key.
+    pub fn into_report(
+        self,
+        mut report: crate::StageReport,
+        solver: &str,
+        tol_key: &str,
+    ) -> Result<crate::StageReport, crate::StageError> {
+        if !self.converged() {
+            return Err(crate::StageError::Unstable {
+                quantity: format!("{solver} solver correction (in units of {tol_key})"),
+                value: self.error,
+                reason: format!("conjugate gradients did not converge in {} iterations", self.iterations),
+            });
+        }
+        report.iterations = Some(self.iterations);
+        report.residual = Some(self.error);
+        Ok(report)
     }
 }
 
@@ -195,6 +214,29 @@ mod tests {
             for i in 0..n {
                 assert!((x[i][k] - y[i]).abs() < 1e-10, "row {i} component {k}: {} vs {}", x[i][k], y[i]);
             }
+        }
+    }
+
+    /// A converged solve reports its iterations and error; one that did not stops the step as unstable,
+    /// naming the solver and its tolerance key.
+    #[test]
+    fn an_unconverged_solve_is_an_instability_naming_the_solver() {
+        let done =
+            PcgOutcome { iterations: 7, error: 0.4 }.into_report(crate::StageReport::default(), "heat", "tolerance_k");
+        let done = done.expect("converged");
+        assert_eq!((done.iterations, done.residual), (Some(7), Some(0.4)));
+        let failed = PcgOutcome { iterations: 500, error: 3.0 }.into_report(
+            crate::StageReport::default(),
+            "viscosity",
+            "tolerance_m_s",
+        );
+        match failed {
+            Err(crate::StageError::Unstable { quantity, value, reason }) => {
+                assert_eq!(quantity, "viscosity solver correction (in units of tolerance_m_s)");
+                assert_eq!(value, 3.0);
+                assert!(reason.contains("500 iterations"), "{reason}");
+            }
+            other => panic!("not an instability: {other:?}"),
         }
     }
 }

@@ -281,66 +281,62 @@ impl Heat {
         let (rho0, n) = (scene.rest_density_kg_m3, lava.len());
         let kc = self.conductivity_m2_s.unwrap_or(0.0);
         let kb = self.mountain_conductivity_m2_s;
-        let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
-        let mut flux = vec![0.0f32; n];
-        let mut substeps = 1u32;
-        let mut k = 0u32;
-        let dt_limit = loop {
-            let (rate_max, bad) = {
-                let x = lava.vec3(attrs::POSITION.name)?;
-                let m = lava.f32(attrs::MASS.name)?;
-                let kcol =
-                    if self.conductivity_m2_s.is_some() { None } else { Some(lava.f32(attrs::CONDUCTIVITY.name)?) };
-                let rock = if with_rock {
-                    Some((
-                        boundary.vec3(attrs::POSITION.name)?,
-                        boundary.f32(attrs::VOLUME.name)?,
-                        boundary.f32(attrs::TEMPERATURE.name)?,
-                        nb.require(Phase::Lava, Phase::Boundary)?,
-                    ))
-                } else {
-                    None
-                };
-                let ll = nb.require(Phase::Lava, Phase::Lava)?;
-                let cols = LavaRows { x, m, t: &t_now, ll, rock, rho0, kb };
+        let (t_now, dt_limit, substeps, heat) = {
+            let x = lava.vec3(attrs::POSITION.name)?;
+            let m = lava.f32(attrs::MASS.name)?;
+            let kcol = if self.conductivity_m2_s.is_some() { None } else { Some(lava.f32(attrs::CONDUCTIVITY.name)?) };
+            let rock = if with_rock {
+                Some((
+                    boundary.vec3(attrs::POSITION.name)?,
+                    boundary.f32(attrs::VOLUME.name)?,
+                    boundary.f32(attrs::TEMPERATURE.name)?,
+                    nb.require(Phase::Lava, Phase::Boundary)?,
+                ))
+            } else {
+                None
+            };
+            let ll = nb.require(Phase::Lava, Phase::Lava)?;
+            // One pass: each particle's flux from temperatures `t`, the largest rate and the first bad k.
+            let pass = |t: &[f32], flux: &mut [f32]| {
+                let cols = LavaRows { x, m, t, ll, rock, rho0, kb };
                 // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it
                 // all.
                 with_kernel!(scene.kernel, K => {
                     let w = K::new(scene.support_m());
                     match (self.form, kcol) {
-                        (HeatForm::Harmonic, Some(kc)) => cols.explicit(&w, &mut flux, |i| kc[i], harmonic, harmonic4, |_| 1.0),
-                        (HeatForm::Harmonic, None) => cols.explicit(&w, &mut flux, |_| kc, harmonic, harmonic4, |_| 1.0),
+                        (HeatForm::Harmonic, Some(kc)) => cols.explicit(&w, flux, |i| kc[i], harmonic, harmonic4, |_| 1.0),
+                        (HeatForm::Harmonic, None) => cols.explicit(&w, flux, |_| kc, harmonic, harmonic4, |_| 1.0),
                         (HeatForm::Paper, Some(kc)) => {
-                            cols.explicit(&w, &mut flux, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
+                            cols.explicit(&w, flux, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
                         }
-                        (HeatForm::Paper, None) => cols.explicit(&w, &mut flux, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k),
+                        (HeatForm::Paper, None) => cols.explicit(&w, flux, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k),
                     }
                 })
             };
+            let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
+            let mut flux = vec![0.0f32; n];
+            let (rate_max, bad) = pass(&t_now, &mut flux);
             if let Some((i, k)) = bad {
                 return Err(bad_k(i, k));
             }
             let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
-            // The coefficients do not change within the step, so neither does the limit: the first pass plans
-            // the step.
-            if k == 0 {
-                match self.plan(dt, dt_limit)? {
-                    Some(n) => substeps = n,
-                    None => return Ok(None),
-                }
-            }
+            // The coefficients (and the conductivities checked above) do not change within the step, so neither
+            // does the limit: the first pass plans the step, the later substeps only need its flux.
+            let Some(substeps) = self.plan(dt, dt_limit)? else {
+                return Ok(None);
+            };
             let h = dt / f64::from(substeps);
-            let m = lava.f32(attrs::MASS.name)?;
-            t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
-                *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
-            });
-            k += 1;
-            if k == substeps {
-                break dt_limit;
+            for step in 0..substeps {
+                if step > 0 {
+                    pass(&t_now, &mut flux);
+                }
+                t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
+                    *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
+                });
             }
+            let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]));
+            (t_now, dt_limit, substeps, heat)
         };
-        let m = lava.f32(attrs::MASS.name)?;
-        let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]));
         lava.f32_mut(attrs::TEMPERATURE.name)?.copy_from_slice(&t_now);
         let report = StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
         Ok(Some(self.explicit_report(report, substeps)))
@@ -640,16 +636,11 @@ impl Stage for Heat {
             let tol: Vec<f64> = (0..nu).map(|i| f64::from(self.tolerance_k) * op.s[i]).collect();
             let b: Vec<[f64; 1]> = b.into_iter().map(|v| [v]).collect();
             let mut u: Vec<[f64; 1]> = u_old.iter().map(|&v| [v]).collect();
-            let out = pcg(apply, &b, &mut u, &precond, &tol, self.max_iterations);
-            report.iterations = Some(out.iterations);
-            report.residual = Some(out.error);
-            if !out.converged() {
-                return Err(StageError::Unstable {
-                    quantity: "heat solver correction (in units of tolerance_k)".into(),
-                    value: out.error,
-                    reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
-                });
-            }
+            report = pcg(apply, &b, &mut u, &precond, &tol, self.max_iterations).into_report(
+                report,
+                "heat",
+                "tolerance_k",
+            )?;
             (0..nu).map(|i| u[i][0] / op.s[i]).collect()
         };
         let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);

@@ -320,16 +320,11 @@ impl Stage for Viscosity {
                 });
             }
             let tol = vec![f64::from(self.tolerance_m_s); n];
-            let out = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations);
-            report.iterations = Some(out.iterations);
-            report.residual = Some(out.error);
-            if !out.converged() {
-                return Err(StageError::Unstable {
-                    quantity: "viscosity solver correction (in units of tolerance_m_s)".into(),
-                    value: out.error,
-                    reason: format!("conjugate gradients did not converge in {} iterations", out.iterations),
-                });
-            }
+            report = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations).into_report(
+                report,
+                "viscosity",
+                "tolerance_m_s",
+            )?;
             // The viscous part of the velocity change: v' - v*.
             (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
         };
