@@ -109,14 +109,17 @@ fn erf_solution_helper_is_accurate() {
 }
 
 /// Two blocks in contact against the erf solution at three resolutions, 2 s of conduction (diffusion length
-/// sqrt(k t) = 0.045 m). Measured: max error 0.31 %, 0.061 %, 0.013 % of the temperature step at spacings 0.02,
-/// 0.01, 0.005 m, observed orders 2.3 and 2.3 (second order, as the kernel's smoothing error h^2 predicts). The
-/// bands: each halving gains at least 1.5 orders, and the finest is under 0.05 % (4 times the measured value).
+/// sqrt(k t) = 0.045 m). Measured: max error 0.22 %, 0.019 %, 0.0013 % of the temperature step at spacings 0.02,
+/// 0.01, 0.005 m, observed orders 3.6 and 3.9 (at least second order, as the kernel's smoothing error h^2
+/// predicts; the walls carry the exact solution, which helps). Before the Laplacian's weight was normalised on the
+/// lattice (`kernel::DiffusionWeight`): 0.31 %, 0.061 %, 0.013 %, orders 2.3. The bands: each halving gains at
+/// least 1.5 orders, and the finest is under 0.005 % (4 times the measured value; the old operator's was 2.5
+/// times the band).
 #[test]
 fn two_blocks_in_contact_follow_the_erf_solution() {
     let mut errors = Vec::new();
     for &s in &[0.02, 0.01, 0.005] {
-        // dt a fifth of the explicit limit (0.234 s^2 / k, measured below).
+        // dt a fifth of the explicit limit (0.232 s^2 / k, measured below).
         let dt = 0.05 * s * s / K;
         let mut p = bar(s, dt, END_S, "method = \"explicit\"");
         run_to_end(&mut p).expect("run");
@@ -125,7 +128,7 @@ fn two_blocks_in_contact_follow_the_erf_solution() {
     let orders: Vec<f64> = errors.windows(2).map(|e| (e[0] / e[1]).log2()).collect();
     eprintln!("heat contact: max error / dT at spacing 0.02, 0.01, 0.005 m: {errors:?}; observed orders {orders:?}");
     assert!(orders.iter().all(|&o| o > 1.5), "error must fall at second order: {errors:?}, orders {orders:?}");
-    assert!(errors[2] < 5e-4, "finest error {} of the temperature step", errors[2]);
+    assert!(errors[2] < 5e-5, "finest error {} of the temperature step", errors[2]);
 }
 
 /// Explicit and implicit agree where both are stable (the implicit error is first order in dt, so at a tenth of
@@ -389,4 +392,108 @@ mountain = "insulated"
             assert!(spread < 1e-3, "the harmonic form keeps a uniform temperature: {spread} K");
         }
     }
+}
+
+/// Conduction time of the free contact, s: the diffusion length 2 sqrt(k t) = 6.3 cm.
+const FREE_END_S: f64 = 1.0;
+
+/// Two lava blocks in contact with nothing around them: no walls, no imposed temperatures, free (insulated)
+/// sides and ends. A bar along x, [-0.16, 0.16] m (its ends 2.5 diffusion lengths from the contact: the
+/// reflected heat changes the solution by 3e-4 of the step there), 0.3 x 0.3 m in cross-section, hot for x < 0,
+/// cold for x > 0. The sides' deficient neighbourhoods conduct along x more weakly, and that spreads inward:
+/// measured at 1 cm, the fitted diffusivity of the central columns moved by 0.01 % from a 0.3 to a 0.4 m
+/// cross-section (by 0.8 % from 0.2 to 0.4 m at 2 s of conduction), so 0.3 m keeps the sides out of it.
+fn free_bar(spacing: f64) -> Pipeline {
+    let dt = 0.05 * spacing * spacing / K;
+    let text = format!(
+        r#"
+[scene]
+domain_min_m = [-0.3, -0.1, -0.1]
+domain_max_m = [0.3, 0.4, 0.4]
+spacing_m = {spacing}
+gravity_m_s2 = [0.0, 0.0, 0.0]
+end_time_s = {FREE_END_S}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = {dt} }}
+
+[[block]]
+type = "fluid_box"
+min_m = [-0.16, 0.0, 0.0]
+max_m = [0.0, 0.3, 0.3]
+temperature_k = {T_HOT}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.16, 0.3, 0.3]
+temperature_k = {T_COLD}
+
+[[stage]]
+type = "neighbor_search"
+pairs = [["lava", "lava"]]
+
+[[stage]]
+type = "heat"
+conductivity_m2_s = {K}
+mountain = "insulated"
+method = "explicit"
+"#
+    );
+    let input = PipelineInput::Text { name: "free_bar.toml".into(), text };
+    volcano_run::build(&input, Some(2)).expect("build").0
+}
+
+/// The diffusivity whose erf solution fits the central columns of `p` best (least squares over the particles
+/// within 2 cm of the bar's axis, golden-section search over 0.8-1.2 K), relative to K, minus 1.
+fn fitted_diffusivity_error(p: &Pipeline) -> f64 {
+    let lava = p.store().phase(Phase::Lava);
+    let (x, t) = (lava.vec3("position").expect("x"), lava.f32("temperature").expect("T"));
+    let central: Vec<(f64, f64)> = x
+        .iter()
+        .zip(t)
+        .filter(|(v, _)| (v.y - 0.15).abs() < 0.02 && (v.z - 0.15).abs() < 0.02)
+        .map(|(v, t)| (f64::from(v.x), f64::from(*t)))
+        .collect();
+    assert!(central.len() >= 32, "{} central particles", central.len());
+    let time = p.time_s();
+    let misfit = |k: f64| -> f64 {
+        central.iter().map(|&(x, v)| (v - contact_solution(x, time, T_HOT, T_COLD, k)).powi(2)).sum()
+    };
+    let (mut a, mut b) = (0.8 * K, 1.2 * K);
+    let g = (5f64.sqrt() - 1.0) / 2.0;
+    for _ in 0..80 {
+        let (c, d) = (b - g * (b - a), a + g * (b - a));
+        if misfit(c) < misfit(d) {
+            b = d;
+        } else {
+            a = c;
+        }
+    }
+    let k = 0.5 * (a + b);
+    assert!(k > 0.81 * K && k < 1.19 * K, "the fit ran into its bounds: {k}");
+    k / K - 1.0
+}
+
+/// The free contact converges to the true diffusivity, at second order. Measured, the best-fitting diffusivity
+/// of the central columns: -3.55 / -0.87 / -0.22 % of k at spacings 0.02 / 0.01 / 0.005 m (orders 2.0 and 2.0),
+/// so the two coarser ones extrapolate (Richardson, second order) to +0.025 %. Before the Laplacian's weight was
+/// normalised on the lattice (`kernel::DiffusionWeight`) the same runs gave -4.40 / -1.72 %: the same second-order
+/// error on top of a floor of -0.85 % (the cubic spline's lattice sum 0.9915), extrapolating to -0.82 %, four
+/// times the band (0.2 %), and falling by only 2.6x per halving. The suite runs the two coarser spacings (the
+/// finest takes a minute).
+#[test]
+fn a_free_contact_converges_to_the_true_diffusivity() {
+    let errors: Vec<f64> = [0.02, 0.01]
+        .iter()
+        .map(|&s| {
+            let mut p = free_bar(s);
+            run_to_end(&mut p).expect("run");
+            fitted_diffusivity_error(&p)
+        })
+        .collect();
+    let limit = (4.0 * errors[1] - errors[0]) / 3.0;
+    let ratio = errors[0] / errors[1];
+    eprintln!("free heat contact: fitted k / K - 1 at 0.02, 0.01 m: {errors:?}, ratio {ratio:.2}, limit {limit:.5}");
+    assert!(ratio > 3.0, "the error falls at second order with the spacing: {errors:?}");
+    assert!(limit.abs() < 0.002, "the fitted diffusivity converges to k itself: limit {limit} of K ({errors:?})");
 }

@@ -146,9 +146,9 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
          coldest {coldest:.1} K",
         x.len()
     );
-    // Measured at 0.6 s: radius 1.01 m (0.42 at the start, what a falling block keeps), lowest 0.43 m (1.03 at
-    // the start; the hill is 0.36 m high at r = 1 m), at most 0.18 m above the rock (the block was 0.33 m above
-    // the summit), mean 1356 K and coldest 1188 K (1450 K at the start, the rock at 600 K).
+    // Measured at 0.6 s: radius 0.98 m (0.42 at the start, what a falling block keeps), lowest 0.42 m (1.03 at
+    // the start; the hill is 0.36 m high at r = 1 m), at most 0.15 m above the rock (the block was 0.33 m above
+    // the summit), mean 1355 K and coldest 1184 K (1450 K at the start, the rock at 600 K).
     assert!(radius > 0.8, "the lava spreads over the flanks: radius {radius} m");
     assert!(lowest < 0.6, "the lava runs down: lowest {lowest} m");
     assert!(above < 0.25, "a sheet on the rock, no spray: {above} m above it");
@@ -163,7 +163,7 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
 /// 1 / dt and shrinks the next CFL step further. The lava block at 2 cm with CFL 0.1 (and steps of up to 9 ms,
 /// so that the CFL number, not the cap, sets them) blew up at 1.26 s that way: steps down to 0.1 ms, 31 m/s,
 /// pressures of 28 MPa. With the shipped 2 ms it runs its 1.5 s, and no step is faster than the fastest the lava
-/// can fall: from the block's top (1.33 m) to the foot of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: 3.0).
+/// can fall: from the block's top (1.33 m) to the foot of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: 3.4).
 #[test]
 fn pcisph_stays_stable_at_small_cfl_steps_with_a_correction_time() {
     let text = std::fs::read_to_string(repo().join("pipelines/lava_block_scale.toml")).expect("read");

@@ -152,20 +152,20 @@ fn profile_error(p: &Pipeline) -> f64 {
     worst
 }
 
-/// Explicit viscosity at half its limit reaches the Poiseuille profile: measured 2.0 % above it at the centre
-/// line (2.3 % in the wall layers). Of that, 0.85 % is the lattice sum of Brookshaw's weights (0.9915 of the
-/// continuum value); the rest comes from the layers sliding past each other (by up to half a spacing here),
-/// which changes their registration and with it the kernel sums between neighbouring layers. Measured: with a
-/// 100 times smaller body force, so that the layers barely shift, the deviation is 0.85 %, the lattice factor
-/// alone; enlarging the slab from 0.4 to 0.6 m changed it by 0.1 %, so the free ends are not the cause.
-/// Band: 3 %.
+/// Explicit viscosity at half its limit reaches the Poiseuille profile: measured 1.13 % above it. It comes from
+/// the layers sliding past each other (by up to half a spacing here), which changes their registration and with
+/// it the kernel sums between neighbouring layers; enlarging the slab from 0.4 to 0.6 m changed it by 0.1 %, so
+/// the free ends are not the cause. Before the Laplacian's weight was normalised on the lattice
+/// (`kernel::DiffusionWeight`) the drag was short by the lattice sum of Brookshaw's weights (0.9915 of the
+/// continuum value) as well: 2.0 % above the profile (0.85 % with a 100 times smaller body force, so that the
+/// layers barely shift: the lattice factor alone). Band: 1.6 %, which the old operator failed.
 #[test]
 fn plane_poiseuille_flow_explicit() {
     let mut p = channel(1.2e-4, END_S, "method = \"explicit\"");
     run_to_end(&mut p).expect("run");
     let err = profile_error(&p);
     eprintln!("Poiseuille, explicit: max deviation {:.2} % of the centre-line velocity", 100.0 * err);
-    assert!(err < 0.03, "explicit Poiseuille profile off by {err}");
+    assert!(err < 0.016, "explicit Poiseuille profile off by {err}");
 }
 
 /// The explicit viscosity's stability limit in the channel, from the stage's own report of one step.
@@ -202,16 +202,16 @@ fn explicit_viscosity_fails_where_implicit_carries_on() {
         iterations.iter().min().expect("steps"),
         iterations.iter().max().expect("steps")
     );
-    assert!(err < 0.03, "implicit Poiseuille profile off by {err}");
+    assert!(err < 0.016, "implicit Poiseuille profile off by {err}");
 }
 
 /// Solid lava is a no-slip wall at rest (`solid_lava` in the viscosity): with the channel's upper plate made
 /// of three layers of solid lava instead of boundary particles, the implicit solve reaches the same Poiseuille
 /// profile (the pair coefficient of a solid neighbour equals a lattice wall particle's, C_ij = m_i m_j (mu_i +
-/// mu_j) G / (2 rho0^2) = m_i V_b mu G / rho0 with V_b = m / rho0 and one viscosity). Band: 3 %, the boundary
+/// mu_j) G / (2 rho0^2) = m_i V_b mu G / rho0 with V_b = m / rho0 and one viscosity). Band: 1.6 %, the boundary
 /// plates' band above. Without `solid_lava` the solid lid is an unknown of the solve: it is pulled along
 /// within every step (and only stopped by the integrator after it), so the fluid under it runs faster than
-/// Poiseuille's. Measured: 2.0 % with `solid_lava`, 49 % without (the test asks for over twice the first).
+/// Poiseuille's. Measured: 1.12 % with `solid_lava`, 49 % without (the test asks for over twice the first).
 #[test]
 fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
     let dt = 2e-3;
@@ -233,7 +233,7 @@ fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
         eprintln!("Poiseuille under a solid lid, solid_lava = {solid}: max deviation {:.2} %", 100.0 * err);
         errors.push(err);
     }
-    assert!(errors[0] < 0.03, "Poiseuille profile under a solid lid off by {}", errors[0]);
+    assert!(errors[0] < 0.016, "Poiseuille profile under a solid lid off by {}", errors[0]);
     assert!(errors[1] > 2.0 * errors[0], "without solid_lava the lid should drag the flow: {errors:?}");
 }
 

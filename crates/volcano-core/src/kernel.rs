@@ -148,6 +148,62 @@ pub fn lattice_neighbourhood(support_m: f32, spacing_m: f32) -> Vec<Vec3A> {
     out
 }
 
+/// Brookshaw's Laplacian weight ([`Kernel::diffusion_weight`], the G of eq 5) normalised on the scene's particle
+/// lattice, for the diffusion stages (heat, eq 4-5, and the viscous force): `weight(r) = G(r) / lambda` with
+/// lambda = (1/2) sum_j V G(|x_j|) x_j^2 over the full lattice neighbourhood of `spacing_m` (V = spacing^3), what
+/// the SPH Laplacian gives for A = x^2, whose Laplacian is 2 (the sum's continuum limit is 1). The lattice sum is
+/// short of it by the kernel's discrete second moment and by the 0.01 h^2 regulariser: lambda = 0.9915 for the
+/// cubic spline at a support of 2 spacings (0.71 at 1.5, 0.949 at 2.5), so without the normalisation heat
+/// conducted, and viscosity dragged, 0.85 % too weakly at every resolution (the fitted diffusivity converged to
+/// -0.87 %, not to the true one). lambda depends only on the kernel and the support in spacings, so the factor
+/// is one number per stage; pairs stay symmetric bit for bit (G(r) times one constant).
+#[derive(Debug, Clone, Copy)]
+pub struct DiffusionWeight<K: Kernel> {
+    kernel: K,
+    scale: f32,
+}
+
+impl<K: Kernel> DiffusionWeight<K> {
+    /// The weight of `kernel` on a lattice of `spacing_m`; a spacing that gives no lattice neighbour (or no
+    /// finite sum) leaves G as it is.
+    pub fn new(kernel: K, spacing_m: f32) -> Self {
+        let lambda = lattice_laplacian(&kernel, spacing_m);
+        let scale = if lambda.is_finite() && lambda > 0.0 { (1.0 / lambda) as f32 } else { 1.0 };
+        DiffusionWeight { kernel, scale }
+    }
+
+    /// 1 / lambda.
+    pub fn scale(&self) -> f32 {
+        self.scale
+    }
+
+    /// G(r) / lambda, 1/m^5.
+    #[inline]
+    pub fn weight(&self, r: f32) -> f32 {
+        self.kernel.diffusion_weight(r) * self.scale
+    }
+
+    /// [`DiffusionWeight::weight`] for four squared distances, each lane as `weight(sqrt(r2))` of
+    /// [`Kernel::diffusion_weight4`].
+    #[inline]
+    pub fn weight4(&self, r2: glam::Vec4) -> glam::Vec4 {
+        self.kernel.diffusion_weight4(r2) * self.scale
+    }
+}
+
+/// lambda of [`DiffusionWeight`]: (1/2) sum_j V G(|x_j|) x_j^2 over the lattice neighbourhood of `spacing_m`
+/// (in f64); 0 when the spacing is not positive or the support holds more than 32 spacings.
+pub fn lattice_laplacian<K: Kernel>(kernel: &K, spacing_m: f32) -> f64 {
+    if !(spacing_m > 0.0 && kernel.h() / spacing_m <= 32.0) {
+        return 0.0;
+    }
+    let v = f64::from(spacing_m).powi(3);
+    0.5 * lattice_neighbourhood(kernel.h(), spacing_m)
+        .iter()
+        .map(|x| v * f64::from(kernel.diffusion_weight(x.length())) * f64::from(x.x) * f64::from(x.x))
+        .sum::<f64>()
+}
+
 /// Monaghan's cubic spline with support h (the form used by SPlisHSPlasH).
 #[derive(Copy, Clone, Debug)]
 pub struct CubicSpline {
@@ -442,6 +498,35 @@ mod tests {
     fn four_lane_density_terms_are_the_scalar_bits() {
         four_lanes_are_the_scalar_bits::<CubicSpline>();
         four_lanes_are_the_scalar_bits::<WendlandC2>();
+    }
+
+    /// The normalised weight makes the lattice Laplacian of a quadratic exact: sum_j V G'(r_j) (A_j - A_i) = 2
+    /// for A = x^2 and A = x^2 + y z - 3 y (the linear and mixed terms cancel on the symmetric lattice) at
+    /// any support in spacings; lambda itself is the cubic spline's 0.99155 at 2 spacings (the 0.85 % the
+    /// unnormalised heat and viscosity lost), and a spacing with no lattice neighbour leaves G as it is.
+    fn lattice_laplacian_is_exact<K: Kernel>() {
+        for support in [1.5f32, 2.0, 2.5, 3.0] {
+            let s = 0.01f32;
+            let w = DiffusionWeight::new(K::new(support * s), s);
+            for a in [|x: Vec3A| x.x * x.x, |x: Vec3A| x.x * x.x + x.y * x.z - 3.0 * x.y] {
+                let v = f64::from(s).powi(3);
+                let lap: f64 = lattice_neighbourhood(support * s, s)
+                    .iter()
+                    .map(|&x| v * f64::from(w.weight(x.length())) * f64::from(a(x) - a(Vec3A::ZERO)))
+                    .sum();
+                assert!((lap - 2.0).abs() < 1e-5, "support {support}: {lap}");
+            }
+        }
+        assert_eq!(DiffusionWeight::new(K::new(0.02), 0.0).scale(), 1.0);
+        assert_eq!(DiffusionWeight::new(K::new(0.02), 0.05).scale(), 1.0);
+    }
+
+    #[test]
+    fn diffusion_weights_are_exact_on_the_lattice() {
+        lattice_laplacian_is_exact::<CubicSpline>();
+        lattice_laplacian_is_exact::<WendlandC2>();
+        let lambda = lattice_laplacian(&CubicSpline::new(0.02), 0.01);
+        assert!((lambda - 0.99155).abs() < 1e-4, "{lambda}");
     }
 
     #[test]

@@ -3,7 +3,10 @@
 //!
 //! The Laplacian is Brookshaw's SPH form of eq 5, with the pair weight
 //! G_ij = -2 (x_ij . grad W_ij) / (x_ij . x_ij + 0.01 h^2) >= 0 (the paper writes eq 5 with the opposite sign
-//! convention for grad W; this is the diffusive sign). With thermal masses M_i (lava: m_i; mountain:
+//! convention for grad W; this is the diffusive sign), divided by its sum over the particle lattice
+//! (`kernel::DiffusionWeight`: 0.9915 for the cubic spline at 2 spacings), so that the Laplacian of a quadratic
+//! is exact inside the lattice and the conducted heat converges to the diffusivity k itself (without it, to
+//! 0.9915 k: -0.87 % at every spacing, measured in `tests/heat.rs`). With thermal masses M_i (lava: m_i; mountain:
 //! rho0 V_b, the same heat capacity per kilogram) every pair exchanges heat through one symmetric coefficient
 //! C_ij = M_i M_j G_ij / rho0 (times a pair diffusivity), so that
 //!
@@ -49,7 +52,7 @@
 use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::Kernel;
+use volcano_core::kernel::{DiffusionWeight, Kernel};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
@@ -302,7 +305,7 @@ impl Heat {
                 // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it
                 // all.
                 with_kernel!(scene.kernel, K => {
-                    let w = K::new(scene.support_m());
+                    let w = DiffusionWeight::new(K::new(scene.support_m()), scene.spacing_m);
                     match (self.form, kcol) {
                         (HeatForm::Harmonic, Some(kc)) => cols.explicit(&w, flux, |i| kc[i], harmonic, harmonic4, |_| 1.0),
                         (HeatForm::Harmonic, None) => cols.explicit(&w, flux, |_| kc, harmonic, harmonic4, |_| 1.0),
@@ -366,7 +369,7 @@ impl LavaRows<'_> {
     #[allow(clippy::too_many_arguments)]
     fn explicit<K: Kernel>(
         &self,
-        w: &K,
+        w: &DiffusionWeight<K>,
         out: &mut [f32],
         k_of: impl Fn(usize) -> f32 + Sync,
         pair_k: impl Fn(f32, f32) -> f32 + Sync,
@@ -407,7 +410,7 @@ impl LavaRows<'_> {
                     let r2 = dx * dx + dy * dy + dz * dz;
                     let mj = Vec4::new(mk[j[0]][0], mk[j[1]][0], mk[j[2]][0], mk[j[3]][0]);
                     let kj = Vec4::new(mk[j[0]][1], mk[j[1]][1], mk[j[2]][1], mk[j[3]][1]);
-                    let c = mi4 * mj * inv_rho0 * w.diffusion_weight4(r2) * pair_k4(ki4, kj);
+                    let c = mi4 * mj * inv_rho0 * w.weight4(r2) * pair_k4(ki4, kj);
                     flux4 += c * du;
                     sum4 += c;
                 }
@@ -416,7 +419,7 @@ impl LavaRows<'_> {
                     let pk = pair_k(ki, kb);
                     for &b in lb.of(i) {
                         let b = b as usize;
-                        let c = mi * bv[b] * w.diffusion_weight((xi - bx[b]).length()) * pk;
+                        let c = mi * bv[b] * w.weight((xi - bx[b]).length()) * pk;
                         flux += c * (ub_scale * tb[b] - ui);
                         sum += c;
                     }
@@ -556,11 +559,11 @@ impl Stage for Heat {
         let this = &*self;
         let t_lava = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
         let (op, t_rock) = with_kernel!(ctx.scene.kernel, K => {
-            let w = K::new(h);
+            let w = DiffusionWeight::new(K::new(h), ctx.scene.spacing_m);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             c_ll.rebuild(ll, |i, j| {
                 let j = j as usize;
-                m[i] * m[j] / rho0 * w.diffusion_weight((x[i] - x[j]).length()) * this.pair_k(k_lava[i], k_lava[j])
+                m[i] * m[j] / rho0 * w.weight((x[i] - x[j]).length()) * this.pair_k(k_lava[i], k_lava[j])
             });
             let mut mass: Vec<f64> = m.iter().map(|&v| f64::from(v)).collect();
             let mut s: Vec<f64> = k_lava.iter().map(|&k| this.scale(k)).collect();
@@ -570,7 +573,7 @@ impl Stage for Heat {
                 let tb = boundary.f32(attrs::TEMPERATURE.name)?;
                 let lb = nb.require(Phase::Lava, Phase::Boundary)?;
                 let c_ib = |i: usize, b: usize| {
-                    m[i] * bv[b] * w.diffusion_weight((x[i] - bx[b]).length()) * this.pair_k(k_lava[i], kb)
+                    m[i] * bv[b] * w.weight((x[i] - bx[b]).length()) * this.pair_k(k_lava[i], kb)
                 };
                 c_lb.rebuild(lb, |i, b| c_ib(i, b as usize));
                 if evolving {
@@ -579,7 +582,7 @@ impl Stage for Heat {
                     let (_, bb) = this.rock.as_ref().expect("rock lists built above");
                     let c_bb = PairData::build(bb, |b, c| {
                         let c = c as usize;
-                        rho0 * bv[b] * bv[c] * w.diffusion_weight((bx[b] - bx[c]).length()) * this.pair_k(kb, kb)
+                        rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * this.pair_k(kb, kb)
                     });
                     mass.extend(bv.iter().map(|&v| f64::from(rho0 * v)));
                     s.extend(std::iter::repeat_n(this.scale(kb), bx.len()));

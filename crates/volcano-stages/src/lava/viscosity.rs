@@ -4,8 +4,9 @@
 //!   m_i dv_i/dt = sum_j C_ij (v_j - v_i) + sum_b C_ib (v_b - v_i),
 //!   C_ij = m_i m_j (mu_i + mu_j) G_ij / (2 rho0^2),   C_ib = m_i V_b mu_i G_ib / rho0,
 //!
-//! with Brookshaw's weight G = -2 (x . grad W) / (|x|^2 + 0.01 h^2) (the same as in `heat`), so that for a
-//! constant mu it is nu times the SPH Laplacian. The coefficients are symmetric, so the viscous forces conserve
+//! with Brookshaw's weight G = -2 (x . grad W) / (|x|^2 + 0.01 h^2) divided by its lattice sum (the same as
+//! in `heat`: `kernel::DiffusionWeight`), so that for a constant mu it is nu times the SPH Laplacian, exact for
+//! a quadratic velocity inside the lattice (without the division the drag was 0.85 % short at every spacing). The coefficients are symmetric, so the viscous forces conserve
 //! momentum between lava particles. Walls are no-slip: boundary particles at rest (v_b = 0) with the fluid
 //! particle's own viscosity. On the lattice of the box and plane blocks the no-slip plane then lies at the first
 //! wall layer, half a spacing behind the wall's face: the kernel (support 2 spacings) couples only
@@ -48,7 +49,7 @@
 use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::Kernel;
+use volcano_core::kernel::{DiffusionWeight, Kernel};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
@@ -226,11 +227,11 @@ impl Stage for Viscosity {
         let pinned = crate::sph::solver::pinned(lava, self.solid_lava)?;
         let is_pinned = |i: usize| pinned.as_ref().is_some_and(|p| p[i]);
         let (co, sums) = with_kernel!(ctx.scene.kernel, K => {
-            let k = K::new(h);
+            let k = DiffusionWeight::new(K::new(h), ctx.scene.spacing_m);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let coefficient = |i: usize, j: usize| {
                 let r = (x[i] - x[j]).length();
-                m[i] * m[j] * (mu[i] + mu[j]) * k.diffusion_weight(r) / (2.0 * rho0 * rho0)
+                m[i] * m[j] * (mu[i] + mu[j]) * k.weight(r) / (2.0 * rho0 * rho0)
             };
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
             // (a wall at rest), the solid side nothing. One pass gives the pair coefficients, each row's sum
@@ -262,7 +263,7 @@ impl Stage for Viscosity {
                             .map(|&b| {
                                 let b = b as usize;
                                 let r = (x[i] - bx[b]).length();
-                                f64::from(m[i] * bv[b] * mu[i] * k.diffusion_weight(r) / rho0)
+                                f64::from(m[i] * bv[b] * mu[i] * k.weight(r) / rho0)
                             })
                             .sum()
                     })
