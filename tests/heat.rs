@@ -156,7 +156,12 @@ fn explicit_and_implicit_agree_and_only_implicit_survives_large_steps() {
     let rec = probe.step().expect("step");
     let limit = rec.stages.iter().find(|r| r.name == "heat").expect("heat").report.counters["explicit_dt_limit_s"];
     eprintln!("heat: explicit limit {limit:.3e} s = {:.4} s^2 / k", limit * K / (s * s));
-    assert!(limit > dt && limit < 100.0 * dt, "limit {limit} s against dt {dt} s");
+    // Every particle of the bar has a full lattice neighbourhood (lava, or the walls on the same lattice), so the
+    // limit is 1 / (k sum_j V G'(r_j)) of the lattice: sum_j V G(r_j) = 4.27383 / s^2 for the cubic spline at 2
+    // spacings, divided by its normalisation lambda = 0.99155, gives 0.232005 s^2 / k (0.233982 before the
+    // normalisation, which this band, 0.1 %, tells apart).
+    let predicted = 0.232005 * s * s / K;
+    assert!((limit / predicted - 1.0).abs() < 1e-3, "limit {limit} s against the lattice's {predicted} s");
 
     let big = 10.0 * limit;
     let mut ex = bar(s, big, 20.0 * big, "method = \"explicit\"");

@@ -165,10 +165,13 @@ fn dam_break_front_advances_and_energy_does_not_grow() {
     for k in 1..=reach {
         assert!(front[k] >= front[k - 1] - 1e-3, "front retreats at frame {k}: {front:?}");
     }
-    // Ritter's ideal front moves at 2 sqrt(g 2a) = 5.6 m/s; real fronts are slower (about 2 sqrt(g a) at first).
-    // The front must reach the far wall (0.6 m away) between 0.15 s and 0.5 s.
+    // Ritter's ideal front moves at 2 sqrt(g 2a) = 5.6 m/s and would reach the far wall (0.6 m away) at 0.11 s;
+    // real fronts are slower (about 2 sqrt(g a) at first). Measured: 0.30 s, the frame after the front passed
+    // 0.78 m. The band, 0.26-0.34 s, is two frames (0.02 s each) either side: a front 12 % faster or slower than
+    // this one leaves it.
     let t_reach = frames[reach]["time_s"].as_f64().expect("t");
-    assert!((0.15..0.5).contains(&t_reach), "front reached the wall at {t_reach} s");
+    eprintln!("dam break: the front reached the far wall at {t_reach} s");
+    assert!((0.259..0.341).contains(&t_reach), "front reached the wall at {t_reach} s");
     let e: Vec<f64> = frames
         .iter()
         .map(|f| f["kinetic_energy_j"].as_f64().expect("ke") + f["potential_energy_j"].as_f64().expect("pe"))

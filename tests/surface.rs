@@ -166,8 +166,18 @@ fn vertex_temperatures_follow_a_gradient() {
             assert_eq!(m.triangle_is_solid(ti), cx > mid, "triangle at x = {cx}");
         }
     }
-    let tt = m.triangle_temperature_k(0).expect("temperature");
-    assert!(tt.is_finite());
+    // A face's temperature is its vertices' mean, so on the linear field it is the field at the centroid to
+    // within the worst vertex's error.
+    // Faces whose vertices all lie on the side faces (centroid clear of the ends by another spacing) keep the
+    // side faces' 0.15 K.
+    for ti in 0..m.triangles.len() {
+        let tt = m.triangle_temperature_k(ti).expect("temperature");
+        let cx = m.triangles[ti].iter().map(|&v| m.positions[v as usize].x).sum::<f32>() / 3.0;
+        let field = 1000.0 + grad * cx;
+        let side = cx > 3.0 * s && cx < (n as f32 - 4.0) * s;
+        let bound = if side { worst_side } else { worst_side.max(worst_end) } + 1e-3;
+        assert!((tt - field).abs() <= bound, "triangle {ti}: {tt} K against {field} K at its centroid");
+    }
 }
 
 /// A cube of fluid with a bubble inside: the blocks deep in the fluid are told by their inner pass alone and
