@@ -141,6 +141,22 @@ fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
     }
     assert!(late > 0.0, "the second eruption melts some crust");
     assert_eq!(early, 0.0, "nothing melts before the second eruption");
+    // Every frame's surface is closed, manifold and oriented (before the case table kept its triangles out of
+    // the cube faces, 18 of these 61 frames had two triangles back to back in an ambiguous face).
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_FRAMES).expect("frames");
+    let mut meshed = 0;
+    for f in &frames {
+        for st in f["frame_stages"].as_array().expect("frame stages") {
+            if st["name"] == "surface_extraction" && st["counters"]["triangles"].as_f64() > Some(0.0) {
+                meshed += 1;
+                let edges = (st["counters"]["open_edges"].as_f64(), st["counters"]["bad_edges"].as_f64());
+                assert_eq!(edges, (Some(0.0), Some(0.0)), "frame {}: {st}", f["frame"]);
+            }
+        }
+    }
+    assert!(meshed >= 60, "{meshed} frames with a surface");
+    let events = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+    assert!(events.iter().all(|e| e["kind"] != "warning"), "{events:?}");
 }
 
 /// Bad settings of the frame stages stop the build with the file, line, stage and key.

@@ -169,6 +169,31 @@ fn a_failing_stage_stops_the_run_and_leaves_a_finished_log() {
     }
 }
 
+/// A stage's warning is logged as a warning event naming the stage, the step and its time, and the run goes on
+/// to its end (the surface stage warns this way of a mesh that is not closed).
+#[test]
+fn a_stage_warning_is_logged_and_the_run_goes_on() {
+    let out = temp_dir("warn");
+    let text =
+        FIXED.replace("type = \"gravity\"", "type = \"test_warn\"\nat_step = 4\n\n[[stage]]\ntype = \"gravity\"");
+    let o = run_text("warn.toml", &text, &out).expect("runs to its end");
+    assert!(o.pipeline.finished());
+    let ev = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_EVENTS).expect("events");
+    let warnings: Vec<&str> =
+        ev.iter().filter(|e| e["kind"] == "warning").map(|e| e["message"].as_str().expect("message")).collect();
+    assert_eq!(warnings.len(), 1, "{ev:?}");
+    assert!(warnings[0].starts_with("step (t = ") && warnings[0].ends_with("stage `test_warn`: deliberate warning"));
+    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+    // In the stage's report of that step (the fifth: records count the steps done, so it is step 5) as well.
+    let warned: Vec<&serde_json::Value> = steps
+        .iter()
+        .filter(|s| s["stages"].as_array().expect("stages").iter().any(|t| t["warnings"][0] == "deliberate warning"))
+        .collect();
+    assert_eq!(warned.len(), 1);
+    assert_eq!(warned[0]["step"], 5);
+    assert_eq!(ev.iter().filter(|e| e["step"] == 5 && e["kind"] == "warning").count(), 1);
+}
+
 #[test]
 fn an_existing_run_is_not_overwritten_without_force() {
     let out = temp_dir("force");

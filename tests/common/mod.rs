@@ -58,6 +58,28 @@ volcano_core::inventory::submit! {
     StageInfo { type_name: "test_fail", table2: Table2Column::None, summary: "test only: fails at a step", params: &[], example: "at_step = 1" }
 }
 
+/// Warns at a given step (and carries on).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TestWarn {
+    pub at_step: u64,
+}
+
+#[typetag::serde(name = "test_warn")]
+impl Stage for TestWarn {
+    fn accesses(&self) -> Vec<Access> {
+        vec![Access::read(Phase::Lava, attrs::POSITION)]
+    }
+    fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let r = StageReport::default();
+        Ok(if ctx.step == self.at_step { r.warning("deliberate warning") } else { r })
+    }
+}
+
+volcano_core::inventory::submit! {
+    StageInfo { type_name: "test_warn", table2: Table2Column::None, summary: "test only: warns at a step", params: &[], example: "at_step = 1" }
+}
+
 /// Writes one thermal diffusivity for lava left of x = 0 and another for the rest.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

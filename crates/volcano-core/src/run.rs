@@ -389,6 +389,7 @@ impl Run<'_, '_> {
             p.stop_at_s = Some(next_output);
             let rec = caught(p, "(between stages)", Pipeline::step)?;
             steps += 1;
+            self.broadcast(&stage_warnings(rec.time_s, rec.step, "step", &rec.stages))?;
             self.book.add_step(&rec);
             for s in self.sinks.iter_mut() {
                 s.on_step(p, &rec).map_err(RunStop::Sink)?;
@@ -435,6 +436,9 @@ impl Run<'_, '_> {
         repeat: bool,
     ) -> Result<(), RunStop> {
         let record = if p.has_frame_stages() && !repeat { Some(caught(p, "(frame)", Pipeline::frame)?) } else { None };
+        if let Some(r) = &record {
+            self.broadcast(&stage_warnings(r.time_s, r.step, &format!("frame {index}"), &r.stages))?;
+        }
         let stats = p.stats().map_err(|source| RunStop::Run { source, step: p.step_index() })?;
         let row = self.book.row(p, index, &stats, record.as_ref());
         let mut frame = Frame { index, cause, frames_written, next_frame, record, stats, row, repeat };
@@ -444,6 +448,21 @@ impl Run<'_, '_> {
         }
         self.broadcast(&events)
     }
+}
+
+/// The stages' warnings of one step or frame (`when`) as warning events naming the stage.
+fn stage_warnings(time_s: f64, step: u64, when: &str, stages: &[StageTiming]) -> Vec<Event> {
+    stages
+        .iter()
+        .flat_map(|t| {
+            t.report.warnings.iter().map(move |w| Event {
+                time_s,
+                step,
+                kind: EventKind::Warning,
+                message: format!("{when} (t = {time_s:.4} s), stage `{}`: {w}", t.name),
+            })
+        })
+        .collect()
 }
 
 /// The bookkeeping between output frames: steps and stage wall time since the last frame (Table 2), and the

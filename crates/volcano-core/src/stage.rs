@@ -115,7 +115,7 @@ impl Access {
     }
 }
 
-/// What a stage reports for one step: solver iterations, a residual and named counters.
+/// What a stage reports for one step: solver iterations, a residual, named counters and warnings.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct StageReport {
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -124,11 +124,21 @@ pub struct StageReport {
     pub residual: Option<f64>,
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub counters: BTreeMap<String, f64>,
+    /// What the stage warns of in this step or frame (the run loop logs each as a warning event, naming the
+    /// stage, and the CLI prints it); a warning is not an error: the run goes on.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 impl StageReport {
     pub fn counter(mut self, name: &str, value: f64) -> Self {
         self.counters.insert(name.to_string(), value);
+        self
+    }
+
+    /// The report with `message` among its warnings.
+    pub fn warning(mut self, message: impl Into<String>) -> Self {
+        self.warnings.push(message.into());
         self
     }
 }

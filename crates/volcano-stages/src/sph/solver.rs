@@ -290,7 +290,7 @@ pub fn density_report(
             reason: format!("above max_density_error = {limit}: {}", hint()),
         });
     }
-    Ok(StageReport { iterations, residual: Some(mean), counters: Default::default() }
+    Ok(StageReport { iterations, residual: Some(mean), ..Default::default() }
         .counter("density_error_mean", mean)
         .counter("density_error_max", max))
 }

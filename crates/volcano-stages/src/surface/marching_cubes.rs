@@ -5,7 +5,12 @@
 //! V_j = (2 r)^3 (the volume of a particle of radius r in the lattice it was sampled on) and Monaghan's cubic
 //! spline of compact support 2 l r (l, the smoothing length in radii: splashsurf's convention). The surface is
 //! f = iso_threshold. In the same loop every vertex gets eq 12, T_v = sum_j T_j W_vj / sum_j W_vj, and the same
-//! average of the particles' solid flag (so fluid and solid lava surfaces are told apart).
+//! average of the particles' solid flag (so fluid and solid lava surfaces are told apart). The weights are
+//! those of the field, V_j W_vj: eq 12 weighted by each particle's volume. On a uniform lattice (equal V_j) it
+//! is the paper's eq 12 exactly; where the volumes differ (surface particles, which have fewer neighbours and
+//! so count for a larger volume, splashsurf's convention) it is the temperature of the material around the
+//! vertex, the same average that places the surface there, so a vertex's temperature comes from the particles
+//! that make its surface, in proportion to how much of it they make.
 //!
 //! Sparse and parallel: the grid is cut into blocks of 32^3 cells; a block is evaluated only when a particle's
 //! support reaches it, densely (no hashing), one block per rayon task. Each particle adds its kernel to the
@@ -220,11 +225,60 @@ fn triangulate_case(case: usize) -> Vec<[u8; 3]> {
             lp.push(e);
             e = next[e];
         }
-        for i in 1..lp.len().saturating_sub(1) {
-            tris.push([lp[0] as u8, lp[i] as u8, lp[i + 1] as u8]);
-        }
+        tris.extend(triangulate_loop(&lp));
     }
     tris
+}
+
+/// The cube faces an edge lies on, one bit per face (bit 2 axis + side).
+fn edge_faces(e: usize) -> u8 {
+    let (axis, base) = edge(e);
+    let (u, v) = other_axes(axis);
+    1 << (2 * u + base[u]) | 1 << (2 * v + base[v])
+}
+
+/// A loop of crossing edges as triangles, none of which lies in a cube face (all three of its edges on one
+/// face). A loop that crosses an ambiguous face twice has four of its vertices on that face; the plain fan from
+/// its first vertex could join three of them, and the cube on the other side of the face, which crosses it
+/// the same way, then made the same triangle facing the other way: two triangles back to back in the face,
+/// four triangles on two of their edges (12 of the default run's 61 frames had them). The fan is taken from the
+/// first vertex for which no triangle lies in a face (the first vertex itself where the plain fan had none, so
+/// those cases keep their triangles), else the loop is cut into ears that do not.
+fn triangulate_loop(lp: &[usize]) -> Vec<[u8; 3]> {
+    let in_face = |a: usize, b: usize, c: usize| edge_faces(a) & edge_faces(b) & edge_faces(c) != 0;
+    let n = lp.len();
+    for r in 0..n {
+        let v = |i: usize| lp[(r + i) % n];
+        if (1..n.saturating_sub(1)).all(|i| !in_face(v(0), v(i), v(i + 1))) {
+            return (1..n.saturating_sub(1)).map(|i| [v(0) as u8, v(i) as u8, v(i + 1) as u8]).collect();
+        }
+    }
+    fn ears(lp: &[usize], in_face: &dyn Fn(usize, usize, usize) -> bool, out: &mut Vec<[u8; 3]>) -> bool {
+        let n = lp.len();
+        if n < 3 {
+            return true;
+        }
+        for k in 0..n {
+            let (a, b, c) = (lp[(k + n - 1) % n], lp[k], lp[(k + 1) % n]);
+            if in_face(a, b, c) {
+                continue;
+            }
+            let rest: Vec<usize> = lp.iter().enumerate().filter(|&(i, _)| i != k).map(|(_, &e)| e).collect();
+            let len = out.len();
+            out.push([a as u8, b as u8, c as u8]);
+            if ears(&rest, in_face, out) {
+                return true;
+            }
+            out.truncate(len);
+        }
+        false
+    }
+    let mut out = Vec::new();
+    if ears(lp, &in_face, &mut out) {
+        return out;
+    }
+    // Not reached for any of the 256 cases (the table test checks): the plain fan.
+    (1..n.saturating_sub(1)).map(|i| [lp[0] as u8, lp[i] as u8, lp[i + 1] as u8]).collect()
 }
 
 /// The 256 cases, derived once.
@@ -798,6 +852,14 @@ mod tests {
             assert_eq!(used.iter().filter(|u| **u).count(), crossing, "case {case}");
             if case == 0 || case == 255 {
                 assert!(tris.is_empty());
+            }
+        }
+        // No triangle lies in a cube face (all three of its edges on one face): the cube across that face would
+        // make it too, back to back.
+        for (case, tris) in case_table().iter().enumerate() {
+            for t in tris {
+                let common = t.iter().fold(0x3f, |m, &e| m & edge_faces(e as usize));
+                assert_eq!(common, 0, "case {case}: triangle {t:?} lies in a cube face");
             }
         }
         // Corner 0 alone inside: one triangle facing away from it.

@@ -8,7 +8,11 @@
 //! Frame stage: runs after the last step of every output frame. The mesh goes to the driver (a binary PLY per
 //! frame, `<out>/<stage name>/NNNNN.ply`) and to the resource `surface` for the `render` stage.
 //!
-//! Reports `vertices` and `triangles`.
+//! Reports `vertices` and `triangles`, and the mesh's edge topology: `open_edges` (edges with one triangle) and
+//! `bad_edges` (more than two triangles, or two in the same direction), both 0 for a closed, manifold, oriented
+//! surface, which the case table guarantees; anything else is also a warning of the frame (the run goes on).
+//! The check is linear in the triangles (`Mesh::edge_report`): measured 0.41-0.52 s at the 6.5M triangles of
+//! the 1.4M-particle wave block on 2 threads, where the extraction takes 5.5-7.5 s.
 //!
 //! Accesses: reads `lava.position` (and `lava.temperature`, `lava.state` unless `temperature` / `state` are
 //! false); writes resource `surface`.
@@ -139,9 +143,19 @@ impl Stage for SurfaceExtraction {
         let input = SurfaceInput { positions, temperature_k, solid: solid.as_deref() };
         let mut mesh: Mesh = reconstruct(&input, &params).map_err(|e| StageError::Failed(e.to_string()))?;
         mesh.color_by(&self.color_map);
-        let report = StageReport::default()
+        let edges = mesh.edge_report();
+        let mut report = StageReport::default()
             .counter("vertices", mesh.positions.len() as f64)
-            .counter("triangles", mesh.triangles.len() as f64);
+            .counter("triangles", mesh.triangles.len() as f64)
+            .counter("open_edges", edges.open as f64)
+            .counter("bad_edges", edges.bad as f64);
+        if edges.open > 0 || edges.bad > 0 {
+            report = report.warning(format!(
+                "the lava surface is not closed: {} of its {} edges have one triangle, {} more than two or two in the same \
+                 direction",
+                edges.open, edges.edges, edges.bad
+            ));
+        }
         let mesh = Arc::new(mesh);
         if self.write_mesh {
             ctx.artifacts.push(Artifact { stage: String::new(), data: ArtifactData::Mesh(mesh.clone()) });
