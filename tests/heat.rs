@@ -23,28 +23,7 @@ const END_S: f64 = 2.0;
 fn bar(spacing: f64, dt: f64, end_s: f64, heat: &str) -> Pipeline {
     let w = 10.0 * spacing;
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.3, -0.1, -0.1]
-domain_max_m = [0.3, {d}, {d}]
-spacing_m = {spacing}
-gravity_m_s2 = [0.0, 0.0, 0.0]
-end_time_s = {end_s}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = {dt} }}
-
-[[block]]
-type = "fluid_box"
-min_m = [-0.2, 0.0, 0.0]
-max_m = [0.0, {w}, {w}]
-temperature_k = {T_HOT}
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, 0.0]
-max_m = [0.2, {w}, {w}]
-temperature_k = {T_COLD}
-
+        r#"{blocks}
 [[block]]
 type = "boundary_box"
 min_m = [-0.2, 0.0, 0.0]
@@ -69,10 +48,40 @@ conductivity_m2_s = {K}
 mountain_conductivity_m2_s = {K}
 {heat}
 "#,
-        d = w + 0.1,
+        blocks = two_blocks(spacing, dt, end_s, 0.2, w),
     );
     let input = PipelineInput::Text { name: "bar.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
+}
+
+/// The scene and the two blocks of a contact test: hot lava for -half_m < x < 0 and cold for 0 < x < half_m,
+/// `width_m` square in cross-section, static, without gravity, at a fixed `dt`.
+fn two_blocks(spacing: f64, dt: f64, end_s: f64, half_m: f64, width_m: f64) -> String {
+    format!(
+        r#"
+[scene]
+domain_min_m = [-0.3, -0.1, -0.1]
+domain_max_m = [0.3, {d}, {d}]
+spacing_m = {spacing}
+gravity_m_s2 = [0.0, 0.0, 0.0]
+end_time_s = {end_s}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = {dt} }}
+
+[[block]]
+type = "fluid_box"
+min_m = [-{half_m}, 0.0, 0.0]
+max_m = [0.0, {width_m}, {width_m}]
+temperature_k = {T_HOT}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [{half_m}, {width_m}, {width_m}]
+temperature_k = {T_COLD}
+"#,
+        d = width_m + 0.1,
+    )
 }
 
 fn run_to_end(p: &mut Pipeline) -> Result<(), RunError> {
@@ -411,28 +420,7 @@ const FREE_END_S: f64 = 1.0;
 fn free_bar(spacing: f64) -> Pipeline {
     let dt = 0.05 * spacing * spacing / K;
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.3, -0.1, -0.1]
-domain_max_m = [0.3, 0.4, 0.4]
-spacing_m = {spacing}
-gravity_m_s2 = [0.0, 0.0, 0.0]
-end_time_s = {FREE_END_S}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = {dt} }}
-
-[[block]]
-type = "fluid_box"
-min_m = [-0.16, 0.0, 0.0]
-max_m = [0.0, 0.3, 0.3]
-temperature_k = {T_HOT}
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, 0.0]
-max_m = [0.16, 0.3, 0.3]
-temperature_k = {T_COLD}
-
+        r#"{blocks}
 [[stage]]
 type = "neighbor_search"
 pairs = [["lava", "lava"]]
@@ -442,7 +430,8 @@ type = "heat"
 conductivity_m2_s = {K}
 mountain = "insulated"
 method = "explicit"
-"#
+"#,
+        blocks = two_blocks(spacing, dt, FREE_END_S, 0.16, 0.3),
     );
     let input = PipelineInput::Text { name: "free_bar.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
