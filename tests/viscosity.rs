@@ -257,3 +257,121 @@ fn auto_viscosity_is_explicit_within_the_limit_and_implicit_past_it() {
         assert_eq!(velocities(&auto), velocities(&reference), "auto at dt = {dt:.2e} s differs from {method}");
     }
 }
+
+/// A film flowing over solid lava: 8 fluid layers (1400 K) on a bed of three layers of solid lava (500 K, made
+/// solid by `state_transition`, held still by the integrator), no wall particles at all and a free upper
+/// surface, driven along x by the body force. The steady profile is half Poiseuille's,
+/// u(y) = g / (2 nu) y' (2 H' - y'), with the crust as the wall: the no-slip plane at the first solid layer
+/// (y' = y + s/2, the convention of the boundary plates) and the stress-free plane at the film's face (H' = H + s/2:
+/// the top layer has no neighbours above, so no flux crosses the midpoint to the missing layer). Eight viscous
+/// times H^2 / nu in 4 ms steps (backward Euler's steady state does not depend on the step): the film's
+/// slowest start-up mode, pi^2 nu / (4 H'^2) = 34 / s, has then decayed by 0.88 a step to 1e-7.
+fn film_over_crust(solid_lava: bool) -> Pipeline {
+    let end_s = 8.0 * H * H / NU;
+    let text = format!(
+        r#"
+[scene]
+domain_min_m = [-0.2, -0.1, -0.2]
+domain_max_m = [1.4, 0.2, 0.9]
+spacing_m = {SPACING}
+gravity_m_s2 = [{G}, 0.0, 0.0]
+end_time_s = {end_s}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = 4e-3 }}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.6, {H}, 0.6]
+temperature_k = 1400.0
+
+[[block]]
+type = "fluid_box"
+min_m = [-0.1, -0.03, 0.0]
+max_m = [1.3, 0.0, 0.6]
+temperature_k = 500.0
+
+[[stage]]
+type = "neighbor_search"
+pairs = [["lava", "lava"]]
+
+[[stage]]
+type = "state_transition"
+solidify_k = 1000.0
+melt_k = 1150.0
+liquid_conductivity_m2_s = 1e-6
+solid_conductivity_m2_s = 1e-6
+
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "viscosity"
+viscosity_pa_s = {MU}
+method = "implicit"
+tolerance_m_s = 1e-6
+solid_lava = {solid_lava}
+walls = false
+
+[[stage]]
+type = "symplectic_euler"
+skip_solid = true
+"#
+    );
+    let input = PipelineInput::Text { name: "film.toml".into(), text };
+    volcano_run::build(&input, Some(2)).expect("build").0
+}
+
+/// Half Poiseuille over the crust (see [`film_over_crust`]): the largest deviation of the central columns'
+/// layer means from it, relative to the surface velocity.
+fn film_error(p: &Pipeline) -> f64 {
+    let half = |y: f64| {
+        let (yp, hp) = (y + 0.5 * SPACING, H + 0.5 * SPACING);
+        G / (2.0 * NU) * yp * (2.0 * hp - yp)
+    };
+    let lava = p.store().phase(Phase::Lava);
+    let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
+    let fluid: Vec<usize> = (0..x.len()).filter(|&i| x[i].y > 0.0).collect();
+    let x_mean = fluid.iter().map(|&i| f64::from(x[i].x)).sum::<f64>() / fluid.len() as f64;
+    let mut layers = [(0.0f64, 0usize); 8];
+    for &i in &fluid {
+        if (f64::from(x[i].x) - x_mean).abs() < 0.05 && (f64::from(x[i].z) - 0.3).abs() < 0.05 {
+            let k = ((f64::from(x[i].y) / SPACING).floor() as usize).min(7);
+            layers[k].0 += f64::from(v[i].x);
+            layers[k].1 += 1;
+        }
+    }
+    let u_top = half(H);
+    let mut worst = 0.0f64;
+    for (k, (sum, count)) in layers.iter().enumerate() {
+        assert!(*count > 0, "layer {k} has no central particles");
+        let y = (k as f64 + 0.5) * SPACING;
+        let u = sum / *count as f64;
+        eprintln!("  y = {y:.3} m: u = {u:.5} m/s, half Poiseuille {:.5} m/s", half(y));
+        worst = worst.max((u - half(y)).abs() / u_top);
+    }
+    worst
+}
+
+/// Solid lava is the wall of a film flowing over it (issue 16's test of the crust in the viscous solve).
+/// Measured: 1.73 % above half Poiseuille at the surface (0.2 % at the bed; the layers sliding past each other,
+/// as in the channel, where the faster film slides further), 52 % with the crust an unknown of the solve
+/// (`solid_lava = false`: it is pulled along within each step and only stopped by the integrator; 30 % at 2 ms
+/// steps). Band: 2 %.
+#[test]
+fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
+    let mut errors = Vec::new();
+    for solid in [true, false] {
+        let mut p = film_over_crust(solid);
+        run_to_end(&mut p).expect("run");
+        let lava = p.store().phase(Phase::Lava);
+        let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
+        let bed_speed = x.iter().zip(v).filter(|(p, _)| p.y < 0.0).map(|(_, v)| v.length()).fold(0.0f32, f32::max);
+        assert_eq!(bed_speed, 0.0, "the crust must stay still");
+        let err = film_error(&p);
+        eprintln!("film over a solid bed, solid_lava = {solid}: max deviation {:.2} %", 100.0 * err);
+        errors.push(err);
+    }
+    assert!(errors[0] < 0.02, "half Poiseuille over the crust off by {}", errors[0]);
+    assert!(errors[1] > 2.0 * errors[0], "without solid_lava the crust is an unknown of the solve: {errors:?}");
+}
