@@ -124,30 +124,32 @@ fn poiseuille(y: f64) -> f64 {
 /// the central columns (0.1 m from the slab's free ends and sides, beyond the sqrt(2) H that their deficient
 /// neighbourhoods' influence spreads in two viscous times).
 fn profile_error(p: &Pipeline) -> f64 {
+    layer_deviation(p, poiseuille, poiseuille(0.5 * H), "Poiseuille")
+}
+
+/// Largest deviation of the fluid's layer-mean velocity from `profile(y)`, relative to `u_ref`, over the central
+/// columns of the fluid (its particles with 0 < y < H, not a solid lid or bed: those within 0.05 m of their mean
+/// x and of the slab's middle z).
+fn layer_deviation(p: &Pipeline, profile: impl Fn(f64) -> f64, u_ref: f64, name: &str) -> f64 {
     let lava = p.store().phase(Phase::Lava);
-    let x = lava.vec3("position").expect("x");
-    let v = lava.vec3("velocity").expect("v");
-    let x_mean = x.iter().map(|p| f64::from(p.x)).sum::<f64>() / x.len() as f64;
+    let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
+    let fluid: Vec<usize> = (0..x.len()).filter(|&i| x[i].y > 0.0 && f64::from(x[i].y) < H).collect();
+    let x_mean = fluid.iter().map(|&i| f64::from(x[i].x)).sum::<f64>() / fluid.len() as f64;
     let mut layers = [(0.0f64, 0usize); 8];
-    for (p, v) in x.iter().zip(v) {
-        if f64::from(p.y) > H {
-            continue; // a solid lid
-        }
-        let central = (f64::from(p.x) - x_mean).abs() < 0.05 && (f64::from(p.z) - 0.3).abs() < 0.05;
-        if central {
-            let k = (f64::from(p.y) / SPACING).floor() as usize;
-            layers[k].0 += f64::from(v.x);
+    for &i in &fluid {
+        if (f64::from(x[i].x) - x_mean).abs() < 0.05 && (f64::from(x[i].z) - 0.3).abs() < 0.05 {
+            let k = ((f64::from(x[i].y) / SPACING).floor() as usize).min(7);
+            layers[k].0 += f64::from(v[i].x);
             layers[k].1 += 1;
         }
     }
-    let u_max = poiseuille(0.5 * H);
     let mut worst = 0.0f64;
     for (k, (sum, count)) in layers.iter().enumerate() {
         assert!(*count > 0, "layer {k} has no central particles");
         let y = (k as f64 + 0.5) * SPACING;
         let u = sum / *count as f64;
-        eprintln!("  y = {y:.3} m: u = {u:.5} m/s, Poiseuille {:.5} m/s", poiseuille(y));
-        worst = worst.max((u - poiseuille(y)).abs() / u_max);
+        eprintln!("  y = {y:.3} m: u = {u:.5} m/s, {name} {:.5} m/s", profile(y));
+        worst = worst.max((u - profile(y)).abs() / u_ref);
     }
     worst
 }
@@ -329,28 +331,7 @@ fn film_error(p: &Pipeline) -> f64 {
         let (yp, hp) = (y + 0.5 * SPACING, H + 0.5 * SPACING);
         G / (2.0 * NU) * yp * (2.0 * hp - yp)
     };
-    let lava = p.store().phase(Phase::Lava);
-    let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
-    let fluid: Vec<usize> = (0..x.len()).filter(|&i| x[i].y > 0.0).collect();
-    let x_mean = fluid.iter().map(|&i| f64::from(x[i].x)).sum::<f64>() / fluid.len() as f64;
-    let mut layers = [(0.0f64, 0usize); 8];
-    for &i in &fluid {
-        if (f64::from(x[i].x) - x_mean).abs() < 0.05 && (f64::from(x[i].z) - 0.3).abs() < 0.05 {
-            let k = ((f64::from(x[i].y) / SPACING).floor() as usize).min(7);
-            layers[k].0 += f64::from(v[i].x);
-            layers[k].1 += 1;
-        }
-    }
-    let u_top = half(H);
-    let mut worst = 0.0f64;
-    for (k, (sum, count)) in layers.iter().enumerate() {
-        assert!(*count > 0, "layer {k} has no central particles");
-        let y = (k as f64 + 0.5) * SPACING;
-        let u = sum / *count as f64;
-        eprintln!("  y = {y:.3} m: u = {u:.5} m/s, half Poiseuille {:.5} m/s", half(y));
-        worst = worst.max((u - half(y)).abs() / u_top);
-    }
-    worst
+    layer_deviation(p, half, half(H), "half Poiseuille")
 }
 
 /// Solid lava is the wall of a film flowing over it (issue 16's test of the crust in the viscous solve).

@@ -14,9 +14,10 @@ use crate::stage::ParamProblem;
 /// Euler, with its stability limit checked), `"implicit"` (backward Euler, solved by [`pcg`]) or `"auto"`:
 /// forward Euler in every step whose dt is within that step's explicit limit (the bound under which the update
 /// is a convex combination of the old values: stable and free of overshoot), backward Euler in the others (heat
-/// first splits a step of up to four limits into explicit substeps). Both are first order in dt; the explicit step is one pass over the pairs where the implicit one builds and solves
-/// a system (at 108k lava particles heat cost 8.5 against about 50 ms a step), and the choice depends only on the
-/// step's own state, so runs stay deterministic and restarts bit for bit.
+/// first splits a step of up to four limits into explicit substeps). Both are first order in dt; the explicit
+/// step is one pass over the pairs where the implicit one builds and solves a system (at 108k lava particles
+/// heat cost 8.5 against about 50 ms a step), and the choice depends only on the step's own state, so runs stay
+/// deterministic and restarts bit for bit.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Integration {

@@ -6,12 +6,12 @@
 //!
 //! with Brookshaw's weight G = -2 (x . grad W) / (|x|^2 + 0.01 h^2) divided by its lattice sum (the same as
 //! in `heat`: `kernel::DiffusionWeight`), so that for a constant mu it is nu times the SPH Laplacian, exact for
-//! a quadratic velocity inside the lattice (without the division the drag was 0.85 % short at every spacing). The coefficients are symmetric, so the viscous forces conserve
-//! momentum between lava particles. Walls are no-slip: boundary particles at rest (v_b = 0) with the fluid
-//! particle's own viscosity. On the lattice of the box and plane blocks the no-slip plane then lies at the first
-//! wall layer, half a spacing behind the wall's face: the kernel (support 2 spacings) couples only
-//! neighbouring layers, so the discrete problem is a three-point stencil with v = 0 on that layer.
-//! Volumes are the rest volumes m / rho0, as in `heat`.
+//! a quadratic velocity inside the lattice (without the division the drag was 0.85 % short at every spacing).
+//! The coefficients are symmetric, so the viscous forces conserve momentum between lava particles. Walls are
+//! no-slip: boundary particles at rest (v_b = 0) with the fluid particle's own viscosity. On the lattice of the
+//! box and plane blocks the no-slip plane then lies at the first wall layer, half a spacing behind the wall's
+//! face: the kernel (support 2 spacings) couples only neighbouring layers, so the discrete problem is a
+//! three-point stencil with v = 0 on that layer. Volumes are the rest volumes m / rho0, as in `heat`.
 //!
 //! Time integration (`method`):
 //! * `explicit`: the force from the velocity the step starts with, accumulated into the acceleration. Stable

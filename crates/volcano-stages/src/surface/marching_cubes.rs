@@ -237,48 +237,22 @@ fn edge_faces(e: usize) -> u8 {
     1 << (2 * u + base[u]) | 1 << (2 * v + base[v])
 }
 
-/// A loop of crossing edges as triangles, none of which lies in a cube face (all three of its edges on one
-/// face). A loop that crosses an ambiguous face twice has four of its vertices on that face; the plain fan from
-/// its first vertex could join three of them, and the cube on the other side of the face, which crosses it
-/// the same way, then made the same triangle facing the other way: two triangles back to back in the face,
-/// four triangles on two of their edges (12 of the default run's 61 frames had them). The fan is taken from the
-/// first vertex for which no triangle lies in a face (the first vertex itself where the plain fan had none, so
-/// those cases keep their triangles), else the loop is cut into ears that do not.
+/// A loop of crossing edges as a fan of triangles, none of which lies in a cube face (all three of its edges on
+/// one face). A loop that crosses an ambiguous face twice has four of its vertices on that face; the fan from
+/// its first vertex could join three of them, and the cube on the other side of the face, which crosses it the
+/// same way, then made the same triangle facing the other way: two triangles back to back in the face, four
+/// triangles on each of their edges (18 of the default run's 61 frames had them). The fan is taken from the
+/// first vertex whose fan keeps out of the faces (the first vertex itself where the plain fan did, so those
+/// cases keep their triangles); every loop of the 256 cases has one (the table test checks no triangle lies in
+/// a face).
 fn triangulate_loop(lp: &[usize]) -> Vec<[u8; 3]> {
     let in_face = |a: usize, b: usize, c: usize| edge_faces(a) & edge_faces(b) & edge_faces(c) != 0;
     let n = lp.len();
-    for r in 0..n {
-        let v = |i: usize| lp[(r + i) % n];
-        if (1..n.saturating_sub(1)).all(|i| !in_face(v(0), v(i), v(i + 1))) {
-            return (1..n.saturating_sub(1)).map(|i| [v(0) as u8, v(i) as u8, v(i + 1) as u8]).collect();
-        }
-    }
-    fn ears(lp: &[usize], in_face: &dyn Fn(usize, usize, usize) -> bool, out: &mut Vec<[u8; 3]>) -> bool {
-        let n = lp.len();
-        if n < 3 {
-            return true;
-        }
-        for k in 0..n {
-            let (a, b, c) = (lp[(k + n - 1) % n], lp[k], lp[(k + 1) % n]);
-            if in_face(a, b, c) {
-                continue;
-            }
-            let rest: Vec<usize> = lp.iter().enumerate().filter(|&(i, _)| i != k).map(|(_, &e)| e).collect();
-            let len = out.len();
-            out.push([a as u8, b as u8, c as u8]);
-            if ears(&rest, in_face, out) {
-                return true;
-            }
-            out.truncate(len);
-        }
-        false
-    }
-    let mut out = Vec::new();
-    if ears(lp, &in_face, &mut out) {
-        return out;
-    }
-    // Not reached for any of the 256 cases (the table test checks): the plain fan.
-    (1..n.saturating_sub(1)).map(|i| [lp[0] as u8, lp[i] as u8, lp[i + 1] as u8]).collect()
+    let apex = (0..n)
+        .find(|&r| (1..n.saturating_sub(1)).all(|i| !in_face(lp[r], lp[(r + i) % n], lp[(r + i + 1) % n])))
+        .unwrap_or(0);
+    let v = |i: usize| lp[(apex + i) % n] as u8;
+    (1..n.saturating_sub(1)).map(|i| [v(0), v(i), v(i + 1)]).collect()
 }
 
 /// The 256 cases, derived once.

@@ -418,7 +418,8 @@ impl Stage for Render {
 
     /// Splats the mountain's layer for the camera before the first step, with the other static builds (the
     /// boundary's grid): a one-off cost of the run, reported as setup, not in its first frame (0.71 s at the
-    /// eruption's 3.0M mountain particles and 1920 x 1080, 0.44 s at 2.7M). A frame rebuilds it only when the mountain moved.
+    /// eruption's 3.0M mountain particles and 1920 x 1080, 0.44 s at 2.7M). A frame rebuilds it only when the
+    /// mountain moved.
     fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
         let b = ctx.store.phase(Phase::Boundary);
         if !self.mountain || b.is_empty() {
