@@ -90,16 +90,26 @@ pub struct FluidBox {
     /// Initial velocity, m/s.
     #[serde(default = "zero3")]
     pub velocity_m_s: [f32; 3],
-    /// Initial temperature, K; when set, the lava gets a temperature column.
+    /// Initial temperature, K; when set, the lava gets a temperature column. Smoke always has one (without
+    /// this, at the scene's `air_temperature_k`: neutrally buoyant).
     #[serde(default)]
     pub temperature_k: Option<f32>,
+}
+
+impl FluidBox {
+    fn temperature(&self, scene: &SceneConfig) -> Option<f32> {
+        match self.phase {
+            Phase::Smoke => Some(self.temperature_k.unwrap_or(scene.air_temperature_k)),
+            _ => self.temperature_k,
+        }
+    }
 }
 
 #[typetag::serde(name = "fluid_box")]
 impl Block for FluidBox {
     fn initialises(&self) -> (Phase, Vec<AttrDef>) {
         let mut v = vec![attrs::POSITION, attrs::VELOCITY, attrs::MASS];
-        if self.temperature_k.is_some() {
+        if self.temperature_k.is_some() || self.phase == Phase::Smoke {
             v.push(attrs::TEMPERATURE);
         }
         (self.phase, v)
@@ -150,7 +160,7 @@ impl Block for FluidBox {
         lava.vec3_mut(attrs::VELOCITY.name)?[range.clone()].fill(Vec3A::from_array(self.velocity_m_s));
         let density = self.density_kg_m3.unwrap_or(scene.rest_density_kg_m3);
         lava.f32_mut(attrs::MASS.name)?[range.clone()].fill(density * scene.particle_volume_m3());
-        if let Some(t) = self.temperature_k {
+        if let Some(t) = self.temperature(scene) {
             lava.f32_mut(attrs::TEMPERATURE.name)?[range.clone()].fill(t);
         }
         Ok(range)

@@ -43,6 +43,9 @@ fn default_gravity() -> [f32; 3] {
 fn default_rest_density() -> f32 {
     1000.0
 }
+fn default_air_temperature() -> f32 {
+    300.0
+}
 
 /// Scene parameters.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -94,6 +97,15 @@ pub struct SceneConfig {
     /// unless this is set.
     #[serde(default)]
     pub may_lose_all_lava: bool,
+    /// Temperature of the ambient air, K: what smoke cools toward and the reference of its buoyancy.
+    #[serde(default = "default_air_temperature")]
+    pub air_temperature_k: f32,
+    /// The smoke's buoyancy per kelvin above the air, beta, 1/K: smoke at temperature T accelerates against
+    /// gravity at |g| beta (T - T_air) (Boussinesq). Without it beta = 1 / air_temperature_k, an ideal gas's
+    /// expansion coefficient. The one buoyancy parameter of a scene: the smoke emitter's eq 11 and the smoke
+    /// dynamics both use it.
+    #[serde(default)]
+    pub smoke_buoyancy_1_k: Option<f32>,
 }
 
 /// The hottest temperature a block or emitter may set, K (lava erupts at 1300-1500 K; 10^4 K is plasma).
@@ -132,6 +144,11 @@ impl SceneConfig {
 
     pub fn gravity(&self) -> glam::Vec3A {
         glam::Vec3A::from_array(self.gravity_m_s2)
+    }
+
+    /// The smoke's buoyant acceleration per kelvin above the air, m/s^2/K: -g beta (zero without gravity).
+    pub fn smoke_lift_per_k(&self) -> glam::Vec3A {
+        -self.gravity() * self.smoke_buoyancy_1_k.unwrap_or(1.0 / self.air_temperature_k)
     }
 
     pub fn domain(&self) -> Aabb {
@@ -186,6 +203,22 @@ impl SceneConfig {
             format!("{:?} (domain_min_m = {:?})", self.domain_max_m, self.domain_min_m),
             "the domain is empty: every component of domain_max_m must exceed domain_min_m",
         );
+        check(
+            self.air_temperature_k.is_finite()
+                && self.air_temperature_k > 0.0
+                && self.air_temperature_k <= MAX_TEMPERATURE_K,
+            "air_temperature_k",
+            self.air_temperature_k.to_string(),
+            &format!("must be a temperature in (0, {MAX_TEMPERATURE_K}] K"),
+        );
+        if let Some(b) = self.smoke_buoyancy_1_k {
+            check(
+                b.is_finite() && (0.0..=0.1).contains(&b),
+                "smoke_buoyancy_1_k",
+                b.to_string(),
+                "must be in [0, 0.1] 1/K (an ideal gas at 300 K: 1/300 = 0.0033)",
+            );
+        }
         if let Some(v) = self.max_speed_m_s {
             check(pos(v.into()), "max_speed_m_s", v.to_string(), "must be a finite speed > 0");
         }

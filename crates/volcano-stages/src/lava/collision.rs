@@ -19,15 +19,19 @@
 //! (zero without contact) and the collision force per mass of eq 8, F_col / m = (v(t + dt) - v(t)) / dt, with
 //! v(t) the velocity the step started from (v* - dt a) and v(t + dt) the velocity after eq 6.
 //!
+//! Smoke collides with the mountain through the same stage (`phase = "smoke"`, with ["smoke", "boundary"] in the
+//! neighbour search's pairs): it slides along the rock instead of passing through it. Solid lava is an
+//! obstacle for lava only.
+//!
 //! Place it after the integrator. The neighbour lists are those of the step's start; a particle moves less
 //! than a spacing per step under the CFL limit, so the obstacles within r0 are among its neighbours within
 //! the support (2 spacings).
 //!
 //! Reports `contacts` (fluid particles that penetrated) and `max_penetration_m`.
 //!
-//! Accesses: reads `lava.acceleration`, `boundary.position` and `boundary.normal` (with `mountain`),
-//! `lava.state` (with `solid_lava`), the resource `neighbors`; reads and writes `lava.position`, `lava.velocity`; writes
-//! `lava.contact_normal`, `lava.collision_acceleration`.
+//! Accesses (`<phase>`: lava, or smoke): reads `<phase>.acceleration`, `boundary.position` and `boundary.normal`
+//! (with `mountain`), `lava.state` (with `solid_lava`), the resource `neighbors`; reads and writes
+//! `<phase>.position`, `<phase>.velocity`; writes `<phase>.contact_normal`, `<phase>.collision_acceleration`.
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -63,6 +67,9 @@ pub enum Contact {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Collision {
+    /// The colliding particles: lava, or smoke (against the mountain only).
+    #[param(unit = "", default = Phase::Lava)]
+    pub phase: Phase,
     /// How contact with the mountain is detected.
     #[param(unit = "", default)]
     pub contact: Contact,
@@ -80,13 +87,14 @@ pub struct Collision {
 #[typetag::serde(name = "collision")]
 impl Stage for Collision {
     fn accesses(&self) -> Vec<Access> {
+        let ph = self.phase;
         let mut v = vec![
-            Access::read(Phase::Lava, attrs::POSITION),
-            Access::read(Phase::Lava, attrs::ACCELERATION),
-            Access::write(Phase::Lava, attrs::POSITION),
-            Access::write(Phase::Lava, attrs::VELOCITY),
-            Access::write(Phase::Lava, CONTACT_NORMAL),
-            Access::write(Phase::Lava, COLLISION_ACCELERATION),
+            Access::read(ph, attrs::POSITION),
+            Access::read(ph, attrs::ACCELERATION),
+            Access::write(ph, attrs::POSITION),
+            Access::write(ph, attrs::VELOCITY),
+            Access::write(ph, CONTACT_NORMAL),
+            Access::write(ph, COLLISION_ACCELERATION),
             Access::read_resource(NEIGHBORS),
         ];
         if self.mountain {
@@ -100,6 +108,20 @@ impl Stage for Collision {
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+        if self.phase == Phase::Boundary {
+            return vec![ParamProblem {
+                key: "phase",
+                value: "\"boundary\"".into(),
+                message: "the colliding particles are lava or smoke; the mountain is the obstacle".into(),
+            }];
+        }
+        if self.phase == Phase::Smoke && self.solid_lava {
+            return vec![ParamProblem {
+                key: "solid_lava",
+                value: "true".into(),
+                message: "smoke collides with the mountain only: set solid_lava = false with phase = \"smoke\"".into(),
+            }];
+        }
         if !(self.epsilon.is_finite() && (0.0..=1.0).contains(&self.epsilon)) {
             return vec![ParamProblem {
                 key: "epsilon",
@@ -114,7 +136,8 @@ impl Stage for Collision {
         let r0 = ctx.scene.spacing_m;
         let dt = ctx.dt_s;
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
-        let [lava, boundary, _] = ctx.store.phases_mut();
+        let [lava, boundary, smoke] = ctx.store.phases_mut();
+        let lava = if self.phase == Phase::Smoke { smoke } else { lava };
         let n = lava.len();
         if n == 0 {
             return Ok(StageReport::default());
@@ -124,7 +147,7 @@ impl Stage for Collision {
         } else {
             (&[][..], &[][..])
         };
-        let lb = if bx.is_empty() { None } else { Some(nb.require(Phase::Lava, Phase::Boundary)?) };
+        let lb = if bx.is_empty() { None } else { Some(nb.require(self.phase, Phase::Boundary)?) };
         let state = if self.solid_lava { Some(lava.u8(attrs::STATE.name)?.to_vec()) } else { None };
         let ll = if state.is_some() { Some(nb.require(Phase::Lava, Phase::Lava)?) } else { None };
         let a = lava.vec3(attrs::ACCELERATION.name)?.to_vec();
@@ -233,7 +256,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "collision",
         table2: Table2Column::None,
-        summary: "fluid-rigid collision with mountain and solid lava: position correction and eq 6 (Ihmsen 2010)",
+        summary: "collision of lava (or smoke) with the mountain and solid lava: position correction and eq 6 (Ihmsen 2010)",
         params: Collision::PARAMS,
         example: "epsilon = 0.9",
     }

@@ -8,9 +8,11 @@
 //!   v_s = alpha (v_i + c (r cos(theta) e1 + r sin(theta) e2)) + (F_buo / m_s) dt         (eq 11)
 //!
 //! Eq 11 as printed adds the radial offset (m) to a velocity; the rate `spread_1_s` = c (1/s, default 1) makes
-//! the units explicit and reproduces the printed formula at its default. F_buo / m_s is the buoyant
-//! acceleration, `buoyancy_m_s2` against gravity (up, +y, in a scene without gravity). A lava particle at rest
-//! emits with v_hat pointing up and d = 0.
+//! the units explicit and reproduces the printed formula at its default. The smoke is born at the temperature
+//! T_i of its lava particle, and F_buo / m_s is the buoyant acceleration of smoke at that temperature, the
+//! scene's one buoyancy law that `smoke_dynamics` applies afterwards: -g beta (T_i - T_air) (Boussinesq;
+//! `scene.smoke_buoyancy_1_k` = beta, `scene.air_temperature_k` = T_air). A lava particle at rest emits with
+//! v_hat pointing up (against gravity; +y without it) and d = 0.
 //!
 //! Rates: each hot particle emits `rate_hz` smoke particles per second on average (floor(rate dt + U) per
 //! step, U uniform), and no emission takes the smoke count past `max_smoke`. Emission runs over the lava
@@ -19,8 +21,8 @@
 //!
 //! Reports `emitted` and `hot_particles` (lava particles that could emit).
 //!
-//! Accesses: reads `lava.position`, `lava.velocity`, `lava.state`; emits `smoke.position`, `smoke.velocity`,
-//! `smoke.mass`.
+//! Accesses: reads `lava.position`, `lava.velocity`, `lava.state`, `lava.temperature`; emits `smoke.position`,
+//! `smoke.velocity`, `smoke.mass`, `smoke.temperature`.
 
 use glam::Vec3A;
 use rand::RngExt;
@@ -42,9 +44,6 @@ pub struct SmokeEmitter {
     /// c of eq 11: the radial offset's share of the initial velocity, 1/s.
     #[param(unit = "1/s", default = 1.0)]
     pub spread_1_s: f32,
-    /// Buoyant acceleration F_buo / m_s of eq 11, against gravity, m/s^2.
-    #[param(unit = "m/s^2", default = 2.0)]
-    pub buoyancy_m_s2: f32,
     /// Mean smoke particles per second emitted by each hot lava particle, 1/s.
     #[param(unit = "1/s", default = 20.0)]
     pub rate_hz: f32,
@@ -71,9 +70,11 @@ impl Stage for SmokeEmitter {
             Access::read(Phase::Lava, attrs::POSITION),
             Access::read(Phase::Lava, attrs::VELOCITY),
             Access::read(Phase::Lava, attrs::STATE),
+            Access::read(Phase::Lava, attrs::TEMPERATURE),
             Access::emit(Phase::Smoke, attrs::POSITION),
             Access::emit(Phase::Smoke, attrs::VELOCITY),
             Access::emit(Phase::Smoke, attrs::MASS),
+            Access::emit(Phase::Smoke, attrs::TEMPERATURE),
         ]
     }
 
@@ -94,7 +95,6 @@ impl Stage for SmokeEmitter {
         }
         bad(self.alpha.is_finite() && self.alpha > 0.0, "alpha", self.alpha, "must be > 0 (eq 11)");
         bad(self.spread_1_s.is_finite() && self.spread_1_s >= 0.0, "spread_1_s", self.spread_1_s, "must be >= 0");
-        bad(self.buoyancy_m_s2.is_finite(), "buoyancy_m_s2", self.buoyancy_m_s2, "must be finite");
         bad(self.rate_hz.is_finite() && self.rate_hz >= 0.0, "rate_hz", self.rate_hz, "must be >= 0");
         bad(
             self.smoke_density_kg_m3.is_finite() && self.smoke_density_kg_m3 > 0.0,
@@ -110,16 +110,18 @@ impl Stage for SmokeEmitter {
         let r_max = self.radius_m.unwrap_or(ctx.scene.spacing_m);
         let g = ctx.scene.gravity();
         let up = if g.length() > 0.0 { -g.normalize() } else { Vec3A::Y };
-        let buoyant = up * (self.buoyancy_m_s2 * dt);
+        let (lift_per_k, t_air) = (ctx.scene.smoke_lift_per_k() * dt, ctx.scene.air_temperature_k);
         let mass = self.smoke_density_kg_m3 * ctx.scene.particle_volume_m3();
         let existing = ctx.store.phase(Phase::Smoke).len();
         let lava = ctx.store.phase(Phase::Lava);
         let x = lava.vec3(attrs::POSITION.name)?;
         let v = lava.vec3(attrs::VELOCITY.name)?;
         let st = lava.u8(attrs::STATE.name)?;
+        let tl = lava.f32(attrs::TEMPERATURE.name)?;
         let expected = f64::from(self.rate_hz) * f64::from(dt);
         let mut pos = Vec::new();
         let mut vel = Vec::new();
+        let mut temp = Vec::new();
         let mut hot = 0usize;
         for i in 0..x.len() {
             if st[i] & attrs::STATE_SMOKE == 0 || attrs::is_solid(st[i]) {
@@ -130,6 +132,7 @@ impl Stage for SmokeEmitter {
             let count = (expected + u).floor() as usize;
             let room = self.max_smoke.saturating_sub(existing + pos.len());
             let (n, e1, e2, speed) = frame(v[i], up);
+            let buoyant = lift_per_k * (tl[i] - t_air);
             for _ in 0..count.min(room) {
                 let (xr, xt, xh): (f32, f32, f32) = (ctx.rng.random(), ctx.rng.random(), ctx.rng.random());
                 let r = r_max * xr.sqrt();
@@ -137,6 +140,7 @@ impl Stage for SmokeEmitter {
                 let radial = e1 * (r * theta.cos()) + e2 * (r * theta.sin());
                 pos.push(x[i] + radial + n * (speed * dt * xh));
                 vel.push((v[i] + radial * self.spread_1_s) * self.alpha + buoyant);
+                temp.push(tl[i]);
             }
         }
         if !pos.is_empty() {
@@ -144,7 +148,8 @@ impl Stage for SmokeEmitter {
             let rows = staging.push_default(pos.len());
             staging.vec3_mut(attrs::POSITION.name)?[rows.clone()].copy_from_slice(&pos);
             staging.vec3_mut(attrs::VELOCITY.name)?[rows.clone()].copy_from_slice(&vel);
-            staging.f32_mut(attrs::MASS.name)?[rows].fill(mass);
+            staging.f32_mut(attrs::MASS.name)?[rows.clone()].fill(mass);
+            staging.f32_mut(attrs::TEMPERATURE.name)?[rows].copy_from_slice(&temp);
         }
         Ok(StageReport::default().counter("emitted", pos.len() as f64).counter("hot_particles", hot as f64))
     }
