@@ -106,10 +106,12 @@ fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
     assert!(rock > 50_000, "{rock} rock pixels");
 }
 
-/// The whole small eruption (6 s): the lava stays bounded (no explosion), cools against the 600 K rock and
-/// solidifies where it has run furthest, low on the flank, while it stays fluid near the vent; the second
-/// eruption (3.0-4.2 s) runs over the crust and melts some of it. (Measured: 379 solid of 1659 at 6 s, 17
-/// particles re-melted, all after 3 s; the fastest particle stayed under 4 m/s.)
+/// The whole small eruption (6 s): the lava stays bounded (no explosion), cools against the rock (at 300 K,
+/// evolving) and solidifies where it has run furthest, low on the flank, while it stays fluid near the vent; the
+/// second eruption (3.0-4.2 s) runs over the crust and melts some of it. The rock under the lava warms, the
+/// rock away from it keeps its 300 K, and every frame logs the mountain's temperature range. (Measured: 205
+/// solid of 1659 at 6 s, 8 particles re-melted, all after 3 s; the rock up to 967 K; the fastest particle under
+/// 4 m/s. Over the fixed 600 K rock before: 379 solid, 17 re-melted.)
 #[test]
 fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
     let out = temp_dir("eruption-full");
@@ -141,6 +143,18 @@ fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
     }
     assert!(late > 0.0, "the second eruption melts some crust");
     assert_eq!(early, 0.0, "nothing melts before the second eruption");
+    // The rock warms under the lava and nowhere else: the frames' mountain range starts at 300 K, its top rises
+    // toward the lava's contact temperature (about 970 K), its bottom stays at 300 K.
+    let range = |f: &serde_json::Value| {
+        (
+            f["temperature_min_k"]["boundary"].as_f64().expect("min"),
+            f["temperature_max_k"]["boundary"].as_f64().expect("max"),
+        )
+    };
+    let (first, last) = (range(&stats[0]), range(stats.last().expect("frames")));
+    eprintln!("eruption: {} solid of {}; rock range {first:?} K at 0 s, {last:?} K at 6 s", solid.len(), x.len());
+    assert_eq!(first, (300.0, 300.0), "the rock starts at 300 K");
+    assert!(last.0 == 300.0 && last.1 > 800.0 && last.1 < 1100.0, "the rock under the lava warms: {last:?} K");
     // Every frame's surface is closed, manifold and oriented (before the case table kept its triangles out of
     // the cube faces, 18 of these 61 frames had two triangles back to back in an ambiguous face).
     let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_FRAMES).expect("frames");

@@ -328,7 +328,7 @@ tolerance_k = 1e-6
         );
         assert!(l1 < l0 && b1 > b0, "the lava cools and the rock warms: {l0} -> {l1}, {b0} -> {b1}");
         assert!((l0 - l1) / l0 > 1e-3, "a real exchange: {} of the lava's heat", (l0 - l1) / l0);
-        // Measured: 4.9e-9 explicit, 1.6e-8 implicit (tolerance 1e-6 K against 800 K of contrast), 9.9e-9 auto.
+        // Measured: 2.2e-9 explicit, 6.7e-8 implicit (tolerance 1e-6 K against 800 K of contrast), 9.6e-10 auto.
         assert!(drift < 2e-7, "{method}: heat drifts by {drift:e}");
     }
 }
@@ -490,4 +490,115 @@ fn a_free_contact_converges_to_the_true_diffusivity() {
     eprintln!("free heat contact: fitted k / K - 1 at 0.02, 0.01 m: {errors:?}, ratio {ratio:.2}, limit {limit:.5}");
     assert!(ratio > 3.0, "the error falls at second order with the spacing: {errors:?}");
     assert!(limit.abs() < 0.002, "the fitted diffusivity converges to k itself: limit {limit} of K ({errors:?})");
+}
+
+/// Rock diffusivity of the lava-on-rock contact: a quarter of the lava's.
+const K_ROCK: f64 = K / 4.0;
+
+/// Lava (x in [-0.16, 0] m, 1400 K) against rock of the evolving mountain (a slab x in [0, 0.16] m sampled as
+/// a boundary plane, 1000 K), 0.3 m cross-section with free sides, heat only: two half-spaces of equal
+/// heat capacity and diffusivities K and K / 4, whose contact stays at T_c = (sqrt(K) T_hot + sqrt(K_rock)
+/// T_cold) / (sqrt(K) + sqrt(K_rock)) = 1266.7 K, each side an erf profile of its own diffusivity.
+fn lava_on_rock(spacing: f64, end_s: f64) -> Pipeline {
+    let dt = 0.05 * spacing * spacing / K;
+    let layers = (0.16 / spacing).round() as u32;
+    let text = format!(
+        r#"
+[scene]
+domain_min_m = [-0.3, -0.1, -0.1]
+domain_max_m = [0.3, 0.4, 0.4]
+spacing_m = {spacing}
+gravity_m_s2 = [0.0, 0.0, 0.0]
+end_time_s = {end_s}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = {dt} }}
+
+[[block]]
+type = "fluid_box"
+min_m = [-0.16, 0.0, 0.0]
+max_m = [0.0, 0.3, 0.3]
+temperature_k = {T_HOT}
+
+[[block]]
+type = "boundary_plane"
+point_m = [0.0, 0.15, 0.15]
+normal = [-1.0, 0.0, 0.0]
+size_m = 0.3
+layers = {layers}
+temperature_k = {T_COLD}
+
+[[stage]]
+type = "neighbor_search"
+
+[[stage]]
+type = "boundary_volume"
+
+[[stage]]
+type = "heat"
+method = "explicit"
+mountain = "evolving"
+conductivity_m2_s = {K}
+mountain_conductivity_m2_s = {K_ROCK}
+"#
+    );
+    let input = PipelineInput::Text { name: "lava_on_rock.toml".into(), text };
+    volcano_run::build(&input, Some(2)).expect("build").0
+}
+
+/// The lava-on-rock contact at 1 s: the largest deviation of the central columns (within 2 cm of the axis) from
+/// the two-diffusivity erf solution, relative to T_hot - T_cold, over lava and rock; the rock that joined the
+/// conduction; and the rock's largest temperature change beyond 0.13 m (where the solution has risen by
+/// under 1e-7 K).
+fn lava_on_rock_error(spacing: f64) -> (f64, usize, usize, f64) {
+    let mut p = lava_on_rock(spacing, 1.0);
+    let mut active = 0.0;
+    while !p.finished() {
+        let rec = p.step().expect("step");
+        active = rec.stages.iter().find(|r| r.name == "heat").expect("heat").report.counters["active_rock"];
+    }
+    let t = p.time_s();
+    let (sl, sb) = (K.sqrt(), K_ROCK.sqrt());
+    let tc = (sl * T_HOT + sb * T_COLD) / (sl + sb);
+    let exact = |x: f64| {
+        if x < 0.0 {
+            tc + (T_HOT - tc) * erf(-x / (2.0 * (K * t).sqrt()))
+        } else {
+            tc - (tc - T_COLD) * erf(x / (2.0 * (K_ROCK * t).sqrt()))
+        }
+    };
+    let mut worst = 0.0f64;
+    let mut far = 0.0f64;
+    for phase in [Phase::Lava, Phase::Boundary] {
+        let s = p.store().phase(phase);
+        for (v, &temp) in s.vec3("position").expect("x").iter().zip(s.f32("temperature").expect("T")) {
+            let (x, temp) = (f64::from(v.x), f64::from(temp));
+            if ((f64::from(v.y) - 0.15).powi(2) + (f64::from(v.z) - 0.15).powi(2)).sqrt() < 0.02 {
+                worst = worst.max((temp - exact(x)).abs() / (T_HOT - T_COLD));
+            }
+            if phase == Phase::Boundary && x > 0.13 {
+                far = far.max((temp - T_COLD).abs());
+            }
+        }
+    }
+    (worst, active as usize, p.store().phase(Phase::Boundary).len(), far)
+}
+
+/// Rock warms (Algorithm 2 updates lava and mountain): lava on a slab of evolving rock a quarter as diffusive
+/// follows the two-diffusivity erf solution across the contact, and the error falls with the spacing. Measured:
+/// 2.90 % and 0.660 % of the step at 0.02 and 0.01 m (order 2.1); bands: 0.8 % at 0.01 m and a halving gaining
+/// a factor 3 (order 1.6). Wrong physics is far outside: a fixed rock keeps its face at 1000 K against the
+/// contact's 1266.7 K (67 % of the step), rock as diffusive as the lava puts the contact at 1200 K (17 %).
+/// Only the rock that heat has reached takes part (`active_rock`: 13496 of 14400 at 0.01 m, where the heat has
+/// not reached the slab's far layers), and the rock beyond 0.13 m keeps its temperature.
+#[test]
+fn lava_warms_evolving_rock_as_the_contact_solution_says() {
+    let coarse = lava_on_rock_error(0.02);
+    let fine = lava_on_rock_error(0.01);
+    eprintln!(
+        "lava on rock: (max error of the step, active rock, rock, far rock change K) at 0.02 m {coarse:?}, at 0.01 m {fine:?}"
+    );
+    assert!(fine.0 < coarse.0 / 3.0, "the error falls with the spacing: {} -> {}", coarse.0, fine.0);
+    assert!(fine.0 < 0.008, "against the contact solution at 0.01 m: {}", fine.0);
+    assert!(fine.1 < fine.2, "only the warmed rock takes part: {} of {}", fine.1, fine.2);
+    assert_eq!((coarse.3, fine.3), (0.0, 0.0), "rock beyond the heat keeps its temperature");
 }

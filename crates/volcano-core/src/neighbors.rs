@@ -483,6 +483,44 @@ impl NeighborList {
         l
     }
 
+    /// Lists with `rows` rows, row k holding `count(k)` neighbours written by `fill(k, row)`; rows are filled in
+    /// parallel into one contiguous store (the same lists whatever the thread count).
+    pub fn from_row_fn(
+        rows: usize,
+        count: impl Fn(usize) -> usize + Sync,
+        fill: impl Fn(usize, &mut [u32]) + Sync,
+    ) -> NeighborList {
+        let len: Vec<u32> = (0..rows).into_par_iter().with_min_len(256).map(|k| count(k) as u32).collect();
+        let mut start = Vec::with_capacity(rows);
+        let mut total = 0u32;
+        for &l in &len {
+            start.push(total);
+            total += l;
+        }
+        let mut indices = vec![0u32; total as usize];
+        split_at_lengths(&mut indices, len.iter().map(|&l| l as usize))
+            .into_par_iter()
+            .enumerate()
+            .with_min_len(256)
+            .for_each(|(k, row)| fill(k, row));
+        NeighborList { start, len, indices }
+    }
+
+    /// `rows` rows, row k a copy of row `pick(k)` of this list (empty where `pick` gives `None`).
+    pub fn select_rows(&self, rows: usize, pick: impl Fn(usize) -> Option<usize> + Sync) -> NeighborList {
+        let of = |k: usize| pick(k).map_or(&[][..], |i| self.of(i));
+        NeighborList::from_row_fn(rows, |k| of(k).len(), |k, row| row.copy_from_slice(of(k)))
+    }
+
+    /// Appends the rows of `other` after this list's rows.
+    pub fn append(&mut self, other: &NeighborList) {
+        for i in 0..other.rows() {
+            self.start.push(self.indices.len() as u32);
+            self.len.push(other.len[i]);
+            self.indices.extend_from_slice(other.of(i));
+        }
+    }
+
     /// Neighbours of query row `i`.
     #[inline]
     pub fn of(&self, i: usize) -> &[u32] {
@@ -1012,6 +1050,16 @@ impl<T: Copy + Default + Send + Sync> PairData<T> {
     #[inline]
     pub fn row(&self, i: usize) -> &[T] {
         &self.data[self.offs[i]..self.offs[i + 1]]
+    }
+
+    /// Appends the rows of `other` after this data's rows (for lists grown with [`NeighborList::append`]).
+    pub fn append(&mut self, other: &PairData<T>) {
+        if self.offs.is_empty() {
+            self.offs.push(0);
+        }
+        let base = self.data.len();
+        self.offs.extend(other.offs.iter().skip(1).map(|&o| base + o));
+        self.data.extend_from_slice(&other.data);
     }
 }
 

@@ -26,11 +26,11 @@
 //! Time integration (`method`):
 //! * `explicit` (forward Euler): T_i += dt / M_i sum_j C_ij (u_j - u_i). Stable and free of overshoot while
 //!   dt s_i sum_j C_ij / M_i <= 1 for every particle (s_i = 1 or k_i; Gershgorin); the limit is reported every
-//!   step (`explicit_dt_limit_s`) and a step above it stops the run as unstable, naming the limit. With a
-//!   fixed or insulated mountain it is one fused pass over each lava particle's pairs (flux, row sum and new
-//!   temperature, no per-pair storage), four lava neighbours at a time in SIMD (0.75-0.92 of a density pass at
-//!   100k lava particles, measured); with an evolving mountain it goes through the same operator as the
-//!   implicit solve.
+//!   step (`explicit_dt_limit_s`) and a step above it stops the run as unstable, naming the limit. It is one
+//!   fused pass over each lava particle's pairs (flux, row sum and new temperature, no per-pair storage), four
+//!   lava neighbours at a time in SIMD (0.75-0.92 of a density pass at 100k lava particles, measured), and with
+//!   an evolving mountain one more over the joined rock's rows (their rock-rock coefficients kept, the rock
+//!   being static).
 //! * `implicit` (backward Euler): (M_i / (s_i dt)) u_i + sum_j C_ij (u_i - u_j) = M_i T_i / dt, a symmetric
 //!   positive definite system, solved matrix-free by Jacobi-preconditioned conjugate gradients in f64 until
 //!   every particle's temperature correction is under `tolerance_k`. Unconditionally stable.
@@ -42,12 +42,22 @@
 //!   `implicit` (1 when the step solved the system).
 //!
 //! The mountain (`mountain`): `fixed` temperature (it heats or cools the lava and never changes), `evolving`
-//! (its temperature is updated too, with mountain-mountain conduction through the rock, whose static neighbour
-//! lists are built once), or `insulated` (no exchange).
+//! (its temperature is updated too, with mountain-mountain conduction through the rock: Algorithm 2 updates lava
+//! and mountain alike), or `insulated` (no exchange).
+//!
+//! Cost by what moves, for the evolving mountain: only the rock that heat has reached is an unknown. A rock
+//! particle joins the conduction (and never leaves) when it touches lava, or when it neighbours a rock particle
+//! that touches lava or differs from one of its rock neighbours by more than `tolerance_k`: one layer of rock at
+//! rest around everything warmed. Pairs between joined rock and rock still at rest are left out (insulating,
+//! so heat stays conserved exactly); across them the temperatures differ by at most `tolerance_k` at the step's
+//! start. The rock's order of joining is the state column `boundary.heat_slot` (0: at rest, k: the k-th to
+//! join), checkpointed, so a resumed run continues with the same unknowns in the same order. Reports
+//! `active_rock`, the rock taking part.
 //!
 //! Accesses: reads `lava.position`, `lava.mass`, `lava.conductivity` (unless `conductivity_m2_s` is set),
 //! `boundary.position` and `boundary.volume` (unless insulated), the resource `neighbors`; writes
-//! `lava.temperature`; reads `boundary.temperature` (fixed) or writes it (evolving).
+//! `lava.temperature`; reads `boundary.temperature` (fixed) or reads and writes it and `boundary.heat_slot`
+//! (evolving).
 
 use glam::Vec4;
 use rayon::prelude::*;
@@ -58,7 +68,16 @@ use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
 use volcano_core::solve::{Integration, implicit_checks, pcg};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
-use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
+use volcano_core::{
+    AttrDef, AttrKind, ParamProblem, Phase, PhaseStore, SceneConfig, Stage, StageError, StageReport, StepContext,
+    attrs, with_kernel,
+};
+
+/// The evolving mountain's rock in the conduction: 0 at rest, k for the k-th rock particle to join (state: a
+/// resumed run keeps its unknowns and their order).
+pub const HEAT_SLOT: AttrDef =
+    AttrDef::state("heat_slot", AttrKind::U32, "1", "order in which rock joined the heat conduction (0: at rest)")
+        .exported(false);
 
 /// Discretisation of the Laplacian where k varies.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -112,13 +131,120 @@ pub struct Heat {
     /// Implicit: conjugate-gradient iterations at most (more is reported as unstable).
     #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
-    /// Mountain-mountain lists (static) and the boundary count they were built for.
+    /// The evolving mountain's rock in the conduction (a cache of `boundary.heat_slot`).
     #[serde(skip)]
-    rock: Option<(usize, NeighborList)>,
+    rock: Option<ActiveRock>,
     /// The lava-lava and lava-mountain coefficients of the implicit step, kept so that their allocations are
     /// reused (not state; see `PairData::rebuild_rows`).
     #[serde(skip)]
     coefficients: (PairData<f32>, PairData<f32>),
+}
+
+/// The evolving mountain's rock that takes part in the conduction: a cache of the `heat_slot` column, rebuilt
+/// from it when absent (a resumed run) or when the mountain changed.
+#[derive(Debug, Clone, Default)]
+struct ActiveRock {
+    /// The boundary count it was built for.
+    count: usize,
+    /// The whole mountain's grid (static, built once).
+    grid: Grid,
+    /// Boundary index of each joined rock particle, in the order of joining (slot k + 1).
+    active: Vec<u32>,
+    /// Every rock neighbour of each joined particle (boundary indices, itself excluded), joined or not.
+    rows: NeighborList,
+    /// The pair coefficients C_bc of `rows` (static: the rock neither moves nor changes its volume).
+    coef: PairData<f32>,
+    /// How many of each joined particle's rock neighbours (in `rows`) are still at rest: only where it is not
+    /// zero can more rock join.
+    open: Vec<u32>,
+}
+
+impl ActiveRock {
+    /// Adds `new` (ascending boundary indices, none joined yet) to the conduction.
+    /// `coef(b, c)`: the pair coefficient of rock particles b and c.
+    fn join(
+        &mut self,
+        new: &[u32],
+        bx: &[glam::Vec3A],
+        slot: &mut [u32],
+        h: f32,
+        coef: &(impl Fn(usize, usize) -> f32 + Sync),
+    ) {
+        if new.is_empty() {
+            return;
+        }
+        let at: Vec<glam::Vec3A> = new.iter().map(|&b| bx[b as usize]).collect();
+        let found = NeighborList::build(&at, None, &self.grid, h, false);
+        let own = |k: usize| found.of(k).iter().copied().filter(move |&c| c != new[k]);
+        let rows = NeighborList::from_row_fn(
+            new.len(),
+            |k| own(k).count(),
+            |k, row| {
+                for (o, c) in row.iter_mut().zip(own(k)) {
+                    *o = c;
+                }
+            },
+        );
+        self.coef.append(&PairData::build(&rows, |k, c| coef(new[k] as usize, c as usize)));
+        self.rows.append(&rows);
+        let first = self.active.len();
+        for &b in new {
+            self.active.push(b);
+            slot[b as usize] = self.active.len() as u32;
+        }
+        for (k, &b) in new.iter().enumerate() {
+            let row = rows.of(k);
+            self.open.push(row.iter().filter(|&&c| slot[c as usize] == 0).count() as u32);
+            // Each earlier-joined neighbour that lists b has one neighbour fewer at rest. (The lists are
+            // symmetric but for pairs at the support radius's rounding edge: count only where b is listed.)
+            for &c in row {
+                if let Some(j) = slot[c as usize].checked_sub(1).map(|j| j as usize).filter(|&j| j < first)
+                    && self.rows.of(j).contains(&b)
+                {
+                    self.open[j] = self.open[j].saturating_sub(1);
+                }
+            }
+        }
+    }
+
+    /// Rock neighbours of `seeds` that have not joined, ascending and once each.
+    fn at_rest_around(&self, seeds: impl Iterator<Item = usize>, slot: &[u32]) -> Vec<u32> {
+        let mut v: Vec<u32> =
+            seeds.flat_map(|k| self.rows.of(k).iter().copied()).filter(|&c| slot[c as usize] == 0).collect();
+        v.par_sort_unstable();
+        v.dedup();
+        v
+    }
+}
+
+/// Boundary indices of the rock that touches lava, ascending and once each.
+fn touching(lb: &NeighborList) -> Vec<u32> {
+    let mut v: Vec<u32> = (0..lb.rows()).flat_map(|i| lb.of(i).iter().copied()).collect();
+    v.par_sort_unstable();
+    v.dedup();
+    v
+}
+
+/// How the lava's rock neighbours enter the operator.
+#[derive(Clone, Copy)]
+enum RockU<'a> {
+    /// A fixed mountain's temperatures and the scale s_b of u = s_b T. Read only at the lava's mountain
+    /// neighbours: no per-step work over the whole mountain.
+    Fixed(&'a [f32], f64),
+    /// The evolving rock's slots (`heat_slot`): the unknown of boundary particle b is n + slot[b] - 1.
+    Evolving(&'a [u32]),
+}
+
+/// The evolving rock's rows of the operator (see [`Conduction::rows_b`]).
+struct RockOperator<'a> {
+    /// Each joined rock particle's lava neighbours (slot order) and their coefficients.
+    bl: NeighborList,
+    c_bl: PairData<f32>,
+    /// Its rock neighbours (boundary indices) and their kept coefficients.
+    bb: &'a NeighborList,
+    c_bb: &'a PairData<f32>,
+    /// `heat_slot`: 0 for rock at rest.
+    slot: &'a [u32],
 }
 
 /// The linear operator of one step: symmetric pair coefficients C over the unknowns (lava, then the mountain
@@ -129,11 +255,12 @@ struct Conduction<'a> {
     c_ll: PairData<f32>,
     /// Lava-mountain pairs with their coefficients (absent when insulated or without mountain).
     lb: Option<(&'a NeighborList, PairData<f32>)>,
-    /// Mountain rows when it evolves: mountain-lava (the transpose of `lb`) and mountain-mountain pairs.
-    rows_b: Option<(NeighborList, PairData<f32>, &'a NeighborList, PairData<f32>)>,
-    /// A fixed mountain's temperatures and the scale s_b of u = s_b T (None when it evolves: then it is part of
-    /// the unknowns). Read only at the lava's mountain neighbours: no per-step work over the whole mountain.
-    fixed_u: Option<(&'a [f32], f64)>,
+    /// Rock rows when the mountain evolves, one per joined rock particle in slot order: rock-lava (the transpose
+    /// of `lb`), and the rock-rock pairs with their static coefficients (boundary indices; only pairs whose other
+    /// end has a slot count, rock at rest insulates).
+    rows_b: Option<RockOperator<'a>>,
+    /// The mountain's temperatures where the lava meets it: fixed, or unknowns of the evolving rock.
+    rock_u: Option<RockU<'a>>,
     mass: Vec<f64>,
     s: Vec<f64>,
 }
@@ -156,16 +283,17 @@ impl Conduction<'_> {
             }
             if let Some((lb, c_lb)) = &self.lb {
                 for (&b, &c) in lb.of(i).iter().zip(c_lb.row(i)) {
-                    let ub = match self.fixed_u {
-                        Some((tb, scale)) => fixed_scale * (scale * f64::from(tb[b as usize])),
-                        None => u[n + b as usize],
+                    let ub = match self.rock_u {
+                        Some(RockU::Fixed(tb, scale)) => fixed_scale * (scale * f64::from(tb[b as usize])),
+                        Some(RockU::Evolving(slot)) => u[n + slot[b as usize] as usize - 1],
+                        None => 0.0,
                     };
                     acc += f64::from(c) * (ub - ui);
                 }
             }
             *o = acc;
         });
-        if let Some((bl, c_bl, bb, c_bb)) = &self.rows_b {
+        if let Some(RockOperator { bl, c_bl, bb, c_bb, slot }) = &self.rows_b {
             rock.par_iter_mut().enumerate().for_each(|(b, o)| {
                 let ub = u[n + b];
                 let mut acc = 0.0f64;
@@ -173,7 +301,9 @@ impl Conduction<'_> {
                     acc += f64::from(c) * (u[i as usize] - ub);
                 }
                 for (&k, &c) in bb.of(b).iter().zip(c_bb.row(b)) {
-                    acc += f64::from(c) * (u[n + k as usize] - ub);
+                    if let Some(k) = slot[k as usize].checked_sub(1) {
+                        acc += f64::from(c) * (u[n + k as usize] - ub);
+                    }
                 }
                 *o = acc;
             });
@@ -193,9 +323,11 @@ impl Conduction<'_> {
                     }
                     s
                 } else {
-                    let (_, c_bl, _, c_bb) = self.rows_b.as_ref().expect("mountain rows");
+                    let RockOperator { c_bl, bb, c_bb, slot, .. } = self.rows_b.as_ref().expect("mountain rows");
                     let b = i - n;
-                    c_bl.row(b).iter().chain(c_bb.row(b)).map(|&c| f64::from(c)).sum()
+                    let joined = bb.of(b).iter().zip(c_bb.row(b)).filter(|(k, _)| slot[**k as usize] > 0);
+                    c_bl.row(b).iter().map(|&c| f64::from(c)).sum::<f64>()
+                        + joined.map(|(_, &c)| f64::from(c)).sum::<f64>()
                 }
             })
             .collect()
@@ -267,58 +399,177 @@ impl Heat {
 }
 
 impl Heat {
-    /// The explicit step when only lava temperatures change (fixed or insulated mountain): one fused pass over
-    /// each lava particle's pairs gives its flux, its row sum for the stability limit and its new temperature,
-    /// with no per-pair storage (the cost of a density pass plus the pair coefficients). Over the limit: an
+    /// Brings the evolving mountain's joined rock up to this step (see the module doc): the cache from the
+    /// `heat_slot` column when absent, at the first step the rock that a mountain of uneven temperature already
+    /// conducts through, then the rock touching lava and one layer at rest around every rock particle that
+    /// touches lava or differs from a rock neighbour by more than `tolerance_k`.
+    fn join_rock(
+        &mut self,
+        first_step: bool,
+        scene: &SceneConfig,
+        boundary: &mut PhaseStore,
+        lb: &NeighborList,
+    ) -> Result<(), StageError> {
+        let h = scene.support_m();
+        let ([xc, tc, vc], [sc]) = boundary
+            .columns_split([attrs::POSITION.name, attrs::TEMPERATURE.name, attrs::VOLUME.name], [HEAT_SLOT.name])?;
+        let kind = || StageError::Failed("heat: a rock column of an unexpected type".into());
+        let (bx, tb, bv) =
+            (xc.as_vec3().ok_or_else(kind)?, tc.as_f32().ok_or_else(kind)?, vc.as_f32().ok_or_else(kind)?);
+        let slot = sc.as_u32_mut().ok_or_else(kind)?;
+        let (rho0, kb) =
+            (scene.rest_density_kg_m3, self.pair_k(self.mountain_conductivity_m2_s, self.mountain_conductivity_m2_s));
+        with_kernel!(scene.kernel, K => {
+            let w = DiffusionWeight::new(K::new(h), scene.spacing_m);
+            let coef = |b: usize, c: usize| rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * kb;
+            self.join_rock_with(first_step, scene, bx, tb, slot, lb, &coef)
+        })
+    }
+
+    /// [`Heat::join_rock`] with the rock's columns and its pair coefficients.
+    #[allow(clippy::too_many_arguments)]
+    fn join_rock_with(
+        &mut self,
+        first_step: bool,
+        scene: &SceneConfig,
+        bx: &[glam::Vec3A],
+        tb: &[f32],
+        slot: &mut [u32],
+        lb: &NeighborList,
+        coef: &(impl Fn(usize, usize) -> f32 + Sync),
+    ) -> Result<(), StageError> {
+        let (h, tol) = (scene.support_m(), self.tolerance_k);
+        if self.rock.as_ref().is_none_or(|r| r.count != bx.len()) {
+            let grid = Grid::build(bx, None, &scene.domain(), h)
+                .map_err(|e| StageError::Failed(format!("mountain neighbour grid: {e}")))?;
+            let mut joined: Vec<(u32, u32)> =
+                slot.iter().enumerate().filter(|(_, s)| **s > 0).map(|(b, &s)| (s, b as u32)).collect();
+            joined.sort_unstable();
+            if joined.iter().enumerate().any(|(k, &(s, _))| s as usize != k + 1) {
+                return Err(StageError::Failed(
+                    "heat: the mountain's heat_slot column is not a numbering 1..n of the joined rock (a damaged \
+                     checkpoint?)"
+                        .into(),
+                ));
+            }
+            let active: Vec<u32> = joined.iter().map(|&(_, b)| b).collect();
+            slot.fill(0);
+            let mut rock = ActiveRock { count: bx.len(), grid, ..Default::default() };
+            rock.join(&active, bx, slot, h, coef);
+            if first_step && active.is_empty() && tb.iter().any(|&t| t != tb[0]) {
+                // Rock of uneven temperature conducts before any lava arrives: the particles with a rock
+                // neighbour more than `tol` apart, once over the whole mountain.
+                let all = NeighborList::build(bx, None, &rock.grid, h, true);
+                let uneven: Vec<u32> = (0..bx.len() as u32)
+                    .into_par_iter()
+                    .filter(|&b| all.of(b as usize).iter().any(|&c| (tb[b as usize] - tb[c as usize]).abs() > tol))
+                    .collect();
+                rock.join(&uneven, bx, slot, h, coef);
+            }
+            self.rock = Some(rock);
+        }
+        let Some(rock) = self.rock.as_mut() else { return Ok(()) };
+        let touch = touching(lb);
+        let new: Vec<u32> = touch.iter().copied().filter(|&b| slot[b as usize] == 0).collect();
+        rock.join(&new, bx, slot, h, coef);
+        // Seeds: rock touching lava, and joined rock that differs from a neighbour; around them, rock at rest
+        // joins. Only joined rock with neighbours at rest can seed.
+        let open = &rock.open;
+        let uneven: Vec<usize> = (0..rock.active.len())
+            .into_par_iter()
+            .filter(|&k| {
+                let t = tb[rock.active[k] as usize];
+                open[k] > 0 && rock.rows.of(k).iter().any(|&c| (t - tb[c as usize]).abs() > tol)
+            })
+            .collect();
+        let touch_slots = touch.iter().map(|&b| slot[b as usize] as usize - 1).filter(|&k| open[k] > 0);
+        let halo = rock.at_rest_around(touch_slots.chain(uneven), slot);
+        rock.join(&halo, bx, slot, h, coef);
+        Ok(())
+    }
+
+    /// The explicit step in fused passes with no per-pair storage: one pass over each lava particle's pairs gives
+    /// its flux, its row sum for the stability limit and its new temperature (the cost of a density pass plus
+    /// the pair coefficients); with an evolving mountain (`evolving`) the same pass does the joined rock's rows
+    /// (its lava pairs, whose coefficients it computes as the lava's rows do, bit for bit, and its rock pairs
+    /// with their kept coefficients), both from the temperatures at the (sub)step's start. Over the limit: an
     /// error, or with `auto` equal substeps within it (a pass each), or past `AUTO_MAX_SUBSTEPS` nothing written
     /// and `None` (the implicit step follows).
-    fn explicit_lava_rows(
+    #[allow(clippy::too_many_arguments)]
+    fn explicit_rows(
         &self,
         scene: &SceneConfig,
         nb: &Neighbors,
         lava: &mut volcano_core::PhaseStore,
-        boundary: &volcano_core::PhaseStore,
+        boundary: &mut volcano_core::PhaseStore,
         with_rock: bool,
+        evolving: bool,
         dt: f64,
     ) -> Result<Option<StageReport>, StageError> {
         let (rho0, n) = (scene.rest_density_kg_m3, lava.len());
         let kc = self.conductivity_m2_s.unwrap_or(0.0);
         let kb = self.mountain_conductivity_m2_s;
-        let (t_now, dt_limit, substeps, heat) = {
+        let lb = if with_rock { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
+        let ll = nb.require(Phase::Lava, Phase::Lava)?;
+        // The joined rock's lava rows (slot order).
+        let rock = match (evolving, lb, &self.rock) {
+            (true, Some(lb), Some(rock)) => {
+                let (tl, touched) = lb.transpose_active(boundary.len());
+                let bl = tl.select_rows(rock.active.len(), |k| touched.binary_search(&rock.active[k]).ok());
+                Some((rock, bl))
+            }
+            _ => None,
+        };
+        let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
+        let mut t_rock: Vec<f32> = match &rock {
+            Some((r, _)) => {
+                let tb = boundary.f32(attrs::TEMPERATURE.name)?;
+                r.active.iter().map(|&b| tb[b as usize]).collect()
+            }
+            None => Vec::new(),
+        };
+        let (dt_limit, substeps, heat) = {
             let x = lava.vec3(attrs::POSITION.name)?;
             let m = lava.f32(attrs::MASS.name)?;
             let kcol = if self.conductivity_m2_s.is_some() { None } else { Some(lava.f32(attrs::CONDUCTIVITY.name)?) };
-            let rock = if with_rock {
-                Some((
+            let (bx, bv, tb_start) = if with_rock {
+                (
                     boundary.vec3(attrs::POSITION.name)?,
                     boundary.f32(attrs::VOLUME.name)?,
                     boundary.f32(attrs::TEMPERATURE.name)?,
-                    nb.require(Phase::Lava, Phase::Boundary)?,
-                ))
+                )
             } else {
-                None
+                (&[][..], &[][..], &[][..])
             };
-            let ll = nb.require(Phase::Lava, Phase::Lava)?;
-            // One pass: each particle's flux from temperatures `t`, the largest rate and the first bad k.
-            let pass = |t: &[f32], flux: &mut [f32]| {
-                let cols = LavaRows { x, m, t, ll, rock, rho0, kb };
+            let slot = if rock.is_some() { boundary.u32(HEAT_SLOT.name)? } else { &[][..] };
+            // One pass: each particle's flux from temperatures `t` (lava), `tb` (the mountain by boundary index)
+            // and `tr` (the joined rock, slot order), the largest rate and the first bad k.
+            let pass = |t: &[f32], tb: &[f32], tr: &[f32], flux: &mut [f32], rflux: &mut [f32]| {
+                let cols = LavaRows { x, m, t, ll, rock: lb.map(|lb| (bx, bv, tb, lb)), rho0, kb };
+                let rows = rock.as_ref().map(|(r, bl)| RockRows { r, bl, slot, tr });
                 // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it
                 // all.
                 with_kernel!(scene.kernel, K => {
                     let w = DiffusionWeight::new(K::new(scene.support_m()), scene.spacing_m);
                     match (self.form, kcol) {
-                        (HeatForm::Harmonic, Some(kc)) => cols.explicit(&w, flux, |i| kc[i], harmonic, harmonic4, |_| 1.0),
-                        (HeatForm::Harmonic, None) => cols.explicit(&w, flux, |_| kc, harmonic, harmonic4, |_| 1.0),
-                        (HeatForm::Paper, Some(kc)) => {
-                            cols.explicit(&w, flux, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k)
+                        (HeatForm::Harmonic, Some(kc)) => {
+                            cols.explicit(&w, flux, |i| kc[i], harmonic, harmonic4, |_| 1.0, rows, rflux)
                         }
-                        (HeatForm::Paper, None) => cols.explicit(&w, flux, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k),
+                        (HeatForm::Harmonic, None) => {
+                            cols.explicit(&w, flux, |_| kc, harmonic, harmonic4, |_| 1.0, rows, rflux)
+                        }
+                        (HeatForm::Paper, Some(kc)) => {
+                            cols.explicit(&w, flux, |i| kc[i], |_, _| 1.0, |_, _| Vec4::ONE, |k| k, rows, rflux)
+                        }
+                        (HeatForm::Paper, None) => {
+                            cols.explicit(&w, flux, |_| kc, |_, _| 1.0, |_, _| Vec4::ONE, |k| k, rows, rflux)
+                        }
                     }
                 })
             };
-            let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
             let mut flux = vec![0.0f32; n];
-            let (rate_max, bad) = pass(&t_now, &mut flux);
+            let mut rflux = vec![0.0f32; t_rock.len()];
+            let (rate_max, bad) = pass(&t_now, tb_start, &t_rock, &mut flux, &mut rflux);
             if let Some((i, k)) = bad {
                 return Err(bad_k(i, k));
             }
@@ -329,21 +580,58 @@ impl Heat {
                 return Ok(None);
             };
             let h = dt / f64::from(substeps);
+            let mass_b: Vec<f32> = match &rock {
+                Some((r, _)) => r.active.iter().map(|&b| rho0 * bv[b as usize]).collect(),
+                None => Vec::new(),
+            };
+            // Later substeps read the joined rock's new temperatures by boundary index: a copy of the column
+            // (only with an evolving mountain past one substep).
+            let mut tb_now: Vec<f32> = Vec::new();
             for step in 0..substeps {
                 if step > 0 {
-                    pass(&t_now, &mut flux);
+                    if let Some((r, _)) = &rock {
+                        if tb_now.is_empty() {
+                            tb_now.extend_from_slice(tb_start);
+                        }
+                        for (&b, &t) in r.active.iter().zip(&t_rock) {
+                            tb_now[b as usize] = t;
+                        }
+                    }
+                    let tb = if tb_now.is_empty() { tb_start } else { &tb_now };
+                    pass(&t_now, tb, &t_rock, &mut flux, &mut rflux);
                 }
                 t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
                     *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
                 });
+                t_rock.par_iter_mut().enumerate().for_each(|(k, t)| {
+                    *t = (f64::from(*t) + h * f64::from(rflux[k]) / f64::from(mass_b[k])) as f32;
+                });
             }
-            let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]));
-            (t_now, dt_limit, substeps, heat)
+            let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]))
+                + sum_f64(t_rock.len(), |k| f64::from(mass_b[k]) * f64::from(t_rock[k]));
+            (dt_limit, substeps, heat)
         };
         lava.f32_mut(attrs::TEMPERATURE.name)?.copy_from_slice(&t_now);
-        let report = StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        let mut report =
+            StageReport::default().counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        if let Some((r, _)) = &rock {
+            let tb = boundary.f32_mut(attrs::TEMPERATURE.name)?;
+            for (&b, &t) in r.active.iter().zip(&t_rock) {
+                tb[b as usize] = t;
+            }
+            report = report.counter("active_rock", r.active.len() as f64);
+        }
         Ok(Some(self.explicit_report(report, substeps)))
     }
+}
+
+/// The joined rock's rows for the fused explicit pass: its lava rows `bl` (slot order), the rock-rock lists and
+/// kept coefficients of `r`, the slots and the joined rock's temperatures `tr` (slot order).
+struct RockRows<'a> {
+    r: &'a ActiveRock,
+    bl: &'a NeighborList,
+    slot: &'a [u32],
+    tr: &'a [f32],
 }
 
 /// A fixed mountain's positions, volumes, temperatures and the lava-mountain lists.
@@ -375,6 +663,8 @@ impl LavaRows<'_> {
         pair_k: impl Fn(f32, f32) -> f32 + Sync,
         pair_k4: impl Fn(Vec4, Vec4) -> Vec4 + Sync,
         scale: impl Fn(f32) -> f32 + Sync,
+        rock_rows: Option<RockRows<'_>>,
+        rock_out: &mut [f32],
     ) -> (f64, Option<(usize, f32)>) {
         let LavaRows { x, m, t, ll, rock, rho0, kb } = *self;
         let (ub_scale, inv_rho0) = (scale(kb), 1.0 / rho0);
@@ -389,7 +679,7 @@ impl LavaRows<'_> {
             .collect();
         let mk: Vec<[f32; 2]> = (0..x.len()).into_par_iter().map(|j| [m[j], k_of(j)]).collect();
         type Acc = (f64, Option<(usize, f32)>);
-        update_reduce(
+        let lava_rows = update_reduce(
             out,
             || (0.0f64, None),
             |(rm, bad): Acc, i, out| {
@@ -429,7 +719,37 @@ impl LavaRows<'_> {
                 (rm.max(f64::from(scale(ki) * sum) / f64::from(mi)), bad)
             },
             |a, b| (a.0.max(b.0), a.1.or(b.1)),
-        )
+        );
+        let (Some(RockRows { r, bl, slot, tr }), Some((bx, bv, _, _))) = (rock_rows, rock) else {
+            return lava_rows;
+        };
+        // The joined rock's rows: M_b dT_b/dt = sum_i C_bi (u_i - u_b) + sum_c C_bc (u_c - u_b), C_bi as the lava's
+        // rows compute it, C_bc kept; rock at rest (no slot) insulates.
+        let rock_rate = update_reduce(
+            rock_out,
+            || 0.0f64,
+            |rm, k, out| {
+                let b = r.active[k] as usize;
+                let ub = ub_scale * tr[k];
+                let (mut flux, mut sum) = (0.0f32, 0.0f32);
+                for &i in bl.of(k) {
+                    let i = i as usize;
+                    let c = m[i] * bv[b] * w.weight((x[i] - bx[b]).length()) * pair_k(k_of(i), kb);
+                    flux += c * (scale(k_of(i)) * t[i] - ub);
+                    sum += c;
+                }
+                for (&j, &c) in r.rows.of(k).iter().zip(r.coef.row(k)) {
+                    if let Some(j) = slot[j as usize].checked_sub(1) {
+                        flux += c * (ub_scale * tr[j as usize] - ub);
+                        sum += c;
+                    }
+                }
+                *out = flux;
+                rm.max(f64::from(ub_scale * sum) / f64::from(rho0 * bv[b]))
+            },
+            f64::max,
+        );
+        (lava_rows.0.max(rock_rate), lava_rows.1)
     }
 }
 
@@ -468,10 +788,13 @@ impl Stage for Heat {
         if self.uses_mountain() {
             v.push(Access::read(Phase::Boundary, attrs::POSITION));
             v.push(Access::read(Phase::Boundary, attrs::VOLUME));
-            v.push(match self.mountain {
-                MountainHeat::Evolving => Access::write(Phase::Boundary, attrs::TEMPERATURE),
-                _ => Access::read(Phase::Boundary, attrs::TEMPERATURE),
-            });
+            if self.mountain == MountainHeat::Evolving {
+                v.push(Access::write(Phase::Boundary, attrs::TEMPERATURE));
+                v.push(Access::read(Phase::Boundary, HEAT_SLOT));
+                v.push(Access::write(Phase::Boundary, HEAT_SLOT));
+            } else {
+                v.push(Access::read(Phase::Boundary, attrs::TEMPERATURE));
+            }
         }
         v
     }
@@ -533,10 +856,12 @@ impl Stage for Heat {
         let kb = self.mountain_conductivity_m2_s;
         let with_rock = self.uses_mountain() && !boundary.is_empty();
         let evolving = with_rock && self.mountain == MountainHeat::Evolving;
+        if evolving {
+            self.join_rock(ctx.step == 0, ctx.scene, boundary, nb.require(Phase::Lava, Phase::Boundary)?)?;
+        }
         // Auto tries the fused explicit pass first: it measures the step's limit as it goes.
         if self.method != Integration::Implicit
-            && !evolving
-            && let Some(report) = self.explicit_lava_rows(ctx.scene, nb, lava, boundary, with_rock, dt)?
+            && let Some(report) = self.explicit_rows(ctx.scene, nb, lava, boundary, with_rock, evolving, dt)?
         {
             return Ok(report);
         }
@@ -548,12 +873,6 @@ impl Stage for Heat {
         };
         if let Some(i) = k_lava.iter().position(|k| !(k.is_finite() && *k > 0.0)) {
             return Err(bad_k(i, k_lava[i]));
-        }
-        if evolving && self.rock.as_ref().is_none_or(|(c, _)| *c != boundary.len()) {
-            let bx = boundary.vec3(attrs::POSITION.name)?;
-            let grid = Grid::build(bx, None, &ctx.scene.domain(), h)
-                .map_err(|e| StageError::Failed(format!("mountain neighbour grid: {e}")))?;
-            self.rock = Some((boundary.len(), NeighborList::build(bx, None, &grid, h, true)));
         }
         let (mut c_ll, mut c_lb) = std::mem::take(&mut self.coefficients);
         let this = &*self;
@@ -567,7 +886,7 @@ impl Stage for Heat {
             });
             let mut mass: Vec<f64> = m.iter().map(|&v| f64::from(v)).collect();
             let mut s: Vec<f64> = k_lava.iter().map(|&k| this.scale(k)).collect();
-            let (lb, rows_b, fixed_u, t_rock) = if with_rock {
+            let (lb, rows_b, rock_u, t_rock) = if with_rock {
                 let bx = boundary.vec3(attrs::POSITION.name)?;
                 let bv = boundary.f32(attrs::VOLUME.name)?;
                 let tb = boundary.f32(attrs::TEMPERATURE.name)?;
@@ -577,23 +896,25 @@ impl Stage for Heat {
                 };
                 c_lb.rebuild(lb, |i, b| c_ib(i, b as usize));
                 if evolving {
-                    let bl = lb.transpose(bx.len());
-                    let c_bl = PairData::build(&bl, |b, i| c_ib(i as usize, b));
-                    let (_, bb) = this.rock.as_ref().expect("rock lists built above");
-                    let c_bb = PairData::build(bb, |b, c| {
-                        let c = c as usize;
-                        rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * this.pair_k(kb, kb)
-                    });
-                    mass.extend(bv.iter().map(|&v| f64::from(rho0 * v)));
-                    s.extend(std::iter::repeat_n(this.scale(kb), bx.len()));
-                    (Some((lb, c_lb)), Some((bl, c_bl, bb, c_bb)), None, tb.to_vec())
+                    let rock = this.rock.as_ref().ok_or_else(|| StageError::Failed("heat: no rock cache".into()))?;
+                    let slot = boundary.u32(HEAT_SLOT.name)?;
+                    let (active, na) = (&rock.active, rock.active.len());
+                    // The rock's lava rows in slot order (every rock touching lava has joined).
+                    let (tl, touched) = lb.transpose_active(bx.len());
+                    let bl = tl.select_rows(na, |k| touched.binary_search(&active[k]).ok());
+                    let c_bl = PairData::build(&bl, |k, i| c_ib(i as usize, active[k] as usize));
+                    mass.extend(active.iter().map(|&b| f64::from(rho0 * bv[b as usize])));
+                    s.extend(std::iter::repeat_n(this.scale(kb), na));
+                    let t_rock = active.iter().map(|&b| tb[b as usize]).collect();
+                    let rows_b = RockOperator { bl, c_bl, bb: &rock.rows, c_bb: &rock.coef, slot };
+                    (Some((lb, c_lb)), Some(rows_b), Some(RockU::Evolving(slot)), t_rock)
                 } else {
-                    (Some((lb, c_lb)), None, Some((tb, this.scale(kb))), Vec::new())
+                    (Some((lb, c_lb)), None, Some(RockU::Fixed(tb, this.scale(kb))), Vec::new())
                 }
             } else {
                 (None, None, None, Vec::new())
             };
-            (Conduction { n, ll, c_ll, lb, rows_b, fixed_u, mass, s }, t_rock)
+            (Conduction { n, ll, c_ll, lb, rows_b, rock_u, mass, s }, t_rock)
         });
         let nu = op.unknowns();
         let t_old: Vec<f64> =
@@ -603,28 +924,14 @@ impl Stage for Heat {
         // The explicit limit: dt s_i sum_j C_ij / M_i <= 1 for every unknown.
         let rate_max = max_f64(nu, |i| op.s[i] * sums[i] / op.mass[i]);
         let dt_limit = if rate_max > 0.0 { 1.0 / rate_max } else { f64::INFINITY };
+        // The fused explicit passes handled every explicit step (and found this one past auto's substeps): the
+        // implicit solve.
         let mut report = StageReport::default();
-        let plan = match self.method {
-            // With lava rows alone the fused pass has already found this step past auto's substeps.
-            Integration::Auto if !evolving => None,
-            _ => self.plan(dt, dt_limit)?,
-        };
-        let t_new: Vec<f64> = if let Some(substeps) = plan {
-            let h = dt / f64::from(substeps);
-            let (mut t, mut u, mut f) = (t_old.clone(), u_old.clone(), vec![0.0; nu]);
-            for _ in 0..substeps {
-                op.flux(&u, 1.0, &mut f);
-                t.par_iter_mut().zip(&mut u).enumerate().for_each(|(i, (t, u))| {
-                    *t += h * f[i] / op.mass[i];
-                    *u = op.s[i] * *t;
-                });
-            }
-            t
-        } else {
+        let t_new: Vec<f64> = {
             let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
             // b = M T / dt + the fixed mountain's flux into the lava.
             let mut b = vec![0.0; nu];
-            if op.fixed_u.is_some() {
+            if matches!(op.rock_u, Some(RockU::Fixed(..))) {
                 let zero = vec![0.0; nu];
                 op.flux(&zero, 1.0, &mut b);
             }
@@ -652,15 +959,15 @@ impl Stage for Heat {
         let [lava, boundary, _] = ctx.store.phases_mut();
         let t = lava.f32_mut(attrs::TEMPERATURE.name)?;
         t.par_iter_mut().zip(&t_new[..n]).for_each(|(t, v)| *t = *v as f32);
-        if evolving {
+        let mut report = report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
+        if let (true, Some(rock)) = (evolving, &self.rock) {
             let tb = boundary.f32_mut(attrs::TEMPERATURE.name)?;
-            tb.par_iter_mut().zip(&t_new[n..]).for_each(|(t, v)| *t = *v as f32);
+            for (&b, v) in rock.active.iter().zip(&t_new[n..]) {
+                tb[b as usize] = *v as f32;
+            }
+            report = report.counter("active_rock", rock.active.len() as f64);
         }
-        let report = report.counter("explicit_dt_limit_s", dt_limit).counter("heat_content_kg_k", heat);
-        Ok(match plan {
-            Some(substeps) => self.explicit_report(report, substeps),
-            None => self.method.report_choice(report, true),
-        })
+        Ok(self.method.report_choice(report, true))
     }
 }
 
