@@ -185,9 +185,11 @@ fn a_damaged_checkpoint_is_refused() {
 /// every resume ends on the uninterrupted run's state.
 #[test]
 fn a_resumed_eruption_with_evolving_rock_equals_the_uninterrupted_run() {
-    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml"))
-        .expect("read")
-        .replacen("end_time_s = 6.0", "end_time_s = 0.8", 1);
+    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
+        "end_time_s = 6.0",
+        "end_time_s = 0.8",
+        1,
+    );
     assert!(text.contains("mountain = \"evolving\"") && text.contains("end_time_s = 0.8"));
     let dir = temp_dir("ckpt-eruption");
     let reference = run("eruption_small.toml", &text, &dir, Some(0.25));

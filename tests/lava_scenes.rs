@@ -7,15 +7,20 @@ mod common;
 use common::*;
 use volcano_core::Phase;
 
-/// Runs a shipped pipeline to `end_s` (replacing its `end_line`); returns the frame statistics.
-fn frames_until(file: &str, end_line: &str, end_s: f64) -> Vec<serde_json::Value> {
+/// Runs a shipped pipeline to its end time (every shipped file runs to its end in the suite: see
+/// tests/scenes.rs); returns the frame statistics.
+fn frames_to_end(file: &str) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(repo().join("pipelines").join(file)).expect("read");
-    assert!(text.contains(end_line), "{file} sets {end_line}");
-    let text = text.replacen(end_line, &format!("end_time_s = {end_s}"), 1);
     let out = temp_dir(file);
     let o = run_text(file, &text, &out).expect("run");
     assert!(!o.pipeline.store().phase(Phase::Lava).is_empty());
+    assert!((o.time_s - o.pipeline.scene().end_time_s).abs() < 1e-9, "{file} ran to its end");
     volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats")
+}
+
+/// The frame at `t_s`.
+fn at(frames: &[serde_json::Value], t_s: f64) -> &serde_json::Value {
+    frames.iter().find(|f| (stat(f, "time_s") - t_s).abs() < 1e-9).unwrap_or_else(|| panic!("no frame at {t_s} s"))
 }
 
 fn stat(f: &serde_json::Value, key: &str) -> f64 {
@@ -25,7 +30,8 @@ fn stat(f: &serde_json::Value, key: &str) -> f64 {
 /// Fig. 6: the two slope files differ in one line (the viscosity law). Both start alike, but the lava whose
 /// viscosity follows its temperature stiffens where it cools on the ground and stops early: after 1.5 s its
 /// front is at least a fifth behind the constant-viscosity front, and it has nearly stopped while the other
-/// still runs. (Measured at 1.5 s: fronts 1.43 and 2.48 m, mean speeds 0.02 and 0.89 m/s.)
+/// still runs. Both run to their end (4 s), where the dynamic front still trails. (Measured at 1.5 s: fronts
+/// 1.21 and 2.48 m, mean speeds 0.02 and 0.90 m/s.)
 #[test]
 fn slope_dynamic_viscosity_front_is_slower() {
     let a = std::fs::read_to_string(repo().join("pipelines/slope_constant.toml")).expect("read");
@@ -39,14 +45,20 @@ fn slope_dynamic_viscosity_front_is_slower() {
     assert_eq!(only_a, ["model = \"constant\"", "viscosity_pa_s = 10.0"], "constant file's own lines");
     assert_eq!(only_b, ["preset = \"artistic\""], "dynamic file's own lines");
 
-    let constant = frames_until("slope_constant.toml", "end_time_s = 4.0", 1.5);
-    let dynamic = frames_until("slope_dynamic.toml", "end_time_s = 4.0", 1.5);
-    let (fc, fd) =
-        (stat(constant.last().expect("frames"), "front_m"), stat(dynamic.last().expect("frames"), "front_m"));
-    let (vc, vd) = (
-        stat(constant.last().expect("frames"), "mean_speed_m_s"),
-        stat(dynamic.last().expect("frames"), "mean_speed_m_s"),
+    let constant = frames_to_end("slope_constant.toml");
+    let dynamic = frames_to_end("slope_dynamic.toml");
+    let (c, d) = (at(&constant, 1.5), at(&dynamic, 1.5));
+    let (fc, fd) = (stat(c, "front_m"), stat(d, "front_m"));
+    let (vc, vd) = (stat(c, "mean_speed_m_s"), stat(d, "mean_speed_m_s"));
+    let (ec, ed) = (constant.last().expect("frames"), dynamic.last().expect("frames"));
+    eprintln!(
+        "slope at 4 s: front constant {:.3} m, dynamic {:.3} m; mean speed {:.3} vs {:.3} m/s",
+        stat(ec, "front_m"),
+        stat(ed, "front_m"),
+        stat(ec, "mean_speed_m_s"),
+        stat(ed, "mean_speed_m_s")
     );
+    assert!(stat(ed, "front_m") < 0.8 * stat(ec, "front_m"), "at 4 s the dynamic front still trails");
     eprintln!("slope at 1.5 s: front constant {fc:.3} m, dynamic {fd:.3} m; mean speed {vc:.3} vs {vd:.3} m/s");
     assert!(fd < 0.8 * fc, "dynamic front {fd} m must trail the constant one {fc} m");
     assert!(vd < 0.2 * vc, "the dynamic lava has nearly stopped: {vd} m/s against {vc} m/s");
@@ -57,8 +69,8 @@ fn slope_dynamic_viscosity_front_is_slower() {
 }
 
 /// Fig. 7: casa_basic is casa_friction without its friction stage. With friction the lava slows down soon after
-/// it lands and stops on the flank; without, it runs down to the plain. (Measured at 1.5 s: fronts 1.89 and
-/// 2.87 m; mean speeds 0.000 and 0.39 m/s.)
+/// it lands and stops on the flank; without, it runs down to the plain. Both run to their end (3 s), the
+/// friction front still higher. (Measured at 1.5 s: fronts 1.73 and 2.72 m; mean speeds 0.000 and 0.36 m/s.)
 #[test]
 fn casa_friction_slows_the_lava() {
     let a = std::fs::read_to_string(repo().join("pipelines/casa_basic.toml")).expect("read");
@@ -71,16 +83,19 @@ fn casa_friction_slows_the_lava() {
     let extra: Vec<&String> = bb.iter().filter(|l| !ba.contains(l)).collect();
     assert_eq!(extra, ["type = \"friction\"", "lambda = 1.0"], "casa_friction adds the friction stage only");
 
-    let basic = frames_until("casa_basic.toml", "end_time_s = 3.0", 1.5);
-    let friction = frames_until("casa_friction.toml", "end_time_s = 3.0", 1.5);
-    let (lb, lf) = (basic.last().expect("frames"), friction.last().expect("frames"));
+    let basic = frames_to_end("casa_basic.toml");
+    let friction = frames_to_end("casa_friction.toml");
+    let (lb, lf) = (at(&basic, 1.5), at(&friction, 1.5));
+    let (eb, ef) = (basic.last().expect("frames"), friction.last().expect("frames"));
+    eprintln!("CASA at 3 s: front basic {:.3} m, friction {:.3} m", stat(eb, "front_x_m"), stat(ef, "front_x_m"));
+    assert!(stat(ef, "front_x_m") < stat(eb, "front_x_m") - 0.5, "at 3 s the friction front is still higher");
     let (fb, ff) = (stat(lb, "front_x_m"), stat(lf, "front_x_m"));
     let (vb, vf) = (stat(lb, "mean_speed_m_s"), stat(lf, "mean_speed_m_s"));
     eprintln!("CASA at 1.5 s: front basic {fb:.3} m, friction {ff:.3} m; mean speed {vb:.3} vs {vf:.3} m/s");
     assert!(ff < fb - 0.5, "friction keeps the lava higher on the flank: {ff} m against {fb} m");
     assert!(vf < 0.2 * vb, "and slows it: {vf} m/s against {vb} m/s");
     // Nothing left the ground.
-    for f in [lb, lf] {
+    for f in [lb, lf, eb, ef] {
         assert_eq!(stat(f, "counts.lava"), 1008.0, "lava lost");
     }
 }
@@ -105,11 +120,11 @@ fn scenes_allocate_only_their_attributes() {
     assert!(!columns("dam_break.toml", Phase::Boundary).iter().any(|c| c == "temperature"));
 }
 
-/// The smoke plume: hot lava smokes, the smoke rises above the tray, and none outlives its 2 s lifetime.
+/// The smoke plume to its end (3 s): hot lava smokes, the smoke rises above the tray, and none outlives its 2 s
+/// lifetime.
 #[test]
 fn smoke_plume_rises_and_expires() {
     let text = std::fs::read_to_string(repo().join("pipelines/smoke_plume.toml")).expect("read");
-    let text = text.replacen("end_time_s = 3.0", "end_time_s = 2.3", 1);
     let input = volcano_run::PipelineInput::Text { name: "smoke_plume.toml".into(), text };
     let (mut p, _) = volcano_run::build(&input, Some(2)).expect("build");
     let mut removed = 0;
@@ -119,7 +134,7 @@ fn smoke_plume_rises_and_expires() {
     let smoke = p.store().phase(Phase::Smoke);
     let (x, age) = (smoke.vec3("position").expect("x"), smoke.f32("lifetime").expect("lifetime"));
     let mean_y = x.iter().map(|v| f64::from(v.y)).sum::<f64>() / x.len() as f64;
-    eprintln!("plume at 2.3 s: {} smoke particles, mean height {mean_y:.2} m, {removed} deleted", x.len());
+    eprintln!("plume at 3 s: {} smoke particles, mean height {mean_y:.2} m, {removed} deleted", x.len());
     assert!(x.len() > 500, "the lava smokes: {}", x.len());
     assert!(mean_y > 0.3, "the smoke rises above the tray: mean height {mean_y} m");
     assert!(removed > 0 && age.iter().all(|&a| a <= 2.0 + 1e-6), "smoke older than 2 s is deleted");
