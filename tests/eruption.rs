@@ -109,8 +109,8 @@ fn every_frame_writes_a_mesh_an_image_and_the_table_2_columns() {
 /// The whole small eruption (6 s): the lava stays bounded (no explosion), cools against the rock (at 300 K,
 /// evolving) and solidifies where it has run furthest, low on the flank, while it stays fluid near the vent; the
 /// second eruption (3.0-4.2 s) runs over the crust and melts some of it. The rock under the lava warms, the
-/// rock away from it keeps its 300 K, and every frame logs the mountain's temperature range. (Measured: 205
-/// solid of 1659 at 6 s, 8 particles re-melted, all after 3 s; the rock up to 967 K; the fastest particle under
+/// rock away from it keeps its 300 K, and every frame logs the mountain's temperature range. (Measured: 217
+/// solid of 1659 at 6 s, 9 particles re-melted, all after 3 s; the rock up to 967 K; the fastest particle under
 /// 4 m/s. Over the fixed 600 K rock before: 379 solid, 17 re-melted.)
 #[test]
 fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {

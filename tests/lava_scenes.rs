@@ -31,7 +31,7 @@ fn stat(f: &serde_json::Value, key: &str) -> f64 {
 /// viscosity follows its temperature stiffens where it cools on the ground and stops early: after 1.5 s its
 /// front is at least a fifth behind the constant-viscosity front, and it has nearly stopped while the other
 /// still runs. Both run to their end (4 s), where the dynamic front still trails. (Measured at 1.5 s: fronts
-/// 1.21 and 2.48 m, mean speeds 0.02 and 0.90 m/s.)
+/// 1.33 and 2.48 m, mean speeds 0.02 and 0.90 m/s; at 4 s 1.33 and 3.03 m.)
 #[test]
 fn slope_dynamic_viscosity_front_is_slower() {
     let a = std::fs::read_to_string(repo().join("pipelines/slope_constant.toml")).expect("read");
@@ -70,7 +70,7 @@ fn slope_dynamic_viscosity_front_is_slower() {
 
 /// Fig. 7: casa_basic is casa_friction without its friction stage. With friction the lava slows down soon after
 /// it lands and stops on the flank; without, it runs down to the plain. Both run to their end (3 s), the
-/// friction front still higher. (Measured at 1.5 s: fronts 1.73 and 2.72 m; mean speeds 0.000 and 0.36 m/s.)
+/// friction front still higher. (Measured at 1.5 s: fronts 1.72 and 2.72 m; mean speeds 0.000 and 0.35 m/s.)
 #[test]
 fn casa_friction_slows_the_lava() {
     let a = std::fs::read_to_string(repo().join("pipelines/casa_basic.toml")).expect("read");

@@ -356,3 +356,117 @@ fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
     assert!(errors[0] < 0.02, "half Poiseuille over the crust off by {}", errors[0]);
     assert!(errors[1] > 2.0 * errors[0], "without solid_lava the crust is an unknown of the solve: {errors:?}");
 }
+
+/// The channel in two layers of different viscosity: lava at 1112.5 K below y = H/2 and at 1187.1 K above it,
+/// whose Seeton viscosities (the artistic preset) are about 400 and 100 Pa*s; no heat stage, so the layers
+/// keep them. Implicit viscosity at 1 ms steps (the steady state does not depend on the step), for two viscous
+/// times of the fluid layer.
+fn two_layer_channel() -> Pipeline {
+    let half = 0.5 * H;
+    let text = format!(
+        r#"
+[scene]
+domain_min_m = [-0.2, -0.1, -0.2]
+domain_max_m = [0.9, 0.2, 0.9]
+spacing_m = {SPACING}
+gravity_m_s2 = [{G}, 0.0, 0.0]
+end_time_s = {END_S}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = 1e-3 }}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.6, {half}, 0.6]
+temperature_k = 1112.4884
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, {half}, 0.0]
+max_m = [0.6, {H}, 0.6]
+temperature_k = 1187.1209
+
+[[block]]
+type = "boundary_plane"
+point_m = [0.3, 0.0, 0.3]
+normal = [0.0, 1.0, 0.0]
+size_m = 0.8
+
+[[block]]
+type = "boundary_plane"
+point_m = [0.3, {H}, 0.3]
+normal = [0.0, -1.0, 0.0]
+size_m = 0.8
+
+[[stage]]
+type = "neighbor_search"
+
+[[stage]]
+type = "boundary_volume"
+
+[[stage]]
+type = "viscosity_law"
+preset = "artistic"
+
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "viscosity"
+method = "implicit"
+tolerance_m_s = 1e-7
+
+[[stage]]
+type = "symplectic_euler"
+"#
+    );
+    let input = PipelineInput::Text { name: "two_layer.toml".into(), text };
+    volcano_run::build(&input, Some(2)).expect("build").0
+}
+
+/// Steady two-layer Poiseuille flow: mu1 below the interface y' = a, mu2 above, no slip at y' = 0 and H' (the
+/// first wall layers, as in `poiseuille`): the shear stress mu du/dy' = rho g (c - y') is continuous, and so is
+/// u at a, which fixes c = (mu1 (a^2 - H'^2) - mu2 a^2) / (2 (mu1 (a - H') - mu2 a)); u = g / nu_k (c y' - y'^2 / 2)
+/// below and g / nu2 ((H'^2 - y'^2) / 2 - c (H' - y')) above.
+fn two_layer_poiseuille(y: f64, mu1: f64, mu2: f64) -> f64 {
+    let (yp, hp) = (y + 0.5 * SPACING, H + SPACING);
+    let a = 0.5 * hp;
+    let c = (mu1 * (a * a - hp * hp) - mu2 * a * a) / (2.0 * (mu1 * (a - hp) - mu2 * a));
+    let rho = 1000.0;
+    if yp < a {
+        rho * G / mu1 * (c * yp - 0.5 * yp * yp)
+    } else {
+        rho * G / mu2 * (0.5 * (hp * hp - yp * yp) - c * (hp - yp))
+    }
+}
+
+/// Variable viscosity: a channel of two layers with a 4:1 viscosity jump at mid-height against the analytic
+/// two-layer profile (the stress continuous across the jump, the slow stiff layer under the fast one).
+/// Measured: 1.75 % of the peak velocity at worst, at the layers next to the jump, with the harmonic pair
+/// viscosity; 2.77 % with Morris's arithmetic mean (too stiff a coupling across the jump: the fast layer lags
+/// 3 % behind). The single-viscosity channel's own error is 1.13 % (the layers sliding past each other). Band:
+/// 2.2 %, which the arithmetic mean fails; the one-viscosity profile is 56 % off, so the jump is resolved.
+#[test]
+fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump() {
+    let mut p = two_layer_channel();
+    run_to_end(&mut p).expect("run");
+    let lava = p.store().phase(Phase::Lava);
+    let (x, mu) = (lava.vec3("position").expect("x"), lava.f32("viscosity").expect("mu"));
+    let layer_mu = |lower: bool| {
+        let v: Vec<f64> =
+            (0..x.len()).filter(|&i| (f64::from(x[i].y) < 0.5 * H) == lower).map(|i| f64::from(mu[i])).collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let (mu1, mu2) = (layer_mu(true), layer_mu(false));
+    let profile = |y: f64| two_layer_poiseuille(y, mu1, mu2);
+    let u_max = (0..=80).map(|k| profile(f64::from(k) * H / 80.0)).fold(0.0, f64::max);
+    let err = layer_deviation(&p, profile, u_max, "two-layer");
+    let single = layer_deviation(&p, |y| two_layer_poiseuille(y, mu1, mu1), u_max, "one viscosity");
+    eprintln!(
+        "two-layer channel: mu {mu1:.1} / {mu2:.1} Pa*s, max deviation {:.2} % of the peak velocity ({:.1} % from the one-viscosity profile)",
+        100.0 * err,
+        100.0 * single
+    );
+    assert!(err < 0.022, "two-layer profile off by {err}");
+    assert!(single > 0.3, "the layers differ: {single} from one viscosity");
+}
