@@ -178,3 +178,50 @@ fn snapshots_have_their_own_cadence_and_stride() {
     assert!(!counts.keys().any(|k| k.starts_with("/volcano/particles/")), "{counts:?}");
     assert_eq!(counts["/volcano/stats"], off.frames);
 }
+
+/// An evolving mountain (the small eruption's first 0.5 s): the log writes the mountain once in full and then
+/// only the rows whose temperature changed, and every frame's export is that frame's mountain: the last
+/// frame's boundary PLY has each particle's temperature of the end state, found by id, bit for bit.
+#[test]
+fn an_evolving_mountain_is_logged_as_its_changes_and_exports_whole() {
+    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
+        "end_time_s = 6.0",
+        "end_time_s = 0.5",
+        1,
+    );
+    let out = temp_dir("export-evolving");
+    let o = run_text("eruption_small.toml", &text, &out).expect("run");
+    let full = volcano_io::run_log::read_points(&o.log_path, "/volcano/particles/boundary").expect("full");
+    let changes =
+        volcano_io::run_log::read_points(&o.log_path, volcano_io::run_log::TOPIC_BOUNDARY_CHANGES).expect("changes");
+    let rock = o.pipeline.store().phase(Phase::Boundary);
+    let changed_rows: usize = changes.iter().map(|c| c.len()).sum();
+    eprintln!(
+        "evolving mountain: {} full snapshot(s) of {} particles, {} changes of {changed_rows} rows",
+        full.len(),
+        rock.len(),
+        changes.len()
+    );
+    assert_eq!(full.len(), 1, "one full snapshot of the mountain");
+    assert!(changes.len() >= 2 && changed_rows < rock.len(), "{} changes, {changed_rows} rows", changes.len());
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let last = frames.len() - 1;
+    export_frame(&o.log_path, last, Format::Ply, &out.join("ply")).expect("export");
+    let (props, n, data) = read_ply(&out.join("ply").join(format!("boundary_frame{last:04}.ply")));
+    assert_eq!(n, rock.len());
+    let stride: usize = props.iter().map(|(_, t)| if t == "uchar" { 1 } else { 4 }).sum();
+    let offset = |name: &str| {
+        let k = props.iter().position(|(p, _)| p == name).unwrap_or_else(|| panic!("no {name} in {props:?}"));
+        props[..k].iter().map(|(_, t)| if t == "uchar" { 1 } else { 4 }).sum::<usize>()
+    };
+    let at = |i: usize, o: usize| -> [u8; 4] { data[i * stride + o..i * stride + o + 4].try_into().expect("4") };
+    let by_id: std::collections::HashMap<u32, f32> = (0..n)
+        .map(|i| (u32::from_le_bytes(at(i, offset("id"))), f32::from_le_bytes(at(i, offset("temperature")))))
+        .collect();
+    let (ids, t) = (rock.ids(), rock.f32("temperature").expect("T"));
+    let warmed = (0..rock.len()).filter(|&i| t[i] > 300.0).count();
+    assert!(warmed > 50, "the rock warmed: {warmed} particles");
+    for i in 0..rock.len() {
+        assert_eq!(by_id[&ids[i]], t[i], "particle {} at the last frame", ids[i]);
+    }
+}

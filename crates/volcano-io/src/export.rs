@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 use thiserror::Error;
 
 use crate::run_log::{
-    FLOAT32, LogError, PointSnapshot, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32, read_json, read_points,
+    FLOAT32, LogError, PointSnapshot, TOPIC_BOUNDARY_CHANGES, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32, read_json,
+    read_points,
 };
 
 #[derive(Debug, Error)]
@@ -138,9 +139,14 @@ pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) ->
     for phase in ["lava", "boundary", "smoke"] {
         let snaps = read_points(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
         let at = |m: &PointSnapshot| if on_change { m.time_ns <= t_ns + 1 } else { m.time_ns.abs_diff(t_ns) <= 1 };
-        let Some(points) = snaps.into_iter().rev().find(at) else {
+        let Some(mut points) = snaps.into_iter().rev().find(at) else {
             continue;
         };
+        if phase == "boundary" && on_change {
+            let changes = read_points(log, TOPIC_BOUNDARY_CHANGES)?;
+            points = crate::run_log::with_changes(points, &changes, t_ns)
+                .map_err(|message| LogError::Format { path: log.into(), message })?;
+        }
         if points.is_empty() {
             continue;
         }

@@ -79,6 +79,11 @@ pub const TOPIC_STATS: &str = "/volcano/stats";
 pub const TOPIC_EVENTS: &str = "/volcano/events";
 pub const TOPIC_FRAMES: &str = "/volcano/frames";
 pub const TOPIC_PARTICLES: &str = "/volcano/particles/";
+/// The mountain's changed rows (an evolving mountain's temperatures): `foxglove.PointCloud` messages with the
+/// fields of `/volcano/particles/boundary`, each holding only the particles that changed since the mountain's
+/// previous message on either topic. Its state at a frame is its latest full snapshot with every later change
+/// up to the frame applied by id ([`boundary_at`]).
+pub const TOPIC_BOUNDARY_CHANGES: &str = "/volcano/particles/boundary/changes";
 
 const STEP_SCHEMA: &str = r#"{"title":"volcano.Step","type":"object","properties":{"step":{"type":"integer"},"time_s":{"type":"number"},"dt_s":{"type":"number"},"wall_s":{"type":"number"},"inserted":{"type":"integer"},"removed":{"type":"integer"},"stages":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"wall_s":{"type":"number"},"iterations":{"type":"integer"},"residual":{"type":"number"},"counters":{"type":"object","additionalProperties":{"type":"number"}}},"required":["name","wall_s"]}}},"required":["step","time_s","dt_s","stages"]}"#;
 const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"counts":{"type":"object","additionalProperties":{"type":"integer"}},"lava_states":{"type":"object","additionalProperties":{"type":"integer"}},"max_speed_m_s":{"type":"number"},"density_error_mean":{"type":"number"},"density_error_max":{"type":"number"},"temperature_min_k":{"type":"object","additionalProperties":{"type":"number"}},"temperature_max_k":{"type":"object","additionalProperties":{"type":"number"}},"kinetic_energy_j":{"type":"number"},"potential_energy_j":{"type":"number"},"extra":{"type":"object","additionalProperties":{"type":"number"}}},"required":["time_s","step","counts"]}"#;
@@ -100,9 +105,12 @@ pub struct RunLog {
     ch_events: u16,
     ch_frames: u16,
     points_schema: u16,
-    ch_points: BTreeMap<Phase, u16>,
+    ch_topics: BTreeMap<String, u16>,
     /// Per phase the hash of its last snapshot (phases are logged when they change).
     last_points: BTreeMap<Phase, u64>,
+    /// The mountain's last logged state (stride, field names, packed rows): a later state with the same particles
+    /// and fields is logged as the rows that changed (`TOPIC_BOUNDARY_CHANGES`).
+    last_boundary: Option<(usize, Vec<String>, Vec<u8>)>,
     /// Every `stride`-th particle is written.
     stride: usize,
     seq: u32,
@@ -177,8 +185,9 @@ impl RunLog {
             ch_events,
             ch_frames,
             points_schema,
-            ch_points: BTreeMap::new(),
+            ch_topics: BTreeMap::new(),
             last_points: BTreeMap::new(),
+            last_boundary: None,
             stride: meta.snapshots.stride.max(1),
             seq: 0,
         })
@@ -239,7 +248,8 @@ impl RunLog {
     ///
     /// A phase is written only when its packed particles (ids, positions, exported attributes) differ from its
     /// last snapshot in this log (compared by a 64-bit hash of the bytes): a static mountain is written once, at
-    /// the first frame. A phase that was never written and is empty is skipped; one that empties later gets an
+    /// the first frame. A mountain whose attributes change (an evolving mountain's temperatures) is written as
+    /// its changed rows on [`TOPIC_BOUNDARY_CHANGES`] while they are under half of it. A phase that was never written and is empty is skipped; one that empties later gets an
     /// empty snapshot, so the latest snapshot at or before a frame is always that frame's state.
     pub fn log_particles(&mut self, time_s: f64, store: &ParticleStore) -> Result<(), LogError> {
         for phase in Phase::ALL {
@@ -309,6 +319,27 @@ impl RunLog {
                 continue;
             }
             self.last_points.insert(phase, hash);
+            let mut topic = format!("{TOPIC_PARTICLES}{}", phase.name());
+            if phase == Phase::Boundary {
+                // The static mountain whose attributes change (an evolving mountain's temperatures): only its
+                // changed rows, when they are under half of it and the particles and fields are the same.
+                let names: Vec<String> = fields.iter().map(|f| f.name.clone()).collect();
+                let changed = match &self.last_boundary {
+                    Some((st, n, last)) if *st == stride && *n == names && last.len() == data.len() => {
+                        let rows = || data.chunks_exact(stride).zip(last.chunks_exact(stride));
+                        let same_points = rows().all(|(a, b)| a[..16] == b[..16]);
+                        let changed: Vec<u8> =
+                            rows().filter(|(a, b)| a != b).flat_map(|(a, _)| a.iter().copied()).collect();
+                        (same_points && 2 * changed.len() < data.len()).then_some(changed)
+                    }
+                    _ => None,
+                };
+                self.last_boundary = Some((stride, names, data.clone()));
+                if let Some(changed) = changed {
+                    data = changed;
+                    topic = TOPIC_BOUNDARY_CHANGES.to_string();
+                }
+            }
             let t = ns(time_s);
             let msg = PointCloud {
                 timestamp: Some(Timestamp::new(
@@ -326,10 +357,9 @@ impl RunLog {
             };
             let mut bytes = Vec::with_capacity(msg.encoded_len().unwrap_or(0));
             msg.encode(&mut bytes).map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
-            let ch = match self.ch_points.get(&phase) {
+            let ch = match self.ch_topics.get(&topic) {
                 Some(&c) => c,
                 None => {
-                    let topic = format!("{TOPIC_PARTICLES}{}", phase.name());
                     let schema = self.points_schema;
                     let path = self.path.clone();
                     let w = self
@@ -339,7 +369,7 @@ impl RunLog {
                     let c = w
                         .add_channel(schema, &topic, &PointCloud::get_message_encoding(), &BTreeMap::new())
                         .map_err(|source| LogError::Mcap { path: self.path.clone(), source })?;
-                    self.ch_points.insert(phase, c);
+                    self.ch_topics.insert(topic, c);
                     c
                 }
             };
@@ -553,6 +583,36 @@ pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogEr
         "json" => PointSnapshot::from_json(&m.data),
         other => Err(format!("message encoding {other:?}")),
     })
+}
+
+/// The mountain's state at `t_ns` (1 ns of slack) from `base`, its latest full snapshot at or before it, and
+/// its logged changes ([`TOPIC_BOUNDARY_CHANGES`], in log order): every change after `base` up to `t_ns`
+/// replaces the rows of its particles, found by id.
+pub fn with_changes(mut base: PointSnapshot, changes: &[PointSnapshot], t_ns: u64) -> Result<PointSnapshot, String> {
+    let later: Vec<&PointSnapshot> =
+        changes.iter().filter(|c| c.time_ns > base.time_ns && c.time_ns <= t_ns + 1).collect();
+    if later.is_empty() {
+        return Ok(base);
+    }
+    let stride = base.stride;
+    if stride < 16 {
+        return Err(format!("a snapshot of {stride} bytes a point has no id"));
+    }
+    let id = |row: &[u8]| u32::from_le_bytes([row[12], row[13], row[14], row[15]]);
+    let rows: std::collections::HashMap<u32, usize> =
+        base.data.chunks_exact(stride).enumerate().map(|(k, r)| (id(r), k)).collect();
+    for c in later {
+        if c.stride != stride || c.fields != base.fields {
+            return Err("a change of the mountain has other fields than its snapshot".into());
+        }
+        for row in c.data.chunks_exact(stride) {
+            let k = *rows
+                .get(&id(row))
+                .ok_or_else(|| format!("a change names particle {} not in the snapshot", id(row)))?;
+            base.data[k * stride..(k + 1) * stride].copy_from_slice(row);
+        }
+    }
+    Ok(base)
 }
 
 /// Why a log is not a finished one (summary, footer and end magic), if it is not: a run killed (SIGKILL, out of
