@@ -17,6 +17,23 @@ const NU: f64 = MU / 1000.0;
 /// Two viscous times H^2 / nu: the slowest mode of the start-up has decayed by exp(-2 pi^2) = 3e-9.
 const END_S: f64 = 2.0 * H * H / NU;
 
+/// The `[scene]` of the channel tests: the domain up to `max_x_m` along the flow, the body force G along x,
+/// fixed steps of `dt` up to `end_s`.
+fn scene(max_x_m: f64, end_s: f64, dt: f64) -> String {
+    format!(
+        r#"
+[scene]
+domain_min_m = [-0.2, -0.1, -0.2]
+domain_max_m = [{max_x_m}, 0.2, 0.9]
+spacing_m = {SPACING}
+gravity_m_s2 = [{G}, 0.0, 0.0]
+end_time_s = {end_s}
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = {dt} }}
+"#
+    )
+}
+
 /// A slab of lava 0.4 x H x 0.4 m between two plates (boundary layers below y = 0 and above y = H), driven
 /// along x by a body force; viscosity, gravity and integration only. A pure shear flow compresses nothing, so
 /// no pressure solver is needed and the particles stay in their layers.
@@ -60,16 +77,7 @@ size_m = 0.8
     let fluid_t = if solid_lid { "temperature_k = 1400.0" } else { "" };
     let integrate = if solid_lid { "skip_solid = true" } else { "" };
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.2, -0.1, -0.2]
-domain_max_m = [0.9, 0.2, 0.9]
-spacing_m = {SPACING}
-gravity_m_s2 = [{G}, 0.0, 0.0]
-end_time_s = {end_s}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = {dt} }}
-
+        r#"{scene}
 [[block]]
 type = "fluid_box"
 min_m = [0.0, 0.0, 0.0]
@@ -100,7 +108,8 @@ viscosity_pa_s = {MU}
 [[stage]]
 type = "symplectic_euler"
 {integrate}
-"#
+"#,
+        scene = scene(0.9, end_s, dt)
     );
     let input = PipelineInput::Text { name: "channel.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
@@ -271,16 +280,7 @@ fn auto_viscosity_is_explicit_within_the_limit_and_implicit_past_it() {
 fn film_over_crust(solid_lava: bool) -> Pipeline {
     let end_s = 8.0 * H * H / NU;
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.2, -0.1, -0.2]
-domain_max_m = [1.4, 0.2, 0.9]
-spacing_m = {SPACING}
-gravity_m_s2 = [{G}, 0.0, 0.0]
-end_time_s = {end_s}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = 4e-3 }}
-
+        r#"{scene}
 [[block]]
 type = "fluid_box"
 min_m = [0.0, 0.0, 0.0]
@@ -318,7 +318,8 @@ walls = false
 [[stage]]
 type = "symplectic_euler"
 skip_solid = true
-"#
+"#,
+        scene = scene(1.4, end_s, 4e-3)
     );
     let input = PipelineInput::Text { name: "film.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
@@ -364,16 +365,7 @@ fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
 fn two_layer_channel() -> Pipeline {
     let half = 0.5 * H;
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.2, -0.1, -0.2]
-domain_max_m = [0.9, 0.2, 0.9]
-spacing_m = {SPACING}
-gravity_m_s2 = [{G}, 0.0, 0.0]
-end_time_s = {END_S}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = 1e-3 }}
-
+        r#"{scene}
 [[block]]
 type = "fluid_box"
 min_m = [0.0, 0.0, 0.0]
@@ -418,7 +410,8 @@ tolerance_m_s = 1e-7
 
 [[stage]]
 type = "symplectic_euler"
-"#
+"#,
+        scene = scene(0.9, END_S, 1e-3)
     );
     let input = PipelineInput::Text { name: "two_layer.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
