@@ -207,6 +207,12 @@ impl ActiveRock {
         }
     }
 
+    /// The joined rock's lava neighbours in slot order, from the transposed lava-rock lists `around` of the
+    /// rock `touched` (ascending; every rock touching lava has joined).
+    fn lava_rows(&self, around: &NeighborList, touched: &[u32]) -> NeighborList {
+        around.select_rows(self.active.len(), |k| touched.binary_search(&self.active[k]).ok())
+    }
+
     /// Rock neighbours of `seeds` that have not joined, ascending and once each.
     fn at_rest_around(&self, seeds: impl Iterator<Item = usize>, slot: &[u32]) -> Vec<u32> {
         let mut v: Vec<u32> =
@@ -215,14 +221,6 @@ impl ActiveRock {
         v.dedup();
         v
     }
-}
-
-/// Boundary indices of the rock that touches lava, ascending and once each.
-fn touching(lb: &NeighborList) -> Vec<u32> {
-    let mut v: Vec<u32> = (0..lb.rows()).flat_map(|i| lb.of(i).iter().copied()).collect();
-    v.par_sort_unstable();
-    v.dedup();
-    v
 }
 
 /// How the lava's rock neighbours enter the operator.
@@ -238,7 +236,7 @@ enum RockU<'a> {
 /// The evolving rock's rows of the operator (see [`Conduction::rows_b`]).
 struct RockOperator<'a> {
     /// Each joined rock particle's lava neighbours (slot order) and their coefficients.
-    bl: NeighborList,
+    bl: &'a NeighborList,
     c_bl: PairData<f32>,
     /// Its rock neighbours (boundary indices) and their kept coefficients.
     bb: &'a NeighborList,
@@ -401,14 +399,14 @@ impl Heat {
 impl Heat {
     /// Brings the evolving mountain's joined rock up to this step (see the module doc): the cache from the
     /// `heat_slot` column when absent, at the first step the rock that a mountain of uneven temperature already
-    /// conducts through, then the rock touching lava and one layer at rest around every rock particle that
-    /// touches lava or differs from a rock neighbour by more than `tolerance_k`.
+    /// conducts through, then the rock touching lava (`touched`, ascending) and one layer at rest around every
+    /// rock particle that touches lava or differs from a rock neighbour by more than `tolerance_k`.
     fn join_rock(
         &mut self,
         first_step: bool,
         scene: &SceneConfig,
         boundary: &mut PhaseStore,
-        lb: &NeighborList,
+        touched: &[u32],
     ) -> Result<(), StageError> {
         let h = scene.support_m();
         let ([xc, tc, vc], [sc]) = boundary
@@ -422,7 +420,7 @@ impl Heat {
         with_kernel!(scene.kernel, K => {
             let w = DiffusionWeight::new(K::new(h), scene.spacing_m);
             let coef = |b: usize, c: usize| rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * kb;
-            self.join_rock_with(first_step, scene, bx, tb, slot, lb, &coef)
+            self.join_rock_with(first_step, scene, bx, tb, slot, touched, &coef)
         })
     }
 
@@ -435,7 +433,7 @@ impl Heat {
         bx: &[glam::Vec3A],
         tb: &[f32],
         slot: &mut [u32],
-        lb: &NeighborList,
+        touched: &[u32],
         coef: &(impl Fn(usize, usize) -> f32 + Sync),
     ) -> Result<(), StageError> {
         let (h, tol) = (scene.support_m(), self.tolerance_k);
@@ -469,8 +467,7 @@ impl Heat {
             self.rock = Some(rock);
         }
         let Some(rock) = self.rock.as_mut() else { return Ok(()) };
-        let touch = touching(lb);
-        let new: Vec<u32> = touch.iter().copied().filter(|&b| slot[b as usize] == 0).collect();
+        let new: Vec<u32> = touched.iter().copied().filter(|&b| slot[b as usize] == 0).collect();
         rock.join(&new, bx, slot, h, coef);
         // Seeds: rock touching lava, and joined rock that differs from a neighbour; around them, rock at rest
         // joins. Only joined rock with neighbours at rest can seed.
@@ -482,7 +479,7 @@ impl Heat {
                 open[k] > 0 && rock.rows.of(k).iter().any(|&c| (t - tb[c as usize]).abs() > tol)
             })
             .collect();
-        let touch_slots = touch.iter().map(|&b| slot[b as usize] as usize - 1).filter(|&k| open[k] > 0);
+        let touch_slots = touched.iter().map(|&b| slot[b as usize] as usize - 1).filter(|&k| open[k] > 0);
         let halo = rock.at_rest_around(touch_slots.chain(uneven), slot);
         rock.join(&halo, bx, slot, h, coef);
         Ok(())
@@ -492,9 +489,10 @@ impl Heat {
     /// its flux, its row sum for the stability limit and its new temperature (the cost of a density pass plus
     /// the pair coefficients); with an evolving mountain (`evolving`) the same pass does the joined rock's rows
     /// (its lava pairs, whose coefficients it computes as the lava's rows do, bit for bit, and its rock pairs
-    /// with their kept coefficients), both from the temperatures at the (sub)step's start. Over the limit: an
-    /// error, or with `auto` equal substeps within it (a pass each), or past `AUTO_MAX_SUBSTEPS` nothing written
-    /// and `None` (the implicit step follows).
+    /// with their kept coefficients), both from the temperatures at the (sub)step's start; `rock_lava` is the
+    /// joined rock's lava rows ([`ActiveRock::lava_rows`]). Over the limit: an error, or with `auto` equal
+    /// substeps within it (a pass each), or past `AUTO_MAX_SUBSTEPS` nothing written and `None` (the implicit
+    /// step follows).
     #[allow(clippy::too_many_arguments)]
     fn explicit_rows(
         &self,
@@ -503,7 +501,7 @@ impl Heat {
         lava: &mut volcano_core::PhaseStore,
         boundary: &mut volcano_core::PhaseStore,
         with_rock: bool,
-        evolving: bool,
+        rock_lava: Option<&NeighborList>,
         dt: f64,
     ) -> Result<Option<StageReport>, StageError> {
         let (rho0, n) = (scene.rest_density_kg_m3, lava.len());
@@ -511,15 +509,7 @@ impl Heat {
         let kb = self.mountain_conductivity_m2_s;
         let lb = if with_rock { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
         let ll = nb.require(Phase::Lava, Phase::Lava)?;
-        // The joined rock's lava rows (slot order).
-        let rock = match (evolving, lb, &self.rock) {
-            (true, Some(lb), Some(rock)) => {
-                let (tl, touched) = lb.transpose_active(boundary.len());
-                let bl = tl.select_rows(rock.active.len(), |k| touched.binary_search(&rock.active[k]).ok());
-                Some((rock, bl))
-            }
-            _ => None,
-        };
+        let rock = rock_lava.zip(self.rock.as_ref()).map(|(bl, r)| (r, bl));
         let mut t_now = lava.f32(attrs::TEMPERATURE.name)?.to_vec();
         let mut t_rock: Vec<f32> = match &rock {
             Some((r, _)) => {
@@ -856,12 +846,19 @@ impl Stage for Heat {
         let kb = self.mountain_conductivity_m2_s;
         let with_rock = self.uses_mountain() && !boundary.is_empty();
         let evolving = with_rock && self.mountain == MountainHeat::Evolving;
-        if evolving {
-            self.join_rock(ctx.step == 0, ctx.scene, boundary, nb.require(Phase::Lava, Phase::Boundary)?)?;
-        }
+        // The evolving rock: the rock touching lava joins, and the joined rock's lava rows (slot order) serve the
+        // explicit pass and the implicit operator alike.
+        let rock_lava = if evolving {
+            let (around, touched) = nb.require(Phase::Lava, Phase::Boundary)?.transpose_active(boundary.len());
+            self.join_rock(ctx.step == 0, ctx.scene, boundary, &touched)?;
+            self.rock.as_ref().map(|r| r.lava_rows(&around, &touched))
+        } else {
+            None
+        };
         // Auto tries the fused explicit pass first: it measures the step's limit as it goes.
         if self.method != Integration::Implicit
-            && let Some(report) = self.explicit_rows(ctx.scene, nb, lava, boundary, with_rock, evolving, dt)?
+            && let Some(report) =
+                self.explicit_rows(ctx.scene, nb, lava, boundary, with_rock, rock_lava.as_ref(), dt)?
         {
             return Ok(report);
         }
@@ -896,13 +893,12 @@ impl Stage for Heat {
                 };
                 c_lb.rebuild(lb, |i, b| c_ib(i, b as usize));
                 if evolving {
-                    let rock = this.rock.as_ref().ok_or_else(|| StageError::Failed("heat: no rock cache".into()))?;
+                    let no_cache = || StageError::Failed("heat: no rock cache".into());
+                    let rock = this.rock.as_ref().ok_or_else(no_cache)?;
+                    let bl = rock_lava.as_ref().ok_or_else(no_cache)?;
                     let slot = boundary.u32(HEAT_SLOT.name)?;
                     let (active, na) = (&rock.active, rock.active.len());
-                    // The rock's lava rows in slot order (every rock touching lava has joined).
-                    let (tl, touched) = lb.transpose_active(bx.len());
-                    let bl = tl.select_rows(na, |k| touched.binary_search(&active[k]).ok());
-                    let c_bl = PairData::build(&bl, |k, i| c_ib(i as usize, active[k] as usize));
+                    let c_bl = PairData::build(bl, |k, i| c_ib(i as usize, active[k] as usize));
                     mass.extend(active.iter().map(|&b| f64::from(rho0 * bv[b as usize])));
                     s.extend(std::iter::repeat_n(this.scale(kb), na));
                     let t_rock = active.iter().map(|&b| tb[b as usize]).collect();
