@@ -136,9 +136,10 @@ impl Stage for Collision {
         let r0 = ctx.scene.spacing_m;
         let dt = ctx.dt_s;
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
+        // The colliding phase (lava or smoke) beside the mountain.
         let [lava, boundary, smoke] = ctx.store.phases_mut();
-        let lava = if self.phase == Phase::Smoke { smoke } else { lava };
-        let n = lava.len();
+        let fluid = if self.phase == Phase::Smoke { smoke } else { lava };
+        let n = fluid.len();
         if n == 0 {
             return Ok(StageReport::default());
         }
@@ -148,10 +149,10 @@ impl Stage for Collision {
             (&[][..], &[][..])
         };
         let lb = if bx.is_empty() { None } else { Some(nb.require(self.phase, Phase::Boundary)?) };
-        let state = if self.solid_lava { Some(lava.u8(attrs::STATE.name)?.to_vec()) } else { None };
+        let state = if self.solid_lava { Some(fluid.u8(attrs::STATE.name)?.to_vec()) } else { None };
         let ll = if state.is_some() { Some(nb.require(Phase::Lava, Phase::Lava)?) } else { None };
-        let a = lava.vec3(attrs::ACCELERATION.name)?.to_vec();
-        let [xc, vc, nc, fc] = lava.columns_mut([
+        let a = fluid.vec3(attrs::ACCELERATION.name)?.to_vec();
+        let [xc, vc, nc, fc] = fluid.columns_mut([
             attrs::POSITION.name,
             attrs::VELOCITY.name,
             CONTACT_NORMAL.name,

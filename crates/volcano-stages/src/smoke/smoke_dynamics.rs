@@ -123,7 +123,6 @@ impl Stage for SmokeDynamics {
         let v = smoke.vec3(attrs::VELOCITY.name)?.to_vec();
         let m = smoke.f32(attrs::MASS.name)?.to_vec();
         let temp = smoke.f32(attrs::TEMPERATURE.name)?;
-        let lift: Vec<Vec3A> = temp.par_iter().map(|&t| lift_per_k * (t - t_air)).collect();
         let (rho, p, acc, omega_mean) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let rho: Vec<f32> = (0..n)
@@ -150,7 +149,7 @@ impl Stage for SmokeDynamics {
                 .into_par_iter()
                 .map(|i| {
                     let pi = p[i] / (rho[i] * rho[i]);
-                    let mut a = lift[i] - v[i] * drag;
+                    let mut a = lift_per_k * (temp[i] - t_air) - v[i] * drag;
                     let mut eta = Vec3A::ZERO;
                     for &j in ss.of(i) {
                         let j = j as usize;
