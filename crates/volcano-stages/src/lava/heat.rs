@@ -340,8 +340,10 @@ fn harmonic4(a: Vec4, b: Vec4) -> Vec4 {
     Vec4::select(a.cmpeq(b), a, h)
 }
 
-fn harmonic(a: f32, b: f32) -> f32 {
-    // Equal diffusivities (most pairs) need no division.
+/// The harmonic mean 2 a b / (a + b) of two pair properties (diffusivities here, viscosities in `viscosity`),
+/// exactly `a` when they are equal; 0 when both are 0.
+pub(crate) fn harmonic(a: f32, b: f32) -> f32 {
+    // Equal values (most pairs) need no division.
     if a == b {
         a
     } else if a + b > 0.0 {

@@ -4,12 +4,6 @@
 //!   m_i dv_i/dt = sum_j C_ij (v_j - v_i) + sum_b C_ib (v_b - v_i),
 //!   C_ij = m_i m_j mu_ij G_ij / rho0^2,   C_ib = m_i V_b mu_i G_ib / rho0,
 //!
-//! with the harmonic pair viscosity mu_ij = 2 mu_i mu_j / (mu_i + mu_j) (Morris et al. take the arithmetic
-//! mean): across a viscosity jump it keeps the shear stress continuous, as the heat stage's harmonic pair
-//! diffusivity keeps the heat flux. Measured on a channel of two layers with a 4:1 jump (`tests/viscosity.rs`):
-//! 1.75 % from the analytic two-layer profile, against 2.77 % with the arithmetic mean. Equal viscosities give
-//! the same coefficient bit for bit either way.
-//!
 //! with Brookshaw's weight G = -2 (x . grad W) / (|x|^2 + 0.01 h^2) divided by its lattice sum (the same as
 //! in `heat`: `kernel::DiffusionWeight`), so that for a constant mu it is nu times the SPH Laplacian, exact for
 //! a quadratic velocity inside the lattice (without the division the drag was 0.85 % short at every spacing).
@@ -18,6 +12,12 @@
 //! box and plane blocks the no-slip plane then lies at the first wall layer, half a spacing behind the wall's
 //! face: the kernel (support 2 spacings) couples only neighbouring layers, so the discrete problem is a
 //! three-point stencil with v = 0 on that layer. Volumes are the rest volumes m / rho0, as in `heat`.
+//!
+//! The pair viscosity is harmonic, mu_ij = 2 mu_i mu_j / (mu_i + mu_j) (Morris et al. take the arithmetic
+//! mean): across a viscosity jump it keeps the shear stress continuous, as the heat stage's harmonic pair
+//! diffusivity keeps the heat flux. Measured on a channel of two layers with a 4:1 jump (`tests/viscosity.rs`):
+//! 1.75 % from the analytic two-layer profile, against 2.77 % with the arithmetic mean. Equal viscosities give
+//! the same coefficient bit for bit either way.
 //!
 //! Time integration (`method`):
 //! * `explicit`: the force from the velocity the step starts with, accumulated into the acceleration. Stable
@@ -237,8 +237,8 @@ impl Stage for Viscosity {
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let coefficient = |i: usize, j: usize| {
                 let r = (x[i] - x[j]).length();
-                // The harmonic pair viscosity (equal viscosities: that one, bit for bit the arithmetic form).
-                let pair = if mu[i] == mu[j] { mu[i] } else { 2.0 * mu[i] * mu[j] / (mu[i] + mu[j]) };
+                // The harmonic pair viscosity, in the arithmetic form's factors (equal viscosities: bit for bit).
+                let pair = crate::lava::heat::harmonic(mu[i], mu[j]);
                 m[i] * m[j] * (2.0 * pair) * k.weight(r) / (2.0 * rho0 * rho0)
             };
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
