@@ -58,6 +58,20 @@ mountain_conductivity_m2_s = {K}
 /// `width_m` square in cross-section, static, without gravity, at a fixed `dt`.
 fn two_blocks(spacing: f64, dt: f64, end_s: f64, half_m: f64, width_m: f64) -> String {
     format!(
+        r#"{hot}
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [{half_m}, {width_m}, {width_m}]
+temperature_k = {T_COLD}
+"#,
+        hot = hot_block(spacing, dt, end_s, half_m, width_m),
+    )
+}
+
+/// The scene of a contact test and its hot block (-half_m < x < 0), the other side left to the caller.
+fn hot_block(spacing: f64, dt: f64, end_s: f64, half_m: f64, width_m: f64) -> String {
+    format!(
         r#"
 [scene]
 domain_min_m = [-0.3, -0.1, -0.1]
@@ -73,12 +87,6 @@ type = "fluid_box"
 min_m = [-{half_m}, 0.0, 0.0]
 max_m = [0.0, {width_m}, {width_m}]
 temperature_k = {T_HOT}
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, 0.0]
-max_m = [{half_m}, {width_m}, {width_m}]
-temperature_k = {T_COLD}
 "#,
         d = width_m + 0.1,
     )
@@ -503,22 +511,7 @@ fn lava_on_rock(spacing: f64, end_s: f64) -> Pipeline {
     let dt = 0.05 * spacing * spacing / K;
     let layers = (0.16 / spacing).round() as u32;
     let text = format!(
-        r#"
-[scene]
-domain_min_m = [-0.3, -0.1, -0.1]
-domain_max_m = [0.3, 0.4, 0.4]
-spacing_m = {spacing}
-gravity_m_s2 = [0.0, 0.0, 0.0]
-end_time_s = {end_s}
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = {dt} }}
-
-[[block]]
-type = "fluid_box"
-min_m = [-0.16, 0.0, 0.0]
-max_m = [0.0, 0.3, 0.3]
-temperature_k = {T_HOT}
-
+        r#"{hot}
 [[block]]
 type = "boundary_plane"
 point_m = [0.0, 0.15, 0.15]
@@ -539,7 +532,8 @@ method = "explicit"
 mountain = "evolving"
 conductivity_m2_s = {K}
 mountain_conductivity_m2_s = {K_ROCK}
-"#
+"#,
+        hot = hot_block(spacing, dt, end_s, 0.16, 0.3),
     );
     let input = PipelineInput::Text { name: "lava_on_rock.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
