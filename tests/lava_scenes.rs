@@ -69,8 +69,11 @@ fn slope_dynamic_viscosity_front_is_slower() {
 }
 
 /// Fig. 7: casa_basic is casa_friction without its friction stage. With friction the lava slows down soon after
-/// it lands and stops on the flank; without, it runs down to the plain. Both run to their end (3 s), the
-/// friction front still higher. (Measured at 1.5 s: fronts 1.72 and 2.72 m; mean speeds 0.000 and 0.35 m/s.)
+/// it lands and stops on the flank; without, it runs down to the foot of the hill (2.1 m out, where the hill is
+/// 0.08 m high) and crusts there. Both run to their end (3 s), the friction front still higher. Measured: at
+/// 1.5 s fronts 1.82 and 2.12 m, mean speeds 0.000 and 0.11 m/s; at 3 s the same fronts. (Before the rock's
+/// temperature held on its face, which cools the sheet through its first layer twice as fast: 1.72 and 2.72 m,
+/// the basic lava still running at 0.35 m/s.) Band: the friction front at least 0.2 m higher.
 #[test]
 fn casa_friction_slows_the_lava() {
     let a = std::fs::read_to_string(repo().join("pipelines/casa_basic.toml")).expect("read");
@@ -88,11 +91,11 @@ fn casa_friction_slows_the_lava() {
     let (lb, lf) = (at(&basic, 1.5), at(&friction, 1.5));
     let (eb, ef) = (basic.last().expect("frames"), friction.last().expect("frames"));
     eprintln!("CASA at 3 s: front basic {:.3} m, friction {:.3} m", stat(eb, "front_x_m"), stat(ef, "front_x_m"));
-    assert!(stat(ef, "front_x_m") < stat(eb, "front_x_m") - 0.5, "at 3 s the friction front is still higher");
     let (fb, ff) = (stat(lb, "front_x_m"), stat(lf, "front_x_m"));
     let (vb, vf) = (stat(lb, "mean_speed_m_s"), stat(lf, "mean_speed_m_s"));
     eprintln!("CASA at 1.5 s: front basic {fb:.3} m, friction {ff:.3} m; mean speed {vb:.3} vs {vf:.3} m/s");
-    assert!(ff < fb - 0.5, "friction keeps the lava higher on the flank: {ff} m against {fb} m");
+    assert!(stat(ef, "front_x_m") < stat(eb, "front_x_m") - 0.2, "at 3 s the friction front is still higher");
+    assert!(ff < fb - 0.2, "friction keeps the lava higher on the flank: {ff} m against {fb} m");
     assert!(vf < 0.2 * vb, "and slows it: {vf} m/s against {vb} m/s");
     // Nothing left the ground.
     for f in [lb, lf, eb, ef] {
@@ -161,10 +164,12 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
          coldest {coldest:.1} K",
         x.len()
     );
-    // Measured at 0.6 s: radius 0.98 m (0.42 at the start, what a falling block keeps), lowest 0.42 m (1.03 at
-    // the start; the hill is 0.36 m high at r = 1 m), at most 0.15 m above the rock (the block was 0.33 m above
-    // the summit), mean 1355 K and coldest 1184 K (1450 K at the start, the rock at 600 K).
-    assert!(radius > 0.8, "the lava spreads over the flanks: radius {radius} m");
+    // Measured at 0.6 s: radius 0.78 m (0.42 at the start, what a falling block keeps), lowest 0.58 m (1.03 at
+    // the start; the hill is 0.54 m high at r = 0.78 m), at most 0.15 m above the rock (the block was 0.33 m
+    // above the summit), mean 1298 K and coldest 926 K (1450 K at the start, the rock at 600 K). Before the
+    // rock's temperature held on its face (the sheet cooled half as fast through its first layer): radius
+    // 0.98 m, lowest 0.42 m, mean 1355 K, coldest 1184 K.
+    assert!(radius > 0.7, "the lava spreads over the flanks: radius {radius} m");
     assert!(lowest < 0.6, "the lava runs down: lowest {lowest} m");
     assert!(above < 0.25, "a sheet on the rock, no spray: {above} m above it");
     assert!(

@@ -114,10 +114,11 @@ fn erf_inverse(v: f64) -> f64 {
 
 /// With one diffusivity for both states the front is the T_solidify isotherm of the conduction solution of a
 /// half-space on a plate, T = T_p + (T_l - T_p) erf(y' / (2 sqrt(k t))), at y' = 2 eta sqrt(k t) with
-/// erf(eta) = (T_s - T_p) / (T_l - T_p); y' is measured from the first plate layer, half a spacing below the
-/// plate's face (heat's three-point stencil; see the viscosity stage on the same lattice property). Checked
-/// at 1, 2, 3 and 4 s within 3 % of the front's distance (the lattice factor is 0.85 % of k; the front moves
-/// 2 to 4 spacings). With a solid diffusivity half the liquid's, the problem is still self-similar (k depends
+/// erf(eta) = (T_s - T_p) / (T_l - T_p); y' is measured from the plate's face, y = 0, where the fixed plate's
+/// temperature holds (heat's face factor, `kernel::WallFace`). Measured: 0.3, 0.2, 0.2 and 1.5 % ahead of the
+/// solution at 1, 2, 3 and 4 s (at 4 s the layer's insulated top, 2.4 diffusion lengths up, starts to keep the
+/// heat in); band 2 % of the front's distance. With the plate's temperature on its first particle layer, half
+/// a spacing behind the face (heat before the face factor), the front lags by 12.4 % at this spacing. With a solid diffusivity half the liquid's, the problem is still self-similar (k depends
 /// on T alone), so the front still goes like sqrt(t): the fitted exponent is 0.5 within 0.03; and it is
 /// slower, since the crust conducts less.
 #[test]
@@ -130,7 +131,7 @@ fn solid_front_advances_like_sqrt_t() {
             p.step().expect("step");
             let t = p.time_s();
             if (t + 1e-9).fract() < 0.01 && t > 0.5 {
-                samples.push((t, front(&p) + 0.5 * SPACING));
+                samples.push((t, front(&p)));
             }
         }
         assert_eq!(samples.len(), 4, "samples at 1..4 s: {samples:?}");
@@ -138,7 +139,7 @@ fn solid_front_advances_like_sqrt_t() {
             for (t, yf) in &samples {
                 let want = 2.0 * eta * (K_LIQUID * t).sqrt();
                 eprintln!("front at {t:.1} s: {yf:.4} m, conduction solution {want:.4} m");
-                assert!((yf - want).abs() / want < 0.03, "front {yf} m vs {want} m at {t} s");
+                assert!((yf - want).abs() / want < 0.02, "front {yf} m vs {want} m at {t} s");
             }
         }
         let n = samples.len() as f64;

@@ -122,11 +122,10 @@ fn run_to_end(p: &mut Pipeline) -> Result<(), RunError> {
     Ok(())
 }
 
-/// Steady plane Poiseuille flow u(y) = g / (2 nu) y' (H' - y') with the no-slip planes at the first wall layers
-/// (y' = y + s/2, H' = H + s; see the viscosity stage's documentation).
+/// Steady plane Poiseuille flow u(y) = g / (2 nu) y (H - y) with the no-slip planes at the plates' faces,
+/// y = 0 and y = H (the walls' face correction; see the viscosity stage's documentation).
 fn poiseuille(y: f64) -> f64 {
-    let (yp, hp) = (y + 0.5 * SPACING, H + SPACING);
-    G / (2.0 * NU) * yp * (hp - yp)
+    G / (2.0 * NU) * y * (H - y)
 }
 
 /// Largest deviation of the layer-mean velocity from Poiseuille's, relative to the centre-line velocity, over
@@ -163,20 +162,22 @@ fn layer_deviation(p: &Pipeline, profile: impl Fn(f64) -> f64, u_ref: f64, name:
     worst
 }
 
-/// Explicit viscosity at half its limit reaches the Poiseuille profile: measured 1.13 % above it. It comes from
-/// the layers sliding past each other (by up to half a spacing here), which changes their registration and with
-/// it the kernel sums between neighbouring layers; enlarging the slab from 0.4 to 0.6 m changed it by 0.1 %, so
-/// the free ends are not the cause. Before the Laplacian's weight was normalised on the lattice
-/// (`kernel::DiffusionWeight`) the drag was short by the lattice sum of Brookshaw's weights (0.9915 of the
-/// continuum value) as well: 2.0 % above the profile (0.85 % with a 100 times smaller body force, so that the
-/// layers barely shift: the lattice factor alone). Band: 1.6 %, which the old operator failed.
+/// Explicit viscosity at half its limit reaches the Poiseuille profile with the no-slip planes on the plates'
+/// faces: measured 2.47 % above it. 1.56 % of it is the face condition's own truncation at 8 layers: the
+/// three-point stencil with the mirrored wall value (v_b = -v_1) solved exactly gives a centre line 1.56 % fast
+/// and falls as s^2 (0.39 % at 16 layers); the rest, about 0.9 %, is the layers sliding past each other (by up to
+/// half a spacing here), which changes their registration and with it the kernel sums between neighbouring
+/// layers (enlarging the slab from 0.4 to 0.6 m changed it by 0.1 %, so the free ends are not the cause).
+/// Band: 2.8 %. With the no-slip plane on the first wall layers, half a spacing behind the faces (the walls
+/// before the face correction), the centre line runs (9/8)^2 - 1 = 27 % fast; without the lattice normalisation
+/// of the Laplacian's weight (`kernel::DiffusionWeight`) the drag is 0.85 % short as well.
 #[test]
 fn plane_poiseuille_flow_explicit() {
     let mut p = channel(1.2e-4, END_S, "method = \"explicit\"");
     run_to_end(&mut p).expect("run");
     let err = profile_error(&p);
     eprintln!("Poiseuille, explicit: max deviation {:.2} % of the centre-line velocity", 100.0 * err);
-    assert!(err < 0.016, "explicit Poiseuille profile off by {err}");
+    assert!(err < 0.028, "explicit Poiseuille profile off by {err}");
 }
 
 /// The explicit viscosity's stability limit in the channel, from the stage's own report of one step.
@@ -213,16 +214,17 @@ fn explicit_viscosity_fails_where_implicit_carries_on() {
         iterations.iter().min().expect("steps"),
         iterations.iter().max().expect("steps")
     );
-    assert!(err < 0.016, "implicit Poiseuille profile off by {err}");
+    assert!(err < 0.028, "implicit Poiseuille profile off by {err}");
 }
 
 /// Solid lava is a no-slip wall at rest (`solid_lava` in the viscosity): with the channel's upper plate made
 /// of three layers of solid lava instead of boundary particles, the implicit solve reaches the same Poiseuille
-/// profile (the pair coefficient of a solid neighbour equals a lattice wall particle's, C_ij = m_i m_j (mu_i +
-/// mu_j) G / (2 rho0^2) = m_i V_b mu G / rho0 with V_b = m / rho0 and one viscosity). Band: 1.6 %, the boundary
-/// plates' band above. Without `solid_lava` the solid lid is an unknown of the solve: it is pulled along
-/// within every step (and only stopped by the integrator after it), so the fluid under it runs faster than
-/// Poiseuille's. Measured: 1.12 % with `solid_lava`, 49 % without (the test asks for over twice the first).
+/// profile with the lid's no-slip plane on its face, y = H (the pair coefficient of a solid neighbour, with the
+/// infinite-viscosity pair mean 2 mu_i, equals a lattice wall particle's with its face factor 2). Band: 2.8 %,
+/// the boundary plates' band above. Without `solid_lava` the solid lid is an unknown of the solve: it is pulled
+/// along within every step (and only stopped by the integrator after it), so the fluid under it runs faster
+/// than Poiseuille's. Measured: 2.45 % with `solid_lava` (the plates' figure), 82 % without (the test asks for
+/// over twice the first).
 #[test]
 fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
     let dt = 2e-3;
@@ -244,7 +246,7 @@ fn solid_lava_is_a_no_slip_wall_for_the_viscous_solve() {
         eprintln!("Poiseuille under a solid lid, solid_lava = {solid}: max deviation {:.2} %", 100.0 * err);
         errors.push(err);
     }
-    assert!(errors[0] < 0.016, "Poiseuille profile under a solid lid off by {}", errors[0]);
+    assert!(errors[0] < 0.028, "Poiseuille profile under a solid lid off by {}", errors[0]);
     assert!(errors[1] > 2.0 * errors[0], "without solid_lava the lid should drag the flow: {errors:?}");
 }
 
@@ -272,9 +274,10 @@ fn auto_viscosity_is_explicit_within_the_limit_and_implicit_past_it() {
 /// A film flowing over solid lava: 8 fluid layers (1400 K) on a bed of three layers of solid lava (500 K, made
 /// solid by `state_transition`, held still by the integrator), no wall particles at all and a free upper
 /// surface, driven along x by the body force. The steady profile is half Poiseuille's,
-/// u(y) = g / (2 nu) y' (2 H' - y'), with the crust as the wall: the no-slip plane at the first solid layer
-/// (y' = y + s/2, the convention of the boundary plates) and the stress-free plane at the film's face (H' = H + s/2:
-/// the top layer has no neighbours above, so no flux crosses the midpoint to the missing layer). Eight viscous
+/// u(y) = g / (2 nu) y (2 H - y), with the crust as the wall: the no-slip plane on the crust's face, y = 0
+/// (midway between the solid and the fluid layers, as on the boundary plates' faces) and the stress-free plane at
+/// the film's face, y = H (the top layer has no neighbours above, so no flux crosses the midpoint to the missing
+/// layer). Eight viscous
 /// times H^2 / nu in 4 ms steps (backward Euler's steady state does not depend on the step): the film's
 /// slowest start-up mode, pi^2 nu / (4 H'^2) = 34 / s, has then decayed by 0.88 a step to 1e-7.
 fn film_over_crust(solid_lava: bool) -> Pipeline {
@@ -328,18 +331,16 @@ skip_solid = true
 /// Half Poiseuille over the crust (see [`film_over_crust`]): the largest deviation of the central columns'
 /// layer means from it, relative to the surface velocity.
 fn film_error(p: &Pipeline) -> f64 {
-    let half = |y: f64| {
-        let (yp, hp) = (y + 0.5 * SPACING, H + 0.5 * SPACING);
-        G / (2.0 * NU) * yp * (2.0 * hp - yp)
-    };
+    let half = |y: f64| G / (2.0 * NU) * y * (2.0 * H - y);
     layer_deviation(p, half, half(H), "half Poiseuille")
 }
 
 /// Solid lava is the wall of a film flowing over it (issue 16's test of the crust in the viscous solve).
-/// Measured: 1.73 % above half Poiseuille at the surface (0.2 % at the bed; the layers sliding past each other,
-/// as in the channel, where the faster film slides further), 52 % with the crust an unknown of the solve
-/// (`solid_lava = false`: it is pulled along within each step and only stopped by the integrator; 30 % at 2 ms
-/// steps). Band: 2 %.
+/// Measured: 2.05 % above half Poiseuille at the surface (0.4 % at the bed; the face condition's truncation,
+/// which is a channel of 16 layers' 0.39 %, and the layers sliding past each other, as in the channel, where the
+/// faster film slides further), 71 % with the crust an unknown of the solve (`solid_lava = false`: it is pulled
+/// along within each step and only stopped by the integrator). Band: 2.4 %; with the no-slip plane on the first
+/// solid layer the surface would run (8.5/8)^2 - 1 = 13 % fast.
 #[test]
 fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
     let mut errors = Vec::new();
@@ -354,7 +355,7 @@ fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
         eprintln!("film over a solid bed, solid_lava = {solid}: max deviation {:.2} %", 100.0 * err);
         errors.push(err);
     }
-    assert!(errors[0] < 0.02, "half Poiseuille over the crust off by {}", errors[0]);
+    assert!(errors[0] < 0.024, "half Poiseuille over the crust off by {}", errors[0]);
     assert!(errors[1] > 2.0 * errors[0], "without solid_lava the crust is an unknown of the solve: {errors:?}");
 }
 
@@ -417,12 +418,12 @@ type = "symplectic_euler"
     volcano_run::build(&input, Some(2)).expect("build").0
 }
 
-/// Steady two-layer Poiseuille flow: mu1 below the interface y' = a, mu2 above, no slip at y' = 0 and H' (the
-/// first wall layers, as in `poiseuille`): the shear stress mu du/dy' = rho g (c - y') is continuous, and so is
-/// u at a, which fixes c = (mu1 (a^2 - H'^2) - mu2 a^2) / (2 (mu1 (a - H') - mu2 a)); u = g / nu_k (c y' - y'^2 / 2)
-/// below and g / nu2 ((H'^2 - y'^2) / 2 - c (H' - y')) above.
+/// Steady two-layer Poiseuille flow: mu1 below the interface y = a, mu2 above, no slip at y = 0 and H (the
+/// plates' faces, as in `poiseuille`): the shear stress mu du/dy = rho g (c - y) is continuous, and so is
+/// u at a, which fixes c = (mu1 (a^2 - H^2) - mu2 a^2) / (2 (mu1 (a - H) - mu2 a)); u = g / nu_k (c y - y^2 / 2)
+/// below and g / nu2 ((H^2 - y^2) / 2 - c (H - y)) above.
 fn two_layer_poiseuille(y: f64, mu1: f64, mu2: f64) -> f64 {
-    let (yp, hp) = (y + 0.5 * SPACING, H + SPACING);
+    let (yp, hp) = (y, H);
     let a = 0.5 * hp;
     let c = (mu1 * (a * a - hp * hp) - mu2 * a * a) / (2.0 * (mu1 * (a - hp) - mu2 * a));
     let rho = 1000.0;
@@ -435,10 +436,14 @@ fn two_layer_poiseuille(y: f64, mu1: f64, mu2: f64) -> f64 {
 
 /// Variable viscosity: a channel of two layers with a 4:1 viscosity jump at mid-height against the analytic
 /// two-layer profile (the stress continuous across the jump, the slow stiff layer under the fast one).
-/// Measured: 1.75 % of the peak velocity at worst, at the layers next to the jump, with the harmonic pair
-/// viscosity; 2.77 % with Morris's arithmetic mean (too stiff a coupling across the jump: the fast layer lags
-/// 3 % behind). The single-viscosity channel's own error is 1.13 % (the layers sliding past each other). Band:
-/// 2.2 %, which the arithmetic mean fails; the one-viscosity profile is 56 % off, so the jump is resolved.
+/// Measured: 3.55 % of the peak velocity at worst: the fast upper layer runs 3.4-3.6 % above the profile all
+/// through (at its plate the curvature g / nu2 is four times the lower layer's, and with it the face
+/// condition's truncation: the ideal stencil's first node is 6.7 % fast for one viscosity at 8 layers), the
+/// slow lower layer within 1 %. Band: 4 %;
+/// the one-viscosity profile is 58 % off, so the jump is resolved. At this resolution the test does not
+/// separate the pair means: Morris's arithmetic mean gives 2.58 % here, its too stiff coupling across the jump
+/// (the fast layer lags) cancelling part of the walls' error; measured from the first wall layers, where the
+/// walls' condition is exact for a quadratic, the harmonic mean was 1.75 % and the arithmetic 2.77 %.
 #[test]
 fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump() {
     let mut p = two_layer_channel();
@@ -460,6 +465,6 @@ fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump()
         100.0 * err,
         100.0 * single
     );
-    assert!(err < 0.022, "two-layer profile off by {err}");
+    assert!(err < 0.04, "two-layer profile off by {err}");
     assert!(single > 0.3, "the layers differ: {single} from one viscosity");
 }

@@ -127,11 +127,18 @@ pub struct TestErfWalls {
 #[typetag::serde(name = "test_erf_walls")]
 impl Stage for TestErfWalls {
     fn accesses(&self) -> Vec<Access> {
-        vec![Access::read(Phase::Boundary, attrs::POSITION), Access::write(Phase::Boundary, attrs::TEMPERATURE)]
+        vec![
+            Access::read(Phase::Boundary, attrs::POSITION),
+            Access::write(Phase::Boundary, attrs::TEMPERATURE),
+            Access::write(Phase::Boundary, attrs::FACE_DEPTH),
+        ]
     }
+    /// The walls continue the medium: each carries the exact temperature at its own position, so the face
+    /// where a fixed wall's temperature holds passes through it (depth 0).
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
         let t = ctx.time_s;
         let b = ctx.store.phase_mut(Phase::Boundary);
+        b.f32_mut(attrs::FACE_DEPTH.name)?.fill(0.0);
         let x: Vec<f64> = b.vec3("position")?.iter().map(|v| f64::from(v.x)).collect();
         for (tb, x) in b.f32_mut("temperature")?.iter_mut().zip(x) {
             *tb = contact_solution(x, t, self.hot_k, self.cold_k, self.diffusivity_m2_s) as f32;

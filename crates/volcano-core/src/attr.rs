@@ -89,6 +89,11 @@ pub mod attrs {
     pub const STATE: AttrDef = AttrDef::state("state", AttrKind::U8, "1", "lava state: 0 fluid, 1 solid");
     pub const NORMAL: AttrDef = AttrDef::state("normal", AttrKind::Vec3, "1", "outward unit surface normal n");
     pub const VOLUME: AttrDef = AttrDef::state("volume", AttrKind::F32, "m^3", "boundary volume psi (Akinci 2012)");
+    /// How far a boundary particle lies behind its wall's face, along its normal (the blocks set it; see
+    /// [`crate::kernel::WallFace`]).
+    pub const FACE_DEPTH: AttrDef =
+        AttrDef::state("face_depth", AttrKind::F32, "m", "distance behind the wall face along the normal")
+            .exported(false);
     pub const LIFETIME: AttrDef = AttrDef::state("lifetime", AttrKind::F32, "s", "time since the particle was emitted");
 
     /// Lava state values stored in [`STATE`].

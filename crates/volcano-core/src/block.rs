@@ -182,19 +182,26 @@ pub fn orthonormal_basis(n: Vec3A) -> (Vec3A, Vec3A) {
     (e1, n.cross(e1))
 }
 
-/// Appends boundary particles with normals (and optionally a temperature) to the store.
+/// A boundary particle: position, normal (towards the fluid) and depth behind the wall's face along it, m.
+type WallPoint = (Vec3A, Vec3A, f32);
+
+/// Appends boundary particles with normals and face depths (and optionally a temperature) to the store.
 fn push_boundary(
     store: &mut ParticleStore,
-    points: &[(Vec3A, Vec3A)],
+    points: &[WallPoint],
     temperature_k: Option<f32>,
 ) -> Result<std::ops::Range<usize>, StoreError> {
     let b = store.phase_mut(Phase::Boundary);
     let range = b.push_default(points.len());
     let [x, n] = b.columns_mut([attrs::POSITION.name, attrs::NORMAL.name])?;
     let (x, n) = (x.as_vec3_mut().expect("vec3"), n.as_vec3_mut().expect("vec3"));
-    for (k, (p, nn)) in points.iter().enumerate() {
+    for (k, (p, nn, _)) in points.iter().enumerate() {
         x[range.start + k] = *p;
         n[range.start + k] = *nn;
+    }
+    let d = b.f32_mut(attrs::FACE_DEPTH.name)?;
+    for (k, (.., depth)) in points.iter().enumerate() {
+        d[range.start + k] = *depth;
     }
     if let Some(t) = temperature_k {
         b.f32_mut(attrs::TEMPERATURE.name)?[range.clone()].fill(t);
@@ -203,7 +210,7 @@ fn push_boundary(
 }
 
 fn boundary_attrs(temperature_k: Option<f32>) -> (Phase, Vec<AttrDef>) {
-    let mut v = vec![attrs::POSITION, attrs::NORMAL];
+    let mut v = vec![attrs::POSITION, attrs::NORMAL, attrs::FACE_DEPTH];
     if temperature_k.is_some() {
         v.push(attrs::TEMPERATURE);
     }
@@ -211,7 +218,8 @@ fn boundary_attrs(temperature_k: Option<f32>) -> (Phase, Vec<AttrDef>) {
 }
 
 /// A closed (or open-top) tank: boundary particles in `layers` shells outside the interior box `min_m..max_m`,
-/// normals pointing into the tank (towards the fluid).
+/// normals pointing into the tank (towards the fluid); the interior's faces are the walls' faces (`face_depth`:
+/// a particle's distance to the interior).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoundaryBox {
@@ -263,16 +271,23 @@ impl Block for BoundaryBox {
                         continue;
                     }
                     let p = min + (Vec3A::new(i as f32, j as f32, k as f32) + 0.5) * s;
-                    // Normal: towards the interior, summed over the faces this cell lies beyond.
-                    let mut nrm = Vec3A::ZERO;
+                    // Normal: towards the interior, summed over the faces this cell lies beyond; depth: the
+                    // distance to the interior (to the face behind which it lies, (layer + 1/2) spacings; to
+                    // the edge or corner beyond two or three faces).
+                    let (mut nrm, mut depth2) = (Vec3A::ZERO, 0.0f32);
                     for a in 0..3 {
-                        if c[a] < 0 {
+                        let beyond = if c[a] < 0 {
                             nrm[a] += 1.0;
+                            (-c[a]) as f32 - 0.5
                         } else if c[a] >= n[a] {
                             nrm[a] -= 1.0;
-                        }
+                            (c[a] - n[a]) as f32 + 0.5
+                        } else {
+                            0.0
+                        };
+                        depth2 += beyond * beyond;
                     }
-                    pts.push((p, nrm.normalize_or_zero()));
+                    pts.push((p, nrm.normalize_or_zero(), depth2.sqrt() * s));
                 }
             }
         }
@@ -287,7 +302,7 @@ impl Block for BoundaryBox {
 }
 
 /// A square patch of a plane sampled with boundary particles, `layers` deep behind the plane, normal pointing
-/// to the fluid side.
+/// to the fluid side; the plane is the wall's face (`face_depth`: (layer + 1/2) spacings).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoundaryPlane {
@@ -341,7 +356,7 @@ impl Block for BoundaryPlane {
                 for j in 0..m {
                     let p = origin + e1 * ((i as f32 + 0.5) * s) + e2 * ((j as f32 + 0.5) * s)
                         - n * ((layer as f32 + 0.5) * s);
-                    pts.push((p, n));
+                    pts.push((p, n, (layer as f32 + 0.5) * s));
                 }
             }
         }
@@ -462,7 +477,9 @@ impl Height {
 /// a shell below the surface, `layers` spacings thick along the surface normal (so `layers / cos(slope)`
 /// vertically: enough for the kernel support and the heat exchange, no solid volume), with the analytic
 /// surface normal (pointing up, out of the ground) and an optional temperature. The points lie on the fluid
-/// blocks' lattice, so the `lattice` boundary volume (spacing^3) applies.
+/// blocks' lattice, so the `lattice` boundary volume (spacing^3) applies. The wall's face (`face_depth`) is the
+/// sampled surface, half a spacing above each column's top point along the normal, where the collision holds
+/// the fluid; it lies within half a spacing of the height.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BoundaryHeightfield {
@@ -510,8 +527,10 @@ impl Block for BoundaryHeightfield {
                 // Lattice heights y_j = (j + 0.5) s in (h - thick, h].
                 let top = (h / s - 0.5).floor() as i64;
                 let bottom = ((h - thick) / s - 0.5).floor() as i64 + 1;
+                // The face is where the collision holds the fluid: half a spacing above the column's top
+                // point along the normal (within half a spacing of the height h).
                 for j in bottom..=top {
-                    pts.push((Vec3A::new(x, (j as f32 + 0.5) * s, z), n));
+                    pts.push((Vec3A::new(x, (j as f32 + 0.5) * s, z), n, (0.5 + (top - j) as f32 * n.y) * s));
                 }
             }
         }
@@ -593,12 +612,69 @@ mod tests {
         let normal = Vec3A::new(0.5, 1.0, 0.0).normalize();
         let columns = 50 * 20;
         assert!(x.len() >= columns * 3 && x.len() <= columns * 4, "{} points for {columns} columns", x.len());
-        for (p, nn) in x.iter().zip(n) {
+        let face = b.f32(attrs::FACE_DEPTH.name).expect("face depth");
+        for ((p, nn), d) in x.iter().zip(n).zip(face) {
             let (h, _) = block.height.eval(p.x, p.z);
             let depth = (h - p.y) * normal.y;
             assert!((-1e-5..3.0 * 0.02 + 1e-5).contains(&depth), "point {p:?} at normal depth {depth}");
             assert!((*nn - normal).length() < 1e-6, "normal {nn:?}");
+            // The sampled face: half a spacing above the column's top point, within half a spacing of h
+            // vertically (here along the normal: n_y times that).
+            let top = (h / 0.02 - 0.5).floor() * 0.02 + 0.01;
+            assert!((d - (0.01 + (top - p.y) * normal.y)).abs() < 1e-6, "face depth {d} at {p:?}");
+            assert!((d - depth).abs() <= 0.01 * normal.y + 1e-6, "face {d} m vs the height's {depth} m");
         }
         assert!(b.f32("temperature").expect("T").iter().all(|&t| t == 500.0));
+    }
+
+    fn generated(block: &dyn Block, spacing: f32) -> ParticleStore {
+        let scene: SceneConfig = toml::from_str(&format!(
+            "domain_min_m = [-1.0, -1.0, -1.0]\ndomain_max_m = [2.0, 2.0, 2.0]\nspacing_m = {spacing}\n\
+             end_time_s = 1.0\noutput_every_s = 1.0\ntime_step = {{ policy = \"fixed\", dt_s = 0.001 }}"
+        ))
+        .expect("scene");
+        let mut store = ParticleStore::new();
+        let (phase, defs) = block.initialises();
+        for d in &defs {
+            store.phase_mut(phase).ensure(d).expect("column");
+        }
+        block.generate(&scene, &mut store).expect("generate");
+        store
+    }
+
+    /// The walls' faces: a plane's layers lie (k + 1/2) spacings behind it; a box's wall particles at their
+    /// distance from the interior (their layer's (k + 1/2) spacings beyond one face; at an edge, the diagonal
+    /// distance to it); and a fluid particle of the first layer in front of a wall gets the face factor 2 from
+    /// the first wall layer (`WallFace`).
+    #[test]
+    fn walls_know_where_their_faces_are() {
+        let s = 0.1f32;
+        let plane = BoundaryPlane {
+            point_m: [0.0, 0.0, 0.0],
+            normal: [0.0, 2.0, 0.0],
+            size_m: 0.4,
+            layers: 3,
+            temperature_k: None,
+        };
+        let store = generated(&plane, s);
+        let b = store.phase(Phase::Boundary);
+        let (x, d) = (b.vec3("position").expect("x"), b.f32(attrs::FACE_DEPTH.name).expect("depth"));
+        for (p, d) in x.iter().zip(d) {
+            assert!((d + p.y).abs() < 1e-6, "plane particle at y = {} with face depth {d}", p.y);
+        }
+        let face = crate::kernel::WallFace::new(s);
+        let beta = face.factor(Vec3A::new(0.05, 0.05, 0.05), x[0], Vec3A::Y, d[0]);
+        assert!((beta - 2.0).abs() < 1e-5, "first layers' face factor {beta}");
+
+        let tank = BoundaryBox { min_m: [0.0; 3], max_m: [0.4; 3], layers: 2, open_top: false, temperature_k: None };
+        let store = generated(&tank, s);
+        let b = store.phase(Phase::Boundary);
+        let (x, d) = (b.vec3("position").expect("x"), b.f32(attrs::FACE_DEPTH.name).expect("depth"));
+        for (p, d) in x.iter().zip(d) {
+            let beyond = Vec3A::from_array([0, 1, 2].map(|a| (-p[a]).max(p[a] - 0.4).max(0.0)));
+            assert!((d - beyond.length()).abs() < 1e-5, "box particle {p:?} with face depth {d}");
+        }
+        assert!(d.iter().any(|&d| (d - 0.05).abs() < 1e-6) && d.iter().any(|&d| (d - 0.15).abs() < 1e-6));
+        assert!(d.iter().any(|&d| (d - 0.05 * 2f32.sqrt()).abs() < 1e-6), "an edge particle");
     }
 }

@@ -191,6 +191,35 @@ impl<K: Kernel> DiffusionWeight<K> {
     }
 }
 
+/// Where a wall's boundary condition holds: on its face, not on its first particle layer (Morris et al. 1997's
+/// no-slip walls, used for the viscous walls and the fixed-temperature mountain alike). A wall particle b lies
+/// `depth_b` behind the face along its normal n_b (`attrs::FACE_DEPTH`); a fluid particle a lies
+/// d_a = (x_a - x_b) . n_b - depth_b in front of it. Extrapolating linearly from a through the wall value u_w on
+/// the face gives b the value u_b = u_w + (u_w - u_a) depth_b / d_a, so the pair's exchange C (u_b - u_a) is
+/// beta C (u_w - u_a) with beta = 1 + depth_b / d_a: the wall's value enters at the face. On a lattice wall (the
+/// face half a spacing in front of its first layer, the fluid's first layer half a spacing behind it) beta = 2
+/// for every pair that couples the two layers; without it (beta = 1) the condition sits on the first wall layer,
+/// half a spacing behind the face. d_a is taken as at least half a spacing, the distance at which the collision
+/// holds fluid particles (a closer one is in contact), so beta <= 1 + 2 depth_b / spacing. A depth of 0 puts the
+/// face through the particle (beta = 1).
+#[derive(Debug, Clone, Copy)]
+pub struct WallFace {
+    min_front_m: f32,
+}
+
+impl WallFace {
+    pub fn new(spacing_m: f32) -> Self {
+        Self { min_front_m: 0.5 * spacing_m }
+    }
+
+    /// beta of the pair (fluid particle at `x`, wall particle at `xb` with normal `nb` and depth `depth_b`).
+    #[inline]
+    pub fn factor(&self, x: Vec3A, xb: Vec3A, nb: Vec3A, depth_b: f32) -> f32 {
+        let front = (x - xb).dot(nb) - depth_b;
+        1.0 + depth_b / front.max(self.min_front_m)
+    }
+}
+
 /// lambda of [`DiffusionWeight`]: (1/2) sum_j V G(|x_j|) x_j^2 over the lattice neighbourhood of `spacing_m`
 /// (in f64); 0 when the spacing is not positive or the support holds more than 32 spacings.
 pub fn lattice_laplacian<K: Kernel>(kernel: &K, spacing_m: f32) -> f64 {

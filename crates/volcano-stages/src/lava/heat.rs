@@ -41,9 +41,12 @@
 //!   step is within the limit the result is bit for bit `explicit`'s. Reports `explicit_substeps` and
 //!   `implicit` (1 when the step solved the system).
 //!
-//! The mountain (`mountain`): `fixed` temperature (it heats or cools the lava and never changes), `evolving`
-//! (its temperature is updated too, with mountain-mountain conduction through the rock: Algorithm 2 updates lava
-//! and mountain alike), or `insulated` (no exchange).
+//! The mountain (`mountain`): `fixed` temperature (it heats or cools the lava and never changes; the temperature
+//! holds on the wall's face, not on its first particle layer half a spacing behind it: each lava-rock pair's
+//! coefficient carries the face factor beta = 1 + d_b / d_i of `kernel::WallFace`, as the viscous walls do),
+//! `evolving` (its temperature is updated too, with mountain-mountain conduction through the rock: Algorithm 2
+//! updates lava and mountain alike; the lava-rock contact lies midway between the two, on the face, by itself),
+//! or `insulated` (no exchange).
 //!
 //! Cost by what moves, for the evolving mountain: only the rock that heat has reached is an unknown. A rock
 //! particle joins the conduction (and never leaves) when it touches lava, or when it neighbours a rock particle
@@ -56,13 +59,13 @@
 //!
 //! Accesses: reads `lava.position`, `lava.mass`, `lava.conductivity` (unless `conductivity_m2_s` is set),
 //! `boundary.position` and `boundary.volume` (unless insulated), the resource `neighbors`; writes
-//! `lava.temperature`; reads `boundary.temperature` (fixed) or reads and writes it and `boundary.heat_slot`
+//! `lava.temperature`; reads `boundary.temperature`, `boundary.normal` and `boundary.face_depth` (fixed) or reads and writes it and `boundary.heat_slot`
 //! (evolving).
 
 use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{DiffusionWeight, Kernel};
+use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
@@ -534,10 +537,11 @@ impl Heat {
                 (&[][..], &[][..], &[][..])
             };
             let slot = if rock.is_some() { boundary.u32(HEAT_SLOT.name)? } else { &[][..] };
+            let face = Face::of(self, boundary, scene)?;
             // One pass: each particle's flux from temperatures `t` (lava), `tb` (the mountain by boundary index)
             // and `tr` (the joined rock, slot order), the largest rate and the first bad k.
             let pass = |t: &[f32], tb: &[f32], tr: &[f32], flux: &mut [f32], rflux: &mut [f32]| {
-                let cols = LavaRows { x, m, t, ll, rock: lb.map(|lb| (bx, bv, tb, lb)), rho0, kb };
+                let cols = LavaRows { x, m, t, ll, rock: lb.map(|lb| (bx, bv, tb, lb)), face, rho0, kb };
                 let rows = rock.as_ref().map(|(r, bl)| RockRows { r, bl, slot, tr });
                 // Dispatch once on the kernel, the form and whether k is one value, so the pair loop inlines it
                 // all.
@@ -629,6 +633,35 @@ struct RockRows<'a> {
 /// A fixed mountain's positions, volumes, temperatures and the lava-mountain lists.
 type Rock<'a> = (&'a [glam::Vec3A], &'a [f32], &'a [f32], &'a NeighborList);
 
+/// The fixed mountain's temperature on its face ([`WallFace`]): the rock's normals and face depths.
+#[derive(Clone, Copy)]
+struct Face<'a> {
+    normal: &'a [glam::Vec3A],
+    depth: &'a [f32],
+    wall: WallFace,
+}
+
+impl<'a> Face<'a> {
+    /// With a fixed mountain (the evolving rock conducts: its contact with the lava lies midway between them,
+    /// on the face, by itself).
+    fn of(heat: &Heat, boundary: &'a PhaseStore, scene: &SceneConfig) -> Result<Option<Self>, StageError> {
+        if heat.mountain != MountainHeat::Fixed || boundary.is_empty() {
+            return Ok(None);
+        }
+        Ok(Some(Face {
+            normal: boundary.vec3(attrs::NORMAL.name)?,
+            depth: boundary.f32(attrs::FACE_DEPTH.name)?,
+            wall: WallFace::new(scene.spacing_m),
+        }))
+    }
+
+    /// beta of the pair (lava particle at `x`, rock particle b at `xb`).
+    #[inline]
+    fn factor(face: Option<Self>, x: glam::Vec3A, xb: glam::Vec3A, b: usize) -> f32 {
+        face.map_or(1.0, |f| f.wall.factor(x, xb, f.normal[b], f.depth[b]))
+    }
+}
+
 /// The columns the explicit lava-row pass reads.
 struct LavaRows<'a> {
     x: &'a [glam::Vec3A],
@@ -636,6 +669,7 @@ struct LavaRows<'a> {
     t: &'a [f32],
     ll: &'a NeighborList,
     rock: Option<Rock<'a>>,
+    face: Option<Face<'a>>,
     rho0: f32,
     kb: f32,
 }
@@ -658,7 +692,7 @@ impl LavaRows<'_> {
         rock_rows: Option<RockRows<'_>>,
         rock_out: &mut [f32],
     ) -> (f64, Option<(usize, f32)>) {
-        let LavaRows { x, m, t, ll, rock, rho0, kb } = *self;
+        let LavaRows { x, m, t, ll, rock, face, rho0, kb } = *self;
         let (ub_scale, inv_rho0) = (scale(kb), 1.0 / rho0);
         // A neighbour in two loads: (x, y, z, u = s T) in 16 bytes, so that one SIMD subtraction gives both the
         // offset and u_j - u_i, and (m, k) in 8.
@@ -701,7 +735,7 @@ impl LavaRows<'_> {
                     let pk = pair_k(ki, kb);
                     for &b in lb.of(i) {
                         let b = b as usize;
-                        let c = mi * bv[b] * w.weight((xi - bx[b]).length()) * pk;
+                        let c = mi * bv[b] * w.weight((xi - bx[b]).length()) * pk * Face::factor(face, xi, bx[b], b);
                         flux += c * (ub_scale * tb[b] - ui);
                         sum += c;
                     }
@@ -786,6 +820,8 @@ impl Stage for Heat {
                 v.push(Access::write(Phase::Boundary, HEAT_SLOT));
             } else {
                 v.push(Access::read(Phase::Boundary, attrs::TEMPERATURE));
+                v.push(Access::read(Phase::Boundary, attrs::NORMAL));
+                v.push(Access::read(Phase::Boundary, attrs::FACE_DEPTH));
             }
         }
         v
@@ -890,8 +926,11 @@ impl Stage for Heat {
                 let bv = boundary.f32(attrs::VOLUME.name)?;
                 let tb = boundary.f32(attrs::TEMPERATURE.name)?;
                 let lb = nb.require(Phase::Lava, Phase::Boundary)?;
+                let face = Face::of(this, boundary, ctx.scene)?;
                 let c_ib = |i: usize, b: usize| {
-                    m[i] * bv[b] * w.weight((x[i] - bx[b]).length()) * this.pair_k(k_lava[i], kb)
+                    m[i] * bv[b] * w.weight((x[i] - bx[b]).length())
+                        * this.pair_k(k_lava[i], kb)
+                        * Face::factor(face, x[i], bx[b], b)
                 };
                 c_lb.rebuild(lb, |i, b| c_ib(i, b as usize));
                 if evolving {

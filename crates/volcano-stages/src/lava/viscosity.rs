@@ -8,10 +8,13 @@
 //! in `heat`: `kernel::DiffusionWeight`), so that for a constant mu it is nu times the SPH Laplacian, exact for
 //! a quadratic velocity inside the lattice (without the division the drag was 0.85 % short at every spacing).
 //! The coefficients are symmetric, so the viscous forces conserve momentum between lava particles. Walls are
-//! no-slip: boundary particles at rest (v_b = 0) with the fluid particle's own viscosity. On the lattice of the
-//! box and plane blocks the no-slip plane then lies at the first wall layer, half a spacing behind the wall's
-//! face: the kernel (support 2 spacings) couples only neighbouring layers, so the discrete problem is a
-//! three-point stencil with v = 0 on that layer. Volumes are the rest volumes m / rho0, as in `heat`.
+//! no-slip at their face (Morris et al. 1997): a wall particle b takes the velocity extrapolated from the fluid
+//! particle through v = 0 on the face, v_b = -(d_b / d_i) v_i (d: distances to the face along b's normal,
+//! `kernel::WallFace`), so C_ib (v_b - v_i) = -beta C_ib v_i with beta = 1 + d_b / d_i, with the fluid
+//! particle's own viscosity. The kernel (support 2 spacings) couples only neighbouring layers of a lattice, so
+//! the discrete problem is a three-point stencil; with v_b = 0 (beta = 1) its no-slip plane would lie on the
+//! first wall layer, half a spacing behind the face (measured: Poiseuille's flow 12 % too fast at 8 layers,
+//! measured from the faces). Volumes are the rest volumes m / rho0, as in `heat`.
 //!
 //! The pair viscosity is harmonic, mu_ij = 2 mu_i mu_j / (mu_i + mu_j) (Morris et al. take the arithmetic
 //! mean): across a viscosity jump it keeps the shear stress continuous, as the heat stage's harmonic pair
@@ -42,20 +45,22 @@
 //!   every step (0.93 ms at 1 cm for 65 Pa*s, falling as h^2 / mu); `auto` suits scenes that heat and thin.
 //!
 //! With `solid_lava`, solid lava (Algorithm 1) is rigid and at rest, as the integrator (`skip_solid`) keeps
-//! it: a no-slip wall for the fluid with the coefficient C_ij of the pair (the solid particle's own viscosity
-//! enters through mu_j), and no unknown of its own. Without it, solid lava at the law's cap (`max_pa_s`) is in
-//! the solve as a very viscous fluid: it drags its fluid neighbours the same way but makes the system
-//! stiffer and is moved by the flow it should stop.
+//! it: a no-slip wall for the fluid and no unknown of its own. It is a wall of infinite viscosity: the
+//! harmonic pair viscosity of a fluid particle with it is 2 mu_i (whatever the solid particle's own viscosity),
+//! which puts the no-slip plane midway between the fluid and the solid particles, on the crust's face (the
+//! distance at which the collision holds them apart), as the face correction does for the mountain. Without it,
+//! solid lava at the law's cap (`max_pa_s`) is in the solve as a very viscous fluid: it drags its fluid
+//! neighbours about the same way but makes the system stiffer and is moved by the flow it should stop.
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `lava.viscosity` (unless `viscosity_pa_s` is
-//! set), `boundary.position` and `boundary.volume` (with walls), `lava.state` (with `solid_lava`), the resource
-//! `neighbors`; accumulates `lava.acceleration` (explicit) or reads and rewrites it (implicit), and rewrites
-//! `lava.viscous_velocity_change` (implicit with the warm start).
+//! set), `boundary.position`, `boundary.normal`, `boundary.face_depth` and `boundary.volume` (with walls),
+//! `lava.state` (with `solid_lava`), the resource `neighbors`; accumulates `lava.acceleration` (explicit) or reads
+//! and rewrites it (implicit), and rewrites `lava.viscous_velocity_change` (implicit with the warm start).
 
 use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{DiffusionWeight, Kernel};
+use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
@@ -181,6 +186,8 @@ impl Stage for Viscosity {
         }
         if self.walls {
             v.push(Access::read(Phase::Boundary, attrs::POSITION));
+            v.push(Access::read(Phase::Boundary, attrs::NORMAL));
+            v.push(Access::read(Phase::Boundary, attrs::FACE_DEPTH));
             v.push(Access::read(Phase::Boundary, attrs::VOLUME));
         }
         v
@@ -235,12 +242,12 @@ impl Stage for Viscosity {
         let (co, sums) = with_kernel!(ctx.scene.kernel, K => {
             let k = DiffusionWeight::new(K::new(h), ctx.scene.spacing_m);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
-            let coefficient = |i: usize, j: usize| {
+            let with = |i: usize, j: usize, pair: f32| {
                 let r = (x[i] - x[j]).length();
-                // The harmonic pair viscosity, in the arithmetic form's factors (equal viscosities: bit for bit).
-                let pair = crate::lava::heat::harmonic(mu[i], mu[j]);
                 m[i] * m[j] * (2.0 * pair) * k.weight(r) / (2.0 * rho0 * rho0)
             };
+            // The harmonic pair viscosity, in the arithmetic form's factors (equal viscosities: bit for bit).
+            let coefficient = |i: usize, j: usize| with(i, j, crate::lava::heat::harmonic(mu[i], mu[j]));
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
             // (a wall at rest), the solid side nothing. One pass gives the pair coefficients, each row's sum
             // over them and its sum over its solid neighbours.
@@ -254,15 +261,19 @@ impl Stage for Viscosity {
                     *o = if pinned_i || pinned_j { 0.0 } else { coefficient(i, j) };
                     sum += f64::from(*o);
                     if pinned_j && !pinned_i {
-                        solid += f64::from(coefficient(i, j));
+                        // A wall of infinite viscosity: the harmonic pair viscosity's limit 2 mu_i.
+                        solid += f64::from(with(i, j, 2.0 * mu[i]));
                     }
                 }
                 (sum, solid)
             });
             let mut c_wall: Vec<f64> = if walls {
                 let bx = boundary.vec3(attrs::POSITION.name)?;
+                let bn = boundary.vec3(attrs::NORMAL.name)?;
+                let bd = boundary.f32(attrs::FACE_DEPTH.name)?;
                 let bv = boundary.f32(attrs::VOLUME.name)?;
                 let lb = nb.require(Phase::Lava, Phase::Boundary)?;
+                let face = WallFace::new(ctx.scene.spacing_m);
                 (0..n)
                     .into_par_iter()
                     .map(|i| {
@@ -271,7 +282,8 @@ impl Stage for Viscosity {
                             .map(|&b| {
                                 let b = b as usize;
                                 let r = (x[i] - bx[b]).length();
-                                f64::from(m[i] * bv[b] * mu[i] * k.weight(r) / rho0)
+                                let beta = face.factor(x[i], bx[b], bn[b], bd[b]);
+                                f64::from(m[i] * bv[b] * mu[i] * k.weight(r) / rho0 * beta)
                             })
                             .sum()
                     })
