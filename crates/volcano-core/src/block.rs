@@ -588,11 +588,6 @@ mod tests {
     /// heights, and the normals point up, out of the ground.
     #[test]
     fn heightfield_shell_has_its_normal_thickness() {
-        let scene: SceneConfig = toml::from_str(
-            "domain_min_m = [-1.0, -1.0, -1.0]\ndomain_max_m = [2.0, 2.0, 2.0]\nspacing_m = 0.02\n\
-             end_time_s = 1.0\noutput_every_s = 1.0\ntime_step = { policy = \"fixed\", dt_s = 0.001 }",
-        )
-        .expect("scene");
         let block = BoundaryHeightfield {
             min_m: [0.0, 0.0],
             max_m: [1.0, 0.4],
@@ -600,15 +595,9 @@ mod tests {
             layers: 3,
             temperature_k: Some(500.0),
         };
-        let mut store = ParticleStore::new();
-        let (phase, defs) = block.initialises();
-        for d in &defs {
-            store.phase_mut(phase).ensure(d).expect("column");
-        }
-        let range = block.generate(&scene, &mut store).expect("generate");
-        let b = store.phase(phase);
+        let store = generated(&block, 0.02);
+        let b = store.phase(Phase::Boundary);
         let (x, n) = (b.vec3("position").expect("x"), b.vec3("normal").expect("n"));
-        assert_eq!(range.len(), x.len());
         let normal = Vec3A::new(0.5, 1.0, 0.0).normalize();
         let columns = 50 * 20;
         assert!(x.len() >= columns * 3 && x.len() <= columns * 4, "{} points for {columns} columns", x.len());
