@@ -1,12 +1,21 @@
 //! Temperature-dependent dynamic viscosity (the paper's eq 3, Seeton's law): log10(log10(mu + gamma)) =
-//! q - y log10(T), with T in kelvin and mu in Pa*s, clamped to [`min_pa_s`, `max_pa_s`]. Or one constant
-//! viscosity for comparison (the paper's Fig. 6 "constant" run).
+//! q - y log10(T), with T in kelvin and mu in Pa*s, clamped to [`min_pa_s`, `max_pa_s`]. Or the melt model of
+//! Giordano, Russell and Dingwell (2008, EPSL 271: 123-134; `model = "giordano2008"`), a VFT law from the
+//! melt's composition. Or one constant viscosity for comparison (the paper's Fig. 6 "constant" run).
 //!
-//! Parameter sets (`preset`, each value overridable):
+//! Giordano et al. (2008): log10 mu = A + B / (T - C) with A = -4.55 for every melt and B, C (K) linear in the
+//! oxides' mole percents and three of their products (ten b and seven c coefficients, their Table 1), after
+//! the anhydrous oxides are normalised to 100 - H2O wt%. The composition is a named melt (`melt`) or the
+//! oxides in wt% (`composition_wt_pct`, all iron as FeO; F is not modelled). Named melts:
+//! * `n_morb`: the N-MORB mean of Gale et al. (2013, G-cubed 14: 489-518), anhydrous: B = 5394 K,
+//!   C = 616 K; 377, 136 and 55.5 Pa*s at 1100, 1150 and 1200 C, 12.2 Pa*s at 1300 C.
+//!
+//! Parameter sets of eq 3 (`preset`, each value overridable):
 //! * `basalt`: gamma 0.7, q 9.7866, y 2.9580, fitted by least squares to the anhydrous melt viscosities of
-//!   Etna's 2003 lava computed with the modified VFT model (Geological Society Special Publication, Table 8:
-//!   400, 750 and 1600 Pa*s at 1200, 1150 and 1100 C). The fit reproduces them within 1.1 %; it gives
-//!   about 140 Pa*s at 1300 C and 1.0e4 Pa*s at 1000 C.
+//!   Etna's 2003 lava (a trachybasalt) computed with the modified VFT model (Geological Society Special
+//!   Publication, Table 8: 400, 750 and 1600 Pa*s at 1200, 1150 and 1100 C). The fit reproduces them within
+//!   1.1 %; it gives about 140 Pa*s at 1300 C and 1.0e4 Pa*s at 1000 C: 4.2 to 7.2 times the anhydrous
+//!   N-MORB's viscosity of Giordano et al. at 1100 to 1200 C, and falling more slowly with temperature.
 //! * `artistic`: gamma 0.7, q 12.7042, y 4.034: 10 Pa*s at 1400 K rising to 1e4 Pa*s at 1000 K (80 Pa*s at
 //!   1200 K), a lava that runs when hot and visibly stiffens as it cools at the scale of a scene a few metres
 //!   across (like the paper's slope scene).
@@ -30,6 +39,98 @@ pub enum ViscosityModel {
     Seeton,
     /// `viscosity_pa_s` everywhere.
     Constant,
+    /// Giordano et al. (2008)'s VFT law of the melt's composition, from the temperature.
+    #[serde(rename = "giordano2008")]
+    Giordano2008,
+}
+
+/// Named melt compositions for `giordano2008`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Melt {
+    /// The N-MORB mean of Gale et al. (2013), anhydrous.
+    NMorb,
+}
+
+impl Melt {
+    pub fn oxides(self) -> Oxides {
+        match self {
+            Melt::NMorb => Oxides {
+                sio2: 50.42,
+                tio2: 1.53,
+                al2o3: 15.13,
+                feo: 9.81,
+                mno: 0.171,
+                mgo: 7.76,
+                cao: 11.35,
+                na2o: 2.83,
+                k2o: 0.14,
+                p2o5: 0.164,
+                h2o: 0.0,
+            },
+        }
+    }
+}
+
+/// A melt's major oxides, wt% (all iron as FeO); missing oxides are 0.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Oxides {
+    pub sio2: f64,
+    pub tio2: f64,
+    pub al2o3: f64,
+    pub feo: f64,
+    pub mno: f64,
+    pub mgo: f64,
+    pub cao: f64,
+    pub na2o: f64,
+    pub k2o: f64,
+    pub p2o5: f64,
+    pub h2o: f64,
+}
+
+impl Oxides {
+    /// (A, B, C) of Giordano et al. (2008): log10 mu = A + B / (T - C), mu in Pa*s, T and C in K; or what is
+    /// wrong with the composition.
+    pub fn giordano2008(&self) -> Result<(f64, f64, f64), String> {
+        // Molar masses, g/mol, in the order of `list`.
+        const MOLAR: [f64; 11] =
+            [60.0843, 79.8658, 101.961276, 71.8444, 70.937449, 40.3044, 56.0774, 61.97894, 94.196, 141.9446, 18.01528];
+        let o = self;
+        let list = [o.sio2, o.tio2, o.al2o3, o.feo, o.mno, o.mgo, o.cao, o.na2o, o.k2o, o.p2o5, o.h2o];
+        if let Some(v) = list.iter().find(|v| !(v.is_finite() && **v >= 0.0)) {
+            return Err(format!("every oxide must be a finite wt% >= 0, got {v}"));
+        }
+        let dry: f64 = list[..10].iter().sum();
+        if !(dry > 0.0 && o.h2o < 100.0) {
+            return Err(format!("the anhydrous oxides sum to {dry} wt% with {} wt% H2O: no melt", o.h2o));
+        }
+        // The anhydrous oxides normalised to 100 - H2O wt%, then mole percents.
+        let wt: Vec<f64> =
+            list.iter().enumerate().map(|(k, &v)| if k < 10 { v * (100.0 - o.h2o) / dry } else { v }).collect();
+        let moles: Vec<f64> = wt.iter().zip(MOLAR).map(|(w, m)| w / m).collect();
+        let total: f64 = moles.iter().sum();
+        let [si, ti, al, fe, mn, mg, ca, na, k, p, h]: [f64; 11] = std::array::from_fn(|i| 100.0 * moles[i] / total);
+        let (siti, femnmg, alk) = (si + ti, fe + mn + mg, na + k);
+        let b = 159.56 * siti - 173.34 * al + 72.13 * (fe + mn + p) + 75.69 * mg - 38.98 * ca - 84.08 * (na + h)
+            + 141.54 * (h + (1.0 + h).ln())
+            - 2.43 * siti * femnmg
+            - 0.91 * (siti + al + p) * (alk + h)
+            + 17.62 * al * alk;
+        let c = 2.75 * si + 15.72 * (ti + al) + 8.32 * femnmg + 10.20 * ca - 12.29 * alk - 99.54 * (1.0 + h).ln()
+            + 0.30 * (al + femnmg + ca - p) * (alk + h);
+        if !(b > 0.0 && c.is_finite()) {
+            return Err(format!("the model gives B = {b} K, C = {c} K: outside its calibration"));
+        }
+        Ok((-4.55, b, c))
+    }
+}
+
+/// mu(T) of a VFT law log10 mu = a + b / (T - c), clamped to [lo, hi] (at and below c: hi, the glass).
+#[inline]
+pub fn vft(t_k: f32, (a, b, c): (f32, f32, f32), lo: f32, hi: f32) -> f32 {
+    let over = t_k - c;
+    if over > 0.0 { ((a + b / over) * std::f32::consts::LN_10).exp().clamp(lo, hi) } else { hi }
 }
 
 /// Named parameter sets of eq 3.
@@ -73,6 +174,12 @@ pub struct ViscosityLaw {
     /// The viscosity of the constant model, Pa*s.
     #[param(unit = "Pa*s", default)]
     pub viscosity_pa_s: Option<f32>,
+    /// giordano2008: a named melt (n_morb), or set `composition_wt_pct`.
+    #[param(unit = "", default)]
+    pub melt: Option<Melt>,
+    /// giordano2008: the melt's oxides, wt% (sio2, tio2, al2o3, feo, mno, mgo, cao, na2o, k2o, p2o5, h2o).
+    #[param(unit = "wt%", default)]
+    pub composition_wt_pct: Option<Oxides>,
     /// Clamp of the law, Pa*s.
     #[param(unit = "Pa*s", default = 1e-3)]
     pub min_pa_s: f32,
@@ -151,7 +258,42 @@ pub fn seeton_f64(t_k: f64, gamma: f64, q: f64, y: f64) -> f64 {
     10f64.powf(10f64.powf((q - y * t_k.log10()).min(1.6))) - gamma
 }
 
+/// mu_i = law(T_i) for every particle; returns (sum, max, first particle with T not finite and > 0).
+fn fill(t: &[f32], mu: &mut [f32], law: impl Fn(f32) -> f32 + Sync) -> (f64, f32, Option<usize>) {
+    update_reduce(
+        mu,
+        || (0.0f64, 0.0f32, None),
+        |(s, m, bad), i, mu| {
+            let ti = t[i];
+            let v = law(ti);
+            *mu = v;
+            let bad = bad.or((!(ti.is_finite() && ti > 0.0)).then_some(i));
+            (s + f64::from(v), m.max(v), bad)
+        },
+        |a: (f64, f32, Option<usize>), b| (a.0 + b.0, a.1.max(b.1), a.2.or(b.2)),
+    )
+}
+
 impl ViscosityLaw {
+    /// Giordano et al. (2008)'s (A, B, C) of the melt, or the key and what is wrong.
+    fn vft(&self) -> Result<(f64, f64, f64), (&'static str, String, String)> {
+        let oxides = match (self.melt, self.composition_wt_pct) {
+            (Some(m), None) => m.oxides(),
+            (None, Some(o)) => o,
+            (Some(m), Some(_)) => {
+                return Err(("melt", format!("{m:?}"), "set melt or composition_wt_pct, not both".into()));
+            }
+            (None, None) => {
+                return Err((
+                    "melt",
+                    "none".into(),
+                    "model = \"giordano2008\" needs melt or composition_wt_pct".into(),
+                ));
+            }
+        };
+        oxides.giordano2008().map_err(|m| ("composition_wt_pct", format!("{oxides:?}"), m))
+    }
+
     /// (gamma, q, y) after the preset and overrides, or the missing key.
     fn law(&self) -> Result<(f32, f32, f32), &'static str> {
         let base = self.preset.map(ViscosityPreset::parameters);
@@ -166,7 +308,7 @@ impl ViscosityLaw {
 impl Stage for ViscosityLaw {
     fn accesses(&self) -> Vec<Access> {
         let mut v = vec![Access::write(Phase::Lava, attrs::VISCOSITY)];
-        if self.model == ViscosityModel::Seeton {
+        if self.model != ViscosityModel::Constant {
             v.push(Access::read(Phase::Lava, attrs::TEMPERATURE));
         }
         v
@@ -188,6 +330,11 @@ impl Stage for ViscosityLaw {
                     bad(y.is_finite() && y > 0.0, "y", y.to_string(), "must be > 0 (viscosity falls as T rises)");
                 }
             },
+            ViscosityModel::Giordano2008 => {
+                if let Err((key, value, message)) = self.vft() {
+                    bad(false, key, value, &message);
+                }
+            }
             ViscosityModel::Constant => {
                 let mu = self.viscosity_pa_s;
                 bad(
@@ -213,38 +360,46 @@ impl Stage for ViscosityLaw {
         let n = lava.len();
         let (lo, hi) = (self.min_pa_s, self.max_pa_s);
         // One pass: the viscosity, its sum and maximum, and the first bad temperature.
-        type Acc = (f64, f32, Option<usize>);
-        let combine = |a: Acc, b: Acc| (a.0 + b.0, a.1.max(b.1), a.2.or(b.2));
         let (sum, max, bad) = match self.model {
             ViscosityModel::Constant => {
                 let mu = self.viscosity_pa_s.unwrap_or(0.0);
                 lava.f32_mut(attrs::VISCOSITY.name)?.fill(mu);
                 (f64::from(mu) * n as f64, mu, None)
             }
-            ViscosityModel::Seeton => {
-                let (g, q, y) = self.law().map_err(|k| StageError::Failed(format!("viscosity_law: no `{k}`")))?;
-                let table = self.table.get_or_insert_with(|| SeetonTable::new(g, q, y, lo, hi));
+            ViscosityModel::Seeton | ViscosityModel::Giordano2008 => {
+                let vft_law = match self.model {
+                    ViscosityModel::Giordano2008 => {
+                        let (a, b, c) =
+                            self.vft().map_err(|(k, _, m)| StageError::Failed(format!("viscosity_law: {k}: {m}")))?;
+                        Some((a as f32, b as f32, c as f32))
+                    }
+                    _ => None,
+                };
+                let seeton = if vft_law.is_none() {
+                    Some(self.law().map_err(|k| StageError::Failed(format!("viscosity_law: no `{k}`")))?)
+                } else {
+                    None
+                };
                 let ([tc], [mc]) = lava.columns_split([attrs::TEMPERATURE.name], [attrs::VISCOSITY.name])?;
                 let kind = || StageError::Failed("temperature or viscosity is not f32".into());
                 let t: &[f32] = tc.as_f32().ok_or_else(kind)?;
                 let mu = mc.as_f32_mut().ok_or_else(kind)?;
-                update_reduce(
-                    mu,
-                    || (0.0f64, 0.0f32, None),
-                    |(s, m, bad), i, mu| {
-                        let ti = t[i];
-                        let v = table.eval(ti);
-                        *mu = v;
-                        let bad = bad.or((!(ti.is_finite() && ti > 0.0)).then_some(i));
-                        (s + f64::from(v), m.max(v), bad)
-                    },
-                    combine,
-                )
+                // Dispatch once on the law: each arm's loop inlines its own.
+                match (vft_law, seeton) {
+                    (Some(abc), _) => fill(t, mu, |t| vft(t, abc, lo, hi)),
+                    (None, Some((g, q, y))) => {
+                        let table = self.table.get_or_insert_with(|| SeetonTable::new(g, q, y, lo, hi));
+                        fill(t, mu, |t| table.eval(t))
+                    }
+                    (None, None) => (0.0, 0.0, None),
+                }
             }
         };
         if let Some(i) = bad {
             let t = lava.f32(attrs::TEMPERATURE.name)?[i];
-            return Err(StageError::Failed(format!("lava particle {i} has temperature {t} K; eq 3 needs T > 0 K")));
+            return Err(StageError::Failed(format!(
+                "lava particle {i} has temperature {t} K; the viscosity law needs T > 0 K"
+            )));
         }
         let mean = sum / n.max(1) as f64;
         Ok(StageReport::default().counter("viscosity_mean_pa_s", mean).counter("viscosity_max_pa_s", f64::from(max)))
@@ -255,7 +410,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "viscosity_law",
         table2: Table2Column::None,
-        summary: "dynamic viscosity from temperature, Seeton's law (eq 3), or a constant",
+        summary: "dynamic viscosity from temperature, Seeton's law (eq 3) or Giordano et al. 2008's melt model, or a constant",
         params: ViscosityLaw::PARAMS,
         example: "preset = \"basalt\"",
     }
@@ -323,6 +478,37 @@ mod tests {
         }
     }
 
+    /// Giordano et al. (2008) for the anhydrous N-MORB of Gale et al. (2013), against the model's equations
+    /// evaluated by hand (an independent script in f64 from the paper's coefficients and the oxides' molar
+    /// masses): B = 5393.94 K, C = 616.207 K, so 55.51 Pa*s at 1200 C; with 1 wt% water B = 5505.50 K,
+    /// C = 489.009 K and 11.07 Pa*s (water depolymerises the melt: five times more fluid). Within 1e-6 of B and
+    /// C, 1e-4 of mu (the law runs in f32). And Seeton's `basalt` preset (Etna 2003) is 4.2-7.2 times the
+    /// N-MORB at 1100-1200 C, the 4-7x of the issue that asked for this model.
+    #[test]
+    fn giordano_2008_for_mid_ocean_ridge_basalt() {
+        let dry = Melt::NMorb.oxides();
+        let (a, b, c) = dry.giordano2008().expect("n_morb");
+        assert_eq!(a, -4.55);
+        assert!((b / 5393.935681 - 1.0).abs() < 1e-6 && (c / 616.207039 - 1.0).abs() < 1e-6, "B {b} K, C {c} K");
+        let mu = vft(1473.15, (a as f32, b as f32, c as f32), 1e-3, 1e7);
+        assert!((f64::from(mu) / 55.512769 - 1.0).abs() < 1e-4, "N-MORB at 1200 C: {mu} Pa*s");
+        let wet = Oxides { h2o: 1.0, ..dry };
+        let (a, b, c) = wet.giordano2008().expect("wet");
+        assert!((b / 5505.499270 - 1.0).abs() < 1e-6 && (c / 489.008949 - 1.0).abs() < 1e-6, "B {b} K, C {c} K");
+        let mu_wet = vft(1473.15, (a as f32, b as f32, c as f32), 1e-3, 1e7);
+        assert!((f64::from(mu_wet) / 11.071786 - 1.0).abs() < 1e-4, "wet N-MORB at 1200 C: {mu_wet} Pa*s");
+        let (g, q, y) = ViscosityPreset::Basalt.parameters();
+        let (a, b, c) = dry.giordano2008().expect("n_morb");
+        let ratios: Vec<f32> = [1100.0f32, 1150.0, 1200.0]
+            .iter()
+            .map(|t| seeton(t + 273.15, g, q, y) / vft(t + 273.15, (a as f32, b as f32, c as f32), 1e-3, 1e7))
+            .collect();
+        assert!(ratios.iter().all(|r| (4.0..7.5).contains(r)), "basalt / N-MORB: {ratios:?}");
+        assert!(ratios.windows(2).all(|w| w[1] > w[0]), "the preset falls more slowly with T: {ratios:?}");
+        // Below C the melt is a glass: the upper clamp, never NaN.
+        assert_eq!(vft(500.0, (a as f32, b as f32, c as f32), 1e-3, 1e7), 1e7);
+    }
+
     #[test]
     fn missing_parameters_and_bad_values_are_named() {
         let s: SceneConfig = toml::from_str(
@@ -339,5 +525,17 @@ mod tests {
         let law: ViscosityLaw =
             toml::from_str("preset = \"artistic\"\nmin_pa_s = 10.0\nmax_pa_s = 1.0").expect("parse");
         assert_eq!(law.validate(&s)[0].key, "min_pa_s");
+        let law: ViscosityLaw = toml::from_str("model = \"giordano2008\"").expect("parse");
+        assert_eq!(law.validate(&s)[0].key, "melt");
+        let law: ViscosityLaw =
+            toml::from_str("model = \"giordano2008\"\ncomposition_wt_pct = { sio2 = 50.0, mgo = -1.0 }")
+                .expect("parse");
+        let p = law.validate(&s);
+        assert!(p[0].key == "composition_wt_pct" && p[0].message.contains("-1"), "{p:?}");
+        let law: ViscosityLaw =
+            toml::from_str("model = \"giordano2008\"\nmelt = \"n_morb\"\ncomposition_wt_pct = { sio2 = 50.0 }")
+                .expect("parse");
+        assert_eq!(law.validate(&s)[0].key, "melt");
+        assert!(toml::from_str::<ViscosityLaw>("composition_wt_pct = { sio3 = 50.0 }").is_err(), "unknown oxide");
     }
 }
