@@ -364,6 +364,31 @@ fn lava_heat_is_conserved_without_a_mountain() {
     assert!((h1 - h0).abs() / h0 < 2e-7, "heat drifts by {}", (h1 - h0).abs() / h0);
 }
 
+/// With latent heat (L / c = 333 K over 1150-1250 K, the band between the two blocks' temperatures) the
+/// exchange conserves the enthalpy sum m H, H = T + (L / c) phi(T) (computed here from its definition), to f32
+/// round-off, while particles pass through the band.
+#[test]
+fn lava_enthalpy_is_conserved_with_latent_heat() {
+    let latent = "latent_heat = { latent_heat_j_kg = 4e5, specific_heat_j_kg_k = 1200.0, solidus_k = 1150.0, \
+                  liquidus_k = 1250.0 }";
+    let mut p = bar(0.01, 0.001, 0.5, &format!("method = \"explicit\"\nmountain = \"insulated\"\n{latent}"));
+    let enthalpy = |p: &Pipeline| {
+        let lava = p.store().phase(Phase::Lava);
+        let (m, t) = (lava.f32("mass").expect("m"), lava.f32("temperature").expect("T"));
+        let h = |t: f64| t + 4e5 / 1200.0 * ((t - 1150.0) / 100.0).clamp(0.0, 1.0);
+        m.iter().zip(t).map(|(m, t)| f64::from(*m) * h(f64::from(*t))).sum::<f64>()
+    };
+    let h0 = enthalpy(&p);
+    run_to_end(&mut p).expect("run");
+    let h1 = enthalpy(&p);
+    let t = p.store().phase(Phase::Lava).f32("temperature").expect("T");
+    let in_band = t.iter().filter(|v| (1150.5..1249.5).contains(*v)).count();
+    eprintln!("latent heat: enthalpy drift {:.2e}, {in_band} particles in the band", (h1 - h0).abs() / h0);
+    // Measured: 200, a layer on either side of the contact (100 particles each).
+    assert!(in_band >= 100, "particles crystallise or melt at the contact: {in_band} in the band");
+    assert!((h1 - h0).abs() / h0 < 2e-7, "enthalpy drifts by {}", (h1 - h0).abs() / h0);
+}
+
 /// Two lava bodies of different diffusivity at the same temperature, in contact (a crust against fluid):
 /// the harmonic form keeps them at that temperature; the paper's eq 5 as printed (the Laplacian of k T) moves
 /// heat from the higher-k body into the lower-k one, which is why it is not the default.

@@ -155,6 +155,67 @@ fn solid_front_advances_like_sqrt_t() {
     }
 }
 
+/// The crystallised thickness of the central column, m from the plate's face: the sum over its layers of a
+/// spacing times the crystal fraction 1 - phi(T) of the layer's mean temperature (phi linear over
+/// `solidus..liquidus`). The enthalpy method's front: a layer in the band holds its temperature while it releases
+/// its latent heat, so an isotherm interpolated between layers moves in steps, the crystal it leaves does not.
+fn crystal_thickness(p: &Pipeline, solidus: f64, liquidus: f64) -> f64 {
+    column(p).iter().map(|(_, t, ..)| SPACING * (1.0 - ((t - solidus) / (liquidus - solidus)).clamp(0.0, 1.0))).sum()
+}
+
+/// The Stefan problem (`pipelines/stefan.toml`): with latent heat (L / c = 333 K released over 1170-1180 K)
+/// the crystallised thickness is the front of Neumann's two-phase similarity solution X = 2 lambda sqrt(k t),
+/// lambda = 0.46040 from the transcendental equation (St_s = 1.125, St_l = 0.675; solved by bisection here).
+/// Measured from the plate's face: +2.52, -2.91, -1.03, +1.13 % at 1, 2, 3, 4 s. The enthalpy method's front
+/// advances a layer at a time (a layer in the band holds its temperature while it crystallises), so the
+/// deviation swings either way as the front crosses a layer (2.9 % of X at 2 s is 1.2 mm, an eighth of a
+/// spacing); band 4 %. Without latent heat (the same file, its `latent_heat` line
+/// removed) the front runs to 0.0800 m at 4 s (the conduction solution's 1175 K isotherm: 0.0793 m), 36 %
+/// further: the test asks for 25 %.
+#[test]
+fn a_front_with_latent_heat_follows_the_stefan_solution() {
+    let text = std::fs::read_to_string(repo().join("pipelines/stefan.toml")).expect("stefan.toml");
+    let (t_w, t_m, t_l, stefan_k) = (800.0, 1175.0, 1400.0, 4e5 / 1200.0);
+    let (st_s, st_l) = ((t_m - t_w) / stefan_k, (t_l - t_m) / stefan_k);
+    let f = |l: f64| {
+        st_s / ((l * l).exp() * erf(l)) - st_l / ((l * l).exp() * (1.0 - erf(l))) - l * std::f64::consts::PI.sqrt()
+    };
+    let (mut lo, mut hi) = (1e-6, 3.0);
+    for _ in 0..100 {
+        let mid = 0.5 * (lo + hi);
+        if f(mid) > 0.0 { lo = mid } else { hi = mid }
+    }
+    let lambda = 0.5 * (lo + hi);
+    assert!((lambda - 0.460405).abs() < 1e-5, "lambda {lambda}");
+    let without: String = text.lines().filter(|l| !l.starts_with("latent_heat")).collect::<Vec<_>>().join("\n");
+    assert_ne!(without.len(), text.len(), "stefan.toml has a latent_heat line");
+    let mut fronts = Vec::new();
+    for text in [text, without] {
+        let mut p = build(text);
+        let mut at = Vec::new();
+        while !p.finished() {
+            p.step().expect("step");
+            let t = p.time_s();
+            if (t + 1e-9).fract() < 0.01 && t > 0.5 {
+                at.push((t, crystal_thickness(&p, 1170.0, 1180.0)));
+            }
+        }
+        assert_eq!(at.len(), 4, "samples at 1..4 s: {at:?}");
+        fronts.push(at);
+    }
+    for (t, x) in &fronts[0] {
+        let want = 2.0 * lambda * (K_LIQUID * t).sqrt();
+        eprintln!(
+            "Stefan front at {t:.1} s: {x:.4} m, similarity solution {want:.4} m ({:+.2} %)",
+            100.0 * (x / want - 1.0)
+        );
+        assert!((x / want - 1.0).abs() < 0.04, "front {x} m vs {want} m at {t} s");
+    }
+    let (with, without) = (fronts[0][3].1, fronts[1][3].1);
+    eprintln!("front at 4 s: {with:.4} m with latent heat, {without:.4} m without");
+    assert!(without > 1.25 * with, "latent heat holds the front back: {with} m against {without} m");
+}
+
 /// Lava flowing over a cold floor (PCISPH and collision with solid lava as a boundary, gravity): particles that
 /// have solidified stay exactly where they are, with zero velocity, step after step, while the fluid above them
 /// still moves.

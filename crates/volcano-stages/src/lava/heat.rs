@@ -41,6 +41,14 @@
 //!   step is within the limit the result is bit for bit `explicit`'s. Reports `explicit_substeps` and
 //!   `implicit` (1 when the step solved the system).
 //!
+//! Latent heat (`latent_heat`, off by default: the paper's model has none): the lava releases L per kilogram
+//! as it crystallises between `solidus_k` and `liquidus_k`, by the enthalpy method: H(T) = T + (L / c) phi(T)
+//! with the melt fraction phi linear over the band; each explicit (sub)step adds the conducted heat to H and
+//! takes T back from it, so the latent heat is exact whatever the step (no band can be stepped over), the
+//! explicit limit of the plain equation holds (dT/dH <= 1) and sum m H is conserved (`heat_content_kg_k`
+//! reports it). Explicit steps only: `implicit` is refused, `auto` past its substeps stops with a message.
+//! Validated against the Stefan problem's similarity solution (`tests/solidification.rs`, `pipelines/stefan.toml`).
+//!
 //! The mountain (`mountain`): `fixed` temperature (it heats or cools the lava and never changes; the temperature
 //! holds on the wall's face, not on its first particle layer half a spacing behind it: each lava-rock pair's
 //! coefficient carries the face factor beta = 1 + d_b / d_i of `kernel::WallFace`, as the viscous walls do),
@@ -134,6 +142,10 @@ pub struct Heat {
     /// Implicit: conjugate-gradient iterations at most (more is reported as unstable).
     #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
+    /// Latent heat of crystallisation released over a band of temperatures (the enthalpy method; explicit steps
+    /// only): `{ latent_heat_j_kg, specific_heat_j_kg_k, solidus_k, liquidus_k }`. Off: the paper's model.
+    #[param(unit = "", default)]
+    pub latent_heat: Option<LatentHeat>,
     /// The evolving mountain's rock in the conduction (a cache of `boundary.heat_slot`).
     #[serde(skip)]
     rock: Option<ActiveRock>,
@@ -141,6 +153,71 @@ pub struct Heat {
     /// reused (not state; see `PairData::rebuild_rows`).
     #[serde(skip)]
     coefficients: (PairData<f32>, PairData<f32>),
+}
+
+/// Latent heat of crystallisation: the lava's specific enthalpy per heat capacity is
+/// H(T) = T + (L / c) phi(T), phi the melt fraction, 0 below the solidus and 1 above the liquidus, linear
+/// between. The explicit step adds the conducted heat to H and takes T back from it (H is strictly increasing),
+/// so the latent heat is released exactly as the lava crosses the band, whatever the step, and sum m H is
+/// conserved where sum m T was.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LatentHeat {
+    /// L, J/kg (basaltic melts about 4e5).
+    pub latent_heat_j_kg: f32,
+    /// c, J/(kg K) (basalt about 1200).
+    pub specific_heat_j_kg_k: f32,
+    /// Below it the lava is all crystal, K.
+    pub solidus_k: f32,
+    /// Above it all melt, K.
+    pub liquidus_k: f32,
+}
+
+impl LatentHeat {
+    /// L / c, K.
+    fn scale_k(&self) -> f64 {
+        f64::from(self.latent_heat_j_kg) / f64::from(self.specific_heat_j_kg_k)
+    }
+
+    /// H(T), K.
+    pub fn enthalpy_k(&self, t: f64) -> f64 {
+        let (lo, hi) = (f64::from(self.solidus_k), f64::from(self.liquidus_k));
+        t + self.scale_k() * ((t - lo) / (hi - lo)).clamp(0.0, 1.0)
+    }
+
+    /// T(H), the inverse of [`Self::enthalpy_k`].
+    pub fn temperature_k(&self, h: f64) -> f64 {
+        let (lo, hi, s) = (f64::from(self.solidus_k), f64::from(self.liquidus_k), self.scale_k());
+        if h <= lo {
+            h
+        } else if h >= hi + s {
+            h - s
+        } else {
+            lo + (h - lo) / (1.0 + s / (hi - lo))
+        }
+    }
+
+    fn problems(&self) -> Vec<ParamProblem> {
+        let mut p = Vec::new();
+        let positive = |x: f32| x.is_finite() && x > 0.0;
+        for (key, v) in [
+            ("latent_heat.latent_heat_j_kg", self.latent_heat_j_kg),
+            ("latent_heat.specific_heat_j_kg_k", self.specific_heat_j_kg_k),
+            ("latent_heat.solidus_k", self.solidus_k),
+        ] {
+            if !positive(v) {
+                p.push(ParamProblem { key, value: v.to_string(), message: "must be > 0".into() });
+            }
+        }
+        if !(self.liquidus_k.is_finite() && self.liquidus_k > self.solidus_k) {
+            p.push(ParamProblem {
+                key: "latent_heat.liquidus_k",
+                value: self.liquidus_k.to_string(),
+                message: format!("must be above the solidus ({} K)", self.solidus_k),
+            });
+        }
+        p
+    }
 }
 
 /// The evolving mountain's rock that takes part in the conduction: a cache of the `heat_slot` column, rebuilt
@@ -378,6 +455,16 @@ impl Heat {
             Integration::Explicit => Ok(Some(1)),
             Integration::Auto => {
                 let n = ((dt / dt_limit).ceil() as u32).max(1);
+                if n > AUTO_MAX_SUBSTEPS && self.latent_heat.is_some() {
+                    return Err(StageError::Unstable {
+                        quantity: "heat time step".into(),
+                        value: dt,
+                        reason: format!(
+                            "latent_heat takes explicit steps, and this one needs {n} substeps of the limit \
+                             {dt_limit:.3e} s (auto takes up to {AUTO_MAX_SUBSTEPS}); lower the time step"
+                        ),
+                    });
+                }
                 Ok((n <= AUTO_MAX_SUBSTEPS).then_some(n))
             }
         }
@@ -596,14 +683,23 @@ impl Heat {
                     let tb = if tb_now.is_empty() { tb_start } else { &tb_now };
                     pass(&t_now, tb, &t_rock, &mut flux, &mut rflux);
                 }
-                t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
-                    *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
-                });
+                match &self.latent_heat {
+                    None => t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
+                        *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
+                    }),
+                    // The enthalpy method: the heat goes into H, T follows from it.
+                    Some(l) => t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
+                        let hi = l.enthalpy_k(f64::from(*t)) + h * f64::from(flux[i]) / f64::from(m[i]);
+                        *t = l.temperature_k(hi) as f32;
+                    }),
+                }
                 t_rock.par_iter_mut().enumerate().for_each(|(k, t)| {
                     *t = (f64::from(*t) + h * f64::from(rflux[k]) / f64::from(mass_b[k])) as f32;
                 });
             }
-            let heat = sum_f64(n, |i| f64::from(m[i]) * f64::from(t_now[i]))
+            // sum m T, or with latent heat sum m H (what the exchange conserves).
+            let enthalpy = |t: f32| self.latent_heat.map_or(f64::from(t), |l| l.enthalpy_k(f64::from(t)));
+            let heat = sum_f64(n, |i| f64::from(m[i]) * enthalpy(t_now[i]))
                 + sum_f64(t_rock.len(), |k| f64::from(mass_b[k]) * f64::from(t_rock[k]));
             (dt_limit, substeps, heat)
         };
@@ -868,6 +964,16 @@ impl Stage for Heat {
             });
         }
         p.extend(implicit_checks("tolerance_k", self.tolerance_k, self.max_iterations));
+        if let Some(l) = &self.latent_heat {
+            p.extend(l.problems());
+            if self.method == Integration::Implicit {
+                p.push(ParamProblem {
+                    key: "method",
+                    value: "implicit".into(),
+                    message: "latent_heat takes explicit steps (explicit, or auto within its substeps)".into(),
+                });
+            }
+        }
         p
     }
 
@@ -1015,5 +1121,49 @@ volcano_core::inventory::submit! {
         summary: "heat conduction lava-lava and lava-mountain (eq 4-5), explicit, implicit (conjugate gradients) or auto (explicit within its limit)",
         params: Heat::PARAMS,
         example: "method = \"explicit\"\nconductivity_m2_s = 1e-4",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn latent() -> LatentHeat {
+        LatentHeat { latent_heat_j_kg: 4e5, specific_heat_j_kg_k: 1200.0, solidus_k: 1170.0, liquidus_k: 1180.0 }
+    }
+
+    /// H(T) = T + (L / c) phi(T) and its inverse: the band holds L / c = 333.3 K of enthalpy over its 10 K, and
+    /// T(H(T)) = T everywhere (within 1e-9 K), below, in and above the band.
+    #[test]
+    fn latent_heat_enthalpy_and_temperature_are_inverse() {
+        let l = latent();
+        assert_eq!(l.enthalpy_k(1000.0), 1000.0);
+        assert!((l.enthalpy_k(1180.0) - (1180.0 + 4e5 / 1200.0)).abs() < 1e-9);
+        assert!((l.enthalpy_k(1175.0) - (1175.0 + 0.5 * 4e5 / 1200.0)).abs() < 1e-9);
+        for k in 0..4000 {
+            let t = 900.0 + 0.1 * f64::from(k);
+            assert!((l.temperature_k(l.enthalpy_k(t)) - t).abs() < 1e-9, "T(H({t}))");
+        }
+    }
+
+    /// Bad latent heat parameters, and latent heat with the implicit method, are named at load.
+    #[test]
+    fn latent_heat_problems_are_named() {
+        let scene: SceneConfig = toml::from_str(
+            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
+             output_every_s = 1.0\ntime_step = { policy = \"fixed\", dt_s = 0.01 }",
+        )
+        .expect("scene");
+        let heat = |extra: &str| -> Heat { toml::from_str(extra).expect("heat") };
+        let band = "latent_heat = { latent_heat_j_kg = 4e5, specific_heat_j_kg_k = 1200.0, solidus_k = 1180.0, \
+                    liquidus_k = 1170.0 }";
+        let p = heat(band).validate(&scene);
+        assert!(p.iter().any(|p| p.key == "latent_heat.liquidus_k" && p.value == "1170"), "{p:?}");
+        let ok = "latent_heat = { latent_heat_j_kg = 4e5, specific_heat_j_kg_k = 1200.0, solidus_k = 1170.0, \
+                  liquidus_k = 1180.0 }";
+        assert!(heat(ok).validate(&scene).is_empty());
+        let p = heat(&format!("method = \"implicit\"\n{ok}")).validate(&scene);
+        assert!(p.iter().any(|p| p.key == "method"), "{p:?}");
+        assert!(toml::from_str::<Heat>("latent_heat = { latent_heat_j_kg = 4e5 }").is_err(), "incomplete table");
     }
 }
