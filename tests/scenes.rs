@@ -42,9 +42,9 @@ const PLANS: &[(&str, Plan)] = &[
     ("slope_constant.toml", Plan::Elsewhere("lava_scenes.rs", "slope_dynamic_viscosity_front_is_slower")),
     ("slope_dynamic.toml", Plan::Elsewhere("lava_scenes.rs", "slope_dynamic_viscosity_front_is_slower")),
     ("smoke_plume.toml", Plan::Elsewhere("lava_scenes.rs", "smoke_plume_rises_and_expires")),
-    ("stefan.toml", Plan::Elsewhere("solidification.rs", "a_front_with_latent_heat_follows_the_stefan_solution")),
     // 33 s at its 0.01 m, 8.2 s at 0.02 m.
     ("solver_comparison.toml", Plan::Here(&["scene.spacing_m=0.04"])),
+    ("stefan.toml", Plan::Elsewhere("solidification.rs", "a_front_with_latent_heat_follows_the_stefan_solution")),
 ];
 
 #[test]
