@@ -102,6 +102,19 @@ fn front(p: &Pipeline) -> f64 {
     y0 + (T_SOLIDIFY - t0) / (t1 - t0) * (y1 - y0)
 }
 
+/// Runs `p` to its end and samples `f` at every whole second (after the first half second): (t, f).
+fn each_second(mut p: Pipeline, f: impl Fn(&Pipeline) -> f64) -> Vec<(f64, f64)> {
+    let mut samples = Vec::new();
+    while !p.finished() {
+        p.step().expect("step");
+        let t = p.time_s();
+        if (t + 1e-9).fract() < 0.01 && t > 0.5 {
+            samples.push((t, f(&p)));
+        }
+    }
+    samples
+}
+
 fn erf_inverse(v: f64) -> f64 {
     // Bisection on the series erf of the common helpers: plenty for a test constant.
     let (mut lo, mut hi) = (0.0, 3.0);
@@ -125,15 +138,7 @@ fn erf_inverse(v: f64) -> f64 {
 fn solid_front_advances_like_sqrt_t() {
     let eta = erf_inverse((T_SOLIDIFY - T_PLATE) / (T_LAVA - T_PLATE));
     for (k_solid, analytic) in [(K_LIQUID, true), (0.5 * K_LIQUID, false)] {
-        let mut p = cooled_layer(k_solid);
-        let mut samples = Vec::new();
-        while !p.finished() {
-            p.step().expect("step");
-            let t = p.time_s();
-            if (t + 1e-9).fract() < 0.01 && t > 0.5 {
-                samples.push((t, front(&p)));
-            }
-        }
+        let samples = each_second(cooled_layer(k_solid), front);
         assert_eq!(samples.len(), 4, "samples at 1..4 s: {samples:?}");
         if analytic {
             for (t, yf) in &samples {
@@ -191,15 +196,7 @@ fn a_front_with_latent_heat_follows_the_stefan_solution() {
     assert_ne!(without.len(), text.len(), "stefan.toml has a latent_heat line");
     let mut fronts = Vec::new();
     for text in [text, without] {
-        let mut p = build(text);
-        let mut at = Vec::new();
-        while !p.finished() {
-            p.step().expect("step");
-            let t = p.time_s();
-            if (t + 1e-9).fract() < 0.01 && t > 0.5 {
-                at.push((t, crystal_thickness(&p, 1170.0, 1180.0)));
-            }
-        }
+        let at = each_second(build(text), |p| crystal_thickness(p, 1170.0, 1180.0));
         assert_eq!(at.len(), 4, "samples at 1..4 s: {at:?}");
         fronts.push(at);
     }
