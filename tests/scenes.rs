@@ -27,6 +27,8 @@ const PLANS: &[(&str, Plan)] = &[
     ("dam_break_peer.toml", Plan::Here(&["scene.spacing_m=0.1"])),
     // Minutes at 0.025 m with 1280 x 720 frames; 13.5 s at 0.05 m.
     ("eruption.toml", Plan::Here(&["scene.spacing_m=0.06", "render.width_px=320", "render.height_px=180"])),
+    // About a minute at 0.025 m with 1280 x 720 frames.
+    ("eruption_basalt.toml", Plan::Here(&["scene.spacing_m=0.06", "render.width_px=320", "render.height_px=180"])),
     // A day at the paper's counts; 10.2 s at 0.05 m.
     ("eruption_paper.toml", Plan::Here(&["scene.spacing_m=0.06", "render.width_px=320", "render.height_px=180"])),
     (
