@@ -63,6 +63,32 @@ solid_conductivity_m2_s = {k_solid}
 [[stage]]
 type = "heat"
 mountain_conductivity_m2_s = {k_solid}
+
+# The checks below as probes of the central column: its solidus crossing, its layer profile and count.
+[[stage]]
+type = "probe"
+stat = "front_m"
+measure = "crossing"
+value = {T_SOLIDIFY}
+region_min_m = [0.1, -1.0, 0.1]
+region_max_m = [0.2, 1.0, 0.2]
+
+[[stage]]
+type = "probe"
+name = "column_profile"
+stat = "column_k"
+measure = "profile"
+bins = 15
+region_min_m = [0.1, -1.0, 0.1]
+region_max_m = [0.2, 1.0, 0.2]
+
+[[stage]]
+type = "probe"
+name = "column_count"
+stat = "column_particles"
+measure = "count"
+region_min_m = [0.1, -1.0, 0.1]
+region_max_m = [0.2, 1.0, 0.2]
 "#
     ))
 }
@@ -102,14 +128,30 @@ fn front(p: &Pipeline) -> f64 {
     y0 + (T_SOLIDIFY - t0) / (t1 - t0) * (y1 - y0)
 }
 
+/// [`front`], after checking that the pipeline's probes of the column (`probe` stages) log what this file
+/// computes by hand: the crossing within 1e-7 m (the probe's bin is the f32 spacing, 2.2e-8 short of 0.01 m),
+/// every layer's mean temperature within 1e-9 K, the count exactly.
+fn front_checked_by_probes(p: &mut Pipeline) -> f64 {
+    let want = front(p);
+    let stats = p.stats().expect("stats").extra;
+    let got = stats["front_m"];
+    assert!((got - want).abs() < 1e-7, "probe crossing {got} m, by hand {want} m");
+    for (k, (_, t, ..)) in column(p).iter().enumerate() {
+        let probe = stats[&format!("column_k.{k}")];
+        assert!((probe - t).abs() < 1e-9, "layer {k}: probe {probe} K, by hand {t} K");
+    }
+    assert_eq!(stats["column_particles"], 1500.0, "the column holds 10 x 10 x 15 particles");
+    want
+}
+
 /// Runs `p` to its end and samples `f` at every whole second (after the first half second): (t, f).
-fn each_second(mut p: Pipeline, f: impl Fn(&Pipeline) -> f64) -> Vec<(f64, f64)> {
+fn each_second(mut p: Pipeline, f: impl Fn(&mut Pipeline) -> f64) -> Vec<(f64, f64)> {
     let mut samples = Vec::new();
     while !p.finished() {
         p.step().expect("step");
         let t = p.time_s();
         if (t + 1e-9).fract() < 0.01 && t > 0.5 {
-            samples.push((t, f(&p)));
+            samples.push((t, f(&mut p)));
         }
     }
     samples
@@ -138,7 +180,7 @@ fn erf_inverse(v: f64) -> f64 {
 fn solid_front_advances_like_sqrt_t() {
     let eta = erf_inverse((T_SOLIDIFY - T_PLATE) / (T_LAVA - T_PLATE));
     for (k_solid, analytic) in [(K_LIQUID, true), (0.5 * K_LIQUID, false)] {
-        let samples = each_second(cooled_layer(k_solid), front);
+        let samples = each_second(cooled_layer(k_solid), front_checked_by_probes);
         assert_eq!(samples.len(), 4, "samples at 1..4 s: {samples:?}");
         if analytic {
             for (t, yf) in &samples {

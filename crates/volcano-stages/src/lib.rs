@@ -47,6 +47,7 @@ pub mod particles {
     pub mod gravity;
     pub mod lifetime;
     pub mod neighbor_search;
+    pub mod probe;
     pub mod symplectic_euler;
 }
 
