@@ -140,3 +140,56 @@ fn bad_sweep_settings_are_refused_before_anything_runs() {
         "{e}"
     );
 }
+
+/// A sweep against a reference curve (`[sweep] reference_curve`, a CSV of time_s and the front statistic) instead
+/// of a reference run: the curve is the front one DFSPH run logs, shifted by 5 cm, so the deviation the sweep
+/// reports must be 5 cm over the domain length along x (1.0 m), to round-off; a curve of another statistic, a bad line,
+/// and a curve beside a reference run are refused, naming the file and line.
+#[test]
+fn a_sweep_measures_its_fronts_against_a_reference_curve() {
+    let text = tiny().replace("reference = { solver = \"wcsph\", dt = 4e-4 }\n", "");
+    assert!(!text.contains("reference ="), "the reference run is gone");
+    let (dir, path) = write_tiny("sweep-curve", &text);
+    let sets = || vec![parse_set("solver=dfsph").expect("set"), parse_set("dt=2e-3").expect("set")];
+    let go = |path: &std::path::Path, out: &str| {
+        let out = temp_dir(out);
+        let opts = SweepOptions { out_dir: out.to_path_buf(), threads: Some(2), force: true, sets: sets() };
+        let r = sweep(
+            &PipelineInput::File(path.to_path_buf()),
+            &opts,
+            &volcano_core::run::Interrupt::new(),
+            &mut |_, _, _| {},
+        );
+        (r, out)
+    };
+    let (first, _out) = go(&path, "sweep-curve-a");
+    let first = first.expect("sweep");
+    let fronts = first.runs[0].fronts().to_vec();
+    assert!(fronts.len() >= 3, "frames: {fronts:?}");
+    let mut csv = String::from("# the run's own front, 5 cm further\ntime_s,front_x_m\n");
+    for (t, x) in &fronts {
+        csv.push_str(&format!("{t},{}\n", x + 0.05));
+    }
+    std::fs::write(dir.join("curve.csv"), &csv).expect("curve");
+    let with_curve = text.replace("[sweep]\n", "[sweep]\nreference_curve = \"curve.csv\"\n");
+    let (_d2, curved) = write_tiny("sweep-curve-b", &with_curve);
+    std::fs::write(curved.parent().expect("dir").join("curve.csv"), &csv).expect("curve");
+    let (second, _out2) = go(&curved, "sweep-curve-out");
+    let second = second.expect("sweep with a curve");
+    assert_eq!(second.runs.len(), 1, "no reference run with a curve");
+    let dev = second.runs[0].front_deviation.expect("deviation");
+    assert!((dev - 0.05).abs() < 1e-6, "deviation {dev} against 0.05");
+
+    let refuse = |curve: &str, file_text: &str| -> String {
+        let (_d, p) = write_tiny("sweep-curve-bad", file_text);
+        std::fs::write(p.parent().expect("dir").join("curve.csv"), curve).expect("curve");
+        let (r, _o) = go(&p, "sweep-curve-bad-out");
+        r.expect_err("refused").to_string()
+    };
+    let e = refuse(&csv.replace("front_x_m", "front_y_m"), &with_curve);
+    assert!(e.contains("front_y_m") && e.contains("front_x_m"), "{e}");
+    let e = refuse("time_s,front_x_m\n0.0,1.0\n0.1,one\n", &with_curve);
+    assert!(e.contains("curve.csv:3") && e.contains("two numbers"), "{e}");
+    let e = refuse(&csv, &with_curve.replace("[sweep]\n", "[sweep]\nreference = { dt = 1e-3 }\n"));
+    assert!(e.contains("both reference and reference_curve"), "{e}");
+}

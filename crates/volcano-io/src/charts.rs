@@ -31,7 +31,7 @@ pub struct SpeedPoint {
     /// Time average of the mean compression, and its maximum over the run (relative, 1).
     pub density_error_mean: f64,
     pub density_error_max: f64,
-    /// Largest front-position deviation from the reference run, relative to the domain length along the front's
+    /// Largest front-position deviation from the reference run or curve, relative to the domain length along the front's
     /// axis; `None` without a front statistic.
     pub front_deviation: Option<f64>,
 }

@@ -17,7 +17,8 @@
 //! largest compression of any particle in a step, or the mean compression of a step, exceeds them; defaults
 //! 0.5 and 0.01: single particles at an impact compress far more than the fluid does), `check_escape` (a run that loses particles out of the boundary's bounding box is
 //! unstable; default true), `refine_dt` (bisection steps between the largest stable and the smallest unstable
-//! `dt` of each group; default 0).
+//! `dt` of each group; default 0), `reference_curve` (a CSV file, relative to the pipeline file: the front
+//! positions are compared with it instead of with a reference run; see [`ReferenceCurve`]).
 
 use std::collections::BTreeSet;
 
@@ -29,7 +30,8 @@ use volcano_core::{Mode, Phase, attrs};
 use crate::pipeline_file::{ErrorKind, PipelineFileError};
 
 /// Keys of `[sweep]` that are settings of the sweep itself, not swept keys.
-const OPTIONS: [&str; 5] = ["reference", "max_density_error", "mean_density_error", "check_escape", "refine_dt"];
+const OPTIONS: [&str; 6] =
+    ["reference", "max_density_error", "mean_density_error", "check_escape", "refine_dt", "reference_curve"];
 
 /// One swept key and the values to try.
 #[derive(Debug, Clone, PartialEq)]
@@ -50,6 +52,64 @@ pub struct SweepSpec {
     pub mean_density_error: f64,
     pub check_escape: bool,
     pub refine_dt: u32,
+    /// A curve the fronts are compared with (a file, relative to the pipeline file), instead of a reference run.
+    pub reference_curve: Option<String>,
+}
+
+/// A reference curve from a CSV file: an experiment or an analytic solution of a statistic over time. The first
+/// line that is not a comment (`#`, for the source) names the columns, `time_s` and the statistic with its unit,
+/// as the runs log it (e.g. `time_s,front_x_m`); every further line holds two numbers, times increasing. At most
+/// 1e6 points.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReferenceCurve {
+    /// The statistic's name (the second column).
+    pub stat: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+impl ReferenceCurve {
+    /// Parses the text of `file`; errors name the file and the line.
+    pub fn parse(file: &str, text: &str) -> Result<Self, String> {
+        let mut lines =
+            text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty() && !l.trim_start().starts_with('#'));
+        let (hl, header) = lines.next().ok_or_else(|| format!("{file}: no header line (time_s,<statistic>)"))?;
+        let cols: Vec<&str> = header.split(',').map(str::trim).collect();
+        if cols.len() != 2 || cols[0] != "time_s" || cols[1].is_empty() {
+            return Err(format!("{file}:{}: the header must be `time_s,<statistic>`, got `{header}`", hl + 1));
+        }
+        let mut points: Vec<(f64, f64)> = Vec::new();
+        for (i, line) in lines {
+            let v: Vec<Option<f64>> = line.split(',').map(|c| c.trim().parse::<f64>().ok()).collect();
+            let (Some(Some(t)), Some(Some(x)), 2) = (v.first(), v.get(1), v.len()) else {
+                return Err(format!("{file}:{}: expected two numbers, got `{line}`", i + 1));
+            };
+            if !(t.is_finite() && x.is_finite()) || points.last().is_some_and(|p| *t <= p.0) {
+                return Err(format!("{file}:{}: times must be finite and increasing, got `{line}`", i + 1));
+            }
+            if points.len() >= 1_000_000 {
+                return Err(format!("{file}: more than 1e6 points"));
+            }
+            points.push((*t, *x));
+        }
+        if points.len() < 2 {
+            return Err(format!("{file}: a curve needs at least two points"));
+        }
+        Ok(ReferenceCurve { stat: cols[1].to_string(), points })
+    }
+
+    /// The curve at time t (linear between points), or None outside its time range.
+    pub fn at(&self, t: f64) -> Option<f64> {
+        let k = self.points.partition_point(|p| p.0 < t);
+        let (first, last) = (self.points[0], self.points[self.points.len() - 1]);
+        if t < first.0 || t > last.0 {
+            return None;
+        }
+        if k == 0 {
+            return Some(first.1);
+        }
+        let ((t0, x0), (t1, x1)) = (self.points[k - 1], self.points[k.min(self.points.len() - 1)]);
+        Some(if t1 > t0 { x0 + (t - t0) / (t1 - t0) * (x1 - x0) } else { x1 })
+    }
 }
 
 /// One configuration of a sweep, ready to run.
@@ -141,6 +201,7 @@ pub fn sweep_spec(file: &str, text: &str, cli: Vec<Axis>) -> Result<SweepSpec, P
         mean_density_error: 0.01,
         check_escape: true,
         refine_dt: 0,
+        reference_curve: None,
     };
     let table: toml::Table = toml::from_str(text).map_err(|e| err(e.span(), ErrorKind::Syntax(e.message().into())))?;
     if let Some(sweep) = table.get("sweep") {
@@ -170,11 +231,13 @@ pub fn sweep_spec(file: &str, text: &str, cli: Vec<Axis>) -> Result<SweepSpec, P
                     }
                 }
                 ("check_escape", toml::Value::Boolean(b)) => spec.check_escape = *b,
+                ("reference_curve", toml::Value::String(f)) if !f.is_empty() => spec.reference_curve = Some(f.clone()),
                 ("refine_dt", toml::Value::Integer(n)) if (0..=10).contains(n) => spec.refine_dt = *n as u32,
                 (k, _) if OPTIONS.contains(&k) => {
                     return Err(bad(match k {
                         "reference" => "must be a table of settings, e.g. { solver = \"wcsph\", dt = 1e-4 }".into(),
                         "check_escape" => "must be true or false".into(),
+                        "reference_curve" => "must be the path of a CSV file (time_s,<statistic>)".into(),
                         _ => "must be an integer in 0..=10".into(),
                     }));
                 }
@@ -374,6 +437,27 @@ pub fn write_csv(path: &std::path::Path, header: &[&str], rows: &[Vec<String>]) 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A curve with a comment, interpolated linearly inside its time range and absent outside; bad files named
+    /// with their line.
+    #[test]
+    fn reference_curves_parse_and_interpolate() {
+        let c = ReferenceCurve::parse("c.csv", "# Ritter\ntime_s, front_x_m\n0.0, 0.5\n0.2, 0.9\n\n0.4, 1.0\n")
+            .expect("curve");
+        assert_eq!(c.stat, "front_x_m");
+        assert_eq!(c.at(0.0), Some(0.5));
+        assert!((c.at(0.1).expect("inside") - 0.7).abs() < 1e-12);
+        assert!((c.at(0.3).expect("inside") - 0.95).abs() < 1e-12);
+        assert_eq!(c.at(0.4), Some(1.0));
+        assert_eq!(c.at(0.41), None);
+        assert_eq!(c.at(-0.01), None);
+        let e = |t: &str| ReferenceCurve::parse("c.csv", t).expect_err("bad");
+        assert!(e("t,x\n0,1\n1,2\n").contains("c.csv:1"));
+        assert!(e("time_s,x\n0,1\n0,2\n").contains("c.csv:3: times must be finite and increasing"));
+        assert!(e("time_s,x\n0,1\n1,2,3\n").contains("c.csv:3: expected two numbers"));
+        assert!(e("time_s,x\n0,1\n").contains("at least two points"));
+        assert!(e("# only a comment\n").contains("no header"));
+    }
 
     #[test]
     fn set_arguments_parse_numbers_strings_and_booleans() {

@@ -62,8 +62,8 @@ pub struct SweepRun {
     pub density_error_max: Option<f64>,
     /// The largest mean compression of any step.
     pub density_error_mean_peak: Option<f64>,
-    /// Largest deviation of the front position from the reference run over the common frames, relative to the
-    /// domain length along the front's axis.
+    /// Largest deviation of the front position from the reference run over the common frames (or from the
+    /// reference curve over the frames in its time range), relative to the domain length along the front's axis.
     pub front_deviation: Option<f64>,
     pub escaped: usize,
     pub log_path: PathBuf,
@@ -76,6 +76,11 @@ pub struct SweepRun {
 }
 
 impl SweepRun {
+    /// The run's front positions per output frame: (time s, position m).
+    pub fn fronts(&self) -> &[(f64, f64)] {
+        &self.fronts
+    }
+
     pub fn wall_per_simulated_s(&self) -> f64 {
         self.wall_s / self.simulated_s.max(1e-12)
     }
@@ -147,7 +152,18 @@ pub fn sweep(
         )));
     }
     let mut combos = expand(&text, &spec).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
-    let reference = if spec.reference.is_empty() {
+    let curve = match &spec.reference_curve {
+        None => None,
+        Some(_) if !spec.reference.is_empty() => {
+            return Err(SweepFailure::Spec(format!(
+                "{file}: [sweep] sets both reference and reference_curve: the fronts are compared with one of them"
+            )));
+        }
+        Some(name) => Some(reference_curve(input, name)?),
+    };
+    let reference = if curve.is_some() {
+        usize::MAX
+    } else if spec.reference.is_empty() {
         0
     } else {
         let r =
@@ -199,11 +215,31 @@ pub fn sweep(
             runs.push(run);
         }
     }
-    // Front deviation from the reference run, relative to the domain length along the front's axis.
+    // Front deviation from the reference curve or run, relative to the domain length along the front's axis.
     let domain = |axis: usize| f64::from(scene.domain_max_m[axis] - scene.domain_min_m[axis]);
-    let ref_fronts = runs.iter().find(|r| r.is_reference).map(|r| r.fronts.clone()).unwrap_or_default();
     let front_axis = front_axis(&runs);
+    if let Some(curve) = &curve {
+        if let Some(key) = runs.iter().find_map(|r| r.front_key.as_deref())
+            && key != curve.stat
+        {
+            return Err(SweepFailure::Spec(format!(
+                "{file}: reference_curve {}: its statistic is `{}`, the runs log `{key}` (the results so far are \
+                 in {})",
+                spec.reference_curve.as_deref().unwrap_or(""),
+                curve.stat,
+                results_csv.display()
+            )));
+        }
+        for r in &mut runs {
+            let dev = r.fronts.iter().filter_map(|(t, f)| curve.at(*t).map(|c| (f - c).abs())).reduce(f64::max);
+            r.front_deviation = front_axis.zip(dev).map(|(axis, d)| d / domain(axis));
+        }
+    }
+    let ref_fronts = runs.iter().find(|r| r.is_reference).map(|r| r.fronts.clone()).unwrap_or_default();
     for r in &mut runs {
+        if curve.is_some() {
+            continue;
+        }
         if let (Some(axis), false) = (front_axis, ref_fronts.is_empty() || r.fronts.is_empty()) {
             let dev = r
                 .fronts
@@ -428,6 +464,25 @@ impl Measured {
         run.fronts = self.fronts;
         run.front_key = self.front_key;
     }
+}
+
+/// The sweep's reference curve: `name` relative to the pipeline file's folder (the working folder for a text),
+/// at most 16 MiB.
+fn reference_curve(input: &PipelineInput, name: &str) -> Result<volcano_io::sweep::ReferenceCurve, SweepFailure> {
+    let path = match input {
+        PipelineInput::File(p) => p.parent().unwrap_or(std::path::Path::new(".")).join(name),
+        PipelineInput::Text { .. } => PathBuf::from(name),
+    };
+    let io = |source| SweepFailure::Io { path: path.clone(), source };
+    let len = std::fs::metadata(&path).map_err(io)?.len();
+    if len > 16 << 20 {
+        return Err(SweepFailure::Spec(format!(
+            "{}: {len} bytes; a reference curve is at most 16 MiB",
+            path.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&path).map_err(io)?;
+    volcano_io::sweep::ReferenceCurve::parse(&path.display().to_string(), &text).map_err(SweepFailure::Spec)
 }
 
 /// The axis (0, 1, 2) of the front statistic the runs log (`front_x_m` ...), if any.
