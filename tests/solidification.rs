@@ -14,6 +14,8 @@ const T_SOLIDIFY: f64 = 1100.0;
 const T_MELT: f64 = 1250.0;
 const K_LIQUID: f64 = 1e-3;
 const SPACING: f64 = 0.01;
+/// The central column of the cooled layer (0.1 m from its free sides) as a probe's region.
+const COLUMN: &str = "region_min_m = [0.1, -1.0, 0.1]\nregion_max_m = [0.2, 1.0, 0.2]";
 
 fn build(text: String) -> Pipeline {
     let input = PipelineInput::Text { name: "solidification.toml".into(), text };
@@ -70,8 +72,7 @@ type = "probe"
 stat = "front_m"
 measure = "crossing"
 value = {T_SOLIDIFY}
-region_min_m = [0.1, -1.0, 0.1]
-region_max_m = [0.2, 1.0, 0.2]
+{COLUMN}
 
 [[stage]]
 type = "probe"
@@ -79,16 +80,14 @@ name = "column_profile"
 stat = "column_k"
 measure = "profile"
 bins = 15
-region_min_m = [0.1, -1.0, 0.1]
-region_max_m = [0.2, 1.0, 0.2]
+{COLUMN}
 
 [[stage]]
 type = "probe"
 name = "column_count"
 stat = "column_particles"
 measure = "count"
-region_min_m = [0.1, -1.0, 0.1]
-region_max_m = [0.2, 1.0, 0.2]
+{COLUMN}
 "#
     ))
 }
