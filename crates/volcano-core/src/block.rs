@@ -193,14 +193,11 @@ fn push_boundary(
 ) -> Result<std::ops::Range<usize>, StoreError> {
     let b = store.phase_mut(Phase::Boundary);
     let range = b.push_default(points.len());
-    let [x, n] = b.columns_mut([attrs::POSITION.name, attrs::NORMAL.name])?;
-    let (x, n) = (x.as_vec3_mut().expect("vec3"), n.as_vec3_mut().expect("vec3"));
-    for (k, (p, nn, _)) in points.iter().enumerate() {
+    let [x, n, d] = b.columns_mut([attrs::POSITION.name, attrs::NORMAL.name, attrs::FACE_DEPTH.name])?;
+    let (x, n, d) = (x.as_vec3_mut().expect("vec3"), n.as_vec3_mut().expect("vec3"), d.as_f32_mut().expect("f32"));
+    for (k, (p, nn, depth)) in points.iter().enumerate() {
         x[range.start + k] = *p;
         n[range.start + k] = *nn;
-    }
-    let d = b.f32_mut(attrs::FACE_DEPTH.name)?;
-    for (k, (.., depth)) in points.iter().enumerate() {
         d[range.start + k] = *depth;
     }
     if let Some(t) = temperature_k {

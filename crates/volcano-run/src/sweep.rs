@@ -236,10 +236,7 @@ pub fn sweep(
         }
     }
     let ref_fronts = runs.iter().find(|r| r.is_reference).map(|r| r.fronts.clone()).unwrap_or_default();
-    for r in &mut runs {
-        if curve.is_some() {
-            continue;
-        }
+    for r in runs.iter_mut().filter(|_| curve.is_none()) {
         if let (Some(axis), false) = (front_axis, ref_fronts.is_empty() || r.fronts.is_empty()) {
             let dev = r
                 .fronts

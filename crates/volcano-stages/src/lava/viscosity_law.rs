@@ -258,9 +258,17 @@ pub fn seeton_f64(t_k: f64, gamma: f64, q: f64, y: f64) -> f64 {
     10f64.powf(10f64.powf((q - y * t_k.log10()).min(1.6))) - gamma
 }
 
-/// mu_i = law(T_i) for every particle; returns (sum, max, first particle with T not finite and > 0).
-fn fill(t: &[f32], mu: &mut [f32], law: impl Fn(f32) -> f32 + Sync) -> (f64, f32, Option<usize>) {
-    update_reduce(
+/// mu_i = law(T_i) for every lava particle (the law dispatched once, its loop inlined); returns (sum, max, first
+/// particle with T not finite and > 0).
+fn fill(
+    lava: &mut volcano_core::PhaseStore,
+    law: impl Fn(f32) -> f32 + Sync,
+) -> Result<(f64, f32, Option<usize>), StageError> {
+    let ([tc], [mc]) = lava.columns_split([attrs::TEMPERATURE.name], [attrs::VISCOSITY.name])?;
+    let kind = || StageError::Failed("temperature or viscosity is not f32".into());
+    let t: &[f32] = tc.as_f32().ok_or_else(kind)?;
+    let mu = mc.as_f32_mut().ok_or_else(kind)?;
+    Ok(update_reduce(
         mu,
         || (0.0f64, 0.0f32, None),
         |(s, m, bad), i, mu| {
@@ -271,7 +279,7 @@ fn fill(t: &[f32], mu: &mut [f32], law: impl Fn(f32) -> f32 + Sync) -> (f64, f32
             (s + f64::from(v), m.max(v), bad)
         },
         |a: (f64, f32, Option<usize>), b| (a.0 + b.0, a.1.max(b.1), a.2.or(b.2)),
-    )
+    ))
 }
 
 impl ViscosityLaw {
@@ -366,33 +374,16 @@ impl Stage for ViscosityLaw {
                 lava.f32_mut(attrs::VISCOSITY.name)?.fill(mu);
                 (f64::from(mu) * n as f64, mu, None)
             }
-            ViscosityModel::Seeton | ViscosityModel::Giordano2008 => {
-                let vft_law = match self.model {
-                    ViscosityModel::Giordano2008 => {
-                        let (a, b, c) =
-                            self.vft().map_err(|(k, _, m)| StageError::Failed(format!("viscosity_law: {k}: {m}")))?;
-                        Some((a as f32, b as f32, c as f32))
-                    }
-                    _ => None,
-                };
-                let seeton = if vft_law.is_none() {
-                    Some(self.law().map_err(|k| StageError::Failed(format!("viscosity_law: no `{k}`")))?)
-                } else {
-                    None
-                };
-                let ([tc], [mc]) = lava.columns_split([attrs::TEMPERATURE.name], [attrs::VISCOSITY.name])?;
-                let kind = || StageError::Failed("temperature or viscosity is not f32".into());
-                let t: &[f32] = tc.as_f32().ok_or_else(kind)?;
-                let mu = mc.as_f32_mut().ok_or_else(kind)?;
-                // Dispatch once on the law: each arm's loop inlines its own.
-                match (vft_law, seeton) {
-                    (Some(abc), _) => fill(t, mu, |t| vft(t, abc, lo, hi)),
-                    (None, Some((g, q, y))) => {
-                        let table = self.table.get_or_insert_with(|| SeetonTable::new(g, q, y, lo, hi));
-                        fill(t, mu, |t| table.eval(t))
-                    }
-                    (None, None) => (0.0, 0.0, None),
-                }
+            ViscosityModel::Giordano2008 => {
+                let (a, b, c) =
+                    self.vft().map_err(|(k, _, m)| StageError::Failed(format!("viscosity_law: {k}: {m}")))?;
+                let abc = (a as f32, b as f32, c as f32);
+                fill(lava, |t| vft(t, abc, lo, hi))?
+            }
+            ViscosityModel::Seeton => {
+                let (g, q, y) = self.law().map_err(|k| StageError::Failed(format!("viscosity_law: no `{k}`")))?;
+                let table = self.table.get_or_insert_with(|| SeetonTable::new(g, q, y, lo, hi));
+                fill(lava, |t| table.eval(t))?
             }
         };
         if let Some(i) = bad {

@@ -108,6 +108,19 @@ pub struct Probe {
     pub value: Option<f32>,
 }
 
+/// The probe's box (unbounded where no corner is given).
+#[derive(Clone, Copy)]
+struct Region {
+    lo: Vec3A,
+    hi: Vec3A,
+}
+
+impl Region {
+    fn contains(&self, x: Vec3A) -> bool {
+        x.cmpge(self.lo).all() && x.cmplt(self.hi).all()
+    }
+}
+
 /// Bins a profile may have at most (from the scene's domain and the bin width).
 const MAX_BINS: f64 = 1e6;
 
@@ -116,18 +129,19 @@ impl Probe {
         Vec3A::from_array(self.direction).normalize_or_zero()
     }
 
-    fn inside(&self, x: Vec3A) -> bool {
-        let lo = self.region_min_m.map_or(Vec3A::splat(f32::NEG_INFINITY), Vec3A::from_array);
-        let hi = self.region_max_m.map_or(Vec3A::splat(f32::INFINITY), Vec3A::from_array);
-        x.cmpge(lo).all() && x.cmplt(hi).all()
+    fn region(&self) -> Region {
+        Region {
+            lo: self.region_min_m.map_or(Vec3A::splat(f32::NEG_INFINITY), Vec3A::from_array),
+            hi: self.region_max_m.map_or(Vec3A::splat(f32::INFINITY), Vec3A::from_array),
+        }
     }
 
     /// Each bin's (sum, count) of the quantity along the direction, over the region.
-    fn bins_of(&self, x: &[Vec3A], q: &[f32], bin: f32, count: usize) -> Vec<(f64, usize)> {
+    fn bins_of(&self, region: Region, x: &[Vec3A], q: &[f32], bin: f32, count: usize) -> Vec<(f64, usize)> {
         let (o, d) = (Vec3A::from_array(self.origin_m), self.axis());
         let mut bins = vec![(0.0f64, 0usize); count];
         for (p, v) in x.iter().zip(q) {
-            if !self.inside(*p) {
+            if !region.contains(*p) {
                 continue;
             }
             let s = (*p - o).dot(d) / bin;
@@ -202,14 +216,15 @@ impl Stage for Probe {
             return Vec::new();
         };
         let one = |v: f64| if v.is_finite() { vec![(self.stat.clone(), v)] } else { Vec::new() };
+        let region = self.region();
         if self.measure == Measure::Count {
-            return one(x.iter().filter(|p| self.inside(**p)).count() as f64);
+            return one(x.iter().filter(|p| region.contains(**p)).count() as f64);
         }
         if self.measure == Measure::RadialFront {
             let (o, a) = (Vec3A::from_array(self.origin_m), self.axis());
             let r = x
                 .iter()
-                .filter(|p| self.inside(**p))
+                .filter(|p| region.contains(**p))
                 .map(|p| {
                     let r = *p - o;
                     f64::from((r - a * r.dot(a)).length())
@@ -217,17 +232,17 @@ impl Stage for Probe {
                 .fold(f64::NEG_INFINITY, f64::max);
             return one(r);
         }
-        let q: Vec<f32> = match self.quantity {
+        let q: std::borrow::Cow<[f32]> = match self.quantity {
             Quantity::Speed => match ph.vec3(attrs::VELOCITY.name) {
                 Ok(v) => v.iter().map(|v| v.length()).collect(),
                 Err(_) => return Vec::new(),
             },
             other => match ph.f32(other.attr().name) {
-                Ok(v) => v.to_vec(),
+                Ok(v) => v.into(),
                 Err(_) => return Vec::new(),
             },
         };
-        let inside = || x.iter().zip(&q).filter(|(p, _)| self.inside(**p)).map(|(_, v)| f64::from(*v));
+        let inside = || x.iter().zip(q.iter()).filter(|(p, _)| region.contains(**p)).map(|(_, v)| f64::from(*v));
         let bin = self.bin_m.unwrap_or(scene.spacing_m);
         match self.measure {
             Measure::Mean => {
@@ -237,7 +252,7 @@ impl Stage for Probe {
             Measure::Min => one(inside().fold(f64::INFINITY, f64::min)),
             Measure::Max => one(inside().fold(f64::NEG_INFINITY, f64::max)),
             Measure::Profile => self
-                .bins_of(x, &q, bin, self.bins as usize)
+                .bins_of(region, x, &q, bin, self.bins as usize)
                 .iter()
                 .enumerate()
                 .filter(|(_, b)| b.1 > 0)
@@ -246,10 +261,10 @@ impl Stage for Probe {
             Measure::Crossing => {
                 // Bins up to the farthest particle of the region along the direction (bounded by validate).
                 let (o, d) = (Vec3A::from_array(self.origin_m), self.axis());
-                let far = x.iter().filter(|p| self.inside(**p)).map(|p| (*p - o).dot(d)).fold(0.0f32, f32::max);
+                let far = x.iter().filter(|p| region.contains(**p)).map(|p| (*p - o).dot(d)).fold(0.0f32, f32::max);
                 let count = ((f64::from(far) / f64::from(bin)).floor() + 1.0).min(MAX_BINS) as usize;
                 let means: Vec<(f64, f64)> = self
-                    .bins_of(x, &q, bin, count)
+                    .bins_of(region, x, &q, bin, count)
                     .iter()
                     .enumerate()
                     .filter(|(_, b)| b.1 > 0)
