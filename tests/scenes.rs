@@ -47,6 +47,8 @@ const PLANS: &[(&str, Plan)] = &[
     // 33 s at its 0.01 m, 8.2 s at 0.02 m.
     ("solver_comparison.toml", Plan::Here(&["scene.spacing_m=0.04"])),
     ("stefan.toml", Plan::Elsewhere("solidification.rs", "a_front_with_latent_heat_follows_the_stefan_solution")),
+    // 21 s at its 0.01 m to 5 s; 790 particles for 1 s here.
+    ("viscous_spreading.toml", Plan::Here(&["scene.spacing_m=0.02", "scene.end_time_s=1.0"])),
 ];
 
 #[test]

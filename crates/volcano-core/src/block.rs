@@ -73,7 +73,9 @@ fn lava() -> Phase {
 }
 
 /// A box of fluid particles on a cubic lattice at the scene spacing (cell-centred, so a box of width w holds
-/// w/spacing particles per axis), with mass density * spacing^3: lava (the default) or smoke.
+/// w/spacing particles per axis), with mass density * spacing^3: lava (the default) or smoke. With
+/// `cylinder_axis`, only the lattice points inside the cylinder inscribed in the box along that axis (an
+/// elliptic one where the box's other two sides differ): a column of lava for an axisymmetric flow.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct FluidBox {
@@ -94,9 +96,35 @@ pub struct FluidBox {
     /// this, at the scene's `air_temperature_k`: neutrally buoyant).
     #[serde(default)]
     pub temperature_k: Option<f32>,
+    /// Keep only the points inside the cylinder inscribed in the box along this axis (`x`, `y` or `z`).
+    #[serde(default)]
+    pub cylinder_axis: Option<CylinderAxis>,
+}
+
+/// The axis of a fluid box's inscribed cylinder.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CylinderAxis {
+    X,
+    Y,
+    Z,
 }
 
 impl FluidBox {
+    /// Whether a point is inside the inscribed cylinder (always, without one).
+    fn keeps(&self, p: Vec3A) -> bool {
+        let Some(axis) = self.cylinder_axis else { return true };
+        let (min, max) = (Vec3A::from_array(self.min_m), Vec3A::from_array(self.max_m));
+        let (centre, half) = ((min + max) * 0.5, (max - min) * 0.5);
+        let q = (p - centre) / half;
+        let r2 = match axis {
+            CylinderAxis::X => q.y * q.y + q.z * q.z,
+            CylinderAxis::Y => q.x * q.x + q.z * q.z,
+            CylinderAxis::Z => q.x * q.x + q.y * q.y,
+        };
+        r2 <= 1.0
+    }
+
     fn temperature(&self, scene: &SceneConfig) -> Option<f32> {
         match self.phase {
             Phase::Smoke => Some(self.temperature_k.unwrap_or(scene.air_temperature_k)),
@@ -150,7 +178,10 @@ impl Block for FluidBox {
         for i in 0..n[0] {
             for j in 0..n[1] {
                 for k in 0..n[2] {
-                    points.push(min + (Vec3A::new(i as f32, j as f32, k as f32) + 0.5) * s);
+                    let p = min + (Vec3A::new(i as f32, j as f32, k as f32) + 0.5) * s;
+                    if self.keeps(p) {
+                        points.push(p);
+                    }
                 }
             }
         }
@@ -158,7 +189,7 @@ impl Block for FluidBox {
         let range = lava.push_default(points.len());
         lava.vec3_mut(attrs::POSITION.name)?[range.clone()].copy_from_slice(&points);
         lava.vec3_mut(attrs::VELOCITY.name)?[range.clone()].fill(Vec3A::from_array(self.velocity_m_s));
-        let density = self.density_kg_m3.unwrap_or(scene.rest_density_kg_m3);
+        let density = self.density_kg_m3.unwrap_or(scene.rest_density_kg_m3());
         lava.f32_mut(attrs::MASS.name)?[range.clone()].fill(density * scene.particle_volume_m3());
         if let Some(t) = self.temperature(scene) {
             lava.f32_mut(attrs::TEMPERATURE.name)?[range.clone()].fill(t);
@@ -611,6 +642,40 @@ mod tests {
             assert!((d - depth).abs() <= 0.01 * normal.y + 1e-6, "face {d} m vs the height's {depth} m");
         }
         assert!(b.f32("temperature").expect("T").iter().all(|&t| t == 500.0));
+    }
+
+    /// A cylinder inscribed in a box holds the lattice points within its radius (pi R^2 H / s^3 of them, to
+    /// the lattice's rounding at the rim: 6320 against 6283 for R = 10 s, H = 20 s), centred on the box's axis;
+    /// an elliptic one along x keeps its two half-widths; without the axis the box is full.
+    #[test]
+    fn cylinder_keeps_the_points_inside_its_radius() {
+        let s = 0.01f32;
+        let column = |axis, max_m| FluidBox {
+            min_m: [-0.1, 0.0, -0.1],
+            max_m,
+            velocity_m_s: [0.0; 3],
+            phase: Phase::Lava,
+            density_kg_m3: None,
+            temperature_k: None,
+            cylinder_axis: axis,
+        };
+        let store = generated(&column(Some(CylinderAxis::Y), [0.1, 0.2, 0.1]), s);
+        let x = store.phase(Phase::Lava).vec3("position").expect("x");
+        let ideal = std::f32::consts::PI * 0.1 * 0.1 * 0.2 / (s * s * s);
+        assert!((x.len() as f32 - ideal).abs() < 0.01 * ideal, "{} points for {ideal}", x.len());
+        assert_eq!(x.len(), 6320);
+        assert!(x.iter().all(|p| p.x * p.x + p.z * p.z <= 0.1 * 0.1 + 1e-6), "a point outside the radius");
+        let mean = x.iter().fold(Vec3A::ZERO, |a, p| a + *p) / x.len() as f32;
+        assert!(mean.x.abs() < 1e-5 && mean.z.abs() < 1e-5 && (mean.y - 0.1).abs() < 1e-5, "centred: {mean:?}");
+        // Along x in a box 0.2 m long, 0.2 m high and 0.4 m deep: an ellipse of half-widths 0.1 and 0.2 m.
+        let store = generated(&column(Some(CylinderAxis::X), [0.1, 0.2, 0.3]), s);
+        let x = store.phase(Phase::Lava).vec3("position").expect("x");
+        let ideal = std::f32::consts::PI * 0.1 * 0.2 * 0.2 / (s * s * s);
+        assert!((x.len() as f32 - ideal).abs() < 0.01 * ideal, "{} points for {ideal}", x.len());
+        let q = |p: &Vec3A| ((p.y - 0.1) / 0.1).powi(2) + ((p.z - 0.1) / 0.2).powi(2);
+        assert!(x.iter().all(|p| q(p) <= 1.0 + 1e-5) && x.iter().any(|p| (p.z - 0.295).abs() < 1e-5));
+        let store = generated(&column(None, [0.1, 0.2, 0.1]), s);
+        assert_eq!(store.phase(Phase::Lava).len(), 20 * 20 * 20);
     }
 
     fn generated(block: &dyn Block, spacing: f32) -> ParticleStore {
