@@ -8,6 +8,7 @@ pub mod attr;
 pub mod block;
 pub mod column;
 pub mod kernel;
+pub mod material;
 pub mod memory;
 pub mod neighbors;
 pub mod phase;
@@ -26,6 +27,7 @@ pub use access::{AccessGuard, Undeclared};
 pub use artifact::{Artifact, ArtifactData, ColorMap, EdgeReport, Image, Mesh};
 pub use attr::{AttrDef, AttrKind, attrs};
 pub use column::Column;
+pub use material::{Material, MaterialProperties};
 pub use phase::Phase;
 pub use pipeline::{
     BuildError, FrameRecord, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry,

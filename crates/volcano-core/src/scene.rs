@@ -3,6 +3,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::material::{Material, MaterialProperties};
+
 /// Smoothing kernel of the scene (the SPH foundation implements both in 3D).
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]
@@ -40,9 +42,8 @@ fn default_support_factor() -> f32 {
 fn default_gravity() -> [f32; 3] {
     [0.0, -9.81, 0.0]
 }
-fn default_rest_density() -> f32 {
-    1000.0
-}
+/// The rest density without `rest_density_kg_m3` or a material, kg/m^3 (water).
+pub const DEFAULT_REST_DENSITY_KG_M3: f32 = 1000.0;
 fn default_air_temperature() -> f32 {
     300.0
 }
@@ -65,9 +66,14 @@ pub struct SceneConfig {
     /// Gravity, m/s^2 (y up by convention).
     #[serde(default = "default_gravity")]
     pub gravity_m_s2: [f32; 3],
-    /// Rest density of the fluid, kg/m^3.
-    #[serde(default = "default_rest_density")]
-    pub rest_density_kg_m3: f32,
+    /// Rest density of the fluid, kg/m^3; without it the material's, or 1000 (read it with
+    /// [`SceneConfig::rest_density_kg_m3`]).
+    #[serde(default)]
+    pub rest_density_kg_m3: Option<f32>,
+    /// The lava's material (`basalt`, `andesite`, `artistic`): the density, diffusivities and latent heat that
+    /// the scene and its stages do not set themselves ([`crate::material`]).
+    #[serde(default)]
+    pub material: Option<Material>,
     pub time_step: TimeStepPolicy,
     /// Simulated end time, s.
     pub end_time_s: f64,
@@ -137,6 +143,18 @@ impl SceneConfig {
         self.spacing_m * self.support_factor
     }
 
+    /// Rest density of the fluid, kg/m^3: `rest_density_kg_m3`, else the material's, else 1000.
+    pub fn rest_density_kg_m3(&self) -> f32 {
+        self.rest_density_kg_m3
+            .or(self.material.map(|m| m.properties().density_kg_m3))
+            .unwrap_or(DEFAULT_REST_DENSITY_KG_M3)
+    }
+
+    /// The values of the scene's material, if it names one.
+    pub fn material_properties(&self) -> Option<MaterialProperties> {
+        self.material.map(Material::properties)
+    }
+
     /// Volume of one particle (spacing^3), m^3.
     pub fn particle_volume_m3(&self) -> f32 {
         self.spacing_m.powi(3)
@@ -184,9 +202,9 @@ impl SceneConfig {
             "must be a finite number > 0",
         );
         check(
-            (0.01..=1e5).contains(&self.rest_density_kg_m3),
+            (0.01..=1e5).contains(&self.rest_density_kg_m3()),
             "rest_density_kg_m3",
-            self.rest_density_kg_m3.to_string(),
+            self.rest_density_kg_m3().to_string(),
             "must be in 0.01..=1e5 kg/m^3 (air 1.2, water 1000, lava 2600)",
         );
         check(

@@ -92,7 +92,7 @@ impl SceneStats {
         if let Ok(rho) = lava.f32(attrs::DENSITY.name)
             && !rho.is_empty()
         {
-            let rho0 = f64::from(scene.rest_density_kg_m3);
+            let rho0 = f64::from(scene.rest_density_kg_m3());
             let err = |i: usize| (f64::from(rho[i]) / rho0 - 1.0).max(0.0);
             let (sum, max) = (sum_f64(rho.len(), err), max_f64(rho.len(), err));
             s.density_error_mean = Some(sum / rho.len() as f64);

@@ -133,9 +133,10 @@ pub struct Heat {
     /// `state_transition`).
     #[param(unit = "m^2/s", default)]
     pub conductivity_m2_s: Option<f32>,
-    /// Thermal diffusivity of the mountain rock, m^2/s (basalt rock about 1e-6).
-    #[param(unit = "m^2/s", default = 1e-6)]
-    pub mountain_conductivity_m2_s: f32,
+    /// Thermal diffusivity of the mountain rock, m^2/s; without it the scene material's cold rock, else 1e-6
+    /// (basalt rock).
+    #[param(unit = "m^2/s", default)]
+    pub mountain_conductivity_m2_s: Option<f32>,
     /// Implicit: largest temperature correction left when the iteration stops, K.
     #[param(unit = "K", default = 1e-4)]
     pub tolerance_k: f32,
@@ -143,9 +144,10 @@ pub struct Heat {
     #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
     /// Latent heat of crystallisation released over a band of temperatures (the enthalpy method; explicit steps
-    /// only): `{ latent_heat_j_kg, specific_heat_j_kg_k, solidus_k, liquidus_k }`. Off: the paper's model.
+    /// only): `{ latent_heat_j_kg, specific_heat_j_kg_k, solidus_k, liquidus_k }`, each taken from the scene's
+    /// material where left out (`latent_heat = {}`: the material's). Off: the paper's model.
     #[param(unit = "", default)]
-    pub latent_heat: Option<LatentHeat>,
+    pub latent_heat: Option<LatentHeatParams>,
     /// The evolving mountain's rock in the conduction (a cache of `boundary.heat_slot`).
     #[serde(skip)]
     rock: Option<ActiveRock>,
@@ -160,8 +162,7 @@ pub struct Heat {
 /// between. The explicit step adds the conducted heat to H and takes T back from it (H is strictly increasing),
 /// so the latent heat is released exactly as the lava crosses the band, whatever the step, and sum m H is
 /// conserved where sum m T was.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LatentHeat {
     /// L, J/kg (basaltic melts about 4e5).
     pub latent_heat_j_kg: f32,
@@ -171,6 +172,38 @@ pub struct LatentHeat {
     pub solidus_k: f32,
     /// Above it all melt, K.
     pub liquidus_k: f32,
+}
+
+/// The `latent_heat` table as written: what it leaves out comes from the scene's material.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LatentHeatParams {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub latent_heat_j_kg: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub specific_heat_j_kg_k: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solidus_k: Option<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub liquidus_k: Option<f32>,
+}
+
+impl LatentHeatParams {
+    /// The latent heat with the material's values where the table leaves them out, or the first key that
+    /// neither gives.
+    pub fn resolve(&self, scene: &SceneConfig) -> Result<LatentHeat, &'static str> {
+        let m = scene.material_properties();
+        let ml = m.and_then(|m| m.latent_heat);
+        Ok(LatentHeat {
+            latent_heat_j_kg: self.latent_heat_j_kg.or(ml.map(|l| l.0)).ok_or("latent_heat.latent_heat_j_kg")?,
+            specific_heat_j_kg_k: self
+                .specific_heat_j_kg_k
+                .or(m.map(|m| m.specific_heat_j_kg_k))
+                .ok_or("latent_heat.specific_heat_j_kg_k")?,
+            solidus_k: self.solidus_k.or(ml.map(|l| l.1)).ok_or("latent_heat.solidus_k")?,
+            liquidus_k: self.liquidus_k.or(ml.map(|l| l.2)).ok_or("latent_heat.liquidus_k")?,
+        })
+    }
 }
 
 impl LatentHeat {
@@ -433,9 +466,26 @@ pub(crate) fn harmonic(a: f32, b: f32) -> f32 {
     }
 }
 
+/// The rock's diffusivity without `mountain_conductivity_m2_s` or a scene material, m^2/s (basalt rock).
+pub const DEFAULT_ROCK_DIFFUSIVITY_M2_S: f32 = 1e-6;
+
 impl Heat {
     fn uses_mountain(&self) -> bool {
         self.mountain != MountainHeat::Insulated
+    }
+
+    /// The rock's diffusivity: the stage's, else the scene material's, else basalt rock's, m^2/s.
+    pub fn mountain_k(&self, scene: &SceneConfig) -> f32 {
+        self.mountain_conductivity_m2_s
+            .or(scene.material_properties().map(|m| m.rock_diffusivity_m2_s))
+            .unwrap_or(DEFAULT_ROCK_DIFFUSIVITY_M2_S)
+    }
+
+    /// The latent heat with the material's values filled in (none without `latent_heat`).
+    fn latent(&self, scene: &SceneConfig) -> Result<Option<LatentHeat>, StageError> {
+        self.latent_heat
+            .map(|l| l.resolve(scene).map_err(|key| StageError::Failed(format!("{key} is not set"))))
+            .transpose()
     }
 
     /// Pair diffusivity factor of the coefficient: k_ij (harmonic) or 1 (paper: k sits in u).
@@ -507,8 +557,8 @@ impl Heat {
         let (bx, tb, bv) =
             (xc.as_vec3().ok_or_else(kind)?, tc.as_f32().ok_or_else(kind)?, vc.as_f32().ok_or_else(kind)?);
         let slot = sc.as_u32_mut().ok_or_else(kind)?;
-        let (rho0, kb) =
-            (scene.rest_density_kg_m3, self.pair_k(self.mountain_conductivity_m2_s, self.mountain_conductivity_m2_s));
+        let kr = self.mountain_k(scene);
+        let (rho0, kb) = (scene.rest_density_kg_m3(), self.pair_k(kr, kr));
         with_kernel!(scene.kernel, K => {
             let w = DiffusionWeight::new(K::new(h), scene.spacing_m);
             let coef = |b: usize, c: usize| rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * kb;
@@ -596,9 +646,10 @@ impl Heat {
         rock_lava: Option<&NeighborList>,
         dt: f64,
     ) -> Result<Option<StageReport>, StageError> {
-        let (rho0, n) = (scene.rest_density_kg_m3, lava.len());
+        let (rho0, n) = (scene.rest_density_kg_m3(), lava.len());
         let kc = self.conductivity_m2_s.unwrap_or(0.0);
-        let kb = self.mountain_conductivity_m2_s;
+        let kb = self.mountain_k(scene);
+        let latent = self.latent(scene)?;
         let lb = if with_rock { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
         let ll = nb.require(Phase::Lava, Phase::Lava)?;
         let rock = rock_lava.zip(self.rock.as_ref()).map(|(bl, r)| (r, bl));
@@ -683,7 +734,7 @@ impl Heat {
                     let tb = if tb_now.is_empty() { tb_start } else { &tb_now };
                     pass(&t_now, tb, &t_rock, &mut flux, &mut rflux);
                 }
-                match &self.latent_heat {
+                match &latent {
                     None => t_now.par_iter_mut().enumerate().for_each(|(i, t)| {
                         *t = (f64::from(*t) + h * f64::from(flux[i]) / f64::from(m[i])) as f32;
                     }),
@@ -698,7 +749,7 @@ impl Heat {
                 });
             }
             // sum m T, or with latent heat sum m H (what the exchange conserves).
-            let enthalpy = |t: f32| self.latent_heat.map_or(f64::from(t), |l| l.enthalpy_k(f64::from(t)));
+            let enthalpy = |t: f32| latent.map_or(f64::from(t), |l| l.enthalpy_k(f64::from(t)));
             let heat = sum_f64(n, |i| f64::from(m[i]) * enthalpy(t_now[i]))
                 + sum_f64(t_rock.len(), |k| f64::from(mass_b[k]) * f64::from(t_rock[k]));
             (dt_limit, substeps, heat)
@@ -948,7 +999,7 @@ impl Stage for Heat {
         items
     }
 
-    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+    fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         let positive = |x: f32| x.is_finite() && x > 0.0;
         if let Some(k) = self.conductivity_m2_s
@@ -956,16 +1007,25 @@ impl Stage for Heat {
         {
             p.push(ParamProblem { key: "conductivity_m2_s", value: k.to_string(), message: "must be > 0".into() });
         }
-        if !positive(self.mountain_conductivity_m2_s) {
+        if let Some(k) = self.mountain_conductivity_m2_s
+            && !positive(k)
+        {
             p.push(ParamProblem {
                 key: "mountain_conductivity_m2_s",
-                value: self.mountain_conductivity_m2_s.to_string(),
+                value: k.to_string(),
                 message: "must be > 0".into(),
             });
         }
         p.extend(implicit_checks("tolerance_k", self.tolerance_k, self.max_iterations));
         if let Some(l) = &self.latent_heat {
-            p.extend(l.problems());
+            match l.resolve(scene) {
+                Ok(l) => p.extend(l.problems()),
+                Err(key) => p.push(ParamProblem {
+                    key,
+                    value: "none".into(),
+                    message: "set it, or name the scene's material (`[scene] material = \"basalt\"`)".into(),
+                }),
+            }
             if self.method == Integration::Implicit {
                 p.push(ParamProblem {
                     key: "method",
@@ -978,7 +1038,7 @@ impl Stage for Heat {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let rho0 = ctx.scene.rest_density_kg_m3;
+        let rho0 = ctx.scene.rest_density_kg_m3();
         let h = ctx.scene.support_m();
         let dt = f64::from(ctx.dt_s);
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;
@@ -987,7 +1047,7 @@ impl Stage for Heat {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let kb = self.mountain_conductivity_m2_s;
+        let kb = self.mountain_k(ctx.scene);
         let with_rock = self.uses_mountain() && !boundary.is_empty();
         let evolving = with_rock && self.mountain == MountainHeat::Evolving;
         // The evolving rock: the rock touching lava joins, and the joined rock's lava rows (slot order) serve the
@@ -1164,6 +1224,34 @@ mod tests {
         assert!(heat(ok).validate(&scene).is_empty());
         let p = heat(&format!("method = \"implicit\"\n{ok}")).validate(&scene);
         assert!(p.iter().any(|p| p.key == "method"), "{p:?}");
-        assert!(toml::from_str::<Heat>("latent_heat = { latent_heat_j_kg = 4e5 }").is_err(), "incomplete table");
+        // An incomplete table without a material names what is missing; with one, it takes the rest from it.
+        let p = heat("latent_heat = { latent_heat_j_kg = 3e5 }").validate(&scene);
+        assert!(p.iter().any(|p| p.key == "latent_heat.specific_heat_j_kg_k" && p.value == "none"), "{p:?}");
+        let basalt = SceneConfig { material: Some(volcano_core::Material::Basalt), ..scene.clone() };
+        let h = heat("latent_heat = { latent_heat_j_kg = 3e5 }");
+        assert!(h.validate(&basalt).is_empty());
+        let l = h.latent(&basalt).expect("resolved").expect("latent heat");
+        assert_eq!(
+            (l.latent_heat_j_kg, l.specific_heat_j_kg_k, l.solidus_k, l.liquidus_k),
+            (3e5, 1200.0, 1273.0, 1473.0),
+            "the table's L, the rest basalt's"
+        );
+        assert!(toml::from_str::<Heat>("latent_heat = { latent_heat = 4e5 }").is_err(), "an unknown key");
+    }
+
+    /// The rock's diffusivity: the stage's own, else the material's cold rock, else basalt rock's 1e-6 m^2/s.
+    #[test]
+    fn the_rock_takes_the_material_diffusivity_unless_set() {
+        let scene: SceneConfig = toml::from_str(
+            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
+             output_every_s = 1.0\nmaterial = \"artistic\"\ntime_step = { policy = \"fixed\", dt_s = 0.01 }",
+        )
+        .expect("scene");
+        let heat = |extra: &str| -> Heat { toml::from_str(extra).expect("heat") };
+        assert_eq!(heat("").mountain_k(&scene), 1.5e-3);
+        assert_eq!(heat("mountain_conductivity_m2_s = 2e-6").mountain_k(&scene), 2e-6);
+        let plain = SceneConfig { material: None, ..scene };
+        assert_eq!(heat("").mountain_k(&plain), DEFAULT_ROCK_DIFFUSIVITY_M2_S);
+        assert_eq!(plain.rest_density_kg_m3(), 1000.0);
     }
 }

@@ -39,17 +39,39 @@ pub struct StateTransition {
     /// T_smoke: fluid lava at or above it may emit smoke, K.
     #[param(unit = "K", default)]
     pub smoke_k: Option<f32>,
-    /// Thermal diffusivity of fluid lava (at or above T_melt), m^2/s.
-    #[param(unit = "m^2/s")]
-    pub liquid_conductivity_m2_s: f32,
-    /// Thermal diffusivity of solid lava (at or below T_solidify), m^2/s.
-    #[param(unit = "m^2/s")]
-    pub solid_conductivity_m2_s: f32,
+    /// Thermal diffusivity of fluid lava (at or above T_melt), m^2/s; without it the scene material's melt
+    /// diffusivity k / (rho c).
+    #[param(unit = "m^2/s", default)]
+    pub liquid_conductivity_m2_s: Option<f32>,
+    /// Thermal diffusivity of solid lava (at or below T_solidify), m^2/s; without it the scene material's.
+    #[param(unit = "m^2/s", default)]
+    pub solid_conductivity_m2_s: Option<f32>,
+}
+
+/// The liquid and solid diffusivities of Algorithm 1, m^2/s.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Diffusivities {
+    pub liquid_m2_s: f32,
+    pub solid_m2_s: f32,
+}
+
+impl StateTransition {
+    /// The stage's diffusivities: its own, else the scene material's; the key missing without either.
+    pub fn diffusivities(&self, scene: &SceneConfig) -> Result<Diffusivities, &'static str> {
+        let m = scene.material_properties();
+        let liquid = self.liquid_conductivity_m2_s.or(m.map(|m| m.melt_diffusivity_m2_s));
+        let solid = self.solid_conductivity_m2_s.or(m.map(|m| m.solid_diffusivity_m2_s));
+        match (liquid, solid) {
+            (Some(liquid_m2_s), Some(solid_m2_s)) => Ok(Diffusivities { liquid_m2_s, solid_m2_s }),
+            (None, _) => Err("liquid_conductivity_m2_s"),
+            (_, None) => Err("solid_conductivity_m2_s"),
+        }
+    }
 }
 
 /// One particle's step of Algorithm 1: the new state (smoke bit included) and k.
 #[inline]
-pub fn transition(s: &StateTransition, state: u8, t: f32) -> (u8, f32) {
+pub fn transition(s: &StateTransition, k: Diffusivities, state: u8, t: f32) -> (u8, f32) {
     let mut solid = attrs::is_solid(state);
     if !solid && t <= s.solidify_k {
         solid = true;
@@ -57,7 +79,7 @@ pub fn transition(s: &StateTransition, state: u8, t: f32) -> (u8, f32) {
         solid = false;
     }
     let w = ((t - s.solidify_k) / (s.melt_k - s.solidify_k)).clamp(0.0, 1.0);
-    let k = s.solid_conductivity_m2_s + w * (s.liquid_conductivity_m2_s - s.solid_conductivity_m2_s);
+    let k = k.solid_m2_s + w * (k.liquid_m2_s - k.solid_m2_s);
     let smoke = if s.smoke_k.is_some_and(|ts| t >= ts && !solid) { attrs::STATE_SMOKE } else { 0 };
     (if solid { attrs::STATE_SOLID } else { attrs::STATE_FLUID } | smoke, k)
 }
@@ -72,8 +94,15 @@ impl Stage for StateTransition {
         ]
     }
 
-    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+    fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
+        if let Err(key) = self.diffusivities(scene) {
+            p.push(ParamProblem {
+                key,
+                value: "none".into(),
+                message: "set it, or name the scene's material (`[scene] material = \"basalt\"`)".into(),
+            });
+        }
         let mut bad = |ok: bool, key: &'static str, value: f32, message: &str| {
             if !ok {
                 p.push(ParamProblem { key, value: value.to_string(), message: message.into() });
@@ -90,8 +119,12 @@ impl Stage for StateTransition {
         if let Some(s) = self.smoke_k {
             bad(t(s), "smoke_k", s, "must be a temperature > 0 K");
         }
-        bad(t(self.liquid_conductivity_m2_s), "liquid_conductivity_m2_s", self.liquid_conductivity_m2_s, "must be > 0");
-        bad(t(self.solid_conductivity_m2_s), "solid_conductivity_m2_s", self.solid_conductivity_m2_s, "must be > 0");
+        if let Some(k) = self.liquid_conductivity_m2_s {
+            bad(t(k), "liquid_conductivity_m2_s", k, "must be > 0");
+        }
+        if let Some(k) = self.solid_conductivity_m2_s {
+            bad(t(k), "solid_conductivity_m2_s", k, "must be > 0");
+        }
         p
     }
 
@@ -127,6 +160,7 @@ impl Stage for StateTransition {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
+        let kd = self.diffusivities(ctx.scene).map_err(|key| StageError::Failed(format!("{key} is not set")))?;
         let lava = ctx.store.phase_mut(Phase::Lava);
         let ([tc], [st, k]) =
             lava.columns_split([attrs::TEMPERATURE.name], [attrs::STATE.name, attrs::CONDUCTIVITY.name])?;
@@ -150,7 +184,7 @@ impl Stage for StateTransition {
                 for (r, (s, k)) in st.iter_mut().zip(k.iter_mut()).enumerate() {
                     let ti = t[start + r];
                     let was = attrs::is_solid(*s);
-                    let (ns, nk) = transition(this, *s, ti);
+                    let (ns, nk) = transition(this, kd, *s, ti);
                     *s = ns;
                     *k = nk;
                     let solid = attrs::is_solid(ns);
@@ -197,10 +231,12 @@ mod tests {
             solidify_k: 1100.0,
             melt_k: 1250.0,
             smoke_k: Some(1350.0),
-            liquid_conductivity_m2_s: 1e-4,
-            solid_conductivity_m2_s: 4e-5,
+            liquid_conductivity_m2_s: Some(1e-4),
+            solid_conductivity_m2_s: Some(4e-5),
         }
     }
+
+    const K: Diffusivities = Diffusivities { liquid_m2_s: 1e-4, solid_m2_s: 4e-5 };
 
     /// Algorithm 1's hysteresis: a fluid particle cooling through the band stays fluid until T_solidify, a
     /// solid one heating through it stays solid until T_melt; k follows T, not the state.
@@ -209,17 +245,44 @@ mod tests {
         let s = law();
         let fluid = attrs::STATE_FLUID;
         let solid = attrs::STATE_SOLID;
-        assert_eq!(transition(&s, fluid, 1200.0).0, fluid, "in the band a fluid particle stays fluid");
-        assert_eq!(transition(&s, solid, 1200.0).0, solid, "in the band a solid particle stays solid");
-        assert_eq!(transition(&s, fluid, 1100.0).0, solid, "at T_solidify it solidifies");
-        assert_eq!(transition(&s, solid, 1249.9).0, solid);
-        assert_eq!(transition(&s, solid, 1250.0).0, fluid, "at T_melt it melts");
+        assert_eq!(transition(&s, K, fluid, 1200.0).0, fluid, "in the band a fluid particle stays fluid");
+        assert_eq!(transition(&s, K, solid, 1200.0).0, solid, "in the band a solid particle stays solid");
+        assert_eq!(transition(&s, K, fluid, 1100.0).0, solid, "at T_solidify it solidifies");
+        assert_eq!(transition(&s, K, solid, 1249.9).0, solid);
+        assert_eq!(transition(&s, K, solid, 1250.0).0, fluid, "at T_melt it melts");
         // k: solid value at and below T_solidify, liquid at and above T_melt, linear between.
-        assert_eq!(transition(&s, fluid, 1000.0).1, 4e-5);
-        assert_eq!(transition(&s, solid, 1300.0).1, 1e-4);
-        let mid = transition(&s, fluid, 1175.0).1;
+        assert_eq!(transition(&s, K, fluid, 1000.0).1, 4e-5);
+        assert_eq!(transition(&s, K, solid, 1300.0).1, 1e-4);
+        let mid = transition(&s, K, fluid, 1175.0).1;
         assert!((mid - 7e-5).abs() < 1e-9, "k at the band's middle: {mid}");
-        assert_eq!(transition(&s, fluid, 1175.0).1, transition(&s, solid, 1175.0).1, "k depends on T only");
+        assert_eq!(transition(&s, K, fluid, 1175.0).1, transition(&s, K, solid, 1175.0).1, "k depends on T only");
+    }
+
+    /// Without its diffusivities the stage takes the scene material's k / (rho c) (basalt: 4.9e-7 and 7.1e-7
+    /// m^2/s); one it sets is kept; with neither, the load names the missing key.
+    #[test]
+    fn diffusivities_come_from_the_material_unless_set() {
+        let scene = |material: &str| -> SceneConfig {
+            toml::from_str(&format!(
+                "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
+                 output_every_s = 1.0\n{material}time_step = {{ policy = \"fixed\", dt_s = 0.01 }}"
+            ))
+            .expect("scene")
+        };
+        let basalt = scene("material = \"basalt\"\nrest_density_kg_m3 = 2650.0\n");
+        assert_eq!(basalt.rest_density_kg_m3(), 2650.0, "the scene's own density is a departure it may make");
+        let bare = StateTransition { liquid_conductivity_m2_s: None, solid_conductivity_m2_s: None, ..law() };
+        let k = bare.diffusivities(&basalt).expect("from the material");
+        let m = volcano_core::Material::Basalt.properties();
+        assert_eq!(k, Diffusivities { liquid_m2_s: m.melt_diffusivity_m2_s, solid_m2_s: m.solid_diffusivity_m2_s });
+        assert!((k.liquid_m2_s - 4.94e-7).abs() < 1e-9, "{k:?}");
+        let own = StateTransition { liquid_conductivity_m2_s: Some(1e-6), ..bare.clone() };
+        assert_eq!(own.diffusivities(&basalt).expect("mixed").liquid_m2_s, 1e-6);
+        let plain = scene("");
+        assert_eq!(plain.rest_density_kg_m3(), 1000.0);
+        let p = bare.validate(&plain);
+        assert!(p.iter().any(|p| p.key == "liquid_conductivity_m2_s" && p.message.contains("material")), "{p:?}");
+        assert!(bare.validate(&basalt).is_empty());
     }
 
     /// The smoke bit: set for fluid lava at or above T_smoke, never for solid lava, and it does not disturb
@@ -227,12 +290,12 @@ mod tests {
     #[test]
     fn smoke_flag() {
         let s = law();
-        let (st, _) = transition(&s, attrs::STATE_FLUID, 1400.0);
+        let (st, _) = transition(&s, K, attrs::STATE_FLUID, 1400.0);
         assert_eq!(st, attrs::STATE_FLUID | attrs::STATE_SMOKE);
         assert!(!attrs::is_solid(st));
-        let (st, _) = transition(&s, st, 1300.0);
+        let (st, _) = transition(&s, K, st, 1300.0);
         assert_eq!(st, attrs::STATE_FLUID, "the flag clears below T_smoke");
         let no_smoke = StateTransition { smoke_k: None, ..law() };
-        assert_eq!(transition(&no_smoke, attrs::STATE_FLUID, 2000.0).0, attrs::STATE_FLUID);
+        assert_eq!(transition(&no_smoke, K, attrs::STATE_FLUID, 2000.0).0, attrs::STATE_FLUID);
     }
 }

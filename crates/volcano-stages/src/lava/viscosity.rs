@@ -216,7 +216,7 @@ impl Stage for Viscosity {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let rho0 = ctx.scene.rest_density_kg_m3;
+        let rho0 = ctx.scene.rest_density_kg_m3();
         let h = ctx.scene.support_m();
         let dt = f64::from(ctx.dt_s);
         let nb = ctx.resources.get::<Neighbors>(NEIGHBORS)?;

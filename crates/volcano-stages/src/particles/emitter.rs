@@ -214,7 +214,7 @@ impl Stage for Emitter {
         let offsets = self.layer_offsets(ctx.scene.spacing_m);
         let c = Vec3A::from_array(self.center_m);
         let vel = n * self.speed_m_s;
-        let mass = ctx.scene.rest_density_kg_m3 * ctx.scene.particle_volume_m3();
+        let mass = ctx.scene.rest_density_kg_m3() * ctx.scene.particle_volume_m3();
         // The particles near the nozzle: the slab the layers of this step occupy, widened by the clearance.
         let clear = 0.8 * ctx.scene.spacing_m;
         let reach = self.radius_m + clear;

@@ -421,7 +421,7 @@ impl Stage for Dfsph {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let rho0 = ctx.scene.rest_density_kg_m3;
+        let rho0 = ctx.scene.rest_density_kg_m3();
         let h = ctx.scene.support_m();
         let dt = ctx.dt_s;
         let visc = crate::sph::solver::laplacian_viscosity_constant(self.kinematic_viscosity_m2_s);

@@ -62,7 +62,7 @@ impl<'a> FluidColumns<'a> {
 /// Density of each boundary particle from the wall alone: rho0 sum_b' V_b' W_bb' (itself included). Static.
 pub fn wall_density(scene: &SceneConfig, x: &[Vec3A], vol: &[f32]) -> Result<Vec<f32>, StageError> {
     let h = scene.support_m();
-    let rho0 = scene.rest_density_kg_m3;
+    let rho0 = scene.rest_density_kg_m3();
     let grid = Grid::build(x, None, &scene.domain(), h).map_err(|e| StageError::Failed(format!("boundary: {e}")))?;
     let list = NeighborList::build(x, None, &grid, h, true);
     Ok(with_kernel!(scene.kernel, K => {

@@ -128,7 +128,7 @@ impl Stage for Wcsph {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let rho0 = ctx.scene.rest_density_kg_m3;
+        let rho0 = ctx.scene.rest_density_kg_m3();
         let h = ctx.scene.support_m();
         let c = self.speed_of_sound(rho0);
         let (stiff, gamma, alpha) = (self.stiffness_pa, self.exponent, self.viscosity_alpha);
