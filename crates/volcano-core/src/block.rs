@@ -112,17 +112,21 @@ pub enum CylinderAxis {
 
 impl FluidBox {
     /// Whether a point is inside the inscribed cylinder (always, without one).
-    fn keeps(&self, p: Vec3A) -> bool {
-        let Some(axis) = self.cylinder_axis else { return true };
+    fn keeps(&self) -> impl Fn(Vec3A) -> bool {
         let (min, max) = (Vec3A::from_array(self.min_m), Vec3A::from_array(self.max_m));
         let (centre, half) = ((min + max) * 0.5, (max - min) * 0.5);
-        let q = (p - centre) / half;
-        let r2 = match axis {
-            CylinderAxis::X => q.y * q.y + q.z * q.z,
-            CylinderAxis::Y => q.x * q.x + q.z * q.z,
-            CylinderAxis::Z => q.x * q.x + q.y * q.y,
-        };
-        r2 <= 1.0
+        // The two axes across the cylinder's (none: every point is kept).
+        let across = self.cylinder_axis.map(|axis| match axis {
+            CylinderAxis::X => (1, 2),
+            CylinderAxis::Y => (0, 2),
+            CylinderAxis::Z => (0, 1),
+        });
+        move |p| {
+            across.is_none_or(|(a, b)| {
+                let q = (p - centre) / half;
+                q[a] * q[a] + q[b] * q[b] <= 1.0
+            })
+        }
     }
 
     fn temperature(&self, scene: &SceneConfig) -> Option<f32> {
@@ -175,11 +179,12 @@ impl Block for FluidBox {
         let ext = Vec3A::from_array(self.max_m) - min;
         let n = [0, 1, 2].map(|a| lattice_count(ext[a], s));
         let mut points = Vec::with_capacity(n[0] * n[1] * n[2]);
+        let keeps = self.keeps();
         for i in 0..n[0] {
             for j in 0..n[1] {
                 for k in 0..n[2] {
                     let p = min + (Vec3A::new(i as f32, j as f32, k as f32) + 0.5) * s;
-                    if self.keeps(p) {
+                    if keeps(p) {
                         points.push(p);
                     }
                 }

@@ -27,6 +27,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::stage::{ParamProblem, StageError};
+
 /// A named lava material (see the module doc for the values and their sources).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -107,6 +109,20 @@ impl Material {
             },
         }
     }
+}
+
+/// The load's problem for a value that neither the stage nor the scene's material gives.
+pub fn unset_problem(key: &'static str) -> ParamProblem {
+    ParamProblem {
+        key,
+        value: "none".into(),
+        message: "set it, or name the scene's material (`[scene] material = \"basalt\"`)".into(),
+    }
+}
+
+/// The run's error for such a value (the load refuses it first).
+pub fn unset_error(key: &'static str) -> StageError {
+    StageError::Failed(format!("{key} is not set and the scene names no material that gives it"))
 }
 
 #[cfg(test)]

@@ -57,6 +57,19 @@ pub fn link() -> usize {
     volcano_core::stage::stage_infos().len()
 }
 
+/// What the stages' unit tests share.
+#[cfg(test)]
+pub(crate) mod test_support {
+    /// A 1 m cube at 0.1 m spacing, fixed 0.01 s steps to 1 s, with `extra` lines of `[scene]` keys.
+    pub fn unit_scene(extra: &str) -> volcano_core::SceneConfig {
+        toml::from_str(&format!(
+            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
+             output_every_s = 1.0\ntime_step = {{ policy = \"fixed\", dt_s = 0.01 }}\n{extra}"
+        ))
+        .expect("scene")
+    }
+}
+
 #[cfg(test)]
 mod tests {
     /// The parameters a StageInfo documents are exactly the keys the stage accepts: serde's unknown-field

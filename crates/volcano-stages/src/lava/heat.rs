@@ -67,13 +67,14 @@
 //!
 //! Accesses: reads `lava.position`, `lava.mass`, `lava.conductivity` (unless `conductivity_m2_s` is set),
 //! `boundary.position` and `boundary.volume` (unless insulated), the resource `neighbors`; writes
-//! `lava.temperature`; reads `boundary.temperature`, `boundary.normal` and `boundary.face_depth` (fixed) or reads and writes it and `boundary.heat_slot`
-//! (evolving).
+//! `lava.temperature`; reads `boundary.temperature`, `boundary.normal` and `boundary.face_depth` (fixed) or
+//! reads and writes `boundary.temperature` and `boundary.heat_slot` (evolving).
 
 use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
+use volcano_core::material::{unset_error, unset_problem};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
@@ -483,9 +484,7 @@ impl Heat {
 
     /// The latent heat with the material's values filled in (none without `latent_heat`).
     fn latent(&self, scene: &SceneConfig) -> Result<Option<LatentHeat>, StageError> {
-        self.latent_heat
-            .map(|l| l.resolve(scene).map_err(|key| StageError::Failed(format!("{key} is not set"))))
-            .transpose()
+        self.latent_heat.map(|l| l.resolve(scene).map_err(unset_error)).transpose()
     }
 
     /// Pair diffusivity factor of the coefficient: k_ij (harmonic) or 1 (paper: k sits in u).
@@ -1020,11 +1019,7 @@ impl Stage for Heat {
         if let Some(l) = &self.latent_heat {
             match l.resolve(scene) {
                 Ok(l) => p.extend(l.problems()),
-                Err(key) => p.push(ParamProblem {
-                    key,
-                    value: "none".into(),
-                    message: "set it, or name the scene's material (`[scene] material = \"basalt\"`)".into(),
-                }),
+                Err(key) => p.push(unset_problem(key)),
             }
             if self.method == Integration::Implicit {
                 p.push(ParamProblem {
@@ -1209,11 +1204,7 @@ mod tests {
     /// Bad latent heat parameters, and latent heat with the implicit method, are named at load.
     #[test]
     fn latent_heat_problems_are_named() {
-        let scene: SceneConfig = toml::from_str(
-            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
-             output_every_s = 1.0\ntime_step = { policy = \"fixed\", dt_s = 0.01 }",
-        )
-        .expect("scene");
+        let scene = crate::test_support::unit_scene("");
         let heat = |extra: &str| -> Heat { toml::from_str(extra).expect("heat") };
         let band = "latent_heat = { latent_heat_j_kg = 4e5, specific_heat_j_kg_k = 1200.0, solidus_k = 1180.0, \
                     liquidus_k = 1170.0 }";
@@ -1242,11 +1233,7 @@ mod tests {
     /// The rock's diffusivity: the stage's own, else the material's cold rock, else basalt rock's 1e-6 m^2/s.
     #[test]
     fn the_rock_takes_the_material_diffusivity_unless_set() {
-        let scene: SceneConfig = toml::from_str(
-            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
-             output_every_s = 1.0\nmaterial = \"artistic\"\ntime_step = { policy = \"fixed\", dt_s = 0.01 }",
-        )
-        .expect("scene");
+        let scene = crate::test_support::unit_scene("material = \"artistic\"");
         let heat = |extra: &str| -> Heat { toml::from_str(extra).expect("heat") };
         assert_eq!(heat("").mountain_k(&scene), 1.5e-3);
         assert_eq!(heat("mountain_conductivity_m2_s = 2e-6").mountain_k(&scene), 2e-6);

@@ -19,6 +19,7 @@
 //! Accesses: reads `lava.temperature`; writes `lava.state`, `lava.conductivity`.
 
 use serde::{Deserialize, Serialize};
+use volcano_core::material::{unset_error, unset_problem};
 use volcano_core::reduce::{map_reduce, update_chunks2};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
@@ -97,11 +98,7 @@ impl Stage for StateTransition {
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         if let Err(key) = self.diffusivities(scene) {
-            p.push(ParamProblem {
-                key,
-                value: "none".into(),
-                message: "set it, or name the scene's material (`[scene] material = \"basalt\"`)".into(),
-            });
+            p.push(unset_problem(key));
         }
         let mut bad = |ok: bool, key: &'static str, value: f32, message: &str| {
             if !ok {
@@ -160,7 +157,7 @@ impl Stage for StateTransition {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let kd = self.diffusivities(ctx.scene).map_err(|key| StageError::Failed(format!("{key} is not set")))?;
+        let kd = self.diffusivities(ctx.scene).map_err(unset_error)?;
         let lava = ctx.store.phase_mut(Phase::Lava);
         let ([tc], [st, k]) =
             lava.columns_split([attrs::TEMPERATURE.name], [attrs::STATE.name, attrs::CONDUCTIVITY.name])?;
@@ -262,14 +259,8 @@ mod tests {
     /// m^2/s); one it sets is kept; with neither, the load names the missing key.
     #[test]
     fn diffusivities_come_from_the_material_unless_set() {
-        let scene = |material: &str| -> SceneConfig {
-            toml::from_str(&format!(
-                "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
-                 output_every_s = 1.0\n{material}time_step = {{ policy = \"fixed\", dt_s = 0.01 }}"
-            ))
-            .expect("scene")
-        };
-        let basalt = scene("material = \"basalt\"\nrest_density_kg_m3 = 2650.0\n");
+        let scene = crate::test_support::unit_scene;
+        let basalt = scene("material = \"basalt\"\nrest_density_kg_m3 = 2650.0");
         assert_eq!(basalt.rest_density_kg_m3(), 2650.0, "the scene's own density is a departure it may make");
         let bare = StateTransition { liquid_conductivity_m2_s: None, solid_conductivity_m2_s: None, ..law() };
         let k = bare.diffusivities(&basalt).expect("from the material");

@@ -502,11 +502,7 @@ mod tests {
 
     #[test]
     fn missing_parameters_and_bad_values_are_named() {
-        let s: SceneConfig = toml::from_str(
-            "domain_min_m = [0.0, 0.0, 0.0]\ndomain_max_m = [1.0, 1.0, 1.0]\nspacing_m = 0.1\nend_time_s = 1.0\n\
-             output_every_s = 1.0\ntime_step = { policy = \"fixed\", dt_s = 0.01 }",
-        )
-        .expect("scene");
+        let s = crate::test_support::unit_scene("");
         let law: ViscosityLaw = toml::from_str("q = 1.0").expect("parse");
         assert_eq!(law.validate(&s)[0].key, "gamma");
         let law: ViscosityLaw = toml::from_str("preset = \"basalt\"\ny = -1.0").expect("parse");
