@@ -94,6 +94,33 @@ fn unknown_scene_key_suggests_the_nearest() {
 }
 
 #[test]
+fn unknown_material_lists_the_known_ones() {
+    let text = valid().replace("spacing_m = 0.1", "spacing_m = 0.1\nmaterial = \"granite\"");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::InvalidValue { .. }), "{e}");
+    assert_eq!(e.line, line_of(&text, "material ="));
+    assert!(e.to_string().contains("`basalt`, `andesite`, `artistic`"), "{e}");
+}
+
+/// A state transition without its diffusivities and a scene without a material: the load names the stage and
+/// the key, and says where the value may come from; naming a material makes the same file valid.
+#[test]
+fn a_value_neither_the_stage_nor_the_material_gives_is_named() {
+    let stage = "[[stage]]\ntype = \"state_transition\"\nsolidify_k = 1000.0\nmelt_k = 1150.0\n";
+    let block = BLOCK.replace("max_m = [0.6, 0.6, 0.6]", "max_m = [0.6, 0.6, 0.6]\ntemperature_k = 1400.0");
+    let text = format!("{SCENE}{block}{STAGES}\n{stage}");
+    let e = error(&text);
+    assert!(matches!(e.kind, ErrorKind::OutOfRange { ref key, .. } if key == "liquid_conductivity_m2_s"), "{e}");
+    // The stage's `[[stage]]` line, the one above its type.
+    assert_eq!(e.line, line_of(&text, "type = \"state_transition\"") - 1);
+    assert!(e.section.as_deref().is_some_and(|s| s.contains("state_transition")), "{e}");
+    assert!(e.to_string().contains("material"), "{e}");
+    let with_material = text.replace("spacing_m = 0.1", "spacing_m = 0.1\nmaterial = \"basalt\"");
+    let input = PipelineInput::Text { name: "test.toml".into(), text: with_material };
+    input.load().and_then(|l| l.build(Some(1))).expect("the material gives the diffusivities");
+}
+
+#[test]
 fn a_cycle_names_every_stage_on_it() {
     let text = valid().replace("type = \"gravity\"", "type = \"gravity\"\nafter = [\"symplectic_euler\"]");
     let e = error(&text);
