@@ -23,6 +23,7 @@ const PLANS: &[(&str, Plan)] = &[
     ("casa_friction.toml", Plan::Elsewhere("lava_scenes.rs", "casa_friction_slows_the_lava")),
     // 40 s at its 0.01 m, 9.9 s at 0.02 m.
     ("dam_break.toml", Plan::Here(&["scene.spacing_m=0.04"])),
+    ("dam_break_martin_moyce.toml", Plan::Elsewhere("sph.rs", "the_dam_break_follows_martin_and_moyce")),
     // 28 s at its 0.05 m (6859 particles, 6000 fixed steps).
     ("dam_break_peer.toml", Plan::Here(&["scene.spacing_m=0.1"])),
     // Minutes at 0.025 m with 1280 x 720 frames; 13.5 s at 0.05 m.

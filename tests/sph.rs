@@ -319,3 +319,102 @@ fn incompressible_solvers_survive_a_time_step_wcsph_cannot() {
         }
     }
 }
+
+/// The dimensionless front Z = x / a of a run of `pipelines/dam_break_martin_moyce.toml` at the experiment's times
+/// T = t sqrt(2 g / a) of `pipelines/data/martin_moyce_1952_n2.csv` (linear between the 5 ms frames), `shift_t`
+/// later in T (a run started that much later).
+fn martin_moyce_fronts(o: &volcano_run::RunOutcome, experiment: &[(f64, f64)], a: f64, shift_t: f64) -> Vec<f64> {
+    let k = (2.0 * 9.81 / a).sqrt();
+    let run: Vec<(f64, f64)> = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
+        .expect("stats")
+        .iter()
+        .map(|f| (f["time_s"].as_f64().expect("t") * k + shift_t, f["extra"]["front_x_m"].as_f64().expect("front") / a))
+        .collect();
+    experiment
+        .iter()
+        .map(|&(t, _)| {
+            let tt = t * k;
+            let j = run.partition_point(|p| p.0 < tt).clamp(1, run.len() - 1);
+            let ((t0, z0), (t1, z1)) = (run[j - 1], run[j]);
+            if tt <= t0 { z0 } else { z0 + (tt - t0) / (t1 - t0) * (z1 - z0) }
+        })
+        .collect()
+}
+
+fn rms(a: &[f64], b: &[f64]) -> f64 {
+    (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+}
+
+/// Least-squares slope of y over x.
+fn slope(x: &[f64], y: &[f64]) -> f64 {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
+    let sxx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
+    sxy / sxx
+}
+
+/// The dam break against Martin and Moyce (1952), Table 2 (n^2 = 2), with each solver at 0.02 m (1000
+/// particles, to the file's end; the README gives 8k / 30k / 64k and SPlisHSPlasH). Three numbers per solver,
+/// each checked against what was measured with a margin that a wrong front leaves:
+/// * the RMS deviation of Z from the experiment's 15 points: WCSPH 0.199, PCISPH 0.293, DFSPH 0.301 (band +-0.05,
+///   2 % of the mean Z);
+/// * the same after the best time shift (searched over 0-0.8 in T): 0.038-0.042 at shifts of 0.16-0.24, i.e. the
+///   lead is a time offset (the experiment released its column by taking its restraint away, which takes time;
+///   a run releases it at once), with the shape of Z(T) the experiment's. Band: under 0.06 with the shift in 0.1-0.35;
+/// * the front speed dZ/dT over the last 9 points (T >= 1.98) against the experiment's 1.361: WCSPH 1.004,
+///   PCISPH 1.039, DFSPH 1.070 times it (band +-0.025).
+///
+/// Checked that the bands catch a wrong flow: WCSPH with gravity 5 % low gives RMS 0.132 (out), 0.047 after a
+/// shift of 0.10 (at the edge), late speed 0.987.
+#[test]
+fn the_dam_break_follows_martin_and_moyce() {
+    let dir = repo().join("pipelines");
+    let csv = std::fs::read_to_string(dir.join("data/martin_moyce_1952_n2.csv")).expect("experiment");
+    let experiment = volcano_io::sweep::ReferenceCurve::parse("martin_moyce_1952_n2.csv", &csv).expect("csv");
+    assert_eq!(experiment.stat, "front_x_m");
+    assert_eq!(experiment.points.len(), 15);
+    let a = 0.2;
+    let z_exp: Vec<f64> = experiment.points.iter().map(|p| p.1 / a).collect();
+    let t_exp: Vec<f64> = experiment.points.iter().map(|p| p.0 * (2.0 * 9.81 / a).sqrt()).collect();
+    let late: Vec<usize> = (0..t_exp.len()).filter(|&i| t_exp[i] >= 1.95).collect();
+    assert_eq!(late.len(), 9);
+    let pick = |v: &[f64]| late.iter().map(|&i| v[i]).collect::<Vec<f64>>();
+    let speed_exp = slope(&pick(&t_exp), &pick(&z_exp));
+    assert!((speed_exp - 1.361).abs() < 2e-3, "{speed_exp}");
+    for (solver, raw, speed, max_dt) in
+        [("wcsph", 0.199, 1.004, "4e-4"), ("pcisph", 0.293, 1.039, "1e-3"), ("dfsph", 0.301, 1.070, "1e-3")]
+    {
+        let settings: Vec<(String, toml::Value)> =
+            [format!("solver={solver}"), "scene.spacing_m=0.02".into(), format!("scene.time_step.max_dt_s={max_dt}")]
+                .iter()
+                .map(|s| volcano_io::sweep::parse_setting(s).expect("setting"))
+                .collect();
+        let input =
+            volcano_run::with_settings(&PipelineInput::File(dir.join("dam_break_martin_moyce.toml")), &settings)
+                .expect("settings");
+        let out = temp_dir(&format!("martin-moyce-{solver}"));
+        let opts = volcano_run::RunOptions { out_dir: out.to_path_buf(), threads: Some(2), ..Default::default() };
+        let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect(solver);
+        assert!((o.time_s - 0.36).abs() < 1e-9, "{solver} ran to its end");
+        let z = martin_moyce_fronts(&o, &experiment.points, a, 0.0);
+        let e_raw = rms(&z, &z_exp);
+        let (e_shift, shift) = (0..=80)
+            .map(|k| {
+                let s = 0.01 * f64::from(k);
+                (rms(&martin_moyce_fronts(&o, &experiment.points, a, s), &z_exp), s)
+            })
+            .fold((f64::INFINITY, 0.0), |best, x| if x.0 < best.0 { x } else { best });
+        let ratio = slope(&pick(&t_exp), &pick(&z)) / speed_exp;
+        eprintln!(
+            "Martin-Moyce {solver} at 0.02 m: RMS dZ {e_raw:.3}, {e_shift:.3} after a shift of {shift:.2} in T; late \
+             front speed {ratio:.3} x the experiment's"
+        );
+        assert!((e_raw - raw).abs() < 0.05, "{solver}: RMS {e_raw} against the measured {raw}");
+        assert!(e_shift < 0.06 && (0.1..0.35).contains(&shift), "{solver}: {e_shift} after shifting by {shift}");
+        assert!(
+            (ratio - speed).abs() < 0.025,
+            "{solver}: late front speed {ratio} x the experiment's, measured {speed}"
+        );
+    }
+}

@@ -115,14 +115,21 @@ fn both(stem: &Path, size: (u32, u32), d: &impl Drawing) -> Result<Vec<PathBuf>,
 }
 
 /// The speed-accuracy chart: three panels (mean density error, max density error, front deviation) against
-/// wall time per simulated second, log-log, one labelled point per configuration, coloured by series.
-pub fn speed_accuracy(points: &[SpeedPoint], title: &str, stem: &Path) -> Result<Vec<PathBuf>, ChartError> {
-    both(stem, (1800, 640), &SpeedChart { points, title })
+/// wall time per simulated second, log-log, one labelled point per configuration, coloured by series. `front` is
+/// the third panel's caption: what the fronts were compared with.
+pub fn speed_accuracy(
+    points: &[SpeedPoint],
+    title: &str,
+    front: &str,
+    stem: &Path,
+) -> Result<Vec<PathBuf>, ChartError> {
+    both(stem, (1800, 640), &SpeedChart { points, title, front })
 }
 
 struct SpeedChart<'a> {
     points: &'a [SpeedPoint],
     title: &'a str,
+    front: &'a str,
 }
 
 type Get = fn(&SpeedPoint) -> Option<f64>;
@@ -138,15 +145,15 @@ impl Drawing for SpeedChart<'_> {
         });
         let colour = |s: &str| COLOURS[series.iter().position(|x| x == s).unwrap_or(0) % COLOURS.len()];
         let x_range = log_range(points.iter().map(|p| p.wall_per_sim_s), 1e-3);
-        let panels: [(&str, Get); 3] = [
-            ("mean density error (time average)", |p| Some(p.density_error_mean)),
-            ("max density error", |p| Some(p.density_error_max)),
-            ("front deviation / domain length", |p| p.front_deviation),
+        let panels: [(&str, &str, Get); 3] = [
+            ("mean density error (time average)", "mean density error", |p| Some(p.density_error_mean)),
+            ("max density error", "max density error", |p| Some(p.density_error_max)),
+            (self.front, "front deviation / domain length", |p| p.front_deviation),
         ];
         root.fill(&WHITE).map_err(|e| e.to_string())?;
         let (top, body) = root.split_vertically(50);
         top.titled(self.title, ("sans-serif", 26)).map_err(|e| e.to_string())?;
-        for ((name, get), area) in panels.iter().zip(body.split_evenly((1, 3))) {
+        for ((name, axis, get), area) in panels.iter().zip(body.split_evenly((1, 3))) {
             let y_range = log_range(points.iter().filter_map(get), 1e-6);
             let mut chart = ChartBuilder::on(&area)
                 .margin(16)
@@ -158,7 +165,7 @@ impl Drawing for SpeedChart<'_> {
             chart
                 .configure_mesh()
                 .x_desc("wall time per simulated second (s/s)")
-                .y_desc(*name)
+                .y_desc(*axis)
                 .label_style(("sans-serif", 14))
                 .axis_desc_style(("sans-serif", 15))
                 .y_label_formatter(&|y| format!("{y:.0e}"))

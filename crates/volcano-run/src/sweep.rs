@@ -267,7 +267,11 @@ pub fn sweep(
     let unstable = runs.iter().filter(|r| r.status != Status::Stable).count();
     let title =
         format!("{stem}: speed against accuracy ({} stable runs; {unstable} unstable, see stability)", points.len());
-    charts_out.extend(charts::speed_accuracy(&points, &title, &opts.out_dir.join("speed_accuracy"))?);
+    let front = match &spec.reference_curve {
+        Some(file) => format!("front: largest deviation from {file}"),
+        None => "front: largest deviation from the reference run".to_string(),
+    };
+    charts_out.extend(charts::speed_accuracy(&points, &title, &front, &opts.out_dir.join("speed_accuracy"))?);
     let has_dt = spec.axes.iter().any(|a| a.key == "dt");
     let (stability, stability_csv) = if has_dt {
         let table = largest_stable(&runs);

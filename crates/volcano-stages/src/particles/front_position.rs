@@ -1,5 +1,5 @@
-//! Front position: the largest coordinate of a phase's particles along an axis (or a direction), reported as a
-//! scene statistic at every output frame (the dam-break front `front_x_m`, a slope's `front_m`). Does no work
+//! Front position: the largest coordinate of a phase's particles along an axis (or a direction), or the fluid's edge
+//! half a spacing beyond it, reported as a scene statistic at every output frame (the dam-break front `front_x_m`, a slope's `front_m`). Does no work
 //! per step.
 //!
 //! Accesses: reads `<phase>.position`.
@@ -32,6 +32,11 @@ pub struct FrontPosition {
     /// statistic is then `front_m`, the largest x . d.
     #[param(unit = "1", default)]
     pub direction: Option<[f32; 3]>,
+    /// Report the fluid's edge, half a spacing (`scene.spacing_m`) ahead of the leading particle's centre, as an
+    /// experiment measures a front from the wall face (the particle's volume reaches that far); default the
+    /// centre.
+    #[param(unit = "", default)]
+    pub edge: bool,
 }
 
 impl FrontPosition {
@@ -78,12 +83,13 @@ impl Stage for FrontPosition {
         Ok(StageReport::default())
     }
 
-    fn frame_stats(&self, store: &ParticleStore, _scene: &SceneConfig) -> Vec<(String, f64)> {
+    fn frame_stats(&self, store: &ParticleStore, scene: &SceneConfig) -> Vec<(String, f64)> {
         let Ok(x) = store.phase(self.phase).vec3(attrs::POSITION.name) else {
             return Vec::new();
         };
         let d = self.unit_direction();
-        let front = x.iter().map(|p| f64::from(p.dot(d))).fold(f64::NEG_INFINITY, f64::max);
+        let ahead = if self.edge { 0.5 * f64::from(scene.spacing_m) } else { 0.0 };
+        let front = x.iter().map(|p| f64::from(p.dot(d))).fold(f64::NEG_INFINITY, f64::max) + ahead;
         if front.is_finite() { vec![(self.stat_name(), front)] } else { Vec::new() }
     }
 }
@@ -95,5 +101,41 @@ volcano_core::inventory::submit! {
         summary: "largest coordinate of a phase along an axis, logged as front_<axis>_m every output frame",
         params: FrontPosition::PARAMS,
         example: "axis = \"x\"",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3A;
+
+    /// Three lava particles; the scene's spacing is 0.1 m (`unit_scene`).
+    fn store() -> ParticleStore {
+        let mut s = ParticleStore::new();
+        let lava = s.phase_mut(Phase::Lava);
+        lava.ensure(&attrs::POSITION).expect("column");
+        let r = lava.push_default(3);
+        for (k, i) in r.enumerate() {
+            lava.vec3_mut(attrs::POSITION.name).expect("x")[i] = Vec3A::new([0.05, 0.45, 0.25][k], k as f32, 0.0);
+        }
+        s
+    }
+
+    #[test]
+    fn the_front_is_the_leading_centre_or_the_edge_half_a_spacing_beyond() {
+        let scene = crate::test_support::unit_scene("");
+        let spacing = f64::from(scene.spacing_m);
+        let stat = |extra: &str| {
+            let f: FrontPosition = toml::from_str(extra).expect("stage");
+            f.frame_stats(&store(), &scene)
+        };
+        let centre = stat("axis = \"x\"");
+        assert_eq!(centre[0].0, "front_x_m");
+        assert!((centre[0].1 - 0.45).abs() < 1e-6, "{centre:?}");
+        let edge = stat("axis = \"x\"\nedge = true");
+        assert!((edge[0].1 - (0.45 + 0.5 * spacing)).abs() < 1e-6, "{edge:?}");
+        let up = stat("axis = \"y\"\nedge = true");
+        assert_eq!(up[0].0, "front_y_m");
+        assert!((up[0].1 - (2.0 + 0.5 * spacing)).abs() < 1e-6, "{up:?}");
     }
 }
