@@ -269,3 +269,96 @@ lambda = {lambda}
         }
     }
 }
+
+/// A block of lava (0.25 x 0.2 x 0.25 m, 800 particles at 0.025 m, 2600 kg/m^3, stiff: 2.6e5 Pa*s in the
+/// implicit viscosity, so that it slides as a block and does not slump) sliding down the 20 degree incline at
+/// 2 m/s with a pressure solver holding it up: the whole block must follow Coulomb, a = g (sin - lambda cos),
+/// since the ground carries all of its weight. The bottom layer holds its own weight and the weight of the
+/// seven layers above, which reaches it through the pressure (and, as it settles, the viscous stress) and is
+/// held by the walls' pressure push and the collision's projection: the friction's normal load is that ground
+/// reaction (the step's velocity change less every acceleration that did not come from the ground). Before,
+/// the load was the particle's velocity change less gravity, its own weight alone whatever pressed it down:
+/// measured on this block, 3.11 m/s^2 against Coulomb's 1.51 (an eighth of the friction, the bottom layer's
+/// own weight; with a 2600 Pa*s block, which slumps, 2.76). Measured now: PCISPH 1.493 / -2.137 m/s^2 and DFSPH 1.508 / -2.146 at lambda 0.2 / 0.6 (Coulomb
+/// 1.512 / -2.176; without friction the block accelerates at 3.347 where g sin = 3.355). Band: 3 % of
+/// Coulomb's acceleration.
+#[test]
+fn a_block_held_up_by_a_pressure_solver_slides_by_coulomb() {
+    let theta = 20f64.to_radians();
+    let g = 9.81;
+    for (solver, lambda) in [("pcisph", 0.2f64), ("pcisph", 0.6), ("dfsph", 0.2), ("dfsph", 0.6)] {
+        let text = format!(
+            r#"
+[scene]
+domain_min_m = [-1.5, -0.3, -3.5]
+domain_max_m = [5.5, 0.6, 3.5]
+spacing_m = 0.025
+gravity_m_s2 = [{gx}, {gy}, 0.0]
+rest_density_kg_m3 = 2600.0
+end_time_s = 0.6
+output_every_s = 0.6
+time_step = {{ policy = "fixed", dt_s = 0.001 }}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.0, 0.0]
+max_m = [0.25, 0.2, 0.25]
+velocity_m_s = [2.0, 0.0, 0.0]
+
+[[block]]
+type = "boundary_plane"
+point_m = [2.0, 0.0, 0.125]
+normal = [0.0, 1.0, 0.0]
+size_m = 6.0
+
+[[stage]]
+type = "neighbor_search"
+
+[[stage]]
+type = "boundary_volume"
+
+[[stage]]
+type = "gravity"
+
+[[stage]]
+type = "viscosity"
+method = "implicit"
+viscosity_pa_s = 260000.0
+walls = false
+
+[[stage]]
+type = "{solver}"
+
+[[stage]]
+type = "symplectic_euler"
+
+[[stage]]
+type = "collision"
+
+[[stage]]
+type = "friction"
+lambda = {lambda}
+"#,
+            gx = g * theta.sin(),
+            gy = -g * theta.cos(),
+        );
+        let mut p = build(text);
+        let a = g * (theta.sin() - lambda * theta.cos());
+        // The mean downhill velocity from 0.1 s on (after the block has settled onto the plate), fitted.
+        let mut samples = Vec::new();
+        while !p.finished() {
+            p.step().expect("step");
+            let (_, v) = lava(&p);
+            assert_eq!(v.len(), 800);
+            if p.time_s() >= 0.1 {
+                samples.push((p.time_s(), v.iter().map(|v| f64::from(v.x)).sum::<f64>() / v.len() as f64));
+            }
+        }
+        let n = samples.len() as f64;
+        let (mt, mv) = (samples.iter().map(|s| s.0).sum::<f64>() / n, samples.iter().map(|s| s.1).sum::<f64>() / n);
+        let fit = samples.iter().map(|(t, v)| (t - mt) * (v - mv)).sum::<f64>()
+            / samples.iter().map(|(t, _)| (t - mt).powi(2)).sum::<f64>();
+        eprintln!("block under {solver}, lambda {lambda}: acceleration {fit:.3} m/s^2 (Coulomb {a:.3})");
+        assert!((fit - a).abs() < 0.03 * a.abs(), "{solver}, lambda {lambda}: acceleration {fit} vs Coulomb's {a}");
+    }
+}

@@ -141,6 +141,7 @@ fn the_lava_crusts_low_on_the_flank_and_the_second_eruption_remelts_some() {
             }
         }
     }
+    eprintln!("eruption: {late} remelted after the second eruption, {early} before");
     assert!(late > 0.0, "the second eruption melts some crust");
     assert_eq!(early, 0.0, "nothing melts before the second eruption");
     // The rock warms under the lava and nowhere else: the frames' mountain range starts at 300 K, its top rises

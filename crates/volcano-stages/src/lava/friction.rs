@@ -1,14 +1,23 @@
 //! Ground friction (the paper's section 4.2, eq 8-9) on fluid lava in contact with the ground, after the
-//! `collision` stage: from its collision force per mass f_col = F_col / m (eq 8) and contact normal n, the
-//! normal load per mass is N / m = max(0, (f_col - g) . n), and eq 9's friction F_fri = -lambda N v / |v|
-//! changes the tangential velocity v_t by -lambda (N / m) dt v_t / |v_t|, but never by more than |v_t|:
-//! friction stops a particle, it never reverses it in one step.
+//! `collision` stage: from the normal load per mass N / m and the contact normal n, eq 9's friction
+//! F_fri = -lambda N v / |v| changes the tangential velocity v_t by -lambda (N / m) dt v_t / |v_t|, but never by
+//! more than |v_t|: friction stops a particle, it never reverses it in one step.
+//!
+//! The normal load is the ground's reaction on the particle: N / m = max(0, (f_col - a_other) . n), with f_col
+//! the collision force per mass of eq 8 (the step's velocity change over dt, `collision_acceleration`) and
+//! a_other every acceleration of the step that did not come from the ground: `lava.acceleration` less the
+//! walls' share of the pressure (`wall_pressure_acceleration`, written by the pressure solvers). Without a
+//! pressure solver a_other is gravity and this is the paper's eq 8-9 load, (F_col - m g) . n: a particle resting
+//! on an incline of angle theta has f_col = 0 and N = m g cos(theta), one hitting the ground adds its impact.
+//! With one, the bottom layer of a block carries the layers above through the pressure and the viscous stress,
+//! and the ground holds all of it (by the walls' pressure push and the collision's projection): the load is the
+//! block's weight, not each particle's own (measured on a sliding block of 8 layers: an eighth of Coulomb's
+//! friction before, `tests/contact.rs`).
 //!
 //! Eq 9 as printed reads -lambda ((m g - F_col) . n) v / |v|; with n pointing out of the ground that factor is
-//! the negative of the load, so the printed sign would accelerate the lava. The magnitude is the paper's: a
-//! particle resting on an incline of angle theta has f_col = 0 and N = m g cos(theta), one hitting the ground
-//! adds its impact. So a particle sliding on an incline decelerates at g (lambda cos(theta) - sin(theta))
-//! (Coulomb's law), which the tests check.
+//! the negative of the load, so the printed sign would accelerate the lava. The magnitude is the paper's. So a
+//! particle or a block sliding on an incline decelerates at g (lambda cos(theta) - sin(theta)) (Coulomb's law),
+//! which the tests check.
 //!
 //! Reports `sliding` (particles in contact with friction applied) and `stopped` (brought to rest this step).
 //!
@@ -16,8 +25,9 @@
 //! (v_after - v_before) dt, as a symplectic step with the final velocity would have (without it a held
 //! particle crept by g sin(theta) dt^2 per step).
 //!
-//! Accesses: reads `lava.contact_normal`, `lava.collision_acceleration`; reads and writes `lava.velocity`;
-//! writes `lava.position`.
+//! Accesses: reads `lava.contact_normal`, `lava.collision_acceleration`, `lava.acceleration`,
+//! `lava.wall_pressure_acceleration` (when a pressure solver writes it); reads and writes `lava.velocity`; writes
+//! `lava.position`.
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -27,6 +37,7 @@ use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
 use crate::lava::collision::{COLLISION_ACCELERATION, CONTACT_NORMAL};
+use crate::sph::solver::WALL_PRESSURE_ACCELERATION;
 
 /// `type = "friction"`.
 #[volcano_core::stage_params]
@@ -44,6 +55,8 @@ impl Stage for Friction {
         vec![
             Access::read(Phase::Lava, CONTACT_NORMAL),
             Access::read(Phase::Lava, COLLISION_ACCELERATION),
+            Access::read_if_present(Phase::Lava, WALL_PRESSURE_ACCELERATION),
+            Access::read(Phase::Lava, attrs::ACCELERATION),
             Access::read(Phase::Lava, attrs::VELOCITY),
             Access::write(Phase::Lava, attrs::VELOCITY),
             Access::write(Phase::Lava, attrs::POSITION),
@@ -62,12 +75,15 @@ impl Stage for Friction {
     }
 
     fn run(&mut self, ctx: &mut StepContext<'_>) -> Result<StageReport, StageError> {
-        let g = ctx.scene.gravity();
         let dt = ctx.dt_s;
         let lambda = self.lambda;
         let lava = ctx.store.phase_mut(Phase::Lava);
         let normal = lava.vec3(CONTACT_NORMAL.name)?.to_vec();
         let f_col = lava.vec3(COLLISION_ACCELERATION.name)?.to_vec();
+        // The step's accelerations before the collision, and the walls' share of them (the pressure solver's
+        // wall push; absent without one).
+        let a = lava.vec3(attrs::ACCELERATION.name)?.to_vec();
+        let a_wall = lava.vec3(WALL_PRESSURE_ACCELERATION.name).ok().map(<[Vec3A]>::to_vec);
         let [xc, vc] = lava.columns_mut([attrs::POSITION.name, attrs::VELOCITY.name])?;
         let kind = || StageError::Failed("friction: position or velocity is not vec3".into());
         let x = xc.as_vec3_mut().ok_or_else(kind)?;
@@ -83,7 +99,10 @@ impl Stage for Friction {
                     return 0;
                 }
                 let v_old = *vi;
-                let load = (f_col[i] - g).dot(n).max(0.0);
+                // The ground's reaction: the step's velocity change less every acceleration the ground did not
+                // give (gravity, the fluid's pressure and viscosity: `a` without the walls' share).
+                let not_ground = a[i] - a_wall.as_ref().map_or(Vec3A::ZERO, |w| w[i]);
+                let load = (f_col[i] - not_ground).dot(n).max(0.0);
                 // After eq 6 the velocity is tangential, unless the particle leaves the ground: its normal part
                 // is no sliding and is kept.
                 let vn = n * vi.dot(n);

@@ -519,9 +519,25 @@ impl Stage for Dfsph {
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = (vs[i] - v[i]) * inv_dt);
             // Both solvers' pushes act in this step: p / rho^2 = (kappa + kappa_v) / rho.
             p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (kappa[i] + kappa_v[i]) * rho[i]);
-            (it, div_it, err_mean, err_max, pred_mean, div_err)
+            // The walls' share of that push, for `friction`'s normal load: the pressure acceleration's wall term
+            // at the step's total pressure.
+            let p: &[f32] = p;
+            let a_wall: Vec<Vec3A> = match &sys.walls {
+                Walls::Extrapolated(w) => {
+                    let mut pb = vec![0.0f32; w.walls()];
+                    w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
+                    (0..n).into_par_iter().map(|i| -w.term(i, p[i] / (rho[i] * rho[i]), &pb)).collect()
+                }
+                Walls::Own(c) => (0..n).into_par_iter().map(|i| -sys.gb[i] * (c * p[i] / (rho[i] * rho[i]))).collect(),
+            };
+            let a_wall = match &sys.pinned {
+                Some(pin) => a_wall.into_iter().zip(pin).map(|(a, &pinned)| if pinned { Vec3A::ZERO } else { a }).collect(),
+                None => a_wall,
+            };
+            (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall)
         });
-        let (it, div_it, err_mean, err_max, pred_mean, div_err) = out;
+        let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall) = out;
+        crate::sph::solver::write_wall_acceleration(ctx.store.phase_mut(Phase::Lava), &a_wall)?;
         let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {
             format!(
                 "after {it} iterations: the time step is too large (lower the CFL number or max_dt_s) or \

@@ -214,7 +214,7 @@ impl Stage for Pcisph {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let (iterations, mean, max, diverged, start) = with_kernel!(ctx.scene.kernel, K => {
+        let (iterations, mean, max, diverged, start, a_wall) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
@@ -360,12 +360,26 @@ impl Stage for Pcisph {
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
+            // The walls' share of the final pressure acceleration, for `friction`'s normal load.
+            let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
+            if let Some(w) = &walls {
+                w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
+            }
+            let a_wall: Vec<Vec3A> = (0..n)
+                .into_par_iter()
+                .map(|i| match &walls {
+                    _ if pin.as_ref().is_some_and(|p| p[i]) => Vec3A::ZERO,
+                    Some(w) => -w.term(i, p_rho2[i], &pb),
+                    None => gb.get(i).map_or(Vec3A::ZERO, |g| -*g * (c_own * p_rho2[i])),
+                })
+                .collect();
             // Reported: the predicted compression itself, including what the correction time leaves.
             let (mean, max) =
                 if relax { crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref()) } else { (mean, max) };
             self.gl = gl;
-            (it, mean, max, diverged, start)
+            (it, mean, max, diverged, start, a_wall)
         });
+        crate::sph::solver::write_wall_acceleration(lava, &a_wall)?;
         // The step is judged by its prediction (what the iterations control); the compression of the state it
         // starts from is what is reported, as the other solvers report theirs (see the module doc).
         let (start_mean, start_max) = start;

@@ -17,6 +17,27 @@ pub fn laplacian_viscosity_constant(nu_m2_s: f32) -> f32 {
     10.0 * nu_m2_s
 }
 
+/// The walls' share of the pressure acceleration of a fluid particle, m/s^2: the push of the ground (or any
+/// boundary) through the pressure solver, written by every pressure solver and read by `friction` as the normal
+/// load the walls carry (a particle in a resting layer is held by it, not by the collision stage).
+pub const WALL_PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::AttrDef::scratch(
+    "wall_pressure_acceleration",
+    volcano_core::AttrKind::Vec3,
+    "m/s^2",
+    "the walls' share of the pressure acceleration (the ground's push), read by friction",
+);
+
+/// Writes [`WALL_PRESSURE_ACCELERATION`] (computed by the solver into `a_wall`) into the lava store.
+pub fn write_wall_acceleration(lava: &mut volcano_core::PhaseStore, a_wall: &[Vec3A]) -> Result<(), StageError> {
+    let col = lava.vec3_mut(WALL_PRESSURE_ACCELERATION.name)?;
+    if col.len() == a_wall.len() {
+        col.copy_from_slice(a_wall);
+    } else {
+        col.fill(Vec3A::ZERO);
+    }
+    Ok(())
+}
+
 /// The lava columns a pressure solver works on, borrowed together.
 #[derive(Debug)]
 pub struct FluidColumns<'a> {
@@ -248,6 +269,7 @@ pub fn iterative_solver_accesses(solid_lava: bool, own: &[volcano_core::AttrDef]
         Access::write(Phase::Lava, attrs::DENSITY),
         Access::write(Phase::Lava, attrs::PRESSURE),
         Access::write(Phase::Lava, attrs::ACCELERATION),
+        Access::write(Phase::Lava, WALL_PRESSURE_ACCELERATION),
     ]);
     v.extend(own.iter().map(|&a| Access::write(Phase::Lava, a)));
     if solid_lava {

@@ -81,6 +81,7 @@ impl Stage for Wcsph {
             Access::write(Phase::Boundary, attrs::DENSITY),
             Access::write(Phase::Boundary, attrs::PRESSURE),
             Access::accumulate(Phase::Lava, attrs::ACCELERATION),
+            Access::write(Phase::Lava, crate::sph::solver::WALL_PRESSURE_ACCELERATION),
         ]);
         v
     }
@@ -159,6 +160,7 @@ impl Stage for Wcsph {
         let bnd = (!bx.is_empty()).then_some((bx, bv));
         let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let wall = &self.wall_density;
+        let mut a_wall = vec![Vec3A::ZERO; x.len()];
         let (mean, max) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             density(&k, x, m, nb, bnd, rho0, rho)?;
@@ -181,7 +183,7 @@ impl Stage for Wcsph {
             let p_rho2: Vec<f32> = (0..rho.len()).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
             let inv_rho: Vec<f32> = rho.par_iter().map(|r| 1.0 / r).collect();
             let bp_rho2: Vec<f32> = (0..brho.len()).into_par_iter().map(|b| bp[b] / (brho[b] * brho[b])).collect();
-            a.par_iter_mut().enumerate().for_each(|(i, ai)| {
+            a.par_iter_mut().zip(a_wall.par_iter_mut()).enumerate().for_each(|(i, (ai, awi))| {
                 let (xi, vi) = (x[i], v[i]);
                 let pi = p_rho2[i];
                 let mut acc = Vec3A::ZERO;
@@ -201,17 +203,23 @@ impl Stage for Wcsph {
                     term -= visc * vx * inv_rho[j] / r2h;
                     acc -= g * (m[j] * term);
                 }
+                // The walls' share is summed beside the total, which keeps its order of summation.
+                let mut wall = Vec3A::ZERO;
                 if let (Some(lb), Some((bx, bv))) = (lb, bnd) {
                     for &b in lb.of(i) {
                         let b = b as usize;
                         let term = pi + bp_rho2[b];
-                        acc -= k.grad(xi - bx[b]) * (rho0 * bv[b] * term);
+                        let f = k.grad(xi - bx[b]) * (rho0 * bv[b] * term);
+                        acc -= f;
+                        wall -= f;
                     }
                 }
+                *awi = wall;
                 *ai += acc;
             });
             compression(rho, rho0)
         });
+        crate::sph::solver::write_wall_acceleration(lava, &a_wall)?;
         let spacing = ctx.scene.spacing_m;
         density_report(mean, max, self.max_density_error, None, || {
             format!(
