@@ -1,9 +1,10 @@
 //! Fluid-rigid collision (eq 6) and ground friction (eq 8-9) on their own: particles without pressure (so
 //! nothing but the collision keeps them out of the ground), landing on a plate or on solid lava, and sliding
-//! on an incline against Coulomb's law.
+//! on an incline against Coulomb's law; and a block held up by a pressure solver sliding by Coulomb.
 
 mod common;
 
+use common::fitted_slope;
 use volcano_core::{Phase, Pipeline};
 use volcano_run::PipelineInput;
 
@@ -156,6 +157,19 @@ fn build_hot_patch(text: String) -> Pipeline {
     build(text)
 }
 
+/// A lava block 0.25 x `height` x 0.25 m at `spacing`, sliding at 2 m/s over a 6 m plate under gravity tilted by
+/// 20 degrees (an incline), with the extra `[scene]` lines and the `stages`.
+fn incline(spacing: f64, scene: &str, height: f64, stages: &str) -> String {
+    let theta = 20f64.to_radians();
+    let (gx, gy) = (9.81 * theta.sin(), -9.81 * theta.cos());
+    format!(
+        "[scene]\nspacing_m = {spacing}\ngravity_m_s2 = [{gx}, {gy}, 0.0]\noutput_every_s = 1.0\n\
+         time_step = {{ policy = \"fixed\", dt_s = 0.001 }}\n{scene}\n\n\
+         [[block]]\ntype = \"fluid_box\"\nmin_m = [0.0, 0.0, 0.0]\nmax_m = [0.25, {height}, 0.25]\nvelocity_m_s = [2.0, 0.0, 0.0]\n\n\
+         [[block]]\ntype = \"boundary_plane\"\npoint_m = [2.0, 0.0, 0.125]\nnormal = [0.0, 1.0, 0.0]\nsize_m = 6.0\n\n{stages}"
+    )
+}
+
 /// A patch sliding down an incline of 20 degrees (gravity tilted over a flat plate) at 2 m/s: with friction
 /// factor lambda it accelerates at g (sin - lambda cos) (Coulomb); with lambda 0.6 > tan(20 deg) it decelerates,
 /// stops when the formula says, and stays (friction never reverses it, and holds it against the slope).
@@ -176,49 +190,15 @@ fn sliding_on_an_incline_follows_coulomb() {
     let g = 9.81;
     for (contact, lambda) in [("plane", 0.2f64), ("plane", 0.6), ("particles", 0.2), ("particles", 0.6)] {
         let exact = contact == "plane";
-        let text = format!(
-            r#"
-[scene]
-domain_min_m = [-1.5, -0.5, -3.5]
-domain_max_m = [5.5, 0.5, 3.5]
-spacing_m = {S}
-gravity_m_s2 = [{gx}, {gy}, 0.0]
-end_time_s = 1.5
-output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = 0.001 }}
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, 0.0]
-max_m = [0.25, 0.05, 0.25]
-velocity_m_s = [2.0, 0.0, 0.0]
-
-[[block]]
-type = "boundary_plane"
-point_m = [2.0, 0.0, 0.125]
-normal = [0.0, 1.0, 0.0]
-size_m = 6.0
-
-[[stage]]
-type = "neighbor_search"
-pairs = [["lava", "boundary"]]
-
-[[stage]]
-type = "gravity"
-
-[[stage]]
-type = "symplectic_euler"
-
-[[stage]]
-type = "collision"
-contact = "{contact}"
-
-[[stage]]
-type = "friction"
-lambda = {lambda}
-"#,
-            gx = g * theta.sin(),
-            gy = -g * theta.cos(),
+        let text = incline(
+            S,
+            "end_time_s = 1.5\ndomain_min_m = [-1.5, -0.5, -3.5]\ndomain_max_m = [5.5, 0.5, 3.5]",
+            0.05,
+            &format!(
+                "[[stage]]\ntype = \"neighbor_search\"\npairs = [[\"lava\", \"boundary\"]]\n\n[[stage]]\ntype = \"gravity\"\n\n\
+                 [[stage]]\ntype = \"symplectic_euler\"\n\n[[stage]]\ntype = \"collision\"\ncontact = \"{contact}\"\n\n\
+                 [[stage]]\ntype = \"friction\"\nlambda = {lambda}\n"
+            ),
         );
         let mut p = build(text);
         let a = g * (theta.sin() - lambda * theta.cos());
@@ -243,10 +223,7 @@ lambda = {lambda}
                 creep = x_mean - xs;
             }
         }
-        let n = samples.len() as f64;
-        let (mt, mv) = (samples.iter().map(|s| s.0).sum::<f64>() / n, samples.iter().map(|s| s.1).sum::<f64>() / n);
-        let fit = samples.iter().map(|(t, v)| (t - mt) * (v - mv)).sum::<f64>()
-            / samples.iter().map(|(t, _)| (t - mt).powi(2)).sum::<f64>();
+        let fit = fitted_slope(&samples);
         let stopped = stopped_at.map(|s| s.0);
         eprintln!(
             "incline, {contact} contact, lambda {lambda}: fitted acceleration {fit:.3} m/s^2 (Coulomb {a:.3}), largest deviation {:.2} % of v0, stopped at {stopped:?} (predicted {t_stop:.3} s), crept {creep:.4} m",
@@ -287,60 +264,16 @@ fn a_block_held_up_by_a_pressure_solver_slides_by_coulomb() {
     let theta = 20f64.to_radians();
     let g = 9.81;
     for (solver, lambda) in [("pcisph", 0.2f64), ("pcisph", 0.6), ("dfsph", 0.2), ("dfsph", 0.6)] {
-        let text = format!(
-            r#"
-[scene]
-domain_min_m = [-1.5, -0.3, -3.5]
-domain_max_m = [5.5, 0.6, 3.5]
-spacing_m = 0.025
-gravity_m_s2 = [{gx}, {gy}, 0.0]
-rest_density_kg_m3 = 2600.0
-end_time_s = 0.6
-output_every_s = 0.6
-time_step = {{ policy = "fixed", dt_s = 0.001 }}
-
-[[block]]
-type = "fluid_box"
-min_m = [0.0, 0.0, 0.0]
-max_m = [0.25, 0.2, 0.25]
-velocity_m_s = [2.0, 0.0, 0.0]
-
-[[block]]
-type = "boundary_plane"
-point_m = [2.0, 0.0, 0.125]
-normal = [0.0, 1.0, 0.0]
-size_m = 6.0
-
-[[stage]]
-type = "neighbor_search"
-
-[[stage]]
-type = "boundary_volume"
-
-[[stage]]
-type = "gravity"
-
-[[stage]]
-type = "viscosity"
-method = "implicit"
-viscosity_pa_s = 260000.0
-walls = false
-
-[[stage]]
-type = "{solver}"
-
-[[stage]]
-type = "symplectic_euler"
-
-[[stage]]
-type = "collision"
-
-[[stage]]
-type = "friction"
-lambda = {lambda}
-"#,
-            gx = g * theta.sin(),
-            gy = -g * theta.cos(),
+        let text = incline(
+            0.025,
+            "end_time_s = 0.6\nrest_density_kg_m3 = 2600.0\ndomain_min_m = [-1.5, -0.3, -3.5]\ndomain_max_m = [5.5, 0.6, 3.5]",
+            0.2,
+            &format!(
+                "[[stage]]\ntype = \"neighbor_search\"\n\n[[stage]]\ntype = \"boundary_volume\"\n\n[[stage]]\ntype = \"gravity\"\n\n\
+                 [[stage]]\ntype = \"viscosity\"\nmethod = \"implicit\"\nviscosity_pa_s = 260000.0\nwalls = false\n\n\
+                 [[stage]]\ntype = \"{solver}\"\n\n[[stage]]\ntype = \"symplectic_euler\"\n\n[[stage]]\ntype = \"collision\"\n\n\
+                 [[stage]]\ntype = \"friction\"\nlambda = {lambda}\n"
+            ),
         );
         let mut p = build(text);
         let a = g * (theta.sin() - lambda * theta.cos());
@@ -354,10 +287,7 @@ lambda = {lambda}
                 samples.push((p.time_s(), v.iter().map(|v| f64::from(v.x)).sum::<f64>() / v.len() as f64));
             }
         }
-        let n = samples.len() as f64;
-        let (mt, mv) = (samples.iter().map(|s| s.0).sum::<f64>() / n, samples.iter().map(|s| s.1).sum::<f64>() / n);
-        let fit = samples.iter().map(|(t, v)| (t - mt) * (v - mv)).sum::<f64>()
-            / samples.iter().map(|(t, _)| (t - mt).powi(2)).sum::<f64>();
+        let fit = fitted_slope(&samples);
         eprintln!("block under {solver}, lambda {lambda}: acceleration {fit:.3} m/s^2 (Coulomb {a:.3})");
         assert!((fit - a).abs() < 0.03 * a.abs(), "{solver}, lambda {lambda}: acceleration {fit} vs Coulomb's {a}");
     }

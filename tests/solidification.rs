@@ -188,11 +188,8 @@ fn solid_front_advances_like_sqrt_t() {
                 assert!((yf - want).abs() / want < 0.02, "front {yf} m vs {want} m at {t} s");
             }
         }
-        let n = samples.len() as f64;
-        let (lx, ly): (Vec<f64>, Vec<f64>) = samples.iter().map(|(t, y)| (t.ln(), y.ln())).unzip();
-        let (mx, my) = (lx.iter().sum::<f64>() / n, ly.iter().sum::<f64>() / n);
-        let slope = lx.iter().zip(&ly).map(|(x, y)| (x - mx) * (y - my)).sum::<f64>()
-            / lx.iter().map(|x| (x - mx).powi(2)).sum::<f64>();
+        let logs: Vec<(f64, f64)> = samples.iter().map(|(t, y)| (t.ln(), y.ln())).collect();
+        let slope = fitted_slope(&logs);
         eprintln!("k_solid {k_solid}: front exponent {slope:.3}, front at 4 s {:.4} m", samples[3].1);
         assert!((slope - 0.5).abs() < 0.03, "front exponent {slope}");
         if !analytic {

@@ -345,15 +345,6 @@ fn rms(a: &[f64], b: &[f64]) -> f64 {
     (a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
 }
 
-/// Least-squares slope of y over x.
-fn slope(x: &[f64], y: &[f64]) -> f64 {
-    let n = x.len() as f64;
-    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
-    let sxy: f64 = x.iter().zip(y).map(|(a, b)| (a - mx) * (b - my)).sum();
-    let sxx: f64 = x.iter().map(|a| (a - mx).powi(2)).sum();
-    sxy / sxx
-}
-
 /// The dam break against Martin and Moyce (1952), Table 2 (n^2 = 2), with each solver at 0.02 m (1000
 /// particles, to the file's end; the README gives 8k / 30k / 64k and SPlisHSPlasH). Three numbers per solver,
 /// each checked against what was measured with a margin that a wrong front leaves:
@@ -379,8 +370,8 @@ fn the_dam_break_follows_martin_and_moyce() {
     let t_exp: Vec<f64> = experiment.points.iter().map(|p| p.0 * (2.0 * 9.81 / a).sqrt()).collect();
     let late: Vec<usize> = (0..t_exp.len()).filter(|&i| t_exp[i] >= 1.95).collect();
     assert_eq!(late.len(), 9);
-    let pick = |v: &[f64]| late.iter().map(|&i| v[i]).collect::<Vec<f64>>();
-    let speed_exp = slope(&pick(&t_exp), &pick(&z_exp));
+    let late_points = |z: &[f64]| late.iter().map(|&i| (t_exp[i], z[i])).collect::<Vec<(f64, f64)>>();
+    let speed_exp = fitted_slope(&late_points(&z_exp));
     assert!((speed_exp - 1.361).abs() < 2e-3, "{speed_exp}");
     for (solver, raw, speed, max_dt) in
         [("wcsph", 0.199, 1.004, "4e-4"), ("pcisph", 0.293, 1.039, "1e-3"), ("dfsph", 0.301, 1.070, "1e-3")]
@@ -405,7 +396,7 @@ fn the_dam_break_follows_martin_and_moyce() {
                 (rms(&martin_moyce_fronts(&o, &experiment.points, a, s), &z_exp), s)
             })
             .fold((f64::INFINITY, 0.0), |best, x| if x.0 < best.0 { x } else { best });
-        let ratio = slope(&pick(&t_exp), &pick(&z)) / speed_exp;
+        let ratio = fitted_slope(&late_points(&z)) / speed_exp;
         eprintln!(
             "Martin-Moyce {solver} at 0.02 m: RMS dZ {e_raw:.3}, {e_shift:.3} after a shift of {shift:.2} in T; late \
              front speed {ratio:.3} x the experiment's"

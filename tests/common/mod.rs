@@ -365,3 +365,11 @@ type = "gravity"
 [[stage]]
 type = "symplectic_euler"
 "#;
+
+/// Least-squares slope of the points (x, y).
+pub fn fitted_slope(points: &[(f64, f64)]) -> f64 {
+    let n = points.len() as f64;
+    let (mx, my) = (points.iter().map(|p| p.0).sum::<f64>() / n, points.iter().map(|p| p.1).sum::<f64>() / n);
+    points.iter().map(|(x, y)| (x - mx) * (y - my)).sum::<f64>()
+        / points.iter().map(|(x, _)| (x - mx).powi(2)).sum::<f64>()
+}
