@@ -135,7 +135,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "friction",
         table2: Table2Column::None,
-        summary: "ground friction against the normal load from the collision force (eq 8-9), never reversing",
+        summary: "ground friction (eq 8-9) against the ground's reaction: the collision force and the walls' pressure push, never reversing",
         params: Friction::PARAMS,
         example: "lambda = 0.5",
     }
