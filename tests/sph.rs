@@ -321,24 +321,19 @@ fn incompressible_solvers_survive_a_time_step_wcsph_cannot() {
 }
 
 /// The dimensionless front Z = x / a of a run of `pipelines/dam_break_martin_moyce.toml` at the experiment's times
-/// T = t sqrt(2 g / a) of `pipelines/data/martin_moyce_1952_n2.csv` (linear between the 5 ms frames), `shift_t`
+/// T = t sqrt(2 g / a) of `pipelines/data/martin_moyce_1952_n2.csv` (linear between the 5 ms frames, the
+/// sweeps' `ReferenceCurve::at`), `shift_t`
 /// later in T (a run started that much later).
 fn martin_moyce_fronts(o: &volcano_run::RunOutcome, experiment: &[(f64, f64)], a: f64, shift_t: f64) -> Vec<f64> {
     let k = (2.0 * 9.81 / a).sqrt();
-    let run: Vec<(f64, f64)> = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
+    let points = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
         .expect("stats")
         .iter()
         .map(|f| (f["time_s"].as_f64().expect("t") * k + shift_t, f["extra"]["front_x_m"].as_f64().expect("front") / a))
         .collect();
-    experiment
-        .iter()
-        .map(|&(t, _)| {
-            let tt = t * k;
-            let j = run.partition_point(|p| p.0 < tt).clamp(1, run.len() - 1);
-            let ((t0, z0), (t1, z1)) = (run[j - 1], run[j]);
-            if tt <= t0 { z0 } else { z0 + (tt - t0) / (t1 - t0) * (z1 - z0) }
-        })
-        .collect()
+    let run = volcano_io::sweep::ReferenceCurve { stat: "Z".into(), points };
+    // Before the shifted run starts its front is the column's edge, Z at its first frame.
+    experiment.iter().map(|&(t, _)| run.at(t * k).unwrap_or(run.points[0].1)).collect()
 }
 
 fn rms(a: &[f64], b: &[f64]) -> f64 {

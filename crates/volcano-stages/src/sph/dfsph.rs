@@ -282,12 +282,16 @@ impl<'a> System<'a> {
                 let j = j as usize;
                 acc += ((xi - self.x[j]) * *f) * (kri + kr[j]);
             }
-            match &self.walls {
-                Walls::Extrapolated(w) => acc += w.term(i, kr[i], kb),
-                Walls::Own(c) => acc += self.gb[i] * (c * kr[i]),
-            }
-            *vi -= acc * self.dt;
+            *vi -= (acc + self.wall_term(i, kri, kb)) * self.dt;
         });
+    }
+
+    /// sum_b rho0 V_b (kr_i + kb_b) grad W_ib: the walls' part of `apply`'s sum for particle i.
+    fn wall_term(&self, i: usize, kri: f32, kb: &[f32]) -> Vec3A {
+        match &self.walls {
+            Walls::Extrapolated(w) => w.term(i, kri, kb),
+            Walls::Own(c) => self.gb[i] * (c * kri),
+        }
     }
 
     /// The Laplacian viscosity of `sph::solver::laplacian_viscosity` (the mu lap v term of eq 2) from the stored pair
@@ -522,18 +526,18 @@ impl Stage for Dfsph {
             // The walls' share of that push, for `friction`'s normal load: the pressure acceleration's wall term
             // at the step's total pressure.
             let p: &[f32] = p;
-            let a_wall: Vec<Vec3A> = match &sys.walls {
-                Walls::Extrapolated(w) => {
-                    let mut pb = vec![0.0f32; w.walls()];
-                    w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
-                    (0..n).into_par_iter().map(|i| -w.term(i, p[i] / (rho[i] * rho[i]), &pb)).collect()
-                }
-                Walls::Own(c) => (0..n).into_par_iter().map(|i| -sys.gb[i] * (c * p[i] / (rho[i] * rho[i]))).collect(),
-            };
-            let a_wall = match &sys.pinned {
-                Some(pin) => a_wall.into_iter().zip(pin).map(|(a, &pinned)| if pinned { Vec3A::ZERO } else { a }).collect(),
-                None => a_wall,
-            };
+            let mut pb = Vec::new();
+            if let Walls::Extrapolated(w) = &sys.walls {
+                pb = vec![0.0f32; w.walls()];
+                w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
+            }
+            let a_wall: Vec<Vec3A> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let pinned = sys.pinned.as_ref().is_some_and(|p| p[i]);
+                    if pinned { Vec3A::ZERO } else { -sys.wall_term(i, p[i] / (rho[i] * rho[i]), &pb) }
+                })
+                .collect();
             (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall)
         });
         let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall) = out;

@@ -277,6 +277,12 @@ impl Stage for Pcisph {
             // p_b / rho0^2 per wall slot (extrapolated walls only).
             let mut pb = vec![0.0f32; walls.as_ref().map_or(0, |w| w.walls())];
             let c_own = own.unwrap_or(0.0);
+            // The walls' share of the pressure acceleration of particle i, from pi = p_i / rho_i^2 and pb.
+            let wall = |i: usize, pi: f32, pb: &[f32]| match &walls {
+                Some(w) => -w.term(i, pi, pb),
+                // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum (none: no walls).
+                None => gb.get(i).map_or(Vec3A::ZERO, |g| -*g * (c_own * pi)),
+            };
             let mut pressure_accel = |p: &[f32], rho: &[f32], a_p: &mut [Vec3A]| {
                 let p_rho2: Vec<f32> = (0..n).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
                 if let Some(w) = &walls {
@@ -294,11 +300,7 @@ impl Stage for Pcisph {
                     for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
                         acc -= Vec3A::from(*g) * (pi + p_rho2[j as usize]);
                     }
-                    *api = match &walls {
-                        Some(w) => acc - w.term(i, pi, pb),
-                        // Mirrored or one-sided: c p_i / rho_i^2 times the walls' gradient sum (none: no walls).
-                        None => gb.get(i).map_or(acc, |g| acc - *g * (c_own * pi)),
-                    };
+                    *api = acc + wall(i, pi, pb);
                 });
             };
             let mut a_p = vec![Vec3A::ZERO; n];
@@ -367,11 +369,7 @@ impl Stage for Pcisph {
             }
             let a_wall: Vec<Vec3A> = (0..n)
                 .into_par_iter()
-                .map(|i| match &walls {
-                    _ if pin.as_ref().is_some_and(|p| p[i]) => Vec3A::ZERO,
-                    Some(w) => -w.term(i, p_rho2[i], &pb),
-                    None => gb.get(i).map_or(Vec3A::ZERO, |g| -*g * (c_own * p_rho2[i])),
-                })
+                .map(|i| if pin.as_ref().is_some_and(|p| p[i]) { Vec3A::ZERO } else { wall(i, p_rho2[i], &pb) })
                 .collect();
             // Reported: the predicted compression itself, including what the correction time leaves.
             let (mean, max) =
