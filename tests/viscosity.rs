@@ -468,3 +468,52 @@ fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump()
     assert!(err < 0.04, "two-layer profile off by {err}");
     assert!(single > 0.3, "the layers differ: {single} from one viscosity");
 }
+
+/// The rms radius of `pipelines/viscous_spreading.toml` over Huppert's (1982) sqrt(3/7) r_N(t) at every
+/// logged frame, with `settings` (`--set` pairs) on top of the file.
+fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
+    let settings: Vec<(String, toml::Value)> =
+        settings.iter().map(|s| volcano_io::sweep::parse_setting(s).expect("setting")).collect();
+    let file = PipelineInput::File(common::repo().join("pipelines/viscous_spreading.toml"));
+    let input = volcano_run::with_settings(&file, &settings).expect("settings");
+    let out = common::temp_dir(name);
+    let opts = volcano_run::RunOptions { out_dir: out.to_path_buf(), threads: Some(2), ..Default::default() };
+    let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect(name);
+    let particles = 6320.0;
+    let volume = particles * SPACING.powi(3);
+    let eta_n = (1024.0 / (81.0 * std::f64::consts::PI.powi(3))).powf(0.125);
+    volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
+        .expect("stats")
+        .iter()
+        .filter(|f| f["time_s"].as_f64().is_some_and(|t| t > 0.0))
+        .map(|f| {
+            let t = f["time_s"].as_f64().expect("t");
+            assert_eq!(f["counts"]["lava"].as_f64(), Some(particles), "every particle stays");
+            let r_n = eta_n * (9.81 * volume.powi(3) * t / (3.0 * NU)).powf(0.125);
+            (t, f["extra"]["radius_rms_m"].as_f64().expect("radius_rms_m") / ((3.0f64 / 7.0).sqrt() * r_n))
+        })
+        .collect()
+}
+
+/// A viscous gravity current on a plane (Huppert 1982) with the viscous solve coupled to the pressure, and the
+/// defect it mends (issue 16): split from the pressure, whose acceleration is added after the viscous solve
+/// uniformly in depth, the current slides on its bed as a plug of dt a_p and runs ahead of the similarity
+/// solution, the more the longer the step. 0.01 m, 2 ms steps, to 3 s; the size is the rms radius (all of the
+/// mass, not the outermost particle; see the pipeline file). Measured, rms radius over sqrt(3/7) r_N:
+/// coupled 0.956 at 1 s, 0.967 at 3 s (1 ms steps: 0.956 / 0.968); split 1.016 at 3 s (1.031 at 5 s; with 1 and
+/// 0.5 ms steps 1.016 and 1.001 at 5 s). Bands: the coupled ratio at 3 s within 0.01 of the measured 0.967 (the
+/// radius goes as nu^(-1/8), so the band catches a mobility 8 % off), rising from 1 s (the current, which starts
+/// as tall as wide, closes in on the thin-current solution); the split one at least 3 % above it.
+#[test]
+fn a_viscous_current_spreads_as_huppert_with_the_pressure_coupled() {
+    let at = |r: &[(f64, f64)], t: f64| r.iter().find(|p| (p.0 - t).abs() < 1e-6).map(|p| p.1).expect("frame");
+    let coupled = spreading_ratios("spreading-coupled", &["scene.end_time_s=3.0"]);
+    let split = spreading_ratios("spreading-split", &["scene.end_time_s=3.0", "viscosity.pressure_coupling=false"]);
+    let (c1, c3, s3) = (at(&coupled, 1.0), at(&coupled, 3.0), at(&split, 3.0));
+    eprintln!(
+        "viscous current, rms radius over Huppert's: coupled {c1:.4} at 1 s, {c3:.4} at 3 s; split {s3:.4} at 3 s"
+    );
+    assert!((c3 - 0.967).abs() < 0.01, "coupled: {c3} at 3 s against the measured 0.967");
+    assert!(c3 > c1 + 0.005, "coupled: the current closes in on the similarity solution ({c1} -> {c3})");
+    assert!(s3 > c3 + 0.03, "split: {s3} at 3 s, the plug's excess over the coupled {c3}");
+}

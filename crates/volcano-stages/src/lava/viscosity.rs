@@ -39,6 +39,22 @@
 //!   (2000 steps): 15.4 iterations per step from v*, 13.5 warm-started, 12.7 with `solid_lava` alone, 11.3
 //!   with both.
 //!
+//!   Pressure coupling (`pressure_coupling`, off by default): the solve is split from the pressure solver that
+//!   follows it, whose acceleration is then added uniformly in depth; where dt nu / h^2 is not small (a thin,
+//!   very viscous current) that slides the flow on its bed as a plug of dt a_p, a mobility excess of about
+//!   3 nu dt / h^2 (a viscous current spreading on a plane ran 3 % ahead of Huppert's similarity solution at
+//!   5 s with 2 ms steps, 1.6 % with 1 ms, and the excess grew as it thinned). Coupled, the solve also takes the
+//!   pressure solver's acceleration of the last step (`lava.pressure_acceleration`, written by `pcisph` and
+//!   `dfsph`) as the pressure to come: its right-hand side is v* + dt a_p, its result less that is the viscous
+//!   change, so in a steady flow the viscous stress balances the pressure gradient exactly, whatever the step
+//!   (the spreading current: the same radius at 2 and 1 ms within 0.15 %, `pipelines/viscous_spreading.toml`).
+//!   The lagged pressure is capped at `pressure_coupling_max_m_s2` (40, about 4 g): the quasi-static pressure of
+//!   the weight and of a current's gradients enters, a collision's pressure impulse (a particle squeezed
+//!   between crust and rock, 10^3 g and more) does not, as the stiff lava around such a particle would take
+//!   it from the solve a second time (measured on `lava_solver_cfl.toml`: uncapped it blew up at 0.61 s, capped
+//!   at 20 g at 0.68 s; at 2, 4 and 8 g it runs, and the spreading current's radius moves by 0.1 % between 4 g
+//!   and no cap).
+//!
 //! * `auto`: explicit in the steps within the explicit limit, implicit in the others (the limit comes from the
 //!   coefficients, before either); the explicit steps also store their velocity change as the warm start.
 //!   Reports `implicit` (1 when the step solved the system). Lava as viscous as the paper's is over the limit in
@@ -54,7 +70,8 @@
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `lava.viscosity` (unless `viscosity_pa_s` is
 //! set), `boundary.position`, `boundary.normal`, `boundary.face_depth` and `boundary.volume` (with walls),
-//! `lava.state` (with `solid_lava`), the resource `neighbors`; accumulates `lava.acceleration` (explicit) or reads
+//! `lava.state` (with `solid_lava`), `lava.pressure_acceleration` (with `pressure_coupling`: the last step's,
+//! as the stage runs before the pressure solver), the resource `neighbors`; accumulates `lava.acceleration` (explicit) or reads
 //! and rewrites it (implicit), and rewrites `lava.viscous_velocity_change` (implicit with the warm start).
 
 use glam::Vec3A;
@@ -109,6 +126,16 @@ pub struct Viscosity {
     /// Solid lava is rigid and at rest: a no-slip wall for the fluid, not an unknown (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
+    /// Implicit: the solve includes the pressure solver's acceleration of the last step as the pressure to
+    /// come (reads `lava.pressure_acceleration`, which `pcisph` and `dfsph` write), so that the viscous stress
+    /// balances the pressure gradient within the step.
+    #[param(unit = "", default)]
+    pub pressure_coupling: bool,
+    /// Pressure coupling: the largest pressure acceleration that enters the solve, m/s^2 (the quasi-static
+    /// pressure: the weight's and a current's gradients; a collision's pressure impulse is left to the pressure
+    /// solver).
+    #[param(unit = "m/s^2", default = 40.0)]
+    pub pressure_coupling_max_m_s2: f32,
     /// The pair coefficients of the step, kept so that their allocation is reused (not state).
     #[serde(skip)]
     c_ll: PairData<f32>,
@@ -176,6 +203,9 @@ impl Stage for Viscosity {
                 if self.warm_start {
                     v.push(Access::write(Phase::Lava, VISCOUS_DV));
                 }
+                if self.pressure_coupling {
+                    v.push(Access::read(Phase::Lava, crate::sph::solver::PRESSURE_ACCELERATION));
+                }
             }
         }
         if self.solid_lava {
@@ -212,6 +242,21 @@ impl Stage for Viscosity {
             p.push(ParamProblem { key: "viscosity_pa_s", value: mu.to_string(), message: "must be >= 0".into() });
         }
         p.extend(implicit_checks("tolerance_m_s", self.tolerance_m_s, self.max_iterations));
+        let cap = self.pressure_coupling_max_m_s2;
+        if !(cap.is_finite() && cap >= 0.0) {
+            p.push(ParamProblem {
+                key: "pressure_coupling_max_m_s2",
+                value: cap.to_string(),
+                message: "must be a finite acceleration >= 0".into(),
+            });
+        }
+        if self.pressure_coupling && self.method == Integration::Explicit {
+            p.push(ParamProblem {
+                key: "pressure_coupling",
+                value: "true".into(),
+                message: "couples the implicit solve with the pressure: set method = \"implicit\" or \"auto\"".into(),
+            });
+        }
         p
     }
 
@@ -324,8 +369,19 @@ impl Stage for Viscosity {
             // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
             // flow balances them exactly (splitting them off would leave dt L g at the walls).
             let a = lava.vec3(attrs::ACCELERATION.name)?;
-            let v_star: Vec<[f64; 3]> =
-                (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v0[i][k] + dt * f64::from(a[i][k]))).collect();
+            let a_p = if self.pressure_coupling {
+                Some(lava.vec3(crate::sph::solver::PRESSURE_ACCELERATION.name)?)
+            } else {
+                None
+            };
+            let cap = self.pressure_coupling_max_m_s2;
+            let v_star: Vec<[f64; 3]> = (0..n)
+                .into_par_iter()
+                .map(|i| {
+                    let ai = a[i] + a_p.map_or(Vec3A::ZERO, |p| p[i].clamp_length_max(cap));
+                    std::array::from_fn(|k| v0[i][k] + dt * f64::from(ai[k]))
+                })
+                .collect();
             let diag: Vec<f64> = m.par_iter().map(|&m| f64::from(m) / dt).collect();
             let inv: Vec<f64> = (0..n).into_par_iter().map(|i| 1.0 / (diag[i] + sums[i])).collect();
             let b: Vec<[f64; 3]> = (0..n).into_par_iter().map(|i| v_star[i].map(|v| diag[i] * v)).collect();

@@ -9,6 +9,9 @@
 //! * `profile`: those bin means, as `<stat>.<k>` for the `bins` first bins (empty bins left out);
 //! * `radial_front`: the largest distance of a particle from the axis through `origin_m` along `direction`, m
 //!   (a spreading current's radius).
+//! * `radial_rms`: the mass-weighted root mean square distance from that axis, m: a spreading current's size
+//!   from all of its mass, not from its outermost particle (for Huppert's similarity profile it is
+//!   sqrt(3/7) of the front's radius).
 //!
 //! Does no work per step; a frame costs one pass over the phase.
 //!
@@ -66,6 +69,7 @@ pub enum Measure {
     Crossing,
     Profile,
     RadialFront,
+    RadialRms,
 }
 
 /// `type = "probe"`.
@@ -82,7 +86,7 @@ pub struct Probe {
     /// temperature, viscosity, density, pressure, speed or lifetime
     #[param(unit = "", default)]
     pub quantity: Quantity,
-    /// mean, min, max, count, crossing, profile or radial_front
+    /// mean, min, max, count, crossing, profile, radial_front or radial_rms
     #[param(unit = "", default)]
     pub measure: Measure,
     /// Lower corner of the region, m (without it, and `region_max_m`, every particle of the phase).
@@ -159,8 +163,10 @@ impl Probe {
 impl Stage for Probe {
     fn accesses(&self) -> Vec<Access> {
         let mut v = vec![Access::read(self.phase, attrs::POSITION)];
-        if !matches!(self.measure, Measure::Count | Measure::RadialFront) {
-            v.push(Access::read(self.phase, self.quantity.attr()));
+        match self.measure {
+            Measure::Count | Measure::RadialFront => {}
+            Measure::RadialRms => v.push(Access::read(self.phase, attrs::MASS)),
+            _ => v.push(Access::read(self.phase, self.quantity.attr())),
         }
         v
     }
@@ -220,17 +226,28 @@ impl Stage for Probe {
         if self.measure == Measure::Count {
             return one(x.iter().filter(|p| region.contains(**p)).count() as f64);
         }
+        let (o, a) = (Vec3A::from_array(self.origin_m), self.axis());
+        let radius = |p: Vec3A| {
+            let r = p - o;
+            f64::from((r - a * r.dot(a)).length())
+        };
         if self.measure == Measure::RadialFront {
-            let (o, a) = (Vec3A::from_array(self.origin_m), self.axis());
-            let r = x
+            return one(x
                 .iter()
                 .filter(|p| region.contains(**p))
-                .map(|p| {
-                    let r = *p - o;
-                    f64::from((r - a * r.dot(a)).length())
-                })
-                .fold(f64::NEG_INFINITY, f64::max);
-            return one(r);
+                .map(|p| radius(*p))
+                .fold(f64::NEG_INFINITY, f64::max));
+        }
+        if self.measure == Measure::RadialRms {
+            let Ok(m) = ph.f32(attrs::MASS.name) else {
+                return Vec::new();
+            };
+            let (mut mr2, mut mass) = (0.0f64, 0.0f64);
+            for (p, &m) in x.iter().zip(m).filter(|(p, _)| region.contains(**p)) {
+                mr2 += f64::from(m) * radius(*p).powi(2);
+                mass += f64::from(m);
+            }
+            return if mass > 0.0 { one((mr2 / mass).sqrt()) } else { Vec::new() };
         }
         let q: std::borrow::Cow<[f32]> = match self.quantity {
             Quantity::Speed => match ph.vec3(attrs::VELOCITY.name) {
@@ -276,7 +293,7 @@ impl Stage for Probe {
                     .find(|w| (w[0].1 - v) * (w[1].1 - v) <= 0.0 && w[0].1 != w[1].1)
                     .map_or_else(Vec::new, |w| one(w[0].0 + (v - w[0].1) / (w[1].1 - w[0].1) * (w[1].0 - w[0].0)))
             }
-            Measure::Count | Measure::RadialFront => Vec::new(),
+            Measure::Count | Measure::RadialFront | Measure::RadialRms => Vec::new(),
         }
     }
 }
@@ -285,7 +302,7 @@ volcano_core::inventory::submit! {
     StageInfo {
         type_name: "probe",
         table2: Table2Column::None,
-        summary: "a statistic of a region every output frame: mean / min / max / count, a crossing (isotherm), a profile, a radial front",
+        summary: "a statistic of a region every output frame: mean / min / max / count, a crossing (isotherm), a profile, a radial front or rms radius",
         params: Probe::PARAMS,
         example: "stat = \"isotherm_1100k_m\"\nmeasure = \"crossing\"\nvalue = 1100.0",
     }
@@ -308,7 +325,7 @@ mod tests {
     fn store() -> ParticleStore {
         let mut s = ParticleStore::new();
         let lava = s.phase_mut(Phase::Lava);
-        for d in [attrs::POSITION, attrs::TEMPERATURE] {
+        for d in [attrs::POSITION, attrs::TEMPERATURE, attrs::MASS] {
             lava.ensure(&d).expect("column");
         }
         let r = lava.push_default(5);
@@ -317,6 +334,7 @@ mod tests {
         for (k, i) in r.enumerate() {
             lava.vec3_mut(attrs::POSITION.name).expect("x")[i] = Vec3A::new(xs[k], 0.0, 0.3);
             lava.f32_mut(attrs::TEMPERATURE.name).expect("T")[i] = ts[k];
+            lava.f32_mut(attrs::MASS.name).expect("m")[i] = if k == 3 { 3.0 } else { 1.0 };
         }
         s
     }
@@ -337,7 +355,7 @@ mod tests {
     /// Each measure on a case worked by hand: mean 1150 K, min 1000, max 1300, count 4 (the far particle is
     /// outside the region); the 1125 K crossing along x at 0.175 m (between the bins centred at 0.15 and 0.25);
     /// the profile's bins 0..3; the radial front from the z axis through the origin 0.35 m (the farthest x),
-    /// from the x axis 0.3 m (every particle's z).
+    /// from the x axis 0.3 m (every particle's z); the mass-weighted rms radius from the z axis.
     #[test]
     fn probes_measure_what_they_say() {
         assert_eq!(stat(&probe("")), [("s".to_string(), 1150.0)]);
@@ -354,6 +372,10 @@ mod tests {
         assert!((r[0].1 - 0.35).abs() < 1e-6, "from the z axis: {r:?}");
         let r = stat(&probe("measure = \"radial_front\"\ndirection = [1.0, 0.0, 0.0]"));
         assert!((r[0].1 - 0.3).abs() < 1e-6, "from the x axis: {r:?}");
+        // From the z axis, the particle at 0.35 m three times as heavy: (0.05^2 + 0.15^2 + 0.25^2 + 3 0.35^2) / 6.
+        let r = stat(&probe("measure = \"radial_rms\"\ndirection = [0.0, 0.0, 1.0]"));
+        let expected = ((0.05f64.powi(2) + 0.15f64.powi(2) + 0.25f64.powi(2) + 3.0 * 0.35f64.powi(2)) / 6.0).sqrt();
+        assert!((r[0].1 - expected).abs() < 1e-6, "rms from the z axis: {r:?} against {expected}");
         // Nothing crosses 5000 K: no statistic rather than a made-up one.
         assert!(stat(&probe("measure = \"crossing\"\nvalue = 5000.0\ndirection = [1.0, 0.0, 0.0]")).is_empty());
     }

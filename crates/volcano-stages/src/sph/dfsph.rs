@@ -47,7 +47,9 @@
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
 //! writes `lava.density`,
-//! `lava.pressure`, `lava.acceleration` (the whole velocity change), `lava.dfsph_kappa`, `lava.dfsph_kappa_v`.
+//! `lava.pressure`, `lava.acceleration` (the whole velocity change), `lava.dfsph_kappa`, `lava.dfsph_kappa_v`,
+//! the two solvers' share of the acceleration (`lava.pressure_acceleration`, kept for the viscosity's pressure
+//! coupling) and the walls' share (`lava.wall_pressure_acceleration`, for friction).
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -521,6 +523,11 @@ impl Stage for Dfsph {
             );
             let inv_dt = 1.0 / dt;
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = (vs[i] - v[i]) * inv_dt);
+            // The two solvers' share of it (for the viscosity's pressure coupling in the next step).
+            let a_p: Vec<Vec3A> = (0..n)
+                .into_par_iter()
+                .map(|i| if sys.pinned.as_ref().is_some_and(|p| p[i]) { Vec3A::ZERO } else { a[i] - a_np[i] })
+                .collect();
             // Both solvers' pushes act in this step: p / rho^2 = (kappa + kappa_v) / rho.
             p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (kappa[i] + kappa_v[i]) * rho[i]);
             // The walls' share of that push, for `friction`'s normal load: the pressure acceleration's wall term
@@ -538,10 +545,11 @@ impl Stage for Dfsph {
                     if pinned { Vec3A::ZERO } else { -sys.wall_term(i, p[i] / (rho[i] * rho[i]), &pb) }
                 })
                 .collect();
-            (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall)
+            (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p)
         });
-        let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall) = out;
+        let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p) = out;
         crate::sph::solver::write_wall_acceleration(ctx.store.phase_mut(Phase::Lava), &a_wall)?;
+        crate::sph::solver::write_pressure_acceleration(ctx.store.phase_mut(Phase::Lava), &a_p)?;
         let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {
             format!(
                 "after {it} iterations: the time step is too large (lower the CFL number or max_dt_s) or \

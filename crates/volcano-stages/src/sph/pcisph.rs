@@ -49,7 +49,9 @@
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
 //! resource `neighbors`, `lava.acceleration` (the non-pressure part) and `lava.state` (with `solid_lava`);
-//! writes `lava.density`, `lava.pressure` and `lava.acceleration` (adding the pressure part).
+//! writes `lava.density`, `lava.pressure`, `lava.acceleration` (adding the pressure part), the pressure part alone
+//! (`lava.pressure_acceleration`, kept for the viscosity's pressure coupling) and the walls' share of it
+//! (`lava.wall_pressure_acceleration`, for friction).
 
 use glam::{Vec3, Vec3A};
 use rayon::prelude::*;
@@ -214,7 +216,7 @@ impl Stage for Pcisph {
         if n == 0 {
             return Ok(StageReport::default());
         }
-        let (iterations, mean, max, diverged, start, a_wall) = with_kernel!(ctx.scene.kernel, K => {
+        let (iterations, mean, max, diverged, start, a_wall, a_p) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
             let lb = if bnd.is_some() { Some(nb.require(Phase::Lava, Phase::Boundary)?) } else { None };
@@ -375,9 +377,10 @@ impl Stage for Pcisph {
             let (mean, max) =
                 if relax { crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref()) } else { (mean, max) };
             self.gl = gl;
-            (it, mean, max, diverged, start, a_wall)
+            (it, mean, max, diverged, start, a_wall, a_p)
         });
         crate::sph::solver::write_wall_acceleration(lava, &a_wall)?;
+        crate::sph::solver::write_pressure_acceleration(lava, &a_p)?;
         // The step is judged by its prediction (what the iterations control); the compression of the state it
         // starts from is what is reported, as the other solvers report theirs (see the module doc).
         let (start_mean, start_max) = start;

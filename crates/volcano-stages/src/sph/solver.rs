@@ -27,6 +27,25 @@ pub const WALL_PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::Attr
     "the walls' share of the pressure acceleration (the ground's push), read by friction",
 );
 
+/// The pressure solver's acceleration of the step, m/s^2 (PCISPH's pressure force, DFSPH's two solvers' velocity
+/// change over dt): kept to the next step, where the implicit viscosity's `pressure_coupling` enters it in its
+/// solve as the pressure to come, so that the viscous stress balances the pressure gradient within the step
+/// instead of the pressure riding on the viscous solution as a plug. Checkpointed (a restart continues bit for
+/// bit), not exported.
+pub const PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::AttrDef::state(
+    "pressure_acceleration",
+    volcano_core::AttrKind::Vec3,
+    "m/s^2",
+    "the pressure solver's last acceleration (the implicit viscosity's pressure coupling)",
+)
+.exported(false);
+
+/// Writes [`PRESSURE_ACCELERATION`] (computed by the solver into `a_p`, zero for pinned particles).
+pub fn write_pressure_acceleration(lava: &mut volcano_core::PhaseStore, a_p: &[Vec3A]) -> Result<(), StageError> {
+    lava.vec3_mut(PRESSURE_ACCELERATION.name)?.copy_from_slice(a_p);
+    Ok(())
+}
+
 /// Writes [`WALL_PRESSURE_ACCELERATION`] (computed by the solver into `a_wall`) into the lava store.
 pub fn write_wall_acceleration(lava: &mut volcano_core::PhaseStore, a_wall: &[Vec3A]) -> Result<(), StageError> {
     let col = lava.vec3_mut(WALL_PRESSURE_ACCELERATION.name)?;
@@ -270,6 +289,7 @@ pub fn iterative_solver_accesses(solid_lava: bool, own: &[volcano_core::AttrDef]
         Access::write(Phase::Lava, attrs::PRESSURE),
         Access::write(Phase::Lava, attrs::ACCELERATION),
         Access::write(Phase::Lava, WALL_PRESSURE_ACCELERATION),
+        Access::write(Phase::Lava, PRESSURE_ACCELERATION),
     ]);
     v.extend(own.iter().map(|&a| Access::write(Phase::Lava, a)));
     if solid_lava {
