@@ -20,12 +20,17 @@ const END_S: f64 = 2.0 * H * H / NU;
 /// The `[scene]` of the channel tests: the domain up to `max_x_m` along the flow, the body force G along x,
 /// fixed steps of `dt` up to `end_s`.
 fn scene(max_x_m: f64, end_s: f64, dt: f64) -> String {
+    scene_at(SPACING, max_x_m, end_s, dt)
+}
+
+/// [`scene`] at another spacing.
+fn scene_at(spacing: f64, max_x_m: f64, end_s: f64, dt: f64) -> String {
     format!(
         r#"
 [scene]
 domain_min_m = [-0.2, -0.1, -0.2]
 domain_max_m = [{max_x_m}, 0.2, 0.9]
-spacing_m = {SPACING}
+spacing_m = {spacing}
 gravity_m_s2 = [{G}, 0.0, 0.0]
 end_time_s = {end_s}
 output_every_s = 1.0
@@ -139,14 +144,16 @@ fn profile_error(p: &Pipeline) -> f64 {
 /// columns of the fluid (its particles with 0 < y < H, not a solid lid or bed: those within 0.05 m of their mean
 /// x and of the slab's middle z).
 fn layer_deviation(p: &Pipeline, profile: impl Fn(f64) -> f64, u_ref: f64, name: &str) -> f64 {
+    let s = f64::from(p.scene().spacing_m);
+    let n = (H / s).round() as usize;
     let lava = p.store().phase(Phase::Lava);
     let (x, v) = (lava.vec3("position").expect("x"), lava.vec3("velocity").expect("v"));
     let fluid: Vec<usize> = (0..x.len()).filter(|&i| x[i].y > 0.0 && f64::from(x[i].y) < H).collect();
     let x_mean = fluid.iter().map(|&i| f64::from(x[i].x)).sum::<f64>() / fluid.len() as f64;
-    let mut layers = [(0.0f64, 0usize); 8];
+    let mut layers = vec![(0.0f64, 0usize); n];
     for &i in &fluid {
         if (f64::from(x[i].x) - x_mean).abs() < 0.05 && (f64::from(x[i].z) - 0.3).abs() < 0.05 {
-            let k = ((f64::from(x[i].y) / SPACING).floor() as usize).min(7);
+            let k = ((f64::from(x[i].y) / s).floor() as usize).min(n - 1);
             layers[k].0 += f64::from(v[i].x);
             layers[k].1 += 1;
         }
@@ -154,9 +161,9 @@ fn layer_deviation(p: &Pipeline, profile: impl Fn(f64) -> f64, u_ref: f64, name:
     let mut worst = 0.0f64;
     for (k, (sum, count)) in layers.iter().enumerate() {
         assert!(*count > 0, "layer {k} has no central particles");
-        let y = (k as f64 + 0.5) * SPACING;
+        let y = (k as f64 + 0.5) * s;
         let u = sum / *count as f64;
-        eprintln!("  y = {y:.3} m: u = {u:.5} m/s, {name} {:.5} m/s", profile(y));
+        eprintln!("  y = {y:.4} m: u = {u:.5} m/s, {name} {:.5} m/s", profile(y));
         worst = worst.max((u - profile(y)).abs() / u_ref);
     }
     worst
@@ -362,8 +369,8 @@ fn a_film_over_solid_lava_flows_with_the_crust_as_its_wall() {
 /// The channel in two layers of different viscosity: lava at 1112.5 K below y = H/2 and at 1187.1 K above it,
 /// whose Seeton viscosities (the artistic preset) are about 400 and 100 Pa*s; no heat stage, so the layers
 /// keep them. Implicit viscosity at 1 ms steps (the steady state does not depend on the step), for two viscous
-/// times of the fluid layer.
-fn two_layer_channel() -> Pipeline {
+/// times of the fluid layer, at `spacing` (H / spacing layers).
+fn two_layer_channel(spacing: f64) -> Pipeline {
     let half = 0.5 * H;
     let text = format!(
         r#"{scene}
@@ -412,7 +419,7 @@ tolerance_m_s = 1e-7
 [[stage]]
 type = "symplectic_euler"
 "#,
-        scene = scene(0.9, END_S, 1e-3)
+        scene = scene_at(spacing, 0.9, END_S, 1e-3)
     );
     let input = PipelineInput::Text { name: "two_layer.toml".into(), text };
     volcano_run::build(&input, Some(2)).expect("build").0
@@ -435,38 +442,46 @@ fn two_layer_poiseuille(y: f64, mu1: f64, mu2: f64) -> f64 {
 }
 
 /// Variable viscosity: a channel of two layers with a 4:1 viscosity jump at mid-height against the analytic
-/// two-layer profile (the stress continuous across the jump, the slow stiff layer under the fast one).
-/// Measured: 3.55 % of the peak velocity at worst: the fast upper layer runs 3.4-3.6 % above the profile all
-/// through (at its plate the curvature g / nu2 is four times the lower layer's, and with it the face
-/// condition's truncation: the ideal stencil's first node is 6.7 % fast for one viscosity at 8 layers), the
-/// slow lower layer within 1 %. Band: 4 %;
-/// the one-viscosity profile is 58 % off, so the jump is resolved. At this resolution the test does not
-/// separate the pair means: Morris's arithmetic mean gives 2.58 % here, its too stiff coupling across the jump
-/// (the fast layer lags) cancelling part of the walls' error; measured from the first wall layers, where the
-/// walls' condition is exact for a quadratic, the harmonic mean was 1.75 % and the arithmetic 2.77 %.
+/// two-layer profile (the stress continuous across the jump, the slow stiff layer under the fast one), at 4, 8
+/// and 16 layers (0.02 / 0.01 / 0.005 m). Measured, the largest deviation of a layer's mean velocity, % of the
+/// peak velocity: 13.02 / 3.55 / 1.24 (order 1.9, then 1.5). At 8 layers the fast upper layer runs 3.4-3.6 %
+/// above the profile all through (at its plate the curvature g / nu2 is four times the lower layer's, and with
+/// it the face condition's truncation: the ideal stencil's first node is 6.7 % fast for one viscosity at 8
+/// layers), the slow lower layer within 1 %. Bands: 4 % at 8 layers, 1.6 % at 16, and at least a factor 2.5 per
+/// halving of the spacing; the one-viscosity profile is 56-65 % off, so the jump is resolved. The series
+/// separates the pair means, which 8 layers alone do not: Morris's arithmetic mean gives 9.96 / 2.58 / 1.60 %
+/// (checked by hand), its too stiff coupling across the jump (the fast layer lags) cancelling part of the walls'
+/// error at 8 layers, but its error stops falling at 16 (a factor 1.6), which fails the test.
 #[test]
 fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump() {
-    let mut p = two_layer_channel();
-    run_to_end(&mut p).expect("run");
-    let lava = p.store().phase(Phase::Lava);
-    let (x, mu) = (lava.vec3("position").expect("x"), lava.f32("viscosity").expect("mu"));
-    let layer_mu = |lower: bool| {
-        let v: Vec<f64> =
-            (0..x.len()).filter(|&i| (f64::from(x[i].y) < 0.5 * H) == lower).map(|i| f64::from(mu[i])).collect();
-        v.iter().sum::<f64>() / v.len() as f64
-    };
-    let (mu1, mu2) = (layer_mu(true), layer_mu(false));
-    let profile = |y: f64| two_layer_poiseuille(y, mu1, mu2);
-    let u_max = (0..=80).map(|k| profile(f64::from(k) * H / 80.0)).fold(0.0, f64::max);
-    let err = layer_deviation(&p, profile, u_max, "two-layer");
-    let single = layer_deviation(&p, |y| two_layer_poiseuille(y, mu1, mu1), u_max, "one viscosity");
-    eprintln!(
-        "two-layer channel: mu {mu1:.1} / {mu2:.1} Pa*s, max deviation {:.2} % of the peak velocity ({:.1} % from the one-viscosity profile)",
-        100.0 * err,
-        100.0 * single
-    );
-    assert!(err < 0.04, "two-layer profile off by {err}");
-    assert!(single > 0.3, "the layers differ: {single} from one viscosity");
+    let mut errors = Vec::new();
+    for spacing in [0.02, SPACING, 0.005] {
+        let mut p = two_layer_channel(spacing);
+        run_to_end(&mut p).expect("run");
+        let lava = p.store().phase(Phase::Lava);
+        let (x, mu) = (lava.vec3("position").expect("x"), lava.f32("viscosity").expect("mu"));
+        let layer_mu = |lower: bool| {
+            let v: Vec<f64> =
+                (0..x.len()).filter(|&i| (f64::from(x[i].y) < 0.5 * H) == lower).map(|i| f64::from(mu[i])).collect();
+            v.iter().sum::<f64>() / v.len() as f64
+        };
+        let (mu1, mu2) = (layer_mu(true), layer_mu(false));
+        let profile = |y: f64| two_layer_poiseuille(y, mu1, mu2);
+        let u_max = (0..=80).map(|k| profile(f64::from(k) * H / 80.0)).fold(0.0, f64::max);
+        let err = layer_deviation(&p, profile, u_max, "two-layer");
+        let single = layer_deviation(&p, |y| two_layer_poiseuille(y, mu1, mu1), u_max, "one viscosity");
+        eprintln!(
+            "two-layer channel at {spacing} m ({} layers): mu {mu1:.1} / {mu2:.1} Pa*s, max deviation {:.2} % of the peak velocity ({:.1} % from the one-viscosity profile)",
+            (H / spacing).round(),
+            100.0 * err,
+            100.0 * single
+        );
+        assert!(single > 0.3, "the layers differ: {single} from one viscosity");
+        errors.push(err);
+    }
+    assert!(errors[1] < 0.04, "two-layer profile off by {} at 8 layers", errors[1]);
+    assert!(errors[2] < 0.016, "two-layer profile off by {} at 16 layers", errors[2]);
+    assert!(errors[0] > 2.5 * errors[1] && errors[1] > 2.5 * errors[2], "the error falls with the spacing: {errors:?}");
 }
 
 /// The rms radius of `pipelines/viscous_spreading.toml` over Huppert's (1982) sqrt(3/7) r_N(t) at every
