@@ -195,3 +195,19 @@ fn a_resumed_eruption_with_evolving_rock_equals_the_uninterrupted_run() {
     let reference = run("eruption_small.toml", &text, &dir, Some(0.25));
     every_resume_matches(&reference, "eruption");
 }
+
+/// The viscous current with the viscous solve coupled to the pressure: the pressure solver's last acceleration
+/// (`lava.pressure_acceleration`, read by the next step's viscosity) is state, and comes back with the
+/// particles, permuted by the reordering every 7 steps.
+#[test]
+fn a_resumed_coupled_viscous_current_equals_the_uninterrupted_run() {
+    let text = std::fs::read_to_string(repo().join("pipelines/viscous_spreading.toml"))
+        .expect("read")
+        .replacen("spacing_m = 0.01", "spacing_m = 0.02", 1)
+        .replacen("end_time_s = 5.0", "end_time_s = 0.3", 1)
+        .replacen("reorder_every_steps = 50", "reorder_every_steps = 7", 1);
+    assert!(text.contains("pressure_coupling = true") && text.contains("end_time_s = 0.3"));
+    let dir = temp_dir("ckpt-coupled");
+    let reference = run("viscous_spreading.toml", &text, &dir, Some(0.1));
+    every_resume_matches(&reference, "coupled viscous current");
+}
