@@ -39,21 +39,23 @@
 //!   (2000 steps): 15.4 iterations per step from v*, 13.5 warm-started, 12.7 with `solid_lava` alone, 11.3
 //!   with both.
 //!
-//!   Pressure coupling (`pressure_coupling`, off by default): the solve is split from the pressure solver that
-//!   follows it, whose acceleration is then added uniformly in depth; where dt nu / h^2 is not small (a thin,
-//!   very viscous current) that slides the flow on its bed as a plug of dt a_p, a mobility excess of about
-//!   3 nu dt / h^2 (a viscous current spreading on a plane ran 3 % ahead of Huppert's similarity solution at
-//!   5 s with 2 ms steps, 1.6 % with 1 ms, and the excess grew as it thinned). Coupled, the solve also takes the
-//!   pressure solver's acceleration of the last step (`lava.pressure_acceleration`, written by `pcisph` and
-//!   `dfsph`) as the pressure to come: its right-hand side is v* + dt a_p, its result less that is the viscous
-//!   change, so in a steady flow the viscous stress balances the pressure gradient exactly, whatever the step
-//!   (the spreading current: the same radius at 2 and 1 ms within 0.15 %, `pipelines/viscous_spreading.toml`).
-//!   The lagged pressure is capped at `pressure_coupling_max_m_s2` (40, about 4 g): the quasi-static pressure of
-//!   the weight and of a current's gradients enters, a collision's pressure impulse (a particle squeezed
-//!   between crust and rock, 10^3 g and more) does not, as the stiff lava around such a particle would take
-//!   it from the solve a second time (measured on `lava_solver_cfl.toml`: uncapped it blew up at 0.61 s, capped
-//!   at 20 g at 0.68 s; at 2, 4 and 8 g it runs, and the spreading current's radius moves by 0.1 % between 4 g
-//!   and no cap).
+//!   Pressure coupling (`pressure_coupling`, off by default; implicit steps only): the solve is split from the
+//!   pressure solver that follows it, whose acceleration is then added uniformly in depth; where dt nu / h^2 is not
+//!   small (a thin, very viscous current) that slides the flow on its bed as a plug of dt a_p, a mobility excess of
+//!   about 3 nu dt / h^2 (a viscous current spreading on a plane ran 3 % ahead of Huppert's similarity solution at 5
+//!   s with 2 ms steps, 1.6 % with 1 ms, and the excess grew as it thinned). Coupled, the solve also takes the
+//!   pressure solver's acceleration of the last step (`lava.pressure_acceleration`, written by `pcisph` and `dfsph`)
+//!   as the pressure to come: its right-hand side is v* + dt a_p, its result less that is the viscous change, so in a
+//!   steady flow the viscous stress balances the pressure gradient exactly, whatever the step (the spreading current:
+//!   the same radius at 2 and 1 ms within 0.15 %, `pipelines/viscous_spreading.toml`). The lagged pressure is capped
+//!   at `pressure_coupling_max_m_s2` (40, about 4 g): the quasi-static pressure of the weight and of a current's
+//!   gradients enters, a collision's pressure impulse (a particle squeezed between crust and rock, 10^3 g and more)
+//!   does not, as the stiff lava around such a particle would take it from the solve a second time (measured on
+//!   `lava_solver_cfl.toml`: uncapped it blew up at 0.61 s, capped at 20 g at 0.68 s; at 2, 4 and 8 g it runs, and
+//!   the spreading current's radius moves by 0.1 % between 4 g and no cap). On the lava scenes it changes the flow
+//!   (`slope_constant.toml` at 1.5 s: front 2.12 m coupled, 2.29 m split; `eruption_small.toml` at 6 s: potential
+//!   energy 897 against 910 J) at the same cost a step; the shipped lava files keep it off until their figures are
+//!   rerun with it.
 //!
 //! * `auto`: explicit in the steps within the explicit limit, implicit in the others (the limit comes from the
 //!   coefficients, before either); the explicit steps also store their velocity change as the warm start.
@@ -71,8 +73,9 @@
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `lava.viscosity` (unless `viscosity_pa_s` is
 //! set), `boundary.position`, `boundary.normal`, `boundary.face_depth` and `boundary.volume` (with walls),
 //! `lava.state` (with `solid_lava`), `lava.pressure_acceleration` (with `pressure_coupling`: the last step's,
-//! as the stage runs before the pressure solver), the resource `neighbors`; accumulates `lava.acceleration` (explicit) or reads
-//! and rewrites it (implicit), and rewrites `lava.viscous_velocity_change` (implicit with the warm start).
+//! as the stage runs before the pressure solver), the resource `neighbors`; accumulates `lava.acceleration`
+//! (explicit) or reads and rewrites it (implicit), and rewrites `lava.viscous_velocity_change` (implicit with the
+//! warm start).
 
 use glam::Vec3A;
 use rayon::prelude::*;
