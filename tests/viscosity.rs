@@ -518,7 +518,8 @@ fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
 /// coupled 0.956 at 1 s, 0.967 at 3 s (1 ms steps: 0.956 / 0.968); split 1.016 at 3 s (1.031 at 5 s; with 1 and
 /// 0.5 ms steps 1.016 and 1.001 at 5 s). Bands: the coupled ratio at 3 s within 0.01 of the measured 0.967 (the
 /// radius goes as nu^(-1/8), so the band catches a mobility 8 % off), rising from 1 s (the current, which starts
-/// as tall as wide, closes in on the thin-current solution); the split one at least 3 % above it.
+/// as tall as wide, closes in on the thin-current solution as its aspect ratio falls: see the pipeline file);
+/// the split one at least 3 % above it.
 #[test]
 fn a_viscous_current_spreads_as_huppert_with_the_pressure_coupled() {
     let at = |r: &[(f64, f64)], t: f64| r.iter().find(|p| (p.0 - t).abs() < 1e-6).map(|p| p.1).expect("frame");
