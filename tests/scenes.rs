@@ -6,7 +6,6 @@
 mod common;
 
 use common::*;
-use volcano_run::{PipelineInput, RunOptions};
 
 /// How a file is run to its end.
 enum Plan {
@@ -76,13 +75,8 @@ fn every_shipped_pipeline_runs_to_its_end() {
             }
             Plan::Here(sets) => sets,
         };
-        let settings: Vec<(String, toml::Value)> =
-            sets.iter().map(|s| volcano_io::sweep::parse_setting(s).expect("setting")).collect();
-        let input = volcano_run::with_settings(&PipelineInput::File(dir.join(file)), &settings).expect("settings");
         let out = temp_dir(&format!("end-{file}"));
-        let opts = RunOptions { out_dir: out.to_path_buf(), threads: Some(2), force: true, ..Default::default() };
-        let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
-            .unwrap_or_else(|e| panic!("{file} {sets:?}: {e}"));
+        let o = run_pipeline_file(file, sets, &out).unwrap_or_else(|e| panic!("{file} {sets:?}: {e}"));
         let end = o.pipeline.scene().end_time_s;
         eprintln!("{file} {sets:?}: {} steps to {:.4} s in {:.2} s wall", o.steps, o.time_s, o.wall_s);
         assert!((o.time_s - end).abs() < 1e-9 * end.max(1.0), "{file}: stopped at {} s of {end} s", o.time_s);

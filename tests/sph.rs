@@ -371,17 +371,10 @@ fn the_dam_break_follows_martin_and_moyce() {
     for (solver, raw, speed, max_dt) in
         [("wcsph", 0.199, 1.004, "4e-4"), ("pcisph", 0.293, 1.039, "1e-3"), ("dfsph", 0.301, 1.070, "1e-3")]
     {
-        let settings: Vec<(String, toml::Value)> =
-            [format!("solver={solver}"), "scene.spacing_m=0.02".into(), format!("scene.time_step.max_dt_s={max_dt}")]
-                .iter()
-                .map(|s| volcano_io::sweep::parse_setting(s).expect("setting"))
-                .collect();
-        let input =
-            volcano_run::with_settings(&PipelineInput::File(dir.join("dam_break_martin_moyce.toml")), &settings)
-                .expect("settings");
+        let settings =
+            [format!("solver={solver}"), "scene.spacing_m=0.02".into(), format!("scene.time_step.max_dt_s={max_dt}")];
         let out = temp_dir(&format!("martin-moyce-{solver}"));
-        let opts = volcano_run::RunOptions { out_dir: out.to_path_buf(), threads: Some(2), ..Default::default() };
-        let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect(solver);
+        let o = run_pipeline_file("dam_break_martin_moyce.toml", &settings, &out).expect(solver);
         assert!((o.time_s - 0.36).abs() < 1e-9, "{solver} ran to its end");
         let z = martin_moyce_fronts(&o, &experiment.points, a, 0.0);
         let e_raw = rms(&z, &z_exp);

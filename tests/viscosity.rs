@@ -487,13 +487,8 @@ fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump()
 /// The rms radius of `pipelines/viscous_spreading.toml` over Huppert's (1982) sqrt(3/7) r_N(t) at every
 /// logged frame, with `settings` (`--set` pairs) on top of the file.
 fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
-    let settings: Vec<(String, toml::Value)> =
-        settings.iter().map(|s| volcano_io::sweep::parse_setting(s).expect("setting")).collect();
-    let file = PipelineInput::File(common::repo().join("pipelines/viscous_spreading.toml"));
-    let input = volcano_run::with_settings(&file, &settings).expect("settings");
     let out = common::temp_dir(name);
-    let opts = volcano_run::RunOptions { out_dir: out.to_path_buf(), threads: Some(2), ..Default::default() };
-    let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect(name);
+    let o = common::run_pipeline_file("viscous_spreading.toml", settings, &out).expect(name);
     let particles = 6320.0;
     let volume = particles * SPACING.powi(3);
     let eta_n = (1024.0 / (81.0 * std::f64::consts::PI.powi(3))).powf(0.125);

@@ -287,6 +287,21 @@ pub fn run_text(name: &str, text: &str, out: &std::path::Path) -> Result<RunOutc
     volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
 }
 
+/// Runs `pipelines/<file>` with `settings` (`KEY=VALUE`, as `volcano run --set` takes them) on top, on 2 threads,
+/// into `out`.
+pub fn run_pipeline_file(
+    file: &str,
+    settings: &[impl AsRef<str>],
+    out: &std::path::Path,
+) -> Result<RunOutcome, RunFailure> {
+    let settings: Vec<(String, toml::Value)> =
+        settings.iter().map(|s| volcano_io::sweep::parse_setting(s.as_ref()).expect("setting")).collect();
+    let input = volcano_run::with_settings(&PipelineInput::File(repo().join("pipelines").join(file)), &settings)
+        .expect("settings");
+    let opts = RunOptions { out_dir: out.into(), threads: Some(2), force: true, ..Default::default() };
+    volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new())
+}
+
 /// Topic -> message count, read with the mcap crate from the summary section (which exists only in a
 /// finished file).
 pub fn channel_counts(path: &std::path::Path) -> std::collections::BTreeMap<String, u64> {

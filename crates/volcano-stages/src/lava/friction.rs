@@ -80,10 +80,14 @@ impl Stage for Friction {
         let lava = ctx.store.phase_mut(Phase::Lava);
         let normal = lava.vec3(CONTACT_NORMAL.name)?.to_vec();
         let f_col = lava.vec3(COLLISION_ACCELERATION.name)?.to_vec();
-        // The step's accelerations before the collision, and the walls' share of them (the pressure solver's
-        // wall push; absent without one).
-        let a = lava.vec3(attrs::ACCELERATION.name)?.to_vec();
-        let a_wall = lava.vec3(WALL_PRESSURE_ACCELERATION.name).ok().map(<[Vec3A]>::to_vec);
+        // Every acceleration of the step that the ground did not give: the step's accelerations before the
+        // collision (gravity, the fluid's pressure and viscosity) less the walls' share of the pressure (the
+        // pressure solver's wall push; absent without one).
+        let a = lava.vec3(attrs::ACCELERATION.name)?;
+        let not_ground: Vec<Vec3A> = match lava.vec3(WALL_PRESSURE_ACCELERATION.name) {
+            Ok(w) => a.par_iter().zip(w).map(|(a, w)| *a - *w).collect(),
+            Err(_) => a.to_vec(),
+        };
         let [xc, vc] = lava.columns_mut([attrs::POSITION.name, attrs::VELOCITY.name])?;
         let kind = || StageError::Failed("friction: position or velocity is not vec3".into());
         let x = xc.as_vec3_mut().ok_or_else(kind)?;
@@ -99,10 +103,8 @@ impl Stage for Friction {
                     return 0;
                 }
                 let v_old = *vi;
-                // The ground's reaction: the step's velocity change less every acceleration the ground did not
-                // give (gravity, the fluid's pressure and viscosity: `a` without the walls' share).
-                let not_ground = a[i] - a_wall.as_ref().map_or(Vec3A::ZERO, |w| w[i]);
-                let load = (f_col[i] - not_ground).dot(n).max(0.0);
+                // The ground's reaction: the step's velocity change less what the ground did not give.
+                let load = (f_col[i] - not_ground[i]).dot(n).max(0.0);
                 // After eq 6 the velocity is tangential, unless the particle leaves the ground: its normal part
                 // is no sliding and is kept.
                 let vn = n * vi.dot(n);

@@ -1,6 +1,6 @@
-//! Front position: the largest coordinate of a phase's particles along an axis (or a direction), or the fluid's edge
-//! half a spacing beyond it, reported as a scene statistic at every output frame (the dam-break front `front_x_m`, a slope's `front_m`). Does no work
-//! per step.
+//! Front position: the largest coordinate of a phase's particles along an axis (or a direction), or the fluid's
+//! edge half a spacing beyond it, reported as a scene statistic at every output frame (the dam-break front
+//! `front_x_m`, a slope's `front_m`). Does no work per step.
 //!
 //! Accesses: reads `<phase>.position`.
 

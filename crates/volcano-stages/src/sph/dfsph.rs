@@ -63,7 +63,10 @@ use volcano_core::{
     with_kernel,
 };
 
-use crate::sph::solver::{FluidColumns, density_report, iterative_checks};
+use crate::sph::solver::{
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, density_report, iterative_checks,
+    write_vec3_column,
+};
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
 /// Total stiffness of the constant-density solver in the last step (its warm start), m^2/s^2.
@@ -548,8 +551,8 @@ impl Stage for Dfsph {
             (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p)
         });
         let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p) = out;
-        crate::sph::solver::write_wall_acceleration(ctx.store.phase_mut(Phase::Lava), &a_wall)?;
-        crate::sph::solver::write_pressure_acceleration(ctx.store.phase_mut(Phase::Lava), &a_p)?;
+        write_vec3_column(ctx.store.phase_mut(Phase::Lava), WALL_PRESSURE_ACCELERATION, &a_wall)?;
+        write_vec3_column(ctx.store.phase_mut(Phase::Lava), PRESSURE_ACCELERATION, &a_p)?;
         let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {
             format!(
                 "after {it} iterations: the time step is too large (lower the CFL number or max_dt_s) or \

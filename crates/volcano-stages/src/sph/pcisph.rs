@@ -62,7 +62,8 @@ use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
-    FluidColumns, density, density_except, density_report, inert, iterative_checks, laplacian_viscosity,
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, density, density_except, density_report, inert,
+    iterative_checks, laplacian_viscosity, write_vec3_column,
 };
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
@@ -379,8 +380,8 @@ impl Stage for Pcisph {
             self.gl = gl;
             (it, mean, max, diverged, start, a_wall, a_p)
         });
-        crate::sph::solver::write_wall_acceleration(lava, &a_wall)?;
-        crate::sph::solver::write_pressure_acceleration(lava, &a_p)?;
+        write_vec3_column(lava, WALL_PRESSURE_ACCELERATION, &a_wall)?;
+        write_vec3_column(lava, PRESSURE_ACCELERATION, &a_p)?;
         // The step is judged by its prediction (what the iterations control); the compression of the state it
         // starts from is what is reported, as the other solvers report theirs (see the module doc).
         let (start_mean, start_max) = start;

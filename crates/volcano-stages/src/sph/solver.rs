@@ -40,20 +40,14 @@ pub const PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::AttrDef::
 )
 .exported(false);
 
-/// Writes [`PRESSURE_ACCELERATION`] (computed by the solver into `a_p`, zero for pinned particles).
-pub fn write_pressure_acceleration(lava: &mut volcano_core::PhaseStore, a_p: &[Vec3A]) -> Result<(), StageError> {
-    lava.vec3_mut(PRESSURE_ACCELERATION.name)?.copy_from_slice(a_p);
-    Ok(())
-}
-
-/// Writes [`WALL_PRESSURE_ACCELERATION`] (computed by the solver into `a_wall`) into the lava store.
-pub fn write_wall_acceleration(lava: &mut volcano_core::PhaseStore, a_wall: &[Vec3A]) -> Result<(), StageError> {
-    let col = lava.vec3_mut(WALL_PRESSURE_ACCELERATION.name)?;
-    if col.len() == a_wall.len() {
-        col.copy_from_slice(a_wall);
-    } else {
-        col.fill(Vec3A::ZERO);
-    }
+/// Writes a solver's per-particle vectors (`a_p` into [`PRESSURE_ACCELERATION`], `a_wall` into
+/// [`WALL_PRESSURE_ACCELERATION`]: one vector per lava particle) into their lava columns.
+pub fn write_vec3_column(
+    lava: &mut volcano_core::PhaseStore,
+    attr: volcano_core::AttrDef,
+    values: &[Vec3A],
+) -> Result<(), StageError> {
+    lava.vec3_mut(attr.name)?.copy_from_slice(values);
     Ok(())
 }
 

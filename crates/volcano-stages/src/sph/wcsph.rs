@@ -35,7 +35,8 @@ use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
-    FluidColumns, compression, density, density_report, laplacian_viscosity_constant, solver_reads, wall_density,
+    FluidColumns, WALL_PRESSURE_ACCELERATION, compression, density, density_report, laplacian_viscosity_constant,
+    solver_reads, wall_density, write_vec3_column,
 };
 
 /// `type = "wcsph"`.
@@ -81,7 +82,7 @@ impl Stage for Wcsph {
             Access::write(Phase::Boundary, attrs::DENSITY),
             Access::write(Phase::Boundary, attrs::PRESSURE),
             Access::accumulate(Phase::Lava, attrs::ACCELERATION),
-            Access::write(Phase::Lava, crate::sph::solver::WALL_PRESSURE_ACCELERATION),
+            Access::write(Phase::Lava, WALL_PRESSURE_ACCELERATION),
         ]);
         v
     }
@@ -219,7 +220,7 @@ impl Stage for Wcsph {
             });
             compression(rho, rho0)
         });
-        crate::sph::solver::write_wall_acceleration(lava, &a_wall)?;
+        write_vec3_column(lava, WALL_PRESSURE_ACCELERATION, &a_wall)?;
         let spacing = ctx.scene.spacing_m;
         density_report(mean, max, self.max_density_error, None, || {
             format!(
