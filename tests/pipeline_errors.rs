@@ -299,3 +299,29 @@ fn unknown_wall_pressure_names_stage_key_and_choices() {
     assert!(msg.contains("pcisph") && msg.contains("`mirror`") && msg.contains("(in wall_pressure)"), "{msg}");
     assert!(msg.contains("`extrapolated`") && msg.contains("`mirrored`") && msg.contains("`one_sided`"), "{msg}");
 }
+
+/// The viscosity's pressure coupling: a negative cap and coupling an explicit viscosity are named with stage, key
+/// and line; a coupled viscosity beside WCSPH (which does not write the pressure acceleration) is refused naming
+/// the column and the stage types that write it.
+#[test]
+fn a_bad_pressure_coupling_is_named() {
+    let file = std::fs::read_to_string(common::repo().join("pipelines/viscous_spreading.toml")).expect("read");
+    assert!(file.contains("pressure_coupling = true") && file.contains("type = \"pcisph\""));
+    let text = file.replace("pressure_coupling = true", "pressure_coupling = true\npressure_coupling_max_m_s2 = -1.0");
+    let e = out_of_range(&text, "pressure_coupling_max_m_s2");
+    assert_eq!(e.line, line_of(&text, "pressure_coupling_max_m_s2"));
+    assert!(e.to_string().contains("stage `viscosity`") && e.to_string().contains("-1"), "{e}");
+    let text = file.replacen("method = \"implicit\"", "method = \"explicit\"", 1);
+    assert!(text.contains("method = \"explicit\"\nviscosity_pa_s = 100.0\npressure_coupling = true"), "{text}");
+    let e = out_of_range(&text, "pressure_coupling");
+    assert!(e.to_string().contains("set method = \"implicit\" or \"auto\""), "{e}");
+    let text = file.replace("type = \"pcisph\"", "type = \"wcsph\"");
+    let e = error(&text);
+    match &e.kind {
+        ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput { stage, target, providers }) => {
+            assert_eq!((stage.as_str(), target.as_str()), ("viscosity", "lava.pressure_acceleration"));
+            assert_eq!(providers, &["dfsph".to_string(), "pcisph".to_string()]);
+        }
+        other => panic!("{other:?}"),
+    }
+}
