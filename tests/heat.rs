@@ -621,3 +621,37 @@ fn lava_warms_evolving_rock_as_the_contact_solution_says() {
     assert!(fine.1 < fine.2, "only the warmed rock takes part: {} of {}", fine.1, fine.2);
     assert_eq!((coarse.3, fine.3), (0.0, 0.0), "rock beyond the heat keeps its temperature");
 }
+
+/// The memory estimate of `auto` heat follows what its steps can need: `eruption_small.toml` (2 ms steps at most,
+/// the lattice's explicit limit 0.232 s^2 / k = 0.124 s at its 4 cm and the melt's 3e-3 m^2/s, the bound
+/// `state_transition` gives its conductivity column) is estimated with the explicit pass and no implicit solve;
+/// with steps of up to 0.3 s allowed (over two limits) the solve and its kept coefficients are in, and the peak
+/// grows. And the run's heat stage never solved implicitly in its first steps (`implicit` 0).
+#[test]
+fn the_memory_estimate_of_auto_heat_follows_its_longest_step() {
+    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("file");
+    let items = |text: &str| {
+        let input = PipelineInput::Text { name: "eruption_small".into(), text: text.into() };
+        let (p, _) = volcano_run::build(&input, Some(2)).expect("build");
+        let est = p.memory_estimate();
+        let heat: Vec<String> =
+            est.items.iter().filter(|i| i.what.starts_with("heat ")).map(|i| i.what.clone()).collect();
+        (heat, est.peak_bytes(), p)
+    };
+    let (capped, capped_bytes, mut p) = items(&text);
+    assert!(
+        capped.contains(&"heat explicit pass".to_string()) && !capped.iter().any(|w| w == "heat solve"),
+        "{capped:?}"
+    );
+    let long = text.replace("max_dt_s = 2e-3", "max_dt_s = 0.3");
+    assert_ne!(long, text);
+    let (uncapped, uncapped_bytes, _) = items(&long);
+    assert!(uncapped.contains(&"heat solve".to_string()), "{uncapped:?}");
+    assert!(uncapped.contains(&"heat pair coefficients".to_string()), "{uncapped:?}");
+    assert!(uncapped_bytes > capped_bytes);
+    for _ in 0..5 {
+        let rec = p.step().expect("step");
+        let heat = rec.stages.iter().find(|r| r.name == "heat").expect("heat");
+        assert_eq!(heat.report.counters.get("implicit").copied().unwrap_or(0.0), 0.0);
+    }
+}

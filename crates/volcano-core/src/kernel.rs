@@ -233,6 +233,22 @@ pub fn lattice_laplacian<K: Kernel>(kernel: &K, spacing_m: f32) -> f64 {
         .sum::<f64>()
 }
 
+/// sum_j V G(|x_j|) / lambda over the lattice neighbourhood of `spacing_m` (in f64), 1/m^2: an explicit diffusion
+/// step's rate per unit diffusivity for a particle with a full lattice neighbourhood (its stability limit is
+/// 1 / (k times this)); 0 where [`lattice_laplacian`] is.
+pub fn lattice_diffusion_rate<K: Kernel>(kernel: &K, spacing_m: f32) -> f64 {
+    let lambda = lattice_laplacian(kernel, spacing_m);
+    if lambda <= 0.0 {
+        return 0.0;
+    }
+    let v = f64::from(spacing_m).powi(3);
+    lattice_neighbourhood(kernel.h(), spacing_m)
+        .iter()
+        .map(|x| v * f64::from(kernel.diffusion_weight(x.length())))
+        .sum::<f64>()
+        / lambda
+}
+
 /// Monaghan's cubic spline with support h (the form used by SPlisHSPlasH).
 #[derive(Copy, Clone, Debug)]
 pub struct CubicSpline {
@@ -556,6 +572,19 @@ mod tests {
         lattice_laplacian_is_exact::<WendlandC2>();
         let lambda = lattice_laplacian(&CubicSpline::new(0.02), 0.01);
         assert!((lambda - 0.99155).abs() < 1e-4, "{lambda}");
+    }
+
+    /// The lattice's explicit diffusion rate is the one the heat stage reports for a particle with a full
+    /// lattice neighbourhood (`tests/heat.rs` measures the limit 0.232005 s^2 / k for the cubic spline at two
+    /// spacings); it scales as 1 / s^2.
+    #[test]
+    fn the_lattice_diffusion_rate_is_the_explicit_limit() {
+        for s in [0.01f32, 0.0041667] {
+            let rate = lattice_diffusion_rate(&CubicSpline::new(2.0 * s), s);
+            let limit = 1.0 / rate / f64::from(s * s);
+            assert!((limit - 0.232005).abs() < 1e-4, "spacing {s}: {limit} s^2 / k");
+        }
+        assert_eq!(lattice_diffusion_rate(&CubicSpline::new(0.02), 0.0), 0.0);
     }
 
     #[test]

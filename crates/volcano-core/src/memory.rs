@@ -45,11 +45,29 @@ pub struct MemoryInputs<'a> {
     pub full_neighbourhood: u64,
     /// The box the boundary particles span (they do not move), m.
     pub boundary_extent: [f32; 3],
+    /// The largest value of each column the stages write, where every stage that writes it bounds it
+    /// ([`crate::Stage::column_max`]).
+    pub column_max: &'a [ColumnMax],
+}
+
+/// The largest value the stages write into one column.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ColumnMax {
+    pub phase: Phase,
+    pub attr: &'static str,
+    /// `None` when a stage writes it without a bound.
+    pub max: Option<f32>,
 }
 
 impl MemoryInputs<'_> {
     pub fn count(&self, phase: Phase) -> u64 {
         self.peak[phase.index()]
+    }
+
+    /// The largest value a column can hold during the run: known only where stages write it and every one of
+    /// them bounds what it writes (a column no stage writes holds what the blocks or a checkpoint put there).
+    pub fn column_max(&self, phase: Phase, attr: &str) -> Option<f32> {
+        self.column_max.iter().find(|c| c.phase == phase && c.attr == attr).and_then(|c| c.max)
     }
 
     /// Estimated pairs of `a`'s particles with `b`'s (see the module documentation).

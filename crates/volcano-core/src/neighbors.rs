@@ -1072,11 +1072,25 @@ pub struct Neighbors {
     /// Search radius (the kernel support), m.
     pub radius_m: f32,
     lists: Vec<((crate::Phase, crate::Phase), NeighborList)>,
+    /// The grids of phases that do not move (the boundary), built once and shared with the stages that search
+    /// them on their own (the evolving mountain's heat conduction) instead of a copy each.
+    static_grids: Vec<(crate::Phase, std::sync::Arc<Grid>)>,
 }
 
 impl Neighbors {
     pub fn new(radius_m: f32) -> Self {
-        Neighbors { radius_m, lists: Vec::new() }
+        Neighbors { radius_m, lists: Vec::new(), static_grids: Vec::new() }
+    }
+
+    /// The grid of a phase that does not move, at the search radius, when the neighbour search built one.
+    pub fn static_grid(&self, phase: crate::Phase) -> Option<&Grid> {
+        self.static_grids.iter().find(|(p, _)| *p == phase).map(|(_, g)| g.as_ref())
+    }
+
+    /// Publishes (or replaces) the grid of a phase that does not move.
+    pub fn set_static_grid(&mut self, phase: crate::Phase, grid: std::sync::Arc<Grid>) {
+        self.static_grids.retain(|(p, _)| *p != phase);
+        self.static_grids.push((phase, grid));
     }
 
     /// Takes the lists of (query, grid) out (to rebuild them in their own storage), leaving none.

@@ -26,6 +26,16 @@ pub enum TimeStepPolicy {
     Cfl { cfl: f32, min_dt_s: f32, max_dt_s: f32 },
 }
 
+impl TimeStepPolicy {
+    /// The longest step the policy can take, s.
+    pub fn max_dt_s(&self) -> f32 {
+        match *self {
+            TimeStepPolicy::Fixed { dt_s } => dt_s,
+            TimeStepPolicy::Cfl { max_dt_s, .. } => max_dt_s,
+        }
+    }
+}
+
 /// How to treat two stages that write the same attribute with no order between them but file order.
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "snake_case")]

@@ -293,6 +293,14 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
         None
     }
 
+    /// The largest value this stage writes into each column it writes, where it is bounded by the stage's
+    /// parameters (the conductivity of `state_transition`): for estimates that depend on it (the explicit heat
+    /// limit decides whether `auto` ever solves implicitly). A column a stage writes without naming it here has no
+    /// bound.
+    fn column_max(&self, _scene: &SceneConfig) -> Vec<(crate::Phase, &'static str, f32)> {
+        Vec::new()
+    }
+
     /// This stage's memory at the estimate's peak counts (see [`crate::memory`]): what it keeps between steps
     /// (`resident`) and its largest scratch within a step, beyond the store's columns.
     fn memory(&self, _m: &crate::memory::MemoryInputs<'_>) -> Vec<crate::memory::MemoryItem> {

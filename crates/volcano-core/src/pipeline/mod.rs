@@ -282,7 +282,8 @@ pub(crate) fn estimate(
     // bytes times neighbours) can overflow and wrap to a small estimate.
     let peak = peak.map(|p| p.min(MAX_ESTIMATED_PARTICLES));
     let full = crate::kernel::lattice_neighbourhood(scene.support_m(), scene.spacing_m).len() as u64;
-    let inputs = MemoryInputs { scene, peak, full_neighbourhood: full, boundary_extent };
+    let column_max = column_bounds(scene, stages);
+    let inputs = MemoryInputs { scene, peak, full_neighbourhood: full, boundary_extent, column_max: &column_max };
     let mut items: Vec<MemoryItem> = Phase::ALL
         .iter()
         .filter(|&&ph| peak[ph.index()] > 0)
@@ -299,6 +300,28 @@ pub(crate) fn estimate(
         }));
     }
     crate::memory::MemoryEstimate { peak, items }
+}
+
+/// The largest value of every column the stages write: the largest any writer names, or none where one writer
+/// names no bound.
+fn column_bounds(scene: &SceneConfig, stages: &[&StageEntry]) -> Vec<crate::memory::ColumnMax> {
+    use crate::stage::{Mode, Target};
+    let mut out: Vec<crate::memory::ColumnMax> = Vec::new();
+    for s in stages {
+        let named = s.stage.column_max(scene);
+        for a in s.stage.accesses() {
+            let Target::Attr { phase, attr } = a.target else { continue };
+            if !matches!(a.mode, Mode::Write | Mode::Accumulate | Mode::Emit) {
+                continue;
+            }
+            let max = named.iter().find(|&&(p, n, _)| p == phase && n == attr.name).map(|&(_, _, m)| m);
+            match out.iter_mut().find(|c| c.phase == phase && c.attr == attr.name) {
+                Some(c) => c.max = c.max.zip(max).map(|(a, b)| a.max(b)),
+                None => out.push(crate::memory::ColumnMax { phase, attr: attr.name, max }),
+            }
+        }
+    }
+    out
 }
 
 /// FNV-1a, to derive each stage's random stream from the seed and its name.

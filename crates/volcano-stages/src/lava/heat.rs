@@ -63,7 +63,9 @@
 //! so heat stays conserved exactly); across them the temperatures differ by at most `tolerance_k` at the step's
 //! start. The rock's order of joining is the state column `boundary.heat_slot` (0: at rest, k: the k-th to
 //! join), checkpointed, so a resumed run continues with the same unknowns in the same order. Reports
-//! `active_rock`, the rock taking part.
+//! `active_rock`, the rock taking part. The rock's neighbours come from the mountain's grid that
+//! `neighbor_search` builds once and shares (`Neighbors::static_grid`), not from a copy of its own (172 MiB at the
+//! paper's 3.0M mountain).
 //!
 //! Accesses: reads `lava.position`, `lava.mass`, `lava.conductivity` (unless `conductivity_m2_s` is set),
 //! `boundary.position` and `boundary.volume` (unless insulated), the resource `neighbors`; writes
@@ -73,7 +75,7 @@
 use glam::Vec4;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
+use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace, lattice_diffusion_rate};
 use volcano_core::material::{unset_error, unset_problem};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
@@ -260,8 +262,6 @@ impl LatentHeat {
 struct ActiveRock {
     /// The boundary count it was built for.
     count: usize,
-    /// The whole mountain's grid (static, built once).
-    grid: Grid,
     /// Boundary index of each joined rock particle, in the order of joining (slot k + 1).
     active: Vec<u32>,
     /// Every rock neighbour of each joined particle (boundary indices, itself excluded), joined or not.
@@ -278,6 +278,7 @@ impl ActiveRock {
     /// `coef(b, c)`: the pair coefficient of rock particles b and c.
     fn join(
         &mut self,
+        grid: &Grid,
         new: &[u32],
         bx: &[glam::Vec3A],
         slot: &mut [u32],
@@ -288,7 +289,7 @@ impl ActiveRock {
             return;
         }
         let at: Vec<glam::Vec3A> = new.iter().map(|&b| bx[b as usize]).collect();
-        let found = NeighborList::build(&at, None, &self.grid, h, false);
+        let found = NeighborList::build(&at, None, grid, h, false);
         let own = |k: usize| found.of(k).iter().copied().filter(move |&c| c != new[k]);
         let rows = NeighborList::from_row_fn(
             new.len(),
@@ -495,6 +496,32 @@ impl Heat {
         }
     }
 
+    /// Whether a step can be solved implicitly: always with `implicit`, never with `explicit`; with `auto` unless
+    /// the time step's longest dt fits in half of its substeps at the lattice's explicit limit (that of a particle
+    /// with a full lattice neighbourhood at the largest diffusivity the lava, bounded by the stages that write
+    /// its conductivity, and the rock can have): a particle compressed, or beside a fixed wall's face (whose
+    /// pairs count up to twice, [`WallFace`]), sees up to about twice the lattice's rate and still stays within
+    /// them. Latent heat takes explicit steps only (past them the run stops). For the memory estimate.
+    fn may_solve_implicitly(&self, m: &MemoryInputs<'_>) -> bool {
+        match self.method {
+            Integration::Explicit => false,
+            Integration::Implicit => true,
+            Integration::Auto if self.latent_heat.is_some() => false,
+            Integration::Auto => {
+                let lava = self.conductivity_m2_s.or_else(|| m.column_max(Phase::Lava, attrs::CONDUCTIVITY.name));
+                let Some(k) = lava.filter(|k| k.is_finite()) else { return true };
+                let k = if self.uses_mountain() { k.max(self.mountain_k(m.scene)) } else { k };
+                let scene = m.scene;
+                let rate = with_kernel!(scene.kernel, K => {
+                    lattice_diffusion_rate(&K::new(scene.support_m()), scene.spacing_m)
+                });
+                let limit = 1.0 / (f64::from(k) * rate);
+                let fits = f64::from(scene.time_step.max_dt_s()) <= limit * f64::from(AUTO_MAX_SUBSTEPS) / 2.0;
+                !fits
+            }
+        }
+    }
+
     /// How a step of `dt` is taken against its explicit limit: `Some(n)`, n equal explicit substeps (one
     /// within the limit); `None`, the implicit solve; an error for `explicit` over the limit.
     fn plan(&self, dt: f64, dt_limit: f64) -> Result<Option<u32>, StageError> {
@@ -546,6 +573,7 @@ impl Heat {
         &mut self,
         first_step: bool,
         scene: &SceneConfig,
+        grid: &Grid,
         boundary: &mut PhaseStore,
         touched: &[u32],
     ) -> Result<(), StageError> {
@@ -561,7 +589,7 @@ impl Heat {
         with_kernel!(scene.kernel, K => {
             let w = DiffusionWeight::new(K::new(h), scene.spacing_m);
             let coef = |b: usize, c: usize| rho0 * bv[b] * bv[c] * w.weight((bx[b] - bx[c]).length()) * kb;
-            self.join_rock_with(first_step, scene, bx, tb, slot, touched, &coef)
+            self.join_rock_with(first_step, scene, grid, bx, tb, slot, touched, &coef)
         })
     }
 
@@ -571,6 +599,7 @@ impl Heat {
         &mut self,
         first_step: bool,
         scene: &SceneConfig,
+        grid: &Grid,
         bx: &[glam::Vec3A],
         tb: &[f32],
         slot: &mut [u32],
@@ -579,8 +608,6 @@ impl Heat {
     ) -> Result<(), StageError> {
         let (h, tol) = (scene.support_m(), self.tolerance_k);
         if self.rock.as_ref().is_none_or(|r| r.count != bx.len()) {
-            let grid = Grid::build(bx, None, &scene.domain(), h)
-                .map_err(|e| StageError::Failed(format!("mountain neighbour grid: {e}")))?;
             let mut joined: Vec<(u32, u32)> =
                 slot.iter().enumerate().filter(|(_, s)| **s > 0).map(|(b, &s)| (s, b as u32)).collect();
             joined.sort_unstable();
@@ -593,23 +620,23 @@ impl Heat {
             }
             let active: Vec<u32> = joined.iter().map(|&(_, b)| b).collect();
             slot.fill(0);
-            let mut rock = ActiveRock { count: bx.len(), grid, ..Default::default() };
-            rock.join(&active, bx, slot, h, coef);
+            let mut rock = ActiveRock { count: bx.len(), ..Default::default() };
+            rock.join(grid, &active, bx, slot, h, coef);
             if first_step && active.is_empty() && tb.iter().any(|&t| t != tb[0]) {
                 // Rock of uneven temperature conducts before any lava arrives: the particles with a rock
                 // neighbour more than `tol` apart, once over the whole mountain.
-                let all = NeighborList::build(bx, None, &rock.grid, h, true);
+                let all = NeighborList::build(bx, None, grid, h, true);
                 let uneven: Vec<u32> = (0..bx.len() as u32)
                     .into_par_iter()
                     .filter(|&b| all.of(b as usize).iter().any(|&c| (tb[b as usize] - tb[c as usize]).abs() > tol))
                     .collect();
-                rock.join(&uneven, bx, slot, h, coef);
+                rock.join(grid, &uneven, bx, slot, h, coef);
             }
             self.rock = Some(rock);
         }
         let Some(rock) = self.rock.as_mut() else { return Ok(()) };
         let new: Vec<u32> = touched.iter().copied().filter(|&b| slot[b as usize] == 0).collect();
-        rock.join(&new, bx, slot, h, coef);
+        rock.join(grid, &new, bx, slot, h, coef);
         // Seeds: rock touching lava, and joined rock that differs from a neighbour; around them, rock at rest
         // joins. Only joined rock with neighbours at rest can seed.
         let open = &rock.open;
@@ -622,7 +649,7 @@ impl Heat {
             .collect();
         let touch_slots = touched.iter().map(|&b| slot[b as usize] as usize - 1).filter(|&k| open[k] > 0);
         let halo = rock.at_rest_around(touch_slots.chain(uneven), slot);
-        rock.join(&halo, bx, slot, h, coef);
+        rock.join(grid, &halo, bx, slot, h, coef);
         Ok(())
     }
 
@@ -973,27 +1000,34 @@ impl Stage for Heat {
         v
     }
 
-    /// The operator's coefficients (4 bytes a pair) and the solve's vectors (about 17 f64 per unknown); an
-    /// evolving mountain adds its rock as unknowns, with its static lists kept between steps.
+    /// An explicit step's scratch (the lava's temperatures and fluxes; with an evolving mountain the transposed
+    /// lava-rock lists, the dense transpose's three arrays over the mountain, and the joined rock's lava rows,
+    /// temperatures and fluxes), or where the implicit solve can come ([`Heat::may_solve_implicitly`]) the
+    /// operator's kept coefficients (4 bytes a pair) and the solve's vectors (about 17 f64 per unknown). An
+    /// evolving mountain keeps its joined rock's order and lists between steps (rows and coefficients, 4 bytes a
+    /// pair each): here every rock particle joined, the worst case (only the rock the heat reaches joins).
     fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
         let (n, nb) = (m.count(Phase::Lava), m.count(Phase::Boundary));
         let walls = self.uses_mountain() && nb > 0;
         let evolving = walls && self.mountain == MountainHeat::Evolving;
-        if self.method == Integration::Explicit && !evolving {
-            return vec![MemoryItem::scratch("scratch", 8 * n)];
-        }
         let lb = if walls { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
-        // The lava's coefficients with lava and mountain: their storage is kept between steps.
-        let kept = list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4) + list_bytes(n, lb, 4);
-        let mut items = vec![MemoryItem::resident("pair coefficients", kept)];
-        let (mut pairs, mut unknowns) = (0, n);
+        let mut items = Vec::new();
+        let (mut pairs, mut unknowns, mut explicit) = (0, n, 8 * n);
         if evolving {
             let bb = m.pairs(Phase::Boundary, Phase::Boundary);
-            items.push(MemoryItem::resident("rock lists", list_bytes(nb, bb, 4)));
+            items.push(MemoryItem::resident("rock lists", 8 * nb + 2 * list_bytes(nb, bb, 4)));
             // The transposed wall pairs with their coefficients, and the rock's own.
             pairs += 2 * lb + bb;
             unknowns += nb;
+            explicit += 20 * nb + 4 * lb + list_bytes(nb, lb, 4);
         }
+        if !self.may_solve_implicitly(m) {
+            items.push(MemoryItem::scratch("explicit pass", explicit));
+            return items;
+        }
+        // The lava's coefficients with lava and mountain: their storage is kept between steps.
+        let kept = list_bytes(n, m.pairs(Phase::Lava, Phase::Lava), 4) + list_bytes(n, lb, 4);
+        items.push(MemoryItem::resident("pair coefficients", kept));
         items.push(MemoryItem::scratch("solve", 4 * pairs + 8 * n + 17 * 8 * unknowns));
         items
     }
@@ -1049,7 +1083,13 @@ impl Stage for Heat {
         // explicit pass and the implicit operator alike.
         let rock_lava = if evolving {
             let (around, touched) = nb.require(Phase::Lava, Phase::Boundary)?.transpose_active(boundary.len());
-            self.join_rock(ctx.step == 0, ctx.scene, boundary, &touched)?;
+            let grid = nb.static_grid(Phase::Boundary).ok_or_else(|| {
+                StageError::Failed(
+                    "heat: an evolving mountain needs the mountain's grid of neighbor_search (its pairs with \"boundary\")"
+                        .into(),
+                )
+            })?;
+            self.join_rock(ctx.step == 0, ctx.scene, grid, boundary, &touched)?;
             self.rock.as_ref().map(|r| r.lava_rows(&around, &touched))
         } else {
             None
@@ -1228,6 +1268,50 @@ mod tests {
             "the table's L, the rest basalt's"
         );
         assert!(toml::from_str::<Heat>("latent_heat = { latent_heat = 4e5 }").is_err(), "an unknown key");
+    }
+
+    /// `auto`'s estimate holds the implicit solve's memory only where a step can come past its substeps: the
+    /// longest dt against half of its four substeps at the lattice's limit (0.232 s^2 / k at two spacings: at
+    /// 0.1 m 2.32e-3 / k s, against the unit scene's 10 ms steps), k the largest of the stage's own, the bound
+    /// of the stages that write the conductivity column, and the rock's.
+    #[test]
+    fn auto_estimates_the_implicit_solve_only_where_its_steps_can_need_it() {
+        use volcano_core::memory::ColumnMax;
+        let scene = crate::test_support::unit_scene("");
+        let heat =
+            |extra: &str| -> Heat { toml::from_str(&format!("mountain = \"insulated\"\n{extra}")).expect("heat") };
+        let solves = |h: &Heat, column_max: &[ColumnMax]| {
+            let m = MemoryInputs {
+                scene: &scene,
+                peak: [1000, 0, 0],
+                full_neighbourhood: 26,
+                boundary_extent: [0.0; 3],
+                column_max,
+            };
+            let items = h.memory(&m);
+            let solve = items.iter().any(|i| i.what == "solve");
+            assert_eq!(solve, !items.iter().any(|i| i.what == "explicit pass"), "{items:?}");
+            solve
+        };
+        let auto = |k: f32| heat(&format!("method = \"auto\"\nconductivity_m2_s = {k}"));
+        // k = 0.4: two limits are 11.6 ms, over the step; 0.5: 9.3 ms; 0.8 (four limits 11.6 ms): the margin.
+        assert!(!solves(&auto(0.4), &[]));
+        assert!(solves(&auto(0.5), &[]));
+        assert!(solves(&auto(0.8), &[]));
+        let bound = |max: Option<f32>| [ColumnMax { phase: Phase::Lava, attr: attrs::CONDUCTIVITY.name, max }];
+        let column = heat("method = \"auto\"");
+        assert!(!solves(&column, &bound(Some(0.4))), "the writers' bound");
+        assert!(solves(&column, &bound(Some(0.5))));
+        assert!(solves(&column, &bound(None)), "a writer without a bound");
+        assert!(solves(&column, &[]), "no stage writes it");
+        assert!(solves(&heat("method = \"implicit\"\nconductivity_m2_s = 1e-6"), &[]));
+        assert!(!solves(&heat("method = \"explicit\"\nconductivity_m2_s = 1.0"), &[]));
+        let rock = |k: f32| -> Heat {
+            let text = format!("method = \"auto\"\nconductivity_m2_s = 0.4\nmountain_conductivity_m2_s = {k}");
+            toml::from_str(&text).expect("heat")
+        };
+        assert!(!solves(&rock(0.4), &[]));
+        assert!(solves(&rock(0.5), &[]), "the rock's k counts");
     }
 
     /// The rock's diffusivity: the stage's own, else the material's cold rock, else basalt rock's 1e-6 m^2/s.

@@ -95,6 +95,13 @@ impl Stage for StateTransition {
         ]
     }
 
+    /// k lies between the solid's and the liquid's diffusivity (a convex combination).
+    fn column_max(&self, scene: &SceneConfig) -> Vec<(Phase, &'static str, f32)> {
+        self.diffusivities(scene)
+            .map(|k| vec![(Phase::Lava, attrs::CONDUCTIVITY.name, k.liquid_m2_s.max(k.solid_m2_s))])
+            .unwrap_or_default()
+    }
+
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = Vec::new();
         if let Err(key) = self.diffusivities(scene) {

@@ -1,12 +1,14 @@
 //! Neighbour search: rebuilds the uniform grid of every phase it is asked about (cell = kernel support) and
 //! the neighbour lists of each requested (query, grid) phase pair, every step. Static boundary grids are built
 //! once, before the first step (`prepare`: setup, not step time), and reused while the boundary count does not
-//! change; the `grids_built` counter says how many grids a step built. Particles outside the domain are an error, or are
+//! change (and shared through the resource, `Neighbors::static_grid`, with stages that search the boundary
+//! themselves); the `grids_built` counter says how many grids a step built. Particles outside the domain are an error, or are
 //! deleted with `outside = "remove"` (left out of this step's lists and removed at the step boundary).
 //!
 //! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
 
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborError, Neighbors};
 use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
@@ -34,9 +36,10 @@ pub struct NeighborSearch {
     /// particles outside the domain: "error" or "remove"
     #[param(unit = "", default)]
     pub outside: Outside,
-    /// Grids per phase with the particle count they were built for.
+    /// Grids per phase with the particle count they were built for (the boundary's also published in the
+    /// resource, [`Neighbors::static_grid`]).
     #[serde(skip)]
-    grids: Vec<(Phase, usize, Grid)>,
+    grids: Vec<(Phase, usize, Arc<Grid>)>,
 }
 
 impl NeighborSearch {
@@ -103,13 +106,15 @@ impl Stage for NeighborSearch {
     /// Builds the static boundary grid once, before the first step (so its cost shows as setup, not in the
     /// first step), and the (empty) neighbour resource.
     fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
-        ctx.resources.insert(NEIGHBORS, Neighbors::new(ctx.scene.support_m()));
+        let mut nb = Neighbors::new(ctx.scene.support_m());
         self.grids.clear();
         if self.phases().contains(&Phase::Boundary) {
             let x = ctx.store.phase(Phase::Boundary).vec3(attrs::POSITION.name)?;
-            let g = grid(Phase::Boundary, x, None, ctx.scene)?;
+            let g = Arc::new(grid(Phase::Boundary, x, None, ctx.scene)?);
+            nb.set_static_grid(Phase::Boundary, g.clone());
             self.grids.push((Phase::Boundary, x.len(), g));
         }
+        ctx.resources.insert(NEIGHBORS, nb);
         Ok(())
     }
 
@@ -137,7 +142,10 @@ impl Stage for NeighborSearch {
             };
             if !reuse {
                 built += 1;
-                let g = grid(ph, x, skip.as_deref(), ctx.scene)?;
+                let g = Arc::new(grid(ph, x, skip.as_deref(), ctx.scene)?);
+                if ph == Phase::Boundary {
+                    ctx.resources.get_mut::<Neighbors>(NEIGHBORS)?.set_static_grid(ph, g.clone());
+                }
                 self.grids.retain(|(p, _, _)| *p != ph);
                 self.grids.push((ph, x.len(), g));
             }
