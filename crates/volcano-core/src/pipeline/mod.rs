@@ -303,7 +303,7 @@ pub(crate) fn estimate(
 }
 
 /// The largest value of every column the stages write: the largest any writer names, or none where one writer
-/// names no bound.
+/// names no bound or adds into it (a bound on what it adds is none on the sum).
 fn column_bounds(scene: &SceneConfig, stages: &[&StageEntry]) -> Vec<crate::memory::ColumnMax> {
     use crate::stage::{Mode, Target};
     let mut out: Vec<crate::memory::ColumnMax> = Vec::new();
@@ -314,7 +314,10 @@ fn column_bounds(scene: &SceneConfig, stages: &[&StageEntry]) -> Vec<crate::memo
             if !matches!(a.mode, Mode::Write | Mode::Accumulate | Mode::Emit) {
                 continue;
             }
-            let max = named.iter().find(|&&(p, n, _)| p == phase && n == attr.name).map(|&(_, _, m)| m);
+            let max = named
+                .iter()
+                .find(|&&(p, n, _)| p == phase && n == attr.name && a.mode != Mode::Accumulate)
+                .map(|&(_, _, m)| m);
             match out.iter_mut().find(|c| c.phase == phase && c.attr == attr.name) {
                 Some(c) => c.max = c.max.zip(max).map(|(a, b)| a.max(b)),
                 None => out.push(crate::memory::ColumnMax { phase, attr: attr.name, max }),
