@@ -526,28 +526,27 @@ impl Stage for Dfsph {
             );
             let inv_dt = 1.0 / dt;
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = (vs[i] - v[i]) * inv_dt);
-            // The two solvers' share of it (for the viscosity's pressure coupling in the next step).
-            let a_p: Vec<Vec3A> = (0..n)
-                .into_par_iter()
-                .map(|i| if sys.pinned.as_ref().is_some_and(|p| p[i]) { Vec3A::ZERO } else { a[i] - a_np[i] })
-                .collect();
             // Both solvers' pushes act in this step: p / rho^2 = (kappa + kappa_v) / rho.
             p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (kappa[i] + kappa_v[i]) * rho[i]);
-            // The walls' share of that push, for `friction`'s normal load: the pressure acceleration's wall term
-            // at the step's total pressure.
+            // In one pass (none for pinned lava, which nothing moves): the walls' share of that push, for
+            // `friction`'s normal load (the pressure acceleration's wall term at the step's total pressure), and
+            // the two solvers' share of the acceleration, for the viscosity's pressure coupling in the next step.
             let p: &[f32] = p;
             let mut pb = Vec::new();
             if let Walls::Extrapolated(w) = &sys.walls {
                 pb = vec![0.0f32; w.walls()];
                 w.pressures_over_rho2(|f| p[f], true, rho0, &mut pb, None);
             }
-            let a_wall: Vec<Vec3A> = (0..n)
+            let (a_wall, a_p): (Vec<Vec3A>, Vec<Vec3A>) = (0..n)
                 .into_par_iter()
                 .map(|i| {
-                    let pinned = sys.pinned.as_ref().is_some_and(|p| p[i]);
-                    if pinned { Vec3A::ZERO } else { -sys.wall_term(i, p[i] / (rho[i] * rho[i]), &pb) }
+                    if sys.pinned.as_ref().is_some_and(|p| p[i]) {
+                        (Vec3A::ZERO, Vec3A::ZERO)
+                    } else {
+                        (-sys.wall_term(i, p[i] / (rho[i] * rho[i]), &pb), a[i] - a_np[i])
+                    }
                 })
-                .collect();
+                .unzip();
             (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p)
         });
         let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p) = out;
