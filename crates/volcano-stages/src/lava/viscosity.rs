@@ -52,10 +52,15 @@
 //!   gradients enters, a collision's pressure impulse (a particle squeezed between crust and rock, 10^3 g and more)
 //!   does not, as the stiff lava around such a particle would take it from the solve a second time (measured on
 //!   `lava_solver_cfl.toml`: uncapped it blew up at 0.61 s, capped at 20 g at 0.68 s; at 2, 4 and 8 g it runs, and
-//!   the spreading current's radius moves by 0.1 % between 4 g and no cap). On the lava scenes it changes the flow
-//!   (`slope_constant.toml` at 1.5 s: front 2.12 m coupled, 2.29 m split; `eruption_small.toml` at 6 s: potential
-//!   energy 897 against 910 J) at the same cost a step; the shipped lava files keep it off until their figures are
-//!   rerun with it.
+//!   the spreading current's radius moves by 0.1 % between 4 g and no cap). The lava files take 1 g, the weight's
+//!   own: in the sweep of `lava_solver_cfl.toml` at 4 g DFSPH at CFL 0.4 and PCISPH at 0.7 stopped at the block's
+//!   landing, at 2 g the block at CFL 0.1 threw one particle at 24 m/s, at 1 g every run is as calm as split. On
+//!   the spreading current, whose |a_p| is a little over g, 1 g keeps about four fifths of the correction (0.976 of
+//!   the similarity radius at 3 s against 0.967 at 4 g and 1.016 split). Every shipped lava file couples (its
+//!   viscosities put dt nu / h^2 far above 1); it changes their flow (`slope_constant.toml`: the front stops at
+//!   2.11 m coupled, 2.34 m split; `eruption.toml` at 6 s: 426 against 429 solid particles). The CG iterations stay
+//!   (`eruption_small.toml`: 6.56 against 6.54 a step); PCISPH's rise on the 2 cm lava block (6.5 against 5.2 at
+//!   CFL 0.4) and stay at its floor of 3 in `eruption_small.toml`.
 //!
 //! * `auto`: explicit in the steps within the explicit limit, implicit in the others (the limit comes from the
 //!   coefficients, before either); the explicit steps also store their velocity change as the warm start.
