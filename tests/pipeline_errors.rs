@@ -301,8 +301,9 @@ fn unknown_wall_pressure_names_stage_key_and_choices() {
 }
 
 /// The viscosity's pressure coupling: a negative cap and coupling an explicit viscosity are named with stage, key
-/// and line; a coupled viscosity beside WCSPH (which does not write the pressure acceleration) is refused naming
-/// the column and the stage types that write it.
+/// and line; a coupled viscosity takes the pressure acceleration of whichever pressure solver the file has (WCSPH
+/// too: the solver swaps by one line), and one without a pressure solver is refused naming the column and the
+/// stage types that write it.
 #[test]
 fn a_bad_pressure_coupling_is_named() {
     let file = std::fs::read_to_string(common::repo().join("pipelines/viscous_spreading.toml")).expect("read");
@@ -315,12 +316,18 @@ fn a_bad_pressure_coupling_is_named() {
     assert!(text.contains("method = \"explicit\"\nviscosity_pa_s = 100.0\npressure_coupling = true"), "{text}");
     let e = out_of_range(&text, "pressure_coupling");
     assert!(e.to_string().contains("set method = \"implicit\" or \"auto\""), "{e}");
-    let text = file.replace("type = \"pcisph\"", "type = \"wcsph\"");
+    for solver in ["wcsph", "dfsph"] {
+        let text = file.replace("type = \"pcisph\"", &format!("type = \"{solver}\""));
+        let input = volcano_run::PipelineInput::Text { name: "coupled.toml".into(), text };
+        assert!(volcano_run::build(&input, Some(1)).is_ok(), "a coupled viscosity beside {solver}");
+    }
+    let text = file.replace("[[stage]]\ntype = \"pcisph\"\n", "");
+    assert!(!text.contains("pcisph"));
     let e = error(&text);
     match &e.kind {
         ErrorKind::Schedule(volcano_core::schedule::ScheduleError::MissingInput { stage, target, providers }) => {
             assert_eq!((stage.as_str(), target.as_str()), ("viscosity", "lava.pressure_acceleration"));
-            assert_eq!(providers, &["dfsph".to_string(), "pcisph".to_string()]);
+            assert_eq!(providers, &["dfsph".to_string(), "pcisph".to_string(), "wcsph".to_string()]);
         }
         other => panic!("{other:?}"),
     }

@@ -44,7 +44,7 @@
 //!   small (a thin, very viscous current) that slides the flow on its bed as a plug of dt a_p, a mobility excess of
 //!   about 3 nu dt / h^2 (a viscous current spreading on a plane ran 3 % ahead of Huppert's similarity solution at 5
 //!   s with 2 ms steps, 1.6 % with 1 ms, and the excess grew as it thinned). Coupled, the solve also takes the
-//!   pressure solver's acceleration of the last step (`lava.pressure_acceleration`, written by `pcisph` and `dfsph`)
+//!   pressure solver's acceleration of the last step (`lava.pressure_acceleration`, written by every pressure solver)
 //!   as the pressure to come: its right-hand side is v* + dt a_p, its result less that is the viscous change, so in a
 //!   steady flow the viscous stress balances the pressure gradient exactly, whatever the step (the spreading current:
 //!   the same radius at 2 and 1 ms within 0.15 %, `pipelines/viscous_spreading.toml`). The lagged pressure is capped
@@ -135,7 +135,7 @@ pub struct Viscosity {
     #[param(unit = "", default)]
     pub solid_lava: bool,
     /// Implicit: the solve includes the pressure solver's acceleration of the last step as the pressure to
-    /// come (reads `lava.pressure_acceleration`, which `pcisph` and `dfsph` write), so that the viscous stress
+    /// come (reads `lava.pressure_acceleration`, which every pressure solver writes), so that the viscous stress
     /// balances the pressure gradient within the step.
     #[param(unit = "", default)]
     pub pressure_coupling: bool,

@@ -23,8 +23,10 @@
 //! run as unstable.
 //!
 //! Accesses: reads `lava.position`, `lava.velocity`, `lava.mass`, `boundary.position`, `boundary.volume`, the
-//! resource `neighbors`; writes `lava.density`, `lava.pressure`, `boundary.density`, `boundary.pressure`;
-//! accumulates `lava.acceleration`.
+//! resource `neighbors`; writes `lava.density`, `lava.pressure`, `boundary.density`, `boundary.pressure`, the
+//! pressure force's part of the acceleration alone (`lava.pressure_acceleration`, without the artificial and
+//! Laplacian viscosity: the implicit viscosity's pressure coupling reads it in the next step) and the walls'
+//! share of it (`lava.wall_pressure_acceleration`, for friction); accumulates `lava.acceleration`.
 
 use glam::Vec3A;
 use rayon::prelude::*;
@@ -35,8 +37,8 @@ use volcano_core::stage::{Access, SetupContext, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
-    FluidColumns, WALL_PRESSURE_ACCELERATION, compression, density, density_report, laplacian_viscosity_constant,
-    solver_reads, wall_density, write_vec3_column,
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, compression, density, density_report,
+    laplacian_viscosity_constant, solver_reads, wall_density, write_vec3_column,
 };
 
 /// `type = "wcsph"`.
@@ -83,11 +85,12 @@ impl Stage for Wcsph {
             Access::write(Phase::Boundary, attrs::PRESSURE),
             Access::accumulate(Phase::Lava, attrs::ACCELERATION),
             Access::write(Phase::Lava, WALL_PRESSURE_ACCELERATION),
+            Access::write(Phase::Lava, PRESSURE_ACCELERATION),
         ]);
         v
     }
 
-    /// The walls' own density (kept), the transposed wall lists over the whole boundary and 48 bytes of
+    /// The walls' own density (kept), the transposed wall lists over the whole boundary and 64 bytes of
     /// vectors per lava particle.
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         use volcano_core::memory::{MemoryItem, list_bytes};
@@ -95,7 +98,7 @@ impl Stage for Wcsph {
         let walls = if nb > 0 { m.pairs(Phase::Lava, Phase::Boundary) } else { 0 };
         vec![
             MemoryItem::resident("wall density", 4 * nb),
-            MemoryItem::scratch("pressure forces", list_bytes(nb, walls, 4) + 12 * nb + 48 * n),
+            MemoryItem::scratch("pressure forces", list_bytes(nb, walls, 4) + 12 * nb + 64 * n),
         ]
     }
 
@@ -162,6 +165,7 @@ impl Stage for Wcsph {
         let FluidColumns { x, v, m, rho, p, a } = FluidColumns::borrow(lava)?;
         let wall = &self.wall_density;
         let mut a_wall = vec![Vec3A::ZERO; x.len()];
+        let mut a_p = vec![Vec3A::ZERO; x.len()];
         let (mean, max) = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             density(&k, x, m, nb, bnd, rho0, rho)?;
@@ -184,15 +188,18 @@ impl Stage for Wcsph {
             let p_rho2: Vec<f32> = (0..rho.len()).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
             let inv_rho: Vec<f32> = rho.par_iter().map(|r| 1.0 / r).collect();
             let bp_rho2: Vec<f32> = (0..brho.len()).into_par_iter().map(|b| bp[b] / (brho[b] * brho[b])).collect();
-            a.par_iter_mut().zip(a_wall.par_iter_mut()).enumerate().for_each(|(i, (ai, awi))| {
+            a.par_iter_mut().zip(a_wall.par_iter_mut()).zip(a_p.par_iter_mut()).enumerate().for_each(|(i, ((ai, awi), api))| {
                 let (xi, vi) = (x[i], v[i]);
                 let pi = p_rho2[i];
                 let mut acc = Vec3A::ZERO;
+                // The pressure force alone (no artificial or Laplacian viscosity), summed beside the total.
+                let mut pressure = Vec3A::ZERO;
                 for &j in ll.of(i) {
                     let j = j as usize;
                     let xij = xi - x[j];
                     let g = k.grad(xij);
                     let pj = p_rho2[j];
+                    pressure -= g * (m[j] * (pi + pj));
                     let mut term = pi + pj;
                     let vx = (vi - v[j]).dot(xij);
                     let r2h = xij.length_squared() + 0.01 * h * h;
@@ -216,11 +223,13 @@ impl Stage for Wcsph {
                     }
                 }
                 *awi = wall;
+                *api = pressure + wall;
                 *ai += acc;
             });
             compression(rho, rho0)
         });
         write_vec3_column(lava, WALL_PRESSURE_ACCELERATION, &a_wall)?;
+        write_vec3_column(lava, PRESSURE_ACCELERATION, &a_p)?;
         let spacing = ctx.scene.spacing_m;
         density_report(mean, max, self.max_density_error, None, || {
             format!(
