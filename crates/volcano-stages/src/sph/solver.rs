@@ -28,10 +28,10 @@ pub const WALL_PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::Attr
 );
 
 /// The pressure solver's acceleration of the step, m/s^2 (PCISPH's and WCSPH's pressure force, DFSPH's two
-/// solvers' velocity change over dt): kept to the next step, where the implicit viscosity's `pressure_coupling` enters it in its
-/// solve as the pressure to come, so that the viscous stress balances the pressure gradient within the step
-/// instead of the pressure riding on the viscous solution as a plug. Checkpointed (a restart continues bit for
-/// bit), not exported.
+/// solvers' velocity change over dt): kept to the next step, where the implicit viscosity's `pressure_coupling`
+/// enters it in its solve as the pressure to come, so that the viscous stress balances the pressure gradient
+/// within the step instead of the pressure riding on the viscous solution as a plug. Checkpointed (a restart
+/// continues bit for bit), not exported.
 pub const PRESSURE_ACCELERATION: volcano_core::AttrDef = volcano_core::AttrDef::state(
     "pressure_acceleration",
     volcano_core::AttrKind::Vec3,

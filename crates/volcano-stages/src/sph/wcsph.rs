@@ -188,7 +188,8 @@ impl Stage for Wcsph {
             let p_rho2: Vec<f32> = (0..rho.len()).into_par_iter().map(|i| p[i] / (rho[i] * rho[i])).collect();
             let inv_rho: Vec<f32> = rho.par_iter().map(|r| 1.0 / r).collect();
             let bp_rho2: Vec<f32> = (0..brho.len()).into_par_iter().map(|b| bp[b] / (brho[b] * brho[b])).collect();
-            a.par_iter_mut().zip(a_wall.par_iter_mut()).zip(a_p.par_iter_mut()).enumerate().for_each(|(i, ((ai, awi), api))| {
+            let out = a.par_iter_mut().zip(a_wall.par_iter_mut()).zip(a_p.par_iter_mut());
+            out.enumerate().for_each(|(i, ((ai, awi), api))| {
                 let (xi, vi) = (x[i], v[i]);
                 let pi = p_rho2[i];
                 let mut acc = Vec3A::ZERO;
