@@ -2,7 +2,7 @@
 //! the step with an error naming the stage and the column, also when it swallows the lookup's error; a stage
 //! that stays within its declarations runs as before.
 
-mod common;
+use crate::common;
 
 use common::{SMALL_BLOCK, SMALL_SCENE};
 use serde::{Deserialize, Serialize};

@@ -3,7 +3,7 @@
 //! hidden state); the same pipeline, seed and thread count always give the same hash, pinned per solver in
 //! `tests/golden/state_hashes.txt`; a damaged checkpoint is refused with a message naming the file.
 
-mod common;
+use crate::common;
 
 use std::path::Path;
 

@@ -1,7 +1,7 @@
 //! The `volcano` binary: stage registration in the binary itself, exit codes and messages, check / graph /
 //! stages / inspect, and Ctrl-C leaving a finished log.
 
-mod common;
+use crate::common;
 
 use std::process::{Command, Stdio};
 

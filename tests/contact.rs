@@ -2,7 +2,7 @@
 //! nothing but the collision keeps them out of the ground), landing on a plate or on solid lava, and sliding
 //! on an incline against Coulomb's law; and a block held up by a pressure solver sliding by Coulomb.
 
-mod common;
+use crate::common;
 
 use common::fitted_slope;
 use volcano_core::{Phase, Pipeline};

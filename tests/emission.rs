@@ -1,7 +1,7 @@
 //! Emission and deletion through the step-boundary queue, on `pipelines/fountain.toml`: the particle count
 //! follows the emission rate and the lifetime, ids are never reused, and every column stays in step.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::Phase;

@@ -2,7 +2,7 @@
 //! writes a surface mesh (PLY) and an image (PNG) and logs the Table 2 columns; the lava crusts and solidifies
 //! low on the flank, and the second eruption melts some of the crust again.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::{Phase, attrs};

@@ -1,6 +1,6 @@
 //! `volcano export`: a frame's particles as PLY and VTK files that carry exactly the logged state.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::Phase;

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
-mod common;
+use crate::common;
 
 /// splitmix64: a small seeded generator, enough to pick mutations.
 struct Rng(u64);

@@ -1,7 +1,7 @@
 //! Heat conduction (eq 4-5) against the analytic solution of two bodies in contact, explicit against implicit,
 //! the explicit stability limit, the two forms where k jumps, and conservation in a closed box.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::{Phase, Pipeline, RunError, StageError};

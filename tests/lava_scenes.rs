@@ -2,7 +2,7 @@
 //! Fig. 6 with constant and temperature-dependent viscosity, and the CASA mountain of Fig. 7 with and without
 //! ground friction.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::Phase;

@@ -4,7 +4,7 @@
 use volcano_io::pipeline_file::{ErrorKind, PipelineFileError};
 use volcano_run::PipelineInput;
 
-mod common;
+use crate::common;
 
 use common::{SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, line_of, pipeline_error as error};
 

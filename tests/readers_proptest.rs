@@ -5,7 +5,7 @@
 
 use proptest::prelude::*;
 
-mod common;
+use crate::common;
 
 /// A valid input with a few bytes replaced, a cut, and an insertion, from the strategy's numbers.
 fn mutated(valid: &[u8], edits: &[(usize, u8)], cut: Option<usize>, insert: Option<(usize, Vec<u8>)>) -> Vec<u8> {

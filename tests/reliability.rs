@@ -7,7 +7,7 @@ use volcano_core::schedule::ScheduleError;
 use volcano_io::pipeline_file::ErrorKind;
 use volcano_run::{PipelineInput, RunFailure, RunOptions};
 
-mod common;
+use crate::common;
 
 use common::{
     SMALL_BLOCK as BLOCK, SMALL_SCENE as SCENE, SMALL_STAGES as STAGES, line_of, pipeline_error as load_error, temp_dir,

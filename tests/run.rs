@@ -1,7 +1,7 @@
 //! Whole runs: analytic validation of the integrator, the MCAP log (read back with the mcap crate, also after
 //! failures), the finite check, output safety, determinism and every pipeline file.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::{Phase, RunError};

@@ -3,7 +3,7 @@
 //! resolution, or coarser (`--set` keys) where it is too big for the suite, or in the test named for it that
 //! already runs it to its end and checks its physics there.
 
-mod common;
+use crate::common;
 
 use common::*;
 

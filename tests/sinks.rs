@@ -2,7 +2,7 @@
 //! and every event in order, and is closed however the run ends; a failing sink ends the run with its error and
 //! the other sinks are still told and closed.
 
-mod common;
+use crate::common;
 
 use common::{SMALL_BLOCK, SMALL_SCENE, SMALL_STAGES};
 

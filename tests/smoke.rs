@@ -1,7 +1,5 @@
 //! Smoke emission (eq 10-11): where and how fast smoke leaves hot lava, how much, and only from hot fluid lava.
 
-mod common;
-
 use glam::Vec3A;
 use volcano_core::{Phase, Pipeline};
 use volcano_run::PipelineInput;

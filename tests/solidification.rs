@@ -2,7 +2,7 @@
 //! whose solid front follows the conduction solution and advances like sqrt(t); solid particles that stop
 //! moving while the fluid flows; a solid block that melts again next to hot lava.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::{Phase, Pipeline, attrs};

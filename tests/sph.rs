@@ -1,7 +1,7 @@
 //! SPH validation at fast resolutions (optimised test build): hydrostatic equilibrium against rho g H, the dam
 //! break's front and energy, and detection of an unstable time step.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_core::{Phase, RunError};

@@ -1,7 +1,7 @@
 //! `volcano sweep` on a tiny dam break (1000 particles, 0.3 s): every combination runs with its own log, the
 //! unstable one is reported as such, the time step is bisected, and the CSVs and charts are written.
 
-mod common;
+use crate::common;
 
 use common::*;
 use volcano_io::sweep::parse_set;

@@ -1,7 +1,7 @@
 //! Viscous flow against analytic solutions: plane Poiseuille flow between no-slip plates, explicit and
 //! implicit, and the explicit limit detected where the implicit form carries on.
 
-mod common;
+use crate::common;
 
 use volcano_core::{Phase, Pipeline, RunError, StageError};
 use volcano_run::PipelineInput;
