@@ -154,18 +154,29 @@ enum Command {
     /// Rewrite a run log that was cut short (killed, a full disk: no summary) as a finished one with everything
     /// of its complete chunks and a last event saying so; a finished log is left as it is.
     Recover { log: PathBuf },
-    /// Write output frame N's particles of a run log as PLY (binary) or VTK files, one per phase.
+    /// Write a run log's particles as PLY (binary), legacy VTK or VTK XML (`vtp`, with a `.pvd` time series per
+    /// phase for ParaView) files, one per phase and frame: one frame (`--frame N`), a range (`--frames A..B`) or
+    /// every frame with a snapshot (`--all`), in one pass over the log.
     Export {
         log: PathBuf,
-        /// Output frame, from 0 (t = 0).
+        /// One output frame, from 0 (t = 0).
+        #[arg(long, conflicts_with_all = ["frames", "all"], required_unless_present_any = ["frames", "all"])]
+        frame: Option<usize>,
+        /// Output frames A to B, both included (`A..B`, `A..` to the end).
+        #[arg(long, conflicts_with = "all")]
+        frames: Option<String>,
+        /// Every frame that has a particle snapshot.
         #[arg(long)]
-        frame: usize,
-        /// ply or vtk.
+        all: bool,
+        /// ply, vtk or vtp.
         #[arg(long, default_value = "ply")]
         format: String,
         /// Output folder (default: the log's folder).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
     },
     /// Reconstruct the surface of a particle file (PLY) with marching cubes, splashsurf's parameters and
     /// defaults, carrying eq 12 temperatures when the file has a `temperature` property (and the solid share
@@ -313,16 +324,51 @@ fn real_main() -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Export { log, frame, format, out } => {
-            let format = match format.as_str() {
-                "ply" => volcano_io::export::Format::Ply,
-                "vtk" => volcano_io::export::Format::Vtk,
-                other => anyhow::bail!("--format {other}: use ply or vtk"),
+        Command::Export { log, frame, frames, all, format, out, quiet } => {
+            use volcano_io::export::{Format, Frames};
+            let format = Format::parse(&format).with_context(|| format!("--format {format}: use ply, vtk or vtp"))?;
+            let frames = match (frame, frames, all) {
+                (Some(f), _, _) => Frames::One(f),
+                (_, Some(r), _) => parse_frame_range(&r)?,
+                _ => Frames::All,
             };
             warn_if_cut_short(&log);
             let dir = out.unwrap_or_else(|| log.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf));
-            for p in volcano_io::export::export_frame(&log, frame, format, &dir)? {
+            let bar = (!quiet && !matches!(frames, Frames::One(_))).then(|| {
+                let b = indicatif::ProgressBar::new(0);
+                b.set_style(
+                    indicatif::ProgressStyle::with_template(
+                        "{elapsed_precise} [{bar:30}] {pos}/{len} frames ETA {eta}",
+                    )
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+                );
+                b
+            });
+            let progress = |done: usize, total: usize| {
+                if let Some(b) = &bar {
+                    b.set_length(total as u64);
+                    b.set_position(done as u64);
+                }
+            };
+            let done = volcano_io::export::export(&log, frames, format, &dir, &progress)?;
+            if let Some(b) = &bar {
+                b.finish_and_clear();
+            }
+            for p in done.files.iter().chain(&done.collections) {
                 println!("{}", p.display());
+            }
+            if !matches!(frames, Frames::One(_)) {
+                eprintln!(
+                    "{} frames, {} files{}",
+                    done.frames,
+                    done.files.len(),
+                    if done.collections.is_empty() {
+                        String::new()
+                    } else {
+                        format!(", {} collections", done.collections.len())
+                    }
+                );
             }
             Ok(ExitCode::SUCCESS)
         }
@@ -363,6 +409,16 @@ fn real_main() -> anyhow::Result<ExitCode> {
             Ok(ExitCode::SUCCESS)
         }
     }
+}
+
+/// `A..B` (both included) or `A..` (to the last frame) as frames to export.
+fn parse_frame_range(text: &str) -> anyhow::Result<volcano_io::export::Frames> {
+    let bad = || anyhow::anyhow!("--frames {text}: expected A..B or A.. (output frames, from 0)");
+    let (a, b) = text.split_once("..").ok_or_else(bad)?;
+    let a: usize = a.trim().parse().map_err(|_| bad())?;
+    let b: usize = if b.trim().is_empty() { usize::MAX } else { b.trim().parse().map_err(|_| bad())? };
+    anyhow::ensure!(a <= b, "--frames {text}: the first frame {a} is after the last {b}");
+    Ok(volcano_io::export::Frames::Range(a, b))
 }
 
 /// The run's progress on the terminal: a bar with the simulated time and steps per second, the paper's Table 2

@@ -225,3 +225,176 @@ fn an_evolving_mountain_is_logged_as_its_changes_and_exports_whole() {
         assert_eq!(by_id[&ids[i]], t[i], "particle {} at the last frame", ids[i]);
     }
 }
+
+/// The `DataSet` entries of a `.pvd` collection: (time in seconds, file name).
+fn read_pvd(path: &std::path::Path) -> Vec<(f64, String)> {
+    let text = std::fs::read_to_string(path).expect("pvd");
+    assert!(text.contains("<VTKFile type=\"Collection\"") && text.trim_end().ends_with("</VTKFile>"), "{text}");
+    let attr = |line: &str, key: &str| -> String {
+        let start = line.find(&format!("{key}=\"")).unwrap_or_else(|| panic!("no {key} in {line}")) + key.len() + 2;
+        line[start..].split('"').next().expect("value").to_string()
+    };
+    text.lines()
+        .filter(|l| l.contains("<DataSet "))
+        .map(|l| (attr(l, "timestep").parse().expect("time"), attr(l, "file")))
+        .collect()
+}
+
+/// A `.vtp` file read back with `vtkio`: its one piece.
+fn read_vtp(path: &std::path::Path) -> vtkio::model::PolyDataPiece {
+    use vtkio::model::{DataSet, Piece};
+    let vtk = vtkio::Vtk::import(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let DataSet::PolyData { pieces, .. } = vtk.data else { panic!("{}: not PolyData", path.display()) };
+    match pieces.into_iter().next() {
+        Some(Piece::Inline(p)) => *p,
+        _ => panic!("{}: no inline piece", path.display()),
+    }
+}
+
+/// A named point array of a piece as f32 values, with its number of components.
+fn vtp_array(piece: &vtkio::model::PolyDataPiece, name: &str) -> (u32, Vec<f64>) {
+    use vtkio::model::Attribute;
+    let a = piece
+        .data
+        .point
+        .iter()
+        .find_map(|a| match a {
+            Attribute::DataArray(d) if d.name == name => Some(d),
+            _ => None,
+        })
+        .unwrap_or_else(|| panic!("no array {name}"));
+    (a.elem.num_comp(), a.data.cast_into::<f64>().expect("numbers"))
+}
+
+/// `volcano export --all --format vtp` on the small eruption's first 0.5 s (lava, an evolving mountain, smoke):
+/// one pass writes every frame of every phase, and a `.pvd` collection per phase lists each frame (from the
+/// phase's first) with the time of the statistics in seconds. The last lava file holds the store's particles in order, bit for bit,
+/// with vertex cells and every attribute as a named array (velocity with three components); the mountain is
+/// written only at the frames where it changed and its last file is the end state by id; a range writes just
+/// its frames. All frames in one pass give the same PLY bytes as one frame at a time.
+#[test]
+fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
+    use volcano_io::export::{Frames, export};
+    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
+        "end_time_s = 6.0",
+        "end_time_s = 0.5",
+        1,
+    );
+    let out = temp_dir("export-vtp");
+    let o = run_text("eruption_small.toml", &text, &out).expect("run");
+    let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
+    let times: Vec<f64> = stats.iter().map(|f| f["time_s"].as_f64().expect("time")).collect();
+    let calls = std::sync::Mutex::new(Vec::new());
+    let vtp_dir = out.join("vtp");
+    let done =
+        export(&o.log_path, Frames::All, Format::Vtp, &vtp_dir, &|d, t| calls.lock().expect("lock").push((d, t)))
+            .expect("export");
+    assert_eq!(done.frames, times.len());
+    assert_eq!(calls.lock().expect("lock").last(), Some(&(times.len(), times.len())));
+    let names: Vec<String> =
+        done.collections.iter().map(|p| p.file_name().expect("name").to_string_lossy().into_owned()).collect();
+    assert!(names.contains(&"lava.pvd".to_string()) && names.contains(&"boundary.pvd".to_string()), "{names:?}");
+
+    let lava = read_pvd(&vtp_dir.join("lava.pvd"));
+    // From the first frame with lava (the vent opens at t = 0: frame 0 has none), one time step per frame.
+    let first = times.len() - lava.len();
+    assert!(first <= 1, "{} of {} frames", lava.len(), times.len());
+    assert_eq!(lava.iter().map(|e| e.0).collect::<Vec<_>>(), times[first..], "the frames' times in seconds");
+    let last = times.len() - 1;
+    let newest = &lava.last().expect("lava frames").1;
+    assert_eq!(newest, &format!("lava_frame{last:04}.vtp"));
+    let piece = read_vtp(&vtp_dir.join(newest));
+    let store = o.pipeline.store().phase(Phase::Lava);
+    let n = store.len();
+    assert!(n > 100, "{n} lava particles");
+    assert_eq!(piece.num_points(), n);
+    assert_eq!(piece.verts.as_ref().map(|v| v.num_cells()), Some(n), "one vertex cell per particle");
+    let points = piece.points.cast_into::<f32>().expect("points");
+    let x = store.vec3("position").expect("x");
+    for i in 0..n {
+        assert_eq!(points[3 * i..3 * i + 3], x[i].to_array(), "particle {i}");
+    }
+    let (k, t) = vtp_array(&piece, "temperature");
+    assert_eq!(k, 1);
+    assert!(t.iter().zip(store.f32("temperature").expect("T")).all(|(a, b)| *a == f64::from(*b)));
+    let (k, v) = vtp_array(&piece, "velocity");
+    assert_eq!((k, v.len()), (3, 3 * n));
+    let (_, ids) = vtp_array(&piece, "id");
+    assert!(ids.iter().zip(store.ids()).all(|(a, b)| *a == f64::from(*b)));
+    vtp_array(&piece, "state");
+
+    let rock = read_pvd(&vtp_dir.join("boundary.pvd"));
+    assert_eq!(rock.iter().map(|e| e.0).collect::<Vec<_>>(), times, "the mountain at every frame");
+    let files: std::collections::BTreeSet<&String> = rock.iter().map(|e| &e.1).collect();
+    let written = done.files.iter().filter(|f| f.to_string_lossy().contains("boundary_frame")).count();
+    assert_eq!(files.len(), written, "each mountain file is named in the collection");
+    let piece = read_vtp(&vtp_dir.join(&rock[last].1));
+    let mountain = o.pipeline.store().phase(Phase::Boundary);
+    let (_, ids) = vtp_array(&piece, "id");
+    let (_, temp) = vtp_array(&piece, "temperature");
+    let by_id: std::collections::HashMap<u32, f64> = ids.iter().map(|&i| i as u32).zip(temp).collect();
+    let t = mountain.f32("temperature").expect("T");
+    assert!(t.iter().filter(|&&t| t > 300.0).count() > 50, "the rock warmed");
+    for (i, id) in mountain.ids().iter().enumerate() {
+        assert_eq!(by_id[id], f64::from(t[i]), "mountain particle {id} at the last frame");
+    }
+
+    let range = export(&o.log_path, Frames::Range(1, 2), Format::Ply, &out.join("range"), &|_, _| {}).expect("range");
+    assert_eq!(range.frames, 2);
+    assert!(range.files.iter().all(|f| {
+        let f = f.to_string_lossy();
+        f.contains("_frame0001.ply") || f.contains("_frame0002.ply")
+    }));
+    match export(&o.log_path, Frames::Range(last + 1, last + 3), Format::Ply, &out.join("none"), &|_, _| {}) {
+        Err(e @ ExportError::NoFrame { .. }) => assert!(e.to_string().contains(&format!("last frame is {last}"))),
+        other => panic!("a range past the end is an error: {other:?}"),
+    }
+    let all = export(&o.log_path, Frames::All, Format::Ply, &out.join("all"), &|_, _| {}).expect("all as PLY");
+    for frame in 0..=last {
+        for f in export_frame(&o.log_path, frame, Format::Ply, &out.join("one")).expect("one frame") {
+            let same = out.join("all").join(f.file_name().expect("name"));
+            assert!(all.files.contains(&same), "{} in the one-pass export", same.display());
+            assert_eq!(std::fs::read(&f).expect("one"), std::fs::read(&same).expect("all"), "{}", f.display());
+        }
+    }
+}
+
+/// The command line: `--all` and `--frames A..B` write their frames and the collections and say how many;
+/// `--frame` with `--all`, a backwards range and an unknown format are refused with a non-zero exit and a
+/// message naming the flag.
+#[test]
+fn the_export_command_takes_one_frame_a_range_or_all() {
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
+    let out = temp_dir("export-cli");
+    let o = run_text("ballistic.toml", &text, &out).expect("run");
+    let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats").len();
+    let volcano = |args: &[&str]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_volcano"))
+            .arg("export")
+            .arg(&o.log_path)
+            .args(args)
+            .output()
+            .expect("volcano export")
+    };
+    let dir = out.join("vtp");
+    let all = volcano(&["--all", "--format", "vtp", "--quiet", "--out", dir.to_str().expect("utf-8")]);
+    let stdout = String::from_utf8_lossy(&all.stdout);
+    let stderr = String::from_utf8_lossy(&all.stderr);
+    assert!(all.status.success(), "{stderr}");
+    assert!(stdout.lines().any(|l| l.ends_with("lava.pvd")), "{stdout}");
+    assert_eq!(stdout.lines().filter(|l| l.ends_with(".vtp")).count(), frames, "{stdout}");
+    assert!(stderr.contains(&format!("{frames} frames")), "{stderr}");
+    let range = volcano(&["--frames", "1..2", "--quiet", "--out", out.join("ply").to_str().expect("utf-8")]);
+    assert!(range.status.success());
+    assert_eq!(String::from_utf8_lossy(&range.stdout).lines().count(), 2, "frames 1 and 2 of the lava");
+    for (args, needle) in [
+        (&["--frame", "1", "--all"][..], "--all"),
+        (&["--frames", "3..1"][..], "--frames 3..1"),
+        (&["--frames", "x"][..], "--frames x"),
+        (&["--all", "--format", "obj"][..], "--format obj"),
+    ] {
+        let r = volcano(args);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success() && err.contains(needle), "{args:?}: {err}");
+    }
+}

@@ -1,16 +1,25 @@
-//! Particle snapshots out of a run log, for other tools: frame N of every phase (its latest snapshot at or before
-//! the frame: a phase is logged when it changes) as a binary PLY
-//! (little endian: opens in Blender, ParaView, MeshLab, CloudCompare) or a legacy VTK file (ParaView, VisIt),
-//! with the position, the particle id and every exported attribute (vectors as `name_x`, `name_y`, `name_z` in
-//! PLY, as VTK vectors in VTK). Frames are the run's output frames, numbered from 0 (t = 0) like the statistics.
+//! Particle snapshots out of a run log, for other tools: output frames of every phase (each frame's latest
+//! snapshot at or before it: a phase is logged when it changes) as binary PLY (little endian: opens in Blender,
+//! ParaView, MeshLab, CloudCompare), legacy VTK (ParaView, VisIt) or VTK XML PolyData (`.vtp`, binary, through
+//! `vtkio`: ParaView, VTK, PyVista, Houdini), with the position, the particle id and every exported attribute
+//! (vectors as `name_x`, `name_y`, `name_z` in PLY, as three-component arrays in VTK). VTP points come with
+//! vertex cells (so ParaView's surface view draws them) and every attribute as a named array, and each phase gets
+//! a `.pvd` collection listing its frames with their times in seconds, so ParaView opens the run as a time
+//! series. Frames are the run's output frames, numbered from 0 (t = 0) like the statistics.
+//!
+//! A range or all of the frames are written in one pass over the log (its snapshots are read once, one at a
+//! time, not once per frame), and the files of several frames at once in parallel. In VTP a phase that did not
+//! change between frames (the static mountain) is written once and its collection names that file at every
+//! frame.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
+use rayon::prelude::*;
 use thiserror::Error;
 
 use crate::run_log::{
     FLOAT32, LogError, PointSnapshot, TOPIC_BOUNDARY_CHANGES, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32, read_json,
-    read_points,
 };
 
 #[derive(Debug, Error)]
@@ -19,25 +28,76 @@ pub enum ExportError {
     Log(#[from] LogError),
     #[error("{log}: frame {frame} does not exist; the log's last frame is {last}")]
     NoFrame { log: PathBuf, frame: usize, last: usize },
-    #[error("{log}: frame {frame} has no particle snapshot: the run logged them {}", if *.every == 0 { "never (snapshots off)".to_string() } else { format!("every {} frames", .every) })]
+    #[error("{log}: frame {frame} has no particle snapshot: the run logged them {}", snapshot_cadence(*.every))]
     NotASnapshotFrame { log: PathBuf, frame: usize, every: u64 },
     #[error("{log}: no particle snapshot at frame {frame} (t = {time_s} s)")]
     NoParticles { log: PathBuf, frame: usize, time_s: f64 },
+    #[error("{log}: no frame from {first} to {last} has a particle snapshot: the run logged them {}", snapshot_cadence(*.every))]
+    NoSnapshots { log: PathBuf, first: usize, last: usize, every: u64 },
     #[error("writing {path}: {source}")]
     Io { path: PathBuf, source: std::io::Error },
+    #[error("encoding {path}: {message}")]
+    Encode { path: PathBuf, message: String },
 }
 
-/// Output format of [`export_frame`].
+fn snapshot_cadence(every: u64) -> String {
+    if every == 0 { "never (snapshots off)".to_string() } else { format!("every {every} frames") }
+}
+
+/// Output format of [`export`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Format {
     Ply,
     Vtk,
+    Vtp,
+}
+
+impl Format {
+    /// `ply`, `vtk` or `vtp`.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "ply" => Some(Format::Ply),
+            "vtk" => Some(Format::Vtk),
+            "vtp" => Some(Format::Vtp),
+            _ => None,
+        }
+    }
+
+    fn extension(self) -> &'static str {
+        match self {
+            Format::Ply => "ply",
+            Format::Vtk => "vtk",
+            Format::Vtp => "vtp",
+        }
+    }
+}
+
+/// Which output frames [`export`] writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Frames {
+    /// One frame; an error when it has no snapshot or no particles.
+    One(usize),
+    /// The frames from the first to the last (both included) that have a snapshot.
+    Range(usize, usize),
+    /// Every frame that has a snapshot.
+    All,
+}
+
+/// What [`export`] wrote.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Exported {
+    /// The particle files, in frame order.
+    pub files: Vec<PathBuf>,
+    /// VTP: the collections (`<phase>.pvd`), each frame's file with its time.
+    pub collections: Vec<PathBuf>,
+    /// The frames exported.
+    pub frames: usize,
 }
 
 /// One phase's snapshot.
 struct Snapshot {
     phase: String,
-    points: PointSnapshot,
+    points: Arc<PointSnapshot>,
 }
 
 fn ply(s: &Snapshot) -> Vec<u8> {
@@ -108,58 +168,302 @@ fn vtk(snap: &Snapshot) -> String {
     out
 }
 
-/// Writes frame `frame` of every phase with particles at that frame into `out_dir` as
-/// `<phase>_frame<NNNN>.ply` (or `.vtk`); returns the files written.
-pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
+fn vtp(snap: &Snapshot) -> Result<Vec<u8>, String> {
+    use vtkio::model::{
+        Attribute, Attributes, ByteOrder, DataArray, DataSet, ElementType, IOBuffer, PolyDataPiece, Version,
+        VertexNumbers, Vtk,
+    };
+    let s = &snap.points;
+    let n = s.len();
+    let off = |name: &str| s.field(name).map(|f| f.offset);
+    let (ox, oy, oz) = (off("x").unwrap_or(0), off("y").unwrap_or(4), off("z").unwrap_or(8));
+    let points: Vec<f32> = (0..n).flat_map(|i| [s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz)]).collect();
+    let mut arrays = Vec::new();
+    let fields = &s.fields;
+    let mut k = 0;
+    while k < fields.len() {
+        let f = &fields[k];
+        if ["x", "y", "z"].contains(&f.name.as_str()) {
+            k += 1;
+            continue;
+        }
+        // name_x, name_y, name_z in a row: one three-component array.
+        if let Some(base) = f.name.strip_suffix("_x")
+            && fields.get(k + 2).is_some_and(|z| z.name == format!("{base}_z"))
+        {
+            let o = f.offset;
+            let v: Vec<f32> = (0..n).flat_map(|i| [s.f32_at(i, o), s.f32_at(i, o + 4), s.f32_at(i, o + 8)]).collect();
+            arrays.push(Attribute::DataArray(DataArray {
+                name: base.to_string(),
+                elem: ElementType::Vectors,
+                data: IOBuffer::F32(v),
+            }));
+            k += 3;
+            continue;
+        }
+        let data = match f.kind {
+            FLOAT32 => IOBuffer::F32((0..n).map(|i| s.f32_at(i, f.offset)).collect()),
+            UINT32 => IOBuffer::U32((0..n).map(|i| s.u32_at(i, f.offset)).collect()),
+            _ => IOBuffer::U8((0..n).map(|i| s.data[i * s.stride + f.offset]).collect()),
+        };
+        arrays.push(Attribute::DataArray(DataArray {
+            name: f.name.clone(),
+            elem: ElementType::Scalars { num_comp: 1, lookup_table: None },
+            data,
+        }));
+        k += 1;
+    }
+    // One vertex cell per point, so that the points are drawn (points without cells are blank in ParaView).
+    let verts = (n > 0)
+        .then(|| VertexNumbers::XML { connectivity: (0..n as u64).collect(), offsets: (1..=n as u64).collect() });
+    let piece = PolyDataPiece {
+        points: IOBuffer::F32(points),
+        verts,
+        lines: None,
+        polys: None,
+        strips: None,
+        data: Attributes { point: arrays, cell: Vec::new() },
+    };
+    let vtk = Vtk {
+        version: Version::new_xml(1, 0),
+        title: format!("Volcano particles: {}", snap.phase),
+        byte_order: ByteOrder::LittleEndian,
+        data: DataSet::inline(piece),
+        file_path: None,
+    };
+    let mut out = Vec::new();
+    vtk.write_xml(&mut out).map_err(|e| e.to_string())?;
+    Ok(out)
+}
+
+/// A ParaView collection (`.pvd`): each `(time in seconds, file name)` as one time step.
+fn pvd(entries: &[(f64, String)]) -> String {
+    let mut out = String::from(
+        "<?xml version=\"1.0\"?>\n<VTKFile type=\"Collection\" version=\"0.1\" byte_order=\"LittleEndian\">\n  \
+         <Collection>\n",
+    );
+    for (t, file) in entries {
+        let file = file.replace('&', "&amp;").replace('"', "&quot;").replace('<', "&lt;");
+        out += &format!("    <DataSet timestep=\"{t}\" group=\"\" part=\"0\" file=\"{file}\"/>\n");
+    }
+    out + "  </Collection>\n</VTKFile>\n"
+}
+
+/// The output frames of a log's statistics, in order, with their times in seconds: by frame number (a resumed
+/// run's log starts at the checkpoint's frame, under its number, and a frame logged twice counts with its
+/// last record), by position in logs without numbers.
+fn frame_times(log: &Path) -> Result<Vec<(usize, f64)>, ExportError> {
     let stats = read_json(log, TOPIC_STATS)?;
-    // By frame number (a resumed run's log starts at the checkpoint's frame, under its number; the same
-    // numbers in every log of a run), by position in logs without numbers.
-    let numbered = |f: &serde_json::Value| f["frame"].as_u64();
-    let found = if stats.iter().all(|f| numbered(f).is_some()) {
-        stats.iter().rev().find(|f| numbered(f) == Some(frame as u64))
-    } else {
-        stats.get(frame)
-    };
-    let Some(f) = found else {
-        let last = stats.iter().enumerate().map(|(k, f)| numbered(f).map_or(k, |n| n as usize)).max().unwrap_or(0);
-        return Err(ExportError::NoFrame { log: log.into(), frame, last });
-    };
-    let time_s = f["time_s"].as_f64().unwrap_or(0.0);
-    let t_ns = (time_s.max(0.0) * 1e9).round() as u64;
-    std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
-    let mut written = Vec::new();
-    // Logs that write a phase when it changed (`particles = on_change`): its state at frame N is its latest
-    // snapshot at or before N (an empty one: no file). Older logs have a snapshot at every frame.
+    let numbered = stats.iter().all(|f| f["frame"].as_u64().is_some());
+    let mut times = std::collections::BTreeMap::new();
+    for (k, f) in stats.iter().enumerate() {
+        let frame = if numbered { f["frame"].as_u64().map_or(k, |n| n as usize) } else { k };
+        times.insert(frame, f["time_s"].as_f64().unwrap_or(0.0));
+    }
+    Ok(times.into_iter().collect())
+}
+
+/// A phase as the pass over the log has it: its latest snapshot, a count of its changes, and the file that
+/// holds its state of that count (VTP writes an unchanged phase once).
+#[derive(Default)]
+struct PhaseState {
+    snap: Option<Arc<PointSnapshot>>,
+    version: u64,
+    written: Option<(u64, String)>,
+    /// The mountain's rows by id, for its logged changes.
+    rows: Option<std::collections::HashMap<u32, usize>>,
+}
+
+const PHASES: [&str; 3] = ["lava", "boundary", "smoke"];
+
+/// Writes output frames of every phase with particles into `out_dir` as `<phase>_frame<NNNN>.ply` (or
+/// `.vtk`, `.vtp`), with VTP a `<phase>.pvd` collection per phase; `progress(done, total)` is told the frames
+/// written as they are. One pass over the log; the frames' files are written several frames at a time in
+/// parallel. A collection is rewritten after each batch, so an export stopped by an error leaves whole files
+/// and collections of the frames before it.
+pub fn export(
+    log: &Path,
+    frames: Frames,
+    format: Format,
+    out_dir: &Path,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<Exported, ExportError> {
+    let times = frame_times(log)?;
+    let last = times.last().map_or(0, |&(f, _)| f);
     let meta = crate::run_log::read_metadata(log)?;
+    // Logs that write a phase when it changed (`particles = on_change`): its state at frame N is its latest
+    // snapshot at or before N. Older logs have a snapshot at every frame, at its time.
     let on_change = meta.get("particles").is_some_and(|v| v == "on_change");
     let every: u64 = meta.get("snapshot_every_frames").and_then(|v| v.parse().ok()).unwrap_or(1);
-    if !(crate::run_log::Snapshots { every_frames: every, stride: 1 }).at(frame as u64) {
-        return Err(ExportError::NotASnapshotFrame { log: log.into(), frame, every });
+    let snapshots = crate::run_log::Snapshots { every_frames: every, stride: 1 };
+    let (first, end) = match frames {
+        Frames::One(f) => (f, f),
+        Frames::Range(a, b) => (a, b.min(last)),
+        Frames::All => (0, last),
+    };
+    if let Frames::Range(a, _) = frames
+        && a > last
+    {
+        return Err(ExportError::NoFrame { log: log.into(), frame: a, last });
     }
-    for phase in ["lava", "boundary", "smoke"] {
-        let snaps = read_points(log, &format!("{TOPIC_PARTICLES}{phase}"))?;
-        let at = |m: &PointSnapshot| if on_change { m.time_ns <= t_ns + 1 } else { m.time_ns.abs_diff(t_ns) <= 1 };
-        let Some(mut points) = snaps.into_iter().rev().find(at) else {
-            continue;
-        };
-        if phase == "boundary" && on_change {
-            let changes = read_points(log, TOPIC_BOUNDARY_CHANGES)?;
-            points = crate::run_log::with_changes(points, &changes, t_ns)
-                .map_err(|message| LogError::Format { path: log.into(), message })?;
+    if let Frames::One(f) = frames {
+        if !times.iter().any(|&(g, _)| g == f) {
+            return Err(ExportError::NoFrame { log: log.into(), frame: f, last });
         }
-        if points.is_empty() {
-            continue;
+        if !snapshots.at(f as u64) {
+            return Err(ExportError::NotASnapshotFrame { log: log.into(), frame: f, every });
         }
-        let snap = Snapshot { phase: phase.to_string(), points };
-        let (path, bytes) = match format {
-            Format::Ply => (out_dir.join(format!("{phase}_frame{frame:04}.ply")), ply(&snap)),
-            Format::Vtk => (out_dir.join(format!("{phase}_frame{frame:04}.vtk")), vtk(&snap).into_bytes()),
-        };
-        std::fs::write(&path, bytes).map_err(|source| ExportError::Io { path: path.clone(), source })?;
-        written.push(path);
     }
-    if written.is_empty() {
+    let chosen: Vec<(usize, f64, u64)> = times
+        .iter()
+        .filter(|&&(f, _)| f >= first && f <= end && snapshots.at(f as u64))
+        .map(|&(f, t)| (f, t, (t.max(0.0) * 1e9).round() as u64))
+        .collect();
+    if chosen.is_empty() {
+        return Err(ExportError::NoSnapshots { log: log.into(), first, last: end, every });
+    }
+    std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
+
+    let mut phases: [PhaseState; 3] = Default::default();
+    let mut entries: [Vec<(f64, String)>; 3] = Default::default();
+    let mut pending: Vec<(PathBuf, Snapshot)> = Vec::new();
+    let mut out = Exported::default();
+    let batch = 2 * rayon::current_num_threads().max(1);
+    let mut failed: Option<ExportError> = None;
+    let mut next = 0;
+
+    // The files of frame `chosen[k]` from the phases' state now (after every snapshot at or before it).
+    let queue = |k: usize,
+                 phases: &mut [PhaseState; 3],
+                 entries: &mut [Vec<(f64, String)>; 3],
+                 pending: &mut Vec<(PathBuf, Snapshot)>|
+     -> Result<(), ExportError> {
+        let (frame, time_s, t_ns) = chosen[k];
+        let mut any = false;
+        for (p, st) in phases.iter_mut().enumerate() {
+            let Some(snap) = &st.snap else { continue };
+            if !on_change && snap.time_ns.abs_diff(t_ns) > 1 {
+                continue;
+            }
+            any |= !snap.is_empty();
+            // A phase that emptied: nothing in PLY and VTK; an empty piece in VTP, so the time series does
+            // not keep showing its last particles.
+            if snap.is_empty() && format != Format::Vtp {
+                continue;
+            }
+            let file = match &st.written {
+                Some((v, file)) if format == Format::Vtp && *v == st.version => file.clone(),
+                _ => {
+                    let name = format!("{}_frame{frame:04}.{}", PHASES[p], format.extension());
+                    let points = Arc::clone(snap);
+                    pending.push((out_dir.join(&name), Snapshot { phase: PHASES[p].to_string(), points }));
+                    st.written = Some((st.version, name.clone()));
+                    name
+                }
+            };
+            entries[p].push((time_s, file));
+        }
+        if !any && matches!(frames, Frames::One(_)) {
+            return Err(ExportError::NoParticles { log: log.into(), frame, time_s });
+        }
+        Ok(())
+    };
+    // Writes the queued files in parallel, then the collections.
+    let flush = |pending: &mut Vec<(PathBuf, Snapshot)>,
+                 entries: &[Vec<(f64, String)>; 3],
+                 out: &mut Exported|
+     -> Result<(), ExportError> {
+        pending.par_iter().try_for_each(|(path, snap)| {
+            let bytes = match format {
+                Format::Ply => ply(snap),
+                Format::Vtk => vtk(snap).into_bytes(),
+                Format::Vtp => vtp(snap).map_err(|message| ExportError::Encode { path: path.clone(), message })?,
+            };
+            crate::frame_files::write_whole(path, &bytes).map_err(|e| match e {
+                crate::frame_files::FrameFileError::Io { path, source } => ExportError::Io { path, source },
+                other => ExportError::Encode { path: path.clone(), message: other.to_string() },
+            })
+        })?;
+        out.files.extend(pending.drain(..).map(|(path, _)| path));
+        if format == Format::Vtp {
+            for (p, e) in entries.iter().enumerate().filter(|(_, e)| !e.is_empty()) {
+                let path = out_dir.join(format!("{}.pvd", PHASES[p]));
+                crate::frame_files::write_whole(&path, pvd(e).as_bytes())
+                    .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+                if !out.collections.contains(&path) {
+                    out.collections.push(path);
+                }
+            }
+        }
+        Ok(())
+    };
+
+    let pass = crate::run_log::visit_points(log, |topic, snap| {
+        let step = || -> Result<(), ExportError> {
+            while next < chosen.len() && snap.time_ns > chosen[next].2 + 1 {
+                queue(next, &mut phases, &mut entries, &mut pending)?;
+                next += 1;
+                out.frames += 1;
+                if pending.len() >= batch {
+                    flush(&mut pending, &entries, &mut out)?;
+                    progress(out.frames, chosen.len());
+                }
+            }
+            if topic == TOPIC_BOUNDARY_CHANGES {
+                let st = &mut phases[1];
+                if let (true, Some(base)) = (on_change, st.snap.as_mut()) {
+                    if st.rows.is_none() {
+                        st.rows = Some(crate::run_log::rows_by_id(base).map_err(|message| log_format(log, message))?);
+                    }
+                    let rows = st.rows.as_ref().expect("built above");
+                    crate::run_log::apply_change(Arc::make_mut(base), rows, &snap)
+                        .map_err(|message| log_format(log, message))?;
+                    st.version += 1;
+                }
+            } else if let Some(p) =
+                topic.strip_prefix(TOPIC_PARTICLES).and_then(|p| PHASES.iter().position(|q| *q == p))
+            {
+                let st = &mut phases[p];
+                st.snap = Some(Arc::new(snap));
+                st.version += 1;
+                st.rows = None;
+            }
+            Ok(())
+        };
+        step().map_err(|e| {
+            let message = e.to_string();
+            failed = Some(e);
+            message
+        })
+    });
+    if let Some(e) = failed {
+        return Err(e);
+    }
+    pass?;
+    while next < chosen.len() {
+        queue(next, &mut phases, &mut entries, &mut pending)?;
+        next += 1;
+        out.frames += 1;
+        if pending.len() >= batch {
+            flush(&mut pending, &entries, &mut out)?;
+            progress(out.frames, chosen.len());
+        }
+    }
+    flush(&mut pending, &entries, &mut out)?;
+    progress(out.frames, chosen.len());
+    if out.files.is_empty() && out.collections.is_empty() {
+        let (frame, time_s, _) = chosen[0];
         return Err(ExportError::NoParticles { log: log.into(), frame, time_s });
     }
-    Ok(written)
+    Ok(out)
+}
+
+fn log_format(log: &Path, message: String) -> ExportError {
+    ExportError::Log(LogError::Format { path: log.into(), message })
+}
+
+/// Writes frame `frame` of every phase with particles at that frame into `out_dir` as
+/// `<phase>_frame<NNNN>.ply` (or `.vtk`, `.vtp`); returns the files written ([`export`] of one frame).
+pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
+    export(log, Frames::One(frame), format, out_dir, &|_, _| {}).map(|e| e.files)
 }

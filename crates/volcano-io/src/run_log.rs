@@ -446,9 +446,21 @@ fn read_topic<T>(
     topic: &str,
     decode: impl Fn(&mcap::Message<'_>) -> Result<T, String>,
 ) -> Result<Vec<T>, LogError> {
+    let mut out = Vec::new();
+    visit_topics(path, |t| t == topic, |m| decode(m).map(|v| out.push(v)))?;
+    Ok(out)
+}
+
+/// One pass over a log's messages in order: `visit` gets every message whose topic `wanted` accepts; an error
+/// it returns stops the pass, as an error naming the topic and the message's sequence number. A log cut short
+/// is read up to its last complete chunk.
+fn visit_topics(
+    path: &Path,
+    wanted: impl Fn(&str) -> bool,
+    mut visit: impl FnMut(&mcap::Message<'_>) -> Result<(), String>,
+) -> Result<(), LogError> {
     let bytes = std::fs::read(path).map_err(|source| LogError::Io { path: path.into(), source })?;
     let short = cut_short(&bytes).is_some();
-    let mut out = Vec::new();
     let options = if short { mcap::read::Options::IgnoreEndMagic.into() } else { Default::default() };
     let stream = mcap::MessageStream::new_with_options(&bytes, options)
         .map_err(|source| LogError::Mcap { path: path.into(), source })?;
@@ -459,14 +471,14 @@ fn read_topic<T>(
             Err(_) if short => break,
             Err(source) => return Err(LogError::Mcap { path: path.into(), source }),
         };
-        if m.channel.topic == topic {
-            out.push(decode(&m).map_err(|e| LogError::Format {
+        if wanted(&m.channel.topic) {
+            visit(&m).map_err(|e| LogError::Format {
                 path: path.into(),
-                message: format!("{topic}, message {}: {e}", m.sequence),
-            })?);
+                message: format!("{}, message {}: {e}", m.channel.topic, m.sequence),
+            })?;
         }
     }
-    Ok(out)
+    Ok(())
 }
 
 /// One field of a particle snapshot: its name, byte offset within a point and Foxglove numeric type
@@ -578,11 +590,25 @@ impl PointSnapshot {
 /// Every particle snapshot of `topic` (`/volcano/particles/<phase>`) in a log, in order; protobuf (this
 /// version's logs) or JSON (older logs), as the channel says.
 pub fn read_points(path: &Path, topic: &str) -> Result<Vec<PointSnapshot>, LogError> {
-    read_topic(path, topic, |m| match m.channel.message_encoding.as_str() {
+    read_topic(path, topic, decode_points)
+}
+
+/// One pass over every particle snapshot of a log (every phase, and the mountain's changes), in log order:
+/// `visit` gets each with its topic. Memory holds one snapshot at a time, not the log's all.
+pub fn visit_points(
+    path: &Path,
+    mut visit: impl FnMut(&str, PointSnapshot) -> Result<(), String>,
+) -> Result<(), LogError> {
+    visit_topics(path, |t| t.starts_with(TOPIC_PARTICLES), |m| visit(&m.channel.topic, decode_points(m)?))
+}
+
+/// A snapshot message, protobuf or JSON as its channel says.
+fn decode_points(m: &mcap::Message<'_>) -> Result<PointSnapshot, String> {
+    match m.channel.message_encoding.as_str() {
         "protobuf" => PointSnapshot::from_protobuf(&m.data),
         "json" => PointSnapshot::from_json(&m.data),
         other => Err(format!("message encoding {other:?}")),
-    })
+    }
 }
 
 /// The mountain's state at `t_ns` (1 ns of slack) from `base`, its latest full snapshot at or before it, and
@@ -594,25 +620,43 @@ pub fn with_changes(mut base: PointSnapshot, changes: &[PointSnapshot], t_ns: u6
     if later.is_empty() {
         return Ok(base);
     }
+    let rows = rows_by_id(&base)?;
+    for c in later {
+        apply_change(&mut base, &rows, c)?;
+    }
+    Ok(base)
+}
+
+/// A snapshot's rows by particle id (the 4 bytes after x, y, z), for [`apply_change`].
+pub fn rows_by_id(base: &PointSnapshot) -> Result<std::collections::HashMap<u32, usize>, String> {
     let stride = base.stride;
     if stride < 16 {
         return Err(format!("a snapshot of {stride} bytes a point has no id"));
     }
-    let id = |row: &[u8]| u32::from_le_bytes([row[12], row[13], row[14], row[15]]);
-    let rows: std::collections::HashMap<u32, usize> =
-        base.data.chunks_exact(stride).enumerate().map(|(k, r)| (id(r), k)).collect();
-    for c in later {
-        if c.stride != stride || c.fields != base.fields {
-            return Err("a change of the mountain has other fields than its snapshot".into());
-        }
-        for row in c.data.chunks_exact(stride) {
-            let k = *rows
-                .get(&id(row))
-                .ok_or_else(|| format!("a change names particle {} not in the snapshot", id(row)))?;
-            base.data[k * stride..(k + 1) * stride].copy_from_slice(row);
-        }
+    Ok(base.data.chunks_exact(stride).enumerate().map(|(k, r)| (point_id(r), k)).collect())
+}
+
+/// Replaces the rows of `base` (found by id through `rows`, [`rows_by_id`]) with those of a logged change.
+pub fn apply_change(
+    base: &mut PointSnapshot,
+    rows: &std::collections::HashMap<u32, usize>,
+    change: &PointSnapshot,
+) -> Result<(), String> {
+    let stride = base.stride;
+    if change.stride != stride || change.fields != base.fields {
+        return Err("a change of the mountain has other fields than its snapshot".into());
     }
-    Ok(base)
+    for row in change.data.chunks_exact(stride) {
+        let k = *rows
+            .get(&point_id(row))
+            .ok_or_else(|| format!("a change names particle {} not in the snapshot", point_id(row)))?;
+        base.data[k * stride..(k + 1) * stride].copy_from_slice(row);
+    }
+    Ok(())
+}
+
+fn point_id(row: &[u8]) -> u32 {
+    u32::from_le_bytes([row[12], row[13], row[14], row[15]])
 }
 
 /// Why a log is not a finished one (summary, footer and end magic), if it is not: a run killed (SIGKILL, out of
