@@ -270,8 +270,9 @@ fn vtp_array(piece: &vtkio::model::PolyDataPiece, name: &str) -> (u32, Vec<f64>)
 /// one pass writes every frame of every phase, and a `.pvd` collection per phase lists each frame (from the
 /// phase's first) with the time of the statistics in seconds. The last lava file holds the store's particles in order, bit for bit,
 /// with vertex cells and every attribute as a named array (velocity with three components); the mountain is
-/// written only at the frames where it changed and its last file is the end state by id; a range writes just
-/// its frames. All frames in one pass give the same PLY bytes as one frame at a time.
+/// written only at the frames where it changed and its last file is the end state by id; the run's surface
+/// meshes come as VTP with every attribute (normals, colour, temperature, solid share per point; solid and
+/// temperature per triangle) and a collection of their own; a range writes just its frames. All frames in one pass give the same PLY bytes as one frame at a time.
 #[test]
 fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
     use volcano_io::export::{Frames, export};
@@ -338,6 +339,34 @@ fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
     for (i, id) in mountain.ids().iter().enumerate() {
         assert_eq!(by_id[id], f64::from(t[i]), "mountain particle {id} at the last frame");
     }
+
+    // The surfaces the run wrote (PLY, beside the log) as VTP with every attribute, and their collection.
+    let surface = read_pvd(&vtp_dir.join("surface_extraction.pvd"));
+    assert_eq!(surface.iter().map(|e| e.0).collect::<Vec<_>>(), times, "a surface at every frame");
+    let ply = out.join("surface_extraction").join(format!("{last:05}.ply"));
+    let mesh = volcano_io::frame_files::read_mesh_ply(&ply).expect("the run's PLY");
+    let (props, verts, _) = read_ply(&ply);
+    assert!(verts > 100 && mesh.positions.len() == verts && props.iter().any(|p| p.0 == "temperature"));
+    let piece = read_vtp(&vtp_dir.join(&surface[last].1));
+    assert_eq!(piece.num_points(), verts);
+    assert_eq!(piece.polys.as_ref().map(|p| p.num_cells()), Some(mesh.triangles.len()));
+    let points = piece.points.cast_into::<f32>().expect("points");
+    assert!(mesh.positions.iter().enumerate().all(|(i, p)| points[3 * i..3 * i + 3] == p.to_array()));
+    for (name, comps) in [("normals", 3), ("color", 3), ("temperature", 1), ("solid_fraction", 1)] {
+        assert_eq!(vtp_array(&piece, name).0, comps, "{name}");
+    }
+    let (_, t) = vtp_array(&piece, "temperature");
+    assert!(t.iter().zip(&mesh.temperature_k).all(|(a, b)| *a == f64::from(*b)));
+    let cells: Vec<&str> = piece
+        .data
+        .cell
+        .iter()
+        .filter_map(|a| match a {
+            vtkio::model::Attribute::DataArray(d) => Some(d.name.as_str()),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(cells, ["solid", "temperature"]);
 
     let range = export(&o.log_path, Frames::Range(1, 2), Format::Ply, &out.join("range"), &|_, _| {}).expect("range");
     assert_eq!(range.frames, 2);

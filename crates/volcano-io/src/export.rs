@@ -319,15 +319,22 @@ pub fn export(
         .filter(|&&(f, _)| f >= first && f <= end && snapshots.at(f as u64))
         .map(|&(f, t)| (f, t, (t.max(0.0) * 1e9).round() as u64))
         .collect();
-    if chosen.is_empty() {
+    let surfaces = if format == Format::Vtp { surface_frames(log, &times, first, end)? } else { Vec::new() };
+    if chosen.is_empty() && surfaces.is_empty() {
         return Err(ExportError::NoSnapshots { log: log.into(), first, last: end, every });
     }
     std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
+    let mut out = Exported::default();
+    if !surfaces.is_empty() {
+        export_surfaces(&surfaces, out_dir, &mut out)?;
+    }
+    if chosen.is_empty() {
+        return Ok(out);
+    }
 
     let mut phases: [PhaseState; 3] = Default::default();
     let mut entries: [Vec<(f64, String)>; 3] = Default::default();
     let mut pending: Vec<(PathBuf, Snapshot)> = Vec::new();
-    let mut out = Exported::default();
     let batch = 2 * rayon::current_num_threads().max(1);
     let mut failed: Option<ExportError> = None;
     let mut next = 0;
@@ -456,6 +463,86 @@ pub fn export(
         return Err(ExportError::NoParticles { log: log.into(), frame, time_s });
     }
     Ok(out)
+}
+
+/// One surface frame file of a run: its stage, frame, time and the PLY the run wrote.
+struct SurfaceFrame {
+    stage: String,
+    frame: usize,
+    time_s: f64,
+    source: PathBuf,
+}
+
+/// The surface meshes of frames `first..=last` that the log's frame records list, found beside the log as
+/// `<stage>/<NNNNN>.ply` (only a stage name that is an identifier and a frame file's name are taken from the
+/// log, whatever path it recorded: a log names no file outside its run's folder).
+fn surface_frames(
+    log: &Path,
+    times: &[(usize, f64)],
+    first: usize,
+    last: usize,
+) -> Result<Vec<SurfaceFrame>, ExportError> {
+    let dir = log.parent().unwrap_or(Path::new("."));
+    let time_of: std::collections::HashMap<usize, f64> = times.iter().copied().collect();
+    let mut found = std::collections::BTreeMap::new();
+    for rec in read_json(log, crate::run_log::TOPIC_FRAMES)? {
+        let Some(frame) = rec["frame"].as_u64().map(|f| f as usize) else { continue };
+        if frame < first || frame > last {
+            continue;
+        }
+        for file in rec["files"].as_array().into_iter().flatten().filter_map(|f| f.as_str()) {
+            let path = Path::new(file);
+            let (Some(name), Some(stage)) = (
+                path.file_name().and_then(|n| n.to_str()),
+                path.parent().and_then(|p| p.file_name()).and_then(|n| n.to_str()),
+            ) else {
+                continue;
+            };
+            if !name.ends_with(".ply") || !crate::frame_files::is_frame_file(name) {
+                continue;
+            }
+            let Ok(source) = crate::frame_files::stage_path(dir, stage, "") else { continue };
+            let time_s = time_of.get(&frame).copied().or_else(|| rec["time_s"].as_f64()).unwrap_or(0.0);
+            // A frame recorded twice (a resumed run's log): its last record.
+            found.insert(
+                (stage.to_string(), frame),
+                SurfaceFrame { stage: stage.into(), frame, time_s, source: source.join(name) },
+            );
+        }
+    }
+    Ok(found.into_values().collect())
+}
+
+/// Writes each surface frame as `<stage>_frame<NNNN>.vtp` (in parallel) and a `<stage>.pvd` collection per stage.
+fn export_surfaces(frames: &[SurfaceFrame], out_dir: &Path, out: &mut Exported) -> Result<(), ExportError> {
+    let written: Vec<PathBuf> = frames
+        .par_iter()
+        .map(|f| {
+            let encode = |message: String| ExportError::Encode { path: f.source.clone(), message };
+            let mesh = crate::frame_files::read_mesh_ply(&f.source).map_err(|e| encode(e.to_string()))?;
+            let title = format!("Volcano surface `{}`, frame {}, t = {} s", f.stage, f.frame, f.time_s);
+            let bytes = crate::frame_files::mesh_vtp(&mesh, &title).map_err(encode)?;
+            let path = out_dir.join(format!("{}_frame{:04}.vtp", f.stage, f.frame));
+            crate::frame_files::write_whole(&path, &bytes)
+                .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+            Ok(path)
+        })
+        .collect::<Result<_, ExportError>>()?;
+    let mut stages: Vec<&str> = frames.iter().map(|f| f.stage.as_str()).collect();
+    stages.dedup();
+    for stage in stages {
+        let entries: Vec<(f64, String)> = frames
+            .iter()
+            .filter(|f| f.stage == stage)
+            .map(|f| (f.time_s, format!("{}_frame{:04}.vtp", f.stage, f.frame)))
+            .collect();
+        let path = out_dir.join(format!("{stage}.pvd"));
+        crate::frame_files::write_whole(&path, pvd(&entries).as_bytes())
+            .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+        out.collections.push(path);
+    }
+    out.files.extend(written);
+    Ok(())
 }
 
 fn log_format(log: &Path, message: String) -> ExportError {
