@@ -171,6 +171,10 @@ enum Command {
         /// ply, vtk or vtp.
         #[arg(long, default_value = "ply")]
         format: String,
+        /// The up axis of the files: y (the scene's own) or z (Blender, Houdini, Foxglove: positions and
+        /// vectors turned 90 degrees about x).
+        #[arg(long, default_value = "y")]
+        up: String,
         /// Output folder (default: the log's folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -324,9 +328,10 @@ fn real_main() -> anyhow::Result<ExitCode> {
             }
             Ok(ExitCode::SUCCESS)
         }
-        Command::Export { log, frame, frames, all, format, out, quiet } => {
-            use volcano_io::export::{Format, Frames};
+        Command::Export { log, frame, frames, all, format, up, out, quiet } => {
+            use volcano_io::export::{Format, Frames, Up};
             let format = Format::parse(&format).with_context(|| format!("--format {format}: use ply, vtk or vtp"))?;
+            let up = Up::parse(&up).with_context(|| format!("--up {up}: use y or z"))?;
             let frames = match (frame, frames, all) {
                 (Some(f), _, _) => Frames::One(f),
                 (_, Some(r), _) => parse_frame_range(&r)?,
@@ -351,7 +356,7 @@ fn real_main() -> anyhow::Result<ExitCode> {
                     b.set_position(done as u64);
                 }
             };
-            let done = volcano_io::export::export(&log, frames, format, &dir, &progress)?;
+            let done = volcano_io::export::export(&log, frames, format, up, &dir, &progress)?;
             if let Some(b) = &bar {
                 b.finish_and_clear();
             }

@@ -275,7 +275,7 @@ fn vtp_array(piece: &vtkio::model::PolyDataPiece, name: &str) -> (u32, Vec<f64>)
 /// temperature per triangle) and a collection of their own; a range writes just its frames. All frames in one pass give the same PLY bytes as one frame at a time.
 #[test]
 fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
-    use volcano_io::export::{Frames, export};
+    use volcano_io::export::{Frames, Up, export};
     let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
         "end_time_s = 6.0",
         "end_time_s = 0.5",
@@ -287,9 +287,10 @@ fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
     let times: Vec<f64> = stats.iter().map(|f| f["time_s"].as_f64().expect("time")).collect();
     let calls = std::sync::Mutex::new(Vec::new());
     let vtp_dir = out.join("vtp");
-    let done =
-        export(&o.log_path, Frames::All, Format::Vtp, &vtp_dir, &|d, t| calls.lock().expect("lock").push((d, t)))
-            .expect("export");
+    let done = export(&o.log_path, Frames::All, Format::Vtp, Up::Y, &vtp_dir, &|d, t| {
+        calls.lock().expect("lock").push((d, t))
+    })
+    .expect("export");
     assert_eq!(done.frames, times.len());
     assert_eq!(calls.lock().expect("lock").last(), Some(&(times.len(), times.len())));
     let names: Vec<String> =
@@ -368,17 +369,40 @@ fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
         .collect();
     assert_eq!(cells, ["solid", "temperature"]);
 
-    let range = export(&o.log_path, Frames::Range(1, 2), Format::Ply, &out.join("range"), &|_, _| {}).expect("range");
+    // z-up: every position and vector turned about x, (x, y, z) -> (x, -z, y): the particles' positions, the
+    // lava's velocity, the mountain's normals, the surface's vertices and normals.
+    let z_dir = out.join("z");
+    export(&o.log_path, Frames::Range(last, last), Format::Vtp, Up::Z, &z_dir, &|_, _| {}).expect("z-up");
+    let turned = |name: &str, array: Option<&str>| {
+        let (y_up, z_up) = (read_vtp(&vtp_dir.join(name)), read_vtp(&z_dir.join(name)));
+        let pick = |p: &vtkio::model::PolyDataPiece| match array {
+            None => p.points.cast_into::<f32>().expect("points").into_iter().map(f64::from).collect(),
+            Some(a) => vtp_array(p, a).1,
+        };
+        let (a, b) = (pick(&y_up), pick(&z_up));
+        assert!(a.len() == b.len() && a.len() > 3, "{name} {array:?}");
+        for (p, q) in a.chunks(3).zip(b.chunks(3)) {
+            assert_eq!([q[0], q[1], q[2]], [p[0], -p[2], p[1]], "{name} {array:?}");
+        }
+    };
+    turned(newest, None);
+    turned(newest, Some("velocity"));
+    turned(&rock[last].1, Some("normal"));
+    turned(&surface[last].1, None);
+    turned(&surface[last].1, Some("normals"));
+
+    let range =
+        export(&o.log_path, Frames::Range(1, 2), Format::Ply, Up::Y, &out.join("range"), &|_, _| {}).expect("range");
     assert_eq!(range.frames, 2);
     assert!(range.files.iter().all(|f| {
         let f = f.to_string_lossy();
         f.contains("_frame0001.ply") || f.contains("_frame0002.ply")
     }));
-    match export(&o.log_path, Frames::Range(last + 1, last + 3), Format::Ply, &out.join("none"), &|_, _| {}) {
+    match export(&o.log_path, Frames::Range(last + 1, last + 3), Format::Ply, Up::Y, &out.join("none"), &|_, _| {}) {
         Err(e @ ExportError::NoFrame { .. }) => assert!(e.to_string().contains(&format!("last frame is {last}"))),
         other => panic!("a range past the end is an error: {other:?}"),
     }
-    let all = export(&o.log_path, Frames::All, Format::Ply, &out.join("all"), &|_, _| {}).expect("all as PLY");
+    let all = export(&o.log_path, Frames::All, Format::Ply, Up::Y, &out.join("all"), &|_, _| {}).expect("all as PLY");
     for frame in 0..=last {
         for f in export_frame(&o.log_path, frame, Format::Ply, &out.join("one")).expect("one frame") {
             let same = out.join("all").join(f.file_name().expect("name"));
@@ -421,6 +445,7 @@ fn the_export_command_takes_one_frame_a_range_or_all() {
         (&["--frames", "3..1"][..], "--frames 3..1"),
         (&["--frames", "x"][..], "--frames x"),
         (&["--all", "--format", "obj"][..], "--format obj"),
+        (&["--all", "--up", "w"][..], "--up w"),
     ] {
         let r = volcano(args);
         let err = String::from_utf8_lossy(&r.stderr);

@@ -72,6 +72,64 @@ impl Format {
     }
 }
 
+/// Which axis is up in the files [`export`] writes. The scenes are y-up (gravity along -y); Blender, Houdini's
+/// default export and Foxglove are z-up: `Z` rotates every position and vector (velocity, normals) by 90
+/// degrees about x, (x, y, z) -> (x, -z, y), a rotation (right-handed axes stay right-handed), so a scene stands
+/// upright there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Up {
+    #[default]
+    Y,
+    Z,
+}
+
+impl Up {
+    /// `y` or `z`.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "y" => Some(Up::Y),
+            "z" => Some(Up::Z),
+            _ => None,
+        }
+    }
+
+    /// A vector of the scene in the file's axes.
+    pub fn apply(self, [x, y, z]: [f32; 3]) -> [f32; 3] {
+        match self {
+            Up::Y => [x, y, z],
+            Up::Z => [x, -z, y],
+        }
+    }
+}
+
+/// A snapshot with its positions and every vector field (`name_x`, `name_y`, `name_z` in a row) in the axes of
+/// `up`.
+fn oriented(s: &PointSnapshot, up: Up) -> PointSnapshot {
+    let mut triplets = Vec::new();
+    for (k, f) in s.fields.iter().enumerate() {
+        let base = if f.name == "x" { Some("") } else { f.name.strip_suffix("_x") };
+        let Some(base) = base else { continue };
+        let name = |c: &str| if base.is_empty() { c.to_string() } else { format!("{base}_{c}") };
+        if let (Some(fy), Some(fz)) = (s.fields.get(k + 1), s.fields.get(k + 2))
+            && fy.name == name("y")
+            && fz.name == name("z")
+            && [f.kind, fy.kind, fz.kind] == [FLOAT32; 3]
+        {
+            triplets.push((f.offset, fy.offset, fz.offset));
+        }
+    }
+    let mut out = s.clone();
+    for i in 0..s.len() {
+        for &(ox, oy, oz) in &triplets {
+            let [x, y, z] = up.apply([s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz)]);
+            for (o, v) in [(ox, x), (oy, y), (oz, z)] {
+                out.data[i * s.stride + o..i * s.stride + o + 4].copy_from_slice(&v.to_le_bytes());
+            }
+        }
+    }
+    out
+}
+
 /// Which output frames [`export`] writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Frames {
@@ -277,7 +335,8 @@ struct PhaseState {
 const PHASES: [&str; 3] = ["lava", "boundary", "smoke"];
 
 /// Writes output frames of every phase with particles into `out_dir` as `<phase>_frame<NNNN>.ply` (or
-/// `.vtk`, `.vtp`), with VTP a `<phase>.pvd` collection per phase; `progress(done, total)` is told the frames
+/// `.vtk`, `.vtp`), with VTP a `<phase>.pvd` collection per phase (and the run's surfaces), in the axes of `up`;
+/// `progress(done, total)` is told the frames
 /// written as they are. One pass over the log; the frames' files are written several frames at a time in
 /// parallel. A collection is rewritten after each batch, so an export stopped by an error leaves whole files
 /// and collections of the frames before it.
@@ -285,6 +344,7 @@ pub fn export(
     log: &Path,
     frames: Frames,
     format: Format,
+    up: Up,
     out_dir: &Path,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Exported, ExportError> {
@@ -326,7 +386,7 @@ pub fn export(
     std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
     let mut out = Exported::default();
     if !surfaces.is_empty() {
-        export_surfaces(&surfaces, out_dir, &mut out)?;
+        export_surfaces(&surfaces, up, out_dir, &mut out)?;
     }
     if chosen.is_empty() {
         return Ok(out);
@@ -381,6 +441,13 @@ pub fn export(
                  out: &mut Exported|
      -> Result<(), ExportError> {
         pending.par_iter().try_for_each(|(path, snap)| {
+            let rotated;
+            let snap = if up == Up::Y {
+                snap
+            } else {
+                rotated = Snapshot { phase: snap.phase.clone(), points: Arc::new(oriented(&snap.points, up)) };
+                &rotated
+            };
             let bytes = match format {
                 Format::Ply => ply(snap),
                 Format::Vtk => vtk(snap).into_bytes(),
@@ -514,12 +581,17 @@ fn surface_frames(
 }
 
 /// Writes each surface frame as `<stage>_frame<NNNN>.vtp` (in parallel) and a `<stage>.pvd` collection per stage.
-fn export_surfaces(frames: &[SurfaceFrame], out_dir: &Path, out: &mut Exported) -> Result<(), ExportError> {
+fn export_surfaces(frames: &[SurfaceFrame], up: Up, out_dir: &Path, out: &mut Exported) -> Result<(), ExportError> {
     let written: Vec<PathBuf> = frames
         .par_iter()
         .map(|f| {
             let encode = |message: String| ExportError::Encode { path: f.source.clone(), message };
-            let mesh = crate::frame_files::read_mesh_ply(&f.source).map_err(|e| encode(e.to_string()))?;
+            let mut mesh = crate::frame_files::read_mesh_ply(&f.source).map_err(|e| encode(e.to_string()))?;
+            if up != Up::Y {
+                for v in mesh.positions.iter_mut().chain(mesh.normals.iter_mut()) {
+                    *v = glam::Vec3::from_array(up.apply(v.to_array()));
+                }
+            }
             let title = format!("Volcano surface `{}`, frame {}, t = {} s", f.stage, f.frame, f.time_s);
             let bytes = crate::frame_files::mesh_vtp(&mesh, &title).map_err(encode)?;
             let path = out_dir.join(format!("{}_frame{:04}.vtp", f.stage, f.frame));
@@ -552,5 +624,5 @@ fn log_format(log: &Path, message: String) -> ExportError {
 /// Writes frame `frame` of every phase with particles at that frame into `out_dir` as
 /// `<phase>_frame<NNNN>.ply` (or `.vtk`, `.vtp`); returns the files written ([`export`] of one frame).
 pub fn export_frame(log: &Path, frame: usize, format: Format, out_dir: &Path) -> Result<Vec<PathBuf>, ExportError> {
-    export(log, Frames::One(frame), format, out_dir, &|_, _| {}).map(|e| e.files)
+    export(log, Frames::One(frame), format, Up::Y, out_dir, &|_, _| {}).map(|e| e.files)
 }
