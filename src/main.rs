@@ -584,8 +584,7 @@ fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>, signals: &Signal
                 println!("video: {}", v.display());
             }
             println!("state hash: {:#018x}", o.state_hash);
-            print!("{}", volcano_run::stage_table(&o.stages, o.steps));
-            print!("{}", volcano_run::frame_stage_table(&o.frame_stages, o.frames));
+            print!("{}", volcano_run::stage_table(&o.stages, o.steps, &o.frame_stages, o.frames));
             print!("{}", volcano_run::setup_table(&o.setup));
             Ok(ExitCode::SUCCESS)
         }

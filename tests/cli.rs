@@ -77,6 +77,10 @@ fn check_and_graph_describe_the_default_pipeline() {
     let out = volcano().arg("graph").arg(&path).output().expect("graph");
     let dot = String::from_utf8_lossy(&out.stdout);
     assert!(dot.starts_with("digraph pipeline {") && dot.contains("s0 -> s1"), "{dot}");
+    assert!(dot.contains("s0 [label=\"gravity\"]"), "a stage named after its type is named once: {dot}");
+    let out = volcano().arg("graph").arg(repo().join("pipelines/eruption_small.toml")).output().expect("graph");
+    let dot = String::from_utf8_lossy(&out.stdout);
+    assert!(dot.contains("[label=\"smoke_motion\\n(symplectic_euler)\"]"), "a renamed stage shows its type: {dot}");
 }
 
 /// `volcano check --set` builds the overridden pipeline and prints its particles and the estimated peak memory
@@ -111,7 +115,21 @@ fn run_without_a_file_runs_the_embedded_default() {
     let out = volcano().args(["run", "--quiet", "--max-steps", "3"]).current_dir(&dir).output().expect("run");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(text.contains("pcisph") && text.contains("neighbor_search") && text.contains("frame stage"), "{text}");
+    assert!(text.contains("pcisph") && text.contains("neighbor_search") && text.contains("ms/frame"), "{text}");
+    // One table: the frame stages in it, and `all` their sum with the step stages, so the shares add up.
+    let rows: Vec<Vec<&str>> = text
+        .lines()
+        .skip_while(|l| !l.starts_with("stage "))
+        .skip(1)
+        .take_while(|l| !l.starts_with("setup"))
+        .map(|l| l.split_whitespace().collect())
+        .collect();
+    let total = |r: &Vec<&str>| r[r.len() - 4].parse::<f64>().expect("total s");
+    let (all, stages) = rows.split_last().expect("rows");
+    assert_eq!(all[0], "all", "{text}");
+    assert!(stages.iter().any(|r| r[..2] == ["render", "(frame)"]), "{text}");
+    let sum: f64 = stages.iter().map(total).sum();
+    assert!((sum - total(all)).abs() < 1e-3 * stages.len() as f64, "{sum} against {}: {text}", total(all));
     assert!(dir.join("out/default/render/00000.png").is_file());
     assert!(dir.join("out/default/surface_extraction/00000.ply").is_file());
     let insp = volcano_io::inspect(&dir.join("out/default/run.mcap")).expect("log");

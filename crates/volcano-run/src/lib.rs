@@ -394,27 +394,28 @@ pub fn error_text(e: &(dyn std::error::Error + 'static)) -> String {
     text
 }
 
-/// The table of time per stage printed after a run: total, share and per step.
-pub fn stage_table(stages: &[StageTotal], steps: u64) -> String {
-    let total: f64 = stages.iter().map(|s| s.total_s).sum();
-    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(5).max(5);
-    let mut out = format!("{:<width$}  {:>10}  {:>7}  {:>12}\n", "stage", "total s", "share", "ms/step");
-    for s in stages {
-        out += &format!(
-            "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
-            s.name,
-            s.total_s,
-            if total > 0.0 { 100.0 * s.total_s / total } else { 0.0 },
-            if steps > 0 { 1000.0 * s.total_s / steps as f64 } else { 0.0 }
-        );
+/// The table of time per stage printed after a run: the step stages, then the frame stages (marked
+/// `(frame)`: they run once per output frame), each with its total, its share of them all, and per step and per
+/// output frame; `all` sums both, so the shares are of the run's whole stage time and `all`'s ms/frame is the
+/// stage time an output frame costs. Without frames (a log's `inspect`) the frame columns are left out.
+pub fn stage_table(stages: &[StageTotal], steps: u64, frame_stages: &[StageTotal], frames: u64) -> String {
+    let total: f64 = stages.iter().chain(frame_stages).map(|s| s.total_s).sum();
+    let label = |s: &StageTotal, frame: bool| if frame { format!("{} (frame)", s.name) } else { s.name.clone() };
+    let rows: Vec<(String, f64)> = stages
+        .iter()
+        .map(|s| (label(s, false), s.total_s))
+        .chain(frame_stages.iter().map(|s| (label(s, true), s.total_s)))
+        .chain([("all".to_string(), total)])
+        .collect();
+    let width = rows.iter().map(|r| r.0.len()).max().unwrap_or(5).max(5);
+    let per = |t: f64, n: u64| if n > 0 { 1000.0 * t / n as f64 } else { 0.0 };
+    let mut out = format!("{:<width$}  {:>10}  {:>7}  {:>12}", "stage", "total s", "share", "ms/step");
+    out += &if frames > 0 { format!("  {:>12}\n", "ms/frame") } else { "\n".to_string() };
+    for (name, t) in &rows {
+        let share = if total > 0.0 { 100.0 * t / total } else { 0.0 };
+        out += &format!("{name:<width$}  {t:>10.4}  {share:>6.1}%  {:>12.4}", per(*t, steps));
+        out += &if frames > 0 { format!("  {:>12.2}\n", per(*t, frames)) } else { "\n".to_string() };
     }
-    out += &format!(
-        "{:<width$}  {:>10.4}  {:>6.1}%  {:>12.4}\n",
-        "all",
-        total,
-        100.0,
-        if steps > 0 { 1000.0 * total / steps as f64 } else { 0.0 }
-    );
     out
 }
 
@@ -425,20 +426,6 @@ pub fn setup_table(setup: &[StageTotal]) -> String {
         setup.iter().filter(|s| s.total_s >= 1e-3).map(|s| format!("{} {:.3} s", s.name, s.total_s)).collect();
     let detail = if shown.is_empty() { String::new() } else { format!(" ({})", shown.join(", ")) };
     format!("setup before the first step: {total:.3} s{detail}\n")
-}
-
-/// The table of the frame stages after a run: total and per output frame.
-pub fn frame_stage_table(stages: &[StageTotal], frames: u64) -> String {
-    if stages.is_empty() {
-        return String::new();
-    }
-    let width = stages.iter().map(|s| s.name.len()).max().unwrap_or(11).max(11);
-    let mut out = format!("{:<width$}  {:>10}  {:>12}\n", "frame stage", "total s", "ms/frame");
-    for s in stages {
-        let per = if frames > 0 { 1000.0 * s.total_s / frames as f64 } else { 0.0 };
-        out += &format!("{:<width$}  {:>10.4}  {per:>12.2}\n", s.name, s.total_s);
-    }
-    out
 }
 
 /// `volcano check`: stages in order with their dependencies.
@@ -472,11 +459,14 @@ pub fn describe(p: &Pipeline) -> String {
     out
 }
 
-/// `volcano graph`: the stage graph in Graphviz DOT.
+/// `volcano graph`: the stage graph in Graphviz DOT; a node is labelled with its stage's name, and its type in
+/// parentheses where the two differ (`smoke_motion (symplectic_euler)`).
 pub fn dot(p: &Pipeline) -> String {
     let mut out = String::from("digraph pipeline {\n  rankdir=LR;\n  node [shape=box, fontname=\"Helvetica\"];\n");
     for (i, s) in p.stages().enumerate() {
-        out += &format!("  s{i} [label=\"{}\\n({})\"];\n", s.name, s.type_name());
+        let label =
+            if s.name == s.type_name() { s.name.to_string() } else { format!("{}\\n({})", s.name, s.type_name()) };
+        out += &format!("  s{i} [label=\"{label}\"];\n");
     }
     for (a, b, reasons) in &p.schedule().edges {
         let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();
@@ -540,7 +530,7 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
     let totals: Vec<StageTotal> =
         r.stages.iter().map(|s| StageTotal { name: s.name.clone(), total_s: s.total_s }).collect();
     out += &format!("\n{} steps\n", r.steps);
-    out += &stage_table(&totals, r.steps);
+    out += &stage_table(&totals, r.steps, &[], 0);
     for e in &r.events {
         out += &format!(
             "event: {} at step {}: {}\n",
