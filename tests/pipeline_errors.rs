@@ -332,3 +332,22 @@ fn a_bad_pressure_coupling_is_named() {
         other => panic!("{other:?}"),
     }
 }
+
+/// A bad value inside an inline table that spans lines points at its own key's line, not at the table's
+/// first: in the scene's `time_step` and in a block's `height`.
+#[test]
+fn a_bad_value_inside_an_inline_table_points_at_its_own_line() {
+    let text = valid().replace(
+        "time_step = { policy = \"fixed\", dt_s = 0.01 }",
+        "time_step = { policy = \"cfl\",\n    cfl = \"fast\", min_dt_s = 1e-5, max_dt_s = 1e-3 }",
+    );
+    let e = error(&text);
+    assert_eq!(e.line, line_of(&text, "cfl = \"fast\""), "{e}");
+    assert!(e.to_string().contains("\"fast\""), "{e}");
+    let text = format!(
+        "{SCENE}\n[[block]]\ntype = \"boundary_heightfield\"\nmin_m = [0.0, 0.0]\nmax_m = [1.0, 1.0]\n\
+         height = {{ shape = \"gaussian\", centre_m = [0.5, 0.5],\n    peak_m = \"tall\", sigma_m = 0.2 }}\n{STAGES}"
+    );
+    let e = error(&text);
+    assert_eq!(e.line, line_of(&text, "peak_m = \"tall\""), "{e}");
+}

@@ -331,37 +331,46 @@ fn classify(msg: &str) -> (ErrorKind, Option<String>) {
     }
 }
 
-/// For a message without a key name, the key whose value the message quotes, if exactly one matches.
+/// For a message without a key name, the key whose value the message quotes, if exactly one matches: a dotted
+/// path (`height.peak_m`) for a key inside an inline table, so that the error points at the key's own line.
 fn key_by_value(table: &toml::Table, msg: &str) -> Option<String> {
-    // An unknown variant names its value: find the key holding that string, nested tables included.
+    fn leaves<'a>(t: &'a toml::Table, prefix: &str, out: &mut Vec<(String, &'a toml::Value)>) {
+        for (k, v) in t {
+            let name = format!("{prefix}{k}");
+            match v {
+                toml::Value::Table(inner) => leaves(inner, &format!("{name}."), out),
+                _ => out.push((name, v)),
+            }
+        }
+    }
+    let mut all = Vec::new();
+    leaves(table, "", &mut all);
+    let unique = |hits: Vec<&String>| (hits.len() == 1).then(|| hits[0].clone());
+    // An unknown variant names its value: the key holding that string.
     if msg.starts_with("unknown variant")
         && let Some(variant) = backticked(msg).first()
     {
-        fn holds(v: &toml::Value, s: &str) -> bool {
-            match v {
-                toml::Value::String(x) => x == s,
-                toml::Value::Table(t) => t.values().any(|v| holds(v, s)),
-                toml::Value::Array(a) => a.iter().any(|v| holds(v, s)),
-                _ => false,
-            }
-        }
-        let hits: Vec<&String> = table.iter().filter(|(_, v)| holds(v, variant)).map(|(k, _)| k).collect();
-        if hits.len() == 1 {
-            return Some(hits[0].clone());
+        let holds = |v: &toml::Value| match v {
+            toml::Value::String(x) => x == variant,
+            toml::Value::Array(a) => a.iter().any(|v| v.as_str() == Some(variant.as_str())),
+            _ => false,
+        };
+        if let Some(k) = unique(all.iter().filter(|(_, v)| holds(v)).map(|(k, _)| k).collect()) {
+            return Some(k);
         }
     }
-    let hits: Vec<&String> = table
-        .iter()
-        .filter(|(_, v)| {
-            let text = match v {
-                toml::Value::String(s) => format!("\"{s}\""),
-                other => other.to_string(),
-            };
-            msg.contains(&text)
-        })
-        .map(|(k, _)| k)
-        .collect();
-    (hits.len() == 1).then(|| hits[0].clone())
+    unique(
+        all.iter()
+            .filter(|(_, v)| {
+                let text = match v {
+                    toml::Value::String(s) => format!("\"{s}\""),
+                    other => other.to_string(),
+                };
+                msg.contains(&text)
+            })
+            .map(|(k, _)| k)
+            .collect(),
+    )
 }
 
 #[derive(Deserialize)]
@@ -412,7 +421,14 @@ pub fn parse(file: &str, text: &str) -> Result<LoadedPipeline, PipelineFileError
                 root.iter().find(|(rk, _)| rk.get_ref() == k).map(|(rk, _)| rk.span())
             }
             Some(k) => Some(source.scene.key(k)),
-            None => e.span(),
+            // A bad value inside an inline table (`time_step = { ... }`): toml points at the table, the key the
+            // message quotes the value of is on its own line.
+            None => toml::from_str::<toml::Table>(text)
+                .ok()
+                .and_then(|t| t.get("scene").and_then(|s| s.as_table()).and_then(|s| key_by_value(s, e.message())))
+                .filter(|k| k.contains('.'))
+                .map(|k| source.scene.key(&k))
+                .or_else(|| e.span()),
         };
         let in_scene = span.as_ref().is_some_and(|s| {
             source.scene.header.start <= s.start
