@@ -224,6 +224,10 @@ enum Command {
         /// Chart title.
         #[arg(long, default_value = "run comparison")]
         title: String,
+        /// The runs' names on the chart and in the CSV, one per log in their order (repeatable; default: each
+        /// pipeline file's name, with its folder where two runs share one).
+        #[arg(long = "label")]
+        labels: Vec<String>,
     },
 }
 
@@ -388,9 +392,9 @@ fn real_main() -> anyhow::Result<ExitCode> {
             println!("{r}");
             Ok(ExitCode::SUCCESS)
         }
-        Command::Compare { logs, stats, out, title } => {
+        Command::Compare { logs, stats, out, title, labels } => {
             logs.iter().for_each(|l| warn_if_cut_short(l));
-            for p in volcano_run::compare::compare(&logs, &stats, &out, &title)? {
+            for p in volcano_run::compare::compare(&logs, &labels, &stats, &out, &title)? {
                 println!("{}", p.display());
             }
             Ok(ExitCode::SUCCESS)

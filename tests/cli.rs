@@ -385,3 +385,35 @@ fn rendered_frames_become_a_video_when_ffmpeg_is_present() {
         insp.events
     );
 }
+
+/// `volcano compare` of two runs of one file: each run's label has its folder (both were `ballistic`), the
+/// chart's files are written and the CSV has both runs; `--label` names them in order; a label count that does
+/// not match the logs is refused.
+#[test]
+fn compare_tells_runs_of_one_file_apart_and_takes_labels() {
+    let dir = temp_dir("cli-compare");
+    let b = repo().join("pipelines/ballistic.toml");
+    for run in ["a", "b"] {
+        let out = volcano().arg("run").arg(&b).args(["--quiet", "--out", run]).current_dir(&dir).output().expect("run");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    }
+    let compare = |extra: &[&str]| {
+        volcano()
+            .args(["compare", "a/run.mcap", "b/run.mcap", "--stat", "mean_speed_m_s", "--out", "c/chart"])
+            .args(extra)
+            .current_dir(&dir)
+            .output()
+            .expect("compare")
+    };
+    let out = compare(&[]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(dir.join("c/chart.csv")).expect("csv");
+    assert!(csv.contains("\nballistic (a),") && csv.contains("\nballistic (b),"), "{csv}");
+    assert!(dir.join("c/chart.png").is_file() && dir.join("c/chart.svg").is_file());
+    let out = compare(&["--label", "first", "--label", "second"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let csv = std::fs::read_to_string(dir.join("c/chart.csv")).expect("csv");
+    assert!(csv.contains("\nfirst,") && csv.contains("\nsecond,"), "{csv}");
+    let out = compare(&["--label", "only"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("1 --label for 2 run logs"));
+}

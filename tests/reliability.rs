@@ -205,6 +205,7 @@ fn a_log_cut_short_is_read_and_recovered_from_its_complete_chunks() {
 
     let charts = volcano_run::compare::compare(
         std::slice::from_ref(&log),
+        &[],
         &["mean_speed_m_s".to_string()],
         &dir.join("compare"),
         "cut short",

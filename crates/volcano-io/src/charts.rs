@@ -271,6 +271,59 @@ impl Drawing for StabilityChart<'_> {
     }
 }
 
+/// A frame statistic's key as an axis label a person reads: words instead of underscores, the unit its SI
+/// suffix names in parentheses (`mean_speed_m_s.lava` -> "mean speed, lava (m/s)", `extra.front_x_m` ->
+/// "front x (m)", `lava_states.solid` -> "lava states, solid").
+pub fn describe_stat(key: &str) -> String {
+    const UNITS: [(&str, &str); 12] = [
+        ("_m_s2", "m/s^2"),
+        ("_m2_s", "m^2/s"),
+        ("_kg_m3", "kg/m^3"),
+        ("_m_s", "m/s"),
+        ("_pa_s", "Pa*s"),
+        ("_1_k", "1/K"),
+        ("_m", "m"),
+        ("_s", "s"),
+        ("_k", "K"),
+        ("_pa", "Pa"),
+        ("_kg", "kg"),
+        ("_mb", "MB"),
+    ];
+    let mut unit = None;
+    let words: Vec<String> = key
+        .split('.')
+        .filter(|p| *p != "extra")
+        .map(|part| {
+            let mut part = part;
+            if unit.is_none()
+                && let Some((suffix, u)) =
+                    UNITS.iter().find(|(suffix, _)| part.ends_with(suffix) && part.len() > suffix.len())
+            {
+                unit = Some(*u);
+                part = &part[..part.len() - suffix.len()];
+            }
+            part.replace('_', " ")
+        })
+        .collect();
+    let text = words.join(", ");
+    match unit {
+        Some(u) => format!("{text} ({u})"),
+        None => text,
+    }
+}
+
+/// Tick labels for values that are all whole numbers (particle counts): integers, not `2000.0`.
+fn whole(values: impl Iterator<Item = f64>) -> bool {
+    let mut any = false;
+    for v in values {
+        if v.fract() != 0.0 || v.abs() > 1e15 {
+            return false;
+        }
+        any = true;
+    }
+    any
+}
+
 /// One run on a time-series chart: its label and, per panel, its (time, value) points.
 #[derive(Debug, Clone)]
 pub struct RunSeries {
@@ -309,21 +362,25 @@ impl Drawing for SeriesChart<'_> {
                 continue;
             }
             let pad = ((v1 - v0) * 0.08).max(1e-9);
+            let label = describe_stat(name);
+            let integers = whole(all().map(|p| p.1));
             let mut chart = ChartBuilder::on(&area)
                 .margin(16)
                 .x_label_area_size(48)
                 .y_label_area_size(72)
-                .caption(name.as_str(), ("sans-serif", 20))
+                .caption(label.as_str(), ("sans-serif", 20))
                 .build_cartesian_2d(t0..t1.max(t0 + 1e-9), (v0 - pad)..(v1 + pad))
                 .map_err(|e| e.to_string())?;
-            chart
-                .configure_mesh()
-                .x_desc("time (s)")
-                .y_desc(name.as_str())
+            let ticks = |v: &f64| format!("{v:.0}");
+            let mut mesh = chart.configure_mesh();
+            mesh.x_desc("time (s)")
+                .y_desc(label.as_str())
                 .label_style(("sans-serif", 14))
-                .axis_desc_style(("sans-serif", 15))
-                .draw()
-                .map_err(|e| e.to_string())?;
+                .axis_desc_style(("sans-serif", 15));
+            if integers {
+                mesh.y_label_formatter(&ticks);
+            }
+            mesh.draw().map_err(|e| e.to_string())?;
             for (r, run) in self.runs.iter().enumerate() {
                 let c = COLOURS[r % COLOURS.len()];
                 let pts = run.panels.get(k).cloned().unwrap_or_default();
@@ -336,5 +393,22 @@ impl Drawing for SeriesChart<'_> {
             legend(&mut chart, SeriesLabelPosition::UpperLeft)?;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn statistics_read_as_words_with_units() {
+        assert_eq!(describe_stat("front_m"), "front (m)");
+        assert_eq!(describe_stat("mean_speed_m_s"), "mean speed (m/s)");
+        assert_eq!(describe_stat("mean_speed_m_s.lava"), "mean speed, lava (m/s)");
+        assert_eq!(describe_stat("extra.front_x_m"), "front x (m)");
+        assert_eq!(describe_stat("lava_states.solid"), "lava states, solid");
+        assert_eq!(describe_stat("extra.mountain_max_k"), "mountain max (K)");
+        assert_eq!(describe_stat("counts.smoke"), "counts, smoke");
+        assert!(whole([0.0, 2000.0, 13.0].into_iter()) && !whole([1.0, 0.5].into_iter()) && !whole([].into_iter()));
     }
 }

@@ -21,6 +21,8 @@ pub enum CompareError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("name at least one run log and one --stat")]
     Nothing,
+    #[error("{labels} --label for {logs} run logs: give one per log, in their order, or none")]
+    Labels { labels: usize, logs: usize },
 }
 
 /// A statistic of one frame: a dotted path (`mean_speed_m_s.lava`, `extra.front_m`), or a bare name found at
@@ -64,16 +66,47 @@ fn label(log: &Path) -> String {
         .unwrap_or_else(|| log.display().to_string())
 }
 
+/// The runs' labels: `given` (one per log), else each pipeline file's stem, with the run's folder added where two
+/// runs would share a label (runs of one file: `eruption (out/a)`).
+fn labels(logs: &[PathBuf], given: &[String]) -> Result<Vec<String>, CompareError> {
+    if !given.is_empty() {
+        if given.len() != logs.len() {
+            return Err(CompareError::Labels { labels: given.len(), logs: logs.len() });
+        }
+        return Ok(given.to_vec());
+    }
+    let names: Vec<String> = logs.iter().map(|l| label(l)).collect();
+    Ok(names
+        .iter()
+        .zip(logs)
+        .map(|(n, log)| {
+            if names.iter().filter(|m| *m == n).count() > 1 {
+                let dir = log.parent().map_or_else(|| log.display().to_string(), |d| d.display().to_string());
+                format!("{n} ({dir})")
+            } else {
+                n.clone()
+            }
+        })
+        .collect())
+}
+
 /// Reads `stats` from every log and writes `<stem>.png`, `<stem>.svg` and `<stem>.csv`; returns their paths.
-pub fn compare(logs: &[PathBuf], stats: &[String], stem: &Path, title: &str) -> Result<Vec<PathBuf>, CompareError> {
+/// `names` labels the runs in order (empty: their pipeline files', see [`labels`]).
+pub fn compare(
+    logs: &[PathBuf],
+    names: &[String],
+    stats: &[String],
+    stem: &Path,
+    title: &str,
+) -> Result<Vec<PathBuf>, CompareError> {
     if logs.is_empty() || stats.is_empty() {
         return Err(CompareError::Nothing);
     }
+    let names = labels(logs, names)?;
     let mut runs = Vec::new();
     let mut csv = String::from("run,time_s,stat,value\n");
-    for log in logs {
+    for (log, name) in logs.iter().zip(names) {
         let frames = read_json(log, TOPIC_STATS)?;
-        let name = label(log);
         let mut panels = Vec::new();
         for key in stats {
             let pts: Vec<(f64, f64)> =
@@ -85,8 +118,10 @@ pub fn compare(logs: &[PathBuf], stats: &[String], stem: &Path, title: &str) -> 
                     known: frames.last().map(known_stats).unwrap_or_else(|| "(no frames)".into()),
                 });
             }
+            let field =
+                if name.contains([',', '"']) { format!("\"{}\"", name.replace('"', "\"\"")) } else { name.clone() };
             for (t, v) in &pts {
-                csv += &format!("{name},{t},{key},{v}\n");
+                csv += &format!("{field},{t},{key},{v}\n");
             }
             panels.push(pts);
         }
@@ -123,5 +158,16 @@ mod tests {
         assert_eq!(stat_value(&f, "nothing"), None);
         let known = known_stats(&f);
         assert!(known.contains("front_m") && known.contains("counts.lava") && known.contains("max_speed_m_s"));
+    }
+
+    /// Given labels are taken in order, and a count that does not match the logs is an error (runs of one
+    /// file told apart by their folders: `tests/cli.rs`).
+    #[test]
+    fn labels_are_taken_in_order() {
+        let logs = [PathBuf::from("out/a/run.mcap"), PathBuf::from("out/b/run.mcap")];
+        let given = ["coupled".to_string(), "split".to_string()];
+        assert_eq!(labels(&logs, &given).expect("labels"), given);
+        let e = labels(&logs, &given[..1]).expect_err("one label for two logs").to_string();
+        assert!(e.contains("1 --label for 2 run logs"), "{e}");
     }
 }
