@@ -60,7 +60,8 @@ fn register_font() {
     });
 }
 
-/// A log axis range around the positive values, padded; values <= 0 are shown at the floor.
+/// A log axis range around the positive values, padded, with bounds on 1-2-5 values so that a labelled tick
+/// lies at or beyond the smallest and the largest value plotted; values <= 0 are shown at the floor.
 fn log_range(values: impl Iterator<Item = f64>, floor: f64) -> (f64, f64) {
     let v: Vec<f64> = values.filter(|x| x.is_finite() && *x > 0.0).collect();
     let lo = v.iter().copied().fold(f64::INFINITY, f64::min);
@@ -68,8 +69,98 @@ fn log_range(values: impl Iterator<Item = f64>, floor: f64) -> (f64, f64) {
     if v.is_empty() {
         return (floor, floor * 100.0);
     }
-    let (lo, hi) = if hi / lo < 3.0 { (lo / 2.0, hi * 2.0) } else { (lo / 1.6, hi * 1.6) };
+    let (lo, hi) = (nice_floor(lo / 1.15), nice_ceil(hi * 1.15));
     (lo.max(floor * 0.9), hi.max(floor * 10.0))
+}
+
+/// The mantissa of a positive value, 1 <= m < 10, and its decade.
+fn mantissa(v: f64) -> (f64, f64) {
+    let decade = 10f64.powf(v.log10().floor());
+    (v / decade, decade)
+}
+
+/// The largest 1, 2 or 5 times a power of ten at or below `v` (> 0).
+fn nice_floor(v: f64) -> f64 {
+    let (m, d) = mantissa(v);
+    d * [5.0, 2.0, 1.0].into_iter().find(|&k| k <= m * (1.0 + 1e-9)).unwrap_or(1.0)
+}
+
+/// The smallest 1, 2 or 5 times a power of ten at or above `v` (> 0).
+fn nice_ceil(v: f64) -> f64 {
+    let (m, d) = mantissa(v);
+    [1.0, 2.0, 5.0, 10.0].into_iter().find(|&k| k >= m * (1.0 - 1e-9)).map_or(10.0 * d, |k| k * d)
+}
+
+/// The 1-2-5 values of a log axis' range, its key points (grid lines and labels).
+fn ticks_125((lo, hi): (f64, f64)) -> Vec<f64> {
+    let mut out = Vec::new();
+    let mut decade = 10f64.powf(lo.log10().floor());
+    while decade <= hi * (1.0 + 1e-9) && out.len() < 200 {
+        for k in [1.0, 2.0, 5.0] {
+            let v = k * decade;
+            if v >= lo * (1.0 - 1e-9) && v <= hi * (1.0 + 1e-9) {
+                out.push(v);
+            }
+        }
+        decade *= 10.0;
+    }
+    out
+}
+
+/// A log axis' tick label: 1, 2 and 5 times a power of ten written short ("0.002", "5", "20", "2e-5"), the
+/// other ticks unlabelled (their grid lines stay), so labels never run into each other.
+fn log_tick(v: &f64) -> String {
+    let v = *v;
+    if !(v.is_finite() && v > 0.0) {
+        return String::new();
+    }
+    let (m, _) = mantissa(v);
+    if ![1.0, 2.0, 5.0].iter().any(|k| (m - k).abs() < 1e-6 * k) {
+        return String::new();
+    }
+    if (1e-3..1e5).contains(&v) {
+        let text = format!("{v:.6}");
+        text.trim_end_matches('0').trim_end_matches('.').to_string()
+    } else {
+        format!("{v:.0e}")
+    }
+}
+
+/// Places each point's label beside it where it overlaps no label placed before and no point: the first free
+/// spot of right-above, right-below, left-above, left-below and further out; where none is free, the least
+/// covered. `points` are pixel positions and label texts; returns each label's offset from its point.
+fn place_labels(points: &[((i32, i32), &str)], font_px: i32) -> Vec<(i32, i32)> {
+    let r = 7;
+    let size = |t: &str| ((t.chars().count() as i32 * font_px * 11) / 20, font_px + 2);
+    let overlap = |a: (i32, i32, i32, i32), b: (i32, i32, i32, i32)| {
+        let w = (a.0 + a.2).min(b.0 + b.2) - a.0.max(b.0);
+        let h = (a.1 + a.3).min(b.1 + b.3) - a.1.max(b.1);
+        if w > 0 && h > 0 { w * h } else { 0 }
+    };
+    let dots: Vec<(i32, i32, i32, i32)> = points.iter().map(|((x, y), _)| (x - r, y - r, 2 * r, 2 * r)).collect();
+    let mut placed: Vec<(i32, i32, i32, i32)> = Vec::new();
+    let mut out = Vec::new();
+    for ((x, y), text) in points {
+        let (w, h) = size(text);
+        let candidates = [
+            (9, -h - 2),
+            (9, 4),
+            (-9 - w, -h - 2),
+            (-9 - w, 4),
+            (9, -2 * h - 4),
+            (9, h + 6),
+            (-9 - w, -2 * h - 4),
+            (-9 - w, h + 6),
+        ];
+        let cost = |&(dx, dy): &(i32, i32)| {
+            let b = (x + dx, y + dy, w, h);
+            placed.iter().chain(&dots).map(|o| overlap(b, *o)).sum::<i32>()
+        };
+        let best = candidates.iter().copied().min_by_key(|c| cost(c)).unwrap_or((9, -h - 2));
+        placed.push((x + best.0, y + best.1, w, h));
+        out.push(best);
+    }
+    out
 }
 
 fn draw_err<E: std::error::Error>(path: &Path) -> impl Fn(E) -> ChartError + '_ {
@@ -160,7 +251,10 @@ impl Drawing for SpeedChart<'_> {
                 .x_label_area_size(48)
                 .y_label_area_size(72)
                 .caption(*name, ("sans-serif", 20))
-                .build_cartesian_2d((x_range.0..x_range.1).log_scale(), (y_range.0..y_range.1).log_scale())
+                .build_cartesian_2d(
+                    (x_range.0..x_range.1).log_scale().with_key_points(ticks_125(x_range)),
+                    (y_range.0..y_range.1).log_scale().with_key_points(ticks_125(y_range)),
+                )
                 .map_err(|e| e.to_string())?;
             chart
                 .configure_mesh()
@@ -168,21 +262,24 @@ impl Drawing for SpeedChart<'_> {
                 .y_desc(*axis)
                 .label_style(("sans-serif", 14))
                 .axis_desc_style(("sans-serif", 15))
-                .y_label_formatter(&|y| format!("{y:.0e}"))
+                .x_label_formatter(&log_tick)
+                .y_label_formatter(&log_tick)
                 .draw()
                 .map_err(|e| e.to_string())?;
+            let at = |p: &SpeedPoint| (p.wall_per_sim_s, get(p).unwrap_or(y_range.0).max(y_range.0));
+            let shown: Vec<&SpeedPoint> = points.iter().filter(|p| get(p).is_some()).collect();
+            let pixels: Vec<((i32, i32), &str)> =
+                shown.iter().map(|p| (chart.backend_coord(&at(p)), p.label.as_str())).collect();
+            let offsets = place_labels(&pixels, 13);
             for name in &series {
                 let c = colour(name);
-                let mine: Vec<(usize, &SpeedPoint)> =
-                    points.iter().enumerate().filter(|(_, p)| p.series == *name && get(p).is_some()).collect();
+                let mine: Vec<(&SpeedPoint, (i32, i32))> =
+                    shown.iter().zip(&offsets).filter(|(p, _)| p.series == *name).map(|(p, o)| (*p, *o)).collect();
                 chart
-                    .draw_series(mine.iter().map(|&(k, p)| {
-                        let y = get(p).unwrap_or(y_range.0).max(y_range.0);
-                        // Alternate labels above and below their points, so neighbours overlap less.
-                        let dy = if k % 2 == 0 { -16 } else { 6 };
-                        EmptyElement::at((p.wall_per_sim_s, y))
+                    .draw_series(mine.iter().map(|&(p, offset)| {
+                        EmptyElement::at(at(p))
                             + Circle::new((0, 0), 6, c.filled())
-                            + Text::new(p.label.clone(), (9, dy), ("sans-serif", 13).into_font().color(&BLACK))
+                            + Text::new(p.label.clone(), offset, ("sans-serif", 13).into_font().color(&BLACK))
                     }))
                     .map_err(|e| e.to_string())?
                     .label(name.as_str())
@@ -231,14 +328,17 @@ impl Drawing for StabilityChart<'_> {
             .caption(self.title, ("sans-serif", 24))
             .x_label_area_size(50)
             .y_label_area_size(260)
-            .build_cartesian_2d((x_range.0..x_range.1).log_scale(), -0.5f64..(n as f64 - 0.5))
+            .build_cartesian_2d(
+                (x_range.0..x_range.1).log_scale().with_key_points(ticks_125(x_range)),
+                -0.5f64..(n as f64 - 0.5),
+            )
             .map_err(|e| e.to_string())?;
         chart
             .configure_mesh()
             .x_desc("time step dt (s)")
             .y_labels(2 * n + 1)
             .y_label_formatter(&label_of)
-            .x_label_formatter(&|x| format!("{x:.1e}"))
+            .x_label_formatter(&log_tick)
             .label_style(("sans-serif", 15))
             .axis_desc_style(("sans-serif", 16))
             .disable_y_mesh()
@@ -410,5 +510,20 @@ mod tests {
         assert_eq!(describe_stat("extra.mountain_max_k"), "mountain max (K)");
         assert_eq!(describe_stat("counts.smoke"), "counts, smoke");
         assert!(whole([0.0, 2000.0, 13.0].into_iter()) && !whole([1.0, 0.5].into_iter()) && !whole([].into_iter()));
+    }
+
+    /// Log axes: 1-2-5 ticks labelled short, the others blank; the range's bounds on 1-2-5 values beyond the
+    /// smallest and largest values; labels placed apart where there is room.
+    #[test]
+    fn log_axes_and_labels_read_at_a_glance() {
+        let ticks: Vec<String> = [10.0, 20.0, 30.0, 50.0, 0.002, 3e-4, 2e-5, 1e5].iter().map(log_tick).collect();
+        assert_eq!(ticks, ["10", "20", "", "50", "0.002", "", "2e-5", "1e5"]);
+        let (lo, hi) = log_range([3.7e-5, 0.02].into_iter(), 1e-6);
+        assert_eq!((lo, hi), (2e-5, 0.05));
+        assert!(!log_tick(&lo).is_empty() && !log_tick(&hi).is_empty());
+        let offsets = place_labels(&[((100, 100), "dt=0.002"), ((104, 102), "dt=0.001"), ((300, 100), "x")], 13);
+        let boxes: Vec<(i32, i32)> =
+            offsets.iter().zip([(100, 100), (104, 102)]).map(|(o, p)| (p.0 + o.0, p.1 + o.1)).collect();
+        assert!((boxes[0].1 - boxes[1].1).abs() >= 15 || (boxes[0].0 - boxes[1].0).abs() >= 60, "{offsets:?}");
     }
 }
