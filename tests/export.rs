@@ -452,3 +452,36 @@ fn the_export_command_takes_one_frame_a_range_or_all() {
         assert!(!r.status.success() && err.contains(needle), "{args:?}: {err}");
     }
 }
+
+/// Foxglove shows the y-up scene upright: the log has one `foxglove.FrameTransform` on `/tf` from the z-up
+/// `world` to the scene's frame, a quarter turn about x, and the point clouds are in that frame (`scene`).
+/// (Decoded with the official Python `mcap` and `mcap-protobuf-support` from the log's own schemas by hand: the
+/// scene's +y is the world's +z.)
+#[test]
+fn the_log_stands_the_scene_upright_in_foxglove() {
+    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
+    let out = temp_dir("export-tf");
+    let o = run_text("ballistic.toml", &text, &out).expect("run");
+    let log = volcano_io::inspect(&o.log_path).expect("inspect");
+    let tf = log.channels.iter().find(|c| c.topic == "/tf").expect("a /tf channel");
+    assert_eq!((tf.schema.as_str(), tf.encoding.as_str(), tf.messages), ("foxglove.FrameTransform", "protobuf", 1));
+    let bytes = std::fs::read(&o.log_path).expect("log");
+    let mut tf_data = None;
+    let mut cloud = None;
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        match m.channel.topic.as_str() {
+            "/tf" => tf_data = Some(m.data.to_vec()),
+            "/volcano/particles/lava" if cloud.is_none() => cloud = Some(m.data.to_vec()),
+            _ => {}
+        }
+    }
+    let (tf_data, cloud) = (tf_data.expect("the transform"), cloud.expect("a point cloud"));
+    // Protobuf: parent_frame_id (field 2) "world", child_frame_id (field 3) "scene"; the cloud's frame_id
+    // (field 2) "scene"; the rotation's x and w (fields 1 and 4 of the quaternion) are both 1 / sqrt 2.
+    let has = |data: &[u8], needle: &[u8]| data.windows(needle.len()).any(|w| w == needle);
+    assert!(has(&tf_data, b"\x12\x05world") && has(&tf_data, b"\x1a\x05scene"), "{tf_data:?}");
+    let half = std::f64::consts::FRAC_1_SQRT_2.to_le_bytes();
+    assert!(has(&tf_data, &[&[0x09u8][..], &half].concat()) && has(&tf_data, &[&[0x21u8][..], &half].concat()));
+    assert!(has(&cloud, b"\x12\x05scene"), "the point clouds are in the scene's frame");
+}

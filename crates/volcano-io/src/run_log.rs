@@ -24,7 +24,7 @@ use std::io::BufWriter;
 use std::path::{Path, PathBuf};
 
 use foxglove::schemas::packed_element_field::NumericType;
-use foxglove::schemas::{PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3};
+use foxglove::schemas::{FrameTransform, PackedElementField, PointCloud, Pose, Quaternion, Timestamp, Vector3};
 use foxglove::{Decode, Encode};
 use serde_json::json;
 use thiserror::Error;
@@ -79,6 +79,12 @@ pub const TOPIC_STATS: &str = "/volcano/stats";
 pub const TOPIC_EVENTS: &str = "/volcano/events";
 pub const TOPIC_FRAMES: &str = "/volcano/frames";
 pub const TOPIC_PARTICLES: &str = "/volcano/particles/";
+/// The scene's frame in Foxglove's z-up `world`: one `foxglove.FrameTransform` at the log's start, turning the
+/// y-up scene frame (`scene`, the point clouds' `frame_id`) 90 degrees about x, so the 3D panel shows it upright.
+pub const TOPIC_TRANSFORM: &str = "/tf";
+/// The point clouds' frame (the scene's y-up axes) and its parent, Foxglove's z-up world.
+pub const SCENE_FRAME: &str = "scene";
+pub const WORLD_FRAME: &str = "world";
 /// The mountain's changed rows (an evolving mountain's temperatures): `foxglove.PointCloud` messages with the
 /// fields of `/volcano/particles/boundary`, each holding only the particles that changed since the mountain's
 /// previous message on either topic. Its state at a frame is its latest full snapshot with every later change
@@ -177,6 +183,29 @@ impl RunLog {
         m.insert("snapshot_every_frames".to_string(), meta.snapshots.every_frames.to_string());
         m.insert("snapshot_stride".to_string(), meta.snapshots.stride.to_string());
         w.write_metadata(&mcap::records::Metadata { name: "pipeline".into(), metadata: m }).map_err(mcap_err)?;
+        let tf = FrameTransform::get_schema().ok_or_else(|| LogError::Format {
+            path: path.into(),
+            message: "foxglove.FrameTransform has no schema".into(),
+        })?;
+        let tf_schema = w.add_schema(&tf.name, &tf.encoding, &tf.data).map_err(mcap_err)?;
+        let ch_tf = w
+            .add_channel(tf_schema, TOPIC_TRANSFORM, &FrameTransform::get_message_encoding(), &none)
+            .map_err(mcap_err)?;
+        let half = std::f64::consts::FRAC_1_SQRT_2;
+        let scene_in_world = FrameTransform {
+            timestamp: Some(Timestamp::new(0, 0)),
+            parent_frame_id: WORLD_FRAME.into(),
+            child_frame_id: SCENE_FRAME.into(),
+            translation: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+            // +90 degrees about x: the scene's +y (up) is the world's +z.
+            rotation: Some(Quaternion { x: half, y: 0.0, z: 0.0, w: half }),
+        };
+        let mut bytes = Vec::with_capacity(scene_in_world.encoded_len().unwrap_or(0));
+        scene_in_world
+            .encode(&mut bytes)
+            .map_err(|e| LogError::Format { path: path.into(), message: e.to_string() })?;
+        let header = mcap::records::MessageHeader { channel_id: ch_tf, sequence: 0, log_time: 0, publish_time: 0 };
+        w.write_to_known_channel(&header, &bytes).map_err(mcap_err)?;
         Ok(RunLog {
             path: path.into(),
             writer: Some(w),
@@ -346,7 +375,7 @@ impl RunLog {
                     (t / 1_000_000_000).min(u64::from(u32::MAX)) as u32,
                     (t % 1_000_000_000) as u32,
                 )),
-                frame_id: "world".into(),
+                frame_id: SCENE_FRAME.into(),
                 pose: Some(Pose {
                     position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
                     orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
