@@ -172,9 +172,9 @@ enum Command {
         #[arg(long, default_value = "ply")]
         format: String,
         /// The up axis of the files: y (the scene's own) or z (Blender, Houdini, Foxglove: positions and
-        /// vectors turned 90 degrees about x).
-        #[arg(long, default_value = "y")]
-        up: String,
+        /// vectors turned 90 degrees about x); default: the run's `scene.output_up`.
+        #[arg(long)]
+        up: Option<String>,
         /// Output folder (default: the log's folder).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -335,7 +335,10 @@ fn real_main() -> anyhow::Result<ExitCode> {
         Command::Export { log, frame, frames, all, format, up, out, quiet } => {
             use volcano_io::export::{Format, Frames, Up};
             let format = Format::parse(&format).with_context(|| format!("--format {format}: use ply, vtk or vtp"))?;
-            let up = Up::parse(&up).with_context(|| format!("--up {up}: use y or z"))?;
+            let up = match up {
+                Some(up) => Up::parse(&up).with_context(|| format!("--up {up}: use y or z"))?,
+                None => volcano_io::export::logged_up(&log)?,
+            };
             let frames = match (frame, frames, all) {
                 (Some(f), _, _) => Frames::One(f),
                 (_, Some(r), _) => parse_frame_range(&r)?,

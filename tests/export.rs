@@ -485,3 +485,38 @@ fn the_log_stands_the_scene_upright_in_foxglove() {
     assert!(has(&tf_data, &[&[0x09u8][..], &half].concat()) && has(&tf_data, &[&[0x21u8][..], &half].concat()));
     assert!(has(&cloud, b"\x12\x05scene"), "the point clouds are in the scene's frame");
 }
+
+/// `scene.output_up = "z"`: the run's own surface files are z-up (each vertex and normal turned about x,
+/// (x, y, z) -> (x, -z, y), bit for bit against the same run y-up) while the simulation is the same (the same
+/// state hash); `volcano export` takes the run's axes by default, and turns its surfaces back when asked for y.
+#[test]
+fn a_z_up_scene_writes_z_up_frame_files_and_exports_them() {
+    use volcano_io::export::{Frames, Up, export, logged_up};
+    use volcano_io::frame_files::read_mesh_ply;
+    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
+        "end_time_s = 6.0",
+        "end_time_s = 0.3",
+        1,
+    );
+    let z_text = text.replacen("[scene]\n", "[scene]\noutput_up = \"z\"\n", 1);
+    assert_ne!(z_text, text);
+    let (y_dir, z_dir) = (temp_dir("up-y"), temp_dir("up-z"));
+    let y = run_text("eruption_small.toml", &text, &y_dir).expect("y-up run");
+    let z = run_text("eruption_small.toml", &z_text, &z_dir).expect("z-up run");
+    assert_eq!(y.state_hash, z.state_hash, "the files' axes do not change the simulation");
+    let last = format!("{:05}.ply", y.frames - 1);
+    let (ym, zm) = (
+        read_mesh_ply(&y_dir.join("surface_extraction").join(&last)).expect("y mesh"),
+        read_mesh_ply(&z_dir.join("surface_extraction").join(&last)).expect("z mesh"),
+    );
+    assert!(ym.positions.len() > 100 && ym.positions.len() == zm.positions.len());
+    let turned =
+        |a: &[glam::Vec3], b: &[glam::Vec3]| a.iter().zip(b).all(|(p, q)| q.to_array() == Up::Z.apply(p.to_array()));
+    assert!(turned(&ym.positions, &zm.positions) && turned(&ym.normals, &zm.normals));
+    assert_eq!((logged_up(&y.log_path).expect("y"), logged_up(&z.log_path).expect("z")), (Up::Y, Up::Z));
+    let back = z_dir.join("back");
+    export(&z.log_path, Frames::All, Format::Vtp, Up::Y, &back, &|_, _| {}).expect("export y-up");
+    let name = format!("surface_extraction_frame{:04}.vtp", y.frames - 1);
+    let points = read_vtp(&back.join(&name)).points.cast_into::<f32>().expect("points");
+    assert!(ym.positions.iter().enumerate().all(|(i, p)| points[3 * i..3 * i + 3] == p.to_array()), "turned back");
+}

@@ -33,7 +33,7 @@ pub use pipeline::{
     BuildError, FrameRecord, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry,
     StageState, StepRecord,
 };
-pub use scene::SceneConfig;
+pub use scene::{SceneConfig, UpAxis};
 pub use stage::{
     Access, Cadence, Mode, ParamDefault, ParamInfo, ParamProblem, Stage, StageError, StageInfo, StageReport,
     StepContext, Table2Column,

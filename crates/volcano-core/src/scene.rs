@@ -122,6 +122,48 @@ pub struct SceneConfig {
     /// dynamics both use it.
     #[serde(default)]
     pub smoke_buoyancy_1_k: Option<f32>,
+    /// The up axis of the files the run and `volcano export` write (the simulation itself is y-up): `y`, or
+    /// `z` for z-up tools (Blender, Houdini, Foxglove): positions and vectors turned 90 degrees about x.
+    #[serde(default)]
+    pub output_up: UpAxis,
+}
+
+/// Which axis is up in written files. The scenes are y-up (gravity along -y); Blender, Houdini's default
+/// export and Foxglove are z-up: `Z` turns every position and vector (velocity, normals) by 90 degrees about
+/// x, (x, y, z) -> (x, -z, y), a rotation (right-handed axes stay right-handed), so a scene stands upright.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum UpAxis {
+    #[default]
+    Y,
+    Z,
+}
+
+impl UpAxis {
+    /// `y` or `z`.
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "y" => Some(UpAxis::Y),
+            "z" => Some(UpAxis::Z),
+            _ => None,
+        }
+    }
+
+    /// A vector of the scene in the file's axes.
+    pub fn apply(self, [x, y, z]: [f32; 3]) -> [f32; 3] {
+        match self {
+            UpAxis::Y => [x, y, z],
+            UpAxis::Z => [x, -z, y],
+        }
+    }
+
+    /// A vector of a file in these axes back in the scene's ([`UpAxis::apply`] undone).
+    pub fn unapply(self, [x, y, z]: [f32; 3]) -> [f32; 3] {
+        match self {
+            UpAxis::Y => [x, y, z],
+            UpAxis::Z => [x, z, -y],
+        }
+    }
 }
 
 /// The hottest temperature a block or emitter may set, K (lava erupts at 1300-1500 K; 10^4 K is plasma).

@@ -72,34 +72,18 @@ impl Format {
     }
 }
 
-/// Which axis is up in the files [`export`] writes. The scenes are y-up (gravity along -y); Blender, Houdini's
-/// default export and Foxglove are z-up: `Z` rotates every position and vector (velocity, normals) by 90
-/// degrees about x, (x, y, z) -> (x, -z, y), a rotation (right-handed axes stay right-handed), so a scene stands
-/// upright there.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Up {
-    #[default]
-    Y,
-    Z,
-}
+/// Which axis is up in the files [`export`] writes (the scene's `output_up`, [`volcano_core::UpAxis`]).
+pub use volcano_core::UpAxis as Up;
 
-impl Up {
-    /// `y` or `z`.
-    pub fn parse(name: &str) -> Option<Self> {
-        match name {
-            "y" => Some(Up::Y),
-            "z" => Some(Up::Z),
-            _ => None,
-        }
-    }
-
-    /// A vector of the scene in the file's axes.
-    pub fn apply(self, [x, y, z]: [f32; 3]) -> [f32; 3] {
-        match self {
-            Up::Y => [x, y, z],
-            Up::Z => [x, -z, y],
-        }
-    }
+/// The up axis the run of a log wrote its own frame files in: its pipeline's `scene.output_up` (y when unset or
+/// unreadable). The logged particles are always in the scene's axes.
+pub fn logged_up(log: &Path) -> Result<Up, ExportError> {
+    let meta = crate::run_log::read_metadata(log)?;
+    Ok(meta
+        .get("pipeline_text")
+        .and_then(|t| toml::from_str::<toml::Table>(t).ok())
+        .and_then(|t| t.get("scene")?.get("output_up")?.as_str().and_then(Up::parse))
+        .unwrap_or_default())
 }
 
 /// A snapshot with its positions and every vector field (`name_x`, `name_y`, `name_z` in a row) in the axes of
@@ -380,13 +364,14 @@ pub fn export(
         .map(|&(f, t)| (f, t, (t.max(0.0) * 1e9).round() as u64))
         .collect();
     let surfaces = if format == Format::Vtp { surface_frames(log, &times, first, end)? } else { Vec::new() };
+    let written_up = if surfaces.is_empty() { Up::Y } else { logged_up(log)? };
     if chosen.is_empty() && surfaces.is_empty() {
         return Err(ExportError::NoSnapshots { log: log.into(), first, last: end, every });
     }
     std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
     let mut out = Exported::default();
     if !surfaces.is_empty() {
-        export_surfaces(&surfaces, up, out_dir, &mut out)?;
+        export_surfaces(&surfaces, (written_up, up), out_dir, &mut out)?;
     }
     if chosen.is_empty() {
         return Ok(out);
@@ -580,16 +565,22 @@ fn surface_frames(
     Ok(found.into_values().collect())
 }
 
-/// Writes each surface frame as `<stage>_frame<NNNN>.vtp` (in parallel) and a `<stage>.pvd` collection per stage.
-fn export_surfaces(frames: &[SurfaceFrame], up: Up, out_dir: &Path, out: &mut Exported) -> Result<(), ExportError> {
+/// Writes each surface frame as `<stage>_frame<NNNN>.vtp` (in parallel) and a `<stage>.pvd` collection per stage,
+/// turned from the axes the run wrote them in to those asked for (`(from, to)`).
+fn export_surfaces(
+    frames: &[SurfaceFrame],
+    (from, up): (Up, Up),
+    out_dir: &Path,
+    out: &mut Exported,
+) -> Result<(), ExportError> {
     let written: Vec<PathBuf> = frames
         .par_iter()
         .map(|f| {
             let encode = |message: String| ExportError::Encode { path: f.source.clone(), message };
             let mut mesh = crate::frame_files::read_mesh_ply(&f.source).map_err(|e| encode(e.to_string()))?;
-            if up != Up::Y {
+            if up != from {
                 for v in mesh.positions.iter_mut().chain(mesh.normals.iter_mut()) {
-                    *v = glam::Vec3::from_array(up.apply(v.to_array()));
+                    *v = glam::Vec3::from_array(up.apply(from.unapply(v.to_array())));
                 }
             }
             let title = format!("Volcano surface `{}`, frame {}, t = {} s", f.stage, f.frame, f.time_s);

@@ -126,13 +126,33 @@ pub fn is_frame_file(name: &str) -> bool {
     })
 }
 
-/// Writes an artifact of output frame `frame` as `<out_dir>/<stage>/<frame:05>.ply|png`; returns the path.
-pub fn write_artifact(out_dir: &Path, frame: u64, time_s: f64, a: &Artifact) -> Result<PathBuf, FrameFileError> {
+/// A mesh with its vertices and normals in the axes of `up`.
+pub fn oriented_mesh(m: &Mesh, up: volcano_core::UpAxis) -> std::borrow::Cow<'_, Mesh> {
+    if up == volcano_core::UpAxis::Y {
+        return std::borrow::Cow::Borrowed(m);
+    }
+    let mut m = m.clone();
+    for v in m.positions.iter_mut().chain(m.normals.iter_mut()) {
+        *v = glam::Vec3::from_array(up.apply(v.to_array()));
+    }
+    std::borrow::Cow::Owned(m)
+}
+
+/// Writes an artifact of output frame `frame` as `<out_dir>/<stage>/<frame:05>.ply|png`, a mesh in the axes of
+/// `up` (the scene's `output_up`); returns the path.
+pub fn write_artifact(
+    out_dir: &Path,
+    frame: u64,
+    time_s: f64,
+    a: &Artifact,
+    up: volcano_core::UpAxis,
+) -> Result<PathBuf, FrameFileError> {
     let dir = stage_path(out_dir, &a.stage, "")?;
     match &a.data {
         ArtifactData::Mesh(m) => {
             let path = dir.join(format!("{frame:05}.ply"));
-            let bytes = mesh_ply(m, &format!("Volcano surface `{}`, frame {frame}, t = {time_s} s", a.stage));
+            let comment = format!("Volcano surface `{}`, frame {frame}, t = {time_s} s, {up:?} up", a.stage);
+            let bytes = mesh_ply(&oriented_mesh(m, up), &comment);
             write_whole(&path, &bytes)?;
             Ok(path)
         }

@@ -92,7 +92,8 @@ impl Sink for FrameFilesSink {
             if matches!(a.data, ArtifactData::Image(_)) {
                 self.image_stages.insert(a.stage.clone());
             }
-            let path = write_artifact(&self.out_dir, frame.index, p.time_s(), a).map_err(SinkError::new)?;
+            let path = write_artifact(&self.out_dir, frame.index, p.time_s(), a, p.scene().output_up)
+                .map_err(SinkError::new)?;
             frame.row.files.push(path.display().to_string());
         }
         Ok(())
