@@ -485,8 +485,8 @@ fn a_two_layer_channel_follows_the_piecewise_profile_across_the_viscosity_jump()
 }
 
 /// The rms radius of `pipelines/viscous_spreading.toml` over Huppert's (1982) sqrt(3/7) r_N(t) at every
-/// logged frame, with `settings` (`--set` pairs) on top of the file.
-fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
+/// logged frame, with `settings` (`--set` pairs) on top of the file and `nu` its kinematic viscosity.
+fn spreading_ratios(name: &str, settings: &[&str], nu: f64) -> Vec<(f64, f64)> {
     let out = common::temp_dir(name);
     let o = common::run_pipeline_file("viscous_spreading.toml", settings, &out).expect(name);
     let particles = 6320.0;
@@ -499,7 +499,7 @@ fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
         .map(|f| {
             let t = f["time_s"].as_f64().expect("t");
             assert_eq!(f["counts"]["lava"].as_f64(), Some(particles), "every particle stays");
-            let r_n = eta_n * (9.81 * volume.powi(3) * t / (3.0 * NU)).powf(0.125);
+            let r_n = eta_n * (9.81 * volume.powi(3) * t / (3.0 * nu)).powf(0.125);
             (t, f["extra"]["radius_rms_m"].as_f64().expect("radius_rms_m") / ((3.0f64 / 7.0).sqrt() * r_n))
         })
         .collect()
@@ -518,8 +518,8 @@ fn spreading_ratios(name: &str, settings: &[&str]) -> Vec<(f64, f64)> {
 #[test]
 fn a_viscous_current_spreads_as_huppert_with_the_pressure_coupled() {
     let at = |r: &[(f64, f64)], t: f64| r.iter().find(|p| (p.0 - t).abs() < 1e-6).map(|p| p.1).expect("frame");
-    let coupled = spreading_ratios("spreading-coupled", &["scene.end_time_s=3.0"]);
-    let split = spreading_ratios("spreading-split", &["scene.end_time_s=3.0", "viscosity.pressure_coupling=false"]);
+    let coupled = spreading_ratios("spreading-coupled", &["scene.end_time_s=3.0"], NU);
+    let split = spreading_ratios("spreading-split", &["scene.end_time_s=3.0", "viscosity.pressure_coupling=false"], NU);
     let (c1, c3, s3) = (at(&coupled, 1.0), at(&coupled, 3.0), at(&split, 3.0));
     eprintln!(
         "viscous current, rms radius over Huppert's: coupled {c1:.4} at 1 s, {c3:.4} at 3 s; split {s3:.4} at 3 s"
@@ -527,4 +527,26 @@ fn a_viscous_current_spreads_as_huppert_with_the_pressure_coupled() {
     assert!((c3 - 0.967).abs() < 0.01, "coupled: {c3} at 3 s against the measured 0.967");
     assert!(c3 > c1 + 0.005, "coupled: the current closes in on the similarity solution ({c1} -> {c3})");
     assert!(s3 > c3 + 0.03, "split: {s3} at 3 s, the plug's excess over the coupled {c3}");
+}
+
+/// The exponent of the spread, r ~ t^(1/8) (Huppert 1982), where the thin-current theory holds. The file's
+/// current (nu = 0.1 m^2/s) is not thin: its aspect ratio h0 / r_N is 0.30 at 1 s and 0.13 at 10 s, it lags the
+/// similarity solution by about 0.2 times that aspect ratio at every resolution (0.01 / 0.007 / 0.005 m), a lag
+/// that shrinks as it thins, so its fitted exponent is 0.137-0.145 at 1-10 s (the front's correction, which the
+/// theory drops). At nu = 0.01 m^2/s (10 Pa*s) the same volume is 2.4 times thinner for its radius (0.13 at 1 s,
+/// 0.08 at 4 s): measured at 0.01 m, 2 ms steps, to 4 s: exponent 0.1242 over 1-4 s (0.128 over 4-8 s run by
+/// hand), the rms radius 1.018 of sqrt(3/7) r_N at 4 s. Bands: the exponent within 0.006 of 1/8 (the file's
+/// current, 0.137, is outside it), the radius within 0.01 of the measured (the radius goes as nu^(-1/8): the
+/// band catches a mobility 8 % off).
+#[test]
+fn a_thin_viscous_current_spreads_as_t_to_the_one_eighth() {
+    let r = spreading_ratios("spreading-thin", &["scene.end_time_s=4.0", "viscosity.viscosity_pa_s=10"], 0.01);
+    let window: Vec<(f64, f64)> =
+        r.iter().filter(|p| p.0 > 1.0 - 1e-6 && p.0 < 4.0 + 1e-6).map(|p| (p.0.ln(), p.1.ln())).collect();
+    // ln r = ln(ratio) + ln(r_N), and r_N goes as t^(1/8).
+    let exponent = 0.125 + common::fitted_slope(&window);
+    let at4 = r.iter().find(|p| (p.0 - 4.0).abs() < 1e-6).map(|p| p.1).expect("frame at 4 s");
+    eprintln!("thin viscous current: exponent {exponent:.4} over 1-4 s, rms radius over Huppert's {at4:.4} at 4 s");
+    assert!((exponent - 0.125).abs() < 0.006, "exponent {exponent} against Huppert's 1/8");
+    assert!((at4 - 1.018).abs() < 0.01, "rms radius {at4} of the similarity solution's at 4 s (measured 1.018)");
 }
