@@ -161,43 +161,60 @@ fn ply(s: &Snapshot) -> Vec<u8> {
     out
 }
 
+/// A snapshot's attributes as arrays: every field but x, y, z, with `name_x`, `name_y`, `name_z` in a row as
+/// one three-component array named `name`; (name, components, the first field).
+fn arrays(s: &PointSnapshot) -> Vec<(String, usize, &crate::run_log::PointField)> {
+    let fields = &s.fields;
+    let mut out = Vec::new();
+    let mut k = 0;
+    while k < fields.len() {
+        let f = &fields[k];
+        if ["x", "y", "z"].contains(&f.name.as_str()) {
+            k += 1;
+        } else if let Some(base) = f.name.strip_suffix("_x")
+            && fields.get(k + 2).is_some_and(|z| z.name == format!("{base}_z"))
+        {
+            out.push((base.to_string(), 3, f));
+            k += 3;
+        } else {
+            out.push((f.name.clone(), 1, f));
+            k += 1;
+        }
+    }
+    out
+}
+
+/// The positions of a snapshot's points, x y z after each other.
+fn positions(s: &PointSnapshot) -> Vec<f32> {
+    let off = |name: &str| s.field(name).map(|f| f.offset);
+    let (ox, oy, oz) = (off("x").unwrap_or(0), off("y").unwrap_or(4), off("z").unwrap_or(8));
+    (0..s.len()).flat_map(|i| [s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz)]).collect()
+}
+
 fn vtk(snap: &Snapshot) -> String {
     let s = &snap.points;
     let n = s.len();
-    let off = |name: &str| s.field(name).map(|f| f.offset);
     let mut out = format!("# vtk DataFile Version 3.0\nVolcano particles: {}\nASCII\nDATASET POLYDATA\n", snap.phase);
     out += &format!("POINTS {n} float\n");
-    let (ox, oy, oz) = (off("x").unwrap_or(0), off("y").unwrap_or(4), off("z").unwrap_or(8));
-    for i in 0..n {
-        out += &format!("{} {} {}\n", s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz));
+    for p in positions(s).chunks_exact(3) {
+        out += &format!("{} {} {}\n", p[0], p[1], p[2]);
     }
     out += &format!("VERTICES {n} {}\n", 2 * n);
     for i in 0..n {
         out += &format!("1 {i}\n");
     }
     out += &format!("POINT_DATA {n}\n");
-    let mut k = 0;
-    let fields = &s.fields;
-    while k < fields.len() {
-        let f = &fields[k];
-        if ["x", "y", "z"].contains(&f.name.as_str()) {
-            k += 1;
-            continue;
-        }
-        // name_x, name_y, name_z in a row: one VTK vector.
-        if let Some(base) = f.name.strip_suffix("_x")
-            && fields.get(k + 2).is_some_and(|z| z.name == format!("{base}_z"))
-        {
-            out += &format!("VECTORS {base} float\n");
+    for (name, comps, f) in arrays(s) {
+        if comps == 3 {
+            out += &format!("VECTORS {name} float\n");
             for i in 0..n {
                 let o = f.offset;
                 out += &format!("{} {} {}\n", s.f32_at(i, o), s.f32_at(i, o + 4), s.f32_at(i, o + 8));
             }
-            k += 3;
             continue;
         }
         let ty = if f.kind == FLOAT32 { "float" } else { "int" };
-        out += &format!("SCALARS {} {ty} 1\nLOOKUP_TABLE default\n", f.name);
+        out += &format!("SCALARS {name} {ty} 1\nLOOKUP_TABLE default\n");
         for i in 0..n {
             match f.kind {
                 FLOAT32 => out += &format!("{}\n", s.f32_at(i, f.offset)),
@@ -205,77 +222,44 @@ fn vtk(snap: &Snapshot) -> String {
                 _ => out += &format!("{}\n", s.data[i * s.stride + f.offset]),
             }
         }
-        k += 1;
     }
     out
 }
 
 fn vtp(snap: &Snapshot) -> Result<Vec<u8>, String> {
-    use vtkio::model::{
-        Attribute, Attributes, ByteOrder, DataArray, DataSet, ElementType, IOBuffer, PolyDataPiece, Version,
-        VertexNumbers, Vtk,
-    };
+    use vtkio::model::{Attribute, Attributes, DataArray, ElementType, IOBuffer, PolyDataPiece, VertexNumbers};
     let s = &snap.points;
     let n = s.len();
-    let off = |name: &str| s.field(name).map(|f| f.offset);
-    let (ox, oy, oz) = (off("x").unwrap_or(0), off("y").unwrap_or(4), off("z").unwrap_or(8));
-    let points: Vec<f32> = (0..n).flat_map(|i| [s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz)]).collect();
-    let mut arrays = Vec::new();
-    let fields = &s.fields;
-    let mut k = 0;
-    while k < fields.len() {
-        let f = &fields[k];
-        if ["x", "y", "z"].contains(&f.name.as_str()) {
-            k += 1;
-            continue;
-        }
-        // name_x, name_y, name_z in a row: one three-component array.
-        if let Some(base) = f.name.strip_suffix("_x")
-            && fields.get(k + 2).is_some_and(|z| z.name == format!("{base}_z"))
-        {
+    let arrays = arrays(s)
+        .into_iter()
+        .map(|(name, comps, f)| {
             let o = f.offset;
-            let v: Vec<f32> = (0..n).flat_map(|i| [s.f32_at(i, o), s.f32_at(i, o + 4), s.f32_at(i, o + 8)]).collect();
-            arrays.push(Attribute::DataArray(DataArray {
-                name: base.to_string(),
-                elem: ElementType::Vectors,
-                data: IOBuffer::F32(v),
-            }));
-            k += 3;
-            continue;
-        }
-        let data = match f.kind {
-            FLOAT32 => IOBuffer::F32((0..n).map(|i| s.f32_at(i, f.offset)).collect()),
-            UINT32 => IOBuffer::U32((0..n).map(|i| s.u32_at(i, f.offset)).collect()),
-            _ => IOBuffer::U8((0..n).map(|i| s.data[i * s.stride + f.offset]).collect()),
-        };
-        arrays.push(Attribute::DataArray(DataArray {
-            name: f.name.clone(),
-            elem: ElementType::Scalars { num_comp: 1, lookup_table: None },
-            data,
-        }));
-        k += 1;
-    }
+            let (elem, data) = if comps == 3 {
+                let v = (0..n).flat_map(|i| [s.f32_at(i, o), s.f32_at(i, o + 4), s.f32_at(i, o + 8)]).collect();
+                (ElementType::Vectors, IOBuffer::F32(v))
+            } else {
+                let data = match f.kind {
+                    FLOAT32 => IOBuffer::F32((0..n).map(|i| s.f32_at(i, o)).collect()),
+                    UINT32 => IOBuffer::U32((0..n).map(|i| s.u32_at(i, o)).collect()),
+                    _ => IOBuffer::U8((0..n).map(|i| s.data[i * s.stride + o]).collect()),
+                };
+                (ElementType::Scalars { num_comp: 1, lookup_table: None }, data)
+            };
+            Attribute::DataArray(DataArray { name, elem, data })
+        })
+        .collect();
     // One vertex cell per point, so that the points are drawn (points without cells are blank in ParaView).
     let verts = (n > 0)
         .then(|| VertexNumbers::XML { connectivity: (0..n as u64).collect(), offsets: (1..=n as u64).collect() });
     let piece = PolyDataPiece {
-        points: IOBuffer::F32(points),
+        points: IOBuffer::F32(positions(s)),
         verts,
         lines: None,
         polys: None,
         strips: None,
         data: Attributes { point: arrays, cell: Vec::new() },
     };
-    let vtk = Vtk {
-        version: Version::new_xml(1, 0),
-        title: format!("Volcano particles: {}", snap.phase),
-        byte_order: ByteOrder::LittleEndian,
-        data: DataSet::inline(piece),
-        file_path: None,
-    };
-    let mut out = Vec::new();
-    vtk.write_xml(&mut out).map_err(|e| e.to_string())?;
-    Ok(out)
+    crate::frame_files::polydata_xml(piece, &format!("Volcano particles: {}", snap.phase))
 }
 
 /// A ParaView collection (`.pvd`): each `(time in seconds, file name)` as one time step.
@@ -457,17 +441,30 @@ pub fn export(
         Ok(())
     };
 
+    // Queues (and, a batch at a time, writes) every frame not yet written whose time is before `until`.
+    type Entries = [Vec<(f64, String)>; 3];
+    let advance = |until: u64,
+                   next: &mut usize,
+                   phases: &mut [PhaseState; 3],
+                   entries: &mut Entries,
+                   pending: &mut Vec<(PathBuf, Snapshot)>,
+                   out: &mut Exported|
+     -> Result<(), ExportError> {
+        while *next < chosen.len() && until > chosen[*next].2 + 1 {
+            queue(*next, phases, entries, pending)?;
+            *next += 1;
+            out.frames += 1;
+            if pending.len() >= batch {
+                flush(pending, entries, out)?;
+                progress(out.frames, chosen.len());
+            }
+        }
+        Ok(())
+    };
+
     let pass = crate::run_log::visit_points(log, |topic, snap| {
         let step = || -> Result<(), ExportError> {
-            while next < chosen.len() && snap.time_ns > chosen[next].2 + 1 {
-                queue(next, &mut phases, &mut entries, &mut pending)?;
-                next += 1;
-                out.frames += 1;
-                if pending.len() >= batch {
-                    flush(&mut pending, &entries, &mut out)?;
-                    progress(out.frames, chosen.len());
-                }
-            }
+            advance(snap.time_ns, &mut next, &mut phases, &mut entries, &mut pending, &mut out)?;
             if topic == TOPIC_BOUNDARY_CHANGES {
                 let st = &mut phases[1];
                 if let (true, Some(base)) = (on_change, st.snap.as_mut()) {
@@ -499,15 +496,7 @@ pub fn export(
         return Err(e);
     }
     pass?;
-    while next < chosen.len() {
-        queue(next, &mut phases, &mut entries, &mut pending)?;
-        next += 1;
-        out.frames += 1;
-        if pending.len() >= batch {
-            flush(&mut pending, &entries, &mut out)?;
-            progress(out.frames, chosen.len());
-        }
-    }
+    advance(u64::MAX, &mut next, &mut phases, &mut entries, &mut pending, &mut out)?;
     flush(&mut pending, &entries, &mut out)?;
     progress(out.frames, chosen.len());
     if out.files.is_empty() && out.collections.is_empty() {

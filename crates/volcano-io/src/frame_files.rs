@@ -288,10 +288,7 @@ pub fn read_mesh_ply(path: &Path) -> Result<Mesh, FrameFileError> {
 /// cell `solid` (1 on the solid lava surface) and `temperature` (its vertices' mean, the paper's mesh
 /// temperature), as in [`mesh_ply`].
 pub fn mesh_vtp(mesh: &Mesh, title: &str) -> Result<Vec<u8>, String> {
-    use vtkio::model::{
-        Attribute, Attributes, ByteOrder, DataArray, DataSet, ElementType, IOBuffer, PolyDataPiece, Version,
-        VertexNumbers, Vtk,
-    };
+    use vtkio::model::{Attribute, Attributes, DataArray, ElementType, IOBuffer, PolyDataPiece, VertexNumbers};
     let n = mesh.positions.len();
     let nt = mesh.triangles.len();
     let scalars = |name: &str, data: IOBuffer| {
@@ -343,6 +340,12 @@ pub fn mesh_vtp(mesh: &Mesh, title: &str) -> Result<Vec<u8>, String> {
         strips: None,
         data: Attributes { point, cell },
     };
+    polydata_xml(piece, title)
+}
+
+/// The VTK XML (`.vtp`, binary arrays, little endian) bytes of one PolyData piece, through `vtkio`.
+pub fn polydata_xml(piece: vtkio::model::PolyDataPiece, title: &str) -> Result<Vec<u8>, String> {
+    use vtkio::model::{ByteOrder, DataSet, Version, Vtk};
     let vtk = Vtk {
         version: Version::new_xml(1, 0),
         title: title.into(),
