@@ -346,17 +346,8 @@ fn real_main() -> anyhow::Result<ExitCode> {
             };
             warn_if_cut_short(&log);
             let dir = out.unwrap_or_else(|| log.parent().map_or_else(|| PathBuf::from("."), Path::to_path_buf));
-            let bar = (!quiet && !matches!(frames, Frames::One(_))).then(|| {
-                let b = indicatif::ProgressBar::new(0);
-                b.set_style(
-                    indicatif::ProgressStyle::with_template(
-                        "{elapsed_precise} [{bar:30}] {pos}/{len} frames ETA {eta}",
-                    )
-                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                    .progress_chars("=> "),
-                );
-                b
-            });
+            let bar = (!quiet && !matches!(frames, Frames::One(_)))
+                .then(|| progress_bar(0, "{elapsed_precise} [{bar:30}] {pos}/{len} frames ETA {eta}"));
             let progress = |done: usize, total: usize| {
                 if let Some(b) = &bar {
                     b.set_length(total as u64);
@@ -423,6 +414,16 @@ fn real_main() -> anyhow::Result<ExitCode> {
     }
 }
 
+/// A progress bar of `len` steps drawn by `template` (the default bar if the template does not parse).
+fn progress_bar(len: u64, template: &str) -> indicatif::ProgressBar {
+    let style = indicatif::ProgressStyle::with_template(template)
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    let b = indicatif::ProgressBar::new(len);
+    b.set_style(style);
+    b
+}
+
 /// `A..B` (both included) or `A..` (to the last frame) as frames to export.
 fn parse_frame_range(text: &str) -> anyhow::Result<volcano_io::export::Frames> {
     let bad = || anyhow::anyhow!("--frames {text}: expected A..B or A.. (output frames, from 0)");
@@ -455,13 +456,8 @@ impl Sink for Progress {
         if !self.enabled {
             return Ok(());
         }
-        let b = indicatif::ProgressBar::new((p.scene().end_time_s * 1000.0).ceil() as u64);
-        let style =
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {percent:>3}% ETA {eta} {msg}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> ");
-        b.set_style(style);
-        self.bar = Some(b);
+        let len = (p.scene().end_time_s * 1000.0).ceil() as u64;
+        self.bar = Some(progress_bar(len, "{elapsed_precise} [{bar:30}] {percent:>3}% ETA {eta} {msg}"));
         self.start = std::time::Instant::now();
         Ok(())
     }

@@ -30,13 +30,8 @@ fn read_ply(path: &std::path::Path) -> (Vec<(String, String)>, usize, Vec<u8>) {
 /// names the log and the frames it has.
 #[test]
 fn ply_and_vtk_carry_the_logged_particles() {
-    let text = std::fs::read_to_string(repo().join("pipelines/smoke_plume.toml")).expect("read").replacen(
-        "end_time_s = 3.0",
-        "end_time_s = 0.1",
-        1,
-    );
     let out = temp_dir("export");
-    let o = run_text("smoke_plume.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("smoke_plume.toml", &["scene.end_time_s=0.1"], &out).expect("run");
     let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     let last = frames.len() - 1;
     let files = export_frame(&o.log_path, last, Format::Ply, &out.join("ply")).expect("export");
@@ -82,13 +77,8 @@ fn ply_and_vtk_carry_the_logged_particles() {
 /// still exports it whole from that snapshot. A phase that moves is logged at every frame.
 #[test]
 fn a_static_phase_is_logged_once_and_every_frame_exports_it() {
-    let text = std::fs::read_to_string(repo().join("pipelines/smoke_plume.toml")).expect("read").replacen(
-        "end_time_s = 3.0",
-        "end_time_s = 0.1",
-        1,
-    );
     let out = temp_dir("export-static");
-    let o = run_text("smoke_plume.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("smoke_plume.toml", &["scene.end_time_s=0.1"], &out).expect("run");
     let meta = volcano_io::run_log::read_metadata(&o.log_path).expect("metadata");
     assert_eq!(meta["particles"], "on_change");
     let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats").len();
@@ -184,13 +174,8 @@ fn snapshots_have_their_own_cadence_and_stride() {
 /// frame's boundary PLY has each particle's temperature of the end state, found by id, bit for bit.
 #[test]
 fn an_evolving_mountain_is_logged_as_its_changes_and_exports_whole() {
-    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
-        "end_time_s = 6.0",
-        "end_time_s = 0.5",
-        1,
-    );
     let out = temp_dir("export-evolving");
-    let o = run_text("eruption_small.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("eruption_small.toml", &["scene.end_time_s=0.5"], &out).expect("run");
     let full = volcano_io::run_log::read_points(&o.log_path, "/volcano/particles/boundary").expect("full");
     let changes =
         volcano_io::run_log::read_points(&o.log_path, volcano_io::run_log::TOPIC_BOUNDARY_CHANGES).expect("changes");
@@ -268,21 +253,17 @@ fn vtp_array(piece: &vtkio::model::PolyDataPiece, name: &str) -> (u32, Vec<f64>)
 
 /// `volcano export --all --format vtp` on the small eruption's first 0.5 s (lava, an evolving mountain, smoke):
 /// one pass writes every frame of every phase, and a `.pvd` collection per phase lists each frame (from the
-/// phase's first) with the time of the statistics in seconds. The last lava file holds the store's particles in order, bit for bit,
-/// with vertex cells and every attribute as a named array (velocity with three components); the mountain is
-/// written only at the frames where it changed and its last file is the end state by id; the run's surface
-/// meshes come as VTP with every attribute (normals, colour, temperature, solid share per point; solid and
-/// temperature per triangle) and a collection of their own; a range writes just its frames. All frames in one pass give the same PLY bytes as one frame at a time.
+/// phase's first) with the time of the statistics in seconds. The last lava file holds the store's particles in
+/// order, bit for bit, with vertex cells and every attribute as a named array (velocity with three components);
+/// the mountain is written only at the frames where it changed and its last file is the end state by id; the
+/// run's surface meshes come as VTP with every attribute (normals, colour, temperature, solid share per point;
+/// solid and temperature per triangle) and a collection of their own, and one that is gone is an error naming
+/// it; a range writes just its frames. All frames in one pass give the same PLY bytes as one frame at a time.
 #[test]
 fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
     use volcano_io::export::{Frames, Up, export};
-    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
-        "end_time_s = 6.0",
-        "end_time_s = 0.5",
-        1,
-    );
     let out = temp_dir("export-vtp");
-    let o = run_text("eruption_small.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("eruption_small.toml", &["scene.end_time_s=0.5"], &out).expect("run");
     let stats = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats");
     let times: Vec<f64> = stats.iter().map(|f| f["time_s"].as_f64().expect("time")).collect();
     let calls = std::sync::Mutex::new(Vec::new());
@@ -402,6 +383,12 @@ fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
         Err(e @ ExportError::NoFrame { .. }) => assert!(e.to_string().contains(&format!("last frame is {last}"))),
         other => panic!("a range past the end is an error: {other:?}"),
     }
+    // A surface file the log names but that is gone is an error naming it.
+    std::fs::remove_file(&ply).expect("remove a frame's mesh");
+    match export(&o.log_path, Frames::All, Format::Vtp, Up::Y, &out.join("gone"), &|_, _| {}) {
+        Err(e @ ExportError::Io { .. }) => assert!(e.to_string().contains(&format!("{last:05}.ply")), "{e}"),
+        other => panic!("a missing surface file is an error: {other:?}"),
+    }
     let all = export(&o.log_path, Frames::All, Format::Ply, Up::Y, &out.join("all"), &|_, _| {}).expect("all as PLY");
     for frame in 0..=last {
         for f in export_frame(&o.log_path, frame, Format::Ply, &out.join("one")).expect("one frame") {
@@ -417,9 +404,8 @@ fn every_frame_in_one_pass_as_vtp_with_a_time_series_for_paraview() {
 /// message naming the flag.
 #[test]
 fn the_export_command_takes_one_frame_a_range_or_all() {
-    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
     let out = temp_dir("export-cli");
-    let o = run_text("ballistic.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("ballistic.toml", &[] as &[&str], &out).expect("run");
     let frames = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS).expect("stats").len();
     let volcano = |args: &[&str]| {
         std::process::Command::new(env!("CARGO_BIN_EXE_volcano"))
@@ -459,9 +445,8 @@ fn the_export_command_takes_one_frame_a_range_or_all() {
 /// scene's +y is the world's +z.)
 #[test]
 fn the_log_stands_the_scene_upright_in_foxglove() {
-    let text = std::fs::read_to_string(repo().join("pipelines/ballistic.toml")).expect("read");
     let out = temp_dir("export-tf");
-    let o = run_text("ballistic.toml", &text, &out).expect("run");
+    let o = run_pipeline_file("ballistic.toml", &[] as &[&str], &out).expect("run");
     let log = volcano_io::inspect(&o.log_path).expect("inspect");
     let tf = log.channels.iter().find(|c| c.topic == "/tf").expect("a /tf channel");
     assert_eq!((tf.schema.as_str(), tf.encoding.as_str(), tf.messages), ("foxglove.FrameTransform", "protobuf", 1));
@@ -493,16 +478,10 @@ fn the_log_stands_the_scene_upright_in_foxglove() {
 fn a_z_up_scene_writes_z_up_frame_files_and_exports_them() {
     use volcano_io::export::{Frames, Up, export, logged_up};
     use volcano_io::frame_files::read_mesh_ply;
-    let text = std::fs::read_to_string(repo().join("pipelines/eruption_small.toml")).expect("read").replacen(
-        "end_time_s = 6.0",
-        "end_time_s = 0.3",
-        1,
-    );
-    let z_text = text.replacen("[scene]\n", "[scene]\noutput_up = \"z\"\n", 1);
-    assert_ne!(z_text, text);
     let (y_dir, z_dir) = (temp_dir("up-y"), temp_dir("up-z"));
-    let y = run_text("eruption_small.toml", &text, &y_dir).expect("y-up run");
-    let z = run_text("eruption_small.toml", &z_text, &z_dir).expect("z-up run");
+    let short = "scene.end_time_s=0.3";
+    let y = run_pipeline_file("eruption_small.toml", &[short], &y_dir).expect("y-up run");
+    let z = run_pipeline_file("eruption_small.toml", &[short, "scene.output_up=z"], &z_dir).expect("z-up run");
     assert_eq!(y.state_hash, z.state_hash, "the files' axes do not change the simulation");
     let last = format!("{:05}.ply", y.frames - 1);
     let (ym, zm) = (

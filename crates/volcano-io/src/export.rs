@@ -19,7 +19,7 @@ use rayon::prelude::*;
 use thiserror::Error;
 
 use crate::run_log::{
-    FLOAT32, LogError, PointSnapshot, TOPIC_BOUNDARY_CHANGES, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32, read_json,
+    FLOAT32, LogError, PointSnapshot, TOPIC_BOUNDARY_CHANGES, TOPIC_PARTICLES, TOPIC_STATS, UINT8, UINT32,
 };
 
 #[derive(Debug, Error)]
@@ -38,6 +38,19 @@ pub enum ExportError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("encoding {path}: {message}")]
     Encode { path: PathBuf, message: String },
+}
+
+impl From<crate::frame_files::FrameFileError> for ExportError {
+    fn from(e: crate::frame_files::FrameFileError) -> Self {
+        use crate::frame_files::FrameFileError;
+        match e {
+            FrameFileError::Io { path, source } => ExportError::Io { path, source },
+            FrameFileError::Encode { path, message } => ExportError::Encode { path, message },
+            FrameFileError::Outside { ref out_dir, .. } => {
+                ExportError::Encode { path: out_dir.clone(), message: e.to_string() }
+            }
+        }
+    }
 }
 
 fn snapshot_cadence(every: u64) -> String {
@@ -78,36 +91,35 @@ pub use volcano_core::UpAxis as Up;
 /// The up axis the run of a log wrote its own frame files in: its pipeline's `scene.output_up` (y when unset or
 /// unreadable). The logged particles are always in the scene's axes.
 pub fn logged_up(log: &Path) -> Result<Up, ExportError> {
-    let meta = crate::run_log::read_metadata(log)?;
-    Ok(meta
-        .get("pipeline_text")
+    Ok(up_of(&crate::run_log::read_metadata(log)?))
+}
+
+/// [`logged_up`] from a log's metadata.
+fn up_of(meta: &std::collections::BTreeMap<String, String>) -> Up {
+    meta.get("pipeline_text")
         .and_then(|t| toml::from_str::<toml::Table>(t).ok())
         .and_then(|t| t.get("scene")?.get("output_up")?.as_str().and_then(Up::parse))
-        .unwrap_or_default())
+        .unwrap_or_default()
 }
 
 /// A snapshot with its positions and every vector field (`name_x`, `name_y`, `name_z` in a row) in the axes of
 /// `up`.
 fn oriented(s: &PointSnapshot, up: Up) -> PointSnapshot {
-    let mut triplets = Vec::new();
-    for (k, f) in s.fields.iter().enumerate() {
-        let base = if f.name == "x" { Some("") } else { f.name.strip_suffix("_x") };
-        let Some(base) = base else { continue };
-        let name = |c: &str| if base.is_empty() { c.to_string() } else { format!("{base}_{c}") };
-        if let (Some(fy), Some(fz)) = (s.fields.get(k + 1), s.fields.get(k + 2))
-            && fy.name == name("y")
-            && fz.name == name("z")
-            && [f.kind, fy.kind, fz.kind] == [FLOAT32; 3]
-        {
-            triplets.push((f.offset, fy.offset, fz.offset));
-        }
+    let position = ["x", "y", "z"].map(|c| s.field(c).map(|f| (f.offset, f.kind)));
+    let mut triplets: Vec<usize> = arrays(s).into_iter().filter(|a| a.1 == 3).map(|a| a.2.offset).collect();
+    if let [Some((ox, FLOAT32)), Some((oy, FLOAT32)), Some((oz, FLOAT32))] = position
+        && oy == ox + 4
+        && oz == ox + 8
+    {
+        triplets.push(ox);
     }
     let mut out = s.clone();
     for i in 0..s.len() {
-        for &(ox, oy, oz) in &triplets {
-            let [x, y, z] = up.apply([s.f32_at(i, ox), s.f32_at(i, oy), s.f32_at(i, oz)]);
-            for (o, v) in [(ox, x), (oy, y), (oz, z)] {
-                out.data[i * s.stride + o..i * s.stride + o + 4].copy_from_slice(&v.to_le_bytes());
+        for &o in &triplets {
+            let [x, y, z] = up.apply([s.f32_at(i, o), s.f32_at(i, o + 4), s.f32_at(i, o + 8)]);
+            for (k, v) in [x, y, z].into_iter().enumerate() {
+                let at = i * s.stride + o + 4 * k;
+                out.data[at..at + 4].copy_from_slice(&v.to_le_bytes());
             }
         }
     }
@@ -161,8 +173,8 @@ fn ply(s: &Snapshot) -> Vec<u8> {
     out
 }
 
-/// A snapshot's attributes as arrays: every field but x, y, z, with `name_x`, `name_y`, `name_z` in a row as
-/// one three-component array named `name`; (name, components, the first field).
+/// A snapshot's attributes as arrays: every field but x, y, z, with `name_x`, `name_y`, `name_z` (f32, packed in
+/// a row) as one three-component array named `name`; (name, components, the first field).
 fn arrays(s: &PointSnapshot) -> Vec<(String, usize, &crate::run_log::PointField)> {
     let fields = &s.fields;
     let mut out = Vec::new();
@@ -172,7 +184,11 @@ fn arrays(s: &PointSnapshot) -> Vec<(String, usize, &crate::run_log::PointField)
         if ["x", "y", "z"].contains(&f.name.as_str()) {
             k += 1;
         } else if let Some(base) = f.name.strip_suffix("_x")
-            && fields.get(k + 2).is_some_and(|z| z.name == format!("{base}_z"))
+            && let (Some(fy), Some(fz)) = (fields.get(k + 1), fields.get(k + 2))
+            && fy.name == format!("{base}_y")
+            && fz.name == format!("{base}_z")
+            && [f.kind, fy.kind, fz.kind] == [FLOAT32; 3]
+            && (fy.offset, fz.offset) == (f.offset + 4, f.offset + 8)
         {
             out.push((base.to_string(), 3, f));
             k += 3;
@@ -275,18 +291,17 @@ fn pvd(entries: &[(f64, String)]) -> String {
     out + "  </Collection>\n</VTKFile>\n"
 }
 
-/// The output frames of a log's statistics, in order, with their times in seconds: by frame number (a resumed
+/// The output frames of a log's statistics (its `/volcano/stats` messages), in order, with their times in seconds: by frame number (a resumed
 /// run's log starts at the checkpoint's frame, under its number, and a frame logged twice counts with its
 /// last record), by position in logs without numbers.
-fn frame_times(log: &Path) -> Result<Vec<(usize, f64)>, ExportError> {
-    let stats = read_json(log, TOPIC_STATS)?;
+fn frame_times(stats: &[serde_json::Value]) -> Vec<(usize, f64)> {
     let numbered = stats.iter().all(|f| f["frame"].as_u64().is_some());
     let mut times = std::collections::BTreeMap::new();
     for (k, f) in stats.iter().enumerate() {
         let frame = if numbered { f["frame"].as_u64().map_or(k, |n| n as usize) } else { k };
         times.insert(frame, f["time_s"].as_f64().unwrap_or(0.0));
     }
-    Ok(times.into_iter().collect())
+    times.into_iter().collect()
 }
 
 /// A phase as the pass over the log has it: its latest snapshot, a count of its changes, and the file that
@@ -316,7 +331,8 @@ pub fn export(
     out_dir: &Path,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<Exported, ExportError> {
-    let times = frame_times(log)?;
+    let [stats, frame_records] = crate::run_log::read_json_topics(log, [TOPIC_STATS, crate::run_log::TOPIC_FRAMES])?;
+    let times = frame_times(&stats);
     let last = times.last().map_or(0, |&(f, _)| f);
     let meta = crate::run_log::read_metadata(log)?;
     // Logs that write a phase when it changed (`particles = on_change`): its state at frame N is its latest
@@ -345,17 +361,17 @@ pub fn export(
     let chosen: Vec<(usize, f64, u64)> = times
         .iter()
         .filter(|&&(f, _)| f >= first && f <= end && snapshots.at(f as u64))
-        .map(|&(f, t)| (f, t, (t.max(0.0) * 1e9).round() as u64))
+        .map(|&(f, t)| (f, t, crate::run_log::ns(t)))
         .collect();
-    let surfaces = if format == Format::Vtp { surface_frames(log, &times, first, end)? } else { Vec::new() };
-    let written_up = if surfaces.is_empty() { Up::Y } else { logged_up(log)? };
+    let surfaces =
+        if format == Format::Vtp { surface_frames(log, &frame_records, &times, first, end) } else { Vec::new() };
     if chosen.is_empty() && surfaces.is_empty() {
         return Err(ExportError::NoSnapshots { log: log.into(), first, last: end, every });
     }
     std::fs::create_dir_all(out_dir).map_err(|source| ExportError::Io { path: out_dir.into(), source })?;
     let mut out = Exported::default();
     if !surfaces.is_empty() {
-        export_surfaces(&surfaces, (written_up, up), out_dir, &mut out)?;
+        export_surfaces(&surfaces, (up_of(&meta), up), out_dir, &mut out)?;
     }
     if chosen.is_empty() {
         return Ok(out);
@@ -422,17 +438,13 @@ pub fn export(
                 Format::Vtk => vtk(snap).into_bytes(),
                 Format::Vtp => vtp(snap).map_err(|message| ExportError::Encode { path: path.clone(), message })?,
             };
-            crate::frame_files::write_whole(path, &bytes).map_err(|e| match e {
-                crate::frame_files::FrameFileError::Io { path, source } => ExportError::Io { path, source },
-                other => ExportError::Encode { path: path.clone(), message: other.to_string() },
-            })
+            crate::frame_files::write_whole(path, &bytes).map_err(ExportError::from)
         })?;
         out.files.extend(pending.drain(..).map(|(path, _)| path));
         if format == Format::Vtp {
             for (p, e) in entries.iter().enumerate().filter(|(_, e)| !e.is_empty()) {
                 let path = out_dir.join(format!("{}.pvd", PHASES[p]));
-                crate::frame_files::write_whole(&path, pvd(e).as_bytes())
-                    .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+                crate::frame_files::write_whole(&path, pvd(e).as_bytes())?;
                 if !out.collections.contains(&path) {
                     out.collections.push(path);
                 }
@@ -514,19 +526,20 @@ struct SurfaceFrame {
     source: PathBuf,
 }
 
-/// The surface meshes of frames `first..=last` that the log's frame records list, found beside the log as
-/// `<stage>/<NNNNN>.ply` (only a stage name that is an identifier and a frame file's name are taken from the
-/// log, whatever path it recorded: a log names no file outside its run's folder).
+/// The surface meshes of frames `first..=last` that the log's frame records (`/volcano/frames`) list, found
+/// beside the log as `<stage>/<NNNNN>.ply` (only a stage name that is an identifier and a frame file's name are
+/// taken from the log, whatever path it recorded: a log names no file outside its run's folder).
 fn surface_frames(
     log: &Path,
+    records: &[serde_json::Value],
     times: &[(usize, f64)],
     first: usize,
     last: usize,
-) -> Result<Vec<SurfaceFrame>, ExportError> {
+) -> Vec<SurfaceFrame> {
     let dir = log.parent().unwrap_or(Path::new("."));
     let time_of: std::collections::HashMap<usize, f64> = times.iter().copied().collect();
     let mut found = std::collections::BTreeMap::new();
-    for rec in read_json(log, crate::run_log::TOPIC_FRAMES)? {
+    for rec in records {
         let Some(frame) = rec["frame"].as_u64().map(|f| f as usize) else { continue };
         if frame < first || frame > last {
             continue;
@@ -551,7 +564,7 @@ fn surface_frames(
             );
         }
     }
-    Ok(found.into_values().collect())
+    found.into_values().collect()
 }
 
 /// Writes each surface frame as `<stage>_frame<NNNN>.vtp` (in parallel) and a `<stage>.pvd` collection per stage,
@@ -565,18 +578,13 @@ fn export_surfaces(
     let written: Vec<PathBuf> = frames
         .par_iter()
         .map(|f| {
-            let encode = |message: String| ExportError::Encode { path: f.source.clone(), message };
-            let mut mesh = crate::frame_files::read_mesh_ply(&f.source).map_err(|e| encode(e.to_string()))?;
-            if up != from {
-                for v in mesh.positions.iter_mut().chain(mesh.normals.iter_mut()) {
-                    *v = glam::Vec3::from_array(up.apply(from.unapply(v.to_array())));
-                }
-            }
+            let mut mesh = crate::frame_files::read_mesh_ply(&f.source)?;
+            crate::frame_files::turn_mesh(&mut mesh, from, up);
             let title = format!("Volcano surface `{}`, frame {}, t = {} s", f.stage, f.frame, f.time_s);
-            let bytes = crate::frame_files::mesh_vtp(&mesh, &title).map_err(encode)?;
+            let bytes = crate::frame_files::mesh_vtp(&mesh, &title)
+                .map_err(|message| ExportError::Encode { path: f.source.clone(), message })?;
             let path = out_dir.join(format!("{}_frame{:04}.vtp", f.stage, f.frame));
-            crate::frame_files::write_whole(&path, &bytes)
-                .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+            crate::frame_files::write_whole(&path, &bytes)?;
             Ok(path)
         })
         .collect::<Result<_, ExportError>>()?;
@@ -589,8 +597,7 @@ fn export_surfaces(
             .map(|f| (f.time_s, format!("{}_frame{:04}.vtp", f.stage, f.frame)))
             .collect();
         let path = out_dir.join(format!("{stage}.pvd"));
-        crate::frame_files::write_whole(&path, pvd(&entries).as_bytes())
-            .map_err(|e| ExportError::Encode { path: path.clone(), message: e.to_string() })?;
+        crate::frame_files::write_whole(&path, pvd(&entries).as_bytes())?;
         out.collections.push(path);
     }
     out.files.extend(written);

@@ -126,15 +126,23 @@ pub fn is_frame_file(name: &str) -> bool {
     })
 }
 
-/// A mesh with its vertices and normals in the axes of `up`.
+/// Turns a mesh's vertices and normals from the axes of `from` to those of `to` (no work where they agree).
+pub fn turn_mesh(m: &mut Mesh, from: volcano_core::UpAxis, to: volcano_core::UpAxis) {
+    if from == to {
+        return;
+    }
+    for v in m.positions.iter_mut().chain(m.normals.iter_mut()) {
+        *v = glam::Vec3::from_array(to.apply(from.unapply(v.to_array())));
+    }
+}
+
+/// A mesh of the scene's axes in the axes of `up`.
 pub fn oriented_mesh(m: &Mesh, up: volcano_core::UpAxis) -> std::borrow::Cow<'_, Mesh> {
     if up == volcano_core::UpAxis::Y {
         return std::borrow::Cow::Borrowed(m);
     }
     let mut m = m.clone();
-    for v in m.positions.iter_mut().chain(m.normals.iter_mut()) {
-        *v = glam::Vec3::from_array(up.apply(v.to_array()));
-    }
+    turn_mesh(&mut m, volcano_core::UpAxis::Y, up);
     std::borrow::Cow::Owned(m)
 }
 
@@ -178,13 +186,7 @@ pub fn read_mesh_ply(path: &Path) -> Result<Mesh, FrameFileError> {
     if !header.starts_with("ply\nformat binary_little_endian 1.0\n") {
         return Err(bad("not a binary little-endian PLY file".into()));
     }
-    let size = |ty: &str| match ty {
-        "char" | "uchar" | "int8" | "uint8" => Some(1),
-        "short" | "ushort" | "int16" | "uint16" => Some(2),
-        "int" | "uint" | "float" | "int32" | "uint32" | "float32" => Some(4),
-        "double" | "float64" => Some(8),
-        _ => None,
-    };
+    let size = |ty: &str| crate::particle_file::ply_type(ty).map(|t| t.0);
     // (element, count, properties as (name, type, list count type if a list)).
     type Property = (String, String, Option<String>);
     let mut elements: Vec<(String, usize, Vec<Property>)> = Vec::new();

@@ -28,7 +28,7 @@ pub struct Points {
 type ReadScalar = fn(&[u8]) -> f32;
 
 /// PLY scalar types: (size in bytes, reader of little-endian bytes).
-fn ply_type(name: &str) -> Option<(usize, ReadScalar)> {
+pub(crate) fn ply_type(name: &str) -> Option<(usize, ReadScalar)> {
     Some(match name {
         "char" | "int8" => (1, |b| f32::from(b[0] as i8)),
         "uchar" | "uint8" => (1, |b| f32::from(b[0])),

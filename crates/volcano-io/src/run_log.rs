@@ -142,7 +142,8 @@ fn packed_hash(stride: usize, data: &[u8]) -> u64 {
     h ^ data.len() as u64
 }
 
-fn ns(time_s: f64) -> u64 {
+/// A time in seconds as the log's nanoseconds.
+pub(crate) fn ns(time_s: f64) -> u64 {
     (time_s.max(0.0) * 1e9).round() as u64
 }
 
@@ -468,6 +469,24 @@ pub fn read_json(path: &Path, topic: &str) -> Result<Vec<serde_json::Value>, Log
     read_topic(path, topic, |m| serde_json::from_slice(&m.data).map_err(|e| e.to_string()))
 }
 
+/// Every JSON message of each of `topics` in a log, in order, from one pass over it.
+pub fn read_json_topics<const N: usize>(
+    path: &Path,
+    topics: [&str; N],
+) -> Result<[Vec<serde_json::Value>; N], LogError> {
+    let mut out: [Vec<serde_json::Value>; N] = std::array::from_fn(|_| Vec::new());
+    visit_topics(
+        path,
+        |t| topics.contains(&t),
+        |m| {
+            let k = topics.iter().position(|t| *t == m.channel.topic).unwrap_or(0);
+            out[k].push(serde_json::from_slice(&m.data).map_err(|e| e.to_string())?);
+            Ok(())
+        },
+    )?;
+    Ok(out)
+}
+
 /// Every message of `topic` in a log, in order, as `decode` makes it; a message it refuses is an error naming
 /// the topic and the message's sequence number.
 fn read_topic<T>(
@@ -638,22 +657,6 @@ fn decode_points(m: &mcap::Message<'_>) -> Result<PointSnapshot, String> {
         "json" => PointSnapshot::from_json(&m.data),
         other => Err(format!("message encoding {other:?}")),
     }
-}
-
-/// The mountain's state at `t_ns` (1 ns of slack) from `base`, its latest full snapshot at or before it, and
-/// its logged changes ([`TOPIC_BOUNDARY_CHANGES`], in log order): every change after `base` up to `t_ns`
-/// replaces the rows of its particles, found by id.
-pub fn with_changes(mut base: PointSnapshot, changes: &[PointSnapshot], t_ns: u64) -> Result<PointSnapshot, String> {
-    let later: Vec<&PointSnapshot> =
-        changes.iter().filter(|c| c.time_ns > base.time_ns && c.time_ns <= t_ns + 1).collect();
-    if later.is_empty() {
-        return Ok(base);
-    }
-    let rows = rows_by_id(&base)?;
-    for c in later {
-        apply_change(&mut base, &rows, c)?;
-    }
-    Ok(base)
 }
 
 /// A snapshot's rows by particle id (the 4 bytes after x, y, z), for [`apply_change`].
