@@ -106,6 +106,10 @@ enum Command {
     /// Continue a run from a checkpoint written with --checkpoint-every (bit for bit with the same threads).
     Resume {
         checkpoint: PathBuf,
+        /// Override a key of the checkpoint's pipeline (as `run --set`; the state is restored as saved, and the
+        /// run then differs from the uninterrupted one)
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
         #[command(flatten)]
         args: RunArgs,
     },
@@ -243,11 +247,12 @@ fn main() -> ExitCode {
 
 /// The pipeline with `--set KEY=VALUE` overrides applied.
 fn settings_applied(input: &PipelineInput, sets: &[String]) -> anyhow::Result<PipelineInput> {
-    let settings = sets
-        .iter()
-        .map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg))
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    Ok(volcano_run::with_settings(input, &settings)?)
+    Ok(volcano_run::with_settings(input, &parsed_settings(sets)?)?)
+}
+
+/// `--set KEY=VALUE` arguments as keys and TOML values.
+fn parsed_settings(sets: &[String]) -> anyhow::Result<Vec<(String, toml::Value)>> {
+    sets.iter().map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg)).collect()
 }
 
 fn real_main() -> anyhow::Result<ExitCode> {
@@ -261,11 +266,14 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let mut progress = Progress::new(!args.quiet);
             report(volcano_run::run_with(&input, &opts, &signals.interrupt, &mut [&mut progress]), &signals)
         }
-        Command::Resume { checkpoint, args } => {
+        Command::Resume { checkpoint, sets, args } => {
             let opts = args.options(volcano_run::default_resume_dir(&checkpoint))?;
+            let settings = parsed_settings(&sets)?;
             let signals = Signals::watch()?;
             let mut progress = Progress::new(!args.quiet);
-            report(volcano_run::resume_with(&checkpoint, &opts, &signals.interrupt, &mut [&mut progress]), &signals)
+            let outcome =
+                volcano_run::resume_with(&checkpoint, &settings, &opts, &signals.interrupt, &mut [&mut progress]);
+            report(outcome, &signals)
         }
         Command::Sweep { file, sets, out, threads, force } => {
             let sets = sets

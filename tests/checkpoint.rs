@@ -66,6 +66,31 @@ fn a_resumed_dfsph_dam_break_equals_the_uninterrupted_run() {
     every_resume_matches(&reference, "dfsph");
 }
 
+/// `volcano resume --set`: the checkpoint's pipeline with a key changed runs on from the saved state. The same
+/// value again ends bit for bit where the uninterrupted run does; a ten times stiffer viscosity ends elsewhere,
+/// and the resumed run's own checkpoints keep the changed pipeline. A key no stage takes is refused, naming it.
+#[test]
+fn a_resume_with_a_setting_runs_the_changed_pipeline_from_the_saved_state() {
+    let dir = temp_dir("ckpt-set");
+    let reference = run("dam_dfsph.toml", &dam_break("dfsph"), &dir, Some(0.1));
+    let ckpt = &reference.checkpoints[0];
+    let resume = |key: &str, value: f64, out: &str| {
+        let setting = vec![(key.to_string(), toml::Value::Float(value))];
+        let opts = options(&temp_dir(out), Some(0.1));
+        volcano_run::resume_with(ckpt, &setting, &opts, &volcano_core::run::Interrupt::new(), &mut [])
+    };
+    let same = resume("dfsph.kinematic_viscosity_m2_s", 0.001, "ckpt-set-same").expect("resume");
+    assert_eq!(same.state_hash, reference.state_hash, "the same value again");
+    let stiffer = resume("dfsph.kinematic_viscosity_m2_s", 0.01, "ckpt-set-stiffer").expect("resume");
+    assert!((stiffer.time_s - reference.time_s).abs() < 1e-12);
+    assert_ne!(stiffer.state_hash, reference.state_hash, "a ten times stiffer viscosity");
+    let last = stiffer.checkpoints.last().expect("the resumed run checkpoints");
+    let text = volcano_io::read_checkpoint(last).expect("read").meta.pipeline_text;
+    assert!(text.contains("kinematic_viscosity_m2_s = 0.01"), "{text}");
+    let e = resume("dfsph.no_such_key", 1.0, "ckpt-set-bad").expect_err("refused");
+    assert!(e.to_string().contains("no_such_key"), "{e}");
+}
+
 /// The fountain's emitter counts layers per pulse (stage hidden state) and the lifetime stage deletes
 /// particles: emission, deletion and the id counter must come back.
 #[test]

@@ -351,3 +351,23 @@ fn a_bad_value_inside_an_inline_table_points_at_its_own_line() {
     let e = error(&text);
     assert_eq!(e.line, line_of(&text, "peak_m = \"tall\""), "{e}");
 }
+
+/// faer's conjugate gradient is a build option (`--features faer`); a build without it refuses the choice at load,
+/// naming the stage, the key and what to do, and takes the own solver by default.
+#[test]
+fn faer_cg_in_a_build_without_faer_names_the_feature() {
+    let text = valid().replace(
+        "type = \"gravity\"",
+        "type = \"gravity\"\n\n[[stage]]\ntype = \"viscosity\"\nviscosity_pa_s = 10.0\nwalls = false\nlinear_solver = \"faer_cg\"",
+    );
+    if cfg!(feature = "faer") {
+        let input = PipelineInput::Text { name: "test.toml".into(), text };
+        let built = input.load().and_then(|l| l.build(Some(1)));
+        assert!(built.err().is_none_or(|e| !e.to_string().contains("linear_solver")), "a build with faer takes it");
+        return;
+    }
+    let e = out_of_range(&text, "linear_solver");
+    assert_eq!(e.line, line_of(&text, "linear_solver = \"faer_cg\""));
+    let message = e.to_string();
+    assert!(message.contains("stage `viscosity`") && message.contains("--features faer"), "{message}");
+}

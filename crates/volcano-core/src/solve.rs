@@ -55,12 +55,67 @@ pub fn implicit_checks(tol_key: &'static str, tolerance: f32, max_iterations: u3
     p
 }
 
+/// Which conjugate gradients solve an implicit stage's system (`linear_solver`): Volcano's own [`pcg`] or,
+/// in a build with the `faer` feature, faer's matrix-free (block) conjugate gradient with the same operator,
+/// start, Jacobi preconditioner and row test, kept as the measuring instrument beside it. Measured on the
+/// cooled lava block's viscosity (the README's "faer's conjugate gradient against the own"): at the row test both
+/// take the same iterations, faer's cost 1.7x more each, and its own stopping test (a 2-norm, which has to fall
+/// under min_i tol_i A_ii to guarantee the row test) takes 2.3x more of them; the own solver is the default.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LinearSolver {
+    #[default]
+    Pcg,
+    FaerCg,
+}
+
+/// `linear_solver = "faer_cg"` in a build without the `faer` feature is refused at load.
+pub fn linear_solver_checks(solver: LinearSolver) -> Vec<ParamProblem> {
+    if solver == LinearSolver::FaerCg && !cfg!(feature = "faer") {
+        return vec![ParamProblem {
+            key: "linear_solver",
+            value: "faer_cg".into(),
+            message: "this build has no faer: build with `cargo build --release --features faer`, or take \"pcg\""
+                .into(),
+        }];
+    }
+    Vec::new()
+}
+
+/// [`pcg`] or faer's conjugate gradient (see [`LinearSolver`]) on the same system, start, preconditioner and
+/// row test.
+pub fn solve<const D: usize>(
+    solver: LinearSolver,
+    apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]) + Send,
+    b: &[[f64; D]],
+    x: &mut [[f64; D]],
+    inv_diag: &[f64],
+    tol: &[f64],
+    max_it: u32,
+) -> PcgOutcome {
+    match solver {
+        LinearSolver::Pcg => pcg(apply, b, x, inv_diag, tol, max_it),
+        #[cfg(feature = "faer")]
+        LinearSolver::FaerCg => faer_cg::faer_cg(apply, b, x, inv_diag, tol, max_it),
+        // Refused at load by `linear_solver_checks`; a stage that did not check still gets a solve.
+        #[cfg(not(feature = "faer"))]
+        LinearSolver::FaerCg => pcg(apply, b, x, inv_diag, tol, max_it),
+    }
+}
+
+#[cfg(feature = "faer")]
+mod faer_cg;
+
 /// How a solve ended.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, Default)]
 pub struct PcgOutcome {
     pub iterations: u32,
     /// max over rows and components of |r| / A_ii / tol_i at the end: <= 1 means converged.
     pub error: f64,
+    /// faer only: the first iteration after which the row test held (faer stops on its own 2-norm test later).
+    pub row_test_iterations: Option<u32>,
+    /// faer only: seconds spent copying between faer's column-major matrices and the stage's rows.
+    pub layout_copy_s: Option<f64>,
 }
 
 impl PcgOutcome {
@@ -85,6 +140,12 @@ impl PcgOutcome {
         }
         report.iterations = Some(self.iterations);
         report.residual = Some(self.error);
+        if let Some(k) = self.row_test_iterations {
+            report = report.counter("row_test_iterations", f64::from(k));
+        }
+        if let Some(s) = self.layout_copy_s {
+            report = report.counter("layout_copy_s", s);
+        }
         Ok(report)
     }
 }
@@ -171,7 +232,7 @@ pub fn pcg<const D: usize>(
         it += 1;
         e = e_new;
     }
-    PcgOutcome { iterations: it, error: e }
+    PcgOutcome { iterations: it, error: e, ..Default::default() }
 }
 
 #[cfg(test)]
@@ -222,11 +283,14 @@ mod tests {
     /// naming the solver and its tolerance key.
     #[test]
     fn an_unconverged_solve_is_an_instability_naming_the_solver() {
-        let done =
-            PcgOutcome { iterations: 7, error: 0.4 }.into_report(crate::StageReport::default(), "heat", "tolerance_k");
+        let done = PcgOutcome { iterations: 7, error: 0.4, ..Default::default() }.into_report(
+            crate::StageReport::default(),
+            "heat",
+            "tolerance_k",
+        );
         let done = done.expect("converged");
         assert_eq!((done.iterations, done.residual), (Some(7), Some(0.4)));
-        let failed = PcgOutcome { iterations: 500, error: 3.0 }.into_report(
+        let failed = PcgOutcome { iterations: 500, error: 3.0, ..Default::default() }.into_report(
             crate::StageReport::default(),
             "viscosity",
             "tolerance_m_s",

@@ -257,18 +257,22 @@ pub fn run_with(
 /// the end time, writing a new `run.mcap` into the output folder. With the same thread count (the checkpoint's,
 /// unless `opts.threads` overrides it) the end state equals the uninterrupted run's bit for bit.
 pub fn resume(checkpoint: &Path, opts: &RunOptions, interrupt: &Interrupt) -> Result<RunOutcome, RunFailure> {
-    resume_with(checkpoint, opts, interrupt, &mut [])
+    resume_with(checkpoint, &[], opts, interrupt, &mut [])
 }
 
-/// [`resume`] that also reports to `extra` sinks.
+/// [`resume`] with `settings` applied to the checkpoint's pipeline (as [`with_settings`]: `volcano resume --set`,
+/// e.g. another linear solver from a cooled state), reporting also to `extra` sinks. The particles and the
+/// stages' state are restored as saved; with settings the continuation is no longer the uninterrupted run's.
 pub fn resume_with(
     checkpoint: &Path,
+    settings: &[(String, toml::Value)],
     opts: &RunOptions,
     interrupt: &Interrupt,
     extra: &mut [&mut dyn Sink],
 ) -> Result<RunOutcome, RunFailure> {
     let c = volcano_io::read_checkpoint(checkpoint)?;
     let input = PipelineInput::Text { name: c.meta.pipeline_file.clone(), text: c.meta.pipeline_text.clone() };
+    let input = if settings.is_empty() { input } else { with_settings(&input, settings)? };
     let (mut pipeline, source) = build_within(&input, opts.threads.or(Some(c.meta.threads)), opts.memory_limit_bytes)?;
     let restore_err = |message: String| RunFailure::Restore { path: checkpoint.to_path_buf(), message };
     pipeline.restore(c.state, c.phases).map_err(|e| restore_err(e.to_string()))?;

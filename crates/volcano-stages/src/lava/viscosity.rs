@@ -89,7 +89,7 @@ use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
-use volcano_core::solve::{Integration, implicit_checks, pcg};
+use volcano_core::solve::{Integration, LinearSolver, implicit_checks, linear_solver_checks, solve};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
@@ -127,6 +127,10 @@ pub struct Viscosity {
     /// Implicit: conjugate-gradient iterations at most.
     #[param(unit = "1", default = 500)]
     pub max_iterations: u32,
+    /// Implicit: the conjugate gradients that solve the system: "pcg" (Volcano's own) or "faer_cg" (faer's, in
+    /// a build with `--features faer`; the measuring instrument of `volcano_core::solve::LinearSolver`).
+    #[param(unit = "", default)]
+    pub linear_solver: LinearSolver,
     /// Implicit: start from v* plus the last step's viscous velocity change (a stored, checkpointed column)
     /// instead of v*.
     #[param(unit = "", default = true)]
@@ -250,6 +254,7 @@ impl Stage for Viscosity {
             p.push(ParamProblem { key: "viscosity_pa_s", value: mu.to_string(), message: "must be >= 0".into() });
         }
         p.extend(implicit_checks("tolerance_m_s", self.tolerance_m_s, self.max_iterations));
+        p.extend(linear_solver_checks(self.linear_solver));
         let cap = self.pressure_coupling_max_m_s2;
         if !(cap.is_finite() && cap >= 0.0) {
             p.push(ParamProblem {
@@ -405,7 +410,7 @@ impl Stage for Viscosity {
                 });
             }
             let tol = vec![f64::from(self.tolerance_m_s); n];
-            report = pcg(apply, &b, &mut v, &inv, &tol, self.max_iterations).into_report(
+            report = solve(self.linear_solver, apply, &b, &mut v, &inv, &tol, self.max_iterations).into_report(
                 report,
                 "viscosity",
                 "tolerance_m_s",
