@@ -60,9 +60,36 @@ struct RunArgs {
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
+    /// Serve the run to Foxglove while it runs (its WebSocket server: open connection, Foxglove WebSocket). Off
+    /// by default; loopback (127.0.0.1:8765) unless another address is given (0.0.0.0:8765 serves every host
+    /// that can reach this one). The address goes after `=` (`--live=0.0.0.0:9000`), so `--live FILE` still
+    /// reads FILE as the pipeline.
+    #[arg(
+        long,
+        value_name = "HOST:PORT",
+        num_args = 0..=1,
+        require_equals = true,
+        default_missing_value = "127.0.0.1:8765"
+    )]
+    live: Option<String>,
 }
 
 impl RunArgs {
+    /// The live view's server (`--live`), started and announced before the run.
+    fn live_sink(&self) -> anyhow::Result<Option<volcano_io::live::LiveSink>> {
+        let Some(address) = &self.live else {
+            return Ok(None);
+        };
+        let (host, port) = volcano_io::live::parse_address(address).map_err(anyhow::Error::msg)?;
+        let sink = volcano_io::live::LiveSink::start(&host, port, self.snapshot_stride as usize)?;
+        let shown = if host.contains(':') { format!("[{host}]") } else { host.clone() };
+        eprintln!("live: ws://{shown}:{} (Foxglove: open connection, Foxglove WebSocket)", sink.port());
+        if !volcano_io::live::is_loopback(&host) {
+            eprintln!("warning: the live view is served to every host that can reach {shown}:{}", sink.port());
+        }
+        Ok(Some(sink))
+    }
+
     fn options(&self, default_out: PathBuf) -> anyhow::Result<RunOptions> {
         let cadence = match &self.checkpoint_every {
             Some(t) => Some(CheckpointCadence::parse(t).map_err(anyhow::Error::msg)?),
@@ -250,6 +277,18 @@ fn settings_applied(input: &PipelineInput, sets: &[String]) -> anyhow::Result<Pi
     Ok(volcano_run::with_settings(input, &parsed_settings(sets)?)?)
 }
 
+/// The run's extra sinks: the progress bar and, with `--live`, the live view.
+fn sinks<'a>(
+    progress: &'a mut Progress,
+    live: &'a mut Option<volcano_io::live::LiveSink>,
+) -> Vec<&'a mut dyn volcano_core::run::Sink> {
+    let mut v: Vec<&'a mut dyn volcano_core::run::Sink> = vec![progress];
+    if let Some(l) = live.as_mut() {
+        v.push(l);
+    }
+    v
+}
+
 /// `--set KEY=VALUE` arguments as keys and TOML values.
 fn parsed_settings(sets: &[String]) -> anyhow::Result<Vec<(String, toml::Value)>> {
     sets.iter().map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg)).collect()
@@ -262,18 +301,20 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let input = file.map_or_else(PipelineInput::default_pipeline, PipelineInput::File);
             let opts = args.options(volcano_run::default_out_dir(&input))?;
             let input = settings_applied(&input, &sets)?;
+            let mut live = args.live_sink()?;
             let signals = Signals::watch()?;
             let mut progress = Progress::new(!args.quiet);
-            report(volcano_run::run_with(&input, &opts, &signals.interrupt, &mut [&mut progress]), &signals)
+            let mut extra = sinks(&mut progress, &mut live);
+            report(volcano_run::run_with(&input, &opts, &signals.interrupt, &mut extra), &signals)
         }
         Command::Resume { checkpoint, sets, args } => {
             let opts = args.options(volcano_run::default_resume_dir(&checkpoint))?;
             let settings = parsed_settings(&sets)?;
+            let mut live = args.live_sink()?;
             let signals = Signals::watch()?;
             let mut progress = Progress::new(!args.quiet);
-            let outcome =
-                volcano_run::resume_with(&checkpoint, &settings, &opts, &signals.interrupt, &mut [&mut progress]);
-            report(outcome, &signals)
+            let mut extra = sinks(&mut progress, &mut live);
+            report(volcano_run::resume_with(&checkpoint, &settings, &opts, &signals.interrupt, &mut extra), &signals)
         }
         Command::Sweep { file, sets, out, threads, force } => {
             let sets = sets

@@ -16,6 +16,7 @@ mod export;
 mod fuzz;
 mod heat;
 mod lava_scenes;
+mod live;
 mod pipeline_errors;
 mod readers_proptest;
 mod reliability;

@@ -7,6 +7,7 @@ pub mod charts;
 pub mod checkpoint;
 pub mod export;
 pub mod frame_files;
+pub mod live;
 pub mod particle_file;
 pub mod pipeline_file;
 pub mod run_log;

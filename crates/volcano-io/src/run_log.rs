@@ -29,7 +29,7 @@ use foxglove::{Decode, Encode};
 use serde_json::json;
 use thiserror::Error;
 use volcano_core::pipeline::StepRecord;
-use volcano_core::{Column, ParticleStore, Phase, SceneStats, attrs};
+use volcano_core::{Column, ParticleStore, Phase, PhaseStore, SceneStats, attrs};
 
 /// Errors of the run log.
 #[derive(Debug, Error)]
@@ -92,7 +92,7 @@ pub const WORLD_FRAME: &str = "world";
 pub const TOPIC_BOUNDARY_CHANGES: &str = "/volcano/particles/boundary/changes";
 
 const STEP_SCHEMA: &str = r#"{"title":"volcano.Step","type":"object","properties":{"step":{"type":"integer"},"time_s":{"type":"number"},"dt_s":{"type":"number"},"wall_s":{"type":"number"},"inserted":{"type":"integer"},"removed":{"type":"integer"},"stages":{"type":"array","items":{"type":"object","properties":{"name":{"type":"string"},"wall_s":{"type":"number"},"iterations":{"type":"integer"},"residual":{"type":"number"},"counters":{"type":"object","additionalProperties":{"type":"number"}}},"required":["name","wall_s"]}}},"required":["step","time_s","dt_s","stages"]}"#;
-const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"counts":{"type":"object","additionalProperties":{"type":"integer"}},"lava_states":{"type":"object","additionalProperties":{"type":"integer"}},"max_speed_m_s":{"type":"number"},"density_error_mean":{"type":"number"},"density_error_max":{"type":"number"},"temperature_min_k":{"type":"object","additionalProperties":{"type":"number"}},"temperature_max_k":{"type":"object","additionalProperties":{"type":"number"}},"kinetic_energy_j":{"type":"number"},"potential_energy_j":{"type":"number"},"extra":{"type":"object","additionalProperties":{"type":"number"}}},"required":["time_s","step","counts"]}"#;
+pub(crate) const STATS_SCHEMA: &str = r#"{"title":"volcano.SceneStats","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"counts":{"type":"object","additionalProperties":{"type":"integer"}},"lava_states":{"type":"object","additionalProperties":{"type":"integer"}},"max_speed_m_s":{"type":"number"},"density_error_mean":{"type":"number"},"density_error_max":{"type":"number"},"temperature_min_k":{"type":"object","additionalProperties":{"type":"number"}},"temperature_max_k":{"type":"object","additionalProperties":{"type":"number"}},"kinetic_energy_j":{"type":"number"},"potential_energy_j":{"type":"number"},"extra":{"type":"object","additionalProperties":{"type":"number"}}},"required":["time_s","step","counts"]}"#;
 const EVENT_SCHEMA: &str = r#"{"title":"volcano.Event","type":"object","properties":{"time_s":{"type":"number"},"step":{"type":"integer"},"kind":{"type":"string","enum":["started","finished","error","interrupted","warning","checkpoint","video"]},"message":{"type":"string"}},"required":["kind","message"]}"#;
 /// The Table 2 row lives with its schema in the core's run loop.
 const FRAME_SCHEMA: &str = volcano_core::run::FrameRow::SCHEMA;
@@ -129,7 +129,7 @@ impl std::fmt::Debug for RunLog {
 }
 
 /// A 64-bit hash of a packed snapshot (its stride and bytes, eight at a time), to tell whether it changed.
-fn packed_hash(stride: usize, data: &[u8]) -> u64 {
+pub(crate) fn packed_hash(stride: usize, data: &[u8]) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64 ^ (stride as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15);
     let mut chunks = data.chunks_exact(8);
     for c in &mut chunks {
@@ -145,6 +145,102 @@ fn packed_hash(stride: usize, data: &[u8]) -> u64 {
 /// A time in seconds as the log's nanoseconds.
 pub(crate) fn ns(time_s: f64) -> u64 {
     (time_s.max(0.0) * 1e9).round() as u64
+}
+
+/// A phase's particles packed as `foxglove.PointCloud` fields: position as x, y, z, the id, then every exported
+/// attribute (vectors as `name_x`, `name_y`, `name_z`), every `every`-th particle. Returns the fields, the
+/// point stride in bytes and the little-endian points.
+pub(crate) fn packed_points(p: &PhaseStore, every: usize) -> (Vec<PackedElementField>, usize, Vec<u8>) {
+    let field = |name: &str, offset: usize, kind: u32| PackedElementField {
+        name: name.to_string(),
+        offset: offset as u32,
+        r#type: kind as i32,
+    };
+    let mut fields =
+        vec![field("x", 0, FLOAT32), field("y", 4, FLOAT32), field("z", 8, FLOAT32), field("id", 12, UINT32)];
+    let mut stride = 16usize;
+    let mut cols: Vec<&Column> = Vec::new();
+    for (def, col) in p.columns() {
+        if !def.export || def.name == attrs::POSITION.name {
+            continue;
+        }
+        match col {
+            Column::F32(_) => {
+                fields.push(field(def.name, stride, FLOAT32));
+                stride += 4;
+            }
+            Column::U32(_) => {
+                fields.push(field(def.name, stride, UINT32));
+                stride += 4;
+            }
+            Column::U8(_) => {
+                fields.push(field(def.name, stride, UINT8));
+                stride += 1;
+            }
+            Column::Vec3(_) => {
+                for (k, c) in ["x", "y", "z"].iter().enumerate() {
+                    fields.push(field(&format!("{}_{c}", def.name), stride + 4 * k, FLOAT32));
+                }
+                stride += 12;
+            }
+        }
+        cols.push(col);
+    }
+    let Ok(x) = p.vec3(attrs::POSITION.name) else {
+        return (fields, stride, Vec::new());
+    };
+    let every = every.max(1);
+    let mut data = Vec::with_capacity(stride * p.len().div_ceil(every));
+    for i in (0..p.len()).step_by(every) {
+        for c in x[i].to_array() {
+            data.extend_from_slice(&c.to_le_bytes());
+        }
+        data.extend_from_slice(&p.ids()[i].to_le_bytes());
+        for col in &cols {
+            match col {
+                Column::F32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
+                Column::U32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
+                Column::U8(v) => data.push(v[i]),
+                Column::Vec3(v) => {
+                    for c in v[i].to_array() {
+                        data.extend_from_slice(&c.to_le_bytes());
+                    }
+                }
+            }
+        }
+    }
+    (fields, stride, data)
+}
+
+/// Packed points as a `foxglove.PointCloud` at simulated time `time_s`, in the scene's frame.
+pub(crate) fn point_cloud(time_s: f64, fields: Vec<PackedElementField>, stride: usize, data: Vec<u8>) -> PointCloud {
+    let t = ns(time_s);
+    PointCloud {
+        timestamp: Some(Timestamp::new(
+            (t / 1_000_000_000).min(u64::from(u32::MAX)) as u32,
+            (t % 1_000_000_000) as u32,
+        )),
+        frame_id: SCENE_FRAME.into(),
+        pose: Some(Pose {
+            position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+            orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+        }),
+        point_stride: stride as u32,
+        fields,
+        data: data.into(),
+    }
+}
+
+/// The scene's frame in Foxglove's z-up world: +90 degrees about x, so that the scene's +y (up) is the world's +z.
+pub(crate) fn scene_in_world() -> FrameTransform {
+    let half = std::f64::consts::FRAC_1_SQRT_2;
+    FrameTransform {
+        timestamp: Some(Timestamp::new(0, 0)),
+        parent_frame_id: WORLD_FRAME.into(),
+        child_frame_id: SCENE_FRAME.into(),
+        translation: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
+        rotation: Some(Quaternion { x: half, y: 0.0, z: 0.0, w: half }),
+    }
 }
 
 impl RunLog {
@@ -192,15 +288,7 @@ impl RunLog {
         let ch_tf = w
             .add_channel(tf_schema, TOPIC_TRANSFORM, &FrameTransform::get_message_encoding(), &none)
             .map_err(mcap_err)?;
-        let half = std::f64::consts::FRAC_1_SQRT_2;
-        let scene_in_world = FrameTransform {
-            timestamp: Some(Timestamp::new(0, 0)),
-            parent_frame_id: WORLD_FRAME.into(),
-            child_frame_id: SCENE_FRAME.into(),
-            translation: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
-            // +90 degrees about x: the scene's +y (up) is the world's +z.
-            rotation: Some(Quaternion { x: half, y: 0.0, z: 0.0, w: half }),
-        };
+        let scene_in_world = scene_in_world();
         let mut bytes = Vec::with_capacity(scene_in_world.encoded_len().unwrap_or(0));
         scene_in_world
             .encode(&mut bytes)
@@ -284,66 +372,14 @@ impl RunLog {
     pub fn log_particles(&mut self, time_s: f64, store: &ParticleStore) -> Result<(), LogError> {
         for phase in Phase::ALL {
             let p = store.phase(phase);
-            let Ok(x) = p.vec3(attrs::POSITION.name) else {
+            if p.vec3(attrs::POSITION.name).is_err() {
                 continue;
-            };
+            }
             if p.is_empty() && !self.last_points.contains_key(&phase) {
                 continue;
             }
-            let field = |name: &str, offset: usize, kind: u32| PackedElementField {
-                name: name.to_string(),
-                offset: offset as u32,
-                r#type: kind as i32,
-            };
-            let mut fields =
-                vec![field("x", 0, FLOAT32), field("y", 4, FLOAT32), field("z", 8, FLOAT32), field("id", 12, UINT32)];
-            let mut stride = 16usize;
-            let mut cols: Vec<&Column> = Vec::new();
-            for (def, col) in p.columns() {
-                if !def.export || def.name == attrs::POSITION.name {
-                    continue;
-                }
-                match col {
-                    Column::F32(_) => {
-                        fields.push(field(def.name, stride, FLOAT32));
-                        stride += 4;
-                    }
-                    Column::U32(_) => {
-                        fields.push(field(def.name, stride, UINT32));
-                        stride += 4;
-                    }
-                    Column::U8(_) => {
-                        fields.push(field(def.name, stride, UINT8));
-                        stride += 1;
-                    }
-                    Column::Vec3(_) => {
-                        for (k, c) in ["x", "y", "z"].iter().enumerate() {
-                            fields.push(field(&format!("{}_{c}", def.name), stride + 4 * k, FLOAT32));
-                        }
-                        stride += 12;
-                    }
-                }
-                cols.push(col);
-            }
-            let mut data = Vec::with_capacity(stride * p.len().div_ceil(self.stride));
-            for i in (0..p.len()).step_by(self.stride) {
-                for c in x[i].to_array() {
-                    data.extend_from_slice(&c.to_le_bytes());
-                }
-                data.extend_from_slice(&p.ids()[i].to_le_bytes());
-                for col in &cols {
-                    match col {
-                        Column::F32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
-                        Column::U32(v) => data.extend_from_slice(&v[i].to_le_bytes()),
-                        Column::U8(v) => data.push(v[i]),
-                        Column::Vec3(v) => {
-                            for c in v[i].to_array() {
-                                data.extend_from_slice(&c.to_le_bytes());
-                            }
-                        }
-                    }
-                }
-            }
+            let (fields, stride, data) = packed_points(p, self.stride);
+            let mut data = data;
             let hash = packed_hash(stride, &data);
             if self.last_points.get(&phase) == Some(&hash) {
                 continue;
@@ -370,21 +406,7 @@ impl RunLog {
                     topic = TOPIC_BOUNDARY_CHANGES.to_string();
                 }
             }
-            let t = ns(time_s);
-            let msg = PointCloud {
-                timestamp: Some(Timestamp::new(
-                    (t / 1_000_000_000).min(u64::from(u32::MAX)) as u32,
-                    (t % 1_000_000_000) as u32,
-                )),
-                frame_id: SCENE_FRAME.into(),
-                pose: Some(Pose {
-                    position: Some(Vector3 { x: 0.0, y: 0.0, z: 0.0 }),
-                    orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
-                }),
-                point_stride: stride as u32,
-                fields,
-                data: data.into(),
-            };
+            let msg = point_cloud(time_s, fields, stride, data);
             let mut bytes = Vec::with_capacity(msg.encoded_len().unwrap_or(0));
             msg.encode(&mut bytes).map_err(|e| LogError::Format { path: self.path.clone(), message: e.to_string() })?;
             let ch = match self.ch_topics.get(&topic) {
