@@ -74,6 +74,44 @@ struct RunArgs {
     live: Option<String>,
 }
 
+/// `volcano sweep --slurm` and the commands for a submitted sweep.
+#[derive(clap::Args)]
+struct SlurmArgs {
+    /// Submit the sweep as one Slurm job array (sbatch), one task per combination without a result yet.
+    #[arg(long, conflicts_with_all = ["collect", "status", "task"])]
+    slurm: bool,
+    /// Slurm partition of the tasks.
+    #[arg(long, requires = "slurm")]
+    partition: Option<String>,
+    /// Time limit of each task (sbatch --time: 30, 1:00:00, 1-12); a task stopped at it writes a checkpoint.
+    #[arg(long, requires = "slurm")]
+    time: Option<String>,
+    /// Cores per task (default: --threads, else 1); the runs use as many threads unless --threads is given.
+    #[arg(long, requires = "slurm")]
+    cpus_per_task: Option<u32>,
+    /// Memory per task (sbatch --mem: 4G).
+    #[arg(long, requires = "slurm")]
+    mem: Option<String>,
+    /// At most this many tasks at once (--array=...%K).
+    #[arg(long, value_name = "K", requires = "slurm")]
+    max_running: Option<u32>,
+    /// Another sbatch option, on its own #SBATCH line (repeatable: --sbatch-arg=--account=x).
+    #[arg(long, value_name = "OPTION", allow_hyphen_values = true, requires = "slurm")]
+    sbatch_arg: Vec<String>,
+    /// Print the batch script; write and submit nothing.
+    #[arg(long, requires = "slurm")]
+    dry_run: bool,
+    /// Build results.csv, stability.csv and the charts from the task folders of a submitted sweep.
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["status", "task"])]
+    collect: Option<PathBuf>,
+    /// Show each task of a submitted sweep: pending, running, done, failed (folders, squeue and sacct).
+    #[arg(long, value_name = "DIR", conflicts_with = "task")]
+    status: Option<PathBuf>,
+    /// Run task I of the sweep submitted into --out (what the job array's script runs).
+    #[arg(long, value_name = "I", requires = "out")]
+    task: Option<usize>,
+}
+
 impl RunArgs {
     /// The live view's server (`--live`), started and announced before the run.
     fn live_sink(&self) -> anyhow::Result<Option<volcano_io::live::LiveSink>> {
@@ -141,9 +179,12 @@ enum Command {
         args: RunArgs,
     },
     /// Run every combination of a sweep ([sweep] table in the file and/or --set), judge each stable or unstable,
-    /// and write results.csv, stability.csv and speed-accuracy and stability charts (PNG, SVG).
+    /// and write results.csv, stability.csv and speed-accuracy and stability charts (PNG, SVG); with --slurm as one
+    /// Slurm job array (then --collect DIR and --status DIR).
     Sweep {
-        file: PathBuf,
+        /// The pipeline file with its [sweep] table (not with --collect, --status or --task).
+        #[arg(required_unless_present_any = ["collect", "status", "task"])]
+        file: Option<PathBuf>,
         /// KEY=V1,V2,... with KEY one of solver, dt, scene.KEY, STAGE.KEY (repeatable).
         #[arg(long = "set", value_name = "KEY=VALUES")]
         sets: Vec<String>,
@@ -153,9 +194,11 @@ enum Command {
         /// Worker threads of every run (default: the scene's).
         #[arg(long)]
         threads: Option<usize>,
-        /// Overwrite an existing sweep in the output folder.
+        /// Overwrite an existing sweep in the output folder (with --slurm: plan and submit every task again).
         #[arg(long)]
         force: bool,
+        #[command(flatten)]
+        slurm: SlurmArgs,
     },
     /// Validate a pipeline and print its particles, the estimated peak memory of a run and its stages in order
     /// with their dependencies.
@@ -289,6 +332,159 @@ fn sinks<'a>(
     v
 }
 
+/// `volcano sweep`: the local sweep, or with --slurm, --task, --collect and --status the job array's parts.
+fn sweep_command(
+    file: Option<PathBuf>,
+    sets: &[String],
+    out: Option<PathBuf>,
+    threads: Option<usize>,
+    force: bool,
+    slurm: SlurmArgs,
+) -> anyhow::Result<ExitCode> {
+    use volcano_run::slurm;
+    if let Some(dir) = &slurm.collect {
+        let c = slurm::collect(dir)?;
+        print!("{}", volcano_run::sweep::results_table(&c.outcome));
+        println!("results: {}", c.outcome.results_csv.display());
+        if let Some(p) = &c.outcome.stability_csv {
+            println!("stability: {}", p.display());
+        }
+        for p in &c.outcome.charts {
+            println!("chart: {}", p.display());
+        }
+        let failed: Vec<_> = c.outcome.runs.iter().filter(|r| r.status == volcano_run::sweep::Status::Failed).collect();
+        for r in &failed {
+            eprintln!("failed: `{}`: {}", r.combination.label, r.reason.lines().next().unwrap_or(""));
+        }
+        if c.missing.is_empty() {
+            return Ok(ExitCode::SUCCESS);
+        }
+        for (i, label) in &c.missing {
+            eprintln!("missing: task {i} `{label}` has no result yet (volcano sweep --status {})", dir.display());
+        }
+        eprintln!(
+            "{} of {} tasks have no result: the files above hold the others",
+            c.missing.len(),
+            c.missing.len() + c.outcome.runs.len()
+        );
+        return Ok(ExitCode::from(3));
+    }
+    if let Some(dir) = &slurm.status {
+        let tasks = slurm::status(dir)?;
+        println!("{:>5}  {:<12} {:<44} {:<12} folder", "task", "state", "configuration", "scheduler");
+        for t in &tasks {
+            println!(
+                "{:>5}  {:<12} {:<44} {:<12} {}",
+                t.index,
+                t.summary(),
+                t.label,
+                t.scheduler_state.as_deref().unwrap_or("-"),
+                t.folder_state
+            );
+        }
+        let done = tasks.iter().filter(|t| t.summary() == "done").count();
+        println!("{done} of {} done", tasks.len());
+        return Ok(ExitCode::SUCCESS);
+    }
+    if let Some(index) = slurm.task {
+        let dir = out.expect("clap requires --out with --task");
+        let signals = Signals::watch()?;
+        return match slurm::run_task(&dir, index, threads, &signals.interrupt)? {
+            slurm::TaskEnd::Done { run, already, resumed_from } => {
+                let how = if already { "already done" } else { "done" };
+                println!(
+                    "task {index} `{}`: {how}: {} ({} steps)",
+                    run.combination.label,
+                    run.status.name(),
+                    run.steps
+                );
+                for c in &resumed_from {
+                    println!("resumed from {}", c.display());
+                }
+                Ok(ExitCode::SUCCESS)
+            }
+            slurm::TaskEnd::Interrupted { label, step, checkpoint } => {
+                match checkpoint {
+                    Some(c) => eprintln!(
+                        "task {index} `{label}`: stopped at step {step}; checkpoint {} (a requeued task resumes from it)",
+                        c.display()
+                    ),
+                    None => eprintln!("task {index} `{label}`: stopped at step {step} without a checkpoint"),
+                }
+                Ok(signals.exit_code())
+            }
+        };
+    }
+    let file = file.expect("clap requires FILE without --collect, --status or --task");
+    let sets = sets
+        .iter()
+        .map(|a| volcano_io::sweep::parse_set(a).map_err(anyhow::Error::msg))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let input = PipelineInput::File(file);
+    let out_dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", input.stem())));
+    let opts = volcano_run::sweep::SweepOptions { out_dir, threads, force, sets };
+    if slurm.slurm {
+        let s = slurm::SlurmOptions {
+            partition: slurm.partition,
+            time: slurm.time,
+            cpus_per_task: slurm.cpus_per_task,
+            mem: slurm.mem,
+            max_running: slurm.max_running,
+            sbatch_args: slurm.sbatch_arg,
+            dry_run: slurm.dry_run,
+            exe: std::env::current_exe().context("the path of this volcano executable")?,
+        };
+        let sub = slurm::submit(&input, &opts, &s)?;
+        for n in &sub.notes {
+            eprintln!("note: {n}");
+        }
+        if sub.tasks.is_empty() {
+            println!("all {} tasks are done: volcano sweep --collect {}", sub.done, opts.out_dir.display());
+            return Ok(ExitCode::SUCCESS);
+        }
+        if s.dry_run {
+            print!("{}", sub.script);
+            return Ok(ExitCode::SUCCESS);
+        }
+        println!(
+            "submitted job {} ({} tasks, {} already done); script {}",
+            sub.job_id.as_deref().unwrap_or("?"),
+            sub.tasks.len(),
+            sub.done,
+            sub.script_path.as_ref().map_or(String::new(), |p| p.display().to_string())
+        );
+        println!("then: volcano sweep --status {0}; volcano sweep --collect {0}", opts.out_dir.display());
+        return Ok(ExitCode::SUCCESS);
+    }
+    let signals = Signals::watch()?;
+    let o = volcano_run::sweep::sweep(&input, &opts, &signals.interrupt, &mut |r, i, n| {
+        eprintln!(
+            "[{i}/{n}] {}: {} ({} steps, {:.2} s wall){}",
+            r.combination.label,
+            r.status.name(),
+            r.steps,
+            r.wall_s,
+            if r.reason.is_empty() { String::new() } else { format!(": {}", r.reason.lines().next().unwrap_or("")) }
+        );
+    });
+    let o = match o {
+        Err(e @ volcano_run::sweep::SweepFailure::Interrupted { .. }) => {
+            eprintln!("{e}");
+            return Ok(signals.exit_code());
+        }
+        other => other?,
+    };
+    print!("{}", volcano_run::sweep::results_table(&o));
+    println!("results: {}", o.results_csv.display());
+    if let Some(p) = &o.stability_csv {
+        println!("stability: {}", p.display());
+    }
+    for c in &o.charts {
+        println!("chart: {}", c.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// `--set KEY=VALUE` arguments as keys and TOML values.
 fn parsed_settings(sets: &[String]) -> anyhow::Result<Vec<(String, toml::Value)>> {
     sets.iter().map(|a| volcano_io::sweep::parse_setting(a).map_err(anyhow::Error::msg)).collect()
@@ -316,45 +512,8 @@ fn real_main() -> anyhow::Result<ExitCode> {
             let mut extra = sinks(&mut progress, &mut live);
             report(volcano_run::resume_with(&checkpoint, &settings, &opts, &signals.interrupt, &mut extra), &signals)
         }
-        Command::Sweep { file, sets, out, threads, force } => {
-            let sets = sets
-                .iter()
-                .map(|a| volcano_io::sweep::parse_set(a).map_err(anyhow::Error::msg))
-                .collect::<anyhow::Result<Vec<_>>>()?;
-            let input = PipelineInput::File(file);
-            let out_dir = out.unwrap_or_else(|| PathBuf::from("out").join(format!("{}-sweep", input.stem())));
-            let opts = volcano_run::sweep::SweepOptions { out_dir, threads, force, sets };
-            let signals = Signals::watch()?;
-            let o = volcano_run::sweep::sweep(&input, &opts, &signals.interrupt, &mut |r, i, n| {
-                eprintln!(
-                    "[{i}/{n}] {}: {} ({} steps, {:.2} s wall){}",
-                    r.combination.label,
-                    r.status.name(),
-                    r.steps,
-                    r.wall_s,
-                    if r.reason.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": {}", r.reason.lines().next().unwrap_or(""))
-                    }
-                );
-            });
-            let o = match o {
-                Err(e @ volcano_run::sweep::SweepFailure::Interrupted { .. }) => {
-                    eprintln!("{e}");
-                    return Ok(signals.exit_code());
-                }
-                other => other?,
-            };
-            print!("{}", volcano_run::sweep::results_table(&o));
-            println!("results: {}", o.results_csv.display());
-            if let Some(p) = &o.stability_csv {
-                println!("stability: {}", p.display());
-            }
-            for c in &o.charts {
-                println!("chart: {}", c.display());
-            }
-            Ok(ExitCode::SUCCESS)
+        Command::Sweep { file, sets, out, threads, force, slurm } => {
+            sweep_command(file, &sets, out, threads, force, slurm)
         }
         Command::Check { file, sets, memory_limit } => {
             let input = settings_applied(&PipelineInput::File(file.clone()), &sets)?;

@@ -23,6 +23,7 @@ mod reliability;
 mod run;
 mod scenes;
 mod sinks;
+mod slurm;
 mod smoke;
 mod solidification;
 mod sph;

@@ -214,11 +214,16 @@ impl CheckpointCadence {
     }
 }
 
+/// Where a run in `out_dir` writes its checkpoint of step `step`: `<out>/checkpoints/step-NNNNNNNN.ckpt`.
+pub fn checkpoint_path(out_dir: &Path, step: u64) -> PathBuf {
+    out_dir.join("checkpoints").join(format!("step-{step:08}.ckpt"))
+}
+
 /// Checkpoints on a [`CheckpointCadence`], as `<out>/checkpoints/step-NNNNNNNN.ckpt` (none at the end time: the
 /// run is complete there), and optionally one of the last state when the run is interrupted.
 #[derive(Debug)]
 pub struct CheckpointSink {
-    dir: PathBuf,
+    out_dir: PathBuf,
     cadence: Option<CheckpointCadence>,
     on_interrupt: bool,
     source: PipelineSource,
@@ -237,7 +242,7 @@ impl CheckpointSink {
         source: &PipelineSource,
     ) -> Self {
         CheckpointSink {
-            dir: out_dir.join("checkpoints"),
+            out_dir: out_dir.to_path_buf(),
             cadence,
             on_interrupt,
             source: source.clone(),
@@ -295,7 +300,7 @@ impl Sink for CheckpointSink {
         if !wanted {
             return Ok(());
         }
-        let path = self.dir.join(format!("step-{:08}.ckpt", p.step_index()));
+        let path = checkpoint_path(&self.out_dir, p.step_index());
         let meta = CheckpointMeta {
             pipeline_file: self.source.file.clone(),
             pipeline_text: self.source.text.clone(),
@@ -305,8 +310,9 @@ impl Sink for CheckpointSink {
             state_hash: p.state_hash(),
             at_interrupt,
         };
-        std::fs::create_dir_all(&self.dir)
-            .map_err(|source| CheckpointError::Io { path: self.dir.clone(), source })
+        let dir = self.out_dir.join("checkpoints");
+        std::fs::create_dir_all(&dir)
+            .map_err(|source| CheckpointError::Io { path: dir.clone(), source })
             .and_then(|()| write_checkpoint(&path, &meta, p))
             .map_err(SinkError::new)?;
         events.push(Event {

@@ -4,6 +4,7 @@
 //! parses arguments, shows progress and prints. Tests and benches get a full run with outputs from here.
 
 pub mod compare;
+pub mod slurm;
 pub mod surface;
 pub mod sweep;
 

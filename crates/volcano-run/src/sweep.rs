@@ -9,7 +9,7 @@
 
 use std::path::{Path, PathBuf};
 
-use volcano_core::run::{Event, Frame, Sink, SinkError};
+use volcano_core::run::{Event, Frame, FrameCause, Sink, SinkError};
 use volcano_core::{Phase, Pipeline, RunError, StageError, StepRecord, attrs};
 use volcano_io::charts::{self, SpeedPoint, StabilityPoint};
 use volcano_io::sweep::{Axis, Combination, SweepSpec, combination, expand, show, sweep_spec, write_csv};
@@ -27,7 +27,8 @@ pub struct SweepOptions {
 }
 
 /// How a run ended.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Status {
     Stable,
     Unstable,
@@ -70,12 +71,19 @@ pub struct SweepRun {
     pub is_reference: bool,
     /// Added by the time-step bisection.
     pub refined: bool,
+    /// [`volcano_core::Pipeline::state_hash`] at the end of a run that reached it.
+    pub state_hash: Option<u64>,
     /// Front positions per frame (time, position), for the deviation, and the statistic's name.
-    fronts: Vec<(f64, f64)>,
-    front_key: Option<String>,
+    pub(crate) fronts: Vec<(f64, f64)>,
+    pub(crate) front_key: Option<String>,
 }
 
 impl SweepRun {
+    /// The front statistic the run logs (`front_x_m` ...), if any.
+    pub fn front_key(&self) -> Option<&str> {
+        self.front_key.as_deref()
+    }
+
     /// The run's front positions per output frame: (time s, position m).
     pub fn fronts(&self) -> &[(f64, f64)] {
         &self.fronts
@@ -130,8 +138,105 @@ pub enum SweepFailure {
     /// A run could not even start or write its log (not a property of the configuration).
     #[error("sweep run `{label}`: {source}")]
     Run { label: String, source: Box<RunFailure> },
+    /// The scheduler refused or is absent.
+    #[error("{0}")]
+    Slurm(String),
     #[error("interrupted during `{label}`; the results so far are in {}", .csv.display())]
     Interrupted { label: String, csv: PathBuf },
+}
+
+/// A sweep's combinations and how to judge them, planned from its file and `--set` axes: what the local sweep
+/// runs in turn and a Slurm job array runs one task each ([`crate::slurm`]).
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub input: PipelineInput,
+    file: String,
+    text: String,
+    scene: volcano_core::SceneConfig,
+    spec: SweepSpec,
+    /// The runs, in order (the reference first when it had to be added); a task's index is its place here.
+    pub combos: Vec<Combination>,
+    /// The index of the reference run (`usize::MAX` with a reference curve).
+    reference: usize,
+    curve: Option<volcano_io::sweep::ReferenceCurve>,
+    pub threads: Option<usize>,
+}
+
+impl Plan {
+    /// Plans the sweep of `input` with the `--set` axes `sets`: the combinations, the reference run or curve.
+    pub fn new(input: &PipelineInput, sets: Vec<Axis>, threads: Option<usize>) -> Result<Plan, SweepFailure> {
+        let base = input.load()?;
+        let (file, text) = (base.source.file.clone(), base.source.text.clone());
+        let scene = base.spec.scene.clone();
+        let spec = sweep_spec(&file, &text, sets)?;
+        if spec.axes.is_empty() {
+            return Err(SweepFailure::Spec(format!(
+                "{file}: nothing to sweep: add a [sweep] table (e.g. solver = [\"wcsph\", \"dfsph\"]) or --set KEY=V1,V2"
+            )));
+        }
+        let mut combos = expand(&text, &spec).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
+        let curve = match &spec.reference_curve {
+            None => None,
+            Some(_) if !spec.reference.is_empty() => {
+                return Err(SweepFailure::Spec(format!(
+                    "{file}: [sweep] sets both reference and reference_curve: the fronts are compared with one of them"
+                )));
+            }
+            Some(name) => Some(reference_curve(input, name)?),
+        };
+        let reference = if curve.is_some() {
+            usize::MAX
+        } else if spec.reference.is_empty() {
+            0
+        } else {
+            let r = combination(&text, &spec.reference)
+                .map_err(|e| SweepFailure::Spec(format!("{file}: reference: {e}")))?;
+            match combos.iter().position(|c| c.text == r.text) {
+                Some(i) => i,
+                None => {
+                    combos.insert(0, r);
+                    0
+                }
+            }
+        };
+        Ok(Plan { input: input.clone(), file, text, scene, spec, combos, reference, curve, threads })
+    }
+
+    /// Every combination must build before any runs: a bad value is reported at once, naming the combination.
+    pub fn check_builds(&self) -> Result<(), SweepFailure> {
+        for c in &self.combos {
+            self.combination_input(c).load()?.build(self.threads)?;
+        }
+        Ok(())
+    }
+
+    /// The file the sweep was planned from, as its errors name it.
+    pub fn file(&self) -> &str {
+        &self.file
+    }
+
+    /// The sweep's `refine_dt` (bisection steps after the swept runs).
+    pub fn refine_dt(&self) -> u32 {
+        self.spec.refine_dt
+    }
+
+    /// The index of the reference run among the combinations (none with a reference curve).
+    pub fn reference_index(&self) -> usize {
+        self.reference
+    }
+
+    /// The swept axes (the file's `[sweep]` keys with the `--set` ones).
+    pub fn axes(&self) -> &[Axis] {
+        &self.spec.axes
+    }
+
+    fn combination_input(&self, c: &Combination) -> PipelineInput {
+        PipelineInput::Text { name: format!("{} [{}]", self.file, c.label), text: c.text.clone() }
+    }
+
+    pub(crate) fn judge(&self) -> Judge<'_> {
+        Judge { plan: self, threads: self.threads, spacing: self.scene.spacing_m }
+    }
 }
 
 /// Runs a sweep over the pipeline `input`. `on_run` sees every run as it finishes, with its number and the
@@ -142,62 +247,35 @@ pub fn sweep(
     interrupt: &volcano_core::run::Interrupt,
     on_run: &mut dyn FnMut(&SweepRun, usize, usize),
 ) -> Result<SweepOutcome, SweepFailure> {
-    let base = input.load()?;
-    let (file, text) = (base.source.file.clone(), base.source.text.clone());
-    let scene = base.spec.scene.clone();
-    let spec = sweep_spec(&file, &text, opts.sets.clone())?;
-    if spec.axes.is_empty() {
-        return Err(SweepFailure::Spec(format!(
-            "{file}: nothing to sweep: add a [sweep] table (e.g. solver = [\"wcsph\", \"dfsph\"]) or --set KEY=V1,V2"
-        )));
-    }
-    let mut combos = expand(&text, &spec).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
-    let curve = match &spec.reference_curve {
-        None => None,
-        Some(_) if !spec.reference.is_empty() => {
-            return Err(SweepFailure::Spec(format!(
-                "{file}: [sweep] sets both reference and reference_curve: the fronts are compared with one of them"
-            )));
-        }
-        Some(name) => Some(reference_curve(input, name)?),
-    };
-    let reference = if curve.is_some() {
-        usize::MAX
-    } else if spec.reference.is_empty() {
-        0
-    } else {
-        let r =
-            combination(&text, &spec.reference).map_err(|e| SweepFailure::Spec(format!("{file}: reference: {e}")))?;
-        match combos.iter().position(|c| c.text == r.text) {
-            Some(i) => i,
-            None => {
-                combos.insert(0, r);
-                0
-            }
-        }
-    };
-    // Every combination must build before any runs: a bad value is reported at once, naming the combination.
-    for c in &combos {
-        let name = format!("{file} [{}]", c.label);
-        PipelineInput::Text { name, text: c.text.clone() }.load()?.build(opts.threads)?;
-    }
+    let plan = Plan::new(input, opts.sets.clone(), opts.threads)?;
+    plan.check_builds()?;
     let results_csv = opts.out_dir.join("results.csv");
     if results_csv.exists() && !opts.force {
         return Err(SweepFailure::OutputExists(opts.out_dir.clone()));
     }
     std::fs::create_dir_all(&opts.out_dir).map_err(|source| SweepFailure::Io { path: opts.out_dir.clone(), source })?;
 
-    let ctx = Judge { spec: &spec, file: &file, out: &opts.out_dir, threads: opts.threads, spacing: scene.spacing_m };
+    let ctx = plan.judge();
     let mut runs = Vec::new();
-    let planned = combos.len();
-    for (i, c) in combos.into_iter().enumerate() {
-        let mut run = ctx.run(c, interrupt, &results_csv, &runs)?;
-        run.is_reference = i == reference;
+    let planned = plan.combos.len();
+    let interrupted = |label: String, runs: &[SweepRun]| -> SweepFailure {
+        match write_results(&results_csv, &plan.spec, runs) {
+            Ok(()) => SweepFailure::Interrupted { label, csv: results_csv.clone() },
+            Err(e) => e,
+        }
+    };
+    for (i, c) in plan.combos.iter().enumerate() {
+        let dir = opts.out_dir.join(c.folder());
+        let mut run = match ctx.run(c.clone(), Start::Fresh, &dir, interrupt, false)? {
+            Ran::Done(run) => run,
+            Ran::Interrupted { label, .. } => return Err(interrupted(label, &runs)),
+        };
+        run.is_reference = i == plan.reference;
         on_run(&run, i + 1, planned);
         runs.push(run);
     }
     // Bisect the time step between the largest stable and the smallest unstable run of each group.
-    for _ in 0..spec.refine_dt {
+    for _ in 0..plan.spec.refine_dt {
         for (group, (lo, hi)) in brackets(&runs) {
             let template = runs.iter().find(|r| r.group() == group && r.dt_s() == Some(lo)).expect("bracket run");
             let mut settings = template.combination.settings.clone();
@@ -208,13 +286,27 @@ pub fn sweep(
                     *v = toml::Value::Float(mid);
                 }
             }
-            let c = combination(&text, &settings).map_err(|e| SweepFailure::Spec(format!("{file}: {e}")))?;
-            let mut run = ctx.run(c, interrupt, &results_csv, &runs)?;
+            let c =
+                combination(&plan.text, &settings).map_err(|e| SweepFailure::Spec(format!("{}: {e}", plan.file)))?;
+            let dir = opts.out_dir.join(c.folder());
+            let mut run = match ctx.run(c, Start::Fresh, &dir, interrupt, false)? {
+                Ran::Done(run) => run,
+                Ran::Interrupted { label, .. } => return Err(interrupted(label, &runs)),
+            };
             run.refined = true;
             on_run(&run, runs.len() + 1, runs.len() + 1);
             runs.push(run);
         }
     }
+    finish(&plan, runs, &opts.out_dir)
+}
+
+/// The sweep's files from its finished runs: the front deviations, `results.csv`, the charts and, with a `dt`
+/// axis, `stability.csv` (what the local sweep writes at its end and `volcano sweep --collect` from a job
+/// array's task folders).
+pub fn finish(plan: &Plan, mut runs: Vec<SweepRun>, out_dir: &Path) -> Result<SweepOutcome, SweepFailure> {
+    let (file, scene, spec, curve) = (&plan.file, &plan.scene, &plan.spec, &plan.curve);
+    let results_csv = out_dir.join("results.csv");
     // Front deviation from the reference curve or run, relative to the domain length along the front's axis.
     let domain = |axis: usize| f64::from(scene.domain_max_m[axis] - scene.domain_min_m[axis]);
     let front_axis = front_axis(&runs);
@@ -248,9 +340,9 @@ pub fn sweep(
             r.front_deviation = Some(dev / domain(axis));
         }
     }
-    write_results(&results_csv, &spec, &runs)?;
+    write_results(&results_csv, spec, &runs)?;
     let mut charts_out = Vec::new();
-    let stem = input.stem();
+    let stem = plan.input.stem();
     let points: Vec<SpeedPoint> = runs
         .iter()
         .filter(|r| r.status == Status::Stable)
@@ -271,7 +363,7 @@ pub fn sweep(
         Some(file) => format!("front: largest deviation from {file}"),
         None => "front: largest deviation from the reference run".to_string(),
     };
-    charts_out.extend(charts::speed_accuracy(&points, &title, &front, &opts.out_dir.join("speed_accuracy"))?);
+    charts_out.extend(charts::speed_accuracy(&points, &title, &front, &out_dir.join("speed_accuracy"))?);
     let has_dt = spec.axes.iter().any(|a| a.key == "dt");
     let (stability, stability_csv) = if has_dt {
         let table = largest_stable(&runs);
@@ -282,8 +374,8 @@ pub fn sweep(
             })
             .collect();
         let title = format!("{stem}: stability of the time step");
-        charts_out.extend(charts::stability(&pts, &table, &title, &opts.out_dir.join("stability"))?);
-        let path = opts.out_dir.join("stability.csv");
+        charts_out.extend(charts::stability(&pts, &table, &title, &out_dir.join("stability"))?);
+        let path = out_dir.join("stability.csv");
         let rows: Vec<Vec<String>> = table
             .iter()
             .map(|(g, dt)| {
@@ -308,30 +400,68 @@ pub fn sweep(
     Ok(SweepOutcome { runs, stability, results_csv, stability_csv, charts: charts_out })
 }
 
+/// How a run of a combination starts: afresh, or from the checkpoint an interrupted task left with what had been
+/// measured up to it.
+#[derive(Debug)]
+pub(crate) enum Start {
+    Fresh,
+    Resume { checkpoint: PathBuf, measured: Measured },
+}
+
+/// How a run of a combination ended.
+#[derive(Debug)]
+pub(crate) enum Ran {
+    Done(SweepRun),
+    /// Stopped by a signal at `step`: what was measured up to there (the state of the checkpoint written then,
+    /// when the run was asked to write one).
+    Interrupted {
+        label: String,
+        step: u64,
+        measured: Measured,
+    },
+}
+
 /// Runs and judges one combination.
-struct Judge<'a> {
-    spec: &'a SweepSpec,
-    file: &'a str,
-    out: &'a Path,
+pub(crate) struct Judge<'a> {
+    plan: &'a Plan,
     threads: Option<usize>,
     spacing: f32,
 }
 
 impl Judge<'_> {
-    fn run(
+    /// Runs `c` into `dir` (from `start`); with `checkpoint_on_interrupt` a signal leaves a checkpoint of the last
+    /// state in `dir/checkpoints`.
+    pub(crate) fn run(
         &self,
         c: Combination,
+        start: Start,
+        dir: &Path,
         interrupt: &volcano_core::run::Interrupt,
-        csv: &Path,
-        so_far: &[SweepRun],
-    ) -> Result<SweepRun, SweepFailure> {
-        let input = PipelineInput::Text { name: format!("{} [{}]", self.file, c.label), text: c.text.clone() };
-        let dir = self.out.join(c.folder());
+        checkpoint_on_interrupt: bool,
+    ) -> Result<Ran, SweepFailure> {
+        let spec = &self.plan.spec;
+        let input = self.plan.combination_input(&c);
         // NaN is caught by the solvers' density-error reports and the scene's speed limit; the per-stage finite
         // scan (`check_finite` in the scene) stays the scene's choice, so timings compare with other tools.
-        let opts = RunOptions { out_dir: dir, threads: self.threads, force: true, ..Default::default() };
-        let mut measured = Measured::default();
-        let result = crate::run_with(&input, &opts, interrupt, &mut [&mut measured]);
+        let opts = RunOptions {
+            out_dir: dir.to_path_buf(),
+            threads: self.threads,
+            force: true,
+            checkpoint_on_interrupt,
+            ..Default::default()
+        };
+        let (result, mut measured) = match start {
+            Start::Fresh => {
+                let mut measured = Measured::default();
+                (crate::run_with(&input, &opts, interrupt, &mut [&mut measured]), measured)
+            }
+            Start::Resume { checkpoint, mut measured } => {
+                // The resumed log starts with the checkpoint's frame again: measured already.
+                measured.skip_start = true;
+                (crate::resume_with(&checkpoint, &[], &opts, interrupt, &mut [&mut measured]), measured)
+            }
+        };
+        measured.skip_start = false;
         let mut run = SweepRun {
             combination: c,
             status: Status::Stable,
@@ -348,19 +478,19 @@ impl Judge<'_> {
             log_path: opts.out_dir.join("run.mcap"),
             is_reference: false,
             refined: false,
+            state_hash: None,
             fronts: Vec::new(),
             front_key: None,
         };
         match result {
             Ok(o) => {
-                run.steps = o.steps;
+                run.steps = o.pipeline.step_index();
                 run.simulated_s = o.time_s;
-                run.wall_s = o.wall_s;
                 run.escaped = escaped(&o.pipeline, self.spacing);
+                run.state_hash = Some(o.state_hash);
             }
             Err(RunFailure::Run { source, step, .. }) => {
                 run.steps = step;
-                run.wall_s = f64::NAN;
                 run.status = match &source {
                     RunError::Stage { source: StageError::Unstable { .. } | StageError::Escaped { .. }, .. }
                     | RunError::Unstable { .. }
@@ -371,43 +501,42 @@ impl Judge<'_> {
             }
             Err(RunFailure::Panic { stage, message, step, .. }) => {
                 run.steps = step;
-                run.wall_s = f64::NAN;
                 run.status = Status::Failed;
                 run.reason = format!("stage `{stage}` panicked: {message}");
             }
-            Err(RunFailure::Interrupted { .. }) => {
-                write_results(csv, self.spec, so_far)?;
-                return Err(SweepFailure::Interrupted { label: run.combination.label, csv: csv.to_path_buf() });
+            Err(RunFailure::Interrupted { step, .. }) => {
+                return Ok(Ran::Interrupted { label: run.combination.label, step, measured });
             }
             Err(e) => return Err(SweepFailure::Run { label: run.combination.label, source: Box::new(e) }),
         }
+        // The wall time is the steps' sum (a resumed run's over all its parts).
         measured.apply(&mut run);
         if run.status == Status::Stable {
-            if let Some(max) = run.density_error_max.filter(|m| *m > self.spec.max_density_error) {
+            if let Some(max) = run.density_error_max.filter(|m| *m > spec.max_density_error) {
                 run.status = Status::Unstable;
                 run.reason = format!(
                     "max density error {max:.4} above the sweep's max_density_error = {}",
-                    self.spec.max_density_error
+                    spec.max_density_error
                 );
-            } else if let Some(peak) = run.density_error_mean_peak.filter(|m| *m > self.spec.mean_density_error) {
+            } else if let Some(peak) = run.density_error_mean_peak.filter(|m| *m > spec.mean_density_error) {
                 run.status = Status::Unstable;
                 run.reason = format!(
                     "the mean density error of a step reached {peak:.4}, above the sweep's mean_density_error = {}",
-                    self.spec.mean_density_error
+                    spec.mean_density_error
                 );
-            } else if self.spec.check_escape && run.escaped > 0 {
+            } else if spec.check_escape && run.escaped > 0 {
                 run.status = Status::Unstable;
                 run.reason = format!("{} lava particles escaped the boundary's bounding box", run.escaped);
             }
         }
-        Ok(run)
+        Ok(Ran::Done(run))
     }
 }
 
 /// What a sweep judges a run by, recorded in memory as the run goes (a sink of the run loop): the solver's
 /// iterations and density errors per step, the steps' wall time and the front per frame.
-#[derive(Debug, Default)]
-struct Measured {
+#[derive(Debug, Default, serde::Serialize, serde::Deserialize)]
+pub(crate) struct Measured {
     iterations: f64,
     iterations_n: usize,
     mean: f64,
@@ -418,6 +547,9 @@ struct Measured {
     simulated_s: f64,
     fronts: Vec<(f64, f64)>,
     front_key: Option<String>,
+    /// Skip the first frame (a resumed run's start, measured before the interrupt).
+    #[serde(skip)]
+    skip_start: bool,
 }
 
 impl Sink for Measured {
@@ -439,6 +571,11 @@ impl Sink for Measured {
     }
 
     fn on_frame(&mut self, _p: &Pipeline, frame: &mut Frame, _events: &mut Vec<Event>) -> Result<(), SinkError> {
+        // The state before an interrupt is not an output frame (the uninterrupted run has none there).
+        let resumed_start = self.skip_start && frame.cause == FrameCause::Start;
+        if resumed_start || frame.cause == FrameCause::Interrupt {
+            return Ok(());
+        }
         if let Some((k, v)) = frame.stats.extra.iter().find(|(k, _)| k.starts_with("front_")) {
             self.fronts.push((frame.stats.time_s, *v));
             self.front_key.get_or_insert_with(|| k.clone());
@@ -449,10 +586,7 @@ impl Sink for Measured {
 
 impl Measured {
     fn apply(self, run: &mut SweepRun) {
-        if run.wall_s.is_nan() {
-            // A run that stopped early has no total: the sum of its steps.
-            run.wall_s = self.wall_s;
-        }
+        run.wall_s = self.wall_s;
         run.simulated_s = run.simulated_s.max(self.simulated_s);
         if self.n > 0 {
             run.density_error_mean = Some(self.mean / self.n as f64);
@@ -577,6 +711,7 @@ fn write_results(path: &Path, spec: &SweepSpec, runs: &[SweepRun]) -> Result<(),
         "density_error_max",
         "front_deviation",
         "escaped",
+        "state_hash",
         "reason",
         "notes",
         "log",
@@ -600,6 +735,7 @@ fn write_results(path: &Path, spec: &SweepSpec, runs: &[SweepRun]) -> Result<(),
                 opt(r.density_error_max),
                 opt(r.front_deviation),
                 r.escaped.to_string(),
+                r.state_hash.map_or(String::new(), |h| format!("{h:#018x}")),
                 r.reason.clone(),
                 r.combination.notes.join("; "),
                 r.log_path.display().to_string(),
