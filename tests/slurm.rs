@@ -213,3 +213,66 @@ fn a_task_stopped_by_sigterm_resumes_from_its_checkpoint_when_requeued() {
     volcano(&args);
     assert_eq!(rows(&out.join("results.csv")), rows(&local.join("results.csv")));
 }
+
+/// Without a cluster: `--slurm` through a stand-in `sbatch` (a script that prints a job id) writes the plan and
+/// the script; tasks run by hand (`--task I`, what the array runs) write their results; `--collect` with one task
+/// missing writes the files of the others, names the missing one and exits 3; `--status` shows it not started;
+/// a task index past the sweep and a folder without a plan are refused with messages naming them.
+#[test]
+fn tasks_run_by_hand_are_collected_and_a_missing_one_is_named() {
+    let dir = temp_dir("slurm-by-hand");
+    let file = tiny(&dir);
+    let bin = dir.join("bin");
+    std::fs::create_dir_all(&bin).expect("bin");
+    let sbatch = bin.join("sbatch");
+    std::fs::write(&sbatch, "#!/bin/sh\necho \"$@\" > \"$(dirname \"$0\")/args\"\necho 4242\n").expect("sbatch");
+    let chmod = Command::new("chmod").args(["+x", sbatch.to_str().expect("utf-8")]).status().expect("chmod");
+    assert!(chmod.success());
+    let path = format!("{}:{}", bin.display(), std::env::var("PATH").unwrap_or_default());
+    let out = dir.join("array");
+    let (f, o) = (file.to_str().expect("utf-8"), out.to_str().expect("utf-8"));
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_volcano")).args(args).env("PATH", &path).output().expect("volcano")
+    };
+    let text = |o: &std::process::Output| {
+        format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+    };
+    let submitted = run(&["sweep", f, "--slurm", "--threads", "1", "--out", o, "--partition", "short"]);
+    assert!(submitted.status.success(), "{}", text(&submitted));
+    assert!(text(&submitted).contains("submitted job 4242 (5 tasks, 0 already done)"), "{}", text(&submitted));
+    let args = std::fs::read_to_string(bin.join("args")).expect("sbatch's arguments");
+    assert!(args.contains("--parsable") && args.contains("sweep.sbatch"), "{args}");
+    let script = std::fs::read_to_string(out.join("slurm/sweep.sbatch")).expect("script");
+    assert!(script.contains("#SBATCH --partition=short") && script.contains("#SBATCH --array=0-4"), "{script}");
+    // An option that would add a line to the script is refused.
+    let bad = run(&["sweep", f, "--slurm", "--out", o, "--time", "1:00\n#SBATCH --x"]);
+    assert!(!bad.status.success() && text(&bad).contains("--time"), "{}", text(&bad));
+
+    for i in ["0", "1", "2", "4"] {
+        let t = run(&["sweep", "--task", i, "--out", o]);
+        assert!(t.status.success(), "task {i}: {}", text(&t));
+    }
+    let again = run(&["sweep", "--task", "0", "--out", o]);
+    assert!(text(&again).contains("already done"), "{}", text(&again));
+    let past = run(&["sweep", "--task", "9", "--out", o]);
+    assert!(!past.status.success() && text(&past).contains("tasks 0 to 4"), "{}", text(&past));
+    let nowhere = run(&["sweep", "--collect", dir.to_str().expect("utf-8")]);
+    assert!(!nowhere.status.success() && text(&nowhere).contains("sweep-plan.json"), "{}", text(&nowhere));
+
+    let collected = run(&["sweep", "--collect", o]);
+    assert_eq!(collected.status.code(), Some(3), "{}", text(&collected));
+    assert!(text(&collected).contains("missing: task 3 `solver=dfsph dt=0.001`"), "{}", text(&collected));
+    let rows = rows(&out.join("results.csv"));
+    assert_eq!(rows.len(), 4, "the four results");
+    let status = run(&["sweep", "--status", o]);
+    let st = text(&status);
+    assert!(
+        st.contains("4 of 5 done") && st.lines().any(|l| l.contains("not started") && l.contains("dfsph dt=0.001")),
+        "{st}"
+    );
+    // Resubmitting submits only the missing task.
+    let resubmitted = run(&["sweep", f, "--slurm", "--threads", "1", "--out", o]);
+    assert!(text(&resubmitted).contains("(1 tasks, 4 already done)"), "{}", text(&resubmitted));
+    let script = std::fs::read_to_string(out.join("slurm/sweep.sbatch")).expect("script");
+    assert!(script.contains("#SBATCH --array=3\n"), "{script}");
+}

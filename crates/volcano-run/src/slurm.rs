@@ -291,9 +291,10 @@ fn script(p: &Planned, indices: &[usize], s: &SlurmOptions, threads: usize) -> R
         // A preempted or requeued task runs again and resumes from its checkpoint.
         "#SBATCH --requeue".to_string(),
     ];
-    if out.chars().any(|c| c.is_whitespace() || c.is_control()) {
+    // Slurm reads `%` in --output as a pattern (`%A`, `%a`) and a space ends the option.
+    if out.chars().any(|c| c.is_whitespace() || c.is_control() || c == '%') {
         return Err(SweepFailure::Spec(format!(
-            "--out {out:?}: Slurm's #SBATCH --output cannot hold spaces; choose a folder without them"
+            "--out {out:?}: Slurm's #SBATCH --output cannot hold spaces or `%`; choose a folder without them"
         )));
     }
     for (option, v) in [("partition", &s.partition), ("time", &s.time), ("mem", &s.mem)] {

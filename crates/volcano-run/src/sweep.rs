@@ -53,8 +53,11 @@ pub struct SweepRun {
     pub status: Status,
     /// Why it is unstable or failed (empty when stable).
     pub reason: String,
+    /// Steps of the run (a resumed run's from its start) and the simulated time reached, s.
     pub steps: u64,
     pub simulated_s: f64,
+    /// The sum of the steps' wall time, s (the frame stages and the log's writing are not in it; a resumed run's
+    /// over all its parts).
     pub wall_s: f64,
     /// Mean pressure-solver iterations per step (solvers that iterate).
     pub iterations_mean: Option<f64>,
