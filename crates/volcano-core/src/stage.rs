@@ -380,10 +380,26 @@ pub fn toml_text<T: Serialize>(value: &T) -> String {
             _ => {}
         }
     }
+    /// Floats of 1e16 and more, which TOML's writer spells out in full (`f64::MAX` as 309 digits).
+    fn huge(v: &toml::Value, out: &mut Vec<f64>) {
+        match v {
+            toml::Value::Float(f) if f.is_finite() && f.abs() >= 1e16 => out.push(*f),
+            toml::Value::Array(a) => a.iter().for_each(|v| huge(v, out)),
+            toml::Value::Table(t) => t.iter().for_each(|(_, v)| huge(v, out)),
+            _ => {}
+        }
+    }
     match toml::Value::try_from(value) {
         Ok(mut v) => {
             shorten(&mut v);
-            v.to_string()
+            let mut text = v.to_string();
+            let mut big = Vec::new();
+            huge(&v, &mut big);
+            // In exponent form (`1.7976931348623157e308`), which TOML reads back as the same float.
+            for f in big {
+                text = text.replace(&toml::Value::Float(f).to_string(), &format!("{f:?}"));
+            }
+            text
         }
         Err(_) => "unset".to_string(),
     }
@@ -411,4 +427,19 @@ pub fn nearest_name<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str
         .filter(|(d, c)| *d <= 3.max(c.len() / 3))
         .min()
         .map(|(_, c)| c)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::toml_text;
+
+    #[test]
+    fn huge_defaults_are_written_in_exponent_form_and_read_back() {
+        let text = toml_text(&vec![[0.0, f64::MAX]]);
+        assert_eq!(text, "[[0.0, 1.7976931348623157e308]]");
+        let back: toml::Value = toml::from_str(&format!("v = {text}")).expect("valid TOML");
+        assert_eq!(back["v"][0][1].as_float(), Some(f64::MAX));
+        assert_eq!(toml_text(&0.001f32), "0.001");
+        assert_eq!(toml_text(&2.5e20f64), "2.5e20");
+    }
 }
