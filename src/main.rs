@@ -447,9 +447,10 @@ fn sweep_command(
             return Ok(ExitCode::SUCCESS);
         }
         println!(
-            "submitted job {} ({} tasks, {} already done); script {}",
+            "submitted job {} ({} task{}, {} already done); script {}",
             sub.job_id.as_deref().unwrap_or("?"),
             sub.tasks.len(),
+            if sub.tasks.len() == 1 { "" } else { "s" },
             sub.done,
             sub.script_path.as_ref().map_or(String::new(), |p| p.display().to_string())
         );

@@ -272,7 +272,7 @@ fn tasks_run_by_hand_are_collected_and_a_missing_one_is_named() {
     );
     // Resubmitting submits only the missing task.
     let resubmitted = run(&["sweep", f, "--slurm", "--threads", "1", "--out", o]);
-    assert!(text(&resubmitted).contains("(1 tasks, 4 already done)"), "{}", text(&resubmitted));
+    assert!(text(&resubmitted).contains("(1 task, 4 already done)"), "{}", text(&resubmitted));
     let script = std::fs::read_to_string(out.join("slurm/sweep.sbatch")).expect("script");
     assert!(script.contains("#SBATCH --array=3\n"), "{script}");
 }

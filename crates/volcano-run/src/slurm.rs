@@ -448,7 +448,7 @@ pub fn run_task(
     let dir = p.task_dir(index);
     let state_path = dir.join(TASK_STATE_FILE);
     let state: Option<TaskState> = if state_path.exists() { Some(read_json(&state_path)?) } else { None };
-    let (start, run_dir, mut resumed_from) = match state {
+    let (start, run_dir, resumed_from) = match state {
         Some(st) if st.checkpoint.exists() => {
             let mut resumed = st.resumed_from;
             resumed.push(st.checkpoint.clone());
@@ -493,8 +493,7 @@ pub fn run_task(
             if !checkpoint.exists() {
                 return Ok(TaskEnd::Interrupted { label, step, checkpoint: None });
             }
-            // The checkpoint resumed from last is in `resumed_from`; this one is added when it is resumed.
-            resumed_from.pop_if(|c| *c == checkpoint);
+            // This checkpoint joins `resumed_from` when it is resumed.
             let st = TaskState { checkpoint: checkpoint.clone(), step, measured, resumed_from };
             write_atomic(&state_path, serde_json::to_string(&st).expect("state serialises").as_bytes())?;
             Ok(TaskEnd::Interrupted { label, step, checkpoint: Some(checkpoint) })
