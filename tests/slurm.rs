@@ -45,15 +45,8 @@ fn volcano(args: &[&str]) -> std::process::Output {
 /// `pipelines/solver_comparison.toml` at twice the spacing, 0.3 s, WCSPH and DFSPH at three time steps (one
 /// WCSPH step unstable), no bisection: five runs with the reference.
 fn tiny(dir: &Path) -> PathBuf {
-    let text = std::fs::read_to_string(repo().join("pipelines/solver_comparison.toml"))
-        .expect("read")
-        .replace("spacing_m = 0.01", "spacing_m = 0.02")
-        .replace("end_time_s = 1.0", "end_time_s = 0.3")
-        .replace("solver = [\"wcsph\", \"pcisph\", \"dfsph\"]", "solver = [\"wcsph\", \"dfsph\"]")
-        .replace("dt = [2e-4, 5e-4, 1e-3, 2e-3, 4e-3]", "dt = [1e-3, 3e-3]")
-        .replace("dt = 2e-4 }", "dt = 4e-4 }")
-        .replace("refine_dt = 1", "refine_dt = 0");
-    assert!(text.contains("dt = [1e-3, 3e-3]") && text.contains("refine_dt = 0"));
+    let text = tiny_solver_comparison().replace("refine_dt = 1", "refine_dt = 0");
+    assert!(text.contains("refine_dt = 0"));
     let path = dir.join("tiny_comparison.toml");
     std::fs::write(&path, text).expect("write");
     path

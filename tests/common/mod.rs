@@ -388,3 +388,19 @@ pub fn fitted_slope(points: &[(f64, f64)]) -> f64 {
     points.iter().map(|(x, y)| (x - mx) * (y - my)).sum::<f64>()
         / points.iter().map(|(x, _)| (x - mx).powi(2)).sum::<f64>()
 }
+
+/// `pipelines/solver_comparison.toml` at twice the spacing, 0.3 s, two solvers (WCSPH, DFSPH) and two time steps
+/// (1 and 3 ms), the reference WCSPH at 0.4 ms: the sweeps of `tests/sweep.rs` and `tests/slurm.rs`.
+pub fn tiny_solver_comparison() -> String {
+    let text = std::fs::read_to_string(repo().join("pipelines/solver_comparison.toml"))
+        .expect("read")
+        .replace("spacing_m = 0.01", "spacing_m = 0.02")
+        .replace("end_time_s = 1.0", "end_time_s = 0.3")
+        .replace("solver = [\"wcsph\", \"pcisph\", \"dfsph\"]", "solver = [\"wcsph\", \"dfsph\"]")
+        .replace("dt = [2e-4, 5e-4, 1e-3, 2e-3, 4e-3]", "dt = [1e-3, 3e-3]")
+        .replace("dt = 2e-4 }", "dt = 4e-4 }");
+    assert!(
+        text.contains("dt = [1e-3, 3e-3]") && text.contains("dt = 4e-4 }") && text.contains("[\"wcsph\", \"dfsph\"]")
+    );
+    text
+}

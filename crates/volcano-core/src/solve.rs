@@ -239,24 +239,36 @@ pub fn pcg<const D: usize>(
 mod tests {
     use super::*;
 
-    /// A 1D Laplacian plus a diagonal (the shape of a backward-Euler diffusion step) against a direct solve
-    /// (Thomas algorithm), two right-hand sides at once.
+    /// The test system: a 1D Laplacian (coupling `C`) plus a diagonal `D` on `N` rows, the shape of a
+    /// backward-Euler diffusion step, with two right-hand sides; its application, right-hand sides and diagonal.
+    pub(crate) const N: usize = 200;
+    pub(crate) const D: f64 = 1.5;
+    pub(crate) const C: f64 = 1.0;
+
+    pub(crate) fn diffusion_apply(x: &[[f64; 2]], out: &mut [[f64; 2]]) {
+        let n = x.len();
+        for i in 0..n {
+            for k in 0..2 {
+                let left = if i > 0 { x[i - 1][k] } else { 0.0 };
+                let right = if i + 1 < n { x[i + 1][k] } else { 0.0 };
+                let deg = f64::from(u8::from(i > 0) + u8::from(i + 1 < n));
+                out[i][k] = (D + C * deg) * x[i][k] - C * (left + right);
+            }
+        }
+    }
+
+    pub(crate) fn diffusion_system() -> (Vec<[f64; 2]>, Vec<f64>) {
+        let b = (0..N).map(|i| [(i as f64 * 0.1).sin(), if i == 50 { 1.0 } else { 0.0 }]).collect();
+        let diag = (0..N).map(|i| D + C * f64::from(u8::from(i > 0) + u8::from(i + 1 < N))).collect();
+        (b, diag)
+    }
+
+    /// The system above against a direct solve (Thomas algorithm), two right-hand sides at once.
     #[test]
     fn solves_a_diffusion_system_like_a_direct_solver() {
-        let n = 200;
-        let (d, c) = (1.5f64, 1.0f64);
-        let apply = |x: &[[f64; 2]], out: &mut [[f64; 2]]| {
-            for i in 0..n {
-                for k in 0..2 {
-                    let left = if i > 0 { x[i - 1][k] } else { 0.0 };
-                    let right = if i + 1 < n { x[i + 1][k] } else { 0.0 };
-                    let deg = f64::from(u8::from(i > 0) + u8::from(i + 1 < n));
-                    out[i][k] = (d + c * deg) * x[i][k] - c * (left + right);
-                }
-            }
-        };
-        let b: Vec<[f64; 2]> = (0..n).map(|i| [(i as f64 * 0.1).sin(), if i == 50 { 1.0 } else { 0.0 }]).collect();
-        let diag: Vec<f64> = (0..n).map(|i| d + c * f64::from(u8::from(i > 0) + u8::from(i + 1 < n))).collect();
+        let (n, c) = (N, C);
+        let apply = diffusion_apply;
+        let (b, diag) = diffusion_system();
         let inv: Vec<f64> = diag.iter().map(|v| 1.0 / v).collect();
         let mut x = vec![[0.0; 2]; n];
         let out = pcg(apply, &b, &mut x, &inv, &vec![1e-12; n], 1000);

@@ -196,20 +196,9 @@ mod tests {
     /// agrees with the own solver's.
     #[test]
     fn solves_the_system_pcg_solves() {
-        let n = 200;
-        let (d, c) = (1.5f64, 1.0f64);
-        let apply = |x: &[[f64; 2]], out: &mut [[f64; 2]]| {
-            for i in 0..n {
-                for k in 0..2 {
-                    let left = if i > 0 { x[i - 1][k] } else { 0.0 };
-                    let right = if i + 1 < n { x[i + 1][k] } else { 0.0 };
-                    let deg = f64::from(u8::from(i > 0) + u8::from(i + 1 < n));
-                    out[i][k] = (d + c * deg) * x[i][k] - c * (left + right);
-                }
-            }
-        };
-        let b: Vec<[f64; 2]> = (0..n).map(|i| [(i as f64 * 0.1).sin(), if i == 50 { 1.0 } else { 0.0 }]).collect();
-        let inv: Vec<f64> = (0..n).map(|i| 1.0 / (d + c * f64::from(u8::from(i > 0) + u8::from(i + 1 < n)))).collect();
+        use crate::solve::tests::{N as n, diffusion_apply as apply, diffusion_system};
+        let (b, diag) = diffusion_system();
+        let inv: Vec<f64> = diag.iter().map(|v| 1.0 / v).collect();
         let tol = vec![1e-10; n];
         let mut x = vec![[0.0; 2]; n];
         let out = faer_cg(apply, &b, &mut x, &inv, &tol, 1000);
