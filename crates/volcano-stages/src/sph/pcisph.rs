@@ -53,7 +53,7 @@
 //! (`lava.pressure_acceleration`, kept for the viscosity's pressure coupling) and the walls' share of it
 //! (`lava.wall_pressure_acceleration`, for friction).
 
-use glam::{Vec3, Vec3A};
+use glam::Vec3A;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use volcano_core::kernel::{Kernel, Offsets4, lattice_neighbourhood};
@@ -113,13 +113,14 @@ pub struct Pcisph {
     /// The wall pressure of the boundary term: `extrapolated` (Adami et al. 2012), `mirrored` or `one_sided`.
     #[param(unit = "", default)]
     pub wall_pressure: WallPressure,
-    /// The fluid pairs' m_j grad W_ij of the step, kept so that its allocation is reused (not state): the
-    /// same three floats as computed, packed in 12 bytes instead of the 16 of a `Vec3A` and widened where read
-    /// (bit for bit the same sums). (Four bytes a pair, m_j (dW/dr) / r times x_ij where read, as `dfsph` keeps
-    /// them, changed the rounding enough that the mirrored-wall tank's convection cell, `tests/sph.rs`, came out
-    /// at 0.14 m/s instead of 0.23.)
+    /// The fluid pairs' kernel gradient factors (dW/dr) / r of the step, kept so that its allocation is reused
+    /// (not state): 4 bytes a pair, m_j grad W_ij = (x_ij f_ij) m_j rebuilt where read from the step's positions
+    /// and masses in the order the setup computes it, so bit for bit the same sums as storing the gradient (12
+    /// bytes a pair; 16 as a `Vec3A` before that). At the paper's 1.0M lava that is 0.26 GB less. (Storing
+    /// f_ij m_j instead, as `dfsph` does, multiplies in another order: that rounding moved the mirrored-wall
+    /// tank's convection cell, `tests/sph.rs`, to 0.14 m/s instead of 0.23.)
     #[serde(skip)]
-    gl: PairData<Vec3>,
+    gl: PairData<f32>,
 }
 
 /// The best iterate of a step, for the divergence guard: its error score (mean / tolerance + max /
@@ -133,10 +134,11 @@ struct Best {
     rho: Vec<f32>,
 }
 
-/// Fills `row` with m_j grad W_ij for i's neighbours `js` and returns (sum_j m_j grad W_ij, sum_j |m_j grad
-/// W_ij|^2), bit for bit as the plain loop over the pairs (`k.grad(xi - x_j) * m_j`, summed pair after pair):
-/// the distances and gradient factors four at a time ([`Kernel::grad_factor4`]), the sums in row order.
-fn gradient_row<K: Kernel>(k: &K, xi: Vec3A, x: &[Vec3A], m: &[f32], js: &[u32], row: &mut [Vec3]) -> (Vec3A, f32) {
+/// Fills `row` with the gradient factors f_ij = (dW/dr) / r of i's neighbours `js` and returns (sum_j m_j grad
+/// W_ij, sum_j |m_j grad W_ij|^2) with m_j grad W_ij = (x_ij f_ij) m_j, bit for bit as the plain loop over the
+/// pairs (`k.grad(xi - x_j) * m_j`, summed pair after pair): the distances and gradient factors four at a time
+/// ([`Kernel::grad_factor4`]), the sums in row order. [`pair_gradient`] rebuilds each term from its factor.
+fn gradient_row<K: Kernel>(k: &K, xi: Vec3A, x: &[Vec3A], m: &[f32], js: &[u32], row: &mut [f32]) -> (Vec3A, f32) {
     use glam::Vec4;
     let (mut g_f, mut s_f) = (Vec3A::ZERO, 0.0f32);
     let mut out = row.chunks_exact_mut(4);
@@ -147,20 +149,28 @@ fn gradient_row<K: Kernel>(k: &K, xi: Vec3A, x: &[Vec3A], m: &[f32], js: &[u32],
         let mj = Vec4::from_array(j.map(|j| m[j]));
         let (gx, gy, gz) = (dx * f * mj, dy * f * mj, dz * f * mj);
         let s = gx * gx + gy * gy + gz * gz;
+        o.copy_from_slice(&f.to_array());
         for l in 0..4 {
-            let g = Vec3A::new(gx[l], gy[l], gz[l]);
-            o[l] = Vec3::from(g);
-            g_f += g;
+            g_f += Vec3A::new(gx[l], gy[l], gz[l]);
             s_f += s[l];
         }
     }
     for (o, &j) in out.into_remainder().iter_mut().zip(idx.remainder()) {
-        let gj = k.grad(xi - x[j as usize]) * m[j as usize];
-        *o = Vec3::from(gj);
+        let d = xi - x[j as usize];
+        // `Kernel::grad`'s own form: x times the factor at |x|.
+        let f = k.grad_factor(d.length());
+        let gj = d * f * m[j as usize];
+        *o = f;
         g_f += gj;
         s_f += gj.length_squared();
     }
     (g_f, s_f)
+}
+
+/// m_j grad W_ij from the pair's factor `f` (see [`gradient_row`]): the same operations in the same order.
+#[inline]
+fn pair_gradient(xi: Vec3A, xj: Vec3A, f: f32, mj: f32) -> Vec3A {
+    (xi - xj) * f * mj
 }
 
 /// delta for dt = 1 s: 1 / (2 (m / rho0)^2 sum_j |grad W_0j|^2) over a full lattice neighbourhood.
@@ -179,7 +189,7 @@ impl Stage for Pcisph {
     /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
     /// (128 bytes); see [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 128, 12, true)
+        crate::sph::solver::iterative_solver_memory(m, 128, 4, true)
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -299,9 +309,11 @@ impl Stage for Pcisph {
                         return;
                     }
                     let pi = p_rho2[i];
+                    let xi = x[i];
                     let mut acc = Vec3A::ZERO;
-                    for (&j, g) in ll.of(i).iter().zip(gl.row(i)) {
-                        acc -= Vec3A::from(*g) * (pi + p_rho2[j as usize]);
+                    for (&j, &f) in ll.of(i).iter().zip(gl.row(i)) {
+                        let j = j as usize;
+                        acc -= pair_gradient(xi, x[j], f, m[j]) * (pi + p_rho2[j]);
                     }
                     *api = acc + wall(i, pi, pb);
                 });
