@@ -434,14 +434,16 @@ impl Stage for Render {
 
     /// The mountain layer (8 bytes a sample, 4 a mountain particle seen: kept), the splats (36 bytes with their
     /// bin entry for every lava and smoke particle at most; 44 bytes a mountain particle while its layer is
-    /// built), the projected triangles of the mesh (40 bytes a lava particle) and the image (samples of 20 bytes
-    /// in the strips in flight, 3 bytes a pixel).
+    /// built), the mesh's projected and lit vertices (28 bytes each) and its triangles' bin entries (4 bytes
+    /// each, a little more where one spans two strips): 110 bytes a lava particle for the paper-scale surface's
+    /// 2.7 vertices and 5.4 triangles a particle (measured at 1.0M lava), and the image (samples of 20 bytes in
+    /// the strips in flight, 3 bytes a pixel).
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         use volcano_core::memory::MemoryItem;
         let (w, h) = (u64::from(self.width_px), u64::from(self.height_px));
         let ss = u64::from(self.supersample.max(1));
         let image = 3 * w * h + 20 * w * ss * 8 * ss * 4;
-        let mesh = 40 * m.count(Phase::Lava);
+        let mesh = if self.lava == LavaDraw::Surface { 110 * m.count(Phase::Lava) } else { 0 };
         let mut items = Vec::new();
         let mut frame = 36 * (m.count(Phase::Smoke) + m.count(Phase::Lava)) + mesh + image;
         if self.mountain {
@@ -536,27 +538,26 @@ impl Stage for Render {
         }
         // Opaque splats: lava particles when drawn as such.
         let mut splats: Vec<Splat> = Vec::new();
-        let mut tris: Vec<Tri> = Vec::new();
+        // The surface's vertices projected and lit; its triangles are assembled from them where binned and drawn
+        // (not stored: 72 bytes a triangle, about 190 MB a frame at the paper's 1.0M lava).
+        let mut lit: Vec<Option<(Projected, Vec3)>> = Vec::new();
+        let mut mesh: Option<Arc<Mesh>> = None;
         match self.lava {
             LavaDraw::Surface => {
-                let mesh: &Arc<Mesh> = ctx.resources.get(SURFACE_RESOURCE)?;
+                let m: &Arc<Mesh> = ctx.resources.get(SURFACE_RESOURCE)?;
                 let (gs, gf) = (self.glow_start_k, self.glow_full_k);
-                let lit: Vec<Option<(Projected, Vec3)>> = (0..mesh.positions.len())
+                lit = (0..m.positions.len())
                     .into_par_iter()
                     .map(|v| {
-                        let p = mesh.positions[v];
+                        let p = m.positions[v];
                         let (sx, sy, z) = cam.project(p)?;
-                        let e = mesh.temperature_k.get(v).map_or(0.0, |t| smoothstep(gs, gf, *t));
-                        let base = srgb_to_linear(mesh.colors.get(v).copied().unwrap_or([200, 60, 20]));
-                        let c = Render::shade(base, mesh.normals[v], (p - cam.eye).normalize(), sun, up, e);
+                        let e = m.temperature_k.get(v).map_or(0.0, |t| smoothstep(gs, gf, *t));
+                        let base = srgb_to_linear(m.colors.get(v).copied().unwrap_or([200, 60, 20]));
+                        let c = Render::shade(base, m.normals[v], (p - cam.eye).normalize(), sun, up, e);
                         Some(((sx, sy, 1.0 / z), c))
                     })
                     .collect();
-                tris.par_extend(mesh.triangles.par_iter().filter_map(|t| {
-                    let [a, b, c] = t.map(|v| lit[v as usize]);
-                    let (a, b, c) = (a?, b?, c?);
-                    Some(Tri { p: [a.0, b.0, c.0], c: [a.1, b.1, c.1] })
-                }));
+                mesh = Some(Arc::clone(m));
             }
             LavaDraw::Particles => {
                 let l = store.phase(Phase::Lava);
@@ -602,8 +603,16 @@ impl Stage for Render {
             let s = &splats[i];
             on_screen_x(s.x - s.r, s.x + s.r, w).then_some((s.y - s.r, s.y + s.r))
         });
-        let tri_bins = bin_strips(tris.len(), h, strip, |i| {
-            let t = &tris[i];
+        let triangles: &[[u32; 3]] = mesh.as_ref().map_or(&[], |m| &m.triangles);
+        // Triangle `i` of the surface on screen: every corner in front of the camera.
+        let tri = |i: usize| -> Option<Tri> {
+            let [a, b, c] = triangles[i].map(|v| lit[v as usize]);
+            let (a, b, c) = (a?, b?, c?);
+            Some(Tri { p: [a.0, b.0, c.0], c: [a.1, b.1, c.1] })
+        };
+        let drawn_tris = (0..triangles.len()).into_par_iter().filter(|&i| tri(i).is_some()).count();
+        let tri_bins = bin_strips(triangles.len(), h, strip, |i| {
+            let t = tri(i)?;
             let (x0, x1) = (t.p[0].0.min(t.p[1].0).min(t.p[2].0), t.p[0].0.max(t.p[1].0).max(t.p[2].0));
             let (y0, y1) = (t.p[0].1.min(t.p[1].1).min(t.p[2].1), t.p[0].1.max(t.p[1].1).max(t.p[2].1));
             on_screen_x(x0, x1, w).then_some((y0, y1))
@@ -652,8 +661,8 @@ impl Stage for Render {
                         }
                     });
                 }
-                for &i in &tri_bins[sidx] {
-                    raster_triangle(&tris[i as usize], yf0, rows, wu, |k, inv_z, c| {
+                for t in tri_bins[sidx].iter().filter_map(|&i| tri(i as usize)) {
+                    raster_triangle(&t, yf0, rows, wu, |k, inv_z, c| {
                         let z = 1.0 / inv_z;
                         if z < depth[k] {
                             depth[k] = z;
@@ -700,7 +709,7 @@ impl Stage for Render {
             .counter("mountain_seen", mountain.as_ref().map_or(0, Vec::len) as f64)
             .counter("mountain_layer_built", f64::from(u8::from(built)))
             .counter("splats", splats.len() as f64)
-            .counter("triangles", tris.len() as f64)
+            .counter("triangles", drawn_tris as f64)
             .counter("smoke", smoke.len() as f64);
         ctx.artifacts.push(Artifact { stage: String::new(), data: ArtifactData::Image(Arc::new(image)) });
         Ok(report)
