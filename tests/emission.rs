@@ -64,6 +64,18 @@ fn the_fountain_count_follows_rate_and_lifetime() {
     let est = fresh.memory_estimate();
     let peak = est.peak[Phase::Smoke.index()];
     assert!(inserted <= peak && peak <= inserted + 2 * per_layer as u64, "estimated {peak}, emitted {inserted}");
+    // From a later time (a resumed run) only the rest counts: between the pulses the second pulse's 10 layers
+    // (within a layer), after both nothing, and the particles alive once.
+    let mut mid = fresh;
+    while mid.time_s() < 0.7 {
+        mid.step().expect("step");
+    }
+    let now = mid.store().phase(Phase::Smoke).len() as u64;
+    let rest = mid.memory_estimate().peak[Phase::Smoke.index()] - now;
+    let second = 10 * per_layer as u64;
+    assert!(second <= rest && rest <= second + per_layer as u64, "{rest} more at {} s", mid.time_s());
+    let end = o.pipeline.store().phase(Phase::Smoke).len() as u64;
+    assert_eq!(o.pipeline.memory_estimate().peak[Phase::Smoke.index()], end, "the finished run emits nothing more");
     let smoke = o.pipeline.store().phase(Phase::Smoke);
     let per_particle: u64 = 4 + smoke.defs().iter().map(|d| volcano_core::memory::kind_bytes(d.kind)).sum::<u64>();
     let columns = est.items.iter().find(|i| i.what == "smoke columns").expect("smoke columns");

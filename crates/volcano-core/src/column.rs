@@ -80,6 +80,40 @@ impl Column {
         }
     }
 
+    /// [`Column::write_le`] into `w`, a block at a time (a checkpoint streams the store's columns without a
+    /// copy of them): the same bytes.
+    pub fn write_le_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        const BLOCK: usize = 1 << 14;
+        let mut buf: Vec<u8> = Vec::with_capacity(BLOCK * 12);
+        let mut flush = |buf: &mut Vec<u8>| {
+            let r = w.write_all(buf);
+            buf.clear();
+            r
+        };
+        match self {
+            Column::F32(v) => {
+                for c in v.chunks(BLOCK) {
+                    c.iter().for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
+                    flush(&mut buf)?;
+                }
+            }
+            Column::Vec3(v) => {
+                for c in v.chunks(BLOCK) {
+                    c.iter().flat_map(|x| x.to_array()).for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
+                    flush(&mut buf)?;
+                }
+            }
+            Column::U32(v) => {
+                for c in v.chunks(BLOCK) {
+                    c.iter().for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
+                    flush(&mut buf)?;
+                }
+            }
+            Column::U8(v) => w.write_all(v)?,
+        }
+        Ok(())
+    }
+
     /// The column of `kind` written by [`Column::write_le`]; `None` when the byte count does not fit the kind.
     pub fn read_le(kind: AttrKind, bytes: &[u8]) -> Option<Column> {
         if !bytes.len().is_multiple_of(Self::element_bytes(kind)) {

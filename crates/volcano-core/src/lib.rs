@@ -30,8 +30,8 @@ pub use column::Column;
 pub use material::{Material, MaterialProperties};
 pub use phase::Phase;
 pub use pipeline::{
-    BuildError, FrameRecord, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, StageEntry,
-    StageState, StepRecord,
+    BuildError, FrameRecord, Pipeline, PipelineSpec, RestoreFailure, RunError, RunState, SavedPhase, SavedPhaseRef,
+    StageEntry, StageState, StepRecord,
 };
 pub use scene::{SceneConfig, UpAxis};
 pub use stage::{

@@ -13,6 +13,39 @@
 use crate::phase::Phase;
 use crate::scene::SceneConfig;
 
+/// What an emitting stage can add to a phase ([`crate::Stage::max_inserted`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Inserted {
+    /// Up to this many particles more than the phase holds.
+    Adds(u64),
+    /// Particles while the phase holds fewer than this many (removal, a lifetime, keeps it there): the phase's
+    /// peak is this cap or what it holds, whichever is more, not their sum.
+    UpTo(u64),
+}
+
+impl Inserted {
+    /// The peak counts of a run that starts with `now` per phase, with what each stage inserts: every cap (or
+    /// what the phase holds, if more) plus every addition.
+    pub fn peak(now: [u64; 3], inserted: impl IntoIterator<Item = (Phase, Inserted)>) -> [u64; 3] {
+        let (mut base, mut adds) = (now, [0u64; 3]);
+        for (ph, i) in inserted {
+            let k = ph.index();
+            match i {
+                Inserted::Adds(n) => adds[k] = adds[k].saturating_add(n),
+                Inserted::UpTo(n) => base[k] = base[k].max(n),
+            }
+        }
+        std::array::from_fn(|k| base[k].saturating_add(adds[k]))
+    }
+
+    /// The particles it can bring in at most (for naming the largest source).
+    pub fn count(&self) -> u64 {
+        match *self {
+            Inserted::Adds(n) | Inserted::UpTo(n) => n,
+        }
+    }
+}
+
 /// Bytes of one item of an estimate.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MemoryItem {
@@ -199,5 +232,25 @@ pub fn kind_bytes(kind: crate::attr::AttrKind) -> u64 {
         crate::attr::AttrKind::F32 | crate::attr::AttrKind::U32 => 4,
         crate::attr::AttrKind::Vec3 => 16,
         crate::attr::AttrKind::U8 => 1,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A cap counts once, against what the phase already holds (a resumed run's 620k smoke at a cap of 620k is
+    /// 620k, not 1.24M); additions add on top.
+    #[test]
+    fn caps_bound_the_count_and_additions_add() {
+        let (lava, smoke) = (Phase::Lava, Phase::Smoke);
+        let now = [1_000_000, 0, 620_000];
+        assert_eq!(Inserted::peak(now, [(smoke, Inserted::UpTo(620_000))]), now);
+        assert_eq!(Inserted::peak([0, 0, 10], [(smoke, Inserted::UpTo(500))]), [0, 0, 500]);
+        let both = [(lava, Inserted::Adds(300)), (lava, Inserted::Adds(5)), (smoke, Inserted::UpTo(700_000))];
+        assert_eq!(Inserted::peak(now, both), [1_000_305, 0, 700_000]);
+        let capped_and_added = [(smoke, Inserted::UpTo(100)), (smoke, Inserted::Adds(7))];
+        assert_eq!(Inserted::peak([0, 0, 40], capped_and_added), [0, 0, 107]);
+        assert_eq!(Inserted::peak([u64::MAX, 0, 0], [(lava, Inserted::Adds(1))])[0], u64::MAX);
     }
 }

@@ -92,7 +92,7 @@ pub struct FrameRow {
 
 impl FrameRow {
     /// The JSON Schema of a row (`volcano.Frame` in the run log).
-    pub const SCHEMA: &'static str = r#"{"title":"volcano.Frame","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"steps":{"type":"integer"},"lava_fluid":{"type":"integer"},"lava_solid":{"type":"integer"},"lava_total":{"type":"integer"},"mountain":{"type":"integer"},"smoke":{"type":"integer"},"heat_transition_s":{"type":"number"},"simulation_s":{"type":"number"},"surface_s":{"type":"number"},"frame_stages":{"type":"array"},"files":{"type":"array","items":{"type":"string"}}},"required":["frame","time_s"]}"#;
+    pub const SCHEMA: &'static str = r#"{"title":"volcano.Frame","type":"object","properties":{"frame":{"type":"integer"},"time_s":{"type":"number"},"step":{"type":"integer"},"steps":{"type":"integer"},"lava_fluid":{"type":"integer"},"lava_solid":{"type":"integer"},"lava_total":{"type":"integer"},"mountain":{"type":"integer"},"smoke":{"type":"integer"},"heat_transition_s":{"type":"number"},"simulation_s":{"type":"number"},"surface_s":{"type":"number"},"frame_stages":{"type":"array"},"files":{"type":"array","items":{"type":"string"}},"rss_bytes":{"type":"integer"},"peak_rss_bytes":{"type":"integer"}},"required":["frame","time_s"]}"#;
 
     /// The header of the printed table.
     pub const HEADER: &'static str =

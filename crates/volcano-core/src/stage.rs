@@ -288,8 +288,9 @@ pub trait Stage: std::fmt::Debug + Send + Sync {
         Vec::new()
     }
 
-    /// The most particles this stage adds to a phase over the whole run (emitters), for the memory estimate.
-    fn max_inserted(&self, _scene: &SceneConfig) -> Option<(crate::Phase, u64)> {
+    /// The most particles this stage can add to a phase from the simulated time `from_s` to the end of the run
+    /// (emitters), for the memory estimate: a run starts at 0, a resumed one at its checkpoint's time.
+    fn max_inserted(&self, _scene: &SceneConfig, _from_s: f64) -> Option<(crate::Phase, crate::memory::Inserted)> {
         None
     }
 

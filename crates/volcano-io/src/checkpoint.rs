@@ -80,23 +80,33 @@ pub struct Checkpoint {
 /// Writes the pipeline's state to `path` (atomically: a temporary file renamed into place).
 pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline) -> Result<(), CheckpointError> {
     let io = |source| CheckpointError::Io { path: path.to_path_buf(), source };
-    let mut data = Vec::new();
-    let mut phases = Vec::new();
-    for saved in pipeline.saved_phases() {
-        let start = data.len() as u64;
-        Column::U32(saved.ids.clone()).write_le(&mut data);
-        let ids = [start, data.len() as u64];
-        let columns = saved
-            .columns
-            .iter()
-            .map(|(name, col)| {
-                let start = data.len() as u64;
-                col.write_le(&mut data);
-                ColumnToc { name: name.clone(), kind: col.kind(), bytes: [start, data.len() as u64] }
-            })
-            .collect();
-        phases.push(PhaseToc { phase: saved.phase, len: saved.ids.len(), next_id: saved.next_id, ids, columns });
-    }
+    // The table of contents from the columns' lengths, then the columns streamed from the store (a copy of
+    // them took 0.4 GB more at the paper's scale).
+    let saved = pipeline.saved_phases();
+    let mut at = 0u64;
+    let mut range = |len: usize, kind: AttrKind| {
+        let start = at;
+        at += (len * Column::element_bytes(kind)) as u64;
+        [start, at]
+    };
+    let phases: Vec<PhaseToc> = saved
+        .iter()
+        .map(|s| PhaseToc {
+            phase: s.phase,
+            len: s.ids.len(),
+            next_id: s.next_id,
+            ids: range(s.ids.len(), AttrKind::U32),
+            columns: s
+                .columns
+                .iter()
+                .map(|(name, col)| ColumnToc {
+                    name: name.to_string(),
+                    kind: col.kind(),
+                    bytes: range(col.len(), col.kind()),
+                })
+                .collect(),
+        })
+        .collect();
     let header = Header {
         meta: meta.clone(),
         pipeline_text_hash: Some(text_hash(&meta.pipeline_text)),
@@ -109,11 +119,18 @@ pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline)
     })?;
     let tmp = path.with_extension("tmp");
     let written = std::fs::File::create(&tmp).and_then(|f| {
-        let mut f = std::io::BufWriter::new(f);
+        let mut f = std::io::BufWriter::with_capacity(1 << 20, f);
         f.write_all(MAGIC)?;
         f.write_all(&(json.len() as u64).to_le_bytes())?;
         f.write_all(&json)?;
-        f.write_all(&data)?;
+        for s in &saved {
+            for x in s.ids.chunks(1 << 14) {
+                x.iter().try_for_each(|id| f.write_all(&id.to_le_bytes()))?;
+            }
+            for (_, col) in &s.columns {
+                col.write_le_to(&mut f)?;
+            }
+        }
         f.flush()?;
         drop(f);
         std::fs::rename(&tmp, path)

@@ -55,7 +55,7 @@ fn check_budget(
     let limit = limit_bytes.unwrap_or(u64::MAX);
     let domain = scene.domain();
     let entries: Vec<&super::StageEntry> = stages.iter().collect();
-    let est = super::estimate(scene, &entries, particles, per_particle, (domain.max - domain.min).to_array());
+    let est = super::estimate(scene, &entries, 0.0, particles, per_particle, (domain.max - domain.min).to_array());
     // Blocks' and emitters' particles count against the u32 ids of their phase.
     let too_many = est.peak.iter().any(|&p| p > u64::from(u32::MAX));
     let bytes = if too_many { u64::MAX } else { est.peak_bytes() };
@@ -68,7 +68,7 @@ fn check_budget(
         .iter()
         .enumerate()
         .filter_map(|(k, s)| {
-            s.stage.max_inserted(scene).map(|(ph, n)| (k, ph, n as f64 * per_particle[ph.index()] as f64))
+            s.stage.max_inserted(scene, 0.0).map(|(ph, n)| (k, ph, n.count() as f64 * per_particle[ph.index()] as f64))
         })
         .max_by(|a, b| a.2.total_cmp(&b.2));
     let gib = |b: f64| b / f64::from(1u32 << 30);

@@ -12,7 +12,7 @@ mod state;
 mod step;
 
 pub use build::{example_stage, providers_of};
-pub use state::{RunState, SavedPhase, StageState};
+pub use state::{RunState, SavedPhase, SavedPhaseRef, StageState};
 
 use std::sync::Arc;
 
@@ -261,23 +261,20 @@ impl Fnv {
 /// The largest particle count of a phase an estimate works with (2^36, beyond the 2^32 ids a phase can have).
 pub const MAX_ESTIMATED_PARTICLES: u64 = 1 << 36;
 
-/// The estimate of a run of `stages` that starts with `particles` per phase of `per_particle` bytes each (ids
-/// and columns) and a boundary spanning `boundary_extent`: the peak counts add what every emitter can insert.
+/// The estimate of a run of `stages` that starts at `from_s` with `particles` per phase of `per_particle` bytes
+/// each (ids and columns) and a boundary spanning `boundary_extent`: the peak counts add what every emitter can
+/// insert from then on ([`crate::memory::Inserted::peak`]).
 /// The built pipeline's [`Pipeline::memory_estimate`] and the budget checked before a build allocates use it.
 pub(crate) fn estimate(
     scene: &SceneConfig,
     stages: &[&StageEntry],
+    from_s: f64,
     particles: [u64; 3],
     per_particle: [u64; 3],
     boundary_extent: [f32; 3],
 ) -> crate::memory::MemoryEstimate {
-    use crate::memory::{MemoryInputs, MemoryItem};
-    let mut peak = particles;
-    for s in stages {
-        if let Some((ph, n)) = s.stage.max_inserted(scene) {
-            peak[ph.index()] = peak[ph.index()].saturating_add(n);
-        }
-    }
+    use crate::memory::{Inserted, MemoryInputs, MemoryItem};
+    let peak = Inserted::peak(particles, stages.iter().filter_map(|s| s.stage.max_inserted(scene, from_s)));
     // Counts beyond the u32 ids are refused anyway; capped here so that no stage's arithmetic (counts times
     // bytes times neighbours) can overflow and wrap to a small estimate.
     let peak = peak.map(|p| p.min(MAX_ESTIMATED_PARTICLES));
@@ -382,8 +379,9 @@ impl Pipeline {
         self.slots.iter().map(|s| &s.entry)
     }
 
-    /// The estimated peak memory of the run (see [`crate::memory`]): the store's columns at the peak counts
-    /// (the particles now plus what every emitter can add) and each stage's own estimate.
+    /// The estimated peak memory of the run from its current time on (see [`crate::memory`]): the store's
+    /// columns at the peak counts (the particles now plus what every emitter can still add: a resumed run counts
+    /// only the rest of its pulses) and each stage's own estimate.
     pub fn memory_estimate(&self) -> crate::memory::MemoryEstimate {
         let boundary_extent =
             self.store.phase(Phase::Boundary).vec3(attrs::POSITION.name).ok().filter(|x| !x.is_empty()).map_or(
@@ -401,7 +399,7 @@ impl Pipeline {
         let per_particle = Phase::ALL
             .map(|ph| 4 + self.store.phase(ph).defs().iter().map(|d| crate::memory::kind_bytes(d.kind)).sum::<u64>());
         let entries: Vec<&StageEntry> = self.stages().collect();
-        estimate(&self.scene, &entries, particles, per_particle, boundary_extent)
+        estimate(&self.scene, &entries, self.time_s, particles, per_particle, boundary_extent)
     }
 
     /// True once the simulated time has reached the scene's end time.

@@ -26,6 +26,15 @@ pub struct StageState {
     pub state: serde_json::Value,
 }
 
+/// [`SavedPhase`] borrowed from the store, for writing ([`Pipeline::saved_phases`]).
+#[derive(Debug)]
+pub struct SavedPhaseRef<'a> {
+    pub phase: Phase,
+    pub ids: &'a [u32],
+    pub next_id: u32,
+    pub columns: Vec<(&'a str, &'a crate::column::Column)>,
+}
+
 /// The saved particles of one phase: ids, id counter and the checkpointed columns.
 #[derive(Clone, Debug)]
 pub struct SavedPhase {
@@ -54,21 +63,18 @@ impl Pipeline {
         }
     }
 
-    /// The checkpointed columns of every phase (see [`crate::attr::AttrDef::checkpoint`]).
-    pub fn saved_phases(&self) -> Vec<SavedPhase> {
+    /// The checkpointed particle data of every phase, borrowed from the store (ids, next id and every column
+    /// marked `checkpoint`): a checkpoint writes them out without a copy of the store.
+    pub fn saved_phases(&self) -> Vec<SavedPhaseRef<'_>> {
         Phase::ALL
             .iter()
             .map(|&phase| {
                 let p = self.store.phase(phase);
-                SavedPhase {
+                SavedPhaseRef {
                     phase,
-                    ids: p.ids().to_vec(),
+                    ids: p.ids(),
                     next_id: p.next_id(),
-                    columns: p
-                        .columns()
-                        .filter(|(d, _)| d.checkpoint)
-                        .map(|(d, c)| (d.name.to_string(), c.clone()))
-                        .collect(),
+                    columns: p.columns().filter(|(d, _)| d.checkpoint).map(|(d, c)| (d.name, c)).collect(),
                 }
             })
             .collect()

@@ -12,6 +12,7 @@
 
 use glam::Vec3A;
 use serde::{Deserialize, Serialize};
+use volcano_core::memory::Inserted;
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
@@ -114,9 +115,10 @@ impl Stage for Emitter {
         v
     }
 
-    /// Every layer of every pulse within the run: (stop - start) * speed / spacing layers a pulse (one more
-    /// for the first), each of the disc's lattice points.
-    fn max_inserted(&self, scene: &SceneConfig) -> Option<(Phase, u64)> {
+    /// Every layer of every pulse from `from_s` to the run's end: (stop - start) * speed / spacing layers a
+    /// pulse (one more for the first), each of the disc's lattice points; a pulse under way at `from_s` (a
+    /// resumed run) counts from there.
+    fn max_inserted(&self, scene: &SceneConfig, from_s: f64) -> Option<(Phase, Inserted)> {
         let spacing = scene.spacing_m;
         if !(spacing > 0.0 && self.speed_m_s.is_finite() && self.radius_m.is_finite()) {
             return None;
@@ -135,11 +137,11 @@ impl Stage for Emitter {
             .pulses_s
             .iter()
             .map(|&[start, stop]| {
-                let d = stop.min(scene.end_time_s) - start.max(0.0);
+                let d = stop.min(scene.end_time_s) - start.max(0.0).max(from_s);
                 if d >= 0.0 { (d * f64::from(self.speed_m_s) / f64::from(spacing)).floor() + 1.0 } else { 0.0 }
             })
             .sum();
-        Some((self.phase, (per_layer * layers).min(u64::MAX as f64) as u64))
+        Some((self.phase, Inserted::Adds((per_layer * layers).min(u64::MAX as f64) as u64)))
     }
 
     fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {

@@ -27,6 +27,7 @@
 use glam::Vec3A;
 use rand::RngExt;
 use serde::{Deserialize, Serialize};
+use volcano_core::memory::Inserted;
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs};
 
@@ -79,8 +80,8 @@ impl Stage for SmokeEmitter {
     }
 
     /// At most `max_smoke` smoke particles at a time (expired ones are removed, so this bounds the count).
-    fn max_inserted(&self, _scene: &SceneConfig) -> Option<(Phase, u64)> {
-        Some((Phase::Smoke, self.max_smoke as u64))
+    fn max_inserted(&self, _scene: &SceneConfig, _from_s: f64) -> Option<(Phase, Inserted)> {
+        Some((Phase::Smoke, Inserted::UpTo(self.max_smoke as u64)))
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
