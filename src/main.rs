@@ -796,6 +796,14 @@ fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>, signals: &Signal
                 println!("video: {}", v.display());
             }
             println!("state hash: {:#018x}", o.state_hash);
+            if let Some(m) = volcano_io::process::process_memory() {
+                let gib = |b: u64| b as f64 / f64::from(1u32 << 30);
+                println!(
+                    "peak resident memory {:.2} GiB (resident at the end {:.2} GiB)",
+                    gib(m.peak_rss_bytes),
+                    gib(m.rss_bytes)
+                );
+            }
             print!("{}", volcano_run::stage_table(&o.stages, o.steps, &o.frame_stages, o.frames));
             print!("{}", volcano_run::setup_table(&o.setup));
             Ok(ExitCode::SUCCESS)

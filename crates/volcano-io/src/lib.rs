@@ -10,6 +10,7 @@ pub mod frame_files;
 pub mod live;
 pub mod particle_file;
 pub mod pipeline_file;
+pub mod process;
 pub mod run_log;
 pub mod sinks;
 pub mod sweep;

@@ -44,9 +44,15 @@ impl Sink for LogSink {
         if self.snapshots.at(frame.index) {
             self.log.log_particles(p.time_s(), p.store()).map_err(log)?;
         }
-        let row = serde_json::to_value(&frame.row)
+        let mut row = serde_json::to_value(&frame.row)
             .map_err(|e| LogError::Format { path: self.log.path().to_path_buf(), message: e.to_string() })
             .map_err(log)?;
+        // The process's resident and peak resident memory at the frame (what the memory estimate is checked
+        // against, and whether a long run's memory grows with its frames).
+        if let Some(m) = crate::process::process_memory() {
+            row["rss_bytes"] = serde_json::json!(m.rss_bytes);
+            row["peak_rss_bytes"] = serde_json::json!(m.peak_rss_bytes);
+        }
         self.log.log_frame(p.time_s(), &row).map_err(log)?;
         // Every output frame ends a chunk on disk: a run killed later loses at most the steps since.
         self.log.flush().map_err(log)
