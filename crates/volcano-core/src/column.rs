@@ -69,13 +69,10 @@ impl Column {
 
     /// Appends the values as little-endian bytes (for checkpoints and state hashes; bit exact).
     pub fn write_le(&self, out: &mut Vec<u8>) {
-        out.reserve(self.len() * Self::element_bytes(self.kind()));
         match self {
-            Column::F32(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
-            Column::Vec3(v) => {
-                v.iter().flat_map(|x| x.to_array()).for_each(|x| out.extend_from_slice(&x.to_le_bytes()))
-            }
-            Column::U32(v) => v.iter().for_each(|x| out.extend_from_slice(&x.to_le_bytes())),
+            Column::F32(v) => put_le(v, out),
+            Column::Vec3(v) => put_le(v, out),
+            Column::U32(v) => put_le(v, out),
             Column::U8(v) => out.extend_from_slice(v),
         }
     }
@@ -83,35 +80,22 @@ impl Column {
     /// [`Column::write_le`] into `w`, a block at a time (a checkpoint streams the store's columns without a
     /// copy of them): the same bytes.
     pub fn write_le_to(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
-        const BLOCK: usize = 1 << 14;
-        let mut buf: Vec<u8> = Vec::with_capacity(BLOCK * 12);
-        let mut flush = |buf: &mut Vec<u8>| {
-            let r = w.write_all(buf);
-            buf.clear();
-            r
-        };
         match self {
-            Column::F32(v) => {
-                for c in v.chunks(BLOCK) {
-                    c.iter().for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
-                    flush(&mut buf)?;
-                }
-            }
-            Column::Vec3(v) => {
-                for c in v.chunks(BLOCK) {
-                    c.iter().flat_map(|x| x.to_array()).for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
-                    flush(&mut buf)?;
-                }
-            }
-            Column::U32(v) => {
-                for c in v.chunks(BLOCK) {
-                    c.iter().for_each(|x| buf.extend_from_slice(&x.to_le_bytes()));
-                    flush(&mut buf)?;
-                }
-            }
-            Column::U8(v) => w.write_all(v)?,
+            Column::F32(v) => stream_le(v, w),
+            Column::Vec3(v) => stream_le(v, w),
+            Column::U32(v) => stream_le(v, w),
+            Column::U8(v) => w.write_all(v),
         }
-        Ok(())
+    }
+
+    /// `ids` as [`Column::U32`] writes them, without making a column of them.
+    pub fn write_u32s_le(ids: &[u32], out: &mut Vec<u8>) {
+        put_le(ids, out)
+    }
+
+    /// `ids` as [`Column::write_le_to`] streams a [`Column::U32`], without making a column of them.
+    pub fn write_u32s_le_to(ids: &[u32], w: &mut impl std::io::Write) -> std::io::Result<()> {
+        stream_le(ids, w)
     }
 
     /// The column of `kind` written by [`Column::write_le`]; `None` when the byte count does not fit the kind.
@@ -223,4 +207,47 @@ impl Column {
     pub fn as_u8_mut(&mut self) -> Option<&mut [u8]> {
         if let Column::U8(v) = self { Some(v) } else { None }
     }
+}
+
+/// A value's little-endian bytes in [`Column::write_le`] (vectors as three `f32`, without the SIMD padding).
+trait LeBytes {
+    const BYTES: usize;
+    fn put(&self, out: &mut Vec<u8>);
+}
+
+impl LeBytes for f32 {
+    const BYTES: usize = 4;
+    fn put(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
+impl LeBytes for u32 {
+    const BYTES: usize = 4;
+    fn put(&self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+
+impl LeBytes for Vec3A {
+    const BYTES: usize = 12;
+    fn put(&self, out: &mut Vec<u8>) {
+        self.to_array().iter().for_each(|x| x.put(out));
+    }
+}
+
+fn put_le<T: LeBytes>(v: &[T], out: &mut Vec<u8>) {
+    out.reserve(v.len() * T::BYTES);
+    v.iter().for_each(|x| x.put(out));
+}
+
+/// [`put_le`] into `w` through a buffer of 16k values.
+fn stream_le<T: LeBytes>(v: &[T], w: &mut impl std::io::Write) -> std::io::Result<()> {
+    let mut buf = Vec::with_capacity((1 << 14) * T::BYTES);
+    for c in v.chunks(1 << 14) {
+        buf.clear();
+        put_le(c, &mut buf);
+        w.write_all(&buf)?;
+    }
+    Ok(())
 }

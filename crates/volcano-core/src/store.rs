@@ -342,7 +342,7 @@ impl PhaseStore {
     /// exactly what a checkpoint saves, for state hashes.
     pub fn visit_state(&self, mut f: impl FnMut(&str, &[u8])) {
         let mut buf = Vec::new();
-        Column::U32(self.ids.clone()).write_le(&mut buf);
+        Column::write_u32s_le(&self.ids, &mut buf);
         buf.extend_from_slice(&self.next_id.to_le_bytes());
         f("ids", &buf);
         for (d, c) in self.columns().filter(|(d, _)| d.checkpoint) {

@@ -124,9 +124,7 @@ pub fn write_checkpoint(path: &Path, meta: &CheckpointMeta, pipeline: &Pipeline)
         f.write_all(&(json.len() as u64).to_le_bytes())?;
         f.write_all(&json)?;
         for s in &saved {
-            for x in s.ids.chunks(1 << 14) {
-                x.iter().try_for_each(|id| f.write_all(&id.to_le_bytes()))?;
-            }
+            Column::write_u32s_le_to(s.ids, &mut f)?;
             for (_, col) in &s.columns {
                 col.write_le_to(&mut f)?;
             }

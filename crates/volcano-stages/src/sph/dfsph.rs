@@ -285,7 +285,7 @@ impl<'a> System<'a> {
             let mut acc = Vec3A::ZERO;
             for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
                 let j = j as usize;
-                acc += ((xi - self.x[j]) * *f) * (kri + kr[j]);
+                acc += push_term(xi - self.x[j], *f, kri + kr[j]);
             }
             *vi -= (acc + self.wall_term(i, kri, kb)) * self.dt;
         });
@@ -313,9 +313,8 @@ impl<'a> System<'a> {
             for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
                 let j = j as usize;
                 let xij = xi - self.x[j];
-                acc += (xij * *f) * (kri + kr[j]);
-                let vx = (v0i - v0[j]).dot(xij);
-                visc_acc += xij * (*f * visc * vx / (self.rho[j] * (xij.length_squared() + eps)));
+                acc += push_term(xij, *f, kri + kr[j]);
+                visc_acc += viscosity_term(xij, *f, v0i - v0[j], self.rho[j], visc, eps);
             }
             *ai += visc_acc;
             if !pinned {
@@ -340,9 +339,7 @@ impl<'a> System<'a> {
             let mut acc = Vec3A::ZERO;
             for (&j, f) in self.ll.of(i).iter().zip(self.gl.row(i)) {
                 let j = j as usize;
-                let xij = xi - self.x[j];
-                let vx = (vi - v[j]).dot(xij);
-                acc += xij * (*f * visc * vx / (self.rho[j] * (xij.length_squared() + eps)));
+                acc += viscosity_term(xi - self.x[j], *f, vi - v[j], self.rho[j], visc, eps);
             }
             *ai += acc;
         });
@@ -371,6 +368,19 @@ impl<'a> System<'a> {
             })
             .unzip()
     }
+}
+
+/// A pair's term of [`System::apply`]'s sum: m_j grad W_ij (kr_i + kr_j) from x_ij, the pair's factor and the
+/// sum of the two kr.
+#[inline]
+fn push_term(xij: Vec3A, f: f32, kr_sum: f32) -> Vec3A {
+    (xij * f) * kr_sum
+}
+
+/// A pair's term of [`System::viscosity`]: (v_ij . x_ij) / (rho_j (|x_ij|^2 + eps)) m_j grad W_ij times visc.
+#[inline]
+fn viscosity_term(xij: Vec3A, f: f32, vij: Vec3A, rho_j: f32, visc: f32, eps: f32) -> Vec3A {
+    xij * (f * visc * vij.dot(xij) / (rho_j * (xij.length_squared() + eps)))
 }
 
 /// The viscosity [`solve`] adds in its warm-start push: of the step-start velocity `v0`, into `a`.

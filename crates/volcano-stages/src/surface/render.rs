@@ -610,9 +610,11 @@ impl Stage for Render {
             let (a, b, c) = (a?, b?, c?);
             Some(Tri { p: [a.0, b.0, c.0], c: [a.1, b.1, c.1] })
         };
-        let drawn_tris = (0..triangles.len()).into_par_iter().filter(|&i| tri(i).is_some()).count();
+        // Counted while binned (every corner in front of the camera, on screen or not).
+        let drawn_tris = std::cell::Cell::new(0usize);
         let tri_bins = bin_strips(triangles.len(), h, strip, |i| {
             let t = tri(i)?;
+            drawn_tris.set(drawn_tris.get() + 1);
             let (x0, x1) = (t.p[0].0.min(t.p[1].0).min(t.p[2].0), t.p[0].0.max(t.p[1].0).max(t.p[2].0));
             let (y0, y1) = (t.p[0].1.min(t.p[1].1).min(t.p[2].1), t.p[0].1.max(t.p[1].1).max(t.p[2].1));
             on_screen_x(x0, x1, w).then_some((y0, y1))
@@ -709,7 +711,7 @@ impl Stage for Render {
             .counter("mountain_seen", mountain.as_ref().map_or(0, Vec::len) as f64)
             .counter("mountain_layer_built", f64::from(u8::from(built)))
             .counter("splats", splats.len() as f64)
-            .counter("triangles", drawn_tris as f64)
+            .counter("triangles", drawn_tris.get() as f64)
             .counter("smoke", smoke.len() as f64);
         ctx.artifacts.push(Artifact { stage: String::new(), data: ArtifactData::Image(Arc::new(image)) });
         Ok(report)
