@@ -179,14 +179,17 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
     );
 }
 
-/// PCISPH's correction time (`correction_time_s`): at small CFL steps the solver used to undo the compression
-/// left from earlier steps (lava squeezed between crust and rock) within each step, by a push that grows as
-/// 1 / dt and shrinks the next CFL step further. The lava block at 2 cm with CFL 0.1 (and steps of up to 9 ms,
-/// so that the CFL number, not the cap, sets them) blew up at 1.26 s that way: steps down to 0.1 ms, 31 m/s,
-/// pressures of 28 MPa. With the shipped 2 ms it runs its 1.5 s, and no step is faster than the fastest the lava
-/// can fall: from the block's top (1.33 m) to the foot of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: 3.4).
+/// The pressure solvers' correction time (`correction_time_s`): at small CFL steps a solver used to undo the
+/// compression left from earlier steps (lava squeezed between crust and rock) within each step, by a push that
+/// grows as 1 / dt and shrinks the next CFL step further. The lava block at 2 cm with CFL 0.1 (and steps of up
+/// to 9 ms, so that the CFL number, not the cap, sets them) blew up at 1.26 s that way under PCISPH (steps down to
+/// 0.1 ms, 31 m/s, pressures of 28 MPa), and at 0.60 s under DFSPH (29 m/s). With the file's 2 ms both run its
+/// 1.5 s, and no step is faster than the fastest the lava can fall: from the block's top (1.33 m) to the foot
+/// of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: PCISPH 3.85, DFSPH 4.15). The file's PCISPH, and DFSPH's
+/// constant-density solver swapped in by `solver = dfsph` (which keeps the correction time; its divergence-free
+/// solver bypasses the viscous solve, see `tests/viscosity.rs`).
 #[test]
-fn pcisph_stays_stable_at_small_cfl_steps_with_a_correction_time() {
+fn the_pressure_solvers_stay_stable_at_small_cfl_steps_with_a_correction_time() {
     let text = std::fs::read_to_string(repo().join("pipelines/lava_block_scale.toml")).expect("read");
     let text = text
         .replacen("\nspacing_m = 0.04\n", "\nspacing_m = 0.02\n", 1)
@@ -195,13 +198,32 @@ fn pcisph_stays_stable_at_small_cfl_steps_with_a_correction_time() {
     assert!(
         text.contains("cfl = 0.1")
             && text.contains("\nspacing_m = 0.02\n")
+            && text.contains("type = \"pcisph\"")
             && text.contains("correction_time_s = 2e-3")
     );
-    let dir = temp_dir("pcisph-small-steps");
-    let o = run_text("lava_block_small_steps.toml", &text, &dir).expect("runs to its end");
-    assert!((o.time_s - 1.5).abs() < 1e-9);
-    let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
-    let fastest = steps.iter().map(|s| 0.1 * 0.02 / s["dt_s"].as_f64().expect("dt")).fold(0.0f64, f64::max);
-    eprintln!("{} steps, fastest lava {fastest:.2} m/s", steps.len());
-    assert!(fastest < (2.0f64 * 9.81 * 1.33).sqrt(), "a step at {fastest} m/s");
+    let input = volcano_run::PipelineInput::Text { name: "lava_block_small_steps.toml".into(), text };
+    for (solver, sets) in [("pcisph", &[][..]), ("dfsph", &["solver=dfsph", "dfsph.divergence_free=false"][..])] {
+        let sets: Vec<_> = sets.iter().map(|s| volcano_io::sweep::parse_setting(s).expect("setting")).collect();
+        let input = volcano_run::with_settings(&input, &sets).expect("swap");
+        let dir = temp_dir(&format!("small-steps-{solver}"));
+        let opts =
+            volcano_run::RunOptions { out_dir: dir.to_path_buf(), threads: Some(2), force: true, ..Default::default() };
+        let o = volcano_run::run(&input, &opts, &volcano_core::run::Interrupt::new()).expect("runs to its end");
+        assert!((o.time_s - 1.5).abs() < 1e-9);
+        let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
+        // The CFL speed of each step (dt = 0.1 h / v), leaving out the two halves a step is split into to land on
+        // an output time (every 0.1 s).
+        let on_frame = |k: usize| {
+            steps
+                .get(k)
+                .and_then(|s| s["time_s"].as_f64())
+                .is_some_and(|t| (t * 10.0 - (t * 10.0).round()).abs() < 1e-6)
+        };
+        let fastest = (0..steps.len())
+            .filter(|&k| !on_frame(k) && !on_frame(k + 1))
+            .map(|k| 0.1 * 0.02 / steps[k]["dt_s"].as_f64().expect("dt"))
+            .fold(0.0f64, f64::max);
+        eprintln!("{solver}: {} steps, fastest lava {fastest:.2} m/s", steps.len());
+        assert!(fastest < (2.0f64 * 9.81 * 1.33).sqrt(), "{solver}: a step at {fastest} m/s");
+    }
 }

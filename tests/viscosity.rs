@@ -529,6 +529,24 @@ fn a_viscous_current_spreads_as_huppert_with_the_pressure_coupled() {
     assert!(s3 > c3 + 0.03, "split: {s3} at 3 s, the plug's excess over the coupled {c3}");
 }
 
+/// DFSPH under the implicit viscosity: its constant-density solver alone spreads the viscous current as PCISPH
+/// does (measured 0.956 / 0.967 / 0.978 of Huppert's at 1 / 3 / 5 s, PCISPH 0.956 / 0.967 / 0.977), with or
+/// without the lava files' correction time. Its divergence-free solver, whose velocity change bypasses the
+/// viscous solve (see `dfsph`'s module doc), put the same current 30 % ahead (1.285 at 3 s), which is why a
+/// viscous scene under DFSPH turns it off. Band: within 0.01 of the 0.967 of PCISPH at 3 s (the
+/// radius goes as nu^(-1/8): the band catches a mobility 8 % off), and rising from 1 s as PCISPH's does.
+#[test]
+fn dfsph_without_its_divergence_solver_spreads_the_viscous_current_as_pcisph() {
+    let at = |r: &[(f64, f64)], t: f64| r.iter().find(|p| (p.0 - t).abs() < 1e-6).map(|p| p.1).expect("frame");
+    let settings =
+        ["scene.end_time_s=3.0", "solver=dfsph", "dfsph.divergence_free=false", "dfsph.correction_time_s=2e-3"];
+    let r = spreading_ratios("spreading-dfsph", &settings, NU);
+    let (c1, c3) = (at(&r, 1.0), at(&r, 3.0));
+    eprintln!("viscous current under DFSPH's constant-density solver: {c1:.4} at 1 s, {c3:.4} at 3 s of Huppert's");
+    assert!((c3 - 0.967).abs() < 0.01, "DFSPH: {c3} at 3 s against PCISPH's 0.967");
+    assert!(c3 > c1 + 0.005, "DFSPH: the current closes in on the similarity solution ({c1} -> {c3})");
+}
+
 /// The exponent of the spread, r ~ t^(1/8) (Huppert 1982), where the thin-current theory holds. The file's
 /// current (nu = 0.1 m^2/s) is not thin: its aspect ratio h0 / r_N is 0.30 at 1 s and 0.13 at 10 s, it lags the
 /// similarity solution by about 0.2 times that aspect ratio at every resolution (0.01 / 0.007 / 0.005 m), a lag

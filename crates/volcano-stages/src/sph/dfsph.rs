@@ -8,8 +8,20 @@
 //!    mean positive rate times dt / rho0 is under `divergence_tolerance`. Particles with fewer than 60 % of a full
 //!    neighbourhood are left out (a free surface would otherwise be pulled together).
 //! 2. **Constant-density solver** on v* = v + dt a_np (a_np: what the force stages before it accumulated): the
-//!    predicted density rho*_i = rho_i + dt sum_j m_j (v*_i - v*_j) . grad W_ij is driven to rho0, until the mean
-//!    compression is under `tolerance` and the largest under `max_tolerance`, exactly PCISPH's stopping test.
+//!    predicted density rho*_i = rho_i + dt sum_j m_j (v*_i - v*_j) . grad W_ij is driven to rho0 (plus what a
+//!    `correction_time_s` leaves of the step's start compression, as in `pcisph`), until the mean compression
+//!    is under `tolerance` and the largest under `max_tolerance`, exactly PCISPH's stopping test.
+//!
+//! **With an implicit viscosity stage before it** (the lava files), the divergence-free solver's velocity change
+//! bypasses the viscous solve: that solve ran on the step-start velocity, before this stage corrects it, so the
+//! correction is never damped by the viscosity, the way a pressure added after a split viscous solve slides a
+//! flow on its bed (see the viscosity stage's `pressure_coupling`). Measured on the viscous current of
+//! `pipelines/viscous_spreading.toml` (Huppert 1982; rms radius over sqrt(3/7) r_N at 1 / 3 / 5 s): PCISPH 0.956
+//! / 0.967 / 0.977, DFSPH 1.212 / 1.285 / 1.290 (the current 30 % ahead), DFSPH with `divergence_free = false`
+//! 0.956 / 0.967 / 0.978 (`tests/viscosity.rs` checks it). A viscous scene under DFSPH takes `divergence_free =
+//! false`; the water scenes (dam break, tank, the peer's) keep both solvers. The lava files keep PCISPH: see
+//! `warm_start` for what DFSPH's warm start does to the coarse lava block, and the README (DFSPH for the lava,
+//! again) for the costs.
 //!
 //! Both use kappa_i = b_i alpha_i / dt^2 with the DFSPH factor alpha_i = rho_i / (|sum_j m_j grad W_ij|^2 +
 //! sum_j |m_j grad W_ij|^2) (walls in the first sum, as pinned particles with mass rho0 V_b and no velocity
@@ -95,7 +107,8 @@ pub struct Dfsph {
     /// constant-density iterations at most
     #[param(unit = "1", default = 100)]
     pub max_iterations: u32,
-    /// Run the divergence-free solver.
+    /// Run the divergence-free solver (off for a viscous flow solved implicitly before this stage: see the
+    /// module doc).
     #[param(unit = "", default = true)]
     pub divergence_free: bool,
     /// Mean positive density rate times dt / rho0 to reach in the divergence-free solver, 1.
@@ -113,6 +126,23 @@ pub struct Dfsph {
     /// Stop as unstable when a step starts with a compression above this.
     #[param(unit = "1", default = 0.5)]
     pub max_density_error: f32,
+    /// Start each solver from half its last step's total stiffness (see the module doc). Only compressed
+    /// particles add stiffness within a step, so a warm start is never taken back: a particle that has left
+    /// the compressed region since is still pushed. Measured on the coarse lava block (`lava_block_scale.toml`
+    /// at 4 cm, 0.6 s, constant-density solver alone): warm-started, lava flew to 0.85 m above the rock and the
+    /// flow reached r = 1.18 m, against 0.14 m and 0.75 m under PCISPH (whose warm start is signed); cold, 0.15
+    /// m and 0.82 m, at 11-12 instead of 5-7 iterations a step at the paper's scale.
+    #[param(unit = "", default = true)]
+    pub warm_start: bool,
+    /// Time over which the compression a step starts with is removed, s; 0: within the step (Bender and
+    /// Koschier). As in `pcisph` (see its `correction_time_s`): the constant-density solver predicts the end of
+    /// the step and removes the whole compression there, including what earlier steps left (lava squeezed
+    /// between crust and rock), by a push that grows as 1 / dt; with tau > dt only dt / tau of that start
+    /// compression is removed per step (the step's own compression whole). Measured on the lava block at 2 cm
+    /// with CFL 0.1 (`tests/lava_scenes.rs`): without it a particle reached 29 m/s at 0.60 s; with 2 ms the
+    /// block runs its 1.5 s. Set it to the scene's largest time step; it changes nothing at steps of tau or more.
+    #[param(unit = "s", default)]
+    pub correction_time_s: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
@@ -474,6 +504,7 @@ impl Stage for Dfsph {
                 message: "must be > 0".into(),
             });
         }
+        p.extend(crate::sph::solver::correction_time_checks(self.correction_time_s));
         if self.divergence_min_iterations > self.divergence_max_iterations {
             p.push(ParamProblem {
                 key: "divergence_min_iterations",
@@ -524,6 +555,10 @@ impl Stage for Dfsph {
             let rho: &[f32] = sys.rho;
             let (err_mean, err_max) = crate::sph::solver::fluid_compression(rho, rho0, sys.pinned.as_deref());
             let (alpha, full) = sys.factors(min_neighbours);
+            // The compression the step starts with that it leaves (`correction_time_s`): the constant-density
+            // solver's target is rho0 plus it.
+            let kept = crate::sph::solver::kept_compression(rho, rho0, dt, self.correction_time_s);
+            let kept_at = |i: usize| kept.get(i).copied().unwrap_or(0.0);
             let mut vs = v.to_vec();
             // Non-pressure forces: a_np from the stages before, plus this stage's viscosity (of the step-start
             // velocity: in the divergence-free solver's first pass over the pairs when there is one).
@@ -536,7 +571,7 @@ impl Stage for Dfsph {
                     &sys,
                     &alpha,
                     kappa_v,
-                    0.5,
+                    if self.warm_start { 0.5 } else { 0.0 },
                     false,
                     &mut vs,
                     self.divergence_min_iterations,
@@ -567,15 +602,15 @@ impl Stage for Dfsph {
                 &sys,
                 &alpha,
                 kappa,
-                0.5,
+                if self.warm_start { 0.5 } else { 0.0 },
                 true,
                 &mut vs,
                 self.min_iterations,
                 self.max_iterations,
                 |v, b| {
                     sys.density_rate(v, b);
-                    b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0);
-                    // b_i = rho*_i - rho0: the relative error is b_i / rho0.
+                    b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi = rho[i] + dt * *bi - rho0 - kept_at(i));
+                    // b_i = rho*_i - rho0 - kept_i: the relative error against the step's target is b_i / rho0.
                     let (mean, max) = crate::sph::solver::fluid_compression_by(b.len(), sys.pinned.as_deref(), |i| {
                         f64::from(b[i]) / f64::from(rho0)
                     });

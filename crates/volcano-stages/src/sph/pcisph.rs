@@ -62,8 +62,8 @@ use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
-    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, density, density_except, density_report, inert,
-    iterative_checks, laplacian_viscosity, write_vec3_column,
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, correction_time_checks, density, density_except,
+    density_report, inert, iterative_checks, kept_compression, laplacian_viscosity, write_vec3_column,
 };
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
@@ -201,13 +201,7 @@ impl Stage for Pcisph {
             self.kinematic_viscosity_m2_s,
             self.max_density_error,
         );
-        if !(self.correction_time_s.is_finite() && self.correction_time_s >= 0.0) {
-            p.push(ParamProblem {
-                key: "correction_time_s",
-                value: self.correction_time_s.to_string(),
-                message: "must be >= 0".into(),
-            });
-        }
+        p.extend(correction_time_checks(self.correction_time_s));
         p
     }
 
@@ -246,12 +240,7 @@ impl Stage for Pcisph {
             let start = crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref());
             // The compression the step starts with that this step leaves: all but dt / tau of it (see
             // `correction_time_s`); the iterations drive the predicted density to rho0 plus it.
-            let kept: Vec<f32> = if relax {
-                let f = 1.0 - dt / self.correction_time_s;
-                rho.par_iter().map(|&r| (r - rho0).max(0.0) * f).collect()
-            } else {
-                Vec::new()
-            };
+            let kept = kept_compression(rho, rho0, dt, self.correction_time_s);
             let kept_at = |i: usize| kept.get(i).copied().unwrap_or(0.0);
             if visc > 0.0 {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);

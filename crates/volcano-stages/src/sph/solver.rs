@@ -216,6 +216,27 @@ pub fn compression_by(n: usize, error: impl Fn(usize) -> f64 + Sync) -> (f64, f6
     (sum_f64(n, e) / n.max(1) as f64, max)
 }
 
+/// The compression a step starts with that the step leaves, per particle, for a correction time `tau_s` (the
+/// iterative solvers' `correction_time_s`, see `pcisph`): when dt < tau, all but dt / tau of each particle's
+/// density excess (rho - rho0)+, which the solver adds to its target rho0; an empty vector otherwise (the
+/// target is rho0, bit for bit as without: x - 0 is x).
+pub fn kept_compression(rho: &[f32], rho0: f32, dt: f32, tau_s: f32) -> Vec<f32> {
+    if tau_s > dt {
+        let f = 1.0 - dt / tau_s;
+        rho.par_iter().map(|&r| (r - rho0).max(0.0) * f).collect()
+    } else {
+        Vec::new()
+    }
+}
+
+/// `correction_time_s` must be a duration >= 0.
+pub fn correction_time_checks(tau_s: f32) -> Vec<ParamProblem> {
+    if tau_s.is_finite() && tau_s >= 0.0 {
+        return Vec::new();
+    }
+    vec![ParamProblem { key: "correction_time_s", value: tau_s.to_string(), message: "must be >= 0".into() }]
+}
+
 /// Range checks of the settings the iterative solvers (PCISPH, DFSPH) share.
 pub fn iterative_checks(
     tolerance: f32,
