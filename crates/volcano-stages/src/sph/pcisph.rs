@@ -62,8 +62,8 @@ use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs, with_kernel};
 
 use crate::sph::solver::{
-    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, correction_time_checks, density, density_except,
-    density_report, inert, iterative_checks, kept_compression, laplacian_viscosity, write_vec3_column,
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, correction_time_checks, density_except,
+    density_report, density_row, inert, iterative_checks, kept_compression, laplacian_viscosity, write_vec3_column,
 };
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
@@ -234,9 +234,21 @@ impl Stage for Pcisph {
             // (Dividing by the density the last step predicted, its checkpointed last iterate, saves this pass
             // but was measured to lose 2 of casa_basic's 1008 lava particles out of the domain by 1.5 s.)
             let relax = self.correction_time_s > dt;
-            // The density of the state the step starts from: reported (as `wcsph` and `dfsph` report theirs),
-            // and read by the viscosity, the warm start and the correction time.
-            density(&k, x, m, nb, bnd, rho0, rho)?;
+            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, and for the walls -rho0 V_b (p_i / rho_i^2 + p_b /
+            // rho0^2) grad W_ib with p_b from `wall_pressure` (extrapolated from the fluid by default, p_i when
+            // mirrored, 0 when one-sided). The gradients are taken at the step's positions, so they are computed
+            // once (m_j grad W_ij per fluid pair; the walls' sum sum_b rho0 V_b grad W_ib per particle) and read by
+            // every iteration; the same pass sums what each particle's factor needs, and the density of the state
+            // the step starts from (reported, as `wcsph` and `dfsph` report theirs, and read by the viscosity, the
+            // warm start and the correction time): one pass over the step's pairs for both.
+            let mut gl = std::mem::take(&mut self.gl);
+            let walls_of = lb.zip(bnd);
+            let fluid_sums = gl.rebuild_rows(ll, |i, row| {
+                let rho_i = density_row(&k, i, x, m, ll, walls_of, rho0);
+                let (g_f, s_f) = gradient_row(&k, x[i], x, m, ll.of(i), row);
+                (g_f, s_f, rho_i)
+            });
+            rho.par_iter_mut().zip(&fluid_sums).for_each(|(r, s)| *r = s.2);
             let start = crate::sph::solver::fluid_compression(rho, rho0, pin.as_deref());
             // The compression the step starts with that this step leaves: all but dt / tau of it (see
             // `correction_time_s`); the iterations drive the predicted density to rho0 plus it.
@@ -246,13 +258,6 @@ impl Stage for Pcisph {
                 laplacian_viscosity(&k, x, v, m, rho, ll, visc, &mut a_np);
             }
             let delta = delta_unit_dt(&k, ctx.scene.spacing_m, m[0], rho0) / (dt * dt);
-            // -sum_j m_j (p_i / rho_i^2 + p_j / rho_j^2) grad W_ij, and for the walls -rho0 V_b (p_i / rho_i^2 + p_b /
-            // rho0^2) grad W_ib with p_b from `wall_pressure` (extrapolated from the fluid by default, p_i when
-            // mirrored, 0 when one-sided). The gradients are taken at the step's positions, so they are computed
-            // once (m_j grad W_ij per fluid pair; the walls' sum sum_b rho0 V_b grad W_ib per particle) and read by
-            // every iteration; the same pass sums what each particle's factor needs.
-            let mut gl = std::mem::take(&mut self.gl);
-            let fluid_sums = gl.rebuild_rows(ll, |i, row| gradient_row(&k, x[i], x, m, ll.of(i), row));
             let own = self.wall_pressure.own_pressure_factor();
             let g = ctx.scene.gravity_m_s2;
             let walls = ExtrapolatedWalls::for_mode(self.wall_pressure, &k, x, bnd, lb, g, rho0, pin.as_deref());
@@ -267,7 +272,7 @@ impl Stage for Pcisph {
             let deltas: Vec<f32> = (0..n)
                 .into_par_iter()
                 .map(|i| {
-                    let (g_f, s_f) = fluid_sums[i];
+                    let (g_f, s_f, _) = fluid_sums[i];
                     let g_b = gb.get(i).copied().unwrap_or(Vec3A::ZERO);
                     let denom = 2.0 * dt * dt * ((g_f + g_b).length_squared() + s_f);
                     if denom > 0.0 { (rho0 * rho0 / denom).min(delta) } else { delta }

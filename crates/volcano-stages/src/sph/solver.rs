@@ -142,19 +142,37 @@ pub fn density_except<K: Kernel>(
         Some(_) => Some(nb.require(Phase::Lava, Phase::Boundary)?),
         None => None,
     };
+    let walls = lb.zip(boundary);
     out.par_iter_mut().enumerate().for_each(|(i, rho)| {
         if skip.is_some_and(|s| s[i]) {
             return;
         }
-        let xi = x[i];
-        let r = kernel_sum(k, xi, x, ll.of(i), |j| m[j], m[i] * k.w0());
-        let r = match (lb, boundary) {
-            (Some(lb), Some((bx, bv))) => kernel_sum(k, xi, bx, lb.of(i), |b| rho0 * bv[b], r),
-            _ => r,
-        };
-        *rho = r;
+        *rho = density_row(k, i, x, m, ll, walls, rho0);
     });
     Ok(())
+}
+
+/// The fluid-boundary lists with the boundary's positions and volumes.
+pub type WallLists<'a> = (&'a NeighborList, (&'a [Vec3A], &'a [f32]));
+
+/// The density of fluid particle `i` (eq 7): its own and its fluid neighbours' m W, then the walls' rho0 V_b W,
+/// in row order.
+#[inline]
+pub fn density_row<K: Kernel>(
+    k: &K,
+    i: usize,
+    x: &[Vec3A],
+    m: &[f32],
+    ll: &NeighborList,
+    walls: Option<WallLists<'_>>,
+    rho0: f32,
+) -> f32 {
+    let xi = x[i];
+    let r = kernel_sum(k, xi, x, ll.of(i), |j| m[j], m[i] * k.w0());
+    match walls {
+        Some((lb, (bx, bv))) => kernel_sum(k, xi, bx, lb.of(i), |b| rho0 * bv[b], r),
+        None => r,
+    }
 }
 
 /// Adds the standard SPH Laplacian viscosity (Monaghan 2005, the mu lap v term of eq 2) to `a`:
