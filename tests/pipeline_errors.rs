@@ -333,6 +333,26 @@ fn a_bad_pressure_coupling_is_named() {
     }
 }
 
+/// The iterative solvers' correction time and PCISPH's over-relaxation out of range are named with stage, key,
+/// value and line.
+#[test]
+fn a_bad_correction_time_or_relaxation_is_named() {
+    let file = std::fs::read_to_string(common::repo().join("pipelines/viscous_spreading.toml")).expect("read");
+    let with = |solver: &str, line: &str| file.replace("type = \"pcisph\"", &format!("type = \"{solver}\"\n{line}"));
+    for solver in ["pcisph", "dfsph"] {
+        let text = with(solver, "correction_time_s = -0.002");
+        let e = out_of_range(&text, "correction_time_s");
+        assert_eq!(e.line, line_of(&text, "correction_time_s"));
+        assert!(e.to_string().contains(&format!("stage `{solver}`")) && e.to_string().contains("-0.002"), "{e}");
+    }
+    for bad in ["2.0", "0.0", "nan"] {
+        let text = with("pcisph", &format!("relaxation = {bad}"));
+        let e = out_of_range(&text, "relaxation");
+        assert_eq!(e.line, line_of(&text, "relaxation"));
+        assert!(e.to_string().contains("stage `pcisph`") && e.to_string().contains("(0, 2)"), "{e}");
+    }
+}
+
 /// A bad value inside an inline table that spans lines points at its own key's line, not at the table's
 /// first: in the scene's `time_step` and in a block's `height`.
 #[test]

@@ -107,6 +107,12 @@ pub struct Pcisph {
     /// runs reach 1.5 s. Set it to the scene's largest time step; it changes nothing at steps of tau or more.
     #[param(unit = "s", default)]
     pub correction_time_s: f32,
+    /// Over-relaxation of the pressure correction, p += relaxation delta (rho* - rho0), in (0, 2). The
+    /// iteration removes a deep flow's smooth compression slowly (at the paper's counts the mean fell 3-4 % an
+    /// iteration, 13-15 iterations a step); measured from the eruption's checkpoint at 2.7 s, 6 steps: 1.5 took
+    /// 9-10 iterations, 2.0 diverged within the first step.
+    #[param(unit = "1", default = 1.0)]
+    pub relaxation: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
@@ -202,6 +208,13 @@ impl Stage for Pcisph {
             self.max_density_error,
         );
         p.extend(correction_time_checks(self.correction_time_s));
+        if !(self.relaxation > 0.0 && self.relaxation < 2.0) {
+            p.push(ParamProblem {
+                key: "relaxation",
+                value: self.relaxation.to_string(),
+                message: "must be in (0, 2)".into(),
+            });
+        }
         p
     }
 
@@ -367,7 +380,8 @@ impl Stage for Pcisph {
                 }
                 it += 1;
                 let rho_s: &[f32] = rho;
-                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
+                let omega = self.relaxation;
+                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
