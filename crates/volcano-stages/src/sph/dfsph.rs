@@ -565,13 +565,15 @@ impl Stage for Dfsph {
             let mut a_np: Vec<Vec3A> = a.to_vec();
             let eps = 0.01 * h * h;
             let fuse_viscosity = self.divergence_free && visc > 0.0;
+            // Both solvers start from half their last stiffness (`warm_start`), or from none.
+            let warm = if self.warm_start { 0.5 } else { 0.0 };
             // 1. Divergence-free solver on the velocity the step starts with.
             let (div_it, div_err) = if self.divergence_free {
                 let (it, mean, _) = solve(
                     &sys,
                     &alpha,
                     kappa_v,
-                    if self.warm_start { 0.5 } else { 0.0 },
+                    warm,
                     false,
                     &mut vs,
                     self.divergence_min_iterations,
@@ -602,7 +604,7 @@ impl Stage for Dfsph {
                 &sys,
                 &alpha,
                 kappa,
-                if self.warm_start { 0.5 } else { 0.0 },
+                warm,
                 true,
                 &mut vs,
                 self.min_iterations,

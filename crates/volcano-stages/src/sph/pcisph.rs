@@ -63,7 +63,8 @@ use volcano_core::{ParamProblem, Phase, SceneConfig, Stage, StageError, StageRep
 
 use crate::sph::solver::{
     FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, correction_time_checks, density_except,
-    density_report, density_row, inert, iterative_checks, kept_compression, laplacian_viscosity, write_vec3_column,
+    density_report, inert, iterative_checks, kept_compression, laplacian_viscosity, particle_density,
+    write_vec3_column,
 };
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
@@ -257,7 +258,7 @@ impl Stage for Pcisph {
             let mut gl = std::mem::take(&mut self.gl);
             let walls_of = lb.zip(bnd);
             let fluid_sums = gl.rebuild_rows(ll, |i, row| {
-                let rho_i = density_row(&k, i, x, m, ll, walls_of, rho0);
+                let rho_i = particle_density(&k, i, x, m, ll, walls_of, rho0);
                 let (g_f, s_f) = gradient_row(&k, x[i], x, m, ll.of(i), row);
                 (g_f, s_f, rho_i)
             });

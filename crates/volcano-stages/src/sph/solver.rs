@@ -147,7 +147,7 @@ pub fn density_except<K: Kernel>(
         if skip.is_some_and(|s| s[i]) {
             return;
         }
-        *rho = density_row(k, i, x, m, ll, walls, rho0);
+        *rho = particle_density(k, i, x, m, ll, walls, rho0);
     });
     Ok(())
 }
@@ -158,7 +158,7 @@ pub type WallLists<'a> = (&'a NeighborList, (&'a [Vec3A], &'a [f32]));
 /// The density of fluid particle `i` (eq 7): its own and its fluid neighbours' m W, then the walls' rho0 V_b W,
 /// in row order.
 #[inline]
-pub fn density_row<K: Kernel>(
+pub fn particle_density<K: Kernel>(
     k: &K,
     i: usize,
     x: &[Vec3A],
