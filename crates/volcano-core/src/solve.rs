@@ -84,9 +84,12 @@ pub fn linear_solver_checks(solver: LinearSolver) -> Vec<ParamProblem> {
 
 /// [`pcg`] or faer's conjugate gradient (see [`LinearSolver`]) on the same system, start, preconditioner and
 /// row test.
-pub fn solve<const D: usize>(
+/// With `rows`, the own solver finishes locally (see [`pcg_finishing`]); faer's ignores them.
+#[allow(clippy::too_many_arguments)]
+pub fn solve<const D: usize, R: OffDiagonal>(
     solver: LinearSolver,
     apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]) + Send,
+    rows: Option<&R>,
     b: &[[f64; D]],
     x: &mut [[f64; D]],
     inv_diag: &[f64],
@@ -94,7 +97,7 @@ pub fn solve<const D: usize>(
     max_it: u32,
 ) -> PcgOutcome {
     match solver {
-        LinearSolver::Pcg => pcg(apply, b, x, inv_diag, tol, max_it),
+        LinearSolver::Pcg => pcg_finishing(apply, rows, b, x, inv_diag, tol, max_it),
         #[cfg(feature = "faer")]
         LinearSolver::FaerCg => faer_cg::faer_cg(apply, b, x, inv_diag, tol, max_it),
         // Refused at load by `linear_solver_checks`; a stage that did not check still gets a solve.
@@ -116,6 +119,8 @@ pub struct PcgOutcome {
     pub row_test_iterations: Option<u32>,
     /// faer only: seconds spent copying between faer's column-major matrices and the stage's rows.
     pub layout_copy_s: Option<f64>,
+    /// With the local finish: the rows it relaxed.
+    pub local_relaxations: Option<usize>,
 }
 
 impl PcgOutcome {
@@ -142,6 +147,9 @@ impl PcgOutcome {
         report.residual = Some(self.error);
         if let Some(k) = self.row_test_iterations {
             report = report.counter("row_test_iterations", f64::from(k));
+        }
+        if let Some(k) = self.local_relaxations {
+            report = report.counter("local_relaxations", k as f64);
         }
         if let Some(s) = self.layout_copy_s {
             report = report.counter("layout_copy_s", s);
@@ -172,7 +180,51 @@ fn dots<const D: usize>(a: &[[f64; D]], b: &[[f64; D]]) -> [f64; D] {
 /// The unfused form made seven, and at 10^5-10^6 rows, where a vector no longer fits in cache, the passes
 /// cost about as much as the matrix application.
 pub fn pcg<const D: usize>(
+    apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]),
+    b: &[[f64; D]],
+    x: &mut [[f64; D]],
+    inv_diag: &[f64],
+    tol: &[f64],
+    max_it: u32,
+) -> PcgOutcome {
+    pcg_finishing(apply, None::<&NoRows>, b, x, inv_diag, tol, max_it)
+}
+
+/// The off-diagonal entries of a system's rows, for [`pcg_finishing`]'s local finish: `row(i, f)` calls
+/// `f(j, a_ij)` for every j != i with a_ij != 0 (a symmetric matrix: row i's entries are column i's).
+pub trait OffDiagonal: Sync {
+    fn row(&self, i: usize, f: impl FnMut(usize, f64));
+}
+
+/// No rows: [`pcg`] without the local finish.
+#[derive(Debug)]
+pub struct NoRows;
+
+impl OffDiagonal for NoRows {
+    fn row(&self, _i: usize, _f: impl FnMut(usize, f64)) {}
+}
+
+/// The share of the rows under which [`pcg_finishing`] leaves the global iteration for the local finish.
+/// Measured on the cooled lava block's viscosity (108k lava, 20 steps from 1.5 s; 17-18 iterations a step
+/// without): at 1/256 13 iterations and 100-740 relaxations a step, at 1/128 12-13, at 1/64 12 iterations and
+/// 1-4k relaxations, at 1/16 11 and 8-24k, at 1/4 8-9 and 80-107k (three steps over the budget, back to 15-17
+/// global iterations). The relaxations are sequential, so the share stays where they cost a fraction of one
+/// parallel iteration.
+pub const FINISH_ROWS_SHARE: f64 = 1.0 / 64.0;
+
+/// [`pcg`], finished locally once few rows remain over their tolerance. The last iterations of a global
+/// conjugate gradient serve a handful of rows (the cooled lava block's viscosity at 108k particles: after 13 of
+/// 17-18 iterations 120-370 of 74k rows were over the tolerance, after 15 under 15), yet each is a pass over
+/// every pair. The stopping test is the same row test, so the answer meets the same tolerance (its rows end
+/// nearer to it: a finished solve's largest row error is just under 1, a global one's 0.6-0.97). With `rows`, once at most [`FINISH_ROWS_SHARE`] of the rows fail the row test, those rows are
+/// relaxed one at a time (Gauss-Seidel in the order of a work list, each relaxation zeroing its row's residual
+/// and moving its neighbours' by a_ji dx_i; a neighbour pushed over its tolerance joins the list) until every
+/// row passes. Gauss-Seidel lowers the error's energy norm at every relaxation of a symmetric positive
+/// definite system; should the list outgrow `n` relaxations, the global iteration resumes from where it is
+/// (restarted conjugate gradients). Sequential in a fixed order: the same result for any thread count.
+pub fn pcg_finishing<const D: usize, R: OffDiagonal>(
     mut apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]),
+    rows: Option<&R>,
     b: &[[f64; D]],
     x: &mut [[f64; D]],
     inv_diag: &[f64],
@@ -183,33 +235,54 @@ pub fn pcg<const D: usize>(
     let mut r = vec![[0.0; D]; n];
     apply(x, &mut r);
     r.par_iter_mut().zip(b).for_each(|(r, b)| *r = std::array::from_fn(|c| b[c] - r[c]));
-    // (r . z per component, max_i |r_i| / A_ii / tol_i) of the current residual.
-    let measure = |acc: ([f64; D], f64), i: usize, r: &[f64; D]| {
-        let (mut rz, mut e) = acc;
-        let mut m = 0.0f64;
+    // Row i's error: max_c |r_ic| / A_ii / tol_i (<= 1 passes the row test).
+    let row_error = |i: usize, r: &[f64; D]| r.iter().fold(0.0f64, |m, v| m.max(v.abs())) * inv_diag[i] / tol[i];
+    // (r . z per component, max_i of the row errors, rows failing the test) of the current residual.
+    type Acc<const D: usize> = ([f64; D], f64, usize);
+    let measure = |acc: Acc<D>, i: usize, r: &[f64; D]| {
+        let (mut rz, e, failing) = acc;
         for c in 0..D {
             rz[c] += r[c] * (r[c] * inv_diag[i]);
-            m = m.max(r[c].abs());
         }
-        e = e.max(m * inv_diag[i] / tol[i]);
-        (rz, e)
+        let ei = row_error(i, r);
+        (rz, e.max(ei), failing + usize::from(ei > 1.0))
     };
-    let combine = |a: ([f64; D], f64), b: ([f64; D], f64)| (std::array::from_fn(|c| a.0[c] + b.0[c]), a.1.max(b.1));
-    let (mut rz, mut e) = map_reduce(n, || ([0.0; D], 0.0f64), |acc, i| measure(acc, i, &r[i]), combine);
-    let mut p: Vec<[f64; D]> = (0..n).into_par_iter().map(|i| r[i].map(|v| v * inv_diag[i])).collect();
+    let combine = |a: Acc<D>, b: Acc<D>| (std::array::from_fn(|c| a.0[c] + b.0[c]), a.1.max(b.1), a.2 + b.2);
+    let restart = |r: &[[f64; D]]| {
+        let (rz, e, failing) = map_reduce(n, || ([0.0; D], 0.0f64, 0), |acc, i| measure(acc, i, &r[i]), combine);
+        let p: Vec<[f64; D]> = (0..n).into_par_iter().map(|i| r[i].map(|v| v * inv_diag[i])).collect();
+        (rz, e, failing, p)
+    };
+    let (mut rz, mut e, mut failing, mut p) = restart(&r);
     let mut ap = vec![[0.0; D]; n];
     let mut it = 0;
+    // Rows failing the test under which the local finish takes over (none without rows).
+    let finish_under = if rows.is_some() { ((n as f64 * FINISH_ROWS_SHARE) as usize).max(1) } else { 0 };
+    let (mut local, mut may_finish) = (0usize, rows.is_some());
     while e > 1.0 && it < max_it {
+        if let Some(rows) = rows
+            && may_finish
+            && failing <= finish_under
+        {
+            let (relaxed, done) = finish_locally(rows, x, &mut r, inv_diag, &row_error, n);
+            local += relaxed;
+            (rz, e, _, p) = restart(&r);
+            if done && e <= 1.0 {
+                break;
+            }
+            // Over its budget: the global iteration goes on from here, without another local finish.
+            may_finish = false;
+        }
         apply(&p, &mut ap);
         let pap = dots(&p, &ap);
         // A component that has converged exactly (rz = 0) takes no step.
         let alpha: [f64; D] = std::array::from_fn(|c| if pap[c] > 0.0 { rz[c] / pap[c] } else { 0.0 });
-        let (rz_new, e_new) = crate::reduce::update_chunks2(
+        let (rz_new, e_new, failing_new) = crate::reduce::update_chunks2(
             x,
             &mut r,
-            ([0.0; D], 0.0f64),
+            ([0.0; D], 0.0f64, 0),
             |first, xs, rs| {
-                let mut acc = ([0.0; D], 0.0f64);
+                let mut acc = ([0.0; D], 0.0f64, 0);
                 for (k, (x, r)) in xs.iter_mut().zip(rs.iter_mut()).enumerate() {
                     let i = first + k;
                     for c in 0..D {
@@ -231,8 +304,56 @@ pub fn pcg<const D: usize>(
         });
         it += 1;
         e = e_new;
+        failing = failing_new;
     }
-    PcgOutcome { iterations: it, error: e, ..Default::default() }
+    PcgOutcome { iterations: it, error: e, local_relaxations: (rows.is_some()).then_some(local), ..Default::default() }
+}
+
+/// Gauss-Seidel relaxations of the failing rows of residual `r` (see [`pcg_finishing`]), at most `budget`:
+/// (relaxations made, whether every row passes).
+fn finish_locally<const D: usize, R: OffDiagonal>(
+    rows: &R,
+    x: &mut [[f64; D]],
+    r: &mut [[f64; D]],
+    inv_diag: &[f64],
+    row_error: &(impl Fn(usize, &[f64; D]) -> f64 + Sync),
+    budget: usize,
+) -> (usize, bool) {
+    let n = r.len();
+    let r_ro: &[[f64; D]] = r;
+    let mut queue: std::collections::VecDeque<usize> =
+        (0..n).into_par_iter().filter(|&i| row_error(i, &r_ro[i]) > 1.0).collect::<Vec<_>>().into();
+    let mut queued = vec![false; n];
+    for &i in &queue {
+        queued[i] = true;
+    }
+    let mut relaxed = 0usize;
+    while let Some(i) = queue.pop_front() {
+        queued[i] = false;
+        if row_error(i, &r[i]) <= 1.0 {
+            continue;
+        }
+        if relaxed >= budget {
+            return (relaxed, false);
+        }
+        // x_i += r_i / a_ii zeroes row i's residual; row j's moves by -a_ji dx_i.
+        let dx = r[i].map(|v| v * inv_diag[i]);
+        for c in 0..D {
+            x[i][c] += dx[c];
+        }
+        r[i] = [0.0; D];
+        rows.row(i, |j, a| {
+            for c in 0..D {
+                r[j][c] -= a * dx[c];
+            }
+            if !queued[j] && row_error(j, &r[j]) > 1.0 {
+                queued[j] = true;
+                queue.push_back(j);
+            }
+        });
+        relaxed += 1;
+    }
+    (relaxed, true)
 }
 
 #[cfg(test)]
@@ -289,6 +410,51 @@ mod tests {
                 assert!((x[i][k] - y[i]).abs() < 1e-10, "row {i} component {k}: {} vs {}", x[i][k], y[i]);
             }
         }
+    }
+
+    /// The 1D diffusion system's off-diagonal entries, -C to each neighbour.
+    struct Chain(usize);
+
+    impl OffDiagonal for Chain {
+        fn row(&self, i: usize, mut f: impl FnMut(usize, f64)) {
+            if i > 0 {
+                f(i - 1, -C);
+            }
+            if i + 1 < self.0 {
+                f(i + 1, -C);
+            }
+        }
+    }
+
+    /// The local finish stops on the same row test as the global iteration, and meets it on the true residual
+    /// b - A x (recomputed here, not the solver's updated one), in fewer global iterations. A sharp source on a
+    /// long chain leaves a few rows around it failing long after the rest pass.
+    #[test]
+    fn the_local_finish_meets_the_row_test_in_fewer_iterations() {
+        let n = 8192;
+        let b: Vec<[f64; 2]> =
+            (0..n).map(|i| [(i as f64 * 0.01).sin() + if i % 1000 == 7 { 40.0 } else { 0.0 }, 1.0]).collect();
+        let inv: Vec<f64> = (0..n).map(|i| 1.0 / (D + C * f64::from(u8::from(i > 0) + u8::from(i + 1 < n)))).collect();
+        let tol = vec![1e-9; n];
+        let (mut x_global, mut x_local) = (vec![[0.0; 2]; n], vec![[0.0; 2]; n]);
+        let global = pcg(diffusion_apply, &b, &mut x_global, &inv, &tol, 1000);
+        let local = pcg_finishing(diffusion_apply, Some(&Chain(n)), &b, &mut x_local, &inv, &tol, 1000);
+        assert!(global.converged() && local.converged(), "{global:?} {local:?}");
+        let relaxed = local.local_relaxations.expect("finished locally");
+        assert!(relaxed > 0 && local.iterations < global.iterations, "{global:?} {local:?}");
+        let mut ax = vec![[0.0; 2]; n];
+        diffusion_apply(&x_local, &mut ax);
+        for i in 0..n {
+            for k in 0..2 {
+                let e = (b[i][k] - ax[i][k]).abs() * inv[i] / tol[i];
+                // The updated residual drifts from the true one by rounding only.
+                assert!(e <= 1.0 + 1e-3, "row {i} component {k}: {e} of the tolerance");
+            }
+        }
+        eprintln!(
+            "global {} iterations; local finish {} iterations and {relaxed} relaxations",
+            global.iterations, local.iterations
+        );
     }
 
     /// A converged solve reports its iterations and error; one that did not stops the step as unstable,

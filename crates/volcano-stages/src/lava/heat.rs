@@ -80,7 +80,7 @@ use volcano_core::material::{unset_error, unset_problem};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::{max_f64, sum_f64, update_reduce};
-use volcano_core::solve::{Integration, LinearSolver, implicit_checks, linear_solver_checks, solve};
+use volcano_core::solve::{Integration, LinearSolver, NoRows, implicit_checks, linear_solver_checks, solve};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, PhaseStore, SceneConfig, Stage, StageError, StageReport, StepContext,
@@ -1170,30 +1170,29 @@ impl Stage for Heat {
         // The fused explicit passes handled every explicit step (and found this one past auto's substeps): the
         // implicit solve.
         let mut report = StageReport::default();
-        let t_new: Vec<f64> =
-            {
-                let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
-                // b = M T / dt + the fixed mountain's flux into the lava.
-                let mut b = vec![0.0; nu];
-                if matches!(op.rock_u, Some(RockU::Fixed(..))) {
-                    let zero = vec![0.0; nu];
-                    op.flux(&zero, 1.0, &mut b);
-                }
-                b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi += diag[i] * u_old[i]);
-                let precond: Vec<f64> = (0..nu).map(|i| 1.0 / (diag[i] + sums[i])).collect();
-                let mut scratch = vec![0.0; nu];
-                let apply = |u: &[[f64; 1]], out: &mut [[f64; 1]]| {
-                    let u: &[f64] = u.as_flattened();
-                    op.flux(u, 0.0, &mut scratch);
-                    out.par_iter_mut().enumerate().for_each(|(i, o)| o[0] = diag[i] * u[i] - scratch[i]);
-                };
-                let tol: Vec<f64> = (0..nu).map(|i| f64::from(self.tolerance_k) * op.s[i]).collect();
-                let b: Vec<[f64; 1]> = b.into_iter().map(|v| [v]).collect();
-                let mut u: Vec<[f64; 1]> = u_old.iter().map(|&v| [v]).collect();
-                report = solve(self.linear_solver, apply, &b, &mut u, &precond, &tol, self.max_iterations)
-                    .into_report(report, "heat", "tolerance_k")?;
-                (0..nu).map(|i| u[i][0] / op.s[i]).collect()
+        let t_new: Vec<f64> = {
+            let diag: Vec<f64> = (0..nu).map(|i| op.mass[i] / (op.s[i] * dt)).collect();
+            // b = M T / dt + the fixed mountain's flux into the lava.
+            let mut b = vec![0.0; nu];
+            if matches!(op.rock_u, Some(RockU::Fixed(..))) {
+                let zero = vec![0.0; nu];
+                op.flux(&zero, 1.0, &mut b);
+            }
+            b.par_iter_mut().enumerate().for_each(|(i, bi)| *bi += diag[i] * u_old[i]);
+            let precond: Vec<f64> = (0..nu).map(|i| 1.0 / (diag[i] + sums[i])).collect();
+            let mut scratch = vec![0.0; nu];
+            let apply = |u: &[[f64; 1]], out: &mut [[f64; 1]]| {
+                let u: &[f64] = u.as_flattened();
+                op.flux(u, 0.0, &mut scratch);
+                out.par_iter_mut().enumerate().for_each(|(i, o)| o[0] = diag[i] * u[i] - scratch[i]);
             };
+            let tol: Vec<f64> = (0..nu).map(|i| f64::from(self.tolerance_k) * op.s[i]).collect();
+            let b: Vec<[f64; 1]> = b.into_iter().map(|v| [v]).collect();
+            let mut u: Vec<[f64; 1]> = u_old.iter().map(|&v| [v]).collect();
+            report = solve(self.linear_solver, apply, None::<&NoRows>, &b, &mut u, &precond, &tol, self.max_iterations)
+                .into_report(report, "heat", "tolerance_k")?;
+            (0..nu).map(|i| u[i][0] / op.s[i]).collect()
+        };
         let heat = sum_f64(nu, |i| op.mass[i] * t_new[i]);
         let Conduction { c_ll, lb, .. } = op;
         self.coefficients = (c_ll, lb.map(|(_, c)| c).unwrap_or_default());

@@ -38,6 +38,11 @@
 //!   cancels most of dt g), so the start is close to the answer. Measured over `eruption.toml`'s first 4 s
 //!   (2000 steps): 15.4 iterations per step from v*, 13.5 warm-started, 12.7 with `solid_lava` alone, 11.3
 //!   with both.
+//!   Local finish (`local_finish`, default): the last iterations of the conjugate gradients serve a few rows
+//!   (on the cooled 1 cm lava block, after 13 of 17-18 iterations 120-370 of 74k rows were over the tolerance),
+//!   each a pass over every pair; once at most 1/64 of the rows fail the test, those rows are relaxed one at a
+//!   time, Gauss-Seidel on a work list, until every row passes (`volcano_core::solve::pcg_finishing`): 12
+//!   iterations and 1-4k relaxations a step there.
 //!
 //!   Pressure coupling (`pressure_coupling`, off by default; implicit steps only): the solve is split from the
 //!   pressure solver that follows it, whose acceleration is then added uniformly in depth; where dt nu / h^2 is not
@@ -89,7 +94,7 @@ use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
-use volcano_core::solve::{Integration, LinearSolver, implicit_checks, linear_solver_checks, solve};
+use volcano_core::solve::{Integration, LinearSolver, OffDiagonal, implicit_checks, linear_solver_checks, solve};
 use volcano_core::stage::{Access, StageInfo, Table2Column};
 use volcano_core::{
     AttrDef, AttrKind, ParamProblem, Phase, SceneConfig, Stage, StageError, StageReport, StepContext, attrs,
@@ -131,6 +136,11 @@ pub struct Viscosity {
     /// a build with `--features faer`; the measuring instrument of `volcano_core::solve::LinearSolver`).
     #[param(unit = "", default)]
     pub linear_solver: LinearSolver,
+    /// Implicit, own solver: once at most 1/64 of the rows fail the tolerance, relax those rows one at a time
+    /// (Gauss-Seidel on a work list) instead of iterating over every pair (`volcano_core::solve::pcg_finishing`).
+    /// The cooled 1 cm lava block: 12 instead of 17-18 iterations a step, with 1-4k relaxations.
+    #[param(unit = "", default = true)]
+    pub local_finish: bool,
     /// Implicit: start from v* plus the last step's viscous velocity change (a stored, checkpointed column)
     /// instead of v*.
     #[param(unit = "", default = true)]
@@ -161,6 +171,17 @@ struct Coefficients<'a> {
     c_wall: Vec<f64>,
     /// Rows without an unknown (solid lava with `solid_lava`): no force, no coupling.
     pinned: Option<&'a [bool]>,
+}
+
+/// The system's off-diagonal entries, -C_ij (zero with solid lava: none listed).
+impl OffDiagonal for Coefficients<'_> {
+    fn row(&self, i: usize, mut f: impl FnMut(usize, f64)) {
+        for (&j, &c) in self.ll.of(i).iter().zip(self.c_ll.row(i)) {
+            if c != 0.0 {
+                f(j as usize, -f64::from(c));
+            }
+        }
+    }
 }
 
 impl Coefficients<'_> {
@@ -364,60 +385,59 @@ impl Stage for Viscosity {
             Integration::Auto => dt <= dt_limit,
         };
         report = self.method.report_choice(report, !explicit);
-        let dv: Vec<[f64; 3]> = if explicit {
-            if dt > dt_limit {
-                return Err(StageError::Unstable {
-                    quantity: "viscosity time step".into(),
-                    value: dt,
-                    reason: format!(
-                        "explicit viscosity is stable up to dt = {dt_limit:.3e} s here; lower the time step or \
+        let dv: Vec<[f64; 3]> =
+            if explicit {
+                if dt > dt_limit {
+                    return Err(StageError::Unstable {
+                        quantity: "viscosity time step".into(),
+                        value: dt,
+                        reason: format!(
+                            "explicit viscosity is stable up to dt = {dt_limit:.3e} s here; lower the time step or \
                              set method = \"implicit\""
-                    ),
-                });
-            }
-            let mut f = vec![[0.0; 3]; n];
-            co.apply(&[], &v0, &mut f, &mut Vec::new());
-            f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
-        } else {
-            // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
-            // flow balances them exactly (splitting them off would leave dt L g at the walls).
-            let a = lava.vec3(attrs::ACCELERATION.name)?;
-            let a_p = if self.pressure_coupling {
-                Some(lava.vec3(crate::sph::solver::PRESSURE_ACCELERATION.name)?)
+                        ),
+                    });
+                }
+                let mut f = vec![[0.0; 3]; n];
+                co.apply(&[], &v0, &mut f, &mut Vec::new());
+                f.par_iter().zip(m).map(|(f, &m)| f.map(|v| -dt * v / f64::from(m))).collect()
             } else {
-                None
+                // v* = v + dt a: the forces accumulated before (gravity) enter the solve, so that a steady
+                // flow balances them exactly (splitting them off would leave dt L g at the walls).
+                let a = lava.vec3(attrs::ACCELERATION.name)?;
+                let a_p = if self.pressure_coupling {
+                    Some(lava.vec3(crate::sph::solver::PRESSURE_ACCELERATION.name)?)
+                } else {
+                    None
+                };
+                let cap = self.pressure_coupling_max_m_s2;
+                let v_star: Vec<[f64; 3]> = (0..n)
+                    .into_par_iter()
+                    .map(|i| {
+                        let ai = a[i] + a_p.map_or(Vec3A::ZERO, |p| p[i].clamp_length_max(cap));
+                        std::array::from_fn(|k| v0[i][k] + dt * f64::from(ai[k]))
+                    })
+                    .collect();
+                let diag: Vec<f64> = m.par_iter().map(|&m| f64::from(m) / dt).collect();
+                let inv: Vec<f64> = (0..n).into_par_iter().map(|i| 1.0 / (diag[i] + sums[i])).collect();
+                let b: Vec<[f64; 3]> = (0..n).into_par_iter().map(|i| v_star[i].map(|v| diag[i] * v)).collect();
+                let mut v32 = Vec::with_capacity(n);
+                let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out, &mut v32);
+                let mut v = v_star.clone();
+                if self.warm_start {
+                    let last = lava.vec3(VISCOUS_DV.name)?;
+                    v.par_iter_mut().enumerate().for_each(|(i, v)| {
+                        if !is_pinned(i) {
+                            *v = std::array::from_fn(|k| v[k] + f64::from(last[i][k]));
+                        }
+                    });
+                }
+                let tol = vec![f64::from(self.tolerance_m_s); n];
+                let rows = self.local_finish.then_some(&co);
+                report = solve(self.linear_solver, apply, rows, &b, &mut v, &inv, &tol, self.max_iterations)
+                    .into_report(report, "viscosity", "tolerance_m_s")?;
+                // The viscous part of the velocity change: v' - v*.
+                (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
             };
-            let cap = self.pressure_coupling_max_m_s2;
-            let v_star: Vec<[f64; 3]> = (0..n)
-                .into_par_iter()
-                .map(|i| {
-                    let ai = a[i] + a_p.map_or(Vec3A::ZERO, |p| p[i].clamp_length_max(cap));
-                    std::array::from_fn(|k| v0[i][k] + dt * f64::from(ai[k]))
-                })
-                .collect();
-            let diag: Vec<f64> = m.par_iter().map(|&m| f64::from(m) / dt).collect();
-            let inv: Vec<f64> = (0..n).into_par_iter().map(|i| 1.0 / (diag[i] + sums[i])).collect();
-            let b: Vec<[f64; 3]> = (0..n).into_par_iter().map(|i| v_star[i].map(|v| diag[i] * v)).collect();
-            let mut v32 = Vec::with_capacity(n);
-            let apply = |v: &[[f64; 3]], out: &mut [[f64; 3]]| co.apply(&diag, v, out, &mut v32);
-            let mut v = v_star.clone();
-            if self.warm_start {
-                let last = lava.vec3(VISCOUS_DV.name)?;
-                v.par_iter_mut().enumerate().for_each(|(i, v)| {
-                    if !is_pinned(i) {
-                        *v = std::array::from_fn(|k| v[k] + f64::from(last[i][k]));
-                    }
-                });
-            }
-            let tol = vec![f64::from(self.tolerance_m_s); n];
-            report = solve(self.linear_solver, apply, &b, &mut v, &inv, &tol, self.max_iterations).into_report(
-                report,
-                "viscosity",
-                "tolerance_m_s",
-            )?;
-            // The viscous part of the velocity change: v' - v*.
-            (0..n).into_par_iter().map(|i| std::array::from_fn(|k| v[i][k] - v_star[i][k])).collect()
-        };
         let inv_dt = (1.0 / dt) as f32;
         self.c_ll = co.c_ll;
         if self.method.may_solve() && self.warm_start {
