@@ -457,6 +457,23 @@ mod tests {
         );
     }
 
+    /// Over its budget the local finish hands back (the global iteration goes on from its partial result),
+    /// having relaxed only the rows the budget allowed, each to a zero residual.
+    #[test]
+    fn the_local_finish_stops_at_its_budget() {
+        let n = 64;
+        let inv: Vec<f64> = (0..n).map(|i| 1.0 / (D + C * f64::from(u8::from(i > 0) + u8::from(i + 1 < n)))).collect();
+        let mut r: Vec<[f64; 1]> = (0..n).map(|i| [if i % 8 == 0 { 1.0 } else { 0.0 }]).collect();
+        let mut x = vec![[0.0; 1]; n];
+        let row_error = |i: usize, r: &[f64; 1]| r[0].abs() * inv[i] / 1e-6;
+        let (relaxed, done) = finish_locally(&Chain(n), &mut x, &mut r, &inv, &row_error, 3);
+        assert_eq!((relaxed, done), (3, false));
+        assert_eq!(x.iter().filter(|v| v[0] != 0.0).count(), 3, "three rows moved");
+        let (relaxed, done) = finish_locally(&Chain(n), &mut x, &mut r, &inv, &row_error, 10_000);
+        assert!(done && relaxed > 5, "{relaxed}");
+        assert!((0..n).all(|i| row_error(i, &r[i]) <= 1.0));
+    }
+
     /// A converged solve reports its iterations and error; one that did not stops the step as unstable,
     /// naming the solver and its tolerance key.
     #[test]
