@@ -216,8 +216,12 @@ pub const FINISH_ROWS_SHARE: f64 = 1.0 / 64.0;
 /// conjugate gradient serve a handful of rows (the cooled lava block's viscosity at 108k particles: after 13 of
 /// 17-18 iterations 120-370 of 74k rows were over the tolerance, after 15 under 15), yet each is a pass over
 /// every pair. The stopping test is the same row test, so the answer meets the same tolerance (its rows end
-/// nearer to it: a finished solve's largest row error is just under 1, a global one's 0.6-0.97). With `rows`, once at most [`FINISH_ROWS_SHARE`] of the rows fail the row test, those rows are
-/// relaxed one at a time (Gauss-Seidel in the order of a work list, each relaxation zeroing its row's residual
+/// nearer to it: a finished solve's largest row error is just under 1, a global one's 0.6-0.97). At the
+/// paper's counts (the eruption at 2.7 s, 578k lava) the warm-started viscosity took 3.35 instead of 19.6
+/// iterations a step, with 13-37k relaxations.
+///
+/// With `rows`, once at most [`FINISH_ROWS_SHARE`] of the rows fail the row test, those rows are relaxed one at
+/// a time (Gauss-Seidel in the order of a work list, each relaxation zeroing its row's residual
 /// and moving its neighbours' by a_ji dx_i; a neighbour pushed over its tolerance joins the list) until every
 /// row passes. Gauss-Seidel lowers the error's energy norm at every relaxation of a symmetric positive
 /// definite system; should the list outgrow `n` relaxations, the global iteration resumes from where it is
