@@ -84,7 +84,7 @@ pub fn linear_solver_checks(solver: LinearSolver) -> Vec<ParamProblem> {
 
 /// [`pcg`] or faer's conjugate gradient (see [`LinearSolver`]) on the same system, start, preconditioner and
 /// row test.
-/// With `rows`, the own solver finishes locally (see [`pcg_finishing`]); faer's ignores them.
+/// With `rows`, the own solver finishes locally (see [`pcg`]); faer's ignores them.
 #[allow(clippy::too_many_arguments)]
 pub fn solve<const D: usize, R: OffDiagonal>(
     solver: LinearSolver,
@@ -97,12 +97,12 @@ pub fn solve<const D: usize, R: OffDiagonal>(
     max_it: u32,
 ) -> PcgOutcome {
     match solver {
-        LinearSolver::Pcg => pcg_finishing(apply, rows, b, x, inv_diag, tol, max_it),
+        LinearSolver::Pcg => pcg(apply, rows, b, x, inv_diag, tol, max_it),
         #[cfg(feature = "faer")]
         LinearSolver::FaerCg => faer_cg::faer_cg(apply, b, x, inv_diag, tol, max_it),
         // Refused at load by `linear_solver_checks`; a stage that did not check still gets a solve.
         #[cfg(not(feature = "faer"))]
-        LinearSolver::FaerCg => pcg(apply, b, x, inv_diag, tol, max_it),
+        LinearSolver::FaerCg => pcg(apply, rows, b, x, inv_diag, tol, max_it),
     }
 }
 
@@ -172,25 +172,7 @@ fn dots<const D: usize>(a: &[[f64; D]], b: &[[f64; D]]) -> [f64; D] {
     )
 }
 
-/// Solves `apply(x) = b` from the initial `x`, until every row's preconditioned residual |r_i| / A_ii is at
-/// most `tol[i]` (in the unknown's units), or `max_it` iterations. `inv_diag[i]` = 1 / A_ii.
-///
-/// Besides the matrix application, an iteration makes three passes over the vectors: p . Ap; the update of
-/// x and r fused with r . z and the convergence measure (z = r / A_ii is never stored); and p = z + beta p.
-/// The unfused form made seven, and at 10^5-10^6 rows, where a vector no longer fits in cache, the passes
-/// cost about as much as the matrix application.
-pub fn pcg<const D: usize>(
-    apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]),
-    b: &[[f64; D]],
-    x: &mut [[f64; D]],
-    inv_diag: &[f64],
-    tol: &[f64],
-    max_it: u32,
-) -> PcgOutcome {
-    pcg_finishing(apply, None::<&NoRows>, b, x, inv_diag, tol, max_it)
-}
-
-/// The off-diagonal entries of a system's rows, for [`pcg_finishing`]'s local finish: `row(i, f)` calls
+/// The off-diagonal entries of a system's rows, for [`pcg`]'s local finish: `row(i, f)` calls
 /// `f(j, a_ij)` for every j != i with a_ij != 0 (a symmetric matrix: row i's entries are column i's).
 pub trait OffDiagonal: Sync {
     fn row(&self, i: usize, f: impl FnMut(usize, f64));
@@ -204,7 +186,7 @@ impl OffDiagonal for NoRows {
     fn row(&self, _i: usize, _f: impl FnMut(usize, f64)) {}
 }
 
-/// The share of the rows under which [`pcg_finishing`] leaves the global iteration for the local finish.
+/// The share of the rows under which [`pcg`] leaves the global iteration for the local finish.
 /// Measured on the cooled lava block's viscosity (108k lava, 20 steps from 1.5 s; 17-18 iterations a step
 /// without): at 1/256 13 iterations and 100-740 relaxations a step, at 1/128 12-13, at 1/64 12 iterations and
 /// 1-4k relaxations, at 1/16 11 and 8-24k, at 1/4 8-9 and 80-107k (three steps over the budget, back to 15-17
@@ -212,21 +194,30 @@ impl OffDiagonal for NoRows {
 /// parallel iteration.
 pub const FINISH_ROWS_SHARE: f64 = 1.0 / 64.0;
 
-/// [`pcg`], finished locally once few rows remain over their tolerance. The last iterations of a global
-/// conjugate gradient serve a handful of rows (the cooled lava block's viscosity at 108k particles: after 13 of
-/// 17-18 iterations 120-370 of 74k rows were over the tolerance, after 15 under 15), yet each is a pass over
-/// every pair. The stopping test is the same row test, so the answer meets the same tolerance (its rows end
-/// nearer to it: a finished solve's largest row error is just under 1, a global one's 0.6-0.97). At the
-/// paper's counts (the eruption at 2.7 s, 578k lava) the warm-started viscosity took 3.35 instead of 19.6
-/// iterations a step, with 13-37k relaxations.
+/// Solves `apply(x) = b` from the initial `x`, until every row's preconditioned residual |r_i| / A_ii is at
+/// most `tol[i]` (in the unknown's units), or `max_it` iterations. `inv_diag[i]` = 1 / A_ii.
 ///
-/// With `rows`, once at most [`FINISH_ROWS_SHARE`] of the rows fail the row test, those rows are relaxed one at
-/// a time (Gauss-Seidel in the order of a work list, each relaxation zeroing its row's residual
-/// and moving its neighbours' by a_ji dx_i; a neighbour pushed over its tolerance joins the list) until every
+/// Besides the matrix application, an iteration makes three passes over the vectors: p . Ap; the update of
+/// x and r fused with r . z and the convergence measure (z = r / A_ii is never stored); and p = z + beta p.
+/// The unfused form made seven, and at 10^5-10^6 rows, where a vector no longer fits in cache, the passes
+/// cost about as much as the matrix application.
+///
+/// With `rows` (the system's off-diagonal entries; `None::<&NoRows>` for none) it finishes locally. The last
+/// iterations of a global conjugate gradient serve a handful of rows (the cooled lava block's viscosity at 108k
+/// particles: after 13 of 17-18 iterations 120-370 of 74k rows were over the tolerance, after 15 under 15), yet
+/// each is a pass over every pair. The stopping test is the same row test, so the answer meets the same
+/// tolerance (its rows end nearer to it: a finished solve's largest row error is just under 1, a global one's
+/// 0.6-0.97). At the paper's counts (the eruption at 2.7 s, 578k lava) the warm-started viscosity took 3.35
+/// instead of 19.6 iterations a step, with 13-37k relaxations.
+///
+/// Once at most [`FINISH_ROWS_SHARE`] of the rows fail the row test, those rows are relaxed one at a time
+/// (Gauss-Seidel in the order of a work list, each relaxation zeroing its row's residual and moving its
+/// neighbours' by a_ji dx_i; a neighbour pushed over its tolerance joins the list) until every
 /// row passes. Gauss-Seidel lowers the error's energy norm at every relaxation of a symmetric positive
 /// definite system; should the list outgrow `n` relaxations, the global iteration resumes from where it is
 /// (restarted conjugate gradients). Sequential in a fixed order: the same result for any thread count.
-pub fn pcg_finishing<const D: usize, R: OffDiagonal>(
+#[allow(clippy::too_many_arguments)]
+pub fn pcg<const D: usize, R: OffDiagonal>(
     mut apply: impl FnMut(&[[f64; D]], &mut [[f64; D]]),
     rows: Option<&R>,
     b: &[[f64; D]],
@@ -260,8 +251,8 @@ pub fn pcg_finishing<const D: usize, R: OffDiagonal>(
     let (mut rz, mut e, mut failing, mut p) = restart(&r);
     let mut ap = vec![[0.0; D]; n];
     let mut it = 0;
-    // Rows failing the test under which the local finish takes over (none without rows).
-    let finish_under = if rows.is_some() { ((n as f64 * FINISH_ROWS_SHARE) as usize).max(1) } else { 0 };
+    // Rows failing the test under which the local finish takes over (with rows).
+    let finish_under = ((n as f64 * FINISH_ROWS_SHARE) as usize).max(1);
     let (mut local, mut may_finish) = (0usize, rows.is_some());
     while e > 1.0 && it < max_it {
         if let Some(rows) = rows
@@ -310,10 +301,10 @@ pub fn pcg_finishing<const D: usize, R: OffDiagonal>(
         e = e_new;
         failing = failing_new;
     }
-    PcgOutcome { iterations: it, error: e, local_relaxations: (rows.is_some()).then_some(local), ..Default::default() }
+    PcgOutcome { iterations: it, error: e, local_relaxations: rows.is_some().then_some(local), ..Default::default() }
 }
 
-/// Gauss-Seidel relaxations of the failing rows of residual `r` (see [`pcg_finishing`]), at most `budget`:
+/// Gauss-Seidel relaxations of the failing rows of residual `r` (see [`pcg`]), at most `budget`:
 /// (relaxations made, whether every row passes).
 fn finish_locally<const D: usize, R: OffDiagonal>(
     rows: &R,
@@ -396,7 +387,7 @@ mod tests {
         let (b, diag) = diffusion_system();
         let inv: Vec<f64> = diag.iter().map(|v| 1.0 / v).collect();
         let mut x = vec![[0.0; 2]; n];
-        let out = pcg(apply, &b, &mut x, &inv, &vec![1e-12; n], 1000);
+        let out = pcg(apply, None::<&NoRows>, &b, &mut x, &inv, &vec![1e-12; n], 1000);
         assert!(out.converged(), "{out:?}");
         for k in 0..2 {
             // Thomas algorithm on the same tridiagonal system.
@@ -441,8 +432,8 @@ mod tests {
         let inv: Vec<f64> = (0..n).map(|i| 1.0 / (D + C * f64::from(u8::from(i > 0) + u8::from(i + 1 < n)))).collect();
         let tol = vec![1e-9; n];
         let (mut x_global, mut x_local) = (vec![[0.0; 2]; n], vec![[0.0; 2]; n]);
-        let global = pcg(diffusion_apply, &b, &mut x_global, &inv, &tol, 1000);
-        let local = pcg_finishing(diffusion_apply, Some(&Chain(n)), &b, &mut x_local, &inv, &tol, 1000);
+        let global = pcg(diffusion_apply, None::<&NoRows>, &b, &mut x_global, &inv, &tol, 1000);
+        let local = pcg(diffusion_apply, Some(&Chain(n)), &b, &mut x_local, &inv, &tol, 1000);
         assert!(global.converged() && local.converged(), "{global:?} {local:?}");
         let relaxed = local.local_relaxations.expect("finished locally");
         assert!(relaxed > 0 && local.iterations < global.iterations, "{global:?} {local:?}");

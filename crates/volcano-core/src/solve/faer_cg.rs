@@ -185,7 +185,13 @@ pub(super) fn faer_cg<const D: usize>(
     let (_, first) = jacobi.seen.into_inner().unwrap_or_else(|e| e.into_inner());
     // The preconditioner is applied once at the start and after every iteration but the last.
     let row_test_iterations = first.or((error <= 1.0).then_some(iterations));
-    PcgOutcome { iterations, error, row_test_iterations, layout_copy_s: Some(copy_s + op_copy_s) }
+    PcgOutcome {
+        iterations,
+        error,
+        row_test_iterations,
+        layout_copy_s: Some(copy_s + op_copy_s),
+        local_relaxations: None,
+    }
 }
 
 #[cfg(test)]
@@ -206,7 +212,7 @@ mod tests {
         let k = out.row_test_iterations.expect("the row test held");
         assert!(k >= 1 && k <= out.iterations, "{out:?}");
         let mut y = vec![[0.0; 2]; n];
-        assert!(super::super::pcg(apply, &b, &mut y, &inv, &tol, 1000).converged());
+        assert!(super::super::pcg(apply, None::<&super::super::NoRows>, &b, &mut y, &inv, &tol, 1000).converged());
         for i in 0..n {
             for k in 0..2 {
                 assert!((x[i][k] - y[i][k]).abs() < 1e-8, "row {i}: {} vs {}", x[i][k], y[i][k]);

@@ -41,7 +41,7 @@
 //!   Local finish (`local_finish`, default): the last iterations of the conjugate gradients serve a few rows
 //!   (on the cooled 1 cm lava block, after 13 of 17-18 iterations 120-370 of 74k rows were over the tolerance),
 //!   each a pass over every pair; once at most 1/64 of the rows fail the test, those rows are relaxed one at a
-//!   time, Gauss-Seidel on a work list, until every row passes (`volcano_core::solve::pcg_finishing`): 12
+//!   time, Gauss-Seidel on a work list, until every row passes (`volcano_core::solve::pcg`): 12
 //!   iterations and 1-4k relaxations a step there.
 //!
 //!   Pressure coupling (`pressure_coupling`, off by default; implicit steps only): the solve is split from the
@@ -137,7 +137,7 @@ pub struct Viscosity {
     #[param(unit = "", default)]
     pub linear_solver: LinearSolver,
     /// Implicit, own solver: once at most 1/64 of the rows fail the tolerance, relax those rows one at a time
-    /// (Gauss-Seidel on a work list) instead of iterating over every pair (`volcano_core::solve::pcg_finishing`).
+    /// (Gauss-Seidel on a work list) instead of iterating over every pair (`volcano_core::solve::pcg`).
     /// The cooled 1 cm lava block: 12 instead of 17-18 iterations a step, with 1-4k relaxations.
     #[param(unit = "", default = true)]
     pub local_finish: bool,
