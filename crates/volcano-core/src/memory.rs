@@ -157,7 +157,7 @@ fn dense_grid(cells: u64, n: u64, static_boundary: bool) -> GridBytes {
 /// kernel's support, in the layout the grid chooses: dense cells (see [`dense_grid`]) of half the support or of
 /// the support while they take at most 8 cells a particle, else only the occupied cells (kept: at most one a
 /// particle, 8 bytes, and 32 for its row in the hash table at most half full, and 20 for the sorted row and
-/// position; the build: its sort's 24 bytes a particle).
+/// position, and the near mask's bit a cell where it is kept; the build: its sort's 24 bytes a particle).
 pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     if n == 0 {
         return GridBytes::default();
@@ -170,7 +170,11 @@ pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     if dense {
         dense_grid(cells(f64::from(share) * h), n, true)
     } else {
-        GridBytes { kept: (8 + 32 + 20) * n, build: 24 * n }
+        // Its near mask: a bit a cell of the support, where that stays within 8 bytes a particle.
+        let mask = Some(cells(h))
+            .filter(|&c| c <= crate::neighbors::SPARSE_MASK_BITS_PER_PARTICLE * n)
+            .map_or(0, |c| c.div_ceil(8));
+        GridBytes { kept: (8 + 32 + 20) * n + mask, build: 24 * n }
     }
 }
 

@@ -135,6 +135,39 @@ impl SparseCells {
     }
 }
 
+/// Most mask bits a particle of a sparse grid pays for (8 bytes): past that, its queries get no mask.
+pub(crate) const SPARSE_MASK_BITS_PER_PARTICLE: u64 = 64;
+
+/// The near mask of a sparse grid ([`Grid::compute_near_mask`]): one bit per cell of its bounding box, each
+/// occupied cell's (2k + 1)^3 neighbourhood set directly (work by occupied cell, not by cell), or none when the
+/// box has more than [`SPARSE_MASK_BITS_PER_PARTICLE`] cells a particle. Without it every query from the
+/// flow walks the rows of cells around it through the hash table (the paper-scale mountain's 24.8M cells, a
+/// 3 MiB mask, for 3.0M particles: the lava's lists against it took 0.2-0.3 s a step more without).
+fn sparse_near_mask(sp: &SparseCells, dims: [i32; 3], k: usize, n: usize) -> Option<Vec<u64>> {
+    let [nx, ny, nz] = dims.map(|d| d as usize);
+    let cells = nx * ny * nz;
+    if cells as u64 > SPARSE_MASK_BITS_PER_PARTICLE * n as u64 {
+        return None;
+    }
+    let mut bits = vec![0u64; cells.div_ceil(64)];
+    for &(row, a, b) in sp.rows.iter().filter(|r| r.0 != u64::MAX) {
+        let (y, z) = ((row % ny as u64) as usize, (row / ny as u64) as usize);
+        for &x in &sp.x[a as usize..b as usize] {
+            let x = x as usize;
+            let (x0, x1) = (x.saturating_sub(k), (x + k).min(nx - 1));
+            for zz in z.saturating_sub(k)..=(z + k).min(nz - 1) {
+                for yy in y.saturating_sub(k)..=(y + k).min(ny - 1) {
+                    let base = nx * (yy + ny * zz);
+                    for c in base + x0..=base + x1 {
+                        bits[c / 64] |= 1 << (c % 64);
+                    }
+                }
+            }
+        }
+    }
+    Some(bits)
+}
+
 /// How a grid over `n` particles lays out its cells, from the cell counts of its bounding box at half and at
 /// the full radius: (cell edge as a share of the radius, dense).
 pub(crate) fn layout(cells_half: u64, cells_full: u64, n: u64) -> (f32, bool) {
@@ -297,19 +330,23 @@ impl Grid {
         c[0] + nx * (c[1] + ny * c[2])
     }
 
-    /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells),
-    /// so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
+    /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells;
+    /// a sparse grid's occupied cells mark their neighbourhoods, see [`sparse_near_mask`]), so that queries far
+    /// from every particle skip the row scan. Worth it for grids reused over many steps
     /// (static boundaries).
     pub fn compute_near_mask(&mut self, radius: f32) {
         let [nx, ny, nz] = self.dims.map(|d| d as usize);
-        // A sparse grid has no dense cells to mark (its queries far from particles find empty rows at once).
-        let Cells::Dense(start) = &self.cells else {
-            return;
-        };
         if nx * ny * nz == 0 {
             return;
         }
         let k = (radius * self.inv_cell).ceil() as usize;
+        let start = match &self.cells {
+            Cells::Dense(start) => start,
+            Cells::Sparse(sp) => {
+                self.near = sparse_near_mask(sp, self.dims, k, self.sorted.len());
+                return;
+            }
+        };
         let idx = |x: usize, y: usize, z: usize| x + nx * (y + ny * z);
         let mut m: Vec<bool> = (0..nx * ny * nz).map(|c| start[c + 1] > start[c]).collect();
         let dims = [nx, ny, nz];
@@ -784,6 +821,37 @@ mod tests {
             }
             assert!(total > 10_000, "the clusters have neighbours: {total}");
         }
+    }
+
+    /// A sparse grid's near mask, marked from its occupied cells, is the dense grid's separable dilation bit for
+    /// bit, and either mask changes no list: queries near the particles and far from them (outside the box
+    /// too) get the lists the unmasked grid gives.
+    #[test]
+    fn sparse_near_mask_is_the_dense_one_and_changes_no_list() {
+        let x = clustered(3000, 5);
+        let (lo, hi) =
+            x.iter().fold((Vec3A::splat(f32::MAX), Vec3A::splat(f32::MIN)), |(a, b), p| (a.min(*p), b.max(*p)));
+        let queries: Vec<Vec3A> = clustered(2000, 13).into_iter().map(|q| q * 1.3).collect();
+        for (cell, r) in [(0.05f32, 0.05f32), (0.05, 0.1), (0.1, 0.1)] {
+            let plain = Grid::build_as(&x, None, lo, hi - lo, cell, true).expect("dense");
+            let mut dense = plain.clone();
+            let mut sparse = Grid::build_as(&x, None, lo, hi - lo, cell, false).expect("sparse");
+            dense.compute_near_mask(r);
+            sparse.compute_near_mask(r);
+            let (dm, sm) = (dense.near.as_ref().expect("dense mask"), sparse.near.as_ref().expect("sparse mask"));
+            assert_eq!(dm, sm, "cell {cell} radius {r}");
+            let marked: u32 = dm.iter().map(|w| w.count_ones()).sum();
+            let cells = dense.dims.iter().product::<i32>() as u32;
+            assert!(marked > 0 && marked < cells, "the mask marks some cells and not all: {marked} of {cells}");
+            let want = NeighborList::build(&queries, None, &plain, r, false);
+            assert!(want.pairs() > 1000, "the queries have neighbours: {}", want.pairs());
+            assert_eq!(NeighborList::build(&queries, None, &dense, r, false), want);
+            assert_eq!(NeighborList::build(&queries, None, &sparse, r, false), want);
+        }
+        // A box with more cells than the mask's bits a particle allow gets no mask (and every query scans).
+        let mut far = Grid::build_as(&x[..4], None, lo, hi - lo, 0.01, false).expect("sparse");
+        far.compute_near_mask(0.01);
+        assert!(far.near.is_none());
     }
 
     /// Two clusters at opposite corners of a 200 m domain with a 2 cm radius: a dense array would need about
