@@ -164,12 +164,16 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
          coldest {coldest:.1} K",
         x.len()
     );
-    // Measured at 0.6 s with the viscosity coupled to the pressure (the file's `pressure_coupling`): radius
-    // 0.750 m (0.42 at the start, what a falling block keeps), lowest 0.601 m (1.03 at the start; the hill is
-    // 0.56 m high at r = 0.75 m), at most 0.14 m above the rock (the block was 0.33 m above the summit), mean
-    // 1302 K and coldest 1018 K (1450 K at the start, the rock at 600 K). Split (uncoupled), where the flow also
-    // slid on its bed as a plug of dt a_p: radius 0.78 m, lowest 0.58 m, mean 1298 K, coldest 926 K. Before the
-    // rock's temperature held on its face: radius 0.98 m, lowest 0.42 m, mean 1355 K, coldest 1184 K.
+    // Measured at 0.6 s with the file's PCISPH momentum and relaxation: radius 0.950 m (0.42 at the start, what a
+    // falling block keeps; its 99th percentile 0.825 m, rms 0.477 m), lowest 0.440 m (1.03 at the start; the hill
+    // is 0.56 m high at r = 0.75 m), at most 0.14 m above the rock (the block was 0.33 m above the summit), mean
+    // 1302 K and coldest 1013 K (1450 K at the start, the rock at 600 K). The front's few particles are what moves
+    // with the pressure solve at this coarse spacing: without the momentum and relaxation, at the floor of 3
+    // iterations, radius 0.750 m, 99th percentile 0.738 m, lowest 0.601 m; with one iteration more (4) 0.902,
+    // 0.824 and 0.476 m, as with the momentum; the rms radius 0.472-0.477 m in all three. Split (uncoupled),
+    // where the flow also slid on its bed as a plug of dt a_p: radius 0.78 m, lowest 0.58 m, mean 1298 K, coldest
+    // 926 K. Before the rock's temperature held on its face: radius 0.98 m, lowest 0.42 m, mean 1355 K, coldest
+    // 1184 K.
     assert!(radius > 0.7, "the lava spreads over the flanks: radius {radius} m");
     assert!(lowest < 0.65, "the lava runs down: lowest {lowest} m");
     assert!(above < 0.25, "a sheet on the rock, no spray: {above} m above it");

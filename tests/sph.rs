@@ -38,9 +38,10 @@ fn incompressible_tank(solver: &str, extra: &str) -> PipelineInput {
     PipelineInput::Text { name: format!("hydrostatic_{solver}.toml"), text }
 }
 
-fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
+/// The tank's checks (see [`hydrostatic`]) with `extra` settings of the solver; returns its iterations.
+fn incompressible_hydrostatic(solver: &str, extra: &str, pressure_tol: f64) -> u64 {
     // The mean compression stays under the solver's 0.1 % tolerance (plus 10 % for the final iteration's rounding).
-    hydrostatic(incompressible_tank(solver, ""), solver, 4.0, pressure_tol, 0.0011);
+    hydrostatic(incompressible_tank(solver, extra), solver, 4.0, pressure_tol, 0.0011)
 }
 
 /// PCISPH with the default extrapolated wall pressure: p(0) +1.1 %, dp/dy +0.6 %, max speed 0.016 m/s. Band 2 %
@@ -48,14 +49,26 @@ fn incompressible_hydrostatic(solver: &str, pressure_tol: f64) {
 /// (0.23 m/s) and the profile was 5.3 % too steep (`mirrored_walls_drive_a_convection_cell`).
 #[test]
 fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
-    incompressible_hydrostatic("pcisph", 0.02);
+    incompressible_hydrostatic("pcisph", "", 0.02);
+}
+
+/// PCISPH's momentum (heavy ball, restarted where the error rose; the scale files' `momentum = 0.3`) meets the
+/// same checks of the settled tank in fewer iterations than the over-relaxation alone. Measured over the 4 s (1000
+/// steps): 14,793 against 20,743 iterations (0.71), p(0) +1.1 % and dp/dy +0.6 % as without it. The bound, 0.85,
+/// fails a momentum that keeps less than half of that gain (none at all gives 1).
+#[test]
+fn pcisph_momentum_settles_the_tank_in_fewer_iterations() {
+    let relaxed = incompressible_hydrostatic("pcisph", "relaxation = 1.5", 0.02);
+    let heavy = incompressible_hydrostatic("pcisph", "relaxation = 1.5\nmomentum = 0.3", 0.02);
+    eprintln!("tank iterations: relaxation 1.5 {relaxed}, with momentum 0.3 {heavy}");
+    assert!((heavy as f64) < 0.85 * relaxed as f64, "{heavy} against {relaxed} iterations");
 }
 
 /// DFSPH: p(0) +1.4 %, dp/dy +1.5 % after 4 s, max speed 0.056 m/s (one-sided walls, the earlier default: -2.7 %
 /// and -2.4 %). Band 2 %.
 #[test]
 fn hydrostatic_tank_with_dfsph_meets_its_tolerance() {
-    incompressible_hydrostatic("dfsph", 0.02);
+    incompressible_hydrostatic("dfsph", "", 0.02);
 }
 
 /// The mirrored wall pressure (p_b = p_i) is a force field with a curl where the hydrostatic gradient runs along
@@ -79,6 +92,8 @@ struct Tank {
     height_m: f64,
     max_error: f64,
     max_speed: f64,
+    /// The solver's iterations over the whole run.
+    iterations: u64,
     pipeline: volcano_core::Pipeline,
 }
 
@@ -89,8 +104,11 @@ fn tank_state(input: PipelineInput, solver: &str, end_s: f64) -> Tank {
     let mut top = 0.0f64;
     let mut max_speed_late = 0.0f64;
     let mut max_error_late = 0.0f64;
+    let mut iterations = 0u64;
     while !p.finished() {
         let rec = p.step().expect("step");
+        let solver_iterations = rec.stages.iter().find(|s| s.name == solver).and_then(|s| s.report.iterations);
+        iterations += u64::from(solver_iterations.unwrap_or(0));
         if p.time_s() < end_s - 0.5 {
             continue;
         }
@@ -116,11 +134,19 @@ fn tank_state(input: PipelineInput, solver: &str, end_s: f64) -> Tank {
     }
     let slope = (n * sxy - sx * sy) / (n * sxx - sx * sx);
     let p0 = (sy - slope * sx) / n;
-    Tank { p0, slope, height_m: top + 0.01, max_error: max_error_late, max_speed: max_speed_late, pipeline: p }
+    Tank {
+        p0,
+        slope,
+        height_m: top + 0.01,
+        max_error: max_error_late,
+        max_speed: max_speed_late,
+        iterations,
+        pipeline: p,
+    }
 }
 
-fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64, error_tol: f64) {
-    let Tank { p0, slope, height_m: h, max_error: max_error_late, max_speed: max_speed_late, pipeline: p } =
+fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64, error_tol: f64) -> u64 {
+    let Tank { p0, slope, height_m: h, max_error: max_error_late, max_speed: max_speed_late, iterations, pipeline: p } =
         tank_state(input, solver, end_s);
     let rho_g_h = 1000.0 * 9.81 * h;
     eprintln!(
@@ -140,6 +166,7 @@ fn hydrostatic(input: PipelineInput, solver: &str, end_s: f64, pressure_tol: f64
     for v in x {
         assert!(v.x > -0.01 && v.x < 0.21 && v.y > -0.01 && v.z > -0.01 && v.z < 0.21, "escaped: {v:?}");
     }
+    iterations
 }
 
 /// The default dam break at twice its spacing (1000 particles), 0.6 s.

@@ -15,6 +15,8 @@
 //! * Warm start (default): the iterations start from half the last step's pressure (a stored, checkpointed
 //!   column); the correction is signed, so an over-push is taken back. It halves the iterations of the
 //!   hydrostatic tank (31 against 57 per step at dt = 4 ms).
+//! * Optional over-relaxation (`relaxation`) and momentum (`momentum`, a heavy ball restarted where the error
+//!   rose) of the correction, for deep flows whose smooth compression the plain correction removes slowly.
 //! * The stopping test measures compression only: the mean of the positive density errors must be under
 //!   `tolerance` and their maximum under `max_tolerance`, after at least `min_iterations`. A signed average lets
 //!   expanded surface particles cancel compressed ones and stops too early.
@@ -114,6 +116,16 @@ pub struct Pcisph {
     /// 9-10 iterations, 2.0 diverged within the first step.
     #[param(unit = "1", default = 1.0)]
     pub relaxation: f32,
+    /// Momentum of the pressure correction (Polyak's heavy ball), in [0, 1): p += relaxation delta (rho* - rho0)
+    /// + momentum (p - p_previous), the last correction carried on, which speeds up the slow, smooth part of a
+    /// deep flow's compression that the Jacobi correction alone removes by a few per cent an iteration. Restarted
+    /// (no momentum for that correction) in every iteration whose error score rose: without the restart 0.5
+    /// overshot at the 1 cm lava block's landing and tripped the divergence guard for 21 steps in a row. With
+    /// relaxation 1.5, 0.3 took 7.0 instead of 8.8 iterations a step on the paper-scale eruption at 2.7 s, 7.8
+    /// instead of 9.7 at 5.7 s, 0.71 of the iterations on the hydrostatic tank, with the same compression of
+    /// the state. 0 (the default): none, bit for bit the iteration without it.
+    #[param(unit = "1", default)]
+    pub momentum: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
@@ -194,9 +206,9 @@ impl Stage for Pcisph {
     }
 
     /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
-    /// (128 bytes); see [`crate::sph::solver::iterative_solver_memory`].
+    /// (128 bytes; with `momentum` the previous pressure, 4 more); see [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 128, 4, true)
+        crate::sph::solver::iterative_solver_memory(m, if self.momentum > 0.0 { 132 } else { 128 }, 4, true)
     }
 
     fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
@@ -209,6 +221,13 @@ impl Stage for Pcisph {
             self.max_density_error,
         );
         p.extend(correction_time_checks(self.correction_time_s));
+        if !(0.0..1.0).contains(&self.momentum) {
+            p.push(ParamProblem {
+                key: "momentum",
+                value: self.momentum.to_string(),
+                message: "must be in [0, 1)".into(),
+            });
+        }
         if !(self.relaxation > 0.0 && self.relaxation < 2.0) {
             p.push(ParamProblem {
                 key: "relaxation",
@@ -335,6 +354,8 @@ impl Stage for Pcisph {
                 p.fill(0.0);
             }
             let mut xs = vec![Vec3A::ZERO; n];
+            let mut p_prev: Vec<f32> = if self.momentum > 0.0 { p.to_vec() } else { Vec::new() };
+            let mut last_score: Option<f64> = None;
             let mut it = 0u32;
             // The best iterate so far (score, mean compression, max, pressure, pressure acceleration, density): the
             // iteration is a relaxed Jacobi on a nonlinear prediction and can diverge on impulsive loads (a
@@ -382,7 +403,18 @@ impl Stage for Pcisph {
                 it += 1;
                 let rho_s: &[f32] = rho;
                 let omega = self.relaxation;
-                p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
+                // Restarted (no momentum for this correction) when the score rose.
+                let beta = if last_score.is_some_and(|l| score > l) { 0.0 } else { self.momentum };
+                last_score = Some(score);
+                if self.momentum > 0.0 {
+                    p.par_iter_mut().zip(p_prev.par_iter_mut()).enumerate().for_each(|(i, (pi, pp))| {
+                        let next = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i)) + beta * (*pi - *pp)).max(0.0);
+                        *pp = *pi;
+                        *pi = next;
+                    });
+                } else {
+                    p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
+                }
                 pressure_accel(p, rho_s, &mut a_p);
             };
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = a_np[i] + a_p[i]);
