@@ -117,7 +117,7 @@ impl MemoryInputs<'_> {
 
     /// Bytes the grid of a phase keeps at its peak count, and bytes its build needs on top while it runs: the
     /// boundary's over the box it spans; a moving phase's at 2 cells of half the support per particle (1 for a
-    /// block at rest, up to 8 for a spread flow).
+    /// block at rest; a spread flow up to 8 of them, or up to 16 of the support).
     pub fn grid(&self, phase: Phase) -> GridBytes {
         let n = self.count(phase);
         if phase == Phase::Boundary {
@@ -154,10 +154,10 @@ fn dense_grid(cells: u64, n: u64, static_boundary: bool) -> GridBytes {
 }
 
 /// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the
-/// kernel's support, in the layout the grid chooses: dense cells (see [`dense_grid`]) of half the support or of
-/// the support while they take at most 8 cells a particle, else only the occupied cells (kept: at most one a
-/// particle, 8 bytes, and 32 for its row in the hash table at most half full, and 20 for the sorted row and
-/// position, and the near mask's bit a cell where it is kept; the build: its sort's 24 bytes a particle).
+/// kernel's support, in the layout the grid chooses: dense cells (see [`dense_grid`]) of half the support while
+/// they take at most 8 cells a particle or of the support while at most 16, else only the occupied cells (kept:
+/// at most one a particle, 8 bytes, and 32 for its row in the hash table at most half full, and 20 for the sorted
+/// row and position, and the near mask's bit a cell where it is kept; the build: its sort's 24 bytes a particle).
 pub fn grid_bytes(scene: &SceneConfig, n: u64, extent: [f32; 3]) -> GridBytes {
     if n == 0 {
         return GridBytes::default();

@@ -3,7 +3,7 @@
 //! cell), and compact neighbour lists (CSR) for each query set against each grid, within a phase and across
 //! phases. Deterministic: lists are built in particle order, neighbours in cell order.
 //!
-//! Where the particles fill too little of their bounding box for a dense array (more than 8 cells a particle
+//! Where the particles fill too little of their bounding box for a dense array (more than 16 cells a particle
 //! even with cells of the full radius: a tall, thin smoke plume, a few particles far from the rest), the grid
 //! keeps only its occupied cells: the particles sorted by (cell, row) and a hash table from each occupied row
 //! of cells to its cells, so memory and build time follow the particle count, never the volume. Both layouts
@@ -173,9 +173,13 @@ fn sparse_near_mask(sp: &SparseCells, dims: [i32; 3], k: usize, n: usize) -> Opt
 pub(crate) fn layout(cells_half: u64, cells_full: u64, n: u64) -> (f32, bool) {
     // Cells of half the search radius visit about half as many candidates as cells of the radius; use them
     // when the dense cell array stays within a budget of 8 cells per particle; past that, dense cells of the
-    // radius while they fit the same budget, else only the occupied cells.
+    // radius while they fit twice that budget (64 bytes a particle), else only the occupied cells. The sparse
+    // layout answers each row of cells through its hash table: at the paper's counts (3.8 s of the eruption) the
+    // 620k smoke particles' own lists took 106-123 ms a step sparse (6.1M cells of the radius, 9.8 a particle)
+    // and 67-80 ms dense, their grid 24-29 against 14-18 ms. (Half cells past 8 a particle were not faster: the
+    // eruption's lava at 5.7 s, 8.0 a particle, took as long with them.)
     let budget = (8 * n).clamp(1 << 16, MAX_CELLS);
-    if cells_half <= budget { (0.5, true) } else { (1.0, cells_full <= budget) }
+    if cells_half <= budget { (0.5, true) } else { (1.0, cells_full <= (2 * budget).min(MAX_CELLS)) }
 }
 
 impl Grid {
