@@ -141,8 +141,9 @@ pub(crate) const SPARSE_MASK_BITS_PER_PARTICLE: u64 = 64;
 /// The near mask of a sparse grid ([`Grid::compute_near_mask`]): one bit per cell of its bounding box, each
 /// occupied cell's (2k + 1)^3 neighbourhood set directly (work by occupied cell, not by cell), or none when the
 /// box has more than [`SPARSE_MASK_BITS_PER_PARTICLE`] cells a particle. Without it every query from the
-/// flow walks the rows of cells around it through the hash table (the paper-scale mountain's 24.8M cells, a
-/// 3 MiB mask, for 3.0M particles: the lava's lists against it took 0.2-0.3 s a step more without).
+/// flow walks the rows of cells around it through the hash table. Measured while the paper-scale mountain's
+/// grid was still sparse (24.8M cells of the support, a 3 MiB mask, for 3.0M particles; since dense, see
+/// [`layout`]): the eruption's neighbour search at 5.7 s took 421-444 ms a step without it, 367-372 with it.
 fn sparse_near_mask(sp: &SparseCells, dims: [i32; 3], k: usize, n: usize) -> Option<Vec<u64>> {
     let [nx, ny, nz] = dims.map(|d| d as usize);
     let cells = nx * ny * nz;

@@ -206,7 +206,8 @@ impl Stage for Pcisph {
     }
 
     /// Per particle: the other forces, the prediction, the factors, pressure accelerations and the best iterate
-    /// (128 bytes; with `momentum` the previous pressure, 4 more); see [`crate::sph::solver::iterative_solver_memory`].
+    /// (128 bytes; with `momentum` the previous pressure, 4 more); see
+    /// [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
         crate::sph::solver::iterative_solver_memory(m, if self.momentum > 0.0 { 132 } else { 128 }, 4, true)
     }
