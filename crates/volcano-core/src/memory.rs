@@ -143,14 +143,14 @@ impl GridBytes {
 
 /// A dense grid of `cells` cells and `n` particles: kept, a start (4 bytes) per cell and the sorted rows and
 /// their positions (20) per particle, and for a moving phase the ranks (4 a particle), for the static boundary
-/// the near mask instead (a bit a cell); the build's cell of each particle (4) and its copy of the starts (4 a
-/// cell), and the boundary's mask two bytes a cell while it is dilated.
+/// the near mask instead (a bit a cell, marked in place); the build's cell of each particle (4) and its copy of
+/// the starts (4 a cell).
 fn dense_grid(cells: u64, n: u64, static_boundary: bool) -> GridBytes {
     if n == 0 {
         return GridBytes::default();
     }
-    let (mask, ranks, mask_build) = if static_boundary { (cells.div_ceil(8), 0, 2 * cells) } else { (0, 4 * n, 0) };
-    GridBytes { kept: 4 * cells + mask + 20 * n + ranks, build: 4 * cells + 4 * n + mask_build }
+    let (mask, ranks) = if static_boundary { (cells.div_ceil(8), 0) } else { (0, 4 * n) };
+    GridBytes { kept: 4 * cells + mask + 20 * n + ranks, build: 4 * cells + 4 * n }
 }
 
 /// Bytes of a [`crate::neighbors::Grid`] of `n` particles spanning a box of `extent` (m) for queries of the

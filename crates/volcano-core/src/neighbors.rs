@@ -135,38 +135,32 @@ impl SparseCells {
     }
 }
 
-/// Most mask bits a particle of a sparse grid pays for (8 bytes): past that, its queries get no mask.
+/// Most mask bits a particle of a sparse grid pays for (8 bytes): past that, its queries get no mask (a dense
+/// grid's mask is at most its cell array's size over 32).
 pub(crate) const SPARSE_MASK_BITS_PER_PARTICLE: u64 = 64;
 
-/// The near mask of a sparse grid ([`Grid::compute_near_mask`]): one bit per cell of its bounding box, each
-/// occupied cell's (2k + 1)^3 neighbourhood set directly (work by occupied cell, not by cell), or none when the
-/// box has more than [`SPARSE_MASK_BITS_PER_PARTICLE`] cells a particle. Without it every query from the
-/// flow walks the rows of cells around it through the hash table. Measured while the paper-scale mountain's
-/// grid was still sparse (24.8M cells of the support, a 3 MiB mask, for 3.0M particles; since dense, see
-/// [`layout`]): the eruption's neighbour search at 5.7 s took 421-444 ms a step without it, 367-372 with it.
-fn sparse_near_mask(sp: &SparseCells, dims: [i32; 3], k: usize, n: usize) -> Option<Vec<u64>> {
-    let [nx, ny, nz] = dims.map(|d| d as usize);
-    let cells = nx * ny * nz;
-    if cells as u64 > SPARSE_MASK_BITS_PER_PARTICLE * n as u64 {
-        return None;
-    }
-    let mut bits = vec![0u64; cells.div_ceil(64)];
-    for &(row, a, b) in sp.rows.iter().filter(|r| r.0 != u64::MAX) {
-        let (y, z) = ((row % ny as u64) as usize, (row / ny as u64) as usize);
-        for &x in &sp.x[a as usize..b as usize] {
-            let x = x as usize;
-            let (x0, x1) = (x.saturating_sub(k), (x + k).min(nx - 1));
-            for zz in z.saturating_sub(k)..=(z + k).min(nz - 1) {
-                for yy in y.saturating_sub(k)..=(y + k).min(ny - 1) {
-                    let base = nx * (yy + ny * zz);
-                    for c in base + x0..=base + x1 {
-                        bits[c / 64] |= 1 << (c % 64);
-                    }
+/// The near mask of [`Grid::compute_near_mask`]: one bit per cell of a grid of `dims` cells, set for every cell
+/// within `k` cells along each axis of an `occupied` one (each occupied cell marks its (2k + 1)^3
+/// neighbourhood: work by occupied cell, and no byte a cell while it runs). A sparse grid gets it too: without
+/// it every query from the flow walks the rows of cells around it through the hash table. Measured while the
+/// paper-scale mountain's grid was still sparse (24.8M cells of the support, a 3 MiB mask, for 3.0M
+/// particles; since dense, see [`layout`]): the eruption's neighbour search at 5.7 s took 421-444 ms a step
+/// without it, 367-372 with it.
+fn near_bits(occupied: impl Iterator<Item = [usize; 3]>, dims: [usize; 3], k: usize) -> Vec<u64> {
+    let [nx, ny, nz] = dims;
+    let mut bits = vec![0u64; (nx * ny * nz).div_ceil(64)];
+    for [x, y, z] in occupied {
+        let (x0, x1) = (x.saturating_sub(k), (x + k).min(nx - 1));
+        for zz in z.saturating_sub(k)..=(z + k).min(nz - 1) {
+            for yy in y.saturating_sub(k)..=(y + k).min(ny - 1) {
+                let base = nx * (yy + ny * zz);
+                for c in base + x0..=base + x1 {
+                    bits[c / 64] |= 1 << (c % 64);
                 }
             }
         }
     }
-    Some(bits)
+    bits
 }
 
 /// How a grid over `n` particles lays out its cells, from the cell counts of its bounding box at half and at
@@ -335,9 +329,8 @@ impl Grid {
         c[0] + nx * (c[1] + ny * c[2])
     }
 
-    /// Marks every cell within `radius` of an occupied cell (a separable dilation by ceil(radius / cell) cells;
-    /// a sparse grid's occupied cells mark their neighbourhoods, see [`sparse_near_mask`]), so that queries far
-    /// from every particle skip the row scan. Worth it for grids reused over many steps
+    /// Marks every cell within ceil(radius / cell) cells along each axis of an occupied cell (see
+    /// [`near_bits`]), so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
     /// (static boundaries).
     pub fn compute_near_mask(&mut self, radius: f32) {
         let [nx, ny, nz] = self.dims.map(|d| d as usize);
@@ -345,40 +338,25 @@ impl Grid {
             return;
         }
         let k = (radius * self.inv_cell).ceil() as usize;
-        let start = match &self.cells {
-            Cells::Dense(start) => start,
+        self.near = match &self.cells {
+            Cells::Dense(start) => {
+                let occupied = (0..nx * ny * nz)
+                    .filter(|&c| start[c + 1] > start[c])
+                    .map(|c| [c % nx, (c / nx) % ny, c / (nx * ny)]);
+                Some(near_bits(occupied, [nx, ny, nz], k))
+            }
             Cells::Sparse(sp) => {
-                self.near = sparse_near_mask(sp, self.dims, k, self.sorted.len());
-                return;
+                // One bit a cell of the bounding box, while that stays within the mask's bytes a particle.
+                let cells = (nx * ny * nz) as u64;
+                (cells <= SPARSE_MASK_BITS_PER_PARTICLE * self.sorted.len() as u64).then(|| {
+                    let occupied = sp.rows.iter().filter(|r| r.0 != u64::MAX).flat_map(|&(row, a, b)| {
+                        let (y, z) = ((row % ny as u64) as usize, (row / ny as u64) as usize);
+                        sp.x[a as usize..b as usize].iter().map(move |&x| [x as usize, y, z])
+                    });
+                    near_bits(occupied, [nx, ny, nz], k)
+                })
             }
         };
-        let idx = |x: usize, y: usize, z: usize| x + nx * (y + ny * z);
-        let mut m: Vec<bool> = (0..nx * ny * nz).map(|c| start[c + 1] > start[c]).collect();
-        let dims = [nx, ny, nz];
-        for axis in 0..3 {
-            let src = m.clone();
-            for z in 0..nz {
-                for y in 0..ny {
-                    for x in 0..nx {
-                        let c = [x, y, z];
-                        let lo = c[axis].saturating_sub(k);
-                        let hi = (c[axis] + k).min(dims[axis] - 1);
-                        let hit = (lo..=hi).any(|t| {
-                            let mut cc = c;
-                            cc[axis] = t;
-                            src[idx(cc[0], cc[1], cc[2])]
-                        });
-                        m[idx(x, y, z)] = hit;
-                    }
-                }
-            }
-        }
-        // One bit a cell (a byte each was 24 MiB of the paper-scale mountain's grid).
-        let mut bits = vec![0u64; m.len().div_ceil(64)];
-        for (c, _) in m.iter().enumerate().filter(|(_, hit)| **hit) {
-            bits[c / 64] |= 1 << (c % 64);
-        }
-        self.near = Some(bits);
     }
 
     /// Drops the per-row ranks, which only queries of the grid's own particles read ([`NeighborList::rebuild`]
@@ -828,9 +806,9 @@ mod tests {
         }
     }
 
-    /// A sparse grid's near mask, marked from its occupied cells, is the dense grid's separable dilation bit for
-    /// bit, and either mask changes no list: queries near the particles and far from them (outside the box
-    /// too) get the lists the unmasked grid gives.
+    /// The near mask of a sparse grid and of a dense one is the brute-force mask bit for bit (a cell is marked
+    /// when an occupied cell lies within k cells along each axis), and either mask changes no list: queries near
+    /// the particles and far from them (outside the box too) get the lists the unmasked grid gives.
     #[test]
     fn sparse_near_mask_is_the_dense_one_and_changes_no_list() {
         let x = clustered(3000, 5);
@@ -845,6 +823,19 @@ mod tests {
             sparse.compute_near_mask(r);
             let (dm, sm) = (dense.near.as_ref().expect("dense mask"), sparse.near.as_ref().expect("sparse mask"));
             assert_eq!(dm, sm, "cell {cell} radius {r}");
+            let Cells::Dense(start) = &plain.cells else { panic!("dense") };
+            let [nx, ny, nz] = plain.dims.map(|d| d as usize);
+            let k = (r / cell).ceil() as usize;
+            let occupied =
+                |x: usize, y: usize, z: usize| start[x + nx * (y + ny * z) + 1] > start[x + nx * (y + ny * z)];
+            let near = |c: usize| {
+                let (x, y, z) = (c % nx, (c / nx) % ny, c / (nx * ny));
+                let span = |v: usize, n: usize| v.saturating_sub(k)..=(v + k).min(n - 1);
+                span(z, nz).any(|zz| span(y, ny).any(|yy| span(x, nx).any(|xx| occupied(xx, yy, zz))))
+            };
+            for c in 0..nx * ny * nz {
+                assert_eq!(dm[c / 64] >> (c % 64) & 1 == 1, near(c), "cell {c} (cell {cell}, radius {r})");
+            }
             let marked: u32 = dm.iter().map(|w| w.count_ones()).sum();
             let cells = dense.dims.iter().product::<i32>() as u32;
             assert!(marked > 0 && marked < cells, "the mask marks some cells and not all: {marked} of {cells}");

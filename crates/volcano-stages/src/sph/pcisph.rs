@@ -404,17 +404,18 @@ impl Stage for Pcisph {
                 it += 1;
                 let rho_s: &[f32] = rho;
                 let omega = self.relaxation;
+                let correction = |i: usize| omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i));
                 // Restarted (no momentum for this correction) when the score rose.
                 let beta = if last_score.is_some_and(|l| score > l) { 0.0 } else { self.momentum };
                 last_score = Some(score);
                 if self.momentum > 0.0 {
                     p.par_iter_mut().zip(p_prev.par_iter_mut()).enumerate().for_each(|(i, (pi, pp))| {
-                        let next = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i)) + beta * (*pi - *pp)).max(0.0);
+                        let next = (*pi + correction(i) + beta * (*pi - *pp)).max(0.0);
                         *pp = *pi;
                         *pi = next;
                     });
                 } else {
-                    p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + omega * deltas[i] * (rho_s[i] - rho0 - kept_at(i))).max(0.0));
+                    p.par_iter_mut().enumerate().for_each(|(i, pi)| *pi = (*pi + correction(i)).max(0.0));
                 }
                 pressure_accel(p, rho_s, &mut a_p);
             };
