@@ -305,7 +305,34 @@ enum Command {
     },
 }
 
+/// One malloc arena for the whole process (glibc's `M_ARENA_MAX`), unless the user chose their own through
+/// `MALLOC_ARENA_MAX` or `GLIBC_TUNABLES`. glibc gives threads arenas of their own (up to 8 a core), and memory
+/// a stage frees in one arena is not reused by the next stage's allocations in another, so the peak resident
+/// memory grew past the heap the memory estimate counts. Measured on the 2-vCPU VM (2 threads, 10 steps of
+/// `lava_block_scale.toml`, interleaved, the same state hashes): at 1 cm (108k lava) peak RSS 222-225 MB with
+/// the default arenas, 180-181 MB with two, 158 MB with one (the estimate: 161 MB); at 4.4 mm (1.26M lava)
+/// 1.45-1.50 GB and 862-886 ms a step with the default or two arenas, 1.31-1.32 GB and 759-797 ms a step with
+/// one, from half the page faults (0.77-0.79M against 1.39-1.48M). The stages allocate per pass and per chunk,
+/// never per particle, so one arena's lock is not contended; the small allocations keep glibc's per-thread cache.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[allow(unsafe_code)]
+fn one_malloc_arena() {
+    let chosen = std::env::var_os("MALLOC_ARENA_MAX").is_some()
+        || std::env::var("GLIBC_TUNABLES").is_ok_and(|t| t.contains("arena_max"));
+    if !chosen {
+        // SAFETY: mallopt only sets a parameter of glibc's allocator; it is called before any other thread
+        // exists, and a refusal (return 0) leaves the default, which is only slower.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 1);
+        }
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn one_malloc_arena() {}
+
 fn main() -> ExitCode {
+    one_malloc_arena();
     match real_main() {
         Ok(code) => code,
         Err(e) => {
