@@ -396,20 +396,47 @@ impl Grid {
     /// (a superset of the particles within `r`; callers test the distance). `r` must not exceed the radius the
     /// grid was built for.
     #[inline]
-    pub fn for_each_candidate(&self, p: Vec3A, r: f32, f: impl FnMut(u32, Vec3A)) {
-        self.scan(p, r, None, f);
+    pub fn for_each_candidate(&self, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
+        self.scan(p, r, None, |js, xs| js.iter().zip(xs).for_each(|(&j, &xj)| f(j, xj)));
     }
 
     /// Like [`Grid::for_each_candidate`] for the grid particle of sorted index `k` at `p`, but only the
     /// candidates after it in grid order (later rows of cells, later cells of its row, later particles of its
     /// cell): each pair of the set is visited once.
-    #[inline]
-    fn for_each_forward_candidate(&self, k: usize, p: Vec3A, r: f32, f: impl FnMut(u32, Vec3A)) {
-        self.scan(p, r, Some(k), f);
+    #[cfg(test)]
+    fn for_each_forward_candidate(&self, k: usize, p: Vec3A, r: f32, mut f: impl FnMut(u32, Vec3A)) {
+        self.scan(p, r, Some(k), |js, xs| js.iter().zip(xs).for_each(|(&j, &xj)| f(j, xj)));
     }
 
+    /// Appends to `out` the grid particles strictly within `r` of `p`, in candidate order
+    /// ([`Grid::for_each_candidate`], or only the forward ones of sorted index `k`), leaving out `own` (the
+    /// query itself, where it is in the grid). Branch-free per candidate: each candidate is pushed and taken back
+    /// when it is outside, so the test's outcome, irregular in a flow, costs no mispredicted branch (the same
+    /// lists as a conditional push). Measured on the 1 cm lava block (2-vCPU VM, 2 threads, interleaved, the same
+    /// state hashes): 60 steps from its state at 1 s (3.05M pairs, the lava's own lists 22-24 ms a step with the
+    /// conditional push, against 7 ms for as many pairs in the lattice it starts as) the neighbour search took
+    /// 24.9-26.9 ms a step with the conditional push and 19.9-21.8 ms with this; at 6.4 mm (398k lava), 20 steps
+    /// from 0.3 s, 128-134 against 108-110 ms. The lattice a block starts as is the exception: there the test's
+    /// pattern repeats and the branch was predicted (the 1 cm block's first 30 steps 8.9-10.7 against 10.9-11.0
+    /// ms, the 4.4 mm block's first 10 steps 128-132 against 162-166 ms), a state no flow stays in.
     #[inline]
-    fn scan(&self, p: Vec3A, r: f32, forward_of: Option<usize>, mut f: impl FnMut(u32, Vec3A)) {
+    fn push_within(&self, p: Vec3A, r: f32, forward_of: Option<usize>, own: Option<u32>, out: &mut Vec<u32>) {
+        let r2 = r * r;
+        let own = own.unwrap_or(u32::MAX);
+        self.scan(p, r, forward_of, |js, xs| {
+            out.reserve(js.len());
+            for (&j, &xj) in js.iter().zip(xs) {
+                out.push(j);
+                let outside = ((p - xj).length_squared() >= r2) | (j == own);
+                out.truncate(out.len() - usize::from(outside));
+            }
+        });
+    }
+
+    /// Calls `f(js, xs)` with the grid particles (and their positions) of every row of cells that intersects the
+    /// ball of radius `r` around `p`, or only those after sorted index `k` with `forward_of`.
+    #[inline]
+    fn scan(&self, p: Vec3A, r: f32, forward_of: Option<usize>, mut f: impl FnMut(&[u32], &[Vec3A])) {
         if self.sorted.is_empty() {
             return;
         }
@@ -466,9 +493,7 @@ impl Grid {
                 if a >= b {
                     continue;
                 }
-                for (&j, &xj) in self.sorted[a..b].iter().zip(&self.sorted_pos[a..b]) {
-                    f(j, xj);
-                }
+                f(&self.sorted[a..b], &self.sorted_pos[a..b]);
             }
         }
     }
@@ -627,16 +652,11 @@ impl NeighborList {
     /// in grid order (about half the candidates), then written into both rows. Rows keep a deterministic order:
     /// a row's own forward neighbours in scan order, then the rows that found it, in row order.
     fn rebuild_symmetric(&mut self, positions: &[Vec3A], grid: &Grid, radius: f32) {
-        let r2 = radius * radius;
         let n = positions.len();
         let half = gather_chunks(positions, 20, |i, p, idx| {
             let rk = grid.rank[i];
             if rk != u32::MAX {
-                grid.for_each_forward_candidate(rk as usize, p, radius, |j, xj| {
-                    if (p - xj).length_squared() < r2 {
-                        idx.push(j);
-                    }
-                });
+                grid.push_within(p, radius, Some(rk as usize), None, idx);
             }
         });
         // Row sizes: own forward pairs plus the times the row was found by others.
@@ -719,14 +739,9 @@ impl NeighborList {
         if same_set && grid.rank.len() == queries.len() {
             return self.rebuild_symmetric(queries, grid, radius);
         }
-        let r2 = radius * radius;
         let parts = gather_chunks(queries, 40, |i, p, idx| {
             if !skip.is_some_and(|s| s[i]) && grid.maybe_near(p) {
-                grid.for_each_candidate(p, radius, |j, xj| {
-                    if (p - xj).length_squared() < r2 && !(same_set && j as usize == i) {
-                        idx.push(j);
-                    }
-                });
+                grid.push_within(p, radius, None, same_set.then_some(i as u32), idx);
             }
         });
         let n = queries.len();
@@ -908,6 +923,40 @@ mod tests {
         let list = NeighborList::build(&x, None, &g, 0.1, true);
         assert_eq!(list.rows(), x.len());
         assert!((0..x.len()).all(|i| !list.of(i).is_empty()));
+    }
+
+    /// Every list build finds exactly the pairs within the radius, the query itself left out of its own set:
+    /// the symmetric build, the plain one over the same set (a grid without ranks) and one over another set
+    /// (brute force, row by row, as sets).
+    #[test]
+    fn every_build_finds_the_pairs_within_the_radius_and_not_itself() {
+        let x = clustered(4000, 3);
+        let q: Vec<Vec3A> = clustered(1500, 17);
+        let r = 0.05;
+        let g = Grid::build(&x, None, &domain(), r).expect("grid");
+        let mut unranked = g.clone();
+        unranked.forget_ranks();
+        let brute = |queries: &[Vec3A], i: usize, own: bool| -> Vec<u32> {
+            (0..x.len() as u32)
+                .filter(|&j| x[j as usize].distance_squared(queries[i]) < r * r && !(own && j as usize == i))
+                .collect()
+        };
+        let sorted = |l: &NeighborList, i: usize| {
+            let mut v = l.of(i).to_vec();
+            v.sort_unstable();
+            v
+        };
+        let (sym, plain) =
+            (NeighborList::build(&x, None, &g, r, true), NeighborList::build(&x, None, &unranked, r, true));
+        let other = NeighborList::build(&q, None, &g, r, false);
+        for i in 0..x.len() {
+            assert_eq!(sorted(&sym, i), brute(&x, i, true), "symmetric, row {i}");
+            assert_eq!(sorted(&plain, i), brute(&x, i, true), "plain over the same set, row {i}");
+        }
+        for i in 0..q.len() {
+            assert_eq!(sorted(&other, i), brute(&q, i, false), "another set, row {i}");
+        }
+        assert!(sym.pairs() > 20_000 && other.pairs() > 5_000, "{} and {} pairs", sym.pairs(), other.pairs());
     }
 
     #[test]
