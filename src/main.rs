@@ -311,7 +311,7 @@ enum Command {
 /// memory grew past the heap the memory estimate counts. Measured on the 2-vCPU VM (2 threads, 10 steps of
 /// `lava_block_scale.toml`, interleaved, the same state hashes): at 1 cm (108k lava) peak RSS 222-225 MB with
 /// the default arenas, 180-181 MB with two, 158 MB with one (the estimate: 161 MB); at 4.4 mm (1.26M lava)
-/// 1.45-1.50 GB and 862-886 ms a step with the default or two arenas, 1.31-1.32 GB and 759-797 ms a step with
+/// 1.40-1.55 GB and 847-887 ms a step with the default or two arenas, 1.31-1.32 GB and 759-797 ms a step with
 /// one, from half the page faults (0.77-0.79M against 1.39-1.48M). The stages allocate per pass and per chunk,
 /// never per particle, so one arena's lock is not contended; the small allocations keep glibc's per-thread cache.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
