@@ -313,7 +313,8 @@ enum Command {
 /// the default arenas, 180-181 MB with two, 158 MB with one (the estimate: 161 MB); at 4.4 mm (1.26M lava)
 /// 1.40-1.55 GB and 847-887 ms a step with the default or two arenas, 1.31-1.32 GB and 759-797 ms a step with
 /// one, from half the page faults (0.77-0.79M against 1.39-1.48M). The stages allocate per pass and per chunk,
-/// never per particle, so one arena's lock is not contended; the small allocations keep glibc's per-thread cache.
+/// never per particle, so the one arena's lock is rarely taken (not measured past 2 threads; `MALLOC_ARENA_MAX=16`
+/// restores the default); the small allocations keep glibc's per-thread cache.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[allow(unsafe_code)]
 fn one_malloc_arena() {
