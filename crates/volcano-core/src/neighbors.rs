@@ -329,8 +329,8 @@ impl Grid {
         c[0] + nx * (c[1] + ny * c[2])
     }
 
-    /// Marks every cell within ceil(radius / cell) cells along each axis of an occupied cell (see
-    /// [`near_bits`]), so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
+    /// Marks every cell within ceil(radius / cell) cells along each axis of an occupied cell (see [`near_bits`]),
+    /// so that queries far from every particle skip the row scan. Worth it for grids reused over many steps
     /// (static boundaries).
     pub fn compute_near_mask(&mut self, radius: f32) {
         let [nx, ny, nz] = self.dims.map(|d| d as usize);
