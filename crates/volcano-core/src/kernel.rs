@@ -74,6 +74,21 @@ pub trait Kernel: Copy + Send + Sync + std::fmt::Debug {
         let h2 = glam::Vec4::splat(0.01 * self.h() * self.h());
         (-2.0 * self.r_dw_dr4(r2.sqrt()) / (r2 + h2)).max(glam::Vec4::ZERO)
     }
+
+    /// r dW/dr for four distances, each lane the same bits as [`Kernel::r_dw_dr`] (lane by lane unless a kernel
+    /// overrides it; [`Kernel::r_dw_dr4`] may round otherwise).
+    #[inline]
+    fn r_dw_dr4_exact(&self, r: glam::Vec4) -> glam::Vec4 {
+        glam::Vec4::new(self.r_dw_dr(r.x), self.r_dw_dr(r.y), self.r_dw_dr(r.z), self.r_dw_dr(r.w))
+    }
+
+    /// [`Kernel::diffusion_weight`] for four distances `r`, each lane the same bits (for stages whose results
+    /// must not move when a loop goes four-wide).
+    #[inline]
+    fn diffusion_weight4_exact(&self, r: glam::Vec4) -> glam::Vec4 {
+        let h2 = glam::Vec4::splat(0.01 * self.h() * self.h());
+        (-2.0 * self.r_dw_dr4_exact(r) / (r * r + h2)).max(glam::Vec4::ZERO)
+    }
 }
 
 /// Four neighbours of a particle at once, structure of arrays: their rows, the offsets xi - x_j per axis and
@@ -188,6 +203,13 @@ impl<K: Kernel> DiffusionWeight<K> {
     #[inline]
     pub fn weight4(&self, r2: glam::Vec4) -> glam::Vec4 {
         self.kernel.diffusion_weight4(r2) * self.scale
+    }
+
+    /// [`DiffusionWeight::weight`] for four distances, each lane the same bits
+    /// ([`Kernel::diffusion_weight4_exact`]).
+    #[inline]
+    pub fn weight4_exact(&self, r: glam::Vec4) -> glam::Vec4 {
+        self.kernel.diffusion_weight4_exact(r) * self.scale
     }
 }
 
@@ -326,6 +348,17 @@ impl Kernel for CubicSpline {
         } else {
             0.0
         }
+    }
+    #[inline]
+    fn r_dw_dr4_exact(&self, r: glam::Vec4) -> glam::Vec4 {
+        use glam::Vec4;
+        // Both branches of `r_dw_dr` with its operations in its order, chosen per lane: the same bits.
+        let q = r * self.inv_h;
+        let inner = self.sigma * q * q * (Vec4::splat(18.0) * q - Vec4::splat(12.0));
+        let t = Vec4::ONE - q;
+        let outer = -self.sigma * 6.0 * t * t * q;
+        let v = Vec4::select(q.cmple(Vec4::splat(0.5)), inner, outer);
+        Vec4::select(q.cmplt(Vec4::ONE), v, Vec4::ZERO)
     }
     #[inline]
     fn r_dw_dr4(&self, r: glam::Vec4) -> glam::Vec4 {
@@ -507,7 +540,7 @@ mod tests {
         four_lanes_match::<WendlandC2>();
     }
 
-    /// W and the gradient factor four at a time are the scalar values bit for bit (the solvers' state hashes
+    /// W, the gradient factor and the exact diffusion weight four at a time are the scalar values bit for bit (the solvers' state hashes
     /// rest on it): at 0, at the branch point h / 2 and the support h exactly, past it, at NaN, and at a
     /// thousand distances between; and the density sum over a row of jittered neighbours is the plain loop's.
     fn four_lanes_are_the_scalar_bits<K: Kernel>() {
@@ -516,10 +549,11 @@ mod tests {
         r.extend((0..1000).map(|i| 0.045 * i as f32 / 999.0));
         for c in r.chunks(4).filter(|c| c.len() == 4) {
             let v = glam::Vec4::from_slice(c);
-            let (w, g) = (k.w4(v), k.grad_factor4(v));
+            let (w, g, d) = (k.w4(v), k.grad_factor4(v), k.diffusion_weight4_exact(v));
             for l in 0..4 {
                 assert_eq!(w[l].to_bits(), k.w(c[l]).to_bits(), "W at r = {}", c[l]);
                 assert_eq!(g[l].to_bits(), k.grad_factor(c[l]).to_bits(), "grad factor at r = {}", c[l]);
+                assert_eq!(d[l].to_bits(), k.diffusion_weight(c[l]).to_bits(), "diffusion weight at r = {}", c[l]);
             }
         }
         let mut state = 7u64;

@@ -453,7 +453,7 @@ impl Conduction<'_> {
 
 #[inline]
 /// [`harmonic`] in four lanes.
-fn harmonic4(a: Vec4, b: Vec4) -> Vec4 {
+pub(crate) fn harmonic4(a: Vec4, b: Vec4) -> Vec4 {
     let s = a + b;
     let h = Vec4::select(s.cmpgt(Vec4::ZERO), 2.0 * a * b / s, Vec4::ZERO);
     Vec4::select(a.cmpeq(b), a, h)
@@ -1224,6 +1224,22 @@ volcano_core::inventory::submit! {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The four-lane harmonic mean is the scalar one bit for bit (the viscosity's four-lane coefficients rest on
+    /// it): equal values, zeros, one zero, and values spread over ten orders.
+    #[test]
+    fn the_four_lane_harmonic_mean_is_the_scalar_bits() {
+        let v = [0.0f32, 1e-6, 3e-3, 0.5, 1.0, 1.0, 65.0, 2e4, 1e5, 7.3e3, 1e-6, 0.0];
+        for a in v {
+            let b4 = Vec4::new(v[0], v[3], v[6], v[9]);
+            for b in [b4, Vec4::new(v[1], v[4], v[7], v[10]), Vec4::new(v[2], v[5], v[8], v[11]), Vec4::splat(a)] {
+                let h = harmonic4(Vec4::splat(a), b);
+                for l in 0..4 {
+                    assert_eq!(h[l].to_bits(), harmonic(a, b[l]).to_bits(), "harmonic({a}, {})", b[l]);
+                }
+            }
+        }
+    }
 
     fn latent() -> LatentHeat {
         LatentHeat { latent_heat_j_kg: 4e5, specific_heat_j_kg_k: 1200.0, solidus_k: 1170.0, liquidus_k: 1180.0 }

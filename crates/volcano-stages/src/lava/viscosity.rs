@@ -87,10 +87,10 @@
 //! (explicit) or reads and rewrites it (implicit), and rewrites `lava.viscous_velocity_change` (implicit with the
 //! warm start).
 
-use glam::Vec3A;
+use glam::{Vec3A, Vec4};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
-use volcano_core::kernel::{DiffusionWeight, Kernel, WallFace};
+use volcano_core::kernel::{DiffusionWeight, Kernel, Offsets4, WallFace};
 use volcano_core::memory::{MemoryInputs, MemoryItem, list_bytes};
 use volcano_core::neighbors::{NEIGHBORS, NeighborList, Neighbors, PairData};
 use volcano_core::reduce::max_f64;
@@ -330,19 +330,42 @@ impl Stage for Viscosity {
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
             // (a wall at rest), the solid side nothing. One pass gives the pair coefficients, each row's sum
             // over them and its sum over its solid neighbours.
+            // The same coefficients four pairs at a time: the distances as `Vec3A::length` takes them
+            // (`Offsets4`), G, the harmonic mean and the products in the scalar form's order lane by lane, so
+            // every coefficient is `coefficient(i, j)` bit for bit. The pass is bound by its arithmetic, not its
+            // memory: at 1.26M lava (flowing, 4.4 mm) the scalar pass took 194 ms a step where one that writes
+            // and sums the same entries without the arithmetic took 32.
+            let inv_den = Vec4::splat(2.0 * rho0 * rho0);
+            let coefficients4 = |i: usize, o: &Offsets4| {
+                let mj = Vec4::from_array(o.j.map(|j| m[j]));
+                let muj = Vec4::from_array(o.j.map(|j| mu[j]));
+                let pair = crate::lava::heat::harmonic4(Vec4::splat(mu[i]), muj);
+                Vec4::splat(m[i]) * mj * (2.0 * pair) * k.weight4_exact(o.r) / inv_den
+            };
             let mut c_ll = std::mem::take(&mut self.c_ll);
             let per_row = c_ll.rebuild_rows(ll, |i, row| {
                 let (mut sum, mut solid) = (0.0f64, 0.0f64);
                 let pinned_i = is_pinned(i);
-                for (o, &j) in row.iter_mut().zip(ll.of(i)) {
-                    let j = j as usize;
+                let js = ll.of(i);
+                let mut put = |o: &mut f32, j: usize, c: f32| {
                     let pinned_j = is_pinned(j);
-                    *o = if pinned_i || pinned_j { 0.0 } else { coefficient(i, j) };
+                    *o = if pinned_i || pinned_j { 0.0 } else { c };
                     sum += f64::from(*o);
                     if pinned_j && !pinned_i {
                         // A wall of infinite viscosity: the harmonic pair viscosity's limit 2 mu_i.
                         solid += f64::from(with(i, j, 2.0 * mu[i]));
                     }
+                };
+                let whole = js.len() / 4 * 4;
+                for (out, c) in row[..whole].chunks_exact_mut(4).zip(js.chunks_exact(4)) {
+                    let o = Offsets4::new(x[i], x, c);
+                    let c4 = coefficients4(i, &o).to_array();
+                    for l in 0..4 {
+                        put(&mut out[l], o.j[l], c4[l]);
+                    }
+                }
+                for (out, &j) in row[whole..].iter_mut().zip(&js[whole..]) {
+                    put(out, j as usize, coefficient(i, j as usize));
                 }
                 (sum, solid)
             });
