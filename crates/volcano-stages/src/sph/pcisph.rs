@@ -401,8 +401,16 @@ impl Stage for Pcisph {
                 }
                 // Both criteria in one score, each relative to its tolerance.
                 let score = mean / f64::from(self.tolerance) + max / f64::from(self.max_tolerance);
-                if best.as_ref().is_none_or(|b| score < b.score) {
-                    best = Some(Best { score, mean, max, p: p.to_vec(), a_p: a_p.clone(), rho: rho.to_vec() });
+                match &mut best {
+                    // A better iterate is copied into the kept one's storage (no allocation an iteration).
+                    Some(b) if score < b.score => {
+                        (b.score, b.mean, b.max) = (score, mean, max);
+                        b.p.copy_from_slice(p);
+                        b.a_p.copy_from_slice(&a_p);
+                        b.rho.copy_from_slice(rho);
+                    }
+                    Some(_) => {}
+                    None => best = Some(Best { score, mean, max, p: p.to_vec(), a_p: a_p.clone(), rho: rho.to_vec() }),
                 }
                 // Early transients (a warm start settling in) are not divergence: the guard waits 20 iterations,
                 // and a slow or non-monotonic iteration is left to run to max_iterations.

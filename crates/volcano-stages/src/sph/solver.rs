@@ -7,7 +7,7 @@ use glam::Vec3A;
 use rayon::prelude::*;
 use volcano_core::kernel::{Kernel, kernel_sum};
 use volcano_core::neighbors::{Grid, NEIGHBORS, NeighborList, Neighbors};
-use volcano_core::reduce::{max_f64, sum_f64};
+use volcano_core::reduce::map_reduce;
 use volcano_core::stage::Access;
 use volcano_core::{ParamProblem, Phase, SceneConfig, StageError, StageReport, StepVerdict, attrs, with_kernel};
 
@@ -216,22 +216,40 @@ pub fn fluid_compression(rho: &[f32], rho0: f32, pinned: Option<&[bool]>) -> (f6
 
 /// [`compression_by`] over the particles that are not pinned (the mean is over those).
 pub fn fluid_compression_by(n: usize, pinned: Option<&[bool]>, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64) {
-    let Some(pin) = pinned else {
-        return compression_by(n, error);
-    };
-    let fluid = pin.par_iter().filter(|p| !**p).count();
-    let (mean, max) = compression_by(n, |i| if pin[i] { 0.0 } else { error(i) });
-    (mean * n as f64 / fluid.max(1) as f64, max)
+    let (sum, max, fluid) = positive_errors(n, pinned, error);
+    let mean = sum / n.max(1) as f64;
+    match pinned {
+        Some(_) => (mean * n as f64 / fluid.max(1) as f64, max),
+        None => (mean, max),
+    }
 }
 
 /// Mean and maximum over `n` particles of the positive part of the relative density error `error(i)`
 /// (deterministic); the maximum is NaN when any error is not finite.
 pub fn compression_by(n: usize, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64) {
-    let e = |i: usize| error(i).max(0.0);
-    // max_f64 ignores NaN through f64::max; catch it explicitly so a blow-up is never reported as calm.
-    let nan = (0..n).into_par_iter().any(|i| !error(i).is_finite());
-    let max = if nan { f64::NAN } else { max_f64(n, e).max(0.0) };
-    (sum_f64(n, e) / n.max(1) as f64, max)
+    fluid_compression_by(n, None, error)
+}
+
+/// One pass over `n` particles: the sum and the maximum of the positive parts of `error(i)` (pinned particles
+/// count 0; the maximum NaN when any error is not finite: f64::max would ignore it, and a blow-up must never be
+/// reported as calm) and the particles not pinned. The sum and the maximum fold in [`map_reduce`]'s order, the
+/// order of `sum_f64` and `max_f64`, so the result is theirs bit for bit. (Four passes before: a NaN scan, the
+/// maximum, the sum and the count of the fluid; 6 ms of each PCISPH iteration at 1.26M lava.)
+fn positive_errors(n: usize, pinned: Option<&[bool]>, error: impl Fn(usize) -> f64 + Sync) -> (f64, f64, usize) {
+    let (sum, max, finite, fluid) = map_reduce(
+        n,
+        || (0.0f64, f64::NEG_INFINITY, true, 0usize),
+        |(sum, max, finite, fluid), i| {
+            if pinned.is_some_and(|p| p[i]) {
+                return (sum + 0.0, max.max(0.0), finite, fluid);
+            }
+            let err = error(i);
+            let e = err.max(0.0);
+            (sum + e, max.max(e), finite && err.is_finite(), fluid + 1)
+        },
+        |a, b| (a.0 + b.0, a.1.max(b.1), a.2 && b.2, a.3 + b.3),
+    );
+    (sum, if finite { max.max(0.0) } else { f64::NAN }, fluid)
 }
 
 /// The compression a step starts with that the step leaves, per particle, for a correction time `tau_s` (the
@@ -440,6 +458,46 @@ mod tests {
 
     /// A pinned (solid) particle pressed into the wall counts neither in the mean nor in the maximum of the
     /// fluid's compression, and the mean is over the fluid particles.
+    #[test]
+    fn the_one_pass_compression_is_the_four_pass_one_bit_for_bit() {
+        use volcano_core::reduce::{max_f64, sum_f64};
+        // The form it replaced: a NaN scan, the maximum, the sum (each over the pinned rows' 0), the fluid count.
+        let four_pass = |n: usize, pin: Option<&[bool]>, error: &(dyn Fn(usize) -> f64 + Sync)| {
+            let err = |i: usize| if pin.is_some_and(|p| p[i]) { 0.0 } else { error(i) };
+            let e = |i: usize| err(i).max(0.0);
+            let nan = (0..n).any(|i| !err(i).is_finite());
+            let max = if nan { f64::NAN } else { max_f64(n, e).max(0.0) };
+            let mean = sum_f64(n, e) / n.max(1) as f64;
+            let fluid = (0..n).filter(|&i| !pin.is_some_and(|p| p[i])).count();
+            (if pin.is_some() { mean * n as f64 / fluid.max(1) as f64 } else { mean }, max)
+        };
+        // Several of map_reduce's chunks, irregular errors of both signs, a quarter of the rows pinned.
+        let n = 3 * volcano_core::reduce::CHUNK + 77;
+        let rho: Vec<f32> =
+            (0..n).map(|i| 1000.0 + 30.0 * ((i as f32) * 0.37).sin() * ((i % 13) as f32 / 13.0)).collect();
+        let pin: Vec<bool> = (0..n).map(|i| i % 4 == 1).collect();
+        let error = |i: usize| f64::from(rho[i]) / 1000.0 - 1.0;
+        for p in [None, Some(pin.as_slice())] {
+            let (a, b) = (fluid_compression_by(n, p, error), four_pass(n, p, &error));
+            assert_eq!((a.0.to_bits(), a.1.to_bits()), (b.0.to_bits(), b.1.to_bits()), "{a:?} {b:?}");
+        }
+        // A non-finite error makes the maximum NaN, unless its row is pinned (pinned rows count 0).
+        let bad = |i: usize| {
+            if i == 4097 {
+                f64::INFINITY
+            } else if i == 5 {
+                f64::NAN
+            } else {
+                error(i)
+            }
+        };
+        assert!(fluid_compression_by(n, None, bad).1.is_nan());
+        let pin_bad: Vec<bool> = (0..n).map(|i| i == 5 || i == 4097).collect();
+        let calm = fluid_compression_by(n, Some(&pin_bad), bad);
+        assert!(calm.1.is_finite() && calm.0.is_finite(), "{calm:?}");
+        assert_eq!(calm, four_pass(n, Some(&pin_bad), &bad));
+    }
+
     #[test]
     fn pinned_particles_are_left_out_of_the_fluid_compression() {
         let rho = [1000.0, 1010.0, 990.0, 1082.0];
