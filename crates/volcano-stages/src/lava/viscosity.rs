@@ -329,8 +329,8 @@ impl Stage for Viscosity {
             let coefficient = |i: usize, j: usize| with(i, j, crate::lava::heat::harmonic(mu[i], mu[j]));
             // Pairs with a solid particle are no unknowns' coupling: the fluid side gets them on its diagonal
             // (a wall at rest), the solid side nothing. One pass gives the pair coefficients, each row's sum
-            // over them and its sum over its solid neighbours.
-            // The same coefficients four pairs at a time: the distances as `Vec3A::length` takes them
+            // over them and its sum over its solid neighbours; a solid row is all zeros and costs no arithmetic.
+            // The coefficients are taken four pairs at a time: the distances as `Vec3A::length` takes them
             // (`Offsets4`), G, the harmonic mean and the products in the scalar form's order lane by lane, so
             // every coefficient is `coefficient(i, j)` bit for bit. The pass is bound by its arithmetic, not its
             // memory: at 1.26M lava (flowing, 4.4 mm) the scalar pass took 194 ms a step where one that writes
@@ -345,13 +345,17 @@ impl Stage for Viscosity {
             let mut c_ll = std::mem::take(&mut self.c_ll);
             let per_row = c_ll.rebuild_rows(ll, |i, row| {
                 let (mut sum, mut solid) = (0.0f64, 0.0f64);
-                let pinned_i = is_pinned(i);
+                if is_pinned(i) {
+                    // No unknown, no coupling: every entry 0 (the crust of a cooled flow: about half its rows).
+                    row.fill(0.0);
+                    return (sum, solid);
+                }
                 let js = ll.of(i);
                 let mut put = |o: &mut f32, j: usize, c: f32| {
                     let pinned_j = is_pinned(j);
-                    *o = if pinned_i || pinned_j { 0.0 } else { c };
+                    *o = if pinned_j { 0.0 } else { c };
                     sum += f64::from(*o);
-                    if pinned_j && !pinned_i {
+                    if pinned_j {
                         // A wall of infinite viscosity: the harmonic pair viscosity's limit 2 mu_i.
                         solid += f64::from(with(i, j, 2.0 * mu[i]));
                     }
@@ -379,6 +383,9 @@ impl Stage for Viscosity {
                 (0..n)
                     .into_par_iter()
                     .map(|i| {
+                        if is_pinned(i) {
+                            return 0.0; // zeroed below in any case
+                        }
                         lb.of(i)
                             .iter()
                             .map(|&b| {
