@@ -819,7 +819,7 @@ fn report(outcome: Result<volcano_run::RunOutcome, RunFailure>, signals: &Signal
             );
             if o.retries > 0 {
                 println!(
-                    "{} step attempts were taken again, shorter (a stage's iterations diverged: see the warnings)",
+                    "{} step attempts were taken again, shorter (a stage found them too long: see the warnings)",
                     o.retries
                 );
             }

@@ -259,6 +259,11 @@ fn an_unstable_time_step_is_detected_and_named() {
 /// The coarse dam break's tank with its 1000-particle block raised, 0.2 m wide, to fall 0.3 m onto the floor
 /// (2.4 m/s at impact), under PCISPH with the CFL policy at `cfl` up to `max_dt_s`, and `extra` pcisph lines.
 pub fn falling_block(cfl: f64, max_dt_s: f64, extra: &str) -> String {
+    falling_block_with("pcisph", cfl, max_dt_s, extra)
+}
+
+/// [`falling_block`] under `solver` (`pcisph`, `dfsph`), `extra` lines of its stage.
+pub fn falling_block_with(solver: &str, cfl: f64, max_dt_s: f64, extra: &str) -> String {
     let text = coarse_dam_break()
         .replace("min_m = [0.0, 0.0, 0.0]\nmax_m = [0.2, 0.4, 0.1]", "min_m = [0.2, 0.3, 0.0]\nmax_m = [0.6, 0.5, 0.1]")
         .replace(
@@ -267,10 +272,10 @@ pub fn falling_block(cfl: f64, max_dt_s: f64, extra: &str) -> String {
         )
         .replace(
             "type = \"wcsph\"\nstiffness_pa = 50000.0\nviscosity_alpha = 0.02",
-            &format!("type = \"pcisph\"\nkinematic_viscosity_m2_s = 0.001\n{extra}"),
+            &format!("type = \"{solver}\"\nkinematic_viscosity_m2_s = 0.001\n{extra}"),
         );
     assert!(
-        text.contains("min_m = [0.2, 0.3, 0.0]") && text.contains(&format!("cfl = {cfl}")) && text.contains("pcisph")
+        text.contains("min_m = [0.2, 0.3, 0.0]") && text.contains(&format!("cfl = {cfl}")) && text.contains(solver)
     );
     text
 }
@@ -283,16 +288,37 @@ pub fn falling_block(cfl: f64, max_dt_s: f64, extra: &str) -> String {
 /// fall's 26.5 J (measured: 0.36 J, 1.4 %; the run at CFL 0.4 is 0.39 J from it, the same).
 #[test]
 fn a_diverged_step_is_taken_again_shorter() {
-    let plain = run_text("drop_cfl1.toml", &falling_block(1.0, 0.01, ""), &temp_dir("drop-plain"));
+    a_too_long_step_is_taken_again_shorter("pcisph");
+}
+
+/// DFSPH's verdict comes from the density where the step leads, not from its iterations: the falling block at
+/// CFL 1 stops as unstable without it (measured: the state at step 28 compressed by 0.59 after a solve that had
+/// converged in 4 iterations); with `divergence_dt_factor = 0.5` it lands (measured: 4 retries, 164 steps) and its
+/// pool follows DFSPH's own run at CFL 0.2 within 3 % of the fall (measured: 0.72 J of 26.4, 2.7 %; DFSPH's run at
+/// CFL 0.4 without retries is 0.83 J from it, so the retried run is as close as an ordinary step makes it).
+#[test]
+fn dfsph_takes_a_step_again_that_would_leave_the_fluid_compressed() {
+    a_too_long_step_is_taken_again_shorter("dfsph");
+}
+
+/// The falling block at CFL 1 under `solver`: stops as unstable without retries; with them lands with at least
+/// one retry, no accepted step marked diverged, and the pool's potential energy within 3 % of the fall of the
+/// same solver's run at CFL 0.2.
+fn a_too_long_step_is_taken_again_shorter(solver: &str) {
+    let plain = run_text(
+        &format!("drop_cfl1_{solver}.toml"),
+        &falling_block_with(solver, 1.0, 0.01, ""),
+        &temp_dir(&format!("drop-plain-{solver}")),
+    );
     match plain {
         Err(RunFailure::Run { source: RunError::Stage { stage, .. } | RunError::Unstable { stage, .. }, .. }) => {
-            assert!(stage == "pcisph" || stage == "symplectic_euler", "{stage}")
+            assert!(stage == solver || stage == "symplectic_euler", "{stage}")
         }
-        other => panic!("PCISPH at CFL 1 without retries must stop as unstable: {:?}", other.map(|o| o.steps)),
+        other => panic!("{solver} at CFL 1 without retries must stop as unstable: {:?}", other.map(|o| o.steps)),
     }
-    let (dir, ref_dir) = (temp_dir("drop-retry"), temp_dir("drop-ref"));
-    let o = run_text("drop_retry.toml", &falling_block(1.0, 0.01, "divergence_dt_factor = 0.5"), &dir)
-        .expect("with retries the block lands");
+    let (dir, ref_dir) = (temp_dir(&format!("drop-retry-{solver}")), temp_dir(&format!("drop-ref-{solver}")));
+    let text = falling_block_with(solver, 1.0, 0.01, "divergence_dt_factor = 0.5");
+    let o = run_text(&format!("drop_retry_{solver}.toml"), &text, &dir).expect("with retries the block lands");
     let steps = volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STEPS).expect("steps");
     let retries: u64 = steps.iter().map(|s| s["retries"].as_u64().unwrap_or(0)).sum();
     let diverged = steps
@@ -302,14 +328,19 @@ fn a_diverged_step_is_taken_again_shorter() {
                 .as_array()
                 .expect("stages")
                 .iter()
-                .any(|t| t["name"] == "pcisph" && t["counters"]["diverged"] != 0.0)
+                .any(|t| t["name"] == solver && t["counters"]["diverged"] != 0.0)
         })
         .count();
-    eprintln!("falling block at CFL 1: {retries} retries, {diverged} accepted steps diverged, {} steps", steps.len());
+    eprintln!(
+        "{solver}: falling block at CFL 1: {retries} retries, {diverged} accepted steps diverged, {} steps",
+        steps.len()
+    );
     assert!(retries >= 1, "the impact was taken again");
     assert_eq!(o.retries, retries, "the run's summary counts the log's retries");
     assert_eq!(diverged, 0, "an accepted step diverged");
-    let reference = run_text("drop_ref.toml", &falling_block(0.2, 0.0025, ""), &ref_dir).expect("reference");
+    let reference =
+        run_text(&format!("drop_ref_{solver}.toml"), &falling_block_with(solver, 0.2, 0.0025, ""), &ref_dir)
+            .expect("reference");
     let pe = |o: &volcano_run::RunOutcome| -> Vec<(f64, f64)> {
         volcano_io::read_json(&o.log_path, volcano_io::run_log::TOPIC_STATS)
             .expect("stats")

@@ -76,8 +76,8 @@ use volcano_core::{
 };
 
 use crate::sph::solver::{
-    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, density_report, iterative_checks,
-    write_vec3_column,
+    FluidColumns, PRESSURE_ACCELERATION, WALL_PRESSURE_ACCELERATION, density_except, density_report,
+    divergence_dt_checks, divergence_verdict, iterative_checks, write_vec3_column,
 };
 use crate::sph::wall_pressure::{ExtrapolatedWalls, WallPressure};
 
@@ -89,6 +89,13 @@ pub const KAPPA: AttrDef =
 pub const KAPPA_V: AttrDef =
     AttrDef::state("dfsph_kappa_v", AttrKind::F32, "m^2/s^2", "DFSPH divergence-free stiffness (warm start)")
         .exported(false);
+
+/// With `divergence_dt_factor`, a step is too long when the density where it leads is compressed by more than
+/// this many times `max_tolerance` at some fluid particle: the solve converged on its linearised prediction, and
+/// the nonlinear outcome is that far from it. (At the run's own limit, `max_density_error`, the accepted steps
+/// came too close to it: the falling block of `tests/sph.rs` at CFL 1 took a step retried down to 0.499 and the
+/// next step started at 0.504, past the limit: the collision and the walls move the particles after the solve.)
+pub const END_TOLERANCE_FACTOR: f32 = 10.0;
 
 /// `type = "dfsph"`.
 #[volcano_core::stage_params]
@@ -143,6 +150,17 @@ pub struct Dfsph {
     /// block runs its 1.5 s. Set it to the scene's largest time step; it changes nothing at steps of tau or more.
     #[param(unit = "s", default)]
     pub correction_time_s: f32,
+    /// A step that would leave a fluid particle compressed past 10 `max_tolerance` where it leads (the density at
+    /// x + dt v*, one more density sum a step while this is on) is taken again from its start, every stage,
+    /// with this times its dt; the shorter step stays a limit that grows back by 10 % with every step whose
+    /// constant-density solve took at most 10 iterations, up to the scene's `max_dt_s` (as `pcisph`'s, see
+    /// [`crate::sph::solver::divergence_verdict`]). The iterations cannot tell such a step: they converge on a
+    /// linearised prediction (measured: the falling block of `tests/sph.rs` at CFL 1 stopped as unstable on the
+    /// compression its step 28 started from, 0.59, after a step whose solve had converged in 4 iterations).
+    /// Needs the `cfl` time step policy; each step then starts with a copy of the state the step stages write
+    /// (in the memory estimate). 1 (the default): off.
+    #[param(unit = "1", default = 1.0)]
+    pub divergence_dt_factor: f32,
     /// Solid lava is held in place and acts as a rigid boundary (reads `lava.state`).
     #[param(unit = "", default)]
     pub solid_lava: bool,
@@ -482,13 +500,19 @@ impl Stage for Dfsph {
         crate::sph::solver::iterative_solver_accesses(self.solid_lava, &[KAPPA, KAPPA_V])
     }
 
-    /// Per particle: the other forces, factors, stiffnesses, source terms and the wall sums (112 bytes); see
+    /// Per particle: the other forces, factors, stiffnesses, source terms and the wall sums (112 bytes; 20 more
+    /// for the end positions and their density with `divergence_dt_factor`); see
     /// [`crate::sph::solver::iterative_solver_memory`].
     fn memory(&self, m: &volcano_core::memory::MemoryInputs<'_>) -> Vec<volcano_core::memory::MemoryItem> {
-        crate::sph::solver::iterative_solver_memory(m, 112, 4, false)
+        let end = if self.retries_steps() { 20 } else { 0 };
+        crate::sph::solver::iterative_solver_memory(m, 112 + end, 4, false)
     }
 
-    fn validate(&self, _scene: &SceneConfig) -> Vec<ParamProblem> {
+    fn retries_steps(&self) -> bool {
+        self.divergence_dt_factor < 1.0
+    }
+
+    fn validate(&self, scene: &SceneConfig) -> Vec<ParamProblem> {
         let mut p = iterative_checks(
             self.tolerance,
             self.max_tolerance,
@@ -505,6 +529,7 @@ impl Stage for Dfsph {
             });
         }
         p.extend(crate::sph::solver::correction_time_checks(self.correction_time_s));
+        p.extend(divergence_dt_checks(self.divergence_dt_factor, scene));
         if self.divergence_min_iterations > self.divergence_max_iterations {
             p.push(ParamProblem {
                 key: "divergence_min_iterations",
@@ -540,6 +565,7 @@ impl Stage for Dfsph {
         }
         let (tol, max_tol, tol_v) =
             (f64::from(self.tolerance), f64::from(self.max_tolerance), self.divergence_tolerance);
+        let retries = self.retries_steps();
         let out = with_kernel!(ctx.scene.kernel, K => {
             let k = K::new(h);
             let ll = nb.require(Phase::Lava, Phase::Lava)?;
@@ -622,6 +648,16 @@ impl Stage for Dfsph {
                 |mean, max| mean <= tol && max <= max_tol,
                 None,
             );
+            // With retries: the largest compression of the fluid where the step leads (the integrator's
+            // x + dt v, pinned lava in place), the nonlinear density the linearised solve could not see.
+            let end_max = if retries {
+                let xs: Vec<Vec3A> = (0..n).into_par_iter().map(|i| x[i] + vs[i] * dt).collect();
+                let mut rho_end = vec![0.0f32; n];
+                density_except(&k, &xs, m, nb, bnd, rho0, &mut rho_end, None)?;
+                Some(crate::sph::solver::fluid_compression(&rho_end, rho0, sys.pinned.as_deref()).1)
+            } else {
+                None
+            };
             let inv_dt = 1.0 / dt;
             a.par_iter_mut().enumerate().for_each(|(i, ai)| *ai = (vs[i] - v[i]) * inv_dt);
             // Both solvers' pushes act in this step: p / rho^2 = (kappa + kappa_v) / rho.
@@ -645,21 +681,46 @@ impl Stage for Dfsph {
                     }
                 })
                 .unzip();
-            (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p)
+            (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p, end_max)
         });
-        let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p) = out;
+        let (it, div_it, err_mean, err_max, pred_mean, div_err, a_wall, a_p, end_max) = out;
         write_vec3_column(ctx.store.phase_mut(Phase::Lava), WALL_PRESSURE_ACCELERATION, &a_wall)?;
         write_vec3_column(ctx.store.phase_mut(Phase::Lava), PRESSURE_ACCELERATION, &a_p)?;
+        // Past END_TOLERANCE_FACTOR times the solve's own largest error where it leads (or not finite): the
+        // step is too long.
+        let limit = f64::from(END_TOLERANCE_FACTOR * self.max_tolerance);
+        let too_long = end_max.is_some_and(|e| e.is_nan() || e > limit);
+        let verdict = divergence_verdict(dt, it, too_long, self.divergence_dt_factor, ctx.scene);
+        if let volcano_core::StepVerdict::Retry(shorter) = verdict {
+            // Taken again from its start (the pipeline restores it): this attempt's error does not stop the run.
+            return Ok(StageReport { iterations: Some(it), residual: Some(pred_mean), ..Default::default() }
+                .counter("end_density_error_max", end_max.unwrap_or(f64::NAN))
+                .counter("diverged", 1.0)
+                .verdict(verdict)
+                .warning(format!(
+                    "the step would leave a particle compressed by {:.3} (10 max_tolerance = {limit:.3}) at dt = \
+                     {:.3} ms: it is taken again at {:.3} ms (the limit grows back 10 % a step whose solve takes at \
+                     most 10 iterations)",
+                    end_max.unwrap_or(f64::NAN),
+                    dt * 1e3,
+                    shorter * 1e3
+                )));
+        }
         let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {
             format!(
                 "after {it} iterations: the time step is too large (lower the CFL number or max_dt_s) or \
                  max_iterations too small"
             )
         })?;
+        let report = match end_max {
+            Some(e) => report.counter("end_density_error_max", e).counter("diverged", if too_long { 1.0 } else { 0.0 }),
+            None => report,
+        };
         Ok(report
             .counter("predicted_density_error", pred_mean)
             .counter("divergence_iterations", f64::from(div_it))
-            .counter("divergence_error", div_err))
+            .counter("divergence_error", div_err)
+            .verdict(verdict))
     }
 }
 

@@ -456,8 +456,8 @@ pub fn iterative_solver_memory(
 mod tests {
     use super::*;
 
-    /// A pinned (solid) particle pressed into the wall counts neither in the mean nor in the maximum of the
-    /// fluid's compression, and the mean is over the fluid particles.
+    /// The compression's one pass gives the four passes' mean and maximum bit for bit, with and without pinned
+    /// rows, and a non-finite error still makes the maximum NaN (unless its row is pinned).
     #[test]
     fn the_one_pass_compression_is_the_four_pass_one_bit_for_bit() {
         use volcano_core::reduce::{max_f64, sum_f64};
@@ -498,6 +498,8 @@ mod tests {
         assert_eq!(calm, four_pass(n, Some(&pin_bad), &bad));
     }
 
+    /// A pinned (solid) particle pressed into the wall counts neither in the mean nor in the maximum of the
+    /// fluid's compression, and the mean is over the fluid particles.
     #[test]
     fn pinned_particles_are_left_out_of_the_fluid_compression() {
         let rho = [1000.0, 1010.0, 990.0, 1082.0];
