@@ -400,11 +400,13 @@ fn faer_cg_in_a_build_without_faer_names_the_feature() {
 
 #[test]
 fn retries_under_a_fixed_step_are_refused_naming_the_policy() {
-    let text = format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"pcisph\"\ndivergence_dt_factor = 0.5\n");
-    let e = out_of_range(&text, "divergence_dt_factor");
-    assert_eq!(e.line, line_of(&text, "divergence_dt_factor"));
-    let msg = e.to_string();
-    assert!(msg.contains("stage `pcisph`") && msg.contains("0.5") && msg.contains("\"cfl\""), "{msg}");
-    let zero = out_of_range(&text.replace("= 0.5", "= 0.0"), "divergence_dt_factor");
-    assert!(zero.to_string().contains("(0, 1]"), "{zero}");
+    for solver in ["pcisph", "dfsph"] {
+        let text = format!("{SCENE}{BLOCK}{STAGES}\n[[stage]]\ntype = \"{solver}\"\ndivergence_dt_factor = 0.5\n");
+        let e = out_of_range(&text, "divergence_dt_factor");
+        assert_eq!(e.line, line_of(&text, "divergence_dt_factor"));
+        let msg = e.to_string();
+        assert!(msg.contains(&format!("stage `{solver}`")) && msg.contains("0.5") && msg.contains("\"cfl\""), "{msg}");
+        let zero = out_of_range(&text.replace("= 0.5", "= 0.0"), "divergence_dt_factor");
+        assert!(zero.to_string().contains("(0, 1]"), "{zero}");
+    }
 }
