@@ -227,7 +227,11 @@ fn the_pressure_solvers_stay_stable_at_small_cfl_steps_with_a_correction_time() 
             .filter(|&k| !on_frame(k) && !on_frame(k + 1))
             .map(|k| 0.1 * 0.02 / steps[k]["dt_s"].as_f64().expect("dt"))
             .fold(0.0f64, f64::max);
-        eprintln!("{solver}: {} steps, fastest lava {fastest:.2} m/s", steps.len());
+        eprintln!("{solver}: {} steps, fastest lava {fastest:.2} m/s, {} retries", steps.len(), o.retries);
+        // The file's `divergence_dt_factor` travels with the swap: steps at CFL 0.1 are never too long (measured:
+        // none taken again by either solver; DFSPH's check against rho0 instead of its target kept this run going
+        // for more than 14 minutes).
+        assert_eq!(o.retries, 0, "{solver}: a step at CFL 0.1 was taken again");
         assert!(fastest < (2.0f64 * 9.81 * 1.33).sqrt(), "{solver}: a step at {fastest} m/s");
     }
 }

@@ -151,7 +151,8 @@ pub struct Dfsph {
     #[param(unit = "s", default)]
     pub correction_time_s: f32,
     /// A step that would leave a fluid particle compressed past 10 `max_tolerance` where it leads (the density at
-    /// x + dt v*, one more density sum a step while this is on) is taken again from its start, every stage,
+    /// x + dt v*, one more density sum a step while this is on, against the step's target: rho0 plus what
+    /// `correction_time_s` keeps) is taken again from its start, every stage,
     /// with this times its dt; the shorter step stays a limit that grows back by 10 % with every step whose
     /// constant-density solve took at most 10 iterations, up to the scene's `max_dt_s` (as `pcisph`'s, see
     /// [`crate::sph::solver::divergence_verdict`]). The iterations cannot tell such a step: they converge on a
@@ -654,7 +655,9 @@ impl Stage for Dfsph {
                 let xs: Vec<Vec3A> = (0..n).into_par_iter().map(|i| x[i] + vs[i] * dt).collect();
                 let mut rho_end = vec![0.0f32; n];
                 density_except(&k, &xs, m, nb, bnd, rho0, &mut rho_end, None)?;
-                Some(crate::sph::solver::fluid_compression(&rho_end, rho0, sys.pinned.as_deref()).1)
+                // Against the step's own target rho0 + kept (what `correction_time_s` leaves is not an error).
+                let err = |i: usize| f64::from(rho_end[i] - kept_at(i)) / f64::from(rho0) - 1.0;
+                Some(crate::sph::solver::fluid_compression_by(n, sys.pinned.as_deref(), err).1)
             } else {
                 None
             };
