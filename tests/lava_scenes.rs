@@ -164,7 +164,8 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
          coldest {coldest:.1} K",
         x.len()
     );
-    // Measured at 0.6 s with the file's PCISPH momentum and relaxation: radius 0.950 m (0.42 at the start, what a
+    // Measured at 0.6 s with the file's PCISPH warm start share of 0.7: radius 0.898 m, lowest 0.478 m, the rest
+    // as before it. With the file's PCISPH momentum and relaxation: radius 0.950 m (0.42 at the start, what a
     // falling block keeps; its 99th percentile 0.825 m, rms 0.477 m), lowest 0.440 m (1.03 at the start; the hill
     // is 0.56 m high at r = 0.75 m), at most 0.14 m above the rock (the block was 0.33 m above the summit), mean
     // 1302 K and coldest 1013 K (1450 K at the start, the rock at 600 K). The front's few particles are what moves
@@ -189,9 +190,10 @@ fn the_lava_block_on_the_summit_flows_down_and_cools() {
 /// to 9 ms, so that the CFL number, not the cap, sets them) blew up at 1.26 s that way under PCISPH (steps down to
 /// 0.1 ms, 31 m/s, pressures of 28 MPa), and at 0.60 s under DFSPH (29 m/s). With the file's 2 ms both run its
 /// 1.5 s, and no step is faster than the fastest the lava can fall: from the block's top (1.33 m) to the foot
-/// of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: PCISPH 3.85, DFSPH 4.15). The file's PCISPH, and DFSPH's
-/// constant-density solver swapped in by `solver = dfsph` (which keeps the correction time; its divergence-free
-/// solver bypasses the viscous solve, see `tests/viscosity.rs`).
+/// of the hill, sqrt(2 g 1.33 m) = 5.1 m/s (measured: PCISPH 2.40 with the file's `warm_start_share = 0.7`,
+/// 3.85 before it; from a share of 0.75 up single particles reached 4.4-4.9 m/s; DFSPH 4.09). The file's PCISPH,
+/// and DFSPH's constant-density solver swapped in by `solver = dfsph` (which keeps the correction time; its
+/// divergence-free solver bypasses the viscous solve, see `tests/viscosity.rs`).
 #[test]
 fn the_pressure_solvers_stay_stable_at_small_cfl_steps_with_a_correction_time() {
     let text = std::fs::read_to_string(repo().join("pipelines/lava_block_scale.toml")).expect("read");

@@ -333,8 +333,8 @@ fn a_bad_pressure_coupling_is_named() {
     }
 }
 
-/// The iterative solvers' correction time and PCISPH's over-relaxation and momentum out of range are named with
-/// stage, key, value and line.
+/// The iterative solvers' correction time and PCISPH's over-relaxation, momentum and warm start share out of range
+/// are named with stage, key, value and line.
 #[test]
 fn a_bad_correction_time_or_relaxation_is_named() {
     let file = std::fs::read_to_string(common::repo().join("pipelines/viscous_spreading.toml")).expect("read");
@@ -356,6 +356,12 @@ fn a_bad_correction_time_or_relaxation_is_named() {
         let e = out_of_range(&text, "momentum");
         assert_eq!(e.line, line_of(&text, "momentum"));
         assert!(e.to_string().contains("stage `pcisph`") && e.to_string().contains("[0, 1)"), "{e}");
+    }
+    for bad in ["1.5", "0.0", "-0.5", "nan"] {
+        let text = with("pcisph", &format!("warm_start_share = {bad}"));
+        let e = out_of_range(&text, "warm_start_share");
+        assert_eq!(e.line, line_of(&text, "warm_start_share"));
+        assert!(e.to_string().contains("stage `pcisph`") && e.to_string().contains("(0, 1]"), "{e}");
     }
 }
 

@@ -64,6 +64,20 @@ fn pcisph_momentum_settles_the_tank_in_fewer_iterations() {
     assert!((heavy as f64) < 0.85 * relaxed as f64, "{heavy} against {relaxed} iterations");
 }
 
+/// PCISPH's warm start from 0.7 of the last step's pressure (`warm_start_share`, the scale files') meets the same
+/// checks of the settled tank in fewer iterations than the default half. Measured over the 4 s: 17,888 against
+/// 30,756 iterations (0.58), but the settling rings on: p(0) +1.8 % and dp/dy +1.5 % at 4 s (half: +1.1 %, +0.6 %),
+/// the fastest particle at 0.094 m/s against 0.016, so the stage's default stays half for water. 0.9 and 1.0 blow
+/// the tank up within 0.3 s, with more iterations or a tighter tolerance too (see the parameter's doc). The bound,
+/// 0.75, fails a share that keeps less than 60 % of the gain.
+#[test]
+fn pcisph_larger_warm_start_settles_the_tank_in_fewer_iterations() {
+    let half = incompressible_hydrostatic("pcisph", "", 0.02);
+    let more = incompressible_hydrostatic("pcisph", "warm_start_share = 0.7", 0.02);
+    eprintln!("tank iterations: warm start from half the pressure {half}, from 0.7 of it {more}");
+    assert!((more as f64) < 0.75 * half as f64, "{more} against {half} iterations");
+}
+
 /// DFSPH: p(0) +1.4 %, dp/dy +1.5 % after 4 s, max speed 0.056 m/s (one-sided walls, the earlier default: -2.7 %
 /// and -2.4 %). Band 2 %.
 #[test]

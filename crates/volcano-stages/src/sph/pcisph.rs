@@ -99,6 +99,17 @@ pub struct Pcisph {
     /// (an expanded particle loses pressure), so a warm start that pushes too hard is taken back.
     #[param(unit = "", default = true)]
     pub warm_start: bool,
+    /// The share of the last step's pressure the warm start begins from, in (0, 1]. 0.5 (the default, as
+    /// SPlisHSPlasH halves its DFSPH stiffness) halves the hydrostatic tank's iterations against a cold start (31
+    /// against 57 a step at dt = 4 ms). A deep, slowly changing pool rebuilds the dropped share every step, and
+    /// the smooth, deep part is what the Jacobi correction removes slowest: 0.7 (the scale files') took the 4.4 mm
+    /// lava block (1.26M lava, flowing, 40 steps from 0.2 s) from 6.47 to 4.12 iterations a step with the same
+    /// compression of the state (0.75: 3.45). The share is also the damping of the pressure carried from step to
+    /// step: at 0.9 and 1.0 the hydrostatic tank's settling grew until a step diverged (0.18-0.27 s; the same with
+    /// 6 iterations at least or a tolerance of 0.03 %); from 0.75 up the 2 cm lava block at CFL 0.1
+    /// (`tests/lava_scenes.rs`) threw single particles at 4.4-4.9 m/s where 0.5-0.7 kept them under 3 m/s.
+    #[param(unit = "1", default = 0.5)]
+    pub warm_start_share: f32,
     /// Time over which the compression a step starts with is removed, s; 0: within the step (Solenthaler and
     /// Pajarola). PCISPH predicts the end of the step and removes all of its compression there, so a
     /// compression left from earlier steps (a particle squeezed between crust and rock) is undone by a velocity
@@ -244,6 +255,13 @@ impl Stage for Pcisph {
                 message: "must be in [0, 1)".into(),
             });
         }
+        if !(self.warm_start_share > 0.0 && self.warm_start_share <= 1.0) {
+            p.push(ParamProblem {
+                key: "warm_start_share",
+                value: self.warm_start_share.to_string(),
+                message: "must be in (0, 1]".into(),
+            });
+        }
         if !(self.relaxation > 0.0 && self.relaxation < 2.0) {
             p.push(ParamProblem {
                 key: "relaxation",
@@ -363,8 +381,9 @@ impl Stage for Pcisph {
             };
             let mut a_p = vec![Vec3A::ZERO; n];
             if warm {
-                // Start from half the last step's pressure (it follows its particles through reordering).
-                p.par_iter_mut().for_each(|pi| *pi *= 0.5);
+                // Start from a share of the last step's pressure (it follows its particles through reordering).
+                let share = self.warm_start_share;
+                p.par_iter_mut().for_each(|pi| *pi *= share);
                 pressure_accel(p, rho, &mut a_p);
             } else {
                 p.fill(0.0);
