@@ -12,9 +12,10 @@
 //!   smaller where a particle is pressed against a wall with few fluid neighbours). Half the inverse of the
 //!   exact Jacobi diagonal, with (g_f + g_b) . (g_f + 2 g_b) for the mirrored walls, was measured too: the
 //!   8000-particle dam break then lost PCISPH's stability at 1 and 1.4 ms.
-//! * Warm start (default): the iterations start from half the last step's pressure (a stored, checkpointed
-//!   column); the correction is signed, so an over-push is taken back. It halves the iterations of the
-//!   hydrostatic tank (31 against 57 per step at dt = 4 ms).
+//! * Warm start (default): the iterations start from a share of the last step's pressure (a stored, checkpointed
+//!   column; half by default, `warm_start_share`); the correction is signed, so an over-push is taken back. Half
+//!   halves the iterations of the hydrostatic tank (31 against 57 per step at dt = 4 ms); 0.7, the scale files',
+//!   takes a deep lava pool's from 6.47 to 4.12 a step (the share is also the damping of the carried pressure).
 //! * Optional over-relaxation (`relaxation`) and momentum (`momentum`, a heavy ball restarted where the error
 //!   rose) of the correction, for deep flows whose smooth compression the plain correction removes slowly.
 //! * The stopping test measures compression only: the mean of the positive density errors must be under
