@@ -58,10 +58,16 @@ fn hydrostatic_tank_with_pcisph_meets_its_tolerance() {
 /// fails a momentum that keeps less than half of that gain (none at all gives 1).
 #[test]
 fn pcisph_momentum_settles_the_tank_in_fewer_iterations() {
-    let relaxed = incompressible_hydrostatic("pcisph", "relaxation = 1.5", 0.02);
-    let heavy = incompressible_hydrostatic("pcisph", "relaxation = 1.5\nmomentum = 0.3", 0.02);
-    eprintln!("tank iterations: relaxation 1.5 {relaxed}, with momentum 0.3 {heavy}");
-    assert!((heavy as f64) < 0.85 * relaxed as f64, "{heavy} against {relaxed} iterations");
+    pcisph_settles_the_tank_in_fewer_iterations("relaxation = 1.5", "relaxation = 1.5\nmomentum = 0.3", 0.85);
+}
+
+/// PCISPH's tank with `tried` settings meets the tank's checks (2 % bands) in under `bound` times the iterations
+/// of the tank with `base` settings.
+fn pcisph_settles_the_tank_in_fewer_iterations(base: &str, tried: &str, bound: f64) {
+    let before = incompressible_hydrostatic("pcisph", base, 0.02);
+    let after = incompressible_hydrostatic("pcisph", tried, 0.02);
+    eprintln!("tank iterations: {before} with {base:?}, {after} with {tried:?}");
+    assert!((after as f64) < bound * before as f64, "{after} against {before} iterations");
 }
 
 /// PCISPH's warm start from 0.7 of the last step's pressure (`warm_start_share`, the scale files') meets the same
@@ -72,10 +78,7 @@ fn pcisph_momentum_settles_the_tank_in_fewer_iterations() {
 /// 0.75, fails a share that keeps less than 60 % of the gain.
 #[test]
 fn pcisph_larger_warm_start_settles_the_tank_in_fewer_iterations() {
-    let half = incompressible_hydrostatic("pcisph", "", 0.02);
-    let more = incompressible_hydrostatic("pcisph", "warm_start_share = 0.7", 0.02);
-    eprintln!("tank iterations: warm start from half the pressure {half}, from 0.7 of it {more}");
-    assert!((more as f64) < 0.75 * half as f64, "{more} against {half} iterations");
+    pcisph_settles_the_tank_in_fewer_iterations("", "warm_start_share = 0.7", 0.75);
 }
 
 /// DFSPH: p(0) +1.4 %, dp/dy +1.5 % after 4 s, max speed 0.056 m/s (one-sided walls, the earlier default: -2.7 %
