@@ -701,12 +701,12 @@ impl Stage for Dfsph {
                 .counter("diverged", 1.0)
                 .verdict(verdict)
                 .warning(format!(
-                    "the step would leave a particle compressed by {:.3} (10 max_tolerance = {limit:.3}) at dt = \
-                     {:.3} ms: it is taken again at {:.3} ms (the limit grows back 10 % a step whose solve takes at \
-                     most 10 iterations)",
+                    "the step would leave a particle compressed by {:.3} ({END_TOLERANCE_FACTOR} max_tolerance = \
+                     {limit:.3}) at dt = {:.3} ms: it is taken again at {:.3} ms ({})",
                     end_max.unwrap_or(f64::NAN),
                     dt * 1e3,
-                    shorter * 1e3
+                    shorter * 1e3,
+                    crate::sph::solver::limit_growth_note()
                 )));
         }
         let report = density_report(err_mean, err_max, self.max_density_error, Some(it), || {

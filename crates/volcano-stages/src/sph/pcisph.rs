@@ -491,10 +491,10 @@ impl Stage for Pcisph {
                 .counter("diverged", 1.0)
                 .verdict(verdict)
                 .warning(format!(
-                    "the pressure iterations diverged at dt = {:.3} ms: the step is taken again at {:.3} ms (the \
-                     limit grows back 10 % a step that converges within 10 iterations)",
+                    "the pressure iterations diverged at dt = {:.3} ms: the step is taken again at {:.3} ms ({})",
                     dt * 1e3,
-                    shorter * 1e3
+                    shorter * 1e3,
+                    crate::sph::solver::limit_growth_note()
                 )));
         }
         let report = density_report(mean, max, self.max_density_error, Some(iterations), || {

@@ -277,6 +277,12 @@ pub fn correction_time_checks(tau_s: f32) -> Vec<ParamProblem> {
 /// such steps does a limit left by a retried step grow back.
 pub const EASY_ITERATIONS: u32 = 10;
 
+/// What a retried step's warning says of the limit it leaves (both solvers'), from the constants that set it.
+pub fn limit_growth_note() -> String {
+    let percent = ((volcano_core::pipeline::STEP_LIMIT_GROWTH - 1.0) * 100.0).round();
+    format!("the limit grows back {percent} % a step whose solve takes at most {EASY_ITERATIONS} iterations")
+}
+
 /// An iterative pressure solver's verdict on its step's length with `divergence_dt_factor` below 1, in the
 /// manner of Ihmsen et al. 2010's adaptive time-stepping for PCISPH (the step follows how hard the density
 /// error is to reach): a step whose iterations diverged is taken again with `factor` times its dt (while it is
@@ -496,6 +502,12 @@ mod tests {
         let calm = fluid_compression_by(n, Some(&pin_bad), bad);
         assert!(calm.1.is_finite() && calm.0.is_finite(), "{calm:?}");
         assert_eq!(calm, four_pass(n, Some(&pin_bad), &bad));
+    }
+
+    /// The retry warnings' note reads the limit's growth and the easy iterations as whole numbers.
+    #[test]
+    fn the_limit_growth_note_names_the_constants() {
+        assert_eq!(limit_growth_note(), "the limit grows back 10 % a step whose solve takes at most 10 iterations");
     }
 
     /// A pinned (solid) particle pressed into the wall counts neither in the mean nor in the maximum of the
