@@ -238,6 +238,19 @@ fn a_resumed_eruption_with_evolving_rock_equals_the_uninterrupted_run() {
     every_resume_matches(&reference, "eruption");
 }
 
+/// The eruption with its smoke on its own substeps, fast enough (13 times the file's buoyancy) to take two in
+/// most steps: the substeps follow from the saved velocities, so a resumed run takes the same ones.
+#[test]
+fn a_resumed_eruption_with_smoke_substeps_equals_the_uninterrupted_run() {
+    let text = crate::eruption::subcycled_eruption()
+        .replacen("end_time_s = 6.0", "end_time_s = 0.8", 1)
+        .replace("smoke_buoyancy_1_k = 2.5e-4", "smoke_buoyancy_1_k = 3.3e-3");
+    assert!(text.contains("subcycle = \"smoke\"") && text.contains("smoke_buoyancy_1_k = 3.3e-3"));
+    let dir = temp_dir("ckpt-eruption-substeps");
+    let reference = run("subcycled.toml", &text, &dir, Some(0.25));
+    every_resume_matches(&reference, "eruption-substeps");
+}
+
 /// The viscous current with the viscous solve coupled to the pressure: the pressure solver's last acceleration
 /// (`lava.pressure_acceleration`, read by the next step's viscosity) is state, and comes back with the
 /// particles, permuted by the reordering every 7 steps.

@@ -299,3 +299,109 @@ look_at_m = [0.0, 0.3, 0.0]
     let changed = cold.chunks(3).zip(hot.chunks(3)).filter(|(a, b)| a != b).count();
     assert!(changed > 100, "the hot rock shows: {changed} pixels changed");
 }
+
+/// `eruption_small.toml` with the smoke on its own substeps (`time_step.subcycle = "smoke"`, the smoke's lists
+/// from a second neighbour search).
+pub(crate) fn subcycled_eruption() -> String {
+    let text = eruption_text();
+    let split = text
+        .replace(
+            "pairs = [[\"lava\", \"lava\"], [\"lava\", \"boundary\"], [\"smoke\", \"smoke\"], [\"smoke\", \"boundary\"]]",
+            "pairs = [[\"lava\", \"lava\"], [\"lava\", \"boundary\"]]",
+        )
+        .replace(
+            "[[stage]]\ntype = \"smoke_dynamics\"",
+            "[[stage]]\ntype = \"neighbor_search\"\nname = \"smoke_neighbors\"\npairs = [[\"smoke\", \"smoke\"], [\"smoke\", \"boundary\"]]\noutside = \"remove\"\n\n[[stage]]\ntype = \"smoke_dynamics\"",
+        )
+        .replace(
+            "max_dt_s = 2e-3 }",
+            "max_dt_s = 2e-3, subcycle = \"smoke\" }",
+        );
+    assert_ne!(split, text, "the file changed shape: {text}");
+    split
+}
+
+/// Steps `text` to `end_s` (2 threads); returns the pipeline and each step's smoke substeps.
+fn stepped(name: &str, text: &str, end_s: f64) -> (volcano_core::Pipeline, Vec<u32>) {
+    let input = volcano_run::PipelineInput::Text {
+        name: name.into(),
+        text: text.replace("end_time_s = 6.0", &format!("end_time_s = {end_s}")),
+    };
+    let mut p = volcano_run::build(&input, Some(2)).expect("build").0;
+    let mut substeps = Vec::new();
+    while !p.finished() {
+        let r = p.step().expect("step");
+        let k = r.stages.iter().find(|t| t.name == "smoke_dynamics").and_then(|t| t.report.counters.get("substeps"));
+        substeps.push(k.map_or(1, |&k| k as u32));
+    }
+    (p, substeps)
+}
+
+/// The columns that carry the scene's state, bit for bit.
+fn state_bits(p: &volcano_core::Pipeline) -> Vec<(Phase, &'static str, Vec<u32>)> {
+    let mut out = Vec::new();
+    for ph in [Phase::Lava, Phase::Smoke, Phase::Boundary] {
+        let s = p.store().phase(ph);
+        for name in [attrs::POSITION.name, attrs::VELOCITY.name] {
+            if let Ok(v) = s.vec3(name) {
+                out.push((ph, name, v.iter().flat_map(|x| x.to_array().map(f32::to_bits)).collect()));
+            }
+        }
+        for name in [attrs::TEMPERATURE.name, attrs::DENSITY.name] {
+            if let Ok(v) = s.f32(name) {
+                out.push((ph, name, v.iter().map(|x| x.to_bits()).collect()));
+            }
+        }
+    }
+    out
+}
+
+/// Smoke slower than the lava's CFL limit keeps one substep a step, and the split, subcycled file is then the
+/// one-clock file bit for bit: every position, velocity, temperature and density of lava, smoke and rock after
+/// the first 0.8 s (the first pulse, smoke rising from 0.05 s on).
+#[test]
+fn one_smoke_substep_a_step_is_the_one_clock_run_bit_for_bit() {
+    let (one, _) = stepped("eruption_small.toml", &eruption_text(), 0.8);
+    let (sub, substeps) = stepped("subcycled.toml", &subcycled_eruption(), 0.8);
+    assert_eq!(one.step_index(), sub.step_index());
+    assert!(substeps.iter().all(|&k| k == 1), "{substeps:?}");
+    assert!(sub.store().phase(Phase::Smoke).len() > 100, "smoke rose: {}", sub.store().phase(Phase::Smoke).len());
+    let (a, b) = (state_bits(&one), state_bits(&sub));
+    assert_eq!(a.len(), b.len());
+    for ((ph, name, x), (_, _, y)) in a.iter().zip(&b) {
+        assert!(x == y, "{ph}.{name} differs");
+    }
+}
+
+/// Smoke faster than the lava (13 times the file's buoyancy: an ideal gas's 1 / 300 K) sets the steps of the
+/// one-clock run; subcycled, the lava keeps its own steps (the 2 ms cap: 400 for 0.8 s) while the smoke takes 2-3
+/// substeps of its own limit in most of them. (Measured over the file's 6 s at 1/6 of the paper's counts the
+/// same way: 1000 steps against 1981.)
+#[test]
+fn fast_smoke_takes_substeps_and_leaves_the_lava_its_steps() {
+    let fast = "smoke_buoyancy_1_k = 3.3e-3";
+    let one_clock = eruption_text().replace("smoke_buoyancy_1_k = 2.5e-4", fast);
+    assert_ne!(one_clock, eruption_text(), "the file sets the buoyancy");
+    let (one, _) = stepped("eruption_small.toml", &one_clock, 0.8);
+    let sub_text = subcycled_eruption().replace("smoke_buoyancy_1_k = 2.5e-4", fast);
+    let (sub, substeps) = stepped("subcycled.toml", &sub_text, 0.8);
+    assert_eq!(sub.step_index(), 400, "the lava's steps at the cap");
+    let many = substeps.iter().filter(|&&k| k >= 2).count();
+    eprintln!("fast smoke: {many} steps of 2 substeps or more, the most {:?}", substeps.iter().max());
+    assert!(one.step_index() > 440, "the smoke set the one-clock steps: {}", one.step_index());
+    assert!(many > 40, "smoke substeps: {substeps:?}");
+    // The smoke as a whole rose as far either way: its mean height within 5 % and its count within 5 % (the
+    // lava's different steps move the smoke's sources a little).
+    let mean_y = |p: &volcano_core::Pipeline| {
+        let x = p.store().phase(Phase::Smoke).vec3(attrs::POSITION.name).expect("x");
+        (x.iter().map(|x| f64::from(x.y)).sum::<f64>() / x.len() as f64, x.len())
+    };
+    let ((a, na), (b, nb)) = (mean_y(&one), mean_y(&sub));
+    eprintln!(
+        "fast smoke: {} one-clock steps, {} subcycled; mean smoke height {a:.3} / {b:.3} m, {na} / {nb} particles",
+        one.step_index(),
+        sub.step_index()
+    );
+    assert!((na as f64 / nb as f64 - 1.0).abs() < 0.05, "smoke particles {na} against {nb}");
+    assert!((a - b).abs() < 0.05 * a.abs(), "mean smoke height {a} against {b} m");
+}

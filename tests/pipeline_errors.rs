@@ -416,3 +416,30 @@ fn retries_under_a_fixed_step_are_refused_naming_the_policy() {
         assert!(zero.to_string().contains("(0, 1]"), "{zero}");
     }
 }
+
+/// `time_step.subcycle`: a stage over both moving phases is refused at its own line, naming both phases and
+/// what to do; a phase that does not move is refused at the key.
+#[test]
+fn subcycling_smoke_needs_stages_of_one_phase() {
+    let cfl = "time_step = { policy = \"cfl\", cfl = 0.4, min_dt_s = 1e-5, max_dt_s = 1e-2, subcycle = \"smoke\" }";
+    let scene = SCENE.replace("time_step = { policy = \"fixed\", dt_s = 0.01 }", cfl);
+    let smoke = "\n[[block]]\ntype = \"fluid_box\"\nphase = \"smoke\"\nmin_m = [0.2, 0.7, 0.2]\nmax_m = [0.4, 0.9, 0.4]\n\
+                 density_kg_m3 = 1.2\ntemperature_k = 600.0\n";
+    let search = "\n[[stage]]\ntype = \"neighbor_search\"\npairs = [[\"lava\", \"lava\"], [\"smoke\", \"smoke\"]]\n";
+    let text = format!("{scene}{BLOCK}{smoke}{search}{STAGES}");
+    let e = error(&text);
+    assert_eq!(e.line, line_of(&text, "type = \"neighbor_search\"") - 1, "{e}");
+    let msg = e.to_string();
+    assert!(msg.contains("test.toml") && msg.contains("stage `neighbor_search`"), "{msg}");
+    assert!(msg.contains("smoke.position and lava.position") && msg.contains("split it"), "{msg}");
+    // Split, it builds.
+    let split = "\n[[stage]]\ntype = \"neighbor_search\"\npairs = [[\"lava\", \"lava\"]]\n\n[[stage]]\n\
+                 type = \"neighbor_search\"\nname = \"smoke_neighbors\"\npairs = [[\"smoke\", \"smoke\"]]\n";
+    let input = PipelineInput::Text { name: "test.toml".into(), text: format!("{scene}{BLOCK}{smoke}{split}{STAGES}") };
+    input.load().and_then(|l| l.build(Some(1))).expect("one search per phase builds");
+    let text = valid()
+        .replace("time_step = { policy = \"fixed\", dt_s = 0.01 }", &cfl.replace("\"smoke\" }", "\"boundary\" }"));
+    let e = error(&text);
+    assert!(matches!(&e.kind, ErrorKind::OutOfRange { key, .. } if key == "time_step.subcycle"), "{e}");
+    assert!(e.to_string().contains("the boundary does not move"), "{e}");
+}

@@ -260,6 +260,17 @@ fn vorticity_confinement_feeds_the_swirl() {
 /// One smoke particle at `temperature_k` (alone: no pressure, no swirl) under `dynamics`, in 1 ms steps for
 /// `end_s`; returns (t, vertical velocity, temperature) after every step.
 fn lone_smoke(temperature_k: f32, dynamics: &str, end_s: f64) -> Vec<(f64, f64, f64)> {
+    lone_smoke_stepped(temperature_k, dynamics, end_s, r#"{ policy = "fixed", dt_s = 0.001 }"#).0
+}
+
+/// [`lone_smoke`] under the given `time_step`; also returns each step's smoke substeps (the `substeps` counter of
+/// `smoke_dynamics`, 1 where there is none).
+fn lone_smoke_stepped(
+    temperature_k: f32,
+    dynamics: &str,
+    end_s: f64,
+    time_step: &str,
+) -> (Vec<(f64, f64, f64)>, Vec<u32>) {
     let text = format!(
         r#"
 [scene]
@@ -268,7 +279,7 @@ domain_max_m = [1.0, 6.0, 1.0]
 spacing_m = 0.02
 end_time_s = {end_s}
 output_every_s = 1.0
-time_step = {{ policy = "fixed", dt_s = 0.001 }}
+time_step = {time_step}
 
 [[block]]
 type = "fluid_box"
@@ -294,9 +305,11 @@ phase = "smoke"
     );
     let input = PipelineInput::Text { name: "lone.toml".into(), text };
     let mut p = volcano_run::build(&input, Some(1)).expect("build").0;
-    let mut out = Vec::new();
+    let (mut out, mut substeps) = (Vec::new(), Vec::new());
     while !p.finished() {
-        p.step().expect("step");
+        let record = p.step().expect("step");
+        let dynamics = record.stages.iter().find(|t| t.name == "smoke_dynamics").expect("smoke_dynamics ran");
+        substeps.push(dynamics.report.counters.get("substeps").map_or(1, |&k| k as u32));
         let s = p.store().phase(Phase::Smoke);
         assert_eq!(s.len(), 1);
         out.push((
@@ -305,7 +318,7 @@ phase = "smoke"
             f64::from(s.f32("temperature").expect("T")[0]),
         ));
     }
-    out
+    (out, substeps)
 }
 
 /// Hot smoke against the drag of the air: at a constant 600 K (lift A = 9.81 m/s^2, an ideal gas 300 K above
@@ -350,6 +363,49 @@ fn hot_smoke_reaches_its_terminal_velocity_and_slows_as_it_cools() {
     );
     assert!(last < a * td * 1.003, "the terminal velocity bounds the rise: {last} m/s");
     assert!(last_c < 0.6 * peak, "cooling smoke slows down: peak {peak}, at 1.5 s {last_c} m/s");
+}
+
+/// Smoke on its own substeps (`time_step.subcycle = "smoke"`): with no other moving phase the step is the
+/// policy's 8 ms cap, and the smoke's stages run in substeps of its own CFL limit, cfl spacing / |v| = 0.51 ms
+/// at the terminal velocity of the test above (cfl 0.05, 2 cm). The drag's first-order error then follows the
+/// substep, not the step: the velocity over the solution by dt_sub / (2 t_d) = 0.128 %, where 8 ms steps would
+/// give 2.0 % (a step's substeps are that limit but for the last two, which share what is left evenly, and the
+/// speed, so the limit, rose before; the band is 0.9-1.05 of the prediction). Each step's substeps cover it exactly: the clock lands
+/// on the end after 1.5 s / 8 ms steps.
+#[test]
+fn subcycled_smoke_takes_the_substeps_of_its_own_speed() {
+    let (a, td) = (f64::from(G), 0.2);
+    let (cfl, spacing) = (0.05, 0.02);
+    let (run, substeps) = lone_smoke_stepped(
+        600.0,
+        "cooling_time_s = inf\ndrag_time_s = 0.2",
+        1.5,
+        r#"{ policy = "cfl", cfl = 0.05, min_dt_s = 1e-5, max_dt_s = 0.008, subcycle = "smoke" }"#,
+    );
+    assert_eq!(run.len(), 188, "1.5 s in steps of the 8 ms cap (the last one shortened to land)");
+    assert!((run.last().expect("steps").0 - 1.5).abs() < 1e-9);
+    let (t_end, v_end, _) = *run.last().expect("steps");
+    let sub_end = cfl * spacing / v_end;
+    let last = *substeps.last().expect("steps");
+    // The last full step (the two after it share the 12 ms left) is 8 ms in ceil(8 / 0.51) = 16 substeps.
+    let full = substeps[substeps.len() - 3];
+    assert_eq!(full, (0.008 / sub_end).ceil() as u32, "substeps of a full step at {v_end} m/s");
+    assert!(substeps[0] >= 1 && last >= 1);
+    // Against the solution at that time, A t_d (1 - e^(-t / t_d)); in steps of dt the scheme gives it times
+    // dt / (t_d (1 - e^(-dt / t_d))) at every step, about 1 + dt / (2 t_d).
+    let measured = v_end / (a * td * (1.0 - (-t_end / td).exp())) - 1.0;
+    let predicted = sub_end / (td * (1.0 - (-sub_end / td).exp())) - 1.0;
+    eprintln!(
+        "subcycled lone smoke: {full} substeps a step at the end, terminal {v_end:.5} m/s, {:.4} % over A t_d \
+         (predicted {:.4} %; one 8 ms step: {:.2} %)",
+        100.0 * measured,
+        100.0 * predicted,
+        100.0 * 0.008 / (2.0 * td)
+    );
+    assert!(
+        measured > 0.9 * predicted && measured < 1.05 * predicted,
+        "terminal velocity {v_end} m/s: {measured} over A t_d, predicted {predicted} for its substeps"
+    );
 }
 
 /// Smoke colder than the air sinks (Boussinesq), and a `collision` stage with `phase = "smoke"` keeps it out of

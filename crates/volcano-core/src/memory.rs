@@ -54,17 +54,25 @@ pub struct MemoryItem {
     pub bytes: u64,
     /// Lives through the run (else: stage scratch, of which only the largest counts).
     pub resident: bool,
+    /// Held once by the run whichever stages name it (the static boundary's grid that every neighbour search
+    /// shares): the estimate counts the first stage's item of this `what` only.
+    pub shared: bool,
 }
 
 impl MemoryItem {
     /// Kept between steps (lists, grids, caches).
     pub fn resident(what: &str, bytes: u64) -> Self {
-        MemoryItem { what: what.to_string(), bytes, resident: true }
+        MemoryItem { what: what.to_string(), bytes, resident: true, shared: false }
+    }
+
+    /// [`MemoryItem::resident`], held once however many stages name it (see [`MemoryItem::shared`]).
+    pub fn shared(what: &str, bytes: u64) -> Self {
+        MemoryItem { shared: true, ..Self::resident(what, bytes) }
     }
 
     /// Allocated and freed within one call of the stage.
     pub fn scratch(what: &str, bytes: u64) -> Self {
-        MemoryItem { what: what.to_string(), bytes, resident: false }
+        MemoryItem { what: what.to_string(), bytes, resident: false, shared: false }
     }
 }
 

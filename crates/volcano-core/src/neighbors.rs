@@ -1200,6 +1200,11 @@ impl Neighbors {
         self.static_grids.iter().find(|(p, _)| *p == phase).map(|(_, g)| g.as_ref())
     }
 
+    /// [`Neighbors::static_grid`], shared: for another neighbour search that needs the same grid.
+    pub fn shared_static_grid(&self, phase: crate::Phase) -> Option<std::sync::Arc<Grid>> {
+        self.static_grids.iter().find(|(p, _)| *p == phase).map(|(_, g)| g.clone())
+    }
+
     /// Publishes (or replaces) the grid of a phase that does not move.
     pub fn set_static_grid(&mut self, phase: crate::Phase, grid: std::sync::Arc<Grid>) {
         self.static_grids.retain(|(p, _)| *p != phase);

@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::material::{Material, MaterialProperties};
+use crate::phase::Phase;
 
 /// Smoothing kernel of the scene (the SPH foundation implements both in 3D).
 #[derive(Copy, Clone, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -23,7 +24,17 @@ pub enum TimeStepPolicy {
     /// The same dt every step.
     Fixed { dt_s: f32 },
     /// dt = cfl * spacing / max speed (lava and smoke), clamped to [min_dt_s, max_dt_s].
-    Cfl { cfl: f32, min_dt_s: f32, max_dt_s: f32 },
+    ///
+    /// With `subcycle = "smoke"` the step follows the other moving phase alone (the lava), and the stages that
+    /// work on smoke alone run in as many substeps of the step as the smoke's own CFL limit asks for (see
+    /// [`crate::Pipeline`]'s step): smoke rising faster than the lava flows no longer shortens the lava's steps.
+    Cfl {
+        cfl: f32,
+        min_dt_s: f32,
+        max_dt_s: f32,
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        subcycle: Option<Phase>,
+    },
 }
 
 impl TimeStepPolicy {
@@ -346,7 +357,13 @@ impl SceneConfig {
             TimeStepPolicy::Fixed { dt_s } => {
                 check(pos(dt_s.into()), "time_step.dt_s", dt_s.to_string(), "must be a finite number > 0")
             }
-            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
+            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s, subcycle } => {
+                check(
+                    subcycle != Some(Phase::Boundary),
+                    "time_step.subcycle",
+                    "\"boundary\"".into(),
+                    "names the phase whose stages run in substeps of their own: \"smoke\" or \"lava\" (the boundary does not move)",
+                );
                 check(
                     pos(cfl.into()) && cfl <= 1.0,
                     "time_step.cfl",

@@ -240,6 +240,14 @@ impl PipelineSource {
             }
             BuildError::Store { stage, source } => self.setup_err(stage, source.to_string()),
             BuildError::Prepare { stage, source } => self.setup_err(stage, source.to_string()),
+            BuildError::Subcycle(e) => {
+                // At the stage to split, or the one scheduled too late.
+                let stage = match &e {
+                    volcano_core::pipeline::SubcycleError::Mixed { stage, .. } => stage.clone(),
+                    volcano_core::pipeline::SubcycleError::Order { before, .. } => before.clone(),
+                };
+                self.setup_err(stage, format!("scene.time_step.subcycle: {e}"))
+            }
             e @ BuildError::Memory { block, stage, .. } => {
                 let kind = ErrorKind::Memory { message: e.to_string() };
                 match (block, stage) {

@@ -453,7 +453,8 @@ pub fn describe(p: &Pipeline) -> String {
     out += &format!("{}\n", p.memory_estimate().summary());
     out += &format!("{} stages in order:\n", names.len());
     for (k, &i) in sched.order.iter().enumerate() {
-        out += &format!("{:>3}. {} (type {}, wave {})\n", k + 1, names[i], types[i], sched.waves[i]);
+        let sub = p.subcycled(i).map_or(String::new(), |ph| format!(", in {ph} substeps"));
+        out += &format!("{:>3}. {} (type {}, wave {}{sub})\n", k + 1, names[i], types[i], sched.waves[i]);
         for (a, b, reasons) in &sched.edges {
             if *b == i {
                 let r: Vec<String> = reasons.iter().map(ToString::to_string).collect();

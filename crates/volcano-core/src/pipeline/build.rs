@@ -192,6 +192,13 @@ impl Pipeline {
             })
             .collect();
         let schedule = schedule::build(&nodes, &initialised, scene.ambiguity, &providers_of)?;
+        let subcycle = match scene.time_step {
+            crate::scene::TimeStepPolicy::Cfl { subcycle: Some(phase), .. } => {
+                let cadence: Vec<_> = stages.iter().map(|s| s.stage.cadence()).collect();
+                super::subcycle::plan(phase, &nodes, &cadence, &schedule)?
+            }
+            _ => None,
+        };
 
         // Allocate every written or accumulated column.
         let mut slots = Vec::with_capacity(stages.len());
@@ -240,6 +247,7 @@ impl Pipeline {
             dt_limit_s: None,
             step_state: Vec::new(),
             retries: false,
+            subcycle,
         };
         p.retries = p.slots.iter().any(|s| s.entry.stage.retries_steps());
         p.step_state = super::step_state(p.slots.iter().map(|s| (s.entry.stage.cadence(), s.entry.stage.accesses())))

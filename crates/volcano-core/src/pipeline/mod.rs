@@ -10,9 +10,11 @@
 mod build;
 mod state;
 mod step;
+mod subcycle;
 
 pub use build::{example_stage, providers_of};
 pub use state::{RunState, SavedPhase, SavedPhaseRef, StageState};
+pub use subcycle::{MAX_SUBSTEPS, SubcycleError};
 
 use std::sync::Arc;
 
@@ -73,6 +75,8 @@ pub enum BuildError {
     Store { stage: String, source: StoreError },
     #[error("stage `{stage}` failed to prepare: {source}")]
     Prepare { stage: String, source: StageError },
+    #[error("scene.time_step.subcycle: {0}")]
+    Subcycle(#[from] SubcycleError),
     #[error("cannot start {threads} worker threads: {message}")]
     Threads { threads: usize, message: String },
     /// The estimate before anything is allocated exceeds the budget; `block` or `stage` (indices) is the
@@ -261,6 +265,8 @@ pub struct Pipeline {
     step_state: Vec<(Phase, &'static str)>,
     /// Whether a stage may ask for a retry (then each step starts with a copy of `step_state`).
     retries: bool,
+    /// The stages that run in substeps of their own (`time_step.subcycle`), if any.
+    subcycle: Option<subcycle::Subcycle>,
 }
 
 /// The growth per step of a limit a retried step left, while no stage says the step was hard: 10 %, back from
@@ -306,13 +312,17 @@ pub(crate) fn estimate(
             what: format!("{} columns", ph.name()),
             bytes: per_particle[ph.index()].saturating_mul(peak[ph.index()]),
             resident: true,
+            shared: false,
         })
         .collect();
+    let mut shared = std::collections::BTreeSet::new();
     for s in stages {
-        items.extend(s.stage.memory(&inputs).into_iter().map(|mut i| {
-            i.what = format!("{} {}", s.name, i.what);
-            i
-        }));
+        items.extend(s.stage.memory(&inputs).into_iter().filter(|i| !i.shared || shared.insert(i.what.clone())).map(
+            |mut i| {
+                i.what = format!("{} {}", s.name, i.what);
+                i
+            },
+        ));
     }
     if stages.iter().any(|s| s.stage.retries_steps()) {
         let state = step_state(stages.iter().map(|s| (s.stage.cadence(), s.stage.accesses())));
@@ -457,10 +467,21 @@ impl Pipeline {
         self.time_s >= self.scene.end_time_s - 1e-12
     }
 
+    /// The phase whose substeps stage `index` (file order) runs in (`time_step.subcycle`), if it does.
+    pub fn subcycled(&self, index: usize) -> Option<Phase> {
+        self.subcycle.as_ref().filter(|s| s.member.get(index) == Some(&true)).map(|s| s.phase)
+    }
+
     /// Fastest moving particle of the phases that move (lava, smoke), m/s.
     pub fn max_speed(&self) -> f32 {
+        self.max_speed_except(None)
+    }
+
+    /// [`Pipeline::max_speed`] without the particles of `skip` (a phase on its own substeps).
+    pub fn max_speed_except(&self, skip: Option<Phase>) -> f32 {
         [Phase::Lava, Phase::Smoke]
             .iter()
+            .filter(|&&ph| Some(ph) != skip)
             .filter_map(|&ph| self.store.phase(ph).vec3(attrs::VELOCITY.name).ok())
             .flat_map(|v| v.iter().map(|x| x.length()))
             .fold(0.0f32, f32::max)

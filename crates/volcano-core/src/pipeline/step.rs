@@ -21,8 +21,9 @@ impl Pipeline {
     pub fn next_dt(&self) -> (f32, Option<f64>) {
         let (dt, floor) = match self.scene.time_step {
             TimeStepPolicy::Fixed { dt_s } => (dt_s, 0.0),
-            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s } => {
-                let v = self.max_speed();
+            TimeStepPolicy::Cfl { cfl, min_dt_s, max_dt_s, .. } => {
+                // The subcycled phase keeps its own substeps (`attempt`): only the other moving phase sets the step.
+                let v = self.max_speed_except(self.subcycle.as_ref().map(|s| s.phase));
                 let dt = if v > 0.0 { cfl * self.scene.spacing_m / v } else { max_dt_s };
                 let dt = self.dt_limit_s.map_or(dt, |l| dt.min(l));
                 (dt.clamp(min_dt_s, max_dt_s), f64::from(min_dt_s))
@@ -150,7 +151,11 @@ impl Pipeline {
         Ok(())
     }
 
-    /// Runs every step stage once with `dt_s`, timed, with the finite check when asked.
+    /// Runs every step stage once with `dt_s`, timed, with the finite check when asked; the stages of a
+    /// subcycled phase run where the first of them is scheduled, in substeps of the phase's own CFL limit that
+    /// cover the step (their accumulated columns zeroed before each substep after the first), each stage's time
+    /// summed over its substeps, its report the last substep's with a `substeps` counter (and every substep's
+    /// warnings, and the weightiest verdict).
     fn attempt(&mut self, dt_s: f32) -> Result<Vec<StageTiming>, RunError> {
         for target in &self.schedule.accumulated {
             if let Target::Attr { phase, attr } = target
@@ -161,37 +166,83 @@ impl Pipeline {
         }
         let check = self.check_finite || self.scene.check_finite;
         let mut timings = Vec::with_capacity(self.slots.len());
-        let Pipeline { slots, store, changes, resources, scene, pool, schedule, time_s, step, current, .. } = self;
+        let Pipeline {
+            slots, store, changes, resources, scene, pool, schedule, time_s, step, current, subcycle, ..
+        } = self;
         let mut artifacts = Vec::new();
-        for &i in &schedule.order {
-            let slot = &mut slots[i];
-            if slot.entry.stage.cadence() != Cadence::Step {
+        for (at, &i) in schedule.order.iter().enumerate() {
+            if slots[i].entry.stage.cadence() != Cadence::Step {
+                continue;
+            }
+            if let Some(sub) = subcycle.as_ref().filter(|s| s.member[i]) {
+                if at != sub.at {
+                    continue;
+                }
+                let members: Vec<usize> = schedule.order[at..]
+                    .iter()
+                    .copied()
+                    .filter(|&k| sub.member[k] && slots[k].entry.stage.cadence() == Cadence::Step)
+                    .collect();
+                let TimeStepPolicy::Cfl { cfl, min_dt_s, .. } = scene.time_step else {
+                    unreachable!("a subcycle plan exists only under the cfl policy")
+                };
+                let mut merged: Vec<Option<StageTiming>> = vec![None; members.len()];
+                let (mut done, mut substeps) = (0.0f64, 0u32);
+                while done < f64::from(dt_s) * (1.0 - 1e-6) {
+                    let v = pool.install(|| max_speed_nan_of(store, &[sub.phase]));
+                    let sub_dt = super::subcycle::substep_dt(cfl, scene.spacing_m, v, min_dt_s, f64::from(dt_s) - done);
+                    if substeps == super::MAX_SUBSTEPS {
+                        return Err(RunError::Unstable {
+                            stage: slots[members[0]].entry.name.clone(),
+                            step: *step,
+                            time_s: *time_s + done,
+                            quantity: format!("{} substeps of a {dt_s} s step", sub.phase),
+                            value: f64::from(super::MAX_SUBSTEPS),
+                            limit: f64::from(super::MAX_SUBSTEPS),
+                            fastest: fastest_particle(store, sub_dt),
+                        });
+                    }
+                    if substeps > 0 {
+                        for target in &schedule.accumulated {
+                            if let Target::Attr { phase, attr } = target
+                                && *phase == sub.phase
+                                && let Ok(c) = store.phase_mut(*phase).column_mut(attr.name)
+                            {
+                                c.fill_default(attr);
+                            }
+                        }
+                    }
+                    for (m, &k) in members.iter().enumerate() {
+                        *current = Some(k);
+                        let env = Env {
+                            store,
+                            changes,
+                            resources,
+                            scene,
+                            pool,
+                            dt_s: sub_dt,
+                            time_s: *time_s + done,
+                            step: *step,
+                        };
+                        let t = run_timed(&mut slots[k], env, check, &mut artifacts)?;
+                        merged[m] = Some(match merged[m].take() {
+                            None => t,
+                            Some(before) => merge_substeps(before, t),
+                        });
+                    }
+                    done += f64::from(sub_dt);
+                    substeps += 1;
+                }
+                for t in merged.into_iter().flatten() {
+                    let mut t = t;
+                    t.report.counters.insert("substeps".into(), f64::from(substeps));
+                    timings.push(t);
+                }
                 continue;
             }
             *current = Some(i);
-            let start = Instant::now();
             let env = Env { store, changes, resources, scene, pool, dt_s, time_s: *time_s, step: *step };
-            let report = run_slot(slot, env, &mut artifacts)?;
-            let wall_s = start.elapsed().as_secs_f64();
-            if check {
-                for (phase, attr) in &slot.written {
-                    let p = store.phase(*phase);
-                    if let Ok(col) = p.column(attr.name)
-                        && let Some((index, value)) = pool.install(|| col.first_non_finite())
-                    {
-                        return Err(RunError::NonFinite {
-                            stage: slot.entry.name.clone(),
-                            step: *step,
-                            phase: *phase,
-                            attribute: attr.name.to_string(),
-                            particle_id: p.ids()[index],
-                            index,
-                            value,
-                        });
-                    }
-                }
-            }
-            timings.push(StageTiming { name: slot.entry.name.clone(), wall_s, report });
+            timings.push(run_timed(&mut slots[i], env, check, &mut artifacts)?);
         }
         *current = None;
         Ok(timings)
@@ -307,6 +358,55 @@ struct Env<'a> {
     step: u64,
 }
 
+/// [`run_slot`], timed, and with the finite check of the columns the stage wrote when `check`.
+fn run_timed(
+    slot: &mut Slot,
+    env: Env<'_>,
+    check: bool,
+    artifacts: &mut Vec<crate::artifact::Artifact>,
+) -> Result<StageTiming, RunError> {
+    let Env { store, changes, resources, scene, pool, dt_s, time_s, step } = env;
+    let start = Instant::now();
+    let env = Env { store: &mut *store, changes, resources, scene, pool, dt_s, time_s, step };
+    let report = run_slot(slot, env, artifacts)?;
+    let wall_s = start.elapsed().as_secs_f64();
+    if check {
+        for (phase, attr) in &slot.written {
+            let p = store.phase(*phase);
+            if let Ok(col) = p.column(attr.name)
+                && let Some((index, value)) = pool.install(|| col.first_non_finite())
+            {
+                return Err(RunError::NonFinite {
+                    stage: slot.entry.name.clone(),
+                    step,
+                    phase: *phase,
+                    attribute: attr.name.to_string(),
+                    particle_id: p.ids()[index],
+                    index,
+                    value,
+                });
+            }
+        }
+    }
+    Ok(StageTiming { name: slot.entry.name.clone(), wall_s, report })
+}
+
+/// One stage's timing over two substeps: the times summed, the later report with both substeps' warnings and
+/// the weightier verdict (a retry's shortest dt over a hold over fine).
+fn merge_substeps(before: StageTiming, mut later: StageTiming) -> StageTiming {
+    later.wall_s += before.wall_s;
+    let mut warnings = before.report.warnings;
+    warnings.append(&mut later.report.warnings);
+    later.report.warnings = warnings;
+    later.report.step_verdict = match (before.report.step_verdict, later.report.step_verdict) {
+        (StepVerdict::Retry(a), StepVerdict::Retry(b)) => StepVerdict::Retry(a.min(b)),
+        (StepVerdict::Retry(a), _) | (_, StepVerdict::Retry(a)) => StepVerdict::Retry(a),
+        (StepVerdict::Hold, _) | (_, StepVerdict::Hold) => StepVerdict::Hold,
+        _ => StepVerdict::Fine,
+    };
+    later
+}
+
 /// Runs one stage in the pipeline's thread pool with its access guard armed; an error names the stage, step and
 /// time.
 fn run_slot(
@@ -356,11 +456,16 @@ fn fastest_particle(store: &ParticleStore, dt_s: f32) -> String {
 
 /// The fastest lava or smoke particle, m/s; NaN when any speed is NaN.
 fn max_speed_nan(store: &ParticleStore) -> f32 {
+    max_speed_nan_of(store, &[Phase::Lava, Phase::Smoke])
+}
+
+/// [`max_speed_nan`] over the given phases.
+fn max_speed_nan_of(store: &ParticleStore, phases: &[Phase]) -> f32 {
     use rayon::prelude::*;
     let nan_max = |a: f32, b: f32| {
         if a.is_nan() || b.is_nan() { f32::NAN } else { a.max(b) }
     };
-    [Phase::Lava, Phase::Smoke]
+    phases
         .iter()
         .filter_map(|&ph| store.phase(ph).vec3(attrs::VELOCITY.name).ok())
         .map(|v| v.par_iter().map(|x| x.length()).reduce(|| 0.0, nan_max))

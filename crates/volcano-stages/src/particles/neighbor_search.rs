@@ -105,16 +105,27 @@ impl Stage for NeighborSearch {
 
     /// Builds the static boundary grid once, before the first step (so its cost shows as setup, not in the
     /// first step), and the (empty) neighbour resource.
+    ///
+    /// A second neighbour search in the pipeline (the smoke's lists on their own substeps, see the scene's
+    /// `time_step.subcycle`) adds its lists to the same resource and shares the boundary's grid the first built.
     fn prepare(&mut self, ctx: &mut SetupContext<'_>) -> Result<(), StageError> {
-        let mut nb = Neighbors::new(ctx.scene.support_m());
+        if !ctx.resources.contains(NEIGHBORS) {
+            ctx.resources.insert(NEIGHBORS, Neighbors::new(ctx.scene.support_m()));
+        }
         self.grids.clear();
         if self.phases().contains(&Phase::Boundary) {
             let x = ctx.store.phase(Phase::Boundary).vec3(attrs::POSITION.name)?;
-            let g = Arc::new(grid(Phase::Boundary, x, None, ctx.scene)?);
-            nb.set_static_grid(Phase::Boundary, g.clone());
+            let nb = ctx.resources.get_mut::<Neighbors>(NEIGHBORS)?;
+            let g = match nb.shared_static_grid(Phase::Boundary) {
+                Some(g) if g.len() == x.len() => g,
+                _ => {
+                    let g = Arc::new(grid(Phase::Boundary, x, None, ctx.scene)?);
+                    nb.set_static_grid(Phase::Boundary, g.clone());
+                    g
+                }
+            };
             self.grids.push((Phase::Boundary, x.len(), g));
         }
-        ctx.resources.insert(NEIGHBORS, nb);
         Ok(())
     }
 
@@ -177,8 +188,18 @@ impl Stage for NeighborSearch {
     fn memory(&self, m: &MemoryInputs<'_>) -> Vec<MemoryItem> {
         let grids: Vec<(Phase, volcano_core::memory::GridBytes)> =
             self.phases().iter().map(|&ph| (ph, m.grid(ph))).collect();
-        let mut items: Vec<MemoryItem> =
-            grids.iter().map(|(ph, g)| MemoryItem::resident(&format!("{} grid", ph.name()), g.kept)).collect();
+        // The boundary's grid is built once and shared by every neighbour search of the pipeline.
+        let mut items: Vec<MemoryItem> = grids
+            .iter()
+            .map(|(ph, g)| {
+                let what = format!("{} grid", ph.name());
+                if *ph == Phase::Boundary {
+                    MemoryItem::shared(&what, g.kept)
+                } else {
+                    MemoryItem::resident(&what, g.kept)
+                }
+            })
+            .collect();
         let lists: Vec<(bool, u64)> =
             self.pairs.iter().map(|&[q, g]| (q == g, list_bytes(m.count(q), m.pairs(q, g), 4))).collect();
         items.push(MemoryItem::resident("neighbour lists", lists.iter().map(|l| l.1).sum()));
