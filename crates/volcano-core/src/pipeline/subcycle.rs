@@ -3,10 +3,11 @@
 //! one block, in their schedule order, in as many substeps of the step as that phase's own CFL limit asks for.
 //!
 //! Why: in the eruption the smoke rises at 1.3-1.4 m/s while the lava that pooled after a pulse moves at 0.2-0.5
-//! m/s (`eruption.toml`'s frames); with one clock for both, the smoke set every step of those phases and the
-//! lava, whose step costs nearly all of the run, took 1.2-1.3 ms steps at the paper's spacing where its own
-//! limit is the 2 ms cap. The smoke is one-way coupled (it is emitted by the lava and feels only itself and the
-//! rock), so it can keep its own, shorter steps.
+//! m/s (`eruption.toml`'s frames); with one clock for both, the smoke sets the steps of those phases. The smoke is
+//! one-way coupled (it is emitted by the lava and feels only itself and the rock), so it can keep its own,
+//! shorter steps. Measured (README, "The smoke on its own substeps"): it halves the lava's steps of the 1/6-scale
+//! eruption with smoke 13 times as buoyant; at the paper's counts the lava's steps grew from 1.2-1.3 to 1.5-2 ms
+//! but PCISPH's iterations grew faster, and the run cost the same, so `eruption_paper.toml` keeps one clock.
 //!
 //! Which stages: a step stage whose attribute accesses (emission aside) touch the subcycled phase and no other
 //! moving phase (the static boundary may be read). A step stage that touches both moving phases is refused at
