@@ -157,13 +157,7 @@ impl Pipeline {
     /// summed over its substeps, its report the last substep's with a `substeps` counter (and every substep's
     /// warnings, and the weightiest verdict).
     fn attempt(&mut self, dt_s: f32) -> Result<Vec<StageTiming>, RunError> {
-        for target in &self.schedule.accumulated {
-            if let Target::Attr { phase, attr } = target
-                && let Ok(c) = self.store.phase_mut(*phase).column_mut(attr.name)
-            {
-                c.fill_default(attr);
-            }
-        }
+        zero_accumulated(&mut self.store, &self.schedule, None);
         let check = self.check_finite || self.scene.check_finite;
         let mut timings = Vec::with_capacity(self.slots.len());
         let Pipeline {
@@ -178,11 +172,8 @@ impl Pipeline {
                 if at != sub.at {
                     continue;
                 }
-                let members: Vec<usize> = schedule.order[at..]
-                    .iter()
-                    .copied()
-                    .filter(|&k| sub.member[k] && slots[k].entry.stage.cadence() == Cadence::Step)
-                    .collect();
+                // Members are step stages only (the plan's).
+                let members: Vec<usize> = schedule.order[at..].iter().copied().filter(|&k| sub.member[k]).collect();
                 let TimeStepPolicy::Cfl { cfl, min_dt_s, .. } = scene.time_step else {
                     unreachable!("a subcycle plan exists only under the cfl policy")
                 };
@@ -203,14 +194,7 @@ impl Pipeline {
                         });
                     }
                     if substeps > 0 {
-                        for target in &schedule.accumulated {
-                            if let Target::Attr { phase, attr } = target
-                                && *phase == sub.phase
-                                && let Ok(c) = store.phase_mut(*phase).column_mut(attr.name)
-                            {
-                                c.fill_default(attr);
-                            }
-                        }
+                        zero_accumulated(store, schedule, Some(sub.phase));
                     }
                     for (m, &k) in members.iter().enumerate() {
                         *current = Some(k);
@@ -233,8 +217,7 @@ impl Pipeline {
                     done += f64::from(sub_dt);
                     substeps += 1;
                 }
-                for t in merged.into_iter().flatten() {
-                    let mut t = t;
+                for mut t in merged.into_iter().flatten() {
                     t.report.counters.insert("substeps".into(), f64::from(substeps));
                     timings.push(t);
                 }
@@ -356,6 +339,19 @@ struct Env<'a> {
     dt_s: f32,
     time_s: f64,
     step: u64,
+}
+
+/// Zeroes the attributes some stage accumulates into (of `phase` only, when given): at the start of a step and
+/// of each substep after a subcycled phase's first.
+fn zero_accumulated(store: &mut ParticleStore, schedule: &crate::schedule::Schedule, phase: Option<Phase>) {
+    for target in &schedule.accumulated {
+        if let Target::Attr { phase: ph, attr } = target
+            && phase.is_none_or(|p| p == *ph)
+            && let Ok(c) = store.phase_mut(*ph).column_mut(attr.name)
+        {
+            c.fill_default(attr);
+        }
+    }
 }
 
 /// [`run_slot`], timed, and with the finite check of the columns the stage wrote when `check`.
