@@ -4,8 +4,8 @@ tests), for the README's comparison of the paper-scale eruption with the build o
 (b4cae26) from the same particle state.
 
 That build cannot read `pipelines/eruption_paper.toml` (the file and several of its keys came later) nor reach
-the eruption's later states in reasonable time (9.7 s a step at 2.5 s, hours for the first pulse), so the state
-of a checkpoint written by this build is handed to it under a pipeline file in its own keys
+the eruption's later states in reasonable time (6-10 s a step after its first pulse, 8350 steps for the 6 s), so
+the state of a checkpoint written by this build is handed to it under a pipeline file in its own keys
 (`tools/issue_day_eruption_paper.toml`):
 
     python3 tools/issue_day_checkpoint.py IN.ckpt OUT.ckpt tools/issue_day_eruption_paper.toml \\
