@@ -14,9 +14,9 @@ the state of a checkpoint written by this build is handed to it under a pipeline
 
 The header's pipeline text becomes the given file, its stages take the random streams and hidden state of the
 stages of the same name (a stage the checkpoint lacks takes the first stage's stream and no state), a retried
-step's limit on the next steps is dropped (that build has none), the columns
-named by --drop are left out (the old build refuses a column its pipeline does not declare; it names the next
-one, so the list is found by trying), and the particle data is copied byte for byte. The state hash in the header
+step's limit on the next steps is dropped (that build has none), the columns named by --drop are left out (the
+old build refuses a column its pipeline does not declare; it names the next one, so the list is found by
+trying), and the particle data is copied byte for byte. The state hash in the header
 is left as it was, and no longer matches: the old build needs its hash check turned off for this, in
 `crates/volcano-run/src/lib.rs` of the worktree (`if hash != c.meta.state_hash && std::env::var_os(
 "VOLCANO_MEASURE_ANY_HASH").is_none() {`), then `VOLCANO_MEASURE_ANY_HASH=1 volcano resume OUT.ckpt --max-steps 30`.
