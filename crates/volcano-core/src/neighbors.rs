@@ -258,8 +258,8 @@ impl Grid {
                 .map(|(i, p)| (g.cell_key(*p), i as u32))
                 .collect();
             kv.par_sort_unstable();
-            let keys: Vec<u64> = kv.iter().map(|k| k.0).collect();
-            let sorted: Vec<u32> = kv.iter().map(|k| k.1).collect();
+            let keys: Vec<u64> = kv.par_iter().map(|k| k.0).collect();
+            let sorted: Vec<u32> = kv.par_iter().map(|k| k.1).collect();
             drop(kv);
             g.cells = Cells::Sparse(SparseCells::new(&keys, dims_u[0]));
             g.finish(positions, sorted);
@@ -271,23 +271,7 @@ impl Grid {
             .map(|(i, p)| if skipped(i) { u32::MAX } else { g.cell_key(*p) as u32 })
             .collect();
         // Counting sort: count, prefix sum, scatter in row order (deterministic order within a cell).
-        let mut start = vec![0u32; cells as usize + 1];
-        for &c in &cell_of {
-            if c != u32::MAX {
-                start[c as usize + 1] += 1;
-            }
-        }
-        for c in 0..cells as usize {
-            start[c + 1] += start[c];
-        }
-        let mut fill = start.clone();
-        let mut sorted = vec![0u32; start[cells as usize] as usize];
-        for (i, &c) in cell_of.iter().enumerate() {
-            if c != u32::MAX {
-                sorted[fill[c as usize] as usize] = i as u32;
-                fill[c as usize] += 1;
-            }
-        }
+        let (start, sorted) = counting_sort(&cell_of, cells as usize);
         g.cells = Cells::Dense(start);
         g.finish(positions, sorted);
         Ok(g)
@@ -297,9 +281,20 @@ impl Grid {
     fn finish(&mut self, positions: &[Vec3A], sorted: Vec<u32>) {
         self.sorted_pos = sorted.par_iter().map(|&i| positions[i as usize]).collect();
         self.rank = vec![u32::MAX; positions.len()];
-        for (k, &i) in sorted.iter().enumerate() {
-            self.rank[i as usize] = k as u32;
-        }
+        // The inverse permutation in parallel over disjoint ranges of rows: every part reads all of `sorted`
+        // and writes only its own rows' ranks.
+        let n = positions.len();
+        let parts = scan_parts(n, sorted.len(), 16);
+        let lens = part_ranges(&parts, n).map(|(lo, hi)| hi - lo);
+        let segs: Vec<(usize, &mut [u32])> =
+            parts.iter().copied().zip(split_at_lengths(&mut self.rank, lens)).collect();
+        segs.into_par_iter().for_each(|(lo, seg)| {
+            for (k, &i) in sorted.iter().enumerate() {
+                if let Some(r) = (i as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                    *r = k as u32;
+                }
+            }
+        });
         self.sorted = sorted;
     }
 
@@ -687,18 +682,35 @@ impl NeighborList {
         // Every entry is written below; the kept allocation spares the page faults of a fresh one.
         indices.clear();
         indices.resize(total as usize, 0);
-        // Own forward neighbours first, for every row, so that each row's order does not depend on others.
-        let mut row = 0usize;
-        for (counts, idx) in &half {
-            let mut at = 0usize;
-            for &c in counts {
-                let seg = &idx[at..at + c as usize];
-                let f = fill[row] as usize;
-                indices[f..f + seg.len()].copy_from_slice(seg);
-                fill[row] += c;
-                at += c as usize;
-                row += 1;
-            }
+        // Own forward neighbours first, for every row, so that each row's order does not depend on others: in
+        // parallel by chunk of the half lists, whose rows are consecutive and whose entries lie in
+        // indices[start[first row]..start[one past its last]].
+        {
+            let at = |row: usize| start.get(row).copied().unwrap_or(total) as usize;
+            let mut first = 0usize;
+            let spans: Vec<(usize, usize)> = half
+                .iter()
+                .map(|(counts, _)| {
+                    let span = (first, counts.len());
+                    first += counts.len();
+                    span
+                })
+                .collect();
+            let entry_lens = spans.iter().map(|&(r, k)| at(r + k) - at(r));
+            let outs = split_at_lengths(indices, entry_lens);
+            let fills = split_at_lengths(&mut fill, spans.iter().map(|s| s.1));
+            half.par_iter().zip(spans.par_iter()).zip(outs.into_par_iter().zip(fills)).for_each(
+                |(((counts, idx), &(r0, _)), (out, fill))| {
+                    let base = at(r0);
+                    let mut from = 0usize;
+                    for (&c, f) in counts.iter().zip(fill.iter_mut()) {
+                        let to = *f as usize - base;
+                        out[to..to + c as usize].copy_from_slice(&idx[from..from + c as usize]);
+                        *f += c;
+                        from += c as usize;
+                    }
+                },
+            );
         }
         // The entries of target rows lo..hi lie in indices[start[lo]..start[hi]]: disjoint per part.
         let entry_lens = part_ranges(&parts, n).map(|(lo, hi)| {
@@ -968,6 +980,57 @@ mod tests {
         assert!(Grid::build(&x, Some(&[false, true]), &domain(), 0.1).is_ok());
     }
 
+    /// A dense grid's counting sort and ranks run in parallel over ranges of cells and rows, one per thread: on
+    /// 1, 2, 3 and 5 threads (1 to 5 parts) its cell starts, rows in cell order and ranks are those of the serial
+    /// counting sort written out here. The rows: a jittered 70^3 lattice in a scrambled order (consecutive rows
+    /// land all over the grid), every 25th row left out.
+    #[test]
+    fn grids_do_not_depend_on_the_thread_count() {
+        let side = 70usize;
+        let n = side * side * side;
+        let pts: Vec<Vec3A> = (0..n)
+            .map(|i| {
+                let k = (i * 7919) % n;
+                let (a, b, c) = (k % side, (k / side) % side, k / (side * side));
+                let f = (k as f32 * 0.618_034).fract() - 0.5;
+                (Vec3A::new(a as f32, b as f32, c as f32) + 0.5 + 0.3 * f) * 0.01 - 0.35
+            })
+            .collect();
+        let skip: Vec<bool> = (0..n).map(|i| i % 25 == 7).collect();
+        let r = 0.02;
+        let on = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
+            pool.install(|| Grid::build(&pts, Some(&skip), &domain(), r).expect("grid"))
+        };
+        let one = on(1);
+        let Cells::Dense(start) = &one.cells else { panic!("the lattice should give a dense grid") };
+        let cells = start.len() - 1;
+        assert!(cells > 4 << 16, "{cells} cells: too few for parallel parts");
+        let cell_of: Vec<u32> =
+            pts.iter().zip(&skip).map(|(p, &s)| if s { u32::MAX } else { one.cell_key(*p) as u32 }).collect();
+        let (mut want_start, mut fill) = (vec![0u32; cells + 1], vec![0u32; cells]);
+        for &c in cell_of.iter().filter(|&&c| c != u32::MAX) {
+            want_start[c as usize + 1] += 1;
+        }
+        for c in 0..cells {
+            want_start[c + 1] += want_start[c];
+            fill[c] = want_start[c];
+        }
+        let mut want_sorted = vec![0u32; want_start[cells] as usize];
+        for (i, &c) in cell_of.iter().enumerate().filter(|(_, c)| **c != u32::MAX) {
+            want_sorted[fill[c as usize] as usize] = i as u32;
+            fill[c as usize] += 1;
+        }
+        for threads in [1, 2, 3, 5] {
+            let g = on(threads);
+            let Cells::Dense(s) = &g.cells else { panic!("dense on {threads} threads") };
+            assert!(*s == want_start, "cell starts on {threads} threads");
+            assert!(g.sorted == want_sorted, "rows in cell order on {threads} threads");
+            assert!(g.sorted.iter().enumerate().all(|(k, &i)| g.rank[i as usize] == k as u32), "ranks on {threads}");
+            assert_eq!(g.rank.iter().filter(|&&k| k == u32::MAX).count(), n.div_ceil(25), "skipped rows");
+        }
+    }
+
     /// The symmetric build's found-by passes run in parallel over ranges of target rows, one per thread: with 1,
     /// 2, 3 and 5 threads (1 to 5 parts of 300k clustered rows) the lists are identical, every pair is in both rows, each
     /// row's found-by part is in row order, and a rebuild into the old storage gives the same lists.
@@ -1031,11 +1094,82 @@ mod tests {
     }
 }
 
-/// First rows of the parts that split `n` target rows for the parallel passes of the symmetric build: one per
-/// thread, at most 8 (each part reads every half pair once), at least 64k rows each.
-fn target_parts(n: usize) -> Vec<usize> {
-    let parts = rayon::current_num_threads().clamp(1, 8).min(n.div_ceil(1 << 16)).max(1);
+/// First indices of the parts that split `n` targets (cells, rows) for a pass in which every part reads all of
+/// `reads` sources and handles only its own targets: one part per thread, at most `most`, each with at least
+/// 64k targets and 64k sources to read, so that a small grid is one serial pass.
+fn scan_parts(n: usize, reads: usize, most: usize) -> Vec<usize> {
+    let parts =
+        rayon::current_num_threads().clamp(1, most).min(n.div_ceil(1 << 16)).min(reads.div_ceil(1 << 16)).max(1);
     (0..parts).map(|k| k * n / parts).collect()
+}
+
+/// Counting sort of rows by cell (`u32::MAX`: left out) over `cells` cells: the cell starts (`cells + 1`
+/// entries) and the rows in cell order, rows in row order within a cell. The serial form (count, prefix sum,
+/// scatter) in parallel over disjoint ranges of cells ([`scan_parts`], at most 16): each part counts, sums and scatters only
+/// its own cells, reading every row's cell, and its rows land in its own slice of the output. The same result on
+/// any number of threads.
+fn counting_sort(cell_of: &[u32], cells: usize) -> (Vec<u32>, Vec<u32>) {
+    let parts = scan_parts(cells, cell_of.len(), 16);
+    let cell_lens = || part_ranges(&parts, cells).map(|(lo, hi)| hi - lo);
+    let mut start = vec![0u32; cells + 1];
+    // Per part: its cells' counts, then their exclusive prefix sum within the part; the part's total.
+    let totals: Vec<u32> = parts
+        .iter()
+        .copied()
+        .zip(split_at_lengths(&mut start, cell_lens()))
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|(lo, seg)| {
+            for &c in cell_of {
+                if let Some(s) = (c as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                    *s += 1;
+                }
+            }
+            let mut total = 0u32;
+            for s in seg.iter_mut() {
+                let count = *s;
+                *s = total;
+                total += count;
+            }
+            total
+        })
+        .collect();
+    // Each part's first row in the output: the rows of the parts before it.
+    let bases: Vec<u32> = totals.iter().scan(0u32, |acc, &t| Some(std::mem::replace(acc, *acc + t))).collect();
+    let all: u32 = totals.iter().sum();
+    start[cells] = all;
+    let mut sorted = vec![0u32; all as usize];
+    let outs = split_at_lengths(&mut sorted, totals.iter().map(|&t| t as usize));
+    parts
+        .iter()
+        .copied()
+        .zip(split_at_lengths(&mut start, cell_lens()))
+        .zip(bases)
+        .zip(outs)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .for_each(|(((lo, seg), base), out)| {
+            // The part's starts within its slice fill the cells; each ends as the start of the next cell, so the
+            // starts are the ends moved one cell on (no copy of the counts), then offset by the part's base.
+            for (i, &c) in cell_of.iter().enumerate() {
+                if let Some(f) = (c as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                    out[*f as usize] = i as u32;
+                    *f += 1;
+                }
+            }
+            if !seg.is_empty() {
+                seg.copy_within(..seg.len() - 1, 1);
+                seg[0] = 0;
+            }
+            seg.iter_mut().for_each(|s| *s += base);
+        });
+    (start, sorted)
+}
+
+/// First rows of the parts that split `n` target rows for the parallel passes of the symmetric build
+/// ([`scan_parts`]): at most 8 (each part reads every half pair once, several times the rows).
+fn target_parts(n: usize) -> Vec<usize> {
+    scan_parts(n, n, 8)
 }
 
 /// The (first, end) rows of each part of [`target_parts`] over `n` rows.
