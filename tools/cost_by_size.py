@@ -8,9 +8,9 @@ that a host whose speed drifts over minutes loads every case alike. Reads the la
 and each stage's ms a step from the run's table, frame stages left out, and prints one markdown table per thread
 count (cost by size: microseconds per lava particle per step, the median of the rounds with their range, and the
 ratio of the median to the first spacing's) and, with several thread counts, one per spacing (thread scaling:
-ms a step and the speed-up over the first thread count). Every run's state hash is checked against the others
-of its spacing: a run that differs is named (the same pipeline and thread count must give the same state; a
-different thread count may give another only where a reduction's order depends on it).
+ms a step and the speed-up over the first thread count). Every run's state hash is checked against the other
+rounds of its case (spacing and thread count): a case whose rounds differ is named (the same pipeline, seed and
+thread count must give the same state).
 
   python3 tools/cost_by_size.py pipelines/lava_block_scale.toml --spacings 0.01 0.0064 0.0044 --rounds 3
   python3 tools/cost_by_size.py pipelines/lava_block_scale.toml --spacings 0.0044 --threads 1 2 4 8 16

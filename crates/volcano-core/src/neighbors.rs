@@ -285,12 +285,9 @@ impl Grid {
         // and writes only its own rows' ranks.
         let n = positions.len();
         let parts = scan_parts(n, sorted.len(), 16);
-        let lens = part_ranges(&parts, n).map(|(lo, hi)| hi - lo);
-        let segs: Vec<(usize, &mut [u32])> =
-            parts.iter().copied().zip(split_at_lengths(&mut self.rank, lens)).collect();
-        segs.into_par_iter().for_each(|(lo, seg)| {
+        split_parts(&mut self.rank, &parts, n).into_par_iter().for_each(|(lo, seg)| {
             for (k, &i) in sorted.iter().enumerate() {
-                if let Some(r) = (i as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                if let Some(r) = own(seg, lo, i) {
                     *r = k as u32;
                 }
             }
@@ -663,11 +660,9 @@ impl NeighborList {
         // gets its finders in row order whatever the number of parts (the same lists as a serial pass; at 970k
         // particles and 16M half pairs the two serial passes took 35 + 85 ms of a 300 ms search on 2 cores).
         let parts = target_parts(n);
-        let row_lens = || part_ranges(&parts, n).map(|(lo, hi)| hi - lo);
-        let segs: Vec<(usize, &mut [u32])> = parts.iter().copied().zip(split_at_lengths(len, row_lens())).collect();
-        segs.into_par_iter().for_each(|(lo, seg)| {
+        split_parts(len, &parts, n).into_par_iter().for_each(|(lo, seg)| {
             for_each_half_pair(&half, |_, j| {
-                if let Some(l) = (j as usize).checked_sub(lo).and_then(|k| seg.get_mut(k)) {
+                if let Some(l) = own(seg, lo, j) {
                     *l += 1;
                 }
             });
@@ -682,11 +677,12 @@ impl NeighborList {
         // Every entry is written below; the kept allocation spares the page faults of a fresh one.
         indices.clear();
         indices.resize(total as usize, 0);
+        // Where row `row`'s entries begin (`total` past the last row).
+        let at = |row: usize| start.get(row).copied().unwrap_or(total) as usize;
         // Own forward neighbours first, for every row, so that each row's order does not depend on others: in
         // parallel by chunk of the half lists, whose rows are consecutive and whose entries lie in
         // indices[start[first row]..start[one past its last]].
         {
-            let at = |row: usize| start.get(row).copied().unwrap_or(total) as usize;
             let mut first = 0usize;
             let spans: Vec<(usize, usize)> = half
                 .iter()
@@ -713,21 +709,13 @@ impl NeighborList {
             );
         }
         // The entries of target rows lo..hi lie in indices[start[lo]..start[hi]]: disjoint per part.
-        let entry_lens = part_ranges(&parts, n).map(|(lo, hi)| {
-            let at = |row: usize| start.get(row).copied().unwrap_or(total) as usize;
-            at(hi) - at(lo)
-        });
-        let bases = parts.iter().map(|&lo| start.get(lo).copied().unwrap_or(total) as usize);
-        let slots: Vec<(usize, usize, &mut [u32], &mut [u32])> = parts
-            .iter()
-            .copied()
-            .zip(bases)
-            .zip(split_at_lengths(&mut fill, row_lens()).into_iter().zip(split_at_lengths(indices, entry_lens)))
-            .map(|((lo, base), (f, d))| (lo, base, f, d))
-            .collect();
-        slots.into_par_iter().for_each(|(lo, base, fill, out)| {
+        let entry_lens = part_ranges(&parts, n).map(|(lo, hi)| at(hi) - at(lo));
+        let slots: Vec<_> =
+            split_parts(&mut fill, &parts, n).into_iter().zip(split_at_lengths(indices, entry_lens)).collect();
+        slots.into_par_iter().for_each(|((lo, fill), out)| {
+            let base = at(lo);
             for_each_half_pair(&half, |row, j| {
-                if let Some(f) = (j as usize).checked_sub(lo).and_then(|k| fill.get_mut(k)) {
+                if let Some(f) = own(fill, lo, j) {
                     out[*f as usize - base] = row as u32;
                     *f += 1;
                 }
@@ -1105,23 +1093,18 @@ fn scan_parts(n: usize, reads: usize, most: usize) -> Vec<usize> {
 
 /// Counting sort of rows by cell (`u32::MAX`: left out) over `cells` cells: the cell starts (`cells + 1`
 /// entries) and the rows in cell order, rows in row order within a cell. The serial form (count, prefix sum,
-/// scatter) in parallel over disjoint ranges of cells ([`scan_parts`], at most 16): each part counts, sums and scatters only
-/// its own cells, reading every row's cell, and its rows land in its own slice of the output. The same result on
-/// any number of threads.
+/// scatter) in parallel over disjoint ranges of cells ([`scan_parts`], at most 16): each part counts, sums and
+/// scatters only its own cells, reading every row's cell, and its rows land in its own slice of the output. The
+/// same result on any number of threads.
 fn counting_sort(cell_of: &[u32], cells: usize) -> (Vec<u32>, Vec<u32>) {
     let parts = scan_parts(cells, cell_of.len(), 16);
-    let cell_lens = || part_ranges(&parts, cells).map(|(lo, hi)| hi - lo);
     let mut start = vec![0u32; cells + 1];
     // Per part: its cells' counts, then their exclusive prefix sum within the part; the part's total.
-    let totals: Vec<u32> = parts
-        .iter()
-        .copied()
-        .zip(split_at_lengths(&mut start, cell_lens()))
-        .collect::<Vec<_>>()
+    let totals: Vec<u32> = split_parts(&mut start, &parts, cells)
         .into_par_iter()
         .map(|(lo, seg)| {
             for &c in cell_of {
-                if let Some(s) = (c as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                if let Some(s) = own(seg, lo, c) {
                     *s += 1;
                 }
             }
@@ -1140,10 +1123,8 @@ fn counting_sort(cell_of: &[u32], cells: usize) -> (Vec<u32>, Vec<u32>) {
     start[cells] = all;
     let mut sorted = vec![0u32; all as usize];
     let outs = split_at_lengths(&mut sorted, totals.iter().map(|&t| t as usize));
-    parts
-        .iter()
-        .copied()
-        .zip(split_at_lengths(&mut start, cell_lens()))
+    split_parts(&mut start, &parts, cells)
+        .into_iter()
         .zip(bases)
         .zip(outs)
         .collect::<Vec<_>>()
@@ -1152,7 +1133,7 @@ fn counting_sort(cell_of: &[u32], cells: usize) -> (Vec<u32>, Vec<u32>) {
             // The part's starts within its slice fill the cells; each ends as the start of the next cell, so the
             // starts are the ends moved one cell on (no copy of the counts), then offset by the part's base.
             for (i, &c) in cell_of.iter().enumerate() {
-                if let Some(f) = (c as usize).checked_sub(lo).and_then(|o| seg.get_mut(o)) {
+                if let Some(f) = own(seg, lo, c) {
                     out[*f as usize] = i as u32;
                     *f += 1;
                 }
@@ -1172,7 +1153,7 @@ fn target_parts(n: usize) -> Vec<usize> {
     scan_parts(n, n, 8)
 }
 
-/// The (first, end) rows of each part of [`target_parts`] over `n` rows.
+/// The (first, end) targets of each part of [`scan_parts`] over `n` targets.
 fn part_ranges(parts: &[usize], n: usize) -> impl Iterator<Item = (usize, usize)> + '_ {
     parts.iter().enumerate().map(move |(k, &lo)| (lo, parts.get(k + 1).copied().unwrap_or(n)))
 }
@@ -1187,6 +1168,18 @@ fn split_at_lengths<T>(v: &mut [T], lens: impl IntoIterator<Item = usize>) -> Ve
             a
         })
         .collect()
+}
+
+/// `v` cut into the parts of `parts` (first indices over `n` targets, see [`scan_parts`]), each with its first
+/// target: the disjoint slices the parallel "every part reads all, writes its own" passes write into.
+fn split_parts<'a, T>(v: &'a mut [T], parts: &[usize], n: usize) -> Vec<(usize, &'a mut [T])> {
+    parts.iter().copied().zip(split_at_lengths(v, part_ranges(parts, n).map(|(lo, hi)| hi - lo))).collect()
+}
+
+/// Target `i`'s entry in the part `seg` whose first target is `lo`, if the part holds it.
+#[inline]
+fn own<T>(seg: &mut [T], lo: usize, i: u32) -> Option<&mut T> {
+    (i as usize).checked_sub(lo).and_then(|o| seg.get_mut(o))
 }
 
 /// Calls `f(row, j)` for every half pair of [`gather_chunks`]' output, in row order.
