@@ -222,8 +222,9 @@ enum Command {
         #[arg(long)]
         markdown: bool,
     },
-    /// Print a run log's channels, message counts and per-stage time table (a log cut short by a kill or a full
-    /// disk from its complete chunks).
+    /// Print a run log's channels, message counts, per-stage time table and each stage's iterations and
+    /// counters (mean, least and greatest a step); a log cut short by a kill or a full disk is read from its
+    /// complete chunks.
     Inspect { log: PathBuf },
     /// Rewrite a run log that was cut short (killed, a full disk: no summary) as a finished one with everything
     /// of its complete chunks and a last event saying so; a finished log is left as it is.

@@ -8,7 +8,9 @@ that a host whose speed drifts over minutes loads every case alike. Reads the la
 and each stage's ms a step from the run's table, frame stages left out, and prints one markdown table per thread
 count (cost by size: microseconds per lava particle per step, the median of the rounds with their range, and the
 ratio of the median to the first spacing's) and, with several thread counts, one per spacing (thread scaling:
-ms a step and the speed-up over the first thread count). Every run's state hash is checked against the other
+ms a step and the speed-up over the first thread count). From each run's log (`volcano inspect`) it also
+prints the work a step did by size (pairs per lava particle, heat's substeps, the solvers' iterations) and each
+stage's cost per neighbour pair (heat's per pair and substep). Every run's state hash is checked against the other
 rounds of its case (spacing and thread count): a case whose rounds differ is named (the same pipeline, seed and
 thread count must give the same state).
 
@@ -27,6 +29,8 @@ import subprocess
 import sys
 
 ROW = re.compile(r"^(\S+)\s+([0-9.]+)\s+([0-9.]+)%\s+([0-9.]+)\s+([0-9.]+)$")
+# `volcano inspect`'s table of what the stages reported: stage, counter, mean, min, max, steps.
+REPORTED = re.compile(r"^(\S+)\s+(\S+)\s+(\S+)\s+(\S+)\s+(\S+)\s+(\d+)$")
 
 
 def lava_count(binary, path, spacing, sets):
@@ -60,7 +64,26 @@ def run(binary, path, spacing, threads, steps, out_dir, sets):
             stages[m.group(1)] = float(m.group(4))
     if "all" not in stages:
         sys.exit(f"no stage table in the run's output (spacing {spacing}, {threads} threads)")
-    return stages, state
+    return stages, state, reported(binary, os.path.join(out_dir, "run.mcap"))
+
+
+def reported(binary, log):
+    """The means a step of what the stages reported (`volcano inspect`), by (stage, counter)."""
+    out = subprocess.run([binary, "inspect", log], capture_output=True, text=True)
+    if out.returncode != 0:
+        sys.exit(f"volcano inspect {log} failed:\n{out.stdout}{out.stderr}")
+    means, table = {}, False
+    for line in out.stdout.splitlines():
+        if line.startswith("stage") and "reported" in line:
+            table = True
+            continue
+        m = REPORTED.match(line.strip()) if table else None
+        if m:
+            try:
+                means[(m.group(1), m.group(2))] = float(m.group(3))
+            except ValueError:
+                pass
+    return means
 
 
 def threads_label(t):
@@ -87,10 +110,12 @@ def main():
     for r in range(a.rounds):
         order += cases if r % 2 == 0 else cases[::-1]
     results = {c: [] for c in cases}
+    work = {}
     hashes = {}
     for k, (s, t) in enumerate(order):
-        stages, state = run(a.binary, a.pipeline, s, t, a.steps, a.out, a.sets)
+        stages, state, means = run(a.binary, a.pipeline, s, t, a.steps, a.out, a.sets)
         results[(s, t)].append(stages)
+        work.setdefault(s, means)
         hashes.setdefault((s, t), set()).add(state)
         print(f"[{k + 1}/{len(order)}] spacing {s}, {threads_label(t)}: {stages['all']:.1f} ms a step, state {state}",
               file=sys.stderr)
@@ -116,6 +141,7 @@ def main():
                 ratio = f", {m / base:.2f}x" if base > 0 and s != a.spacings[0] else ""
                 cells.append(f"{m:.4f} ({lo:.4f}-{hi:.4f}){ratio}")
             print(f"| {n} | " + " | ".join(cells) + " |")
+        per_pair(a, t, names, counts, work, med)
     if len(a.threads) > 1:
         for s in a.spacings:
             print(f"\nThread scaling at spacing {s} ({counts[s]:,} lava), {a.steps} steps: ms a step, median"
@@ -129,6 +155,44 @@ def main():
                     m = med((s, t), n)[0]
                     cells.append(f"{m:.1f}" + (f" ({base / m:.2f}x)" if m > 0 and t != a.threads[0] else ""))
                 print(f"| {n} | " + " | ".join(cells) + " |")
+
+
+# The work a step does, as the stages report it (the same in every round: the runs are deterministic).
+WORK = [("lava-lava pairs per lava particle", "neighbor_search", "pairs_lava_lava", True),
+        ("lava-boundary pairs per lava particle", "neighbor_search", "pairs_lava_boundary", True),
+        ("heat's explicit substeps a step", "heat", "explicit_substeps", False),
+        ("PCISPH iterations a step", "pcisph", "iterations", False),
+        ("DFSPH iterations a step", "dfsph", "iterations", False),
+        ("viscosity CG iterations a step", "viscosity", "iterations", False)]
+
+
+def per_pair(a, t, names, counts, work, med):
+    """The work of a step by size, and each stage's cost per neighbour pair of the lists (heat's per pair and
+    substep): what the cost per particle comes to once the block's share of surface (fewer neighbours) and the
+    method's passes are taken out."""
+    rows = [(label, [work[s].get((st, c)) for s in a.spacings], per) for label, st, c, per in WORK]
+    rows = [r for r in rows if all(v is not None for v in r[1])]
+    pairs = {s: work[s].get(("neighbor_search", "pairs")) for s in a.spacings}
+    if not rows or any(v is None or v <= 0 for v in pairs.values()):
+        return
+    print(f"\nThe work a step, {a.steps} steps (means a step over them)\n")
+    print("| | " + " | ".join(f"{s} m" for s in a.spacings) + " |")
+    print("| --- |" + " --- |" * len(a.spacings))
+    for label, vals, per in rows:
+        cells = [f"{v / counts[s]:.2f}" if per else f"{v:.2f}" for v, s in zip(vals, a.spacings)]
+        print(f"| {label} | " + " | ".join(cells) + " |")
+    substeps = {s: work[s].get(("heat", "explicit_substeps")) or 1.0 for s in a.spacings}
+    print(f"\nCost per neighbour pair, {threads_label(t)}: ns per pair of all lists per step (heat: per pair per"
+          f" substep), median, ratio to spacing {a.spacings[0]}\n")
+    print("| stage | " + " | ".join(f"{s} m" for s in a.spacings) + " |")
+    print("| --- |" + " --- |" * len(a.spacings))
+    for n in names:
+        def cost(s):
+            return med((s, t), n)[0] * 1e6 / pairs[s] / (substeps[s] if n == "heat" else 1.0)
+        base = cost(a.spacings[0])
+        cells = [f"{cost(s):.3f}" + (f", {cost(s) / base:.2f}x" if base > 0 and s != a.spacings[0] else "")
+                 for s in a.spacings]
+        print(f"| {n} | " + " | ".join(cells) + " |")
 
 
 if __name__ == "__main__":

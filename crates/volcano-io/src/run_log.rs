@@ -466,12 +466,59 @@ pub struct ChannelInfo {
     pub messages: u64,
 }
 
-/// Per-stage time totals over a log's steps.
+/// Per-stage time totals over a log's steps, with what the stage reported in them.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StageTime {
     pub name: String,
     pub total_s: f64,
     pub steps: u64,
+    /// The stage's iterations (a solver's) and counters, by name in the order first seen, over the steps that
+    /// reported them (values that are not finite left out).
+    pub reported: Vec<(String, Tally)>,
+}
+
+/// Sum, least, greatest and count of one reported number over a log's steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tally {
+    pub sum: f64,
+    pub min: f64,
+    pub max: f64,
+    pub steps: u64,
+}
+
+impl Tally {
+    fn new(v: f64) -> Self {
+        Tally { sum: v, min: v, max: v, steps: 1 }
+    }
+
+    fn add(&mut self, v: f64) {
+        self.sum += v;
+        self.min = self.min.min(v);
+        self.max = self.max.max(v);
+        self.steps += 1;
+    }
+
+    /// The mean over the steps that reported it.
+    pub fn mean(&self) -> f64 {
+        self.sum / self.steps.max(1) as f64
+    }
+}
+
+impl StageTime {
+    fn report(&mut self, name: &str, v: f64) {
+        if !v.is_finite() {
+            return;
+        }
+        match self.reported.iter_mut().find(|(n, _)| n == name) {
+            Some((_, t)) => t.add(v),
+            None => self.reported.push((name.to_string(), Tally::new(v))),
+        }
+    }
+
+    /// The tally of an iteration count or counter, if the stage reported it.
+    pub fn tally(&self, name: &str) -> Option<&Tally> {
+        self.reported.iter().find(|(n, _)| n == name).map(|(_, t)| t)
+    }
 }
 
 /// What `volcano inspect` prints.
@@ -923,12 +970,25 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
         for s in rec["stages"].as_array().into_iter().flatten() {
             let name = s["name"].as_str().unwrap_or("?").to_string();
             let t = s["wall_s"].as_f64().unwrap_or(0.0);
-            match stages.iter_mut().find(|x| x.name == name) {
-                Some(x) => {
-                    x.total_s += t;
-                    x.steps += 1;
+            let k = match stages.iter().position(|x| x.name == name) {
+                Some(k) => {
+                    stages[k].total_s += t;
+                    stages[k].steps += 1;
+                    k
                 }
-                None => stages.push(StageTime { name, total_s: t, steps: 1 }),
+                None => {
+                    stages.push(StageTime { name, total_s: t, steps: 1, reported: Vec::new() });
+                    stages.len() - 1
+                }
+            };
+            let x = &mut stages[k];
+            if let Some(v) = s["iterations"].as_f64() {
+                x.report("iterations", v);
+            }
+            for (c, v) in s["counters"].as_object().into_iter().flatten() {
+                if let Some(v) = v.as_f64() {
+                    x.report(c, v);
+                }
             }
         }
     }
@@ -950,6 +1010,43 @@ mod tests {
             w.write_to_known_channel(&header, data).expect("write");
         }
         w.finish().expect("finish");
+    }
+
+    /// `inspect` tallies each stage's iterations and counters over the steps that report them: mean, least,
+    /// greatest and how many steps (a stage that reports nothing in a step does not dilute its mean; a value
+    /// that is not finite is left out).
+    #[test]
+    fn inspect_tallies_iterations_and_counters_per_stage() {
+        let dir = std::env::temp_dir().join(format!("volcano-runlog-tally-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("steps.mcap");
+        let mut w = mcap::Writer::new(BufWriter::new(File::create(&path).expect("create"))).expect("writer");
+        let schema = w.add_schema("volcano.Step", "jsonschema", STEP_SCHEMA.as_bytes()).expect("schema");
+        let ch = w.add_channel(schema, TOPIC_STEPS, "json", &BTreeMap::new()).expect("channel");
+        let steps = [
+            json!({"step": 1, "time_s": 0.001, "dt_s": 0.001, "stages": [
+                {"name": "pcisph", "wall_s": 0.5, "iterations": 3, "counters": {"diverged": 0.0}},
+                {"name": "heat", "wall_s": 0.25, "counters": {"explicit_substeps": 2.0}}]}),
+            json!({"step": 2, "time_s": 0.002, "dt_s": 0.001, "stages": [
+                {"name": "pcisph", "wall_s": 0.5, "iterations": 6},
+                {"name": "heat", "wall_s": 0.25, "counters": {"explicit_substeps": 1.0, "odd": "x"}}]}),
+        ];
+        for (k, v) in steps.iter().enumerate() {
+            let header =
+                mcap::records::MessageHeader { channel_id: ch, sequence: k as u32, log_time: 0, publish_time: 0 };
+            w.write_to_known_channel(&header, v.to_string().as_bytes()).expect("write");
+        }
+        w.finish().expect("finish");
+        let r = inspect(&path).expect("inspect");
+        assert_eq!(r.steps, 2);
+        let pcisph = r.stages.iter().find(|s| s.name == "pcisph").expect("pcisph");
+        assert_eq!(pcisph.tally("iterations"), Some(&Tally { sum: 9.0, min: 3.0, max: 6.0, steps: 2 }));
+        assert_eq!(pcisph.tally("iterations").map(Tally::mean), Some(4.5));
+        assert_eq!(pcisph.tally("diverged").map(|t| t.steps), Some(1));
+        let heat = r.stages.iter().find(|s| s.name == "heat").expect("heat");
+        assert_eq!(heat.tally("explicit_substeps").map(Tally::mean), Some(1.5));
+        assert!(heat.tally("odd").is_none() && heat.tally("iterations").is_none());
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     /// Logs written before protobuf snapshots (JSON with base64 data) still read, point for point.

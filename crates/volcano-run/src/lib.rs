@@ -540,6 +540,7 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
         r.stages.iter().map(|s| StageTotal { name: s.name.clone(), total_s: s.total_s }).collect();
     out += &format!("\n{} steps\n", r.steps);
     out += &stage_table(&totals, r.steps, &[], 0);
+    out += &reported_table(&r.stages);
     for e in &r.events {
         out += &format!(
             "event: {} at step {}: {}\n",
@@ -549,6 +550,41 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
         );
     }
     out
+}
+
+/// What the stages reported over a log's steps (solver iterations, counters): mean, least and greatest per
+/// step over the steps that reported each; nothing when no stage reported anything.
+fn reported_table(stages: &[volcano_io::run_log::StageTime]) -> String {
+    let rows: Vec<_> = stages.iter().flat_map(|s| s.reported.iter().map(move |(c, t)| (&s.name, c, t))).collect();
+    if rows.is_empty() {
+        return String::new();
+    }
+    let mut out =
+        format!("{:<20} {:<32} {:>12} {:>12} {:>12} {:>7}\n", "stage", "reported", "mean", "min", "max", "steps");
+    for (stage, name, t) in rows {
+        out += &format!(
+            "{:<20} {:<32} {:>12} {:>12} {:>12} {:>7}\n",
+            stage,
+            name,
+            number(t.mean()),
+            number(t.min),
+            number(t.max),
+            t.steps
+        );
+    }
+    out
+}
+
+/// A reported number with five significant digits: fixed point in its usual range (trailing zeros dropped),
+/// else scientific.
+fn number(v: f64) -> String {
+    let a = v.abs();
+    if !(1e-4..1e9).contains(&a) {
+        return if v == 0.0 { "0".into() } else { format!("{v:.4e}") };
+    }
+    let decimals = (4 - a.log10().floor() as i32).max(0) as usize;
+    let s = format!("{v:.decimals$}");
+    if s.contains('.') { s.trim_end_matches('0').trim_end_matches('.').to_string() } else { s }
 }
 
 /// The README's stage table in Markdown, generated from the registered [`volcano_core::StageInfo`]s: type,
@@ -575,4 +611,40 @@ pub fn stage_table_markdown() -> String {
 pub fn stage_type_names() -> Vec<&'static str> {
     link_stages();
     volcano_core::stage::stage_infos().iter().map(|i| i.type_name).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Reported numbers keep five significant digits in the table's columns, whatever their size.
+    #[test]
+    fn reported_numbers_keep_five_significant_digits() {
+        let cases = [
+            (0.0, "0"),
+            (3.0, "3"),
+            (4.5, "4.5"),
+            (0.0147384, "0.014738"),
+            (43_123_456.0, "43123456"),
+            (-2.5, "-2.5"),
+            (1.2583e-6, "1.2583e-6"),
+            (2.0e10, "2.0000e10"),
+        ];
+        for (v, text) in cases {
+            assert_eq!(number(v), text, "{v}");
+        }
+    }
+
+    /// The table names stage and counter with mean, least, greatest and steps, and is empty when nothing was
+    /// reported.
+    #[test]
+    fn reported_table_lists_each_stage_counter() {
+        use volcano_io::run_log::{StageTime, Tally};
+        let t = Tally { sum: 9.0, min: 3.0, max: 6.0, steps: 2 };
+        let s = StageTime { name: "pcisph".into(), total_s: 1.0, steps: 2, reported: vec![("iterations".into(), t)] };
+        let text = reported_table(std::slice::from_ref(&s));
+        let row: Vec<&str> = text.lines().nth(1).expect("row").split_whitespace().collect();
+        assert_eq!(row, ["pcisph", "iterations", "4.5", "3", "6", "2"]);
+        assert_eq!(reported_table(&[StageTime { reported: Vec::new(), ..s }]), "");
+    }
 }
