@@ -330,3 +330,52 @@ fn a_block_held_up_by_a_pressure_solver_slides_by_coulomb() {
         assert!((fit - a).abs() < 0.03 * a.abs(), "{solver}, lambda {lambda}: acceleration {fit} vs Coulomb's {a}");
     }
 }
+
+/// The neighbour search reports each list's pairs (`pairs_<query>_<grid>`) and their sum (`pairs`), what
+/// `volcano inspect` tallies: on a patch of lava resting just over the plate (nothing moves it), the counts of a
+/// brute-force search within the kernel's support (the lava-lava list holds both directions of a pair, without a
+/// particle's own).
+#[test]
+fn neighbour_search_reports_each_lists_pairs() {
+    let text = format!(
+        r#"
+[scene]
+domain_min_m = [-1.0, -2.0, -2.0]
+domain_max_m = [3.0, 1.0, 2.0]
+spacing_m = {S}
+end_time_s = 0.004
+output_every_s = 1.0
+time_step = {{ policy = "fixed", dt_s = 0.002 }}
+
+[[block]]
+type = "fluid_box"
+min_m = [0.0, 0.03, 0.0]
+max_m = [0.25, 0.13, 0.25]
+
+[[block]]
+type = "boundary_plane"
+point_m = [0.5, 0.0, 0.125]
+normal = [0.0, 1.0, 0.0]
+size_m = 3.0
+
+[[stage]]
+type = "neighbor_search"
+pairs = [["lava", "lava"], ["lava", "boundary"]]
+"#
+    );
+    let mut p = build(text);
+    let rec = p.step().expect("step");
+    let c = &rec.stages.iter().find(|s| s.name == "neighbor_search").expect("search").report.counters;
+    let h = p.scene().support_m();
+    let x = p.store().phase(Phase::Lava).vec3("position").expect("x");
+    let b = p.store().phase(Phase::Boundary).vec3("position").expect("plate");
+    let within = |a: &[glam::Vec3A], q: glam::Vec3A, skip: Option<usize>| {
+        a.iter().enumerate().filter(|&(k, y)| Some(k) != skip && (q - *y).length() < h).count()
+    };
+    let ll: usize = x.iter().enumerate().map(|(i, q)| within(x, *q, Some(i))).sum();
+    let lb: usize = x.iter().map(|q| within(b, *q, None)).sum();
+    assert!(ll > 0 && lb > 0, "both lists hold pairs: {ll} lava-lava, {lb} lava-boundary");
+    assert_eq!(c["pairs_lava_lava"], ll as f64, "{c:?}");
+    assert_eq!(c["pairs_lava_boundary"], lb as f64, "{c:?}");
+    assert_eq!(c["pairs"], (ll + lb) as f64, "{c:?}");
+}
