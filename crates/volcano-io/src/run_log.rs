@@ -472,9 +472,9 @@ pub struct StageTime {
     pub name: String,
     pub total_s: f64,
     pub steps: u64,
-    /// The stage's iterations (a solver's) and counters, by name in the order first seen, over the steps that
-    /// reported them (values that are not finite left out).
-    pub reported: Vec<(String, Tally)>,
+    /// The stage's iterations (a solver's, as "iterations") and counters by name, over the steps that reported
+    /// them (values that are not finite left out).
+    pub reported: BTreeMap<String, Tally>,
 }
 
 /// Sum, least, greatest and count of one reported number over a log's steps.
@@ -509,15 +509,17 @@ impl StageTime {
         if !v.is_finite() {
             return;
         }
-        match self.reported.iter_mut().find(|(n, _)| n == name) {
-            Some((_, t)) => t.add(v),
-            None => self.reported.push((name.to_string(), Tally::new(v))),
+        match self.reported.get_mut(name) {
+            Some(t) => t.add(v),
+            None => {
+                self.reported.insert(name.to_string(), Tally::new(v));
+            }
         }
     }
 
     /// The tally of an iteration count or counter, if the stage reported it.
     pub fn tally(&self, name: &str) -> Option<&Tally> {
-        self.reported.iter().find(|(n, _)| n == name).map(|(_, t)| t)
+        self.reported.get(name)
     }
 }
 
@@ -977,7 +979,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, LogError> {
                     k
                 }
                 None => {
-                    stages.push(StageTime { name, total_s: t, steps: 1, reported: Vec::new() });
+                    stages.push(StageTime { name, total_s: t, steps: 1, reported: BTreeMap::new() });
                     stages.len() - 1
                 }
             };

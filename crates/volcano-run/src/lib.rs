@@ -555,7 +555,17 @@ pub fn inspection_text(r: &volcano_io::Inspection) -> String {
 /// What the stages reported over a log's steps (solver iterations, counters): mean, least and greatest per
 /// step over the steps that reported each; nothing when no stage reported anything.
 fn reported_table(stages: &[volcano_io::run_log::StageTime]) -> String {
-    let rows: Vec<_> = stages.iter().flat_map(|s| s.reported.iter().map(move |(c, t)| (&s.name, c, t))).collect();
+    // Per stage its iterations first, then its counters by name.
+    let rows: Vec<_> = stages
+        .iter()
+        .flat_map(|s| {
+            let first = s.reported.get_key_value("iterations");
+            first
+                .into_iter()
+                .chain(s.reported.iter().filter(|(c, _)| *c != "iterations"))
+                .map(move |(c, t)| (&s.name, c, t))
+        })
+        .collect();
     if rows.is_empty() {
         return String::new();
     }
@@ -635,16 +645,21 @@ mod tests {
         }
     }
 
-    /// The table names stage and counter with mean, least, greatest and steps, and is empty when nothing was
-    /// reported.
+    /// The table names stage and counter with mean, least, greatest and steps, a stage's iterations before its
+    /// counters, and is empty when nothing was reported.
     #[test]
     fn reported_table_lists_each_stage_counter() {
         use volcano_io::run_log::{StageTime, Tally};
         let t = Tally { sum: 9.0, min: 3.0, max: 6.0, steps: 2 };
-        let s = StageTime { name: "pcisph".into(), total_s: 1.0, steps: 2, reported: vec![("iterations".into(), t)] };
+        let one = Tally { sum: 0.5, min: 0.5, max: 0.5, steps: 1 };
+        let reported = [("diverged".to_string(), one), ("iterations".to_string(), t)].into_iter().collect();
+        let s = StageTime { name: "pcisph".into(), total_s: 1.0, steps: 2, reported };
         let text = reported_table(std::slice::from_ref(&s));
-        let row: Vec<&str> = text.lines().nth(1).expect("row").split_whitespace().collect();
-        assert_eq!(row, ["pcisph", "iterations", "4.5", "3", "6", "2"]);
-        assert_eq!(reported_table(&[StageTime { reported: Vec::new(), ..s }]), "");
+        let rows: Vec<Vec<&str>> = text.lines().skip(1).map(|l| l.split_whitespace().collect()).collect();
+        assert_eq!(
+            rows,
+            [["pcisph", "iterations", "4.5", "3", "6", "2"], ["pcisph", "diverged", "0.5", "0.5", "0.5", "1"]]
+        );
+        assert_eq!(reported_table(&[StageTime { reported: Default::default(), ..s }]), "");
     }
 }
