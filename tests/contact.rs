@@ -351,17 +351,8 @@ time_step = {{ policy = "fixed", dt_s = 0.002 }}
 type = "fluid_box"
 min_m = [0.0, 0.03, 0.0]
 max_m = [0.25, 0.13, 0.25]
-
-[[block]]
-type = "boundary_plane"
-point_m = [0.5, 0.0, 0.125]
-normal = [0.0, 1.0, 0.0]
-size_m = 3.0
-
-[[stage]]
-type = "neighbor_search"
-pairs = [["lava", "lava"], ["lava", "boundary"]]
-"#
+{}"#,
+        PLATE.replace(r#"[["lava", "boundary"]]"#, r#"[["lava", "lava"], ["lava", "boundary"]]"#)
     );
     let mut p = build(text);
     let rec = p.step().expect("step");
