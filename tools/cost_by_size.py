@@ -115,7 +115,7 @@ def main():
     for k, (s, t) in enumerate(order):
         stages, state, means = run(a.binary, a.pipeline, s, t, a.steps, a.out, a.sets)
         results[(s, t)].append(stages)
-        work.setdefault(s, means)
+        work.setdefault((s, t), means)
         hashes.setdefault((s, t), set()).add(state)
         print(f"[{k + 1}/{len(order)}] spacing {s}, {threads_label(t)}: {stages['all']:.1f} ms a step, state {state}",
               file=sys.stderr)
@@ -157,7 +157,7 @@ def main():
                 print(f"| {n} | " + " | ".join(cells) + " |")
 
 
-# The work a step does, as the stages report it (the same in every round: the runs are deterministic).
+# The work a step does, as the stages report it (the same in every round of a case: the runs are deterministic).
 WORK = [("lava-lava pairs per lava particle", "neighbor_search", "pairs_lava_lava", True),
         ("lava-boundary pairs per lava particle", "neighbor_search", "pairs_lava_boundary", True),
         ("heat's explicit substeps a step", "heat", "explicit_substeps", False),
@@ -170,6 +170,7 @@ def per_pair(a, t, names, counts, work, med):
     """The work of a step by size, and each stage's cost per neighbour pair of the lists (heat's per pair and
     substep): what the cost per particle comes to once the block's share of surface (fewer neighbours) and the
     method's passes are taken out."""
+    work = {s: work[(s, t)] for s in a.spacings}
     rows = [(label, [work[s].get((st, c)) for s in a.spacings], per) for label, st, c, per in WORK]
     rows = [r for r in rows if all(v is not None for v in r[1])]
     pairs = {s: work[s].get(("neighbor_search", "pairs")) for s in a.spacings}

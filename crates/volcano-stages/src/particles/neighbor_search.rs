@@ -3,8 +3,9 @@
 //! once, before the first step (`prepare`: setup, not step time), and reused while the boundary count does not
 //! change (and shared through the resource, `Neighbors::static_grid`, with stages that search the boundary
 //! themselves); the `grids_built` counter says how many grids a step built, `pairs` how many neighbours the
-//! lists hold in all and `pairs_<query>_<grid>` each list (`pairs_lava_boundary`). Particles outside the domain are an error, or are
-//! deleted with `outside = "remove"` (left out of this step's lists and removed at the step boundary).
+//! lists hold in all and `pairs_<query>_<grid>` each list (`pairs_lava_boundary`). Particles outside the domain
+//! are an error, or are deleted with `outside = "remove"` (left out of this step's lists and removed at the step
+//! boundary).
 //!
 //! Accesses: reads `<phase>.position` of every phase named in `pairs`; writes the resource `neighbors`.
 
@@ -163,8 +164,7 @@ impl Stage for NeighborSearch {
             }
             skips.push((ph, skip));
         }
-        let mut pairs = 0usize;
-        let mut per_list = Vec::with_capacity(self.pairs.len());
+        let (mut pairs, mut report) = (0usize, StageReport::default());
         let nb = ctx.resources.get_mut::<Neighbors>(NEIGHBORS)?;
         nb.radius_m = h;
         for &[q, g] in &self.pairs {
@@ -175,10 +175,9 @@ impl Stage for NeighborSearch {
             let mut list = nb.take(q, g).unwrap_or_default();
             list.rebuild(qx, skip, grid, h, q == g);
             pairs += list.pairs();
-            per_list.push((format!("pairs_{}_{}", q.name(), g.name()), list.pairs()));
+            report = report.counter(&format!("pairs_{}_{}", q.name(), g.name()), list.pairs() as f64);
             nb.insert(q, g, list);
         }
-        let report = per_list.into_iter().fold(StageReport::default(), |r, (k, n)| r.counter(&k, n as f64));
         Ok(report
             .counter("pairs", pairs as f64)
             .counter("removed_outside", removed as f64)
