@@ -38,10 +38,19 @@ fn incompressible_tank(solver: &str, extra: &str) -> PipelineInput {
     PipelineInput::Text { name: format!("hydrostatic_{solver}.toml"), text }
 }
 
-/// The tank's checks (see [`hydrostatic`]) with `extra` settings of the solver; returns its iterations.
+/// The tank's checks (see [`hydrostatic`]) with `extra` settings of the solver; returns its iterations. Each
+/// tank runs once in the suite: the plain PCISPH tank is both its own test and the warm start's base (25 s of
+/// the suite's CPU on the 2-core VM), so a second caller waits for the first's run and takes its iterations (a
+/// run whose checks failed is run, and fails, again).
 fn incompressible_hydrostatic(solver: &str, extra: &str, pressure_tol: f64) -> u64 {
+    use std::collections::BTreeMap;
+    use std::sync::{Arc, Mutex, OnceLock};
+    type Runs = Mutex<BTreeMap<(String, String, u64), Arc<OnceLock<u64>>>>;
+    static RUNS: Runs = Mutex::new(BTreeMap::new());
+    let key = (solver.to_string(), extra.to_string(), pressure_tol.to_bits());
+    let run = RUNS.lock().unwrap_or_else(|e| e.into_inner()).entry(key).or_default().clone();
     // The mean compression stays under the solver's 0.1 % tolerance (plus 10 % for the final iteration's rounding).
-    hydrostatic(incompressible_tank(solver, extra), solver, 4.0, pressure_tol, 0.0011)
+    *run.get_or_init(|| hydrostatic(incompressible_tank(solver, extra), solver, 4.0, pressure_tol, 0.0011))
 }
 
 /// PCISPH with the default extrapolated wall pressure: p(0) +1.1 %, dp/dy +0.6 %, max speed 0.016 m/s. Band 2 %
